@@ -1,0 +1,118 @@
+//! Multi-head attention and the attentional message-passing layer (paper eq. 3).
+//!
+//! `CA(Fa, Fb) = Fa + MLP(Fa (+) Att(Fa, Fb))`, `Att = softmax(Q K^T / sqrt(d_head)) V`, with
+//! `SA(F) = CA(F, F)`. The same [`AttentionalLayer`] serves the complete graphs (self or cross)
+//! and, with a set of cluster centers, the cluster graphs of `cluster.rs`.
+//!
+//! Memory bound of the complete attention: queries are processed in `chunks` slices, so the score
+//! scratch of one call is `heads x ceil(n / chunks) x m` floats (plus the same again for the
+//! softmax output), instead of `heads x n x m`.
+
+use candle_core::{D, Module, Result, Tensor};
+use candle_nn::{Linear, VarBuilder, linear};
+
+use super::encoder::Mlp;
+use super::ops;
+
+/// Query, key, value and merge projections of one multi-head attention.
+#[derive(Debug, Clone)]
+pub struct MultiHeadAttention {
+    pub(crate) q: Linear,
+    pub(crate) k: Linear,
+    pub(crate) v: Linear,
+    merge: Linear,
+    heads: usize,
+}
+
+impl MultiHeadAttention {
+    pub fn new(dim: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            q: linear(dim, dim, vb.pp("q"))?,
+            k: linear(dim, dim, vb.pp("k"))?,
+            v: linear(dim, dim, vb.pp("v"))?,
+            merge: linear(dim, dim, vb.pp("merge"))?,
+            heads,
+        })
+    }
+
+    pub fn heads(&self) -> usize {
+        self.heads
+    }
+
+    /// (n, d) -> (heads, n, d_head), contiguous.
+    pub(crate) fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, d) = x.dims2()?;
+        x.reshape((n, self.heads, d / self.heads))?
+            .transpose(0, 1)?
+            .contiguous()
+    }
+
+    /// (heads, n, d_head) -> (n, d).
+    pub(crate) fn merge_heads(&self, x: &Tensor) -> Result<Tensor> {
+        let (h, n, dh) = x.dims3()?;
+        x.transpose(0, 1)?.contiguous()?.reshape((n, h * dh))
+    }
+
+    /// Output projection of the concatenated heads.
+    pub(crate) fn merge(&self, x: &Tensor) -> Result<Tensor> {
+        self.merge.forward(x)
+    }
+
+    /// Full message of queries `x` (n, d) attending to `source` (m, d), queries in `chunks`.
+    pub fn forward(&self, x: &Tensor, source: &Tensor, chunks: usize) -> Result<Tensor> {
+        let q = self.split_heads(&self.q.forward(x)?)?;
+        let k = self.split_heads(&self.k.forward(source)?)?;
+        let v = self.split_heads(&self.v.forward(source)?)?;
+        let o = attend_chunked(&q, &k, &v, chunks)?;
+        self.merge(&self.merge_heads(&o)?)
+    }
+}
+
+/// softmax(q k^T / sqrt(d_head)) v for q (h, n, dh), k and v (h, m, dh); queries in `chunks`.
+pub fn attend_chunked(q: &Tensor, k: &Tensor, v: &Tensor, chunks: usize) -> Result<Tensor> {
+    let (_, n, dh) = q.dims3()?;
+    let q = (q * (1.0 / (dh as f64).sqrt()))?;
+    let kt = k.transpose(1, 2)?;
+    let step = n.div_ceil(chunks.max(1)).max(1);
+    let mut out = Vec::with_capacity(chunks);
+    let mut start = 0;
+    while start < n {
+        let len = step.min(n - start);
+        let qc = q.narrow(1, start, len)?;
+        let p = ops::softmax_last(&qc.matmul(&kt)?)?;
+        out.push(p.matmul(v)?);
+        start += len;
+    }
+    if out.len() == 1 {
+        Ok(out.pop().expect("one chunk"))
+    } else {
+        Tensor::cat(&out, 1)
+    }
+}
+
+/// One message-passing layer: attention plus the residual MLP update.
+#[derive(Debug, Clone)]
+pub struct AttentionalLayer {
+    pub attn: MultiHeadAttention,
+    mlp: Mlp,
+}
+
+impl AttentionalLayer {
+    pub fn new(dim: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            attn: MultiHeadAttention::new(dim, heads, vb.pp("attn"))?,
+            mlp: Mlp::new(&[2 * dim, 2 * dim, dim], true, vb.pp("mlp"))?,
+        })
+    }
+
+    /// The residual update for `x` given its attention message.
+    pub fn update(&self, x: &Tensor, message: &Tensor) -> Result<Tensor> {
+        x + self.mlp.forward(&Tensor::cat(&[x, message], D::Minus1)?)?
+    }
+
+    /// `x` updated by attending to `source` on the complete graph.
+    pub fn forward(&self, x: &Tensor, source: &Tensor, chunks: usize) -> Result<Tensor> {
+        let m = self.attn.forward(x, source, chunks)?;
+        self.update(x, &m)
+    }
+}

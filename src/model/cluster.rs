@@ -1,0 +1,282 @@
+//! The cluster module (paper section 3.3.2): attention restricted to clusters of query and key
+//! vectors, over the union of both images' tokens.
+//!
+//! `Att^(F~) = M . softmax(Q~ K~^T / sqrt(d)) V~`, with `F~ = Fa u Fb` and `m_ij = 1` when query i
+//! and key j belong to the same cluster. Each query and each key is assigned to its nearest
+//! center by cosine distance `1 - c.f / (|c| |f|)`; the assignment is shared by the heads. The
+//! matrix M is never formed: tokens are sorted by cluster, and each cluster's queries attend to
+//! that cluster's keys only, so a layer costs `sum_c nq_c nk_c d` multiply-adds, about `n^2 / k`
+//! when clusters are balanced. A cluster with queries but no keys sends a zero message.
+//!
+//! Training-time pieces: [`kmeans_init`] (seeded spherical k-means for the initial centers),
+//! [`ema_update`] (`c = beta c + (1 - beta) mean(assigned)`, beta = 0.99 in the paper) and
+//! [`clustering_loss`]. At inference the centers are fixed model state.
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::VarBuilder;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::attention::{AttentionalLayer, MultiHeadAttention, attend_chunked};
+use super::ops;
+
+/// At most this many query rows of one cluster are processed at once, so that a degenerate
+/// assignment (every token in one cluster) still has bounded attention scratch.
+const MAX_CLUSTER_QUERY_ROWS: usize = 2048;
+
+/// What one cluster layer saw, kept for the training losses and the center updates.
+#[derive(Debug, Clone)]
+pub struct ClusterTrace {
+    /// Query vectors (N, d) of the union of both images.
+    pub queries: Tensor,
+    /// Key vectors (N, d).
+    pub keys: Tensor,
+    pub query_assignment: Vec<u32>,
+    pub key_assignment: Vec<u32>,
+}
+
+/// An attentional layer whose attention runs inside clusters.
+#[derive(Debug, Clone)]
+pub struct ClusterLayer {
+    pub layer: AttentionalLayer,
+    /// Cluster centers (k, d): model state, saved with the weights, updated by EMA in training.
+    pub centers: Tensor,
+}
+
+impl ClusterLayer {
+    pub fn new(dim: usize, heads: usize, clusters: usize, vb: VarBuilder) -> Result<Self> {
+        let layer = AttentionalLayer::new(dim, heads, vb.clone())?;
+        let centers = vb.get_with_hints(
+            (clusters, dim),
+            "centers",
+            candle_nn::Init::Randn {
+                mean: 0.,
+                stdev: 1.,
+            },
+        )?;
+        Ok(Self { layer, centers })
+    }
+
+    pub fn clusters(&self) -> usize {
+        self.centers.dim(0).unwrap_or(0)
+    }
+
+    /// Updates `x` (N, d), the union of both images' tokens. With `trace`, records the vectors
+    /// and assignments.
+    pub fn forward(&self, x: &Tensor, trace: Option<&mut Vec<ClusterTrace>>) -> Result<Tensor> {
+        let attn = &self.layer.attn;
+        let q = attn.q.forward(x)?;
+        let k = attn.k.forward(x)?;
+        let v = attn.v.forward(x)?;
+        // Centers are state, not a gradient path.
+        let centers = self.centers.detach();
+        let qa = assign(&q, &centers)?;
+        let ka = assign(&k, &centers)?;
+        let message = cluster_attention(attn, &q, &k, &v, &qa, &ka, self.clusters())?;
+        if let Some(t) = trace {
+            t.push(ClusterTrace {
+                queries: q,
+                keys: k,
+                query_assignment: qa,
+                key_assignment: ka,
+            });
+        }
+        self.layer.update(x, &attn.merge(&message)?)
+    }
+}
+
+/// Index of the nearest center by cosine distance for each row of `vectors` (N, d).
+pub fn assign(vectors: &Tensor, centers: &Tensor) -> Result<Vec<u32>> {
+    if vectors.dim(0)? == 0 {
+        return Ok(vec![]);
+    }
+    let vn = ops::l2_normalize_rows(&vectors.detach())?;
+    let cn = ops::l2_normalize_rows(centers)?;
+    vn.matmul(&cn.t()?)?.argmax(1)?.to_vec1::<u32>()
+}
+
+/// Tokens grouped by cluster: `order` lists token indices cluster by cluster (ascending index
+/// inside a cluster), `offsets[c]..offsets[c + 1]` is cluster c's range in `order`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Grouping {
+    pub order: Vec<u32>,
+    pub offsets: Vec<usize>,
+}
+
+impl Grouping {
+    /// Counting sort of `assignment` into `clusters` groups.
+    pub fn new(assignment: &[u32], clusters: usize) -> Self {
+        let mut offsets = vec![0usize; clusters + 1];
+        for &a in assignment {
+            offsets[a as usize + 1] += 1;
+        }
+        for c in 0..clusters {
+            offsets[c + 1] += offsets[c];
+        }
+        let mut next = offsets.clone();
+        let mut order = vec![0u32; assignment.len()];
+        for (i, &a) in assignment.iter().enumerate() {
+            order[next[a as usize]] = i as u32;
+            next[a as usize] += 1;
+        }
+        Self { order, offsets }
+    }
+
+    pub fn len(&self, c: usize) -> usize {
+        self.offsets[c + 1] - self.offsets[c]
+    }
+}
+
+/// Cluster-restricted multi-head attention before the merge projection: for q, k, v (N, d) and
+/// the assignments of queries and keys, returns the (N, d) messages in token order.
+pub fn cluster_attention(
+    attn: &MultiHeadAttention,
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    query_assignment: &[u32],
+    key_assignment: &[u32],
+    clusters: usize,
+) -> Result<Tensor> {
+    let (n, d) = q.dims2()?;
+    let dev = q.device();
+    let gq = Grouping::new(query_assignment, clusters);
+    let gk = Grouping::new(key_assignment, clusters);
+    let idx = |o: &[u32]| Tensor::from_slice(o, o.len(), dev);
+    let qs = attn.split_heads(&q.index_select(&idx(&gq.order)?, 0)?)?;
+    let ks = attn.split_heads(&k.index_select(&idx(&gk.order)?, 0)?)?;
+    let vs = attn.split_heads(&v.index_select(&idx(&gk.order)?, 0)?)?;
+    let heads = attn.heads();
+    let mut parts = Vec::new();
+    for c in 0..clusters {
+        let nq = gq.len(c);
+        if nq == 0 {
+            continue;
+        }
+        let nk = gk.len(c);
+        let qc = qs.narrow(1, gq.offsets[c], nq)?;
+        if nk == 0 {
+            parts.push(Tensor::zeros((heads, nq, d / heads), q.dtype(), dev)?);
+            continue;
+        }
+        let kc = ks.narrow(1, gk.offsets[c], nk)?;
+        let vc = vs.narrow(1, gk.offsets[c], nk)?;
+        parts.push(attend_chunked(&qc, &kc, &vc, nq.div_ceil(MAX_CLUSTER_QUERY_ROWS))?);
+    }
+    let sorted = attn.merge_heads(&Tensor::cat(&parts, 1)?)?;
+    // Back to token order: row order[r] of the output is row r of `sorted`.
+    let mut inverse = vec![0u32; n];
+    for (r, &t) in gq.order.iter().enumerate() {
+        inverse[t as usize] = r as u32;
+    }
+    sorted.index_select(&idx(&inverse)?, 0)
+}
+
+/// Spherical k-means on the rows of `vectors` (N, d): `clusters` unit centers, seeded, with
+/// k-means++ seeding and `iterations` Lloyd steps. Clusters that lose all members are re-seeded
+/// at the point farthest from its center.
+pub fn kmeans_init(vectors: &Tensor, clusters: usize, iterations: usize, seed: u64) -> Result<Tensor> {
+    let (n, d) = vectors.dims2()?;
+    if n == 0 || clusters == 0 {
+        candle_core::bail!("k-means needs at least one vector and one cluster");
+    }
+    let dev = vectors.device().clone();
+    let x = ops::l2_normalize_rows(&vectors.detach().to_dtype(DType::F32)?)?;
+    let xv: Vec<f32> = x.flatten_all()?.to_vec1()?;
+    let row = |i: usize| &xv[i * d..(i + 1) * d];
+    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    // k-means++ on cosine distance.
+    let mut centers: Vec<f32> = Vec::with_capacity(clusters * d);
+    centers.extend_from_slice(row(rng.gen_range(0..n)));
+    let mut best = vec![f32::INFINITY; n];
+    for c in 1..clusters {
+        let last = centers[(c - 1) * d..c * d].to_vec();
+        for (i, b) in best.iter_mut().enumerate() {
+            *b = b.min((1.0 - dot(row(i), &last)).max(0.0));
+        }
+        let total: f32 = best.iter().sum();
+        let pick = if total > 0.0 {
+            let mut r = rng.gen_range(0.0..total);
+            best.iter()
+                .position(|&b| {
+                    r -= b;
+                    r <= 0.0
+                })
+                .unwrap_or(n - 1)
+        } else {
+            rng.gen_range(0..n)
+        };
+        centers.extend_from_slice(row(pick));
+    }
+    let mut c = Tensor::from_vec(centers, (clusters, d), &dev)?;
+    for _ in 0..iterations {
+        let a = assign(&x, &c)?;
+        let sims: Vec<f32> = x.matmul(&ops::l2_normalize_rows(&c)?.t()?)?.flatten_all()?.to_vec1()?;
+        let mut sums = vec![0f32; clusters * d];
+        let mut counts = vec![0usize; clusters];
+        for (i, &ai) in a.iter().enumerate() {
+            counts[ai as usize] += 1;
+            for (s, v) in sums[ai as usize * d..(ai as usize + 1) * d].iter_mut().zip(row(i)) {
+                *s += v;
+            }
+        }
+        // Re-seed empty clusters at the worst-fitting points.
+        let mut fit: Vec<(f32, usize)> = a
+            .iter()
+            .enumerate()
+            .map(|(i, &ai)| (sims[i * clusters + ai as usize], i))
+            .collect();
+        fit.sort_by(|p, q| p.0.total_cmp(&q.0));
+        let mut worst = fit.into_iter().map(|(_, i)| i);
+        for k in 0..clusters {
+            if counts[k] == 0 {
+                if let Some(i) = worst.next() {
+                    sums[k * d..(k + 1) * d].copy_from_slice(row(i));
+                }
+            }
+        }
+        c = ops::l2_normalize_rows(&Tensor::from_vec(sums, (clusters, d), &dev)?)?;
+    }
+    c.to_dtype(vectors.dtype())
+}
+
+/// EMA update of the centers (k, d) from `vectors` (N, d) and their assignment:
+/// `c = beta c + (1 - beta) mean(unit vectors assigned to c)`; centers with no member are kept.
+/// Vectors are unit-normalized first, since assignment is by cosine, so a center moves toward
+/// the mean direction of its members.
+pub fn ema_update(centers: &Tensor, vectors: &Tensor, assignment: &[u32], beta: f64) -> Result<Tensor> {
+    let (k, d) = centers.dims2()?;
+    let dev: Device = centers.device().clone();
+    let x: Vec<f32> = ops::l2_normalize_rows(&vectors.detach().to_dtype(DType::F32)?)?
+        .flatten_all()?
+        .to_vec1()?;
+    let mut c: Vec<f32> = centers.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+    let mut sums = vec![0f32; k * d];
+    let mut counts = vec![0usize; k];
+    for (i, &a) in assignment.iter().enumerate() {
+        counts[a as usize] += 1;
+        for (s, v) in sums[a as usize * d..(a as usize + 1) * d].iter_mut().zip(&x[i * d..(i + 1) * d]) {
+            *s += v;
+        }
+    }
+    for j in 0..k {
+        if counts[j] > 0 {
+            let inv = 1.0 / counts[j] as f32;
+            for (cv, s) in c[j * d..(j + 1) * d].iter_mut().zip(&sums[j * d..(j + 1) * d]) {
+                *cv = beta as f32 * *cv + (1.0 - beta as f32) * s * inv;
+            }
+        }
+    }
+    Tensor::from_vec(c, (k, d), &dev)?.to_dtype(centers.dtype())
+}
+
+/// Clustering loss of one layer (paper eq. 8, read as the k-means objective over assigned
+/// pairs): mean over vectors f of |f/|f| - c/|c||, c the vector's center. The gradient flows
+/// into the vectors (and so into the query/key projections); the centers are EMA state.
+pub fn clustering_loss(vectors: &Tensor, centers: &Tensor, assignment: &[u32]) -> Result<Tensor> {
+    let idx = Tensor::from_slice(assignment, assignment.len(), vectors.device())?;
+    let c = ops::l2_normalize_rows(&centers.detach())?.index_select(&idx, 0)?;
+    let f = ops::l2_normalize_rows(vectors)?;
+    ((f - c)?.sqr()?.sum(1)? + 1e-12)?.sqrt()?.mean_all()
+}

@@ -1,0 +1,15 @@
+//! The ClusterGNN matcher network and its SuperGlue-style sibling, as configurations of the same
+//! blocks. Read in order: `config`, `encoder`, `attention`, `cluster`, `head`, `matcher`.
+
+pub mod attention;
+pub mod cluster;
+pub mod config;
+pub mod encoder;
+pub mod head;
+pub mod matcher;
+pub mod ops;
+pub mod params;
+
+pub use config::{ClusterStage, HeadKind, ModelConfig, PRESETS};
+pub use head::Matches;
+pub use matcher::{FeatureTensors, ForwardOutput, MatcherNet};
