@@ -186,7 +186,11 @@ pub fn time_cluster_attention(
     }
     let attn = &layer.layer.attn;
     use candle_core::Module;
-    let (q, k, v) = (attn.q.forward(&x)?, attn.k.forward(&x)?, attn.v.forward(&x)?);
+    let (q, k, v) = (
+        attn.q.forward(&x)?,
+        attn.k.forward(&x)?,
+        attn.v.forward(&x)?,
+    );
     let mut times = Vec::new();
     cluster::cluster_attention(attn, &q, &k, &v, &assignment, &assignment, clusters)?;
     for _ in 0..repeats.max(1) {

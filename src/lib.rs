@@ -15,17 +15,19 @@
 //! # Ok(()) }
 //! ```
 
+pub mod bench;
 pub mod error;
 pub mod io;
 pub mod model;
+pub mod plot;
 
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 
 pub use error::{Error, Result};
-pub use model::{HeadKind, Matches, ModelConfig};
 use model::{FeatureTensors, MatcherNet, params::Params};
+pub use model::{HeadKind, Matches, ModelConfig};
 
 /// Keypoints, scores and descriptors of one image.
 #[derive(Debug, Clone, PartialEq, Default)]
@@ -73,7 +75,11 @@ impl Features {
         if self.image_size.0 == 0 || self.image_size.1 == 0 {
             return bad(format!("image size {:?} is empty", self.image_size));
         }
-        if let Some(i) = self.keypoints.iter().position(|k| !k[0].is_finite() || !k[1].is_finite()) {
+        if let Some(i) = self
+            .keypoints
+            .iter()
+            .position(|k| !k[0].is_finite() || !k[1].is_finite())
+        {
             return bad(format!("keypoint {i} is not finite"));
         }
         if let Some(i) = self.scores.iter().position(|s| !s.is_finite()) {
@@ -135,14 +141,16 @@ impl Matcher {
         let label = label.as_ref();
         let dev = Device::Cpu;
         let (config, tensors) = model::params::load_safetensors_bytes(bytes, label, &dev)?;
-        let (net, params) = Params::from_tensors(tensors, false, &dev, |vb| MatcherNet::new(&config, vb))
-            .map_err(|e| Error::Weights {
-                path: label.to_path_buf(),
-                msg: match e {
-                    Error::Config(m) => m,
-                    other => other.to_string(),
+        let (net, params) =
+            Params::from_tensors(tensors, false, &dev, |vb| MatcherNet::new(&config, vb)).map_err(
+                |e| Error::Weights {
+                    path: label.to_path_buf(),
+                    msg: match e {
+                        Error::Config(m) => m,
+                        other => other.to_string(),
+                    },
                 },
-            })?;
+            )?;
         Ok(Self::assemble(net, params))
     }
 
@@ -159,7 +167,12 @@ impl Matcher {
     /// Saves weights and configuration to a safetensors file, atomically; `half` stores f16.
     pub fn save(&self, path: impl AsRef<Path>, half: bool) -> Result<()> {
         let dtype = if half { DType::F16 } else { DType::F32 };
-        model::params::save_safetensors(path.as_ref(), &self.net.config, &self.params.tensors(), dtype)
+        model::params::save_safetensors(
+            path.as_ref(),
+            &self.net.config,
+            &self.params.tensors(),
+            dtype,
+        )
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -199,7 +212,12 @@ impl Matcher {
             return Ok(Matches::empty(f0.len(), f1.len()));
         }
         let dev = self.net.device();
-        let out = self.net.forward(&f0.to_tensors(dev)?, &f1.to_tensors(dev)?, false)?;
-        Ok(model::head::mutual_matches(&out.log_assignment, self.threshold)?)
+        let out = self
+            .net
+            .forward(&f0.to_tensors(dev)?, &f1.to_tensors(dev)?, false)?;
+        Ok(model::head::mutual_matches(
+            &out.log_assignment,
+            self.threshold,
+        )?)
     }
 }

@@ -13,15 +13,31 @@ use common::{random_features, tiny_config};
 fn max_rel_diff(a: &Tensor, b: &Tensor) -> f32 {
     let a = a.to_dtype(DType::F32).unwrap();
     let b = b.to_dtype(DType::F32).unwrap();
-    let d = (&a - &b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-    let s = a.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap().max(1e-6);
+    let d = (&a - &b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let s = a
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+        .max(1e-6);
     d / s
 }
 
 fn cluster_layer(dim: usize, heads: usize, clusters: usize, seed: u64) -> ClusterLayer {
-    Params::init(seed, false, &Device::Cpu, |vb| ClusterLayer::new(dim, heads, clusters, vb))
-        .unwrap()
-        .0
+    Params::init(seed, false, &Device::Cpu, |vb| {
+        ClusterLayer::new(dim, heads, clusters, vb)
+    })
+    .unwrap()
+    .0
 }
 
 #[test]
@@ -50,7 +66,14 @@ fn query_chunks_do_not_change_attention() {
 
 /// Dense masked reference of cluster attention: softmax over the keys of the query's cluster,
 /// zero when that cluster has no key.
-fn masked_reference(q: &Tensor, k: &Tensor, v: &Tensor, qa: &[u32], ka: &[u32], heads: usize) -> Tensor {
+fn masked_reference(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    qa: &[u32],
+    ka: &[u32],
+    heads: usize,
+) -> Tensor {
     let (n, d) = q.dims2().unwrap();
     let dh = d / heads;
     let q = q.to_vec2::<f32>().unwrap();
@@ -65,7 +88,12 @@ fn masked_reference(q: &Tensor, k: &Tensor, v: &Tensor, qa: &[u32], ka: &[u32], 
             }
             let s: Vec<f32> = keys
                 .iter()
-                .map(|&j| (0..dh).map(|c| q[i][h * dh + c] * k[j][h * dh + c]).sum::<f32>() / (dh as f32).sqrt())
+                .map(|&j| {
+                    (0..dh)
+                        .map(|c| q[i][h * dh + c] * k[j][h * dh + c])
+                        .sum::<f32>()
+                        / (dh as f32).sqrt()
+                })
                 .collect();
             let mx = s.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
             let e: Vec<f32> = s.iter().map(|x| (x - mx).exp()).collect();
@@ -98,7 +126,10 @@ fn cluster_attention_matches_masked_dense_reference() {
     let rows = got.to_vec2::<f32>().unwrap();
     for (i, r) in rows.iter().enumerate() {
         if qa[i] == 1 {
-            assert!(r.iter().all(|&x| x == 0.0), "query {i} in a keyless cluster");
+            assert!(
+                r.iter().all(|&x| x == 0.0),
+                "query {i} in a keyless cluster"
+            );
         } else {
             assert!(r.iter().any(|&x| x != 0.0));
         }
@@ -120,7 +151,10 @@ fn assignment_is_by_cosine() {
 
 fn net_and_params(seed: u64, trainable: bool, dtype: DType) -> (MatcherNet, Params) {
     let cfg = tiny_config();
-    Params::init_dtype(seed, trainable, dtype, &Device::Cpu, |vb| MatcherNet::new(&cfg, vb)).unwrap()
+    Params::init_dtype(seed, trainable, dtype, &Device::Cpu, |vb| {
+        MatcherNet::new(&cfg, vb)
+    })
+    .unwrap()
 }
 
 fn tensors(f: &Features, dtype: DType) -> FeatureTensors {
@@ -142,9 +176,16 @@ fn permuting_keypoints_permutes_the_assignment() {
     let mut g0 = f0.clone();
     g0.keypoints = perm.iter().map(|&p| f0.keypoints[p]).collect();
     g0.scores = perm.iter().map(|&p| f0.scores[p]).collect();
-    g0.descriptors = perm.iter().flat_map(|&p| f0.descriptor(p).to_vec()).collect();
-    let a = net.forward(&tensors(&f0, DType::F32), &tensors(&f1, DType::F32), false).unwrap();
-    let b = net.forward(&tensors(&g0, DType::F32), &tensors(&f1, DType::F32), false).unwrap();
+    g0.descriptors = perm
+        .iter()
+        .flat_map(|&p| f0.descriptor(p).to_vec())
+        .collect();
+    let a = net
+        .forward(&tensors(&f0, DType::F32), &tensors(&f1, DType::F32), false)
+        .unwrap();
+    let b = net
+        .forward(&tensors(&g0, DType::F32), &tensors(&f1, DType::F32), false)
+        .unwrap();
     let a = a.log_assignment.to_vec2::<f32>().unwrap();
     let b = b.log_assignment.to_vec2::<f32>().unwrap();
     for (i, &p) in perm.iter().enumerate() {
@@ -173,13 +214,19 @@ fn safetensors_round_trip_gives_identical_outputs() {
     let a = m.net().forward(&t0, &t1, false).unwrap().log_assignment;
     let b = back.net().forward(&t0, &t1, false).unwrap().log_assignment;
     assert_eq!(a.to_vec2::<f32>().unwrap(), b.to_vec2::<f32>().unwrap());
-    assert_eq!(m.match_features(&f0, &f1).unwrap(), back.match_features(&f0, &f1).unwrap());
+    assert_eq!(
+        m.match_features(&f0, &f1).unwrap(),
+        back.match_features(&f0, &f1).unwrap()
+    );
     // Half precision loads and stays close.
     m.save(dir.join("h.safetensors"), true).unwrap();
     let half = Matcher::from_file(dir.join("h.safetensors")).unwrap();
     let c = half.net().forward(&t0, &t1, false).unwrap().log_assignment;
     assert!(max_rel_diff(&a, &c) < 2e-2);
-    assert!(std::fs::metadata(dir.join("h.safetensors")).unwrap().len() < std::fs::metadata(&path).unwrap().len());
+    assert!(
+        std::fs::metadata(dir.join("h.safetensors")).unwrap().len()
+            < std::fs::metadata(&path).unwrap().len()
+    );
 }
 
 fn tempdir(tag: &str) -> std::path::PathBuf {
@@ -200,23 +247,38 @@ fn corrupt_or_mismatched_weights_are_clear_errors() {
     // A tensor whose shape does not fit the configuration is named.
     let m = Matcher::from_config(&tiny_config(), 1).unwrap();
     let mut ts = m.params().tensors();
-    let victim = ts.iter().position(|(n, _)| n == "final_proj.weight").unwrap();
+    let victim = ts
+        .iter()
+        .position(|(n, _)| n == "final_proj.weight")
+        .unwrap();
     ts[victim].1 = Tensor::zeros((3, 3), DType::F32, &Device::Cpu).unwrap();
     let p = dir.join("shape.safetensors");
     clustergnn::model::params::save_safetensors(&p, m.config(), &ts, DType::F32).unwrap();
     let msg = Matcher::from_file(&p).err().unwrap().to_string();
-    assert!(msg.contains("final_proj.weight") && msg.contains("shape"), "{msg}");
+    assert!(
+        msg.contains("final_proj.weight") && msg.contains("shape"),
+        "{msg}"
+    );
 
     // A missing tensor is named too.
     ts.remove(victim);
     clustergnn::model::params::save_safetensors(&p, m.config(), &ts, DType::F32).unwrap();
     let msg = Matcher::from_file(&p).err().unwrap().to_string();
-    assert!(msg.contains("final_proj.weight") && msg.contains("missing"), "{msg}");
+    assert!(
+        msg.contains("final_proj.weight") && msg.contains("missing"),
+        "{msg}"
+    );
 
     // A file of a bigger model does not load as a smaller one's tensors.
     let other = Matcher::from_preset("superglue-small", 0).unwrap();
     let p2 = dir.join("mix.safetensors");
-    clustergnn::model::params::save_safetensors(&p2, m.config(), &other.params().tensors(), DType::F32).unwrap();
+    clustergnn::model::params::save_safetensors(
+        &p2,
+        m.config(),
+        &other.params().tensors(),
+        DType::F32,
+    )
+    .unwrap();
     assert!(Matcher::from_file(&p2).is_err());
 }
 
@@ -243,7 +305,10 @@ fn bad_descriptors_are_clear_errors() {
     let mut nan = good.clone();
     nan.descriptors[37] = f32::NAN;
     let msg = m.match_features(&nan, &good).err().unwrap().to_string();
-    assert!(msg.contains("descriptor 2") && msg.contains("non-finite"), "{msg}");
+    assert!(
+        msg.contains("descriptor 2") && msg.contains("non-finite"),
+        "{msg}"
+    );
     let wrong = random_features(10, 32, 1);
     let msg = m.match_features(&good, &wrong).err().unwrap().to_string();
     assert!(msg.contains("size 32") && msg.contains("16"), "{msg}");
@@ -264,9 +329,27 @@ fn outputs_are_deterministic() {
     let f1 = random_features(22, 16, 4);
     let t0 = f0.to_tensors(&Device::Cpu).unwrap();
     let t1 = f1.to_tensors(&Device::Cpu).unwrap();
-    let la = a.net().forward(&t0, &t1, false).unwrap().log_assignment.to_vec2::<f32>().unwrap();
-    let lb = b.net().forward(&t0, &t1, false).unwrap().log_assignment.to_vec2::<f32>().unwrap();
-    let lc = c.net().forward(&t0, &t1, false).unwrap().log_assignment.to_vec2::<f32>().unwrap();
+    let la = a
+        .net()
+        .forward(&t0, &t1, false)
+        .unwrap()
+        .log_assignment
+        .to_vec2::<f32>()
+        .unwrap();
+    let lb = b
+        .net()
+        .forward(&t0, &t1, false)
+        .unwrap()
+        .log_assignment
+        .to_vec2::<f32>()
+        .unwrap();
+    let lc = c
+        .net()
+        .forward(&t0, &t1, false)
+        .unwrap()
+        .log_assignment
+        .to_vec2::<f32>()
+        .unwrap();
     assert_eq!(la, lb);
     assert_ne!(la, lc);
 }
@@ -275,11 +358,16 @@ fn outputs_are_deterministic() {
 /// complete layers, cluster layers, head), for both heads.
 #[test]
 fn gradients_match_finite_differences() {
-    for head in [clustergnn::HeadKind::DualSoftmax, clustergnn::HeadKind::Sinkhorn { iterations: 5 }] {
+    for head in [
+        clustergnn::HeadKind::DualSoftmax,
+        clustergnn::HeadKind::Sinkhorn { iterations: 5 },
+    ] {
         let mut cfg = tiny_config();
         cfg.head = head;
-        let (net, params) =
-            Params::init_dtype(4, true, DType::F64, &Device::Cpu, |vb| MatcherNet::new(&cfg, vb)).unwrap();
+        let (net, params) = Params::init_dtype(4, true, DType::F64, &Device::Cpu, |vb| {
+            MatcherNet::new(&cfg, vb)
+        })
+        .unwrap();
         let f0 = tensors(&random_features(9, 16, 1), DType::F64);
         let f1 = tensors(&random_features(7, 16, 2), DType::F64);
         let w = Tensor::randn(0f64, 1., (10, 8), &Device::Cpu).unwrap();
@@ -287,7 +375,8 @@ fn gradients_match_finite_differences() {
             let out = net.forward(&f0, &f1, true).unwrap();
             let mut l = (out.log_assignment * &w).unwrap().sum_all().unwrap();
             for (t, layer) in out.traces.iter().zip(&net.cluster) {
-                let c = cluster::clustering_loss(&t.queries, &layer.centers, &t.query_assignment).unwrap();
+                let c = cluster::clustering_loss(&t.queries, &layer.centers, &t.query_assignment)
+                    .unwrap();
                 l = (l + c).unwrap();
             }
             l
@@ -305,8 +394,14 @@ fn gradients_match_finite_differences() {
             "bin_score",
         ];
         for name in checked {
-            let var: &Var = &vars.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("{name}")).1;
-            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("no gradient for {name}"));
+            let var: &Var = &vars
+                .iter()
+                .find(|(n, _)| n == name)
+                .unwrap_or_else(|| panic!("{name}"))
+                .1;
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("no gradient for {name}"));
             let g: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
             let orig = var.as_tensor().copy().unwrap();
             let flat: Vec<f64> = orig.flatten_all().unwrap().to_vec1().unwrap();
@@ -314,16 +409,22 @@ fn gradients_match_finite_differences() {
                 let eps = 1e-6;
                 let mut plus = flat.clone();
                 plus[e] += eps;
-                var.set(&Tensor::from_vec(plus, orig.shape(), &Device::Cpu).unwrap()).unwrap();
+                var.set(&Tensor::from_vec(plus, orig.shape(), &Device::Cpu).unwrap())
+                    .unwrap();
                 let lp = loss(&net).to_scalar::<f64>().unwrap();
                 let mut minus = flat.clone();
                 minus[e] -= eps;
-                var.set(&Tensor::from_vec(minus, orig.shape(), &Device::Cpu).unwrap()).unwrap();
+                var.set(&Tensor::from_vec(minus, orig.shape(), &Device::Cpu).unwrap())
+                    .unwrap();
                 let lm = loss(&net).to_scalar::<f64>().unwrap();
                 var.set(&orig).unwrap();
                 let fd = (lp - lm) / (2.0 * eps);
                 let tol = 1e-4 * (1.0 + fd.abs());
-                assert!((fd - g[e]).abs() < tol, "{head:?} {name}[{e}]: autograd {} vs finite difference {fd}", g[e]);
+                assert!(
+                    (fd - g[e]).abs() < tol,
+                    "{head:?} {name}[{e}]: autograd {} vs finite difference {fd}",
+                    g[e]
+                );
             }
         }
     }
@@ -338,7 +439,12 @@ fn kmeans_finds_separated_directions_and_is_seeded() {
     for i in 0..60 {
         let c = i % 3;
         let s = 1.0 + (i as f32) * 0.1;
-        data.extend(dirs[c].iter().enumerate().map(|(k, v)| s * (v + 0.05 * ((i * 7 + k) % 5) as f32 / 5.0)));
+        data.extend(
+            dirs[c]
+                .iter()
+                .enumerate()
+                .map(|(k, v)| s * (v + 0.05 * ((i * 7 + k) % 5) as f32 / 5.0)),
+        );
         truth.push(c);
     }
     let x = Tensor::from_vec(data, (60, 3), &dev).unwrap();
@@ -362,8 +468,14 @@ fn ema_moves_centers_toward_their_members() {
     let dev = Device::Cpu;
     let centers = Tensor::new(&[[1f32, 0.], [0., 1.]], &dev).unwrap();
     let x = Tensor::new(&[[2f32, 1.], [4., 1.]], &dev).unwrap();
-    let new = cluster::ema_update(&centers, &x, &[0, 0], 0.99).unwrap().to_vec2::<f32>().unwrap();
-    let m = [(2f32 / 5f32.sqrt() + 4. / 17f32.sqrt()) / 2., (1. / 5f32.sqrt() + 1. / 17f32.sqrt()) / 2.];
+    let new = cluster::ema_update(&centers, &x, &[0, 0], 0.99)
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    let m = [
+        (2f32 / 5f32.sqrt() + 4. / 17f32.sqrt()) / 2.,
+        (1. / 5f32.sqrt() + 1. / 17f32.sqrt()) / 2.,
+    ];
     assert!((new[0][0] - (0.99 + 0.01 * m[0])).abs() < 1e-6);
     assert!((new[0][1] - 0.01 * m[1]).abs() < 1e-6);
     assert_eq!(new[1], vec![0., 1.], "a center without members is kept");
@@ -378,10 +490,16 @@ fn clustering_loss_is_zero_at_the_centers_and_positive_elsewhere() {
     let dev = Device::Cpu;
     let centers = Tensor::new(&[[1f32, 0.], [0., 2.]], &dev).unwrap();
     let on = Tensor::new(&[[3f32, 0.], [0., 0.5]], &dev).unwrap();
-    let l = cluster::clustering_loss(&on, &centers, &[0, 1]).unwrap().to_scalar::<f32>().unwrap();
+    let l = cluster::clustering_loss(&on, &centers, &[0, 1])
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
     assert!(l < 1e-5);
     let off = Tensor::new(&[[1f32, 1.], [0., 0.5]], &dev).unwrap();
-    let l = cluster::clustering_loss(&off, &centers, &[0, 1]).unwrap().to_scalar::<f32>().unwrap();
+    let l = cluster::clustering_loss(&off, &centers, &[0, 1])
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
     let want = ((1. - 0.5f32.sqrt()).powi(2) + 0.5).sqrt() / 2.0;
     assert!((l - want).abs() < 1e-5, "{l} vs {want}");
 }

@@ -161,7 +161,12 @@ pub fn cluster_attention(
         }
         let kc = ks.narrow(1, gk.offsets[c], nk)?;
         let vc = vs.narrow(1, gk.offsets[c], nk)?;
-        parts.push(attend_chunked(&qc, &kc, &vc, nq.div_ceil(MAX_CLUSTER_QUERY_ROWS))?);
+        parts.push(attend_chunked(
+            &qc,
+            &kc,
+            &vc,
+            nq.div_ceil(MAX_CLUSTER_QUERY_ROWS),
+        )?);
     }
     let sorted = attn.merge_heads(&Tensor::cat(&parts, 1)?)?;
     // Back to token order: row order[r] of the output is row r of `sorted`.
@@ -175,7 +180,12 @@ pub fn cluster_attention(
 /// Spherical k-means on the rows of `vectors` (N, d): `clusters` unit centers, seeded, with
 /// k-means++ seeding and `iterations` Lloyd steps. Clusters that lose all members are re-seeded
 /// at the point farthest from its center.
-pub fn kmeans_init(vectors: &Tensor, clusters: usize, iterations: usize, seed: u64) -> Result<Tensor> {
+pub fn kmeans_init(
+    vectors: &Tensor,
+    clusters: usize,
+    iterations: usize,
+    seed: u64,
+) -> Result<Tensor> {
     let (n, d) = vectors.dims2()?;
     if n == 0 || clusters == 0 {
         candle_core::bail!("k-means needs at least one vector and one cluster");
@@ -212,12 +222,18 @@ pub fn kmeans_init(vectors: &Tensor, clusters: usize, iterations: usize, seed: u
     let mut c = Tensor::from_vec(centers, (clusters, d), &dev)?;
     for _ in 0..iterations {
         let a = assign(&x, &c)?;
-        let sims: Vec<f32> = x.matmul(&ops::l2_normalize_rows(&c)?.t()?)?.flatten_all()?.to_vec1()?;
+        let sims: Vec<f32> = x
+            .matmul(&ops::l2_normalize_rows(&c)?.t()?)?
+            .flatten_all()?
+            .to_vec1()?;
         let mut sums = vec![0f32; clusters * d];
         let mut counts = vec![0usize; clusters];
         for (i, &ai) in a.iter().enumerate() {
             counts[ai as usize] += 1;
-            for (s, v) in sums[ai as usize * d..(ai as usize + 1) * d].iter_mut().zip(row(i)) {
+            for (s, v) in sums[ai as usize * d..(ai as usize + 1) * d]
+                .iter_mut()
+                .zip(row(i))
+            {
                 *s += v;
             }
         }
@@ -230,10 +246,10 @@ pub fn kmeans_init(vectors: &Tensor, clusters: usize, iterations: usize, seed: u
         fit.sort_by(|p, q| p.0.total_cmp(&q.0));
         let mut worst = fit.into_iter().map(|(_, i)| i);
         for k in 0..clusters {
-            if counts[k] == 0 {
-                if let Some(i) = worst.next() {
-                    sums[k * d..(k + 1) * d].copy_from_slice(row(i));
-                }
+            if counts[k] == 0
+                && let Some(i) = worst.next()
+            {
+                sums[k * d..(k + 1) * d].copy_from_slice(row(i));
             }
         }
         c = ops::l2_normalize_rows(&Tensor::from_vec(sums, (clusters, d), &dev)?)?;
@@ -245,25 +261,40 @@ pub fn kmeans_init(vectors: &Tensor, clusters: usize, iterations: usize, seed: u
 /// `c = beta c + (1 - beta) mean(unit vectors assigned to c)`; centers with no member are kept.
 /// Vectors are unit-normalized first, since assignment is by cosine, so a center moves toward
 /// the mean direction of its members.
-pub fn ema_update(centers: &Tensor, vectors: &Tensor, assignment: &[u32], beta: f64) -> Result<Tensor> {
+pub fn ema_update(
+    centers: &Tensor,
+    vectors: &Tensor,
+    assignment: &[u32],
+    beta: f64,
+) -> Result<Tensor> {
     let (k, d) = centers.dims2()?;
     let dev: Device = centers.device().clone();
     let x: Vec<f32> = ops::l2_normalize_rows(&vectors.detach().to_dtype(DType::F32)?)?
         .flatten_all()?
         .to_vec1()?;
-    let mut c: Vec<f32> = centers.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+    let mut c: Vec<f32> = centers
+        .detach()
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1()?;
     let mut sums = vec![0f32; k * d];
     let mut counts = vec![0usize; k];
     for (i, &a) in assignment.iter().enumerate() {
         counts[a as usize] += 1;
-        for (s, v) in sums[a as usize * d..(a as usize + 1) * d].iter_mut().zip(&x[i * d..(i + 1) * d]) {
+        for (s, v) in sums[a as usize * d..(a as usize + 1) * d]
+            .iter_mut()
+            .zip(&x[i * d..(i + 1) * d])
+        {
             *s += v;
         }
     }
     for j in 0..k {
         if counts[j] > 0 {
             let inv = 1.0 / counts[j] as f32;
-            for (cv, s) in c[j * d..(j + 1) * d].iter_mut().zip(&sums[j * d..(j + 1) * d]) {
+            for (cv, s) in c[j * d..(j + 1) * d]
+                .iter_mut()
+                .zip(&sums[j * d..(j + 1) * d])
+            {
                 *cv = beta as f32 * *cv + (1.0 - beta as f32) * s * inv;
             }
         }

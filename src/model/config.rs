@@ -127,7 +127,7 @@ impl ModelConfig {
     /// Checks the invariants the model relies on.
     pub fn validate(&self) -> Result<()> {
         let fail = |m: String| Err(Error::Config(m));
-        if self.dim == 0 || self.heads == 0 || self.dim % self.heads != 0 {
+        if self.dim == 0 || self.heads == 0 || !self.dim.is_multiple_of(self.heads) {
             return fail(format!(
                 "dim {} must be a positive multiple of heads {}",
                 self.dim, self.heads
@@ -147,7 +147,9 @@ impl ModelConfig {
             .iter()
             .find(|s| s.clusters == 0 || s.layers == 0)
         {
-            return fail(format!("cluster stage {s:?} needs clusters >= 1 and layers >= 1"));
+            return fail(format!(
+                "cluster stage {s:?} needs clusters >= 1 and layers >= 1"
+            ));
         }
         if let HeadKind::Sinkhorn { iterations: 0 } = self.head {
             return fail("sinkhorn needs at least one iteration".into());
@@ -193,7 +195,11 @@ mod tests {
         let paper = ModelConfig::preset("clustergnn").unwrap();
         assert_eq!(paper.cluster_layers(), 8);
         assert_eq!(
-            paper.cluster_stages.iter().map(|s| s.clusters).collect::<Vec<_>>(),
+            paper
+                .cluster_stages
+                .iter()
+                .map(|s| s.clusters)
+                .collect::<Vec<_>>(),
             [16, 32, 64, 128]
         );
         assert!(ModelConfig::preset("nope").is_err());
@@ -211,7 +217,10 @@ mod tests {
 
     #[test]
     fn head_parses() {
-        assert_eq!("dual-softmax".parse::<HeadKind>().unwrap(), HeadKind::DualSoftmax);
+        assert_eq!(
+            "dual-softmax".parse::<HeadKind>().unwrap(),
+            HeadKind::DualSoftmax
+        );
         assert_eq!(
             "sinkhorn:20".parse::<HeadKind>().unwrap(),
             HeadKind::Sinkhorn { iterations: 20 }

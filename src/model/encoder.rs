@@ -73,7 +73,12 @@ pub struct KeypointEncoder {
 }
 
 impl KeypointEncoder {
-    pub fn new(descriptor_dim: usize, dim: usize, hidden: &[usize], vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        descriptor_dim: usize,
+        dim: usize,
+        hidden: &[usize],
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let mut channels = vec![3];
         channels.extend_from_slice(hidden);
         channels.push(dim);

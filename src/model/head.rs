@@ -100,7 +100,10 @@ pub fn mutual_matches(log_assignment: &Tensor, threshold: f32) -> Result<Matches
     if n == 0 || m == 0 {
         return Ok(Matches::empty(n, m));
     }
-    let inner = log_assignment.narrow(0, 0, n)?.narrow(1, 0, m)?.contiguous()?;
+    let inner = log_assignment
+        .narrow(0, 0, n)?
+        .narrow(1, 0, m)?
+        .contiguous()?;
     let max0: Vec<f32> = inner.max(1)?.to_vec1()?;
     let idx0: Vec<u32> = inner.argmax(1)?.to_vec1()?;
     let idx1: Vec<u32> = inner.argmax(0)?.to_vec1()?;

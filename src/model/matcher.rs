@@ -57,8 +57,12 @@ pub struct MatcherNet {
 impl MatcherNet {
     pub fn new(config: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         let (d, h) = (config.dim, config.heads);
-        let encoder =
-            KeypointEncoder::new(config.descriptor_dim, d, &config.encoder_channels, vb.clone())?;
+        let encoder = KeypointEncoder::new(
+            config.descriptor_dim,
+            d,
+            &config.encoder_channels,
+            vb.clone(),
+        )?;
         let complete = (0..2 * config.complete_pairs)
             .map(|i| AttentionalLayer::new(d, h, vb.pp(format!("complete.{i}"))))
             .collect::<Result<Vec<_>>>()?;
@@ -95,17 +99,23 @@ impl MatcherNet {
         mut traces: Option<&mut Vec<ClusterTrace>>,
     ) -> Result<(Tensor, Tensor)> {
         let chunks = self.config.query_chunks;
-        let mut d0 = self
-            .encoder
-            .forward(&f0.keypoints, &f0.scores, &f0.descriptors, f0.image_size)?;
-        let mut d1 = self
-            .encoder
-            .forward(&f1.keypoints, &f1.scores, &f1.descriptors, f1.image_size)?;
+        let mut d0 =
+            self.encoder
+                .forward(&f0.keypoints, &f0.scores, &f0.descriptors, f0.image_size)?;
+        let mut d1 =
+            self.encoder
+                .forward(&f1.keypoints, &f1.scores, &f1.descriptors, f1.image_size)?;
         for (i, layer) in self.complete.iter().enumerate() {
             let (n0, n1) = if i % 2 == 0 {
-                (layer.forward(&d0, &d0, chunks)?, layer.forward(&d1, &d1, chunks)?)
+                (
+                    layer.forward(&d0, &d0, chunks)?,
+                    layer.forward(&d1, &d1, chunks)?,
+                )
             } else {
-                (layer.forward(&d0, &d1, chunks)?, layer.forward(&d1, &d0, chunks)?)
+                (
+                    layer.forward(&d0, &d1, chunks)?,
+                    layer.forward(&d1, &d0, chunks)?,
+                )
             };
             (d0, d1) = (n0, n1);
         }

@@ -43,7 +43,11 @@ pub fn log_sum_exp_keepdim(x: &Tensor, dim: usize) -> Result<Tensor> {
 
 /// Rows scaled to unit L2 norm (zero rows stay zero).
 pub fn l2_normalize_rows(x: &Tensor) -> Result<Tensor> {
-    let n = x.sqr()?.sum_keepdim(1)?.sqrt()?.clamp(1e-12, f64::INFINITY)?;
+    let n = x
+        .sqr()?
+        .sum_keepdim(1)?
+        .sqrt()?
+        .clamp(1e-12, f64::INFINITY)?;
     x.broadcast_div(&n)
 }
 
@@ -59,13 +63,27 @@ mod tests {
         let v = Var::from_tensor(&x).unwrap();
         let a = softmax_last(&x).unwrap();
         let b = softmax_last(v.as_tensor()).unwrap();
-        let d = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(d < 1e-6);
         let g = Tensor::randn(1f32, 0.1, 9, &dev).unwrap();
         let bb = Tensor::randn(0f32, 0.1, 9, &dev).unwrap();
         let a = layer_norm(&x, &g, &bb).unwrap();
         let b = layer_norm(v.as_tensor(), &g, &bb).unwrap();
-        let d = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let d = (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(d < 1e-4, "{d}");
         // log_softmax rows are log-probabilities.
         let l = log_softmax(&x, 1).unwrap().exp().unwrap().sum(1).unwrap();
@@ -79,9 +97,20 @@ mod tests {
         let dev = Device::Cpu;
         let v = Var::from_tensor(&Tensor::randn(0f32, 1., (3, 4), &dev).unwrap()).unwrap();
         let w = Tensor::randn(0f32, 1., (3, 4), &dev).unwrap();
-        let loss = (softmax_last(v.as_tensor()).unwrap() * w).unwrap().sum_all().unwrap();
+        let loss = (softmax_last(v.as_tensor()).unwrap() * w)
+            .unwrap()
+            .sum_all()
+            .unwrap();
         let g = loss.backward().unwrap();
         let gv = g.get(v.as_tensor()).unwrap();
-        assert!(gv.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 1e-4);
+        assert!(
+            gv.abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                > 1e-4
+        );
     }
 }

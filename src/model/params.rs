@@ -94,7 +94,9 @@ impl SimpleBackend for ParamSource {
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
         let t = match &self.source {
-            Source::Seeded(seed) => seeded_init(&s, h, name_seed(*seed, name), dev)?.to_dtype(dtype)?,
+            Source::Seeded(seed) => {
+                seeded_init(&s, h, name_seed(*seed, name), dev)?.to_dtype(dtype)?
+            }
             Source::File(map) => {
                 let t = map.get(name).ok_or_else(|| {
                     candle_core::Error::Msg(format!("tensor `{name}` is missing"))
@@ -116,7 +118,9 @@ impl SimpleBackend for ParamSource {
         match &self.source {
             Source::File(map) => match map.get(name) {
                 Some(t) => self.record(name, t.to_dtype(dtype)?.to_device(dev)?),
-                None => Err(candle_core::Error::Msg(format!("tensor `{name}` is missing"))),
+                None => Err(candle_core::Error::Msg(format!(
+                    "tensor `{name}` is missing"
+                ))),
             },
             Source::Seeded(_) => Err(candle_core::Error::Msg(format!(
                 "tensor `{name}` has no shape to initialize"
@@ -173,7 +177,10 @@ impl Params {
             Self::build_from(Source::File(tensors), trainable, DType::F32, dev, build)?;
         let used: std::collections::HashSet<&str> =
             params.entries.iter().map(|(n, _, _)| n.as_str()).collect();
-        let mut extra: Vec<&String> = names.iter().filter(|n| !used.contains(n.as_str())).collect();
+        let mut extra: Vec<&String> = names
+            .iter()
+            .filter(|n| !used.contains(n.as_str()))
+            .collect();
         extra.sort();
         if let Some(name) = extra.first() {
             return Err(Error::Config(format!(
@@ -195,11 +202,8 @@ impl Params {
             trainable,
             recorded: Mutex::new(Vec::new()),
         });
-        let vb = VarBuilder::from_backend(
-            Box::new(SharedSource(backend.clone())),
-            dtype,
-            dev.clone(),
-        );
+        let vb =
+            VarBuilder::from_backend(Box::new(SharedSource(backend.clone())), dtype, dev.clone());
         let m = build(vb).map_err(|e| Error::Config(e.to_string()))?;
         let entries = std::mem::take(&mut *backend.recorded.lock().expect("parameter lock"));
         Ok((m, Params { entries }))
@@ -217,13 +221,21 @@ impl Params {
     pub fn tensors(&self) -> Vec<(String, Tensor)> {
         self.entries
             .iter()
-            .map(|(n, t, v)| (n.clone(), v.as_ref().map_or(t.clone(), |v| v.as_tensor().clone())))
+            .map(|(n, t, v)| {
+                (
+                    n.clone(),
+                    v.as_ref().map_or(t.clone(), |v| v.as_tensor().clone()),
+                )
+            })
             .collect()
     }
 
     /// The tensor of one parameter.
     pub fn get(&self, name: &str) -> Option<Tensor> {
-        self.tensors().into_iter().find(|(n, _)| n == name).map(|(_, t)| t)
+        self.tensors()
+            .into_iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, t)| t)
     }
 
     /// Total number of scalar parameters.
@@ -235,7 +247,14 @@ impl Params {
 struct SharedSource(std::sync::Arc<ParamSource>);
 
 impl SimpleBackend for SharedSource {
-    fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        h: Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         self.0.get(s, name, h, dtype, dev)
     }
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
@@ -264,16 +283,22 @@ pub fn save_safetensors(
     ]
     .into_iter()
     .collect();
-    let bytes = safetensors::serialize(converted.iter().map(|(n, t)| (n.as_str(), t)), Some(metadata))
-        .map_err(|e| Error::Weights {
-            path: path.to_path_buf(),
-            msg: e.to_string(),
-        })?;
+    let bytes = safetensors::serialize(
+        converted.iter().map(|(n, t)| (n.as_str(), t)),
+        Some(metadata),
+    )
+    .map_err(|e| Error::Weights {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    })?;
     crate::io::write_atomic(path, &bytes)
 }
 
 /// Reads a weights file: its configuration (from the metadata) and its tensors as F32.
-pub fn load_safetensors(path: &Path, dev: &Device) -> Result<(ModelConfig, HashMap<String, Tensor>)> {
+pub fn load_safetensors(
+    path: &Path,
+    dev: &Device,
+) -> Result<(ModelConfig, HashMap<String, Tensor>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     load_safetensors_bytes(&bytes, path, dev)
 }
@@ -311,8 +336,26 @@ mod tests {
     #[test]
     fn seeded_init_is_deterministic_and_name_dependent() {
         let dev = Device::Cpu;
-        let a = seeded_init(&Shape::from((3, 4)), Init::Randn { mean: 0., stdev: 1. }, 7, &dev).unwrap();
-        let b = seeded_init(&Shape::from((3, 4)), Init::Randn { mean: 0., stdev: 1. }, 7, &dev).unwrap();
+        let a = seeded_init(
+            &Shape::from((3, 4)),
+            Init::Randn {
+                mean: 0.,
+                stdev: 1.,
+            },
+            7,
+            &dev,
+        )
+        .unwrap();
+        let b = seeded_init(
+            &Shape::from((3, 4)),
+            Init::Randn {
+                mean: 0.,
+                stdev: 1.,
+            },
+            7,
+            &dev,
+        )
+        .unwrap();
         assert_eq!(a.to_vec2::<f32>().unwrap(), b.to_vec2::<f32>().unwrap());
         assert_ne!(name_seed(1, "a.weight"), name_seed(1, "b.weight"));
         assert_ne!(name_seed(1, "a.weight"), name_seed(2, "a.weight"));

@@ -37,8 +37,14 @@ pub fn tiny_config() -> ModelConfig {
     c.encoder_channels = vec![8, 16];
     c.complete_pairs = 1;
     c.cluster_stages = vec![
-        clustergnn::model::ClusterStage { clusters: 2, layers: 1 },
-        clustergnn::model::ClusterStage { clusters: 4, layers: 1 },
+        clustergnn::model::ClusterStage {
+            clusters: 2,
+            layers: 1,
+        },
+        clustergnn::model::ClusterStage {
+            clusters: 4,
+            layers: 1,
+        },
     ];
     c.match_threshold = 0.0;
     c
