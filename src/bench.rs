@@ -26,6 +26,9 @@ pub struct BenchRow {
     pub head: String,
     /// Query chunks of the complete layers.
     pub query_chunks: usize,
+    /// Attention implementation (plain or fused).
+    #[serde(default)]
+    pub attention: String,
     /// Timed repeats behind the median.
     pub repeats: usize,
     /// Worker threads.
@@ -39,6 +42,7 @@ pub struct BenchCase {
     pub keypoints: usize,
     pub head: Option<HeadKind>,
     pub query_chunks: Option<usize>,
+    pub attention: Option<crate::model::AttentionKind>,
     pub repeats: usize,
     /// Stop repeating once this much time was spent in timed runs (at least one run is made).
     pub max_seconds: f64,
@@ -112,6 +116,9 @@ pub fn run_case(case: &BenchCase) -> Result<BenchRow> {
     if let Some(c) = case.query_chunks {
         config.query_chunks = c;
     }
+    if let Some(a) = case.attention {
+        config.attention = a;
+    }
     let matcher = Matcher::from_config(&config, case.seed)?;
     let f0 = random_features(case.keypoints, config.descriptor_dim, case.seed + 1);
     let f1 = random_features(case.keypoints, config.descriptor_dim, case.seed + 2);
@@ -135,6 +142,7 @@ pub fn run_case(case: &BenchCase) -> Result<BenchRow> {
         peak_mb: peak.saturating_sub(rss_before) as f64 / 1024.0,
         head: head_name(config.head),
         query_chunks: config.query_chunks,
+        attention: format!("{:?}", config.attention).to_lowercase(),
         repeats: times.len(),
         threads: threads(),
     })
@@ -158,7 +166,12 @@ pub fn time_cluster_attention(
     skew: f64,
     repeats: usize,
     seed: u64,
+    attention: crate::model::AttentionKind,
 ) -> Result<f64> {
+    let mode = crate::model::attention::AttentionMode {
+        query_chunks: 1,
+        kind: attention,
+    };
     let dev = candle_core::Device::Cpu;
     let (layer, _) = crate::model::params::Params::init(seed, false, &dev, |vb| {
         cluster::ClusterLayer::new(dim, 4, clusters, vb)
@@ -192,10 +205,10 @@ pub fn time_cluster_attention(
         attn.v.forward(&x)?,
     );
     let mut times = Vec::new();
-    cluster::cluster_attention(attn, &q, &k, &v, &assignment, &assignment, clusters)?;
+    cluster::cluster_attention(attn, &q, &k, &v, &assignment, &assignment, clusters, mode)?;
     for _ in 0..repeats.max(1) {
         let t = Instant::now();
-        cluster::cluster_attention(attn, &q, &k, &v, &assignment, &assignment, clusters)?;
+        cluster::cluster_attention(attn, &q, &k, &v, &assignment, &assignment, clusters, mode)?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     Ok(median(&mut times))

@@ -3,7 +3,8 @@
 mod common;
 
 use candle_core::{DType, Device, Tensor, Var};
-use clustergnn::model::attention::attend_chunked;
+use clustergnn::model::AttentionKind;
+use clustergnn::model::attention::{AttentionMode, attend_chunked};
 use clustergnn::model::cluster::{self, ClusterLayer};
 use clustergnn::model::params::Params;
 use clustergnn::model::{FeatureTensors, MatcherNet};
@@ -46,10 +47,19 @@ fn one_cluster_equals_complete_attention_over_the_union() {
     let layer = cluster_layer(32, 4, 1, 3);
     // Union of 23 + 14 tokens of two images.
     let x = Tensor::randn(0f32, 1., (37, 32), &dev).unwrap();
-    let clustered = layer.forward(&x, None).unwrap();
-    let complete = layer.layer.forward(&x, &x, 1).unwrap();
-    let d = max_rel_diff(&clustered, &complete);
-    assert!(d < 1e-4, "relative difference {d}");
+    for kind in [AttentionKind::Plain, AttentionKind::Fused] {
+        let mode = AttentionMode {
+            query_chunks: 1,
+            kind,
+        };
+        let clustered = layer.forward(&x, mode, None).unwrap();
+        let complete = layer
+            .layer
+            .forward(&x, &x, AttentionMode::plain(1))
+            .unwrap();
+        let d = max_rel_diff(&clustered, &complete);
+        assert!(d < 1e-4, "{kind:?}: relative difference {d}");
+    }
 }
 
 #[test]
@@ -120,8 +130,17 @@ fn cluster_attention_matches_masked_dense_reference() {
     // 4: queries and keys.
     let qa: Vec<u32> = (0..n).map(|i| [0, 1, 4][i % 3]).collect();
     let ka: Vec<u32> = (0..n).map(|i| [0, 2, 4, 4][i % 4]).collect();
-    let got = cluster::cluster_attention(&layer.layer.attn, &q, &k, &v, &qa, &ka, 5).unwrap();
     let want = masked_reference(&q, &k, &v, &qa, &ka, 2);
+    let plain = AttentionMode::plain(1);
+    let fused = AttentionMode {
+        query_chunks: 1,
+        kind: AttentionKind::Fused,
+    };
+    let via_kernel =
+        cluster::cluster_attention(&layer.layer.attn, &q, &k, &v, &qa, &ka, 5, fused).unwrap();
+    assert!(max_rel_diff(&via_kernel, &want) < 1e-5);
+    let got =
+        cluster::cluster_attention(&layer.layer.attn, &q, &k, &v, &qa, &ka, 5, plain).unwrap();
     assert!(max_rel_diff(&got, &want) < 1e-5);
     let rows = got.to_vec2::<f32>().unwrap();
     for (i, r) in rows.iter().enumerate() {
@@ -136,7 +155,8 @@ fn cluster_attention_matches_masked_dense_reference() {
     }
     // Every token in one cluster is complete attention.
     let all = vec![2u32; n];
-    let got = cluster::cluster_attention(&layer.layer.attn, &q, &k, &v, &all, &all, 5).unwrap();
+    let got =
+        cluster::cluster_attention(&layer.layer.attn, &q, &k, &v, &all, &all, 5, plain).unwrap();
     assert!(max_rel_diff(&got, &masked_reference(&q, &k, &v, &all, &all, 2)) < 1e-5);
 }
 
@@ -318,6 +338,25 @@ fn bad_descriptors_are_clear_errors() {
     let mut scores = good.clone();
     scores.scores.pop();
     assert!(m.match_features(&scores, &good).is_err());
+}
+
+#[test]
+fn fused_and_plain_attention_give_the_same_model_output() {
+    let mut cfg = tiny_config();
+    cfg.attention = AttentionKind::Plain;
+    let plain = Matcher::from_config(&cfg, 3).unwrap();
+    cfg.attention = AttentionKind::Fused;
+    let fused = Matcher::from_config(&cfg, 3).unwrap();
+    let t0 = random_features(300, 16, 1)
+        .to_tensors(&Device::Cpu)
+        .unwrap();
+    let t1 = random_features(280, 16, 2)
+        .to_tensors(&Device::Cpu)
+        .unwrap();
+    let a = plain.net().forward(&t0, &t1, false).unwrap().log_assignment;
+    let b = fused.net().forward(&t0, &t1, false).unwrap().log_assignment;
+    let d = max_rel_diff(&a, &b);
+    assert!(d < 1e-4, "{d}");
 }
 
 #[test]

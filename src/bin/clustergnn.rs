@@ -7,6 +7,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use clustergnn::HeadKind;
 use clustergnn::bench::{self, BenchCase, BenchRow};
+use clustergnn::model::AttentionKind;
 
 #[derive(Parser)]
 #[command(
@@ -34,6 +35,8 @@ enum Cmd {
         head: Option<HeadKind>,
         #[arg(long)]
         query_chunks: Option<usize>,
+        #[arg(long)]
+        attention: Option<AttentionKind>,
         #[arg(long, default_value_t = 5)]
         repeats: usize,
         #[arg(long, default_value_t = 60.0)]
@@ -58,6 +61,10 @@ struct BenchArgs {
     /// Query chunks of the complete layers for every preset (default: the preset's own).
     #[arg(long)]
     query_chunks: Option<usize>,
+    /// Attention implementation: plain (candle ops, materializes the scores, as the original
+    /// SuperGlue) or fused (tiled kernel, the default).
+    #[arg(long, default_value = "fused")]
+    attention: AttentionKind,
     /// Timed repeats after one warm-up; the median is reported.
     #[arg(long, default_value_t = 5)]
     repeats: usize,
@@ -119,6 +126,13 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
             if let Some(h) = head {
                 cmd.args(["--head", &bench::head_name(h)]);
             }
+            cmd.args([
+                "--attention",
+                match a.attention {
+                    AttentionKind::Plain => "plain",
+                    AttentionKind::Fused => "fused",
+                },
+            ]);
             if let Some(c) = a.query_chunks {
                 cmd.args(["--query-chunks", &c.to_string()]);
             }
@@ -137,9 +151,10 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
             let row: BenchRow = serde_json::from_slice(&out.stdout)
                 .context("benchmark child printed no result row")?;
             eprintln!(
-                "{:<18} {:<14} {:>6} keypoints  {:>10.1} ms  {:>9.1} MB  ({} runs, {} threads)",
+                "{:<18} {:<14} {:<6} {:>6} keypoints  {:>10.1} ms  {:>9.1} MB  ({} runs, {} threads)",
                 row.preset,
                 row.head,
+                row.attention,
                 row.keypoints,
                 row.median_ms,
                 row.peak_mb,
@@ -154,9 +169,12 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
     }
     if let Some(tokens) = a.skew_tokens {
         let k = a.skew_clusters;
-        let balanced = bench::time_cluster_attention(tokens, 256, k, 0.0, a.repeats, a.seed)?;
-        let skewed = bench::time_cluster_attention(tokens, 256, k, 0.5, a.repeats, a.seed)?;
-        let complete = bench::time_cluster_attention(tokens, 256, 1, 0.0, a.repeats, a.seed)?;
+        let balanced =
+            bench::time_cluster_attention(tokens, 256, k, 0.0, a.repeats, a.seed, a.attention)?;
+        let skewed =
+            bench::time_cluster_attention(tokens, 256, k, 0.5, a.repeats, a.seed, a.attention)?;
+        let complete =
+            bench::time_cluster_attention(tokens, 256, 1, 0.0, a.repeats, a.seed, a.attention)?;
         eprintln!(
             "cluster attention, {tokens} tokens, d 256: {k} balanced clusters {balanced:.1} ms, \
              half the tokens in one cluster {skewed:.1} ms, one cluster (complete) {complete:.1} ms"
@@ -176,6 +194,7 @@ fn run(cli: Cli) -> Result<()> {
             keypoints,
             head,
             query_chunks,
+            attention,
             repeats,
             max_seconds,
             seed,
@@ -185,6 +204,7 @@ fn run(cli: Cli) -> Result<()> {
                 keypoints,
                 head,
                 query_chunks,
+                attention,
                 repeats,
                 max_seconds,
                 seed,

@@ -11,8 +11,67 @@
 use candle_core::{D, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 
+use super::config::AttentionKind;
 use super::encoder::Mlp;
+use super::fused::{self, Segment};
 use super::ops;
+
+/// How one attention call runs: query chunks of the plain path, and the implementation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AttentionMode {
+    pub query_chunks: usize,
+    pub kind: AttentionKind,
+}
+
+impl AttentionMode {
+    pub fn plain(query_chunks: usize) -> Self {
+        Self {
+            query_chunks,
+            kind: AttentionKind::Plain,
+        }
+    }
+
+    /// Whether the fused kernel serves these tensors (not when a gradient must flow).
+    pub fn use_fused(&self, q: &Tensor, k: &Tensor, v: &Tensor) -> bool {
+        self.kind == AttentionKind::Fused
+            && !(q.track_op() || k.track_op() || v.track_op())
+            && q.device().is_cpu()
+            && q.dtype() == candle_core::DType::F32
+    }
+}
+
+/// Fused multi-head attention of (n, d) queries on (m, d) keys and values over `segments`,
+/// returning (n, d) messages before the merge projection.
+pub fn fused_attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    heads: usize,
+    segments: &[Segment],
+) -> Result<Tensor> {
+    let (n, d) = q.dims2()?;
+    let m = k.dim(0)?;
+    let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
+    let out = with_slice(&q, |qs| {
+        with_slice(&k, |ks| {
+            with_slice(&v, |vs| {
+                fused::attention(qs, ks, vs, n, m, heads, d / heads, segments)
+            })
+        })
+    })???;
+    Tensor::from_vec(out, (n, d), q.device())
+}
+
+/// Runs `f` on the f32 data of a contiguous CPU tensor without copying it.
+fn with_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let (storage, layout) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(cpu) = &*storage else {
+        candle_core::bail!("fused attention runs on the CPU");
+    };
+    let data = cpu.as_slice::<f32>()?;
+    let start = layout.start_offset();
+    Ok(f(&data[start..start + t.elem_count()]))
+}
 
 /// Query, key, value and merge projections of one multi-head attention.
 #[derive(Debug, Clone)]
@@ -58,13 +117,28 @@ impl MultiHeadAttention {
         self.merge.forward(x)
     }
 
-    /// Full message of queries `x` (n, d) attending to `source` (m, d), queries in `chunks`.
-    pub fn forward(&self, x: &Tensor, source: &Tensor, chunks: usize) -> Result<Tensor> {
-        let q = self.split_heads(&self.q.forward(x)?)?;
-        let k = self.split_heads(&self.k.forward(source)?)?;
-        let v = self.split_heads(&self.v.forward(source)?)?;
-        let o = attend_chunked(&q, &k, &v, chunks)?;
-        self.merge(&self.merge_heads(&o)?)
+    /// Full message of queries `x` (n, d) attending to `source` (m, d).
+    pub fn forward(&self, x: &Tensor, source: &Tensor, mode: AttentionMode) -> Result<Tensor> {
+        let q = self.q.forward(x)?;
+        let k = self.k.forward(source)?;
+        let v = self.v.forward(source)?;
+        let o = if mode.use_fused(&q, &k, &v) {
+            let all = Segment {
+                q_start: 0,
+                q_len: q.dim(0)?,
+                k_start: 0,
+                k_len: k.dim(0)?,
+            };
+            fused_attention(&q, &k, &v, self.heads, &[all])?
+        } else {
+            let (q, k, v) = (
+                self.split_heads(&q)?,
+                self.split_heads(&k)?,
+                self.split_heads(&v)?,
+            );
+            self.merge_heads(&attend_chunked(&q, &k, &v, mode.query_chunks)?)?
+        };
+        self.merge(&o)
     }
 }
 
@@ -111,8 +185,8 @@ impl AttentionalLayer {
     }
 
     /// `x` updated by attending to `source` on the complete graph.
-    pub fn forward(&self, x: &Tensor, source: &Tensor, chunks: usize) -> Result<Tensor> {
-        let m = self.attn.forward(x, source, chunks)?;
+    pub fn forward(&self, x: &Tensor, source: &Tensor, mode: AttentionMode) -> Result<Tensor> {
+        let m = self.attn.forward(x, source, mode)?;
         self.update(x, &m)
     }
 }

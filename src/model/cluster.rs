@@ -17,7 +17,10 @@ use candle_nn::VarBuilder;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::attention::{AttentionalLayer, MultiHeadAttention, attend_chunked};
+use super::attention::{
+    AttentionMode, AttentionalLayer, MultiHeadAttention, attend_chunked, fused_attention,
+};
+use super::fused::Segment;
 use super::ops;
 
 /// At most this many query rows of one cluster are processed at once, so that a degenerate
@@ -63,7 +66,12 @@ impl ClusterLayer {
 
     /// Updates `x` (N, d), the union of both images' tokens. With `trace`, records the vectors
     /// and assignments.
-    pub fn forward(&self, x: &Tensor, trace: Option<&mut Vec<ClusterTrace>>) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        mode: AttentionMode,
+        trace: Option<&mut Vec<ClusterTrace>>,
+    ) -> Result<Tensor> {
         let attn = &self.layer.attn;
         let q = attn.q.forward(x)?;
         let k = attn.k.forward(x)?;
@@ -72,7 +80,7 @@ impl ClusterLayer {
         let centers = self.centers.detach();
         let qa = assign(&q, &centers)?;
         let ka = assign(&k, &centers)?;
-        let message = cluster_attention(attn, &q, &k, &v, &qa, &ka, self.clusters())?;
+        let message = cluster_attention(attn, &q, &k, &v, &qa, &ka, self.clusters(), mode)?;
         if let Some(t) = trace {
             t.push(ClusterTrace {
                 queries: q,
@@ -129,6 +137,7 @@ impl Grouping {
 
 /// Cluster-restricted multi-head attention before the merge projection: for q, k, v (N, d) and
 /// the assignments of queries and keys, returns the (N, d) messages in token order.
+#[allow(clippy::too_many_arguments)]
 pub fn cluster_attention(
     attn: &MultiHeadAttention,
     q: &Tensor,
@@ -137,12 +146,32 @@ pub fn cluster_attention(
     query_assignment: &[u32],
     key_assignment: &[u32],
     clusters: usize,
+    mode: AttentionMode,
 ) -> Result<Tensor> {
     let (n, d) = q.dims2()?;
     let dev = q.device();
     let gq = Grouping::new(query_assignment, clusters);
     let gk = Grouping::new(key_assignment, clusters);
     let idx = |o: &[u32]| Tensor::from_slice(o, o.len(), dev);
+    let mut inverse = vec![0u32; n];
+    for (r, &t) in gq.order.iter().enumerate() {
+        inverse[t as usize] = r as u32;
+    }
+    if mode.use_fused(q, k, v) {
+        let segments: Vec<Segment> = (0..clusters)
+            .map(|c| Segment {
+                q_start: gq.offsets[c],
+                q_len: gq.len(c),
+                k_start: gk.offsets[c],
+                k_len: gk.len(c),
+            })
+            .collect();
+        let qs = q.index_select(&idx(&gq.order)?, 0)?;
+        let ks = k.index_select(&idx(&gk.order)?, 0)?;
+        let vs = v.index_select(&idx(&gk.order)?, 0)?;
+        let sorted = fused_attention(&qs, &ks, &vs, attn.heads(), &segments)?;
+        return sorted.index_select(&idx(&inverse)?, 0);
+    }
     let qs = attn.split_heads(&q.index_select(&idx(&gq.order)?, 0)?)?;
     let ks = attn.split_heads(&k.index_select(&idx(&gk.order)?, 0)?)?;
     let vs = attn.split_heads(&v.index_select(&idx(&gk.order)?, 0)?)?;
@@ -170,10 +199,6 @@ pub fn cluster_attention(
     }
     let sorted = attn.merge_heads(&Tensor::cat(&parts, 1)?)?;
     // Back to token order: row order[r] of the output is row r of `sorted`.
-    let mut inverse = vec![0u32; n];
-    for (r, &t) in gq.order.iter().enumerate() {
-        inverse[t as usize] = r as u32;
-    }
     sorted.index_select(&idx(&inverse)?, 0)
 }
 

@@ -35,6 +35,32 @@ impl std::str::FromStr for HeadKind {
     }
 }
 
+/// How attention is computed. Both give the same result (to rounding); `Fused` never writes the
+/// score matrix and is used at inference only (training always takes the candle path, which has
+/// a backward pass).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AttentionKind {
+    /// candle operations; materializes `heads x (n / query_chunks) x m` scores. The reference.
+    Plain,
+    /// The tiled online-softmax kernel of `fused.rs`.
+    #[default]
+    Fused,
+}
+
+impl std::str::FromStr for AttentionKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "plain" => Ok(AttentionKind::Plain),
+            "fused" => Ok(AttentionKind::Fused),
+            _ => Err(Error::Config(format!(
+                "unknown attention `{s}` (expected plain or fused)"
+            ))),
+        }
+    }
+}
+
 /// One stage of the cluster module: `layers` cluster-attention layers sharing a cluster count.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ClusterStage {
@@ -68,6 +94,9 @@ pub struct ModelConfig {
     pub head: HeadKind,
     /// Minimum confidence of a match at inference.
     pub match_threshold: f32,
+    /// Attention implementation at inference.
+    #[serde(default)]
+    pub attention: AttentionKind,
 }
 
 /// Names accepted by [`ModelConfig::preset`].
@@ -100,6 +129,7 @@ impl ModelConfig {
             query_chunks: 4,
             head: HeadKind::DualSoftmax,
             match_threshold: 0.2,
+            attention: AttentionKind::Fused,
         };
         let superglue = |dim: usize| ModelConfig {
             complete_pairs: 9,

@@ -4,7 +4,7 @@
 use candle_core::{Device, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 
-use super::attention::AttentionalLayer;
+use super::attention::{AttentionMode, AttentionalLayer};
 use super::cluster::{ClusterLayer, ClusterTrace};
 use super::config::{HeadKind, ModelConfig};
 use super::encoder::KeypointEncoder;
@@ -98,7 +98,10 @@ impl MatcherNet {
         f1: &FeatureTensors,
         mut traces: Option<&mut Vec<ClusterTrace>>,
     ) -> Result<(Tensor, Tensor)> {
-        let chunks = self.config.query_chunks;
+        let mode = AttentionMode {
+            query_chunks: self.config.query_chunks,
+            kind: self.config.attention,
+        };
         let mut d0 =
             self.encoder
                 .forward(&f0.keypoints, &f0.scores, &f0.descriptors, f0.image_size)?;
@@ -108,13 +111,13 @@ impl MatcherNet {
         for (i, layer) in self.complete.iter().enumerate() {
             let (n0, n1) = if i % 2 == 0 {
                 (
-                    layer.forward(&d0, &d0, chunks)?,
-                    layer.forward(&d1, &d1, chunks)?,
+                    layer.forward(&d0, &d0, mode)?,
+                    layer.forward(&d1, &d1, mode)?,
                 )
             } else {
                 (
-                    layer.forward(&d0, &d1, chunks)?,
-                    layer.forward(&d1, &d0, chunks)?,
+                    layer.forward(&d0, &d1, mode)?,
+                    layer.forward(&d1, &d0, mode)?,
                 )
             };
             (d0, d1) = (n0, n1);
@@ -123,7 +126,7 @@ impl MatcherNet {
             let n = d0.dim(0)?;
             let mut x = Tensor::cat(&[&d0, &d1], 0)?;
             for layer in &self.cluster {
-                x = layer.forward(&x, traces.as_deref_mut())?;
+                x = layer.forward(&x, mode, traces.as_deref_mut())?;
             }
             d0 = x.narrow(0, 0, n)?;
             d1 = x.narrow(0, n, x.dim(0)? - n)?;

@@ -10,6 +10,7 @@ pub mod matcher;
 pub mod ops;
 pub mod params;
 
-pub use config::{ClusterStage, HeadKind, ModelConfig, PRESETS};
+pub use config::{AttentionKind, ClusterStage, HeadKind, ModelConfig, PRESETS};
 pub use head::Matches;
 pub use matcher::{FeatureTensors, ForwardOutput, MatcherNet};
+pub mod fused;

@@ -1,0 +1,44 @@
+//! One complete (self-attention) layer and one cluster layer, d = 256, 4 heads, forward.
+//! `cargo bench --bench layers`
+
+use candle_core::{Device, Tensor};
+use clustergnn::model::AttentionKind;
+use clustergnn::model::attention::{AttentionMode, AttentionalLayer};
+use clustergnn::model::cluster::ClusterLayer;
+use clustergnn::model::params::Params;
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+
+fn layers(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let (complete, _) =
+        Params::init(0, false, &dev, |vb| AttentionalLayer::new(256, 4, vb)).unwrap();
+    let (cluster, _) =
+        Params::init(0, false, &dev, |vb| ClusterLayer::new(256, 4, 64, vb)).unwrap();
+    let mut g = c.benchmark_group("layer");
+    g.sample_size(10);
+    for n in [1024usize, 2048, 4096] {
+        let x = Tensor::randn(0f32, 1., (n, 256), &dev).unwrap();
+        for kind in [AttentionKind::Plain, AttentionKind::Fused] {
+            let mode = AttentionMode {
+                query_chunks: 4,
+                kind,
+            };
+            g.bench_with_input(
+                BenchmarkId::new(format!("complete-{kind:?}"), n),
+                &x,
+                |b, x| b.iter(|| complete.forward(x, x, mode).unwrap()),
+            );
+            // The cluster layer sees both images: 2n tokens, 64 clusters.
+            let x2 = Tensor::cat(&[&x, &x.neg().unwrap()], 0).unwrap();
+            g.bench_with_input(
+                BenchmarkId::new(format!("cluster64-{kind:?}"), 2 * n),
+                &x2,
+                |b, x2| b.iter(|| cluster.forward(x2, mode, None).unwrap()),
+            );
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, layers);
+criterion_main!(benches);

@@ -1,0 +1,433 @@
+//! Fused multi-head attention on the CPU: `softmax(Q K^T / sqrt(d_head)) V` without writing the
+//! score matrix to memory.
+//!
+//! Queries are cut into tiles of [`TILE_Q`] rows and keys into blocks of [`TILE_K`]; for each
+//! (head, segment, query tile) one worker computes a score block with `gemm`'s micro-kernels,
+//! updates a running row maximum and sum (online softmax) with a vectorized exponential, and
+//! accumulates the weighted values with a second `gemm` call. Scratch per worker is
+//! `TILE_Q x (TILE_K + d_head)` floats whatever n and m are, so memory grows linearly in n.
+//!
+//! Segments generalize complete attention: segment `s` lets queries `q_start..q_start+q_len`
+//! attend to keys `k_start..k_start+k_len` only. Complete attention is one segment; cluster
+//! attention, after sorting tokens by cluster, is one segment per cluster, with no padding. A
+//! segment without keys gives zero messages.
+//!
+//! Inputs and output are (tokens, heads x d_head) row-major, the layout of the projections, so
+//! heads are never transposed.
+
+use rayon::prelude::*;
+
+/// Query rows per work item.
+pub const TILE_Q: usize = 64;
+/// Keys per score block.
+pub const TILE_K: usize = 256;
+
+/// Queries `q_start..q_start + q_len` attend to keys `k_start..k_start + k_len`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Segment {
+    pub q_start: usize,
+    pub q_len: usize,
+    pub k_start: usize,
+    pub k_len: usize,
+}
+
+#[derive(Clone, Copy)]
+struct SendPtr(*mut f32);
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    /// A method (not the field) so that closures capture the whole `Sync` wrapper.
+    fn get(&self) -> *mut f32 {
+        self.0
+    }
+}
+
+/// Fused attention over `segments`. `q` is (nq, heads * dh), `k` and `v` are (nk, heads * dh),
+/// row-major; returns (nq, heads * dh). Rows of `q` that no segment covers are zero.
+///
+/// # Panics
+/// If the slices are shorter than the shapes say or a segment is out of range.
+#[allow(clippy::too_many_arguments)]
+pub fn attention(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    nq: usize,
+    nk: usize,
+    heads: usize,
+    dh: usize,
+    segments: &[Segment],
+) -> Vec<f32> {
+    let d = heads * dh;
+    assert!(q.len() >= nq * d && k.len() >= nk * d && v.len() >= nk * d);
+    for s in segments {
+        assert!(
+            s.q_start + s.q_len <= nq && s.k_start + s.k_len <= nk,
+            "segment {s:?}"
+        );
+    }
+    let mut out = vec![0f32; nq * d];
+    let items: Vec<(usize, Segment, usize)> = segments
+        .iter()
+        .filter(|s| s.k_len > 0)
+        .flat_map(|s| {
+            (0..heads).flat_map(move |h| {
+                (0..s.q_len.div_ceil(TILE_Q)).map(move |t| (h, *s, s.q_start + t * TILE_Q))
+            })
+        })
+        .collect();
+    let out_ptr = SendPtr(out.as_mut_ptr());
+    let scale = 1.0 / (dh as f32).sqrt();
+    let work = |&(h, s, row0): &(usize, Segment, usize)| {
+        let rows = TILE_Q.min(s.q_start + s.q_len - row0);
+        let mut scratch = Scratch::new(dh);
+        // SAFETY: the pointers cover the asserted ranges; each work item writes the rows
+        // row0..row0+rows of head h only, which no other item writes.
+        unsafe {
+            tile(
+                q.as_ptr().add(row0 * d + h * dh),
+                k.as_ptr().add(s.k_start * d + h * dh),
+                v.as_ptr().add(s.k_start * d + h * dh),
+                d,
+                rows,
+                s.k_len,
+                dh,
+                scale,
+                &mut scratch,
+                out_ptr.get().add(row0 * d + h * dh),
+            )
+        }
+    };
+    if items.len() > 1 && rayon::current_num_threads() > 1 {
+        items.par_iter().for_each(work);
+    } else {
+        items.iter().for_each(work);
+    }
+    out
+}
+
+struct Scratch {
+    scores: Vec<f32>,
+    acc: Vec<f32>,
+    max: Vec<f32>,
+    sum: Vec<f32>,
+}
+
+impl Scratch {
+    fn new(dh: usize) -> Self {
+        Self {
+            scores: vec![0.0; TILE_Q * TILE_K],
+            acc: vec![0.0; TILE_Q * dh],
+            max: vec![f32::NEG_INFINITY; TILE_Q],
+            sum: vec![0.0; TILE_Q],
+        }
+    }
+}
+
+/// One query tile of one head against all keys of its segment. `rs` is the row stride of q, k,
+/// v and out.
+#[allow(clippy::too_many_arguments)]
+unsafe fn tile(
+    q: *const f32,
+    k: *const f32,
+    v: *const f32,
+    rs: usize,
+    rows: usize,
+    keys: usize,
+    dh: usize,
+    scale: f32,
+    s: &mut Scratch,
+    out: *mut f32,
+) {
+    let rs_i = rs as isize;
+    let mut kb = 0;
+    while kb < keys {
+        let bk = TILE_K.min(keys - kb);
+        // scores (rows x bk) = scale * Q (rows x dh) . K_block^T (dh x bk)
+        unsafe {
+            gemm::gemm(
+                rows,
+                bk,
+                dh,
+                s.scores.as_mut_ptr(),
+                1,
+                TILE_K as isize,
+                false,
+                q,
+                1,
+                rs_i,
+                k.add(kb * rs),
+                rs_i,
+                1,
+                0.0f32,
+                scale,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+        for r in 0..rows {
+            let row = &mut s.scores[r * TILE_K..r * TILE_K + bk];
+            let m_block = max_of(row);
+            let m_old = s.max[r];
+            let m_new = m_old.max(m_block);
+            let corr = if m_old == f32::NEG_INFINITY {
+                0.0
+            } else {
+                (m_old - m_new).exp()
+            };
+            let block_sum = exp_shift_sum(row, m_new);
+            s.sum[r] = s.sum[r] * corr + block_sum;
+            s.max[r] = m_new;
+            if corr != 1.0 {
+                for a in &mut s.acc[r * dh..(r + 1) * dh] {
+                    *a *= corr;
+                }
+            }
+        }
+        // acc (rows x dh) += P (rows x bk) . V_block (bk x dh)
+        unsafe {
+            gemm::gemm(
+                rows,
+                dh,
+                bk,
+                s.acc.as_mut_ptr(),
+                1,
+                dh as isize,
+                kb > 0,
+                s.scores.as_ptr(),
+                1,
+                TILE_K as isize,
+                v.add(kb * rs),
+                1,
+                rs_i,
+                1.0f32,
+                1.0f32,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+        kb += bk;
+    }
+    for r in 0..rows {
+        let inv = 1.0 / s.sum[r];
+        let dst = unsafe { std::slice::from_raw_parts_mut(out.add(r * rs), dh) };
+        for (o, a) in dst.iter_mut().zip(&s.acc[r * dh..(r + 1) * dh]) {
+            *o = a * inv;
+        }
+    }
+}
+
+fn max_of(x: &[f32]) -> f32 {
+    // Eight lanes so that the compiler vectorizes the reduction.
+    let mut m = [f32::NEG_INFINITY; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for i in 0..8 {
+            m[i] = m[i].max(c[i]);
+        }
+    }
+    let mut r = m.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for &v in rest {
+        r = r.max(v);
+    }
+    r
+}
+
+/// `x[i] = exp(x[i] - shift)` in place; returns the sum. Dispatches at run time to AVX-512 or
+/// AVX2 code, with a portable fallback.
+pub fn exp_shift_sum(x: &mut [f32], shift: f32) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return unsafe { exp_shift_sum_avx512(x, shift) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { exp_shift_sum_avx2(x, shift) };
+        }
+    }
+    exp_shift_sum_generic(x, shift)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn exp_shift_sum_avx512(x: &mut [f32], shift: f32) -> f32 {
+    exp_shift_sum_generic(x, shift)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn exp_shift_sum_avx2(x: &mut [f32], shift: f32) -> f32 {
+    exp_shift_sum_generic(x, shift)
+}
+
+#[inline(always)]
+fn exp_shift_sum_generic(x: &mut [f32], shift: f32) -> f32 {
+    let mut acc = [0f32; 16];
+    let mut chunks = x.chunks_exact_mut(16);
+    for c in &mut chunks {
+        for i in 0..16 {
+            let e = fast_exp(c[i] - shift);
+            c[i] = e;
+            acc[i] += e;
+        }
+    }
+    let mut total: f32 = acc.iter().sum();
+    for v in chunks.into_remainder() {
+        let e = fast_exp(*v - shift);
+        *v = e;
+        total += e;
+    }
+    total
+}
+
+/// exp(x) for x <= 0 (and moderate positive x), relative error below 2e-7; exp(-inf) = 0.
+/// Branch-free so that it vectorizes: x = n ln2 + r, exp(r) by a degree-6 polynomial, 2^n
+/// from the exponent bits.
+#[inline(always)]
+pub fn fast_exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let underflow = if x < -87.0 { 0.0 } else { 1.0 };
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E).round();
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (0.166_666_67
+                    + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
+    let bits = ((n as i32 + 127) as u32) << 23;
+    p * f32::from_bits(bits) * underflow
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn fast_exp_is_accurate() {
+        for i in 0..20000 {
+            let x = -87.0 + i as f32 * 0.0044;
+            let want = (x as f64).exp();
+            let got = fast_exp(x) as f64;
+            assert!(
+                ((got - want) / want).abs() < 5e-7,
+                "exp({x}) = {got}, want {want}"
+            );
+        }
+        assert_eq!(fast_exp(f32::NEG_INFINITY), 0.0);
+        assert_eq!(fast_exp(-200.0), 0.0);
+    }
+
+    fn reference(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        heads: usize,
+        dh: usize,
+        segs: &[Segment],
+        nq: usize,
+    ) -> Vec<f32> {
+        let d = heads * dh;
+        let mut out = vec![0f32; nq * d];
+        for s in segs {
+            for h in 0..heads {
+                for i in s.q_start..s.q_start + s.q_len {
+                    let sc: Vec<f64> = (s.k_start..s.k_start + s.k_len)
+                        .map(|j| {
+                            (0..dh)
+                                .map(|c| (q[i * d + h * dh + c] * k[j * d + h * dh + c]) as f64)
+                                .sum::<f64>()
+                                / (dh as f64).sqrt()
+                        })
+                        .collect();
+                    let m = sc.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                    let z: f64 = sc.iter().map(|x| (x - m).exp()).sum();
+                    for (jj, x) in sc.iter().enumerate() {
+                        let w = (x - m).exp() / z;
+                        let j = s.k_start + jj;
+                        for c in 0..dh {
+                            out[i * d + h * dh + c] += (w * v[j * d + h * dh + c] as f64) as f32;
+                        }
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn fused_equals_reference_on_awkward_sizes() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let (heads, dh) = (2, 8);
+        let d = heads * dh;
+        for (nq, nk) in [(1, 1), (7, 7), (63, 300), (1000, 63), (130, 513)] {
+            let q: Vec<f32> = (0..nq * d).map(|_| rng.gen_range(-2.0..2.0)).collect();
+            let k: Vec<f32> = (0..nk * d).map(|_| rng.gen_range(-2.0..2.0)).collect();
+            let v: Vec<f32> = (0..nk * d).map(|_| rng.gen_range(-1.0..1.0)).collect();
+            let segs = [Segment {
+                q_start: 0,
+                q_len: nq,
+                k_start: 0,
+                k_len: nk,
+            }];
+            let got = attention(&q, &k, &v, nq, nk, heads, dh, &segs);
+            let want = reference(&q, &k, &v, heads, dh, &segs, nq);
+            let scale = want.iter().fold(0f32, |a, b| a.max(b.abs()));
+            let err = got
+                .iter()
+                .zip(&want)
+                .fold(0f32, |a, (x, y)| a.max((x - y).abs()));
+            assert!(err / scale < 1e-4, "{nq}x{nk}: {err}");
+        }
+    }
+
+    #[test]
+    fn segments_restrict_keys_and_empty_ones_give_zero() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let (heads, dh, n) = (4, 4, 90);
+        let d = heads * dh;
+        let q: Vec<f32> = (0..n * d).map(|_| rng.gen_range(-2.0..2.0)).collect();
+        let k: Vec<f32> = (0..n * d).map(|_| rng.gen_range(-2.0..2.0)).collect();
+        let v: Vec<f32> = (0..n * d).map(|_| rng.gen_range(-1.0..1.0)).collect();
+        let segs = [
+            Segment {
+                q_start: 0,
+                q_len: 30,
+                k_start: 0,
+                k_len: 10,
+            },
+            Segment {
+                q_start: 30,
+                q_len: 20,
+                k_start: 10,
+                k_len: 0,
+            },
+            Segment {
+                q_start: 50,
+                q_len: 40,
+                k_start: 10,
+                k_len: 80,
+            },
+        ];
+        let got = attention(&q, &k, &v, n, n, heads, dh, &segs);
+        let want = reference(&q, &k, &v, heads, dh, &segs, n);
+        let err = got
+            .iter()
+            .zip(&want)
+            .fold(0f32, |a, (x, y)| a.max((x - y).abs()));
+        assert!(err < 1e-4);
+        assert!(got[30 * d..50 * d].iter().all(|&x| x == 0.0));
+    }
+}
