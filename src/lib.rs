@@ -16,8 +16,13 @@
 //! ```
 
 pub mod bench;
+pub mod data;
 pub mod error;
+pub mod eval;
+pub mod features;
+pub mod geometry;
 pub mod io;
+pub mod matching;
 pub mod model;
 pub mod plot;
 

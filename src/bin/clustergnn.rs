@@ -7,7 +7,10 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use clustergnn::HeadKind;
 use clustergnn::bench::{self, BenchCase, BenchRow};
+use clustergnn::eval::{self, EvalOptions, PairMatcher, PairResult};
+use clustergnn::features::sift::{self, SiftOptions};
 use clustergnn::model::AttentionKind;
+use std::time::Instant;
 
 #[derive(Parser)]
 #[command(
@@ -22,6 +25,37 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Match two images: SIFT features, then the matcher; prints a one-line summary.
+    Match {
+        image0: PathBuf,
+        image1: PathBuf,
+        #[command(flatten)]
+        m: MatcherArgs,
+        #[command(flatten)]
+        f: FeatureArgs,
+        /// Minimum confidence of a model's match (default: the model's own).
+        #[arg(long)]
+        threshold: Option<f32>,
+        /// Write keypoints, matches and scores (original pixels) as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Evaluate a matcher on a homography or pose pairs file (resumable).
+    Eval {
+        /// The pairs file (homography or SuperGlue pose format).
+        #[arg(long)]
+        dataset: PathBuf,
+        #[command(flatten)]
+        m: MatcherArgs,
+        #[command(flatten)]
+        f: FeatureArgs,
+        /// Results folder: <i>.json per pair, summary.json, summary.md.
+        #[arg(long)]
+        out: PathBuf,
+        /// Recompute pairs that already have a result file.
+        #[arg(long)]
+        force: bool,
+    },
     /// Time the forward pass and measure peak memory, one fresh process per case.
     Bench(BenchArgs),
     /// Measure one case in this process and print its JSON row (used by `bench`).
@@ -44,6 +78,116 @@ enum Cmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+}
+
+#[derive(clap::Args)]
+struct MatcherArgs {
+    /// `nn` (mutual nearest neighbour) or a weights file. No trained model ships yet, so `nn` is
+    /// the default until one does.
+    #[arg(long, default_value = "nn")]
+    matcher: String,
+    /// Lowe's ratio test for `nn` (e.g. 0.8).
+    #[arg(long)]
+    ratio: Option<f32>,
+}
+
+#[derive(clap::Args)]
+struct FeatureArgs {
+    /// Feature extractor (only `sift` for now).
+    #[arg(long, default_value = "sift")]
+    features: String,
+    /// Keep at most this many keypoints per image, strongest first.
+    #[arg(long, default_value_t = 2048)]
+    max_keypoints: usize,
+    /// Resize images so that the longer side is at most this before detection.
+    #[arg(long)]
+    resize: Option<u32>,
+    /// RootSIFT descriptors.
+    #[arg(long)]
+    root_sift: bool,
+}
+
+impl FeatureArgs {
+    fn sift(&self) -> Result<SiftOptions> {
+        if self.features != "sift" {
+            bail!("unknown features `{}` (available: sift)", self.features);
+        }
+        Ok(SiftOptions {
+            max_keypoints: self.max_keypoints,
+            resize: self.resize,
+            root_sift: self.root_sift,
+            ..SiftOptions::default()
+        })
+    }
+}
+
+fn match_cmd(
+    image0: PathBuf,
+    image1: PathBuf,
+    m: MatcherArgs,
+    f: FeatureArgs,
+    threshold: Option<f32>,
+    out: Option<PathBuf>,
+) -> Result<()> {
+    let opts = f.sift()?;
+    let mut matcher = PairMatcher::from_name(&m.matcher, m.ratio)?;
+    if let (PairMatcher::Model(model), Some(t)) = (&mut matcher, threshold) {
+        model.set_threshold(t);
+    }
+    let t = Instant::now();
+    let f0 = sift::extract_file(&image0, &opts)?;
+    let f1 = sift::extract_file(&image1, &opts)?;
+    let t_features = t.elapsed();
+    let t = Instant::now();
+    let matches = matcher.run(&f0, &f1)?;
+    let t_match = t.elapsed();
+    println!(
+        "{} keypoints / {} keypoints, {} matches ({}); features {:.2} s, matching {:.3} s",
+        f0.len(),
+        f1.len(),
+        matches.len(),
+        m.matcher,
+        t_features.as_secs_f64(),
+        t_match.as_secs_f64()
+    );
+    if let Some(p) = out {
+        let r = PairResult::new(&f0, &f1, &matches);
+        clustergnn::io::write_atomic(&p, &serde_json::to_vec(&r)?)?;
+    }
+    Ok(())
+}
+
+fn eval_cmd(
+    dataset: PathBuf,
+    m: MatcherArgs,
+    f: FeatureArgs,
+    out: PathBuf,
+    force: bool,
+) -> Result<()> {
+    let opts = EvalOptions {
+        pairs_file: dataset,
+        out,
+        sift: f.sift()?,
+        matcher_name: match m.ratio {
+            Some(r) => format!("{} (ratio {r})", m.matcher),
+            None => m.matcher.clone(),
+        },
+        force,
+    };
+    let matcher = PairMatcher::from_name(&m.matcher, m.ratio)?;
+    let bar = indicatif::ProgressBar::new(0).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} pairs, {elapsed} elapsed, {eta} left",
+        )
+        .expect("valid template"),
+    );
+    let summary = eval::run(&opts, &matcher, |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    print!("{}", summary.markdown());
+    Ok(())
 }
 
 #[derive(clap::Args)]
@@ -188,6 +332,21 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Cmd::Match {
+            image0,
+            image1,
+            m,
+            f,
+            threshold,
+            out,
+        } => match_cmd(image0, image1, m, f, threshold, out),
+        Cmd::Eval {
+            dataset,
+            m,
+            f,
+            out,
+            force,
+        } => eval_cmd(dataset, m, f, out, force),
         Cmd::Bench(a) => bench_cmd(a),
         Cmd::BenchOne {
             preset,

@@ -49,3 +49,4 @@ pub fn tiny_config() -> ModelConfig {
     c.match_threshold = 0.0;
     c
 }
+pub mod images;

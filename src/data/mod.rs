@@ -1,0 +1,3 @@
+//! Datasets: readers for the evaluation pair lists.
+
+pub mod pairs;

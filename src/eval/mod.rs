@@ -1,0 +1,277 @@
+//! The evaluation protocols of the paper: homography estimation (corner error, accuracy and AUC
+//! at pixel thresholds) and relative pose (AUC of the pose error at 5, 10, 20 degrees), with a
+//! resumable runner that writes one result file per pair.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::data::pairs::{GroundTruth, Pair, Protocol, read_pairs};
+use crate::error::{Error, Result};
+use crate::features::sift::{self, SiftOptions};
+use crate::geometry::{self, Mat3};
+use crate::{Features, Matcher, Matches};
+
+/// Seed of every RANSAC in the evaluation.
+pub const RANSAC_SEED: u64 = 0;
+
+/// What matches the features of a pair.
+#[derive(Clone)]
+pub enum PairMatcher {
+    /// Mutual nearest neighbour, optionally with Lowe's ratio test.
+    Nn { ratio: Option<f32> },
+    /// A learned matcher.
+    Model(Box<Matcher>),
+}
+
+impl PairMatcher {
+    /// `nn`, or a weights file.
+    pub fn from_name(name: &str, ratio: Option<f32>) -> Result<Self> {
+        if name == "nn" {
+            return Ok(PairMatcher::Nn { ratio });
+        }
+        let p = Path::new(name);
+        if p.exists() {
+            return Ok(PairMatcher::Model(Box::new(Matcher::from_file(p)?)));
+        }
+        Err(Error::InvalidInput(format!(
+            "unknown matcher `{name}`: give `nn` or the path of a weights file (no trained model ships yet)"
+        )))
+    }
+
+    pub fn run(&self, f0: &Features, f1: &Features) -> Result<Matches> {
+        match self {
+            PairMatcher::Nn { ratio } => crate::matching::mutual_nn(f0, f1, *ratio),
+            PairMatcher::Model(m) => m.match_features(f0, f1),
+        }
+    }
+}
+
+/// The per-pair result file, `<i>.json`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PairResult {
+    pub keypoints0: Vec<[f32; 2]>,
+    pub keypoints1: Vec<[f32; 2]>,
+    pub matches: Vec<[usize; 2]>,
+    pub scores: Vec<f32>,
+}
+
+impl PairResult {
+    pub fn new(f0: &Features, f1: &Features, m: &Matches) -> Self {
+        let pairs = m.pairs();
+        Self {
+            keypoints0: f0.keypoints.clone(),
+            keypoints1: f1.keypoints.clone(),
+            matches: pairs.iter().map(|&(i, j, _)| [i, j]).collect(),
+            scores: pairs.iter().map(|&(_, _, s)| s).collect(),
+        }
+    }
+
+    fn matched_points(&self) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
+        let p = |k: [f32; 2]| [k[0] as f64, k[1] as f64];
+        self.matches
+            .iter()
+            .map(|&[i, j]| (p(self.keypoints0[i]), p(self.keypoints1[j])))
+            .unzip()
+    }
+}
+
+/// Metrics of one pair.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PairMetrics {
+    /// Corner error (px) or pose error (degrees); infinite when estimation failed.
+    pub error: f64,
+    /// Fraction of matches that are correct under the ground truth.
+    pub precision: f64,
+    pub matches: usize,
+}
+
+/// Corner error and match precision at 3 px of a homography pair; `size0` is IMG0's size.
+pub fn homography_metrics(r: &PairResult, h_true: &Mat3, size0: (u32, u32)) -> PairMetrics {
+    let (p0, p1) = r.matched_points();
+    let error = match geometry::ransac_homography(&p0, &p1, 3.0, RANSAC_SEED) {
+        Some(e) => geometry::corner_error(&e.model, h_true, size0),
+        None => f64::INFINITY,
+    };
+    let correct = p0
+        .iter()
+        .zip(&p1)
+        .filter(|(a, b)| {
+            let q = geometry::apply_h(h_true, **a);
+            ((q[0] - b[0]).powi(2) + (q[1] - b[1]).powi(2)).sqrt() < 3.0
+        })
+        .count();
+    PairMetrics {
+        error,
+        precision: correct as f64 / p0.len().max(1) as f64,
+        matches: p0.len(),
+    }
+}
+
+/// Pose error and epipolar precision (symmetric epipolar distance < 5e-4) of a pose pair.
+pub fn pose_metrics(
+    r: &PairResult,
+    k0: &Mat3,
+    k1: &Mat3,
+    r_true: &Mat3,
+    t_true: &[f64; 3],
+) -> PairMetrics {
+    let (p0, p1) = r.matched_points();
+    // 1 px divided by the mean focal length in normalized coordinates is 1 px in pixels for the
+    // pixel-space Sampson error kornia scores with.
+    let error = match geometry::estimate_pose(&p0, &p1, k0, k1, 1.0, RANSAC_SEED) {
+        Some(e) => geometry::pose_error_deg(&e.model, r_true, t_true),
+        None => f64::INFINITY,
+    };
+    let e_true = geometry::mat_mul(&geometry::skew(t_true), r_true);
+    let n0 = geometry::normalize_points(&p0, k0);
+    let n1 = geometry::normalize_points(&p1, k1);
+    let correct = n0
+        .iter()
+        .zip(&n1)
+        .filter(|(a, b)| geometry::symmetric_epipolar_distance(**a, **b, &e_true) < 5e-4)
+        .count();
+    PairMetrics {
+        error,
+        precision: correct as f64 / p0.len().max(1) as f64,
+        matches: p0.len(),
+    }
+}
+
+/// Aggregate of a protocol over all pairs.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Summary {
+    pub protocol: String,
+    pub pairs: usize,
+    pub matcher: String,
+    /// Homography: accuracy (fraction of pairs with corner error below) at 1, 3, 5 px.
+    #[serde(skip_serializing_if = "Vec::is_empty", default)]
+    pub accuracy: Vec<(f64, f64)>,
+    /// (threshold, AUC): corner error at 1, 3, 5, 10 px, or pose error at 5, 10, 20 degrees.
+    pub auc: Vec<(f64, f64)>,
+    pub precision: f64,
+    pub mean_matches: f64,
+    pub per_pair: Vec<PairMetrics>,
+}
+
+/// Summarizes per-pair metrics.
+pub fn summarize(protocol: Protocol, matcher: &str, per_pair: Vec<PairMetrics>) -> Summary {
+    let errors: Vec<f64> = per_pair.iter().map(|m| m.error).collect();
+    let n = per_pair.len().max(1) as f64;
+    let (acc_t, auc_t): (&[f64], &[f64]) = match protocol {
+        Protocol::Homography => (&[1.0, 3.0, 5.0], &[1.0, 3.0, 5.0, 10.0]),
+        Protocol::Pose => (&[], &[5.0, 10.0, 20.0]),
+    };
+    Summary {
+        protocol: format!("{protocol:?}").to_lowercase(),
+        pairs: per_pair.len(),
+        matcher: matcher.to_string(),
+        accuracy: acc_t
+            .iter()
+            .map(|&t| (t, errors.iter().filter(|&&e| e < t).count() as f64 / n))
+            .collect(),
+        auc: auc_t
+            .iter()
+            .copied()
+            .zip(geometry::auc(&errors, auc_t))
+            .collect(),
+        precision: per_pair.iter().map(|m| m.precision).sum::<f64>() / n,
+        mean_matches: per_pair.iter().map(|m| m.matches as f64).sum::<f64>() / n,
+        per_pair,
+    }
+}
+
+impl Summary {
+    /// The markdown table of the summary (percentages).
+    pub fn markdown(&self) -> String {
+        let mut head = vec!["matcher".to_string()];
+        let mut row = vec![self.matcher.clone()];
+        let unit = if self.protocol == "homography" {
+            "px"
+        } else {
+            "deg"
+        };
+        for (t, a) in &self.accuracy {
+            head.push(format!("acc@{t}{unit}"));
+            row.push(format!("{:.1}", a * 100.0));
+        }
+        for (t, a) in &self.auc {
+            head.push(format!("AUC@{t}{unit}"));
+            row.push(format!("{:.1}", a * 100.0));
+        }
+        head.push("precision".into());
+        row.push(format!("{:.1}", self.precision * 100.0));
+        head.push("matches".into());
+        row.push(format!("{:.0}", self.mean_matches));
+        format!(
+            "| {} |\n|{}|\n| {} |\n",
+            head.join(" | "),
+            vec!["---"; head.len()].join("|"),
+            row.join(" | ")
+        )
+    }
+}
+
+/// Settings of an evaluation run.
+pub struct EvalOptions {
+    pub pairs_file: PathBuf,
+    pub out: PathBuf,
+    pub sift: SiftOptions,
+    pub matcher_name: String,
+    pub force: bool,
+}
+
+/// Runs (or resumes) an evaluation: per-pair results in `out/<i>.json` (existing ones are reused
+/// unless `force`), then `summary.json` and `summary.md`. `progress` is called after each pair.
+pub fn run(
+    opts: &EvalOptions,
+    matcher: &PairMatcher,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Summary> {
+    let (protocol, pairs) = read_pairs(&opts.pairs_file)?;
+    std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
+    let mut metrics = Vec::with_capacity(pairs.len());
+    for (done, pair) in pairs.iter().enumerate() {
+        let path = opts.out.join(format!("{}.json", pair.index));
+        let result = match (opts.force, std::fs::read(&path)) {
+            (false, Ok(bytes)) => serde_json::from_slice::<PairResult>(&bytes).map_err(|e| {
+                Error::InvalidInput(format!(
+                    "{} is corrupt ({e}); rerun with --force",
+                    path.display()
+                ))
+            })?,
+            _ => {
+                let r = match_pair(pair, &opts.sift, matcher)?;
+                let json = serde_json::to_vec(&r).expect("serializes");
+                crate::io::write_atomic(&path, &json)?;
+                r
+            }
+        };
+        metrics.push(pair_metrics(pair, &result)?);
+        progress(done + 1, pairs.len());
+    }
+    let summary = summarize(protocol, &opts.matcher_name, metrics);
+    let json = serde_json::to_vec_pretty(&summary).expect("serializes");
+    crate::io::write_atomic(&opts.out.join("summary.json"), &json)?;
+    crate::io::write_atomic(&opts.out.join("summary.md"), summary.markdown().as_bytes())?;
+    Ok(summary)
+}
+
+fn match_pair(pair: &Pair, opts: &SiftOptions, matcher: &PairMatcher) -> Result<PairResult> {
+    let f0 = sift::extract_file(&pair.image0, opts)?;
+    let f1 = sift::extract_file(&pair.image1, opts)?;
+    let m = matcher.run(&f0, &f1)?;
+    Ok(PairResult::new(&f0, &f1, &m))
+}
+
+fn pair_metrics(pair: &Pair, r: &PairResult) -> Result<PairMetrics> {
+    Ok(match &pair.truth {
+        GroundTruth::Homography(h) => {
+            let (w, h0) = image::image_dimensions(&pair.image0).map_err(|e| {
+                Error::InvalidInput(format!("cannot read {} ({e})", pair.image0.display()))
+            })?;
+            homography_metrics(r, h, (w, h0))
+        }
+        GroundTruth::Pose { k0, k1, r: rt, t } => pose_metrics(r, k0, k1, rt, t),
+    })
+}

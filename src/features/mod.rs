@@ -1,0 +1,142 @@
+//! Image features: SIFT from an image file, and the feature file format.
+//!
+//! Keypoints are always in the pixel frame of the original file: x right, y down, (0, 0) the
+//! center of the top-left pixel, even when the image was resized before detection.
+
+pub mod sift;
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::Features;
+use crate::error::{Error, Result};
+
+/// A grayscale image with values in 0..255, row-major.
+#[derive(Debug, Clone)]
+pub struct GrayImage {
+    pub width: u32,
+    pub height: u32,
+    pub data: Vec<f32>,
+}
+
+/// Reads an image file as grayscale (values 0..255), with errors a user can act on.
+pub fn load_gray(path: &Path) -> Result<GrayImage> {
+    if !path.exists() {
+        return Err(Error::InvalidInput(format!(
+            "image {} does not exist",
+            path.display()
+        )));
+    }
+    let img = image::ImageReader::open(path)
+        .map_err(|e| Error::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))?
+        .decode()
+        .map_err(|e| {
+            Error::InvalidInput(format!(
+                "cannot decode image {} ({e}); supported formats include PNG, JPEG, PPM, TIFF, BMP, WebP",
+                path.display()
+            ))
+        })?;
+    let g = img.to_luma32f();
+    let (width, height) = g.dimensions();
+    if width == 0 || height == 0 {
+        return Err(Error::InvalidInput(format!(
+            "image {} is empty",
+            path.display()
+        )));
+    }
+    Ok(GrayImage {
+        width,
+        height,
+        data: g.into_raw().into_iter().map(|v| v * 255.0).collect(),
+    })
+}
+
+impl GrayImage {
+    /// Resized so that the longer side is at most `long_side` (never enlarged), with the scale
+    /// factors (original / resized) for x and y.
+    pub fn resized_to(&self, long_side: u32) -> (GrayImage, f64, f64) {
+        let long = self.width.max(self.height);
+        if long <= long_side || long_side == 0 {
+            return (self.clone(), 1.0, 1.0);
+        }
+        let s = long_side as f64 / long as f64;
+        let w = ((self.width as f64 * s).round() as u32).max(1);
+        let h = ((self.height as f64 * s).round() as u32).max(1);
+        // The image crate clamps f32 pixels to 0..1 when resizing.
+        let buf = image::ImageBuffer::<image::Luma<f32>, Vec<f32>>::from_raw(
+            self.width,
+            self.height,
+            self.data.iter().map(|v| v / 255.0).collect(),
+        )
+        .expect("buffer matches the size");
+        let r = image::imageops::resize(&buf, w, h, image::imageops::FilterType::Triangle);
+        (
+            GrayImage {
+                width: w,
+                height: h,
+                data: r.into_raw().into_iter().map(|v| v * 255.0).collect(),
+            },
+            self.width as f64 / w as f64,
+            self.height as f64 / h as f64,
+        )
+    }
+}
+
+/// Writes features as safetensors: `keypoints` (n, 2), `scores` (n), `descriptors` (n, dim),
+/// `image_size` (2, as u32 (width, height)), plus `metadata` (extractor settings), atomically.
+pub fn save_features(path: &Path, f: &Features, metadata: &HashMap<String, String>) -> Result<()> {
+    let dev = Device::Cpu;
+    let t = f.to_tensors(&dev)?;
+    let size = Tensor::new(&[f.image_size.0, f.image_size.1], &dev)?;
+    let tensors = [
+        ("keypoints", t.keypoints),
+        ("scores", t.scores),
+        ("descriptors", t.descriptors),
+        ("image_size", size),
+    ];
+    let bytes =
+        safetensors::serialize(tensors.iter().map(|(n, t)| (*n, t)), Some(metadata.clone()))
+            .map_err(|e| Error::InvalidInput(format!("cannot serialize features: {e}")))?;
+    crate::io::write_atomic(path, &bytes)
+}
+
+/// Reads a feature file written by [`save_features`], with its metadata.
+pub fn load_features(path: &Path) -> Result<(Features, HashMap<String, String>)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bad = |m: String| Error::InvalidInput(format!("feature file {}: {m}", path.display()));
+    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+    let metadata = meta.metadata().clone().unwrap_or_default();
+    let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+        .map_err(|e| bad(e.to_string()))?;
+    let get = |n: &str| map.get(n).ok_or_else(|| bad(format!("no `{n}` tensor")));
+    let kp = get("keypoints")?.to_dtype(DType::F32)?;
+    let desc = get("descriptors")?.to_dtype(DType::F32)?;
+    let (n, dim) = desc
+        .dims2()
+        .map_err(|_| bad("descriptors are not a matrix".into()))?;
+    let size: Vec<u32> = get("image_size")?
+        .to_vec1()
+        .map_err(|_| bad("bad image_size".into()))?;
+    if size.len() != 2 || kp.dims() != [n, 2] {
+        return Err(bad("inconsistent shapes".into()));
+    }
+    let keypoints = kp
+        .to_vec2::<f32>()?
+        .into_iter()
+        .map(|r| [r[0], r[1]])
+        .collect();
+    let f = Features {
+        keypoints,
+        scores: get("scores")?.to_dtype(DType::F32)?.to_vec1()?,
+        descriptors: desc.flatten_all()?.to_vec1()?,
+        descriptor_dim: dim,
+        image_size: (size[0], size[1]),
+    };
+    f.validate(&path.display().to_string())?;
+    Ok((f, metadata))
+}

@@ -1,0 +1,124 @@
+//! SIFT and feature files on procedural images.
+
+mod common;
+
+use clustergnn::features::{self, sift};
+use clustergnn::geometry::apply_h;
+use common::images::{save_png, test_homography, texture, warp};
+
+#[test]
+fn sift_keypoints_reproject_under_a_known_homography() {
+    let img = texture(480, 360, 1);
+    let h = test_homography();
+    let warped = warp(&img, &h, 480, 360);
+    let opts = sift::SiftOptions {
+        max_keypoints: 500,
+        ..Default::default()
+    };
+    let f0 = sift::extract(&img, &opts).unwrap();
+    let f1 = sift::extract(&warped, &opts).unwrap();
+    assert!(f0.len() > 100, "{} keypoints", f0.len());
+    assert!(f0.len() <= 500);
+    // Strongest first.
+    assert!(f0.scores.windows(2).all(|w| w[0] >= w[1]));
+    // Unit descriptors.
+    let n: f32 = f0.descriptor(0).iter().map(|v| v * v).sum();
+    assert!((n - 1.0).abs() < 1e-4);
+    // Of the image-0 keypoints whose reprojection falls well inside image 1, most have an
+    // image-1 keypoint within 2 px.
+    let (mut inside, mut hit) = (0, 0);
+    for k in &f0.keypoints {
+        let q = apply_h(&h, [k[0] as f64, k[1] as f64]);
+        if q[0] < 20.0 || q[1] < 20.0 || q[0] > 460.0 || q[1] > 340.0 {
+            continue;
+        }
+        inside += 1;
+        let near = f1
+            .keypoints
+            .iter()
+            .any(|p| ((p[0] as f64 - q[0]).powi(2) + (p[1] as f64 - q[1]).powi(2)).sqrt() < 2.0);
+        hit += near as usize;
+    }
+    assert!(inside > 50);
+    assert!(
+        hit as f64 / inside as f64 > 0.5,
+        "{hit} of {inside} reproject within 2 px"
+    );
+}
+
+#[test]
+fn resized_detection_reports_original_pixels_and_rootsift_is_unit() {
+    let img = texture(640, 480, 2);
+    let full = sift::extract(
+        &img,
+        &sift::SiftOptions {
+            max_keypoints: 300,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let half = sift::extract(
+        &img,
+        &sift::SiftOptions {
+            max_keypoints: 300,
+            resize: Some(320),
+            root_sift: true,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    assert_eq!(half.image_size, (640, 480));
+    // Keypoints from the half-size image land near full-resolution keypoints.
+    let near = half
+        .keypoints
+        .iter()
+        .filter(|p| {
+            full.keypoints
+                .iter()
+                .any(|q| (p[0] - q[0]).abs() < 3.0 && (p[1] - q[1]).abs() < 3.0)
+        })
+        .count();
+    assert!(
+        near as f64 > 0.4 * half.len() as f64,
+        "{near} of {}",
+        half.len()
+    );
+    assert!(
+        half.keypoints
+            .iter()
+            .all(|k| k[0] >= -0.5 && k[0] < 640.0 && k[1] < 480.0)
+    );
+    let n: f32 = half.descriptor(0).iter().map(|v| v * v).sum();
+    assert!((n - 1.0).abs() < 1e-4);
+    assert!(half.descriptors.iter().all(|&v| v >= 0.0));
+}
+
+#[test]
+fn feature_files_round_trip_and_bad_images_are_errors() {
+    let dir = std::env::temp_dir().join(format!("cgnn-feat-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let img_path = dir.join("t.png");
+    save_png(&texture(200, 150, 3), &img_path);
+    let opts = sift::SiftOptions {
+        max_keypoints: 100,
+        ..Default::default()
+    };
+    let f = sift::extract_file(&img_path, &opts).unwrap();
+    let fp = dir.join("t.features");
+    features::save_features(&fp, &f, &opts.metadata()).unwrap();
+    let (back, meta) = features::load_features(&fp).unwrap();
+    assert_eq!(back, f);
+    assert_eq!(meta["extractor"], "sift");
+    let e = sift::extract_file(&dir.join("missing.png"), &opts)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("does not exist"), "{e}");
+    std::fs::write(dir.join("bad.png"), b"not an image").unwrap();
+    let e = sift::extract_file(&dir.join("bad.png"), &opts)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("cannot decode"), "{e}");
+    std::fs::write(dir.join("bad.features"), b"junk").unwrap();
+    assert!(features::load_features(&dir.join("bad.features")).is_err());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
