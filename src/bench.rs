@@ -47,6 +47,9 @@ pub struct BenchCase {
     /// Stop repeating once this much time was spent in timed runs (at least one run is made).
     pub max_seconds: f64,
     pub seed: u64,
+    /// Fit the cluster centers to the inputs by k-means before timing (see
+    /// [`Matcher::fit_cluster_centers`]); without it, random centers give degenerate clusters.
+    pub fit_centers: bool,
 }
 
 /// Random but realistic features: keypoints uniform in a 1024 x 768 image, scores in [0, 1],
@@ -119,9 +122,12 @@ pub fn run_case(case: &BenchCase) -> Result<BenchRow> {
     if let Some(a) = case.attention {
         config.attention = a;
     }
-    let matcher = Matcher::from_config(&config, case.seed)?;
+    let mut matcher = Matcher::from_config(&config, case.seed)?;
     let f0 = random_features(case.keypoints, config.descriptor_dim, case.seed + 1);
     let f1 = random_features(case.keypoints, config.descriptor_dim, case.seed + 2);
+    if case.fit_centers {
+        matcher.fit_cluster_centers(&f0, &f1, 5, case.seed)?;
+    }
     let (rss_before, _) = rss_kib();
     reset_peak_rss();
     matcher.match_features(&f0, &f1)?; // warm-up

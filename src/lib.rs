@@ -192,6 +192,34 @@ impl Matcher {
         &self.params
     }
 
+    /// Fits every cluster layer's centers to this pair's own query/key vectors by seeded
+    /// spherical k-means, layer after layer (each layer sees the tokens as updated by the layers
+    /// before it with their fitted centers). This is the trainer's initialization, and what a
+    /// benchmark with random weights needs so that clusters are as balanced as a trained
+    /// model's rather than degenerate.
+    pub fn fit_cluster_centers(
+        &mut self,
+        f0: &Features,
+        f1: &Features,
+        iterations: usize,
+        seed: u64,
+    ) -> Result<()> {
+        if f0.is_empty() || f1.is_empty() {
+            return Ok(());
+        }
+        let dev = self.net.device().clone();
+        let (t0, t1) = (f0.to_tensors(&dev)?, f1.to_tensors(&dev)?);
+        for l in 0..self.net.cluster.len() {
+            let out = self.net.forward(&t0, &t1, true)?;
+            let tr = &out.traces[l];
+            let both = Tensor::cat(&[&tr.queries, &tr.keys], 0)?;
+            let k = self.net.cluster[l].clusters();
+            let centers = model::cluster::kmeans_init(&both, k, iterations, seed + l as u64)?;
+            self.net.cluster[l].centers = centers;
+        }
+        Ok(())
+    }
+
     /// Overrides the configured minimum match confidence.
     pub fn set_threshold(&mut self, threshold: f32) {
         self.threshold = threshold;

@@ -58,6 +58,14 @@ enum Cmd {
     },
     /// Time the forward pass and measure peak memory, one fresh process per case.
     Bench(BenchArgs),
+    /// Time one SIFT extraction of an image (decoding excluded) and print JSON (used by
+    /// scripts/sift_opencv.py).
+    #[command(hide = true)]
+    SiftTime {
+        image: PathBuf,
+        #[arg(long, default_value_t = 2048)]
+        max_keypoints: usize,
+    },
     /// Measure one case in this process and print its JSON row (used by `bench`).
     #[command(hide = true)]
     BenchOne {
@@ -77,6 +85,8 @@ enum Cmd {
         max_seconds: f64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        #[arg(long)]
+        random_centers: bool,
     },
 }
 
@@ -220,6 +230,10 @@ struct BenchArgs {
     threads: Option<usize>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Keep the random cluster centers instead of fitting them to the inputs by k-means
+    /// (random centers put most tokens in few clusters).
+    #[arg(long)]
+    random_centers: bool,
     /// Write the rows as a JSON list here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -279,6 +293,9 @@ fn bench_cmd(a: BenchArgs) -> Result<()> {
             ]);
             if let Some(c) = a.query_chunks {
                 cmd.args(["--query-chunks", &c.to_string()]);
+            }
+            if a.random_centers {
+                cmd.arg("--random-centers");
             }
             if let Some(t) = a.threads {
                 cmd.env("RAYON_NUM_THREADS", t.to_string());
@@ -348,6 +365,21 @@ fn run(cli: Cli) -> Result<()> {
             force,
         } => eval_cmd(dataset, m, f, out, force),
         Cmd::Bench(a) => bench_cmd(a),
+        Cmd::SiftTime {
+            image,
+            max_keypoints,
+        } => {
+            let img = clustergnn::features::load_gray(&image)?;
+            let opts = SiftOptions {
+                max_keypoints,
+                ..SiftOptions::default()
+            };
+            let t = Instant::now();
+            let f = sift::extract(&img, &opts)?;
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            println!("{}", serde_json::json!({"ms": ms, "keypoints": f.len()}));
+            Ok(())
+        }
         Cmd::BenchOne {
             preset,
             keypoints,
@@ -357,6 +389,7 @@ fn run(cli: Cli) -> Result<()> {
             repeats,
             max_seconds,
             seed,
+            random_centers,
         } => {
             let row = bench::run_case(&BenchCase {
                 preset,
@@ -367,6 +400,7 @@ fn run(cli: Cli) -> Result<()> {
                 repeats,
                 max_seconds,
                 seed,
+                fit_centers: !random_centers,
             })?;
             println!("{}", serde_json::to_string(&row)?);
             Ok(())

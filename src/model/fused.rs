@@ -257,6 +257,73 @@ pub fn exp_shift_sum(x: &mut [f32], shift: f32) -> f32 {
     exp_shift_sum_generic(x, shift)
 }
 
+/// `x[i] = exp(x[i])` in place, with the same run-time dispatch as [`exp_shift_sum`].
+pub fn exp_inplace(x: &mut [f32]) {
+    exp_shift_sum(x, 0.0);
+}
+
+/// Log-space Sinkhorn on a row-major (n1 x m1) matrix `z` with log-marginals `log_mu` (n1) and
+/// `log_nu` (m1): returns the potentials (u, v) after `iterations` row-then-column updates,
+/// `u_i = log_mu_i - lse_j(z_ij + v_j)`, `v_j = log_nu_j - lse_i(z_ij + u_i)`. Rows run in
+/// parallel; columns in parallel blocks; no n1 x m1 temporary is allocated.
+pub fn log_sinkhorn_potentials(
+    z: &[f32],
+    n1: usize,
+    m1: usize,
+    log_mu: &[f32],
+    log_nu: &[f32],
+    iterations: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    assert!(z.len() >= n1 * m1 && log_mu.len() == n1 && log_nu.len() == m1);
+    let mut u = vec![0f32; n1];
+    let mut v = vec![0f32; m1];
+    const COLS: usize = 512;
+    for _ in 0..iterations {
+        u.par_iter_mut().enumerate().for_each_init(
+            || vec![0f32; m1],
+            |tmp, (i, ui)| {
+                let row = &z[i * m1..(i + 1) * m1];
+                for ((t, &a), &b) in tmp.iter_mut().zip(row).zip(&v) {
+                    *t = a + b;
+                }
+                let mx = max_of(tmp);
+                let s = exp_shift_sum(tmp, mx);
+                *ui = log_mu[i] - (mx + s.ln());
+            },
+        );
+        let u_ref = &u;
+        v.par_chunks_mut(COLS).enumerate().for_each(|(b, vb)| {
+            let j0 = b * COLS;
+            let w = vb.len();
+            let mut mx = vec![f32::NEG_INFINITY; w];
+            for i in 0..n1 {
+                let row = &z[i * m1 + j0..i * m1 + j0 + w];
+                let ui = u_ref[i];
+                for (m, &a) in mx.iter_mut().zip(row) {
+                    *m = m.max(a + ui);
+                }
+            }
+            let mut sum = vec![0f32; w];
+            let mut tmp = vec![0f32; w];
+            for i in 0..n1 {
+                let row = &z[i * m1 + j0..i * m1 + j0 + w];
+                let ui = u_ref[i];
+                for ((t, &a), &m) in tmp.iter_mut().zip(row).zip(&mx) {
+                    *t = a + ui - m;
+                }
+                exp_inplace(&mut tmp);
+                for (s, &t) in sum.iter_mut().zip(&tmp) {
+                    *s += t;
+                }
+            }
+            for (k, vj) in vb.iter_mut().enumerate() {
+                *vj = log_nu[j0 + k] - (mx[k] + sum[k].ln());
+            }
+        });
+    }
+    (u, v)
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn exp_shift_sum_avx512(x: &mut [f32], shift: f32) -> f32 {

@@ -38,6 +38,15 @@ pub fn log_sinkhorn(augmented: &Tensor, iterations: usize) -> Result<Tensor> {
     mu[n] = ((m as f64).max(1e-9).ln() + norm) as f32;
     let mut nu = vec![norm as f32; m1];
     nu[m] = ((n as f64).max(1e-9).ln() + norm) as f32;
+    if !augmented.track_op() && dev.is_cpu() && augmented.dtype() == candle_core::DType::F32 {
+        // Inference: the streaming kernel, same iterations, no temporaries of the matrix size.
+        let z = augmented.contiguous()?;
+        let zv: Vec<f32> = z.flatten_all()?.to_vec1()?;
+        let (u, v) = super::fused::log_sinkhorn_potentials(&zv, n1, m1, &mu, &nu, iterations);
+        let u = Tensor::from_vec(u, (n1, 1), dev)?;
+        let v = Tensor::from_vec(v, (1, m1), dev)?;
+        return z.broadcast_add(&u)?.broadcast_add(&v)? - norm;
+    }
     let log_mu = Tensor::from_vec(mu, (n1, 1), dev)?.to_dtype(augmented.dtype())?;
     let log_nu = Tensor::from_vec(nu, (1, m1), dev)?.to_dtype(augmented.dtype())?;
     let mut u = Tensor::zeros((n1, 1), augmented.dtype(), dev)?;
@@ -169,6 +178,26 @@ mod tests {
             assert!(r.iter().all(|&x| (0.0..=1.0).contains(&x)));
             assert!(r.iter().sum::<f32>() <= 1.0 + 1e-5);
         }
+    }
+
+    #[test]
+    fn streaming_sinkhorn_equals_the_tensor_one() {
+        let dev = Device::Cpu;
+        let s = Tensor::randn(0f32, 2., (37, 1100), &dev).unwrap();
+        let aug = with_dustbin(&s, &Tensor::new(0.3f32, &dev).unwrap()).unwrap();
+        let fast = log_sinkhorn(&aug, 20).unwrap();
+        // A variable takes the differentiable tensor path.
+        let var = candle_core::Var::from_tensor(&aug).unwrap();
+        let slow = log_sinkhorn(var.as_tensor(), 20).unwrap();
+        let d = (fast - slow)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-3, "{d}");
     }
 
     #[test]
