@@ -209,15 +209,7 @@ impl Matcher {
         }
         let dev = self.net.device().clone();
         let (t0, t1) = (f0.to_tensors(&dev)?, f1.to_tensors(&dev)?);
-        for l in 0..self.net.cluster.len() {
-            let out = self.net.forward(&t0, &t1, true)?;
-            let tr = &out.traces[l];
-            let both = Tensor::cat(&[&tr.queries, &tr.keys], 0)?;
-            let k = self.net.cluster[l].clusters();
-            let centers = model::cluster::kmeans_init(&both, k, iterations, seed + l as u64)?;
-            self.net.cluster[l].centers = centers;
-        }
-        Ok(())
+        Ok(self.net.fit_centers(&t0, &t1, iterations, seed)?)
     }
 
     /// Overrides the configured minimum match confidence.

@@ -6,8 +6,9 @@ use crate::error::{Error, Result};
 use crate::{Features, Matches};
 
 /// Mutual nearest neighbours by L2 distance; with `ratio`, a match also needs
-/// `d(best) < ratio * d(second best)` in both directions. Match confidence is the cosine
-/// similarity of the pair (descriptors are unit vectors).
+/// `d(best) < ratio * d(second best)` among image 1's descriptors (the test from image 0's side,
+/// as hloc's matcher does; the mutual check in the other direction has no ratio). Match
+/// confidence is the cosine similarity of the pair.
 pub fn mutual_nn(f0: &Features, f1: &Features, ratio: Option<f32>) -> Result<Matches> {
     f0.validate("image 0 features")?;
     f1.validate("image 1 features")?;
@@ -49,9 +50,10 @@ pub fn mutual_nn(f0: &Features, f1: &Features, ratio: Option<f32>) -> Result<Mat
     };
     let b0 = best(n, m, &dist);
     let b1 = best(m, n, &|j, i| dist(i, j));
+    // (b1's ratio flags are not used: the ratio test is one-sided.)
     let mut out = Matches::empty(n, m);
     for (i, &(j, ok)) in b0.iter().enumerate() {
-        if ok && b1[j].0 == i && b1[j].1 {
+        if ok && b1[j].0 == i {
             let s0n = s0[i].sqrt().max(1e-12);
             let s1n = s1[j].sqrt().max(1e-12);
             let c = dots[i * m + j] / (s0n * s1n);
@@ -83,8 +85,9 @@ mod tests {
         let a = feats(&[[1.0, 0.0], [0.0, 1.0], [0.7, 0.7]]);
         let b = feats(&[[0.0, 1.0], [0.98, 0.2], [0.96, 0.28]]);
         let m = mutual_nn(&a, &b, None).unwrap();
-        // a0 -> b1 (mutual), a1 -> b0 (mutual), a2 -> b2 (b2's nearest is a2: mutual).
-        assert_eq!(m.matches0, vec![Some(1), Some(0), Some(2)]);
+        // a0 -> b1 (mutual), a1 -> b0 (mutual); a2's nearest is b2, whose nearest is a0: not
+        // mutual.
+        assert_eq!(m.matches0, vec![Some(1), Some(0), None]);
         // With a strict ratio, a0's two nearest (b1, b2) are too close to each other.
         let r = mutual_nn(&a, &b, Some(0.5)).unwrap();
         assert_eq!(r.matches0[0], None);

@@ -542,3 +542,107 @@ fn clustering_loss_is_zero_at_the_centers_and_positive_elsewhere() {
     let want = ((1. - 0.5f32.sqrt()).powi(2) + 0.5).sqrt() / 2.0;
     assert!((l - want).abs() < 1e-5, "{l} vs {want}");
 }
+
+/// The fused kernel's backward against candle's autograd through the plain reference, on
+/// awkward sizes, for complete attention and for cluster segments.
+#[test]
+fn fused_backward_equals_autograd_of_the_plain_reference() {
+    use clustergnn::model::attention::fused_attention;
+    use clustergnn::model::fused::Segment;
+    let dev = Device::Cpu;
+    let heads = 4;
+    for (n, m) in [(1usize, 1usize), (7, 7), (63, 300), (1000, 63)] {
+        let q = Var::from_tensor(&Tensor::randn(0f32, 1., (n, 32), &dev).unwrap()).unwrap();
+        let k = Var::from_tensor(&Tensor::randn(0f32, 1., (m, 32), &dev).unwrap()).unwrap();
+        let v = Var::from_tensor(&Tensor::randn(0f32, 1., (m, 32), &dev).unwrap()).unwrap();
+        let w = Tensor::randn(0f32, 1., (n, 32), &dev).unwrap();
+        let seg = [Segment {
+            q_start: 0,
+            q_len: n,
+            k_start: 0,
+            k_len: m,
+        }];
+        let fused =
+            fused_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), heads, &seg).unwrap();
+        let split = |t: &Tensor| {
+            t.reshape((t.dim(0).unwrap(), heads, 8))
+                .unwrap()
+                .transpose(0, 1)
+                .unwrap()
+                .contiguous()
+                .unwrap()
+        };
+        let plain = attend_chunked(
+            &split(q.as_tensor()),
+            &split(k.as_tensor()),
+            &split(v.as_tensor()),
+            1,
+        )
+        .unwrap()
+        .transpose(0, 1)
+        .unwrap()
+        .reshape((n, 32))
+        .unwrap();
+        assert!(max_rel_diff(&fused, &plain) < 1e-4);
+        let gf = (fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let gp = (plain * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, var) in [("q", &q), ("k", &k), ("v", &v)] {
+            let a = gf.get(var.as_tensor()).unwrap();
+            let b = gp.get(var.as_tensor()).unwrap();
+            // Relative to the gradient's scale (1x1 has dq = 0 up to rounding).
+            let scale = b
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                .max(1e-2);
+            let diff = (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff / scale < 1e-3, "{n}x{m} d{name}: {diff} of {scale}");
+        }
+    }
+    // Cluster attention through the kernel, with gradients, equals the plain cluster path.
+    let layer = cluster_layer(16, 2, 5, 1);
+    let n = 50;
+    let x = Var::from_tensor(&Tensor::randn(0f32, 1., (n, 16), &dev).unwrap()).unwrap();
+    let qa: Vec<u32> = (0..n).map(|i| [0, 1, 4][i % 3]).collect();
+    let ka: Vec<u32> = (0..n).map(|i| [0, 2, 4, 4][i % 4]).collect();
+    let w = Tensor::randn(0f32, 1., (n, 16), &dev).unwrap();
+    let grads = |kind| {
+        let mode = AttentionMode {
+            query_chunks: 1,
+            kind,
+        };
+        let t = x.as_tensor();
+        let out = cluster::cluster_attention(
+            &layer.layer.attn,
+            &(t * 1.5).unwrap(),
+            &t.sin().unwrap(),
+            t,
+            &qa,
+            &ka,
+            5,
+            mode,
+        )
+        .unwrap();
+        (out * &w)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap()
+            .get(x.as_tensor())
+            .unwrap()
+            .clone()
+    };
+    let d = max_rel_diff(&grads(AttentionKind::Plain), &grads(AttentionKind::Fused));
+    assert!(d < 1e-3, "{d}");
+}

@@ -31,12 +31,14 @@ impl AttentionMode {
         }
     }
 
-    /// Whether the fused kernel serves these tensors (not when a gradient must flow).
+    /// Whether the fused kernel serves these tensors (f32 on the CPU; with or without
+    /// gradients, since the kernel has a backward).
     pub fn use_fused(&self, q: &Tensor, k: &Tensor, v: &Tensor) -> bool {
         self.kind == AttentionKind::Fused
-            && !(q.track_op() || k.track_op() || v.track_op())
             && q.device().is_cpu()
-            && q.dtype() == candle_core::DType::F32
+            && [q, k, v]
+                .iter()
+                .all(|t| t.dtype() == candle_core::DType::F32)
     }
 }
 
@@ -49,28 +51,105 @@ pub fn fused_attention(
     heads: usize,
     segments: &[Segment],
 ) -> Result<Tensor> {
-    let (n, d) = q.dims2()?;
-    let m = k.dim(0)?;
-    let (q, k, v) = (q.contiguous()?, k.contiguous()?, v.contiguous()?);
-    let out = with_slice(&q, |qs| {
-        with_slice(&k, |ks| {
-            with_slice(&v, |vs| {
-                fused::attention(qs, ks, vs, n, m, heads, d / heads, segments)
-            })
-        })
-    })???;
-    Tensor::from_vec(out, (n, d), q.device())
+    let op = FusedAttentionOp {
+        heads,
+        segments: segments.to_vec(),
+        lse: std::sync::Mutex::new(None),
+    };
+    let op: Box<dyn candle_core::CustomOp3 + Send + Sync> = Box::new(op);
+    q.contiguous()?
+        .apply_op3_arc(&k.contiguous()?, &v.contiguous()?, std::sync::Arc::new(op))
 }
 
-/// Runs `f` on the f32 data of a contiguous CPU tensor without copying it.
-fn with_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
-    let (storage, layout) = t.storage_and_layout();
-    let candle_core::Storage::Cpu(cpu) = &*storage else {
-        candle_core::bail!("fused attention runs on the CPU");
-    };
-    let data = cpu.as_slice::<f32>()?;
-    let start = layout.start_offset();
-    Ok(f(&data[start..start + t.elem_count()]))
+/// The fused kernel as a candle operation with a backward pass. The forward keeps the row
+/// log-sum-exps for the backward.
+struct FusedAttentionOp {
+    heads: usize,
+    segments: Vec<Segment>,
+    lse: std::sync::Mutex<Option<Vec<f32>>>,
+}
+
+fn contiguous_f32<'a>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+) -> Result<&'a [f32]> {
+    let data = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("fused attention needs contiguous inputs"),
+    }
+}
+
+impl candle_core::CustomOp3 for FusedAttentionOp {
+    fn name(&self) -> &'static str {
+        "fused-attention"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let (nq, d) = l1.shape().dims2()?;
+        let nk = l2.shape().dims2()?.0;
+        if l3.shape().dims2()? != (nk, d) || l2.shape().dims2()?.1 != d {
+            candle_core::bail!("fused attention: q, k, v shapes do not agree");
+        }
+        let (q, k, v) = (
+            contiguous_f32(s1, l1)?,
+            contiguous_f32(s2, l2)?,
+            contiguous_f32(s3, l3)?,
+        );
+        let dh = d / self.heads;
+        let (out, lse) = fused::attention_with_lse(q, k, v, nq, nk, self.heads, dh, &self.segments);
+        *self.lse.lock().expect("lse lock") = Some(lse);
+        Ok((candle_core::CpuStorage::F32(out), (nq, d).into()))
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (nq, d) = q.dims2()?;
+        let nk = k.dim(0)?;
+        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        let (qv, kv, vv) = (flat(q)?, flat(k)?, flat(v)?);
+        let dh = d / self.heads;
+        let saved = self.lse.lock().expect("lse lock").clone();
+        let lse = match saved {
+            Some(l) => l,
+            None => {
+                fused::attention_with_lse(&qv, &kv, &vv, nq, nk, self.heads, dh, &self.segments).1
+            }
+        };
+        let (dq, dk, dv) = fused::attention_backward(
+            &qv,
+            &kv,
+            &vv,
+            &flat(res)?,
+            &flat(grad_res)?,
+            &lse,
+            nq,
+            nk,
+            self.heads,
+            dh,
+            &self.segments,
+        );
+        let dev = q.device();
+        Ok((
+            Some(Tensor::from_vec(dq, (nq, d), dev)?),
+            Some(Tensor::from_vec(dk, (nk, d), dev)?),
+            Some(Tensor::from_vec(dv, (nk, d), dev)?),
+        ))
+    }
 }
 
 /// Query, key, value and merge projections of one multi-head attention.

@@ -59,6 +59,22 @@ pub fn attention(
     dh: usize,
     segments: &[Segment],
 ) -> Vec<f32> {
+    attention_with_lse(q, k, v, nq, nk, heads, dh, segments).0
+}
+
+/// As [`attention`], also returning the log-sum-exp of each (query, head) row of scaled scores,
+/// (nq, heads) row-major (minus infinity for queries without keys): what the backward needs.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_with_lse(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    nq: usize,
+    nk: usize,
+    heads: usize,
+    dh: usize,
+    segments: &[Segment],
+) -> (Vec<f32>, Vec<f32>) {
     let d = heads * dh;
     assert!(q.len() >= nq * d && k.len() >= nk * d && v.len() >= nk * d);
     for s in segments {
@@ -68,6 +84,8 @@ pub fn attention(
         );
     }
     let mut out = vec![0f32; nq * d];
+    let mut lse = vec![f32::NEG_INFINITY; nq * heads];
+    let lse_ptr = SendPtr(lse.as_mut_ptr());
     let items: Vec<(usize, Segment, usize)> = segments
         .iter()
         .filter(|s| s.k_len > 0)
@@ -96,7 +114,10 @@ pub fn attention(
                 scale,
                 &mut scratch,
                 out_ptr.get().add(row0 * d + h * dh),
-            )
+            );
+            for r in 0..rows {
+                *lse_ptr.get().add((row0 + r) * heads + h) = scratch.max[r] + scratch.sum[r].ln();
+            }
         }
     };
     if items.len() > 1 && rayon::current_num_threads() > 1 {
@@ -104,7 +125,225 @@ pub fn attention(
     } else {
         items.iter().for_each(work);
     }
-    out
+    (out, lse)
+}
+
+/// Gradients of [`attention_with_lse`] with respect to q, k and v, recomputed tile by tile
+/// from the saved row log-sum-exps (the FlashAttention backward): for each query tile and key
+/// block, `P = exp(S - lse)`, `dV += P^T dO`, `dS = P o (dO V^T - rowsum(dO o O))`,
+/// `dQ += scale dS K`, `dK += scale dS^T Q`. Work items are (head, segment); they run in
+/// parallel when the segments' query ranges and key ranges are disjoint (as in complete and
+/// cluster attention), sequentially otherwise.
+#[allow(clippy::too_many_arguments)]
+#[allow(clippy::needless_range_loop)]
+pub fn attention_backward(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    out: &[f32],
+    dout: &[f32],
+    lse: &[f32],
+    nq: usize,
+    nk: usize,
+    heads: usize,
+    dh: usize,
+    segments: &[Segment],
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let d = heads * dh;
+    assert!(q.len() >= nq * d && k.len() >= nk * d && v.len() >= nk * d);
+    assert!(out.len() >= nq * d && dout.len() >= nq * d && lse.len() >= nq * heads);
+    let active: Vec<Segment> = segments
+        .iter()
+        .filter(|s| s.k_len > 0 && s.q_len > 0)
+        .copied()
+        .collect();
+    for s in &active {
+        assert!(
+            s.q_start + s.q_len <= nq && s.k_start + s.k_len <= nk,
+            "segment {s:?}"
+        );
+    }
+    let disjoint = |range: fn(&Segment) -> (usize, usize)| {
+        let mut r: Vec<(usize, usize)> = active.iter().map(range).collect();
+        r.sort();
+        r.windows(2).all(|w| w[0].1 <= w[1].0)
+    };
+    let parallel = disjoint(|s| (s.q_start, s.q_start + s.q_len))
+        && disjoint(|s| (s.k_start, s.k_start + s.k_len));
+    let (mut dq, mut dk, mut dv) = (vec![0f32; nq * d], vec![0f32; nk * d], vec![0f32; nk * d]);
+    let ptrs = (
+        SendPtr(dq.as_mut_ptr()),
+        SendPtr(dk.as_mut_ptr()),
+        SendPtr(dv.as_mut_ptr()),
+    );
+    let scale = 1.0 / (dh as f32).sqrt();
+    let items: Vec<(usize, Segment)> = active
+        .iter()
+        .flat_map(|s| (0..heads).map(move |h| (h, *s)))
+        .collect();
+    let work = |&(h, s): &(usize, Segment)| {
+        let mut p = vec![0f32; TILE_Q * TILE_K];
+        let mut dp = vec![0f32; TILE_Q * TILE_K];
+        let mut dsum = vec![0f32; TILE_Q];
+        let rs = d as isize;
+        let tk = TILE_K as isize;
+        let (dq, dk, dv) = (ptrs.0.get(), ptrs.1.get(), ptrs.2.get());
+        let mut row0 = s.q_start;
+        while row0 < s.q_start + s.q_len {
+            let rows = TILE_Q.min(s.q_start + s.q_len - row0);
+            for r in 0..rows {
+                let i = (row0 + r) * d + h * dh;
+                dsum[r] = (0..dh).map(|c| dout[i + c] * out[i + c]).sum();
+            }
+            let qp = unsafe { q.as_ptr().add(row0 * d + h * dh) };
+            let dop = unsafe { dout.as_ptr().add(row0 * d + h * dh) };
+            let mut kb = s.k_start;
+            while kb < s.k_start + s.k_len {
+                let bk = TILE_K.min(s.k_start + s.k_len - kb);
+                let kp = unsafe { k.as_ptr().add(kb * d + h * dh) };
+                let vp = unsafe { v.as_ptr().add(kb * d + h * dh) };
+                // SAFETY (all gemm calls): pointers and strides stay inside the asserted
+                // ranges; writes go to rows of this item's segment and columns of head h.
+                unsafe {
+                    // P = exp(scale Q K^T - lse)
+                    gemm::gemm(
+                        rows,
+                        bk,
+                        dh,
+                        p.as_mut_ptr(),
+                        1,
+                        tk,
+                        false,
+                        qp,
+                        1,
+                        rs,
+                        kp,
+                        rs,
+                        1,
+                        0.0f32,
+                        scale,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                for r in 0..rows {
+                    let l = lse[(row0 + r) * heads + h];
+                    let row = &mut p[r * TILE_K..r * TILE_K + bk];
+                    for x in row.iter_mut() {
+                        *x -= l;
+                    }
+                    exp_inplace(row);
+                }
+                unsafe {
+                    // dV_b += P^T dO
+                    gemm::gemm(
+                        bk,
+                        dh,
+                        rows,
+                        dv.add(kb * d + h * dh),
+                        1,
+                        rs,
+                        true,
+                        p.as_ptr(),
+                        tk,
+                        1,
+                        dop,
+                        1,
+                        rs,
+                        1.0f32,
+                        1.0f32,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                    // dP = dO V^T
+                    gemm::gemm(
+                        rows,
+                        bk,
+                        dh,
+                        dp.as_mut_ptr(),
+                        1,
+                        tk,
+                        false,
+                        dop,
+                        1,
+                        rs,
+                        vp,
+                        rs,
+                        1,
+                        0.0f32,
+                        1.0f32,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                for r in 0..rows {
+                    for j in 0..bk {
+                        let idx = r * TILE_K + j;
+                        dp[idx] = p[idx] * (dp[idx] - dsum[r]);
+                    }
+                }
+                unsafe {
+                    // dQ += scale dS K ; dK_b += scale dS^T Q
+                    gemm::gemm(
+                        rows,
+                        dh,
+                        bk,
+                        dq.add(row0 * d + h * dh),
+                        1,
+                        rs,
+                        true,
+                        dp.as_ptr(),
+                        1,
+                        tk,
+                        kp,
+                        1,
+                        rs,
+                        1.0f32,
+                        scale,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                    gemm::gemm(
+                        bk,
+                        dh,
+                        rows,
+                        dk.add(kb * d + h * dh),
+                        1,
+                        rs,
+                        true,
+                        dp.as_ptr(),
+                        tk,
+                        1,
+                        qp,
+                        1,
+                        rs,
+                        1.0f32,
+                        scale,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+                kb += bk;
+            }
+            row0 += rows;
+        }
+    };
+    if parallel && items.len() > 1 && rayon::current_num_threads() > 1 {
+        items.par_iter().for_each(work);
+    } else {
+        items.iter().for_each(work);
+    }
+    (dq, dk, dv)
 }
 
 struct Scratch {

@@ -91,6 +91,30 @@ impl MatcherNet {
         self.bin_score.device()
     }
 
+    fn mode(&self) -> AttentionMode {
+        AttentionMode {
+            query_chunks: self.config.query_chunks,
+            kind: self.config.attention,
+        }
+    }
+
+    /// Keypoint encoding and the complete-graph layers (self, cross, self, ...).
+    fn complete_graph(&self, f0: &FeatureTensors, f1: &FeatureTensors) -> Result<(Tensor, Tensor)> {
+        let mode = self.mode();
+        let encode = |f: &FeatureTensors| {
+            self.encoder
+                .forward(&f.keypoints, &f.scores, &f.descriptors, f.image_size)
+        };
+        let (mut d0, mut d1) = (encode(f0)?, encode(f1)?);
+        for (i, layer) in self.complete.iter().enumerate() {
+            let (s0, s1) = if i % 2 == 0 { (&d0, &d1) } else { (&d1, &d0) };
+            let n0 = layer.forward(&d0, s0, mode)?;
+            let n1 = layer.forward(&d1, s1, mode)?;
+            (d0, d1) = (n0, n1);
+        }
+        Ok((d0, d1))
+    }
+
     /// Descriptors of both images after the attention layers (before the final projection).
     pub fn descriptors(
         &self,
@@ -98,40 +122,41 @@ impl MatcherNet {
         f1: &FeatureTensors,
         mut traces: Option<&mut Vec<ClusterTrace>>,
     ) -> Result<(Tensor, Tensor)> {
-        let mode = AttentionMode {
-            query_chunks: self.config.query_chunks,
-            kind: self.config.attention,
-        };
-        let mut d0 =
-            self.encoder
-                .forward(&f0.keypoints, &f0.scores, &f0.descriptors, f0.image_size)?;
-        let mut d1 =
-            self.encoder
-                .forward(&f1.keypoints, &f1.scores, &f1.descriptors, f1.image_size)?;
-        for (i, layer) in self.complete.iter().enumerate() {
-            let (n0, n1) = if i % 2 == 0 {
-                (
-                    layer.forward(&d0, &d0, mode)?,
-                    layer.forward(&d1, &d1, mode)?,
-                )
-            } else {
-                (
-                    layer.forward(&d0, &d1, mode)?,
-                    layer.forward(&d1, &d0, mode)?,
-                )
-            };
-            (d0, d1) = (n0, n1);
+        let (d0, d1) = self.complete_graph(f0, f1)?;
+        if self.cluster.is_empty() {
+            return Ok((d0, d1));
         }
-        if !self.cluster.is_empty() {
-            let n = d0.dim(0)?;
-            let mut x = Tensor::cat(&[&d0, &d1], 0)?;
-            for layer in &self.cluster {
-                x = layer.forward(&x, mode, traces.as_deref_mut())?;
-            }
-            d0 = x.narrow(0, 0, n)?;
-            d1 = x.narrow(0, n, x.dim(0)? - n)?;
+        let n = d0.dim(0)?;
+        let mut x = Tensor::cat(&[&d0, &d1], 0)?;
+        for layer in &self.cluster {
+            x = layer.forward(&x, self.mode(), traces.as_deref_mut())?;
         }
-        Ok((d0, d1))
+        Ok((x.narrow(0, 0, n)?, x.narrow(0, n, x.dim(0)? - n)?))
+    }
+
+    /// Fits each cluster layer's centers by seeded spherical k-means to the query and key
+    /// vectors it receives for this pair, layer after layer (a layer sees the tokens as updated
+    /// by the layers before it, with their fitted centers).
+    pub fn fit_centers(
+        &mut self,
+        f0: &FeatureTensors,
+        f1: &FeatureTensors,
+        iterations: usize,
+        seed: u64,
+    ) -> Result<()> {
+        let mode = self.mode();
+        let (d0, d1) = self.complete_graph(f0, f1)?;
+        let mut x = Tensor::cat(&[&d0, &d1], 0)?;
+        for (l, layer) in self.cluster.iter_mut().enumerate() {
+            let q = layer.layer.attn.q.forward(&x)?;
+            let k = layer.layer.attn.k.forward(&x)?;
+            let both = Tensor::cat(&[&q, &k], 0)?;
+            let clusters = layer.clusters();
+            layer.centers =
+                super::cluster::kmeans_init(&both, clusters, iterations, seed + l as u64)?;
+            x = layer.forward(&x, mode, None)?;
+        }
+        Ok(())
     }
 
     /// Full forward pass: log-assignment with dustbins. Both images need at least one keypoint.
