@@ -235,3 +235,54 @@ pub fn time_cluster_attention(
     }
     Ok(median(&mut times))
 }
+
+/// Times one self-attention layer with its MLP (d = 256, 4 heads) on `tokens` tokens: forward,
+/// or forward + backward to the input and the weights. Returns (median ms, peak MB) measured as
+/// in [`run_case`].
+pub fn time_layer(
+    tokens: usize,
+    attention: crate::model::AttentionKind,
+    backward: bool,
+    repeats: usize,
+    seed: u64,
+) -> Result<(f64, f64)> {
+    use crate::model::attention::{AttentionMode, AttentionalLayer};
+    let dev = candle_core::Device::Cpu;
+    let (layer, params) = crate::model::params::Params::init(seed, backward, &dev, |vb| {
+        AttentionalLayer::new(256, 4, vb)
+    })?;
+    let x = candle_core::Tensor::randn(0f32, 1., (tokens, 256), &dev)?;
+    let x = if backward {
+        candle_core::Var::from_tensor(&x)?.as_tensor().clone()
+    } else {
+        x
+    };
+    let mode = AttentionMode {
+        query_chunks: 1,
+        kind: attention,
+    };
+    let run = || -> Result<()> {
+        let y = layer.forward(&x, &x, mode)?;
+        if backward {
+            let g = y.sum_all()?.backward()?;
+            std::hint::black_box(g.get(&x));
+        }
+        Ok(())
+    };
+    std::hint::black_box(&params);
+    release_free_memory();
+    let (rss_before, _) = rss_kib();
+    reset_peak_rss();
+    run()?;
+    let mut times = Vec::new();
+    for _ in 0..repeats.max(1) {
+        let t = Instant::now();
+        run()?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let (_, peak) = rss_kib();
+    Ok((
+        median(&mut times),
+        peak.saturating_sub(rss_before) as f64 / 1024.0,
+    ))
+}

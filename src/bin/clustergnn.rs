@@ -58,6 +58,19 @@ enum Cmd {
     },
     /// Time the forward pass and measure peak memory, one fresh process per case.
     Bench(BenchArgs),
+    /// Time one self-attention layer with its MLP and print JSON (used by
+    /// scripts/attention_sdpa.py).
+    #[command(hide = true)]
+    BenchLayer {
+        #[arg(long)]
+        tokens: usize,
+        #[arg(long, default_value = "fused")]
+        attention: AttentionKind,
+        #[arg(long)]
+        backward: bool,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
     /// Time one SIFT extraction of an image (decoding excluded) and print JSON (used by
     /// scripts/sift_opencv.py).
     #[command(hide = true)]
@@ -365,6 +378,19 @@ fn run(cli: Cli) -> Result<()> {
             force,
         } => eval_cmd(dataset, m, f, out, force),
         Cmd::Bench(a) => bench_cmd(a),
+        Cmd::BenchLayer {
+            tokens,
+            attention,
+            backward,
+            repeats,
+        } => {
+            let (ms, mb) = bench::time_layer(tokens, attention, backward, repeats, 0)?;
+            println!(
+                "{}",
+                serde_json::json!({"tokens": tokens, "median_ms": ms, "peak_mb": mb})
+            );
+            Ok(())
+        }
         Cmd::SiftTime {
             image,
             max_keypoints,

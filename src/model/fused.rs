@@ -501,10 +501,63 @@ pub fn exp_inplace(x: &mut [f32]) {
     exp_shift_sum(x, 0.0);
 }
 
+/// Row log-sum-exps of a row-major (n1 x m1) matrix `z` with a per-column offset:
+/// `lse_j(z_ij + col_offset_j)` for each row i. Rows in parallel, no matrix-size temporary.
+pub fn row_lse(z: &[f32], n1: usize, m1: usize, col_offset: &[f32]) -> Vec<f32> {
+    assert!(z.len() >= n1 * m1 && col_offset.len() == m1);
+    let mut out = vec![0f32; n1];
+    out.par_iter_mut().enumerate().for_each_init(
+        || vec![0f32; m1],
+        |tmp, (i, o)| {
+            let row = &z[i * m1..(i + 1) * m1];
+            for ((t, &a), &b) in tmp.iter_mut().zip(row).zip(col_offset) {
+                *t = a + b;
+            }
+            let mx = max_of(tmp);
+            *o = mx + exp_shift_sum(tmp, mx).ln();
+        },
+    );
+    out
+}
+
+/// Column log-sum-exps of a row-major (n1 x m1) matrix `z` with a per-row offset:
+/// `lse_i(z_ij + row_offset_i)` for each column j. Blocks of columns in parallel.
+pub fn col_lse(z: &[f32], n1: usize, m1: usize, row_offset: &[f32]) -> Vec<f32> {
+    assert!(z.len() >= n1 * m1 && row_offset.len() == n1);
+    const COLS: usize = 512;
+    let mut out = vec![0f32; m1];
+    out.par_chunks_mut(COLS).enumerate().for_each(|(b, ob)| {
+        let j0 = b * COLS;
+        let w = ob.len();
+        let mut mx = vec![f32::NEG_INFINITY; w];
+        for (i, &ui) in row_offset.iter().enumerate() {
+            let row = &z[i * m1 + j0..i * m1 + j0 + w];
+            for (m, &a) in mx.iter_mut().zip(row) {
+                *m = m.max(a + ui);
+            }
+        }
+        let mut sum = vec![0f32; w];
+        let mut tmp = vec![0f32; w];
+        for (i, &ui) in row_offset.iter().enumerate() {
+            let row = &z[i * m1 + j0..i * m1 + j0 + w];
+            for ((t, &a), &m) in tmp.iter_mut().zip(row).zip(&mx) {
+                *t = a + ui - m;
+            }
+            exp_inplace(&mut tmp);
+            for (s, &t) in sum.iter_mut().zip(&tmp) {
+                *s += t;
+            }
+        }
+        for (k, o) in ob.iter_mut().enumerate() {
+            *o = mx[k] + sum[k].ln();
+        }
+    });
+    out
+}
+
 /// Log-space Sinkhorn on a row-major (n1 x m1) matrix `z` with log-marginals `log_mu` (n1) and
 /// `log_nu` (m1): returns the potentials (u, v) after `iterations` row-then-column updates,
-/// `u_i = log_mu_i - lse_j(z_ij + v_j)`, `v_j = log_nu_j - lse_i(z_ij + u_i)`. Rows run in
-/// parallel; columns in parallel blocks; no n1 x m1 temporary is allocated.
+/// `u_i = log_mu_i - lse_j(z_ij + v_j)`, `v_j = log_nu_j - lse_i(z_ij + u_i)`.
 pub fn log_sinkhorn_potentials(
     z: &[f32],
     n1: usize,
@@ -516,51 +569,29 @@ pub fn log_sinkhorn_potentials(
     assert!(z.len() >= n1 * m1 && log_mu.len() == n1 && log_nu.len() == m1);
     let mut u = vec![0f32; n1];
     let mut v = vec![0f32; m1];
-    const COLS: usize = 512;
     for _ in 0..iterations {
-        u.par_iter_mut().enumerate().for_each_init(
-            || vec![0f32; m1],
-            |tmp, (i, ui)| {
-                let row = &z[i * m1..(i + 1) * m1];
-                for ((t, &a), &b) in tmp.iter_mut().zip(row).zip(&v) {
-                    *t = a + b;
-                }
-                let mx = max_of(tmp);
-                let s = exp_shift_sum(tmp, mx);
-                *ui = log_mu[i] - (mx + s.ln());
-            },
-        );
-        let u_ref = &u;
-        v.par_chunks_mut(COLS).enumerate().for_each(|(b, vb)| {
-            let j0 = b * COLS;
-            let w = vb.len();
-            let mut mx = vec![f32::NEG_INFINITY; w];
-            for i in 0..n1 {
-                let row = &z[i * m1 + j0..i * m1 + j0 + w];
-                let ui = u_ref[i];
-                for (m, &a) in mx.iter_mut().zip(row) {
-                    *m = m.max(a + ui);
-                }
-            }
-            let mut sum = vec![0f32; w];
-            let mut tmp = vec![0f32; w];
-            for i in 0..n1 {
-                let row = &z[i * m1 + j0..i * m1 + j0 + w];
-                let ui = u_ref[i];
-                for ((t, &a), &m) in tmp.iter_mut().zip(row).zip(&mx) {
-                    *t = a + ui - m;
-                }
-                exp_inplace(&mut tmp);
-                for (s, &t) in sum.iter_mut().zip(&tmp) {
-                    *s += t;
-                }
-            }
-            for (k, vj) in vb.iter_mut().enumerate() {
-                *vj = log_nu[j0 + k] - (mx[k] + sum[k].ln());
-            }
-        });
+        for (ui, (mu, l)) in u.iter_mut().zip(log_mu.iter().zip(row_lse(z, n1, m1, &v))) {
+            *ui = mu - l;
+        }
+        for (vj, (nu, l)) in v.iter_mut().zip(log_nu.iter().zip(col_lse(z, n1, m1, &u))) {
+            *vj = nu - l;
+        }
     }
     (u, v)
+}
+
+/// `out_ij = a z_ij + r_i + c_j` in one pass (rows in parallel).
+pub fn affine_rows_cols(z: &[f32], n1: usize, m1: usize, a: f32, r: &[f32], c: &[f32]) -> Vec<f32> {
+    let mut out = vec![0f32; n1 * m1];
+    out.par_chunks_mut(m1.max(1))
+        .enumerate()
+        .for_each(|(i, row)| {
+            let zi = &z[i * m1..(i + 1) * m1];
+            for ((o, &x), &cj) in row.iter_mut().zip(zi).zip(c) {
+                *o = a * x + r[i] + cj;
+            }
+        });
+    out
 }
 
 #[cfg(target_arch = "x86_64")]

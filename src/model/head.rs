@@ -3,17 +3,30 @@
 
 use candle_core::{Result, Tensor};
 
-use super::ops::{log_softmax, log_sum_exp_keepdim};
+use super::fused;
+use super::ops::{lean, log_softmax, log_sum_exp_keepdim, with_cpu_slice};
 
 /// Score matrix (n, m) of final descriptors: `<f0_i, f1_j> / sqrt(d)`.
 pub fn scores(desc0: &Tensor, desc1: &Tensor) -> Result<Tensor> {
     let d = desc0.dim(1)? as f64;
-    (desc0.matmul(&desc1.t()?)? / d.sqrt())?.contiguous()
+    (desc0 / d.sqrt())?.matmul(&desc1.t()?)?.contiguous()
 }
 
 /// Appends a dustbin row and column filled with the learned `bin` score: (n + 1, m + 1).
 pub fn with_dustbin(scores: &Tensor, bin: &Tensor) -> Result<Tensor> {
     let (n, m) = scores.dims2()?;
+    if lean(scores) && lean(bin) {
+        // Inference: one copy into the augmented matrix.
+        let b = bin.to_scalar::<f32>()?;
+        let out = with_cpu_slice(scores, |s| {
+            let mut out = vec![b; (n + 1) * (m + 1)];
+            for (i, row) in s.chunks_exact(m.max(1)).take(n).enumerate() {
+                out[i * (m + 1)..i * (m + 1) + m].copy_from_slice(row);
+            }
+            out
+        })?;
+        return Tensor::from_vec(out, (n + 1, m + 1), scores.device());
+    }
     let bin = bin.reshape((1, 1))?;
     let col = bin.broadcast_as((n, 1))?;
     let row = bin.broadcast_as((1, m + 1))?;
@@ -22,6 +35,17 @@ pub fn with_dustbin(scores: &Tensor, bin: &Tensor) -> Result<Tensor> {
 
 /// Dual-softmax of the augmented matrix: `P_ij = logsoftmax(C_i.)_j + logsoftmax(C_.j)_i`.
 pub fn dual_softmax(augmented: &Tensor) -> Result<Tensor> {
+    if lean(augmented) {
+        // Inference: streaming row and column log-sum-exps, one output allocation.
+        let (n1, m1) = augmented.dims2()?;
+        let out = with_cpu_slice(augmented, |z| {
+            let r = fused::row_lse(z, n1, m1, &vec![0.0; m1]);
+            let c = fused::col_lse(z, n1, m1, &vec![0.0; n1]);
+            let neg = |v: Vec<f32>| v.into_iter().map(|x| -x).collect::<Vec<_>>();
+            fused::affine_rows_cols(z, n1, m1, 2.0, &neg(r), &neg(c))
+        })?;
+        return Tensor::from_vec(out, (n1, m1), augmented.device());
+    }
     log_softmax(augmented, 1)? + log_softmax(augmented, 0)?
 }
 
@@ -38,14 +62,14 @@ pub fn log_sinkhorn(augmented: &Tensor, iterations: usize) -> Result<Tensor> {
     mu[n] = ((m as f64).max(1e-9).ln() + norm) as f32;
     let mut nu = vec![norm as f32; m1];
     nu[m] = ((n as f64).max(1e-9).ln() + norm) as f32;
-    if !augmented.track_op() && dev.is_cpu() && augmented.dtype() == candle_core::DType::F32 {
+    if lean(augmented) {
         // Inference: the streaming kernel, same iterations, no temporaries of the matrix size.
-        let z = augmented.contiguous()?;
-        let zv: Vec<f32> = z.flatten_all()?.to_vec1()?;
-        let (u, v) = super::fused::log_sinkhorn_potentials(&zv, n1, m1, &mu, &nu, iterations);
-        let u = Tensor::from_vec(u, (n1, 1), dev)?;
-        let v = Tensor::from_vec(v, (1, m1), dev)?;
-        return z.broadcast_add(&u)?.broadcast_add(&v)? - norm;
+        let out = with_cpu_slice(augmented, |z| {
+            let (u, v) = fused::log_sinkhorn_potentials(z, n1, m1, &mu, &nu, iterations);
+            let u: Vec<f32> = u.iter().map(|x| x - norm as f32).collect();
+            fused::affine_rows_cols(z, n1, m1, 1.0, &u, &v)
+        })?;
+        return Tensor::from_vec(out, (n1, m1), dev);
     }
     let log_mu = Tensor::from_vec(mu, (n1, 1), dev)?.to_dtype(augmented.dtype())?;
     let log_nu = Tensor::from_vec(nu, (1, m1), dev)?.to_dtype(augmented.dtype())?;
@@ -154,6 +178,9 @@ mod tests {
         let dev = Device::Cpu;
         let t = Tensor::new(&p, &dev).unwrap().log().unwrap();
         let m = mutual_matches(&t, 0.2).unwrap();
+        // The tensor path (a tracked variable) agrees with the inference path.
+        let var = candle_core::Var::from_tensor(&t).unwrap();
+        assert_eq!(mutual_matches(var.as_tensor(), 0.2).unwrap(), m);
         assert_eq!(m.matches0, vec![Some(1), None, Some(2)]);
         assert_eq!(m.matches1, vec![None, Some(0), Some(2)]);
         assert!((m.scores0[0] - 0.8).abs() < 1e-6);
@@ -178,6 +205,34 @@ mod tests {
             assert!(r.iter().all(|&x| (0.0..=1.0).contains(&x)));
             assert!(r.iter().sum::<f32>() <= 1.0 + 1e-5);
         }
+    }
+
+    #[test]
+    fn streaming_dual_softmax_and_dustbin_equal_the_tensor_ones() {
+        let dev = Device::Cpu;
+        let s = Tensor::randn(0f32, 2., (45, 700), &dev).unwrap();
+        let bin = Tensor::new(0.7f32, &dev).unwrap();
+        let sv = candle_core::Var::from_tensor(&s).unwrap();
+        let aug_fast = with_dustbin(&s, &bin).unwrap();
+        let aug_slow = with_dustbin(sv.as_tensor(), &bin).unwrap();
+        let d = (&aug_fast - &aug_slow)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0);
+        let fast = dual_softmax(&aug_fast).unwrap();
+        let slow = dual_softmax(&aug_slow).unwrap();
+        let d = (fast - slow)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-4, "{d}");
     }
 
     #[test]

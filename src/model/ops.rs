@@ -41,6 +41,23 @@ pub fn log_sum_exp_keepdim(x: &Tensor, dim: usize) -> Result<Tensor> {
     s.broadcast_add(&m)
 }
 
+/// Whether `t` can take an inference-only CPU kernel: f32 on the CPU, no gradient tracked.
+pub fn lean(t: &Tensor) -> bool {
+    !t.track_op() && t.device().is_cpu() && t.dtype() == candle_core::DType::F32
+}
+
+/// Runs `f` on the f32 data of a CPU tensor, borrowing it when contiguous.
+pub fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    let t = t.contiguous()?;
+    let (storage, layout) = t.storage_and_layout();
+    let candle_core::Storage::Cpu(cpu) = &*storage else {
+        candle_core::bail!("expected a CPU tensor");
+    };
+    let data = cpu.as_slice::<f32>()?;
+    let start = layout.start_offset();
+    Ok(f(&data[start..start + t.elem_count()]))
+}
+
 /// Rows scaled to unit L2 norm (zero rows stay zero).
 pub fn l2_normalize_rows(x: &Tensor) -> Result<Tensor> {
     let n = x
