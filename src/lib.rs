@@ -25,6 +25,8 @@ pub mod io;
 pub mod matching;
 pub mod model;
 pub mod plot;
+pub mod train;
+pub mod viz;
 
 use std::path::Path;
 

@@ -39,6 +39,9 @@ enum Cmd {
         /// Write keypoints, matches and scores (original pixels) as JSON here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Draw both images with the matches, coloured by confidence, into this PNG.
+        #[arg(long)]
+        viz: Option<PathBuf>,
     },
     /// Evaluate a matcher on a homography or pose pairs file (resumable).
     Eval {
@@ -151,15 +154,18 @@ fn match_cmd(
     f: FeatureArgs,
     threshold: Option<f32>,
     out: Option<PathBuf>,
+    viz: Option<PathBuf>,
 ) -> Result<()> {
     let opts = f.sift()?;
     let mut matcher = PairMatcher::from_name(&m.matcher, m.ratio)?;
     if let (PairMatcher::Model(model), Some(t)) = (&mut matcher, threshold) {
         model.set_threshold(t);
     }
+    let img0 = clustergnn::features::load_gray(&image0)?;
+    let img1 = clustergnn::features::load_gray(&image1)?;
     let t = Instant::now();
-    let f0 = sift::extract_file(&image0, &opts)?;
-    let f1 = sift::extract_file(&image1, &opts)?;
+    let f0 = sift::extract(&img0, &opts)?;
+    let f1 = sift::extract(&img1, &opts)?;
     let t_features = t.elapsed();
     let t = Instant::now();
     let matches = matcher.run(&f0, &f1)?;
@@ -176,6 +182,9 @@ fn match_cmd(
     if let Some(p) = out {
         let r = PairResult::new(&f0, &f1, &matches);
         clustergnn::io::write_atomic(&p, &serde_json::to_vec(&r)?)?;
+    }
+    if let Some(p) = viz {
+        clustergnn::viz::draw_matches(&img0, &img1, &f0, &f1, &matches, &p)?;
     }
     Ok(())
 }
@@ -369,7 +378,8 @@ fn run(cli: Cli) -> Result<()> {
             f,
             threshold,
             out,
-        } => match_cmd(image0, image1, m, f, threshold, out),
+            viz,
+        } => match_cmd(image0, image1, m, f, threshold, out, viz),
         Cmd::Eval {
             dataset,
             m,

@@ -1,0 +1,196 @@
+//! The binary on procedurally generated images: outputs, and errors a user will hit.
+
+mod common;
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use common::images::{save_png, test_homography, texture, warp};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_clustergnn"))
+}
+
+fn workdir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("cgnn-cli-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn pair(dir: &std::path::Path) -> (PathBuf, PathBuf) {
+    let img = texture(400, 300, 5);
+    let (a, b) = (dir.join("a.png"), dir.join("b.png"));
+    save_png(&img, &a);
+    save_png(&warp(&img, &test_homography(), 400, 300), &b);
+    (a, b)
+}
+
+#[test]
+fn match_writes_json_and_picture() {
+    let dir = workdir("match");
+    let (a, b) = pair(&dir);
+    let out = bin()
+        .args([
+            "match",
+            a.to_str().unwrap(),
+            b.to_str().unwrap(),
+            "--ratio",
+            "0.8",
+        ])
+        .args([
+            "--out",
+            dir.join("m.json").to_str().unwrap(),
+            "--viz",
+            dir.join("m.png").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary = String::from_utf8_lossy(&out.stdout);
+    assert!(summary.contains("matches"), "{summary}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("m.json")).unwrap()).unwrap();
+    let matches = json["matches"].as_array().unwrap();
+    assert!(matches.len() > 20, "{} matches", matches.len());
+    assert_eq!(matches.len(), json["scores"].as_array().unwrap().len());
+    let k0 = json["keypoints0"].as_array().unwrap().len();
+    assert!(
+        matches
+            .iter()
+            .all(|m| (m[0].as_u64().unwrap() as usize) < k0)
+    );
+    let png = image::open(dir.join("m.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (800, 300));
+    // Not blank: the picture has coloured (match line) pixels.
+    let rgb = png.to_rgb8();
+    assert!(rgb.pixels().any(|p| p[0] != p[1] || p[1] != p[2]));
+}
+
+fn fails_with(args: &[&str], code: i32, needle: &str) {
+    let out = bin().args(args).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(code), "{args:?}: {err}");
+    assert!(err.contains(needle), "{args:?}: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn user_errors_are_messages_with_exit_code_1() {
+    let dir = workdir("errors");
+    let (a, _) = pair(&dir);
+    let a = a.to_str().unwrap();
+    fails_with(&["match", a, "/nonexistent/x.png"], 1, "does not exist");
+    let bad = dir.join("bad.png");
+    std::fs::write(&bad, b"garbage").unwrap();
+    fails_with(&["match", a, bad.to_str().unwrap()], 1, "cannot decode");
+    let model = dir.join("bad.safetensors");
+    std::fs::write(&model, b"garbage").unwrap();
+    fails_with(
+        &["match", a, a, "--matcher", model.to_str().unwrap()],
+        1,
+        "not a safetensors file",
+    );
+    fails_with(&["match", a, a, "--matcher", "nope"], 1, "unknown matcher");
+    let pairs = dir.join("pairs.txt");
+    std::fs::write(&pairs, "a.png b.png 1 0 0\n").unwrap();
+    fails_with(
+        &[
+            "eval",
+            "--dataset",
+            pairs.to_str().unwrap(),
+            "--out",
+            dir.join("r").to_str().unwrap(),
+        ],
+        1,
+        "line 1",
+    );
+    std::fs::write(&pairs, "a.png missing.png 1 0 0 0 1 0 0 0 1\n").unwrap();
+    fails_with(
+        &[
+            "eval",
+            "--dataset",
+            pairs.to_str().unwrap(),
+            "--out",
+            dir.join("r").to_str().unwrap(),
+        ],
+        1,
+        "does not exist",
+    );
+}
+
+#[test]
+fn eval_resumes_and_scores_a_known_homography() {
+    let dir = workdir("eval");
+    let (a, b) = pair(&dir);
+    let h = test_homography();
+    let line = format!(
+        "{} {} {}\n",
+        a.file_name().unwrap().to_str().unwrap(),
+        b.file_name().unwrap().to_str().unwrap(),
+        h.iter()
+            .flatten()
+            .map(|v| v.to_string())
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    std::fs::write(dir.join("pairs.txt"), line).unwrap();
+    let run = || {
+        bin()
+            .args([
+                "eval",
+                "--dataset",
+                dir.join("pairs.txt").to_str().unwrap(),
+                "--ratio",
+                "0.8",
+            ])
+            .args(["--out", dir.join("res").to_str().unwrap()])
+            .output()
+            .unwrap()
+    };
+    let out = run();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("res/summary.json")).unwrap()).unwrap();
+    // A synthetic warp is recovered to within 3 px.
+    assert!(s["per_pair"][0]["error"].as_f64().unwrap() < 3.0, "{s}");
+    assert!(dir.join("res/summary.md").exists());
+    // Resume: an existing per-pair file is used as it is (here, emptied of its matches)...
+    let mut r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("res/0.json")).unwrap()).unwrap();
+    r["matches"] = serde_json::json!([]);
+    r["scores"] = serde_json::json!([]);
+    std::fs::write(dir.join("res/0.json"), serde_json::to_vec(&r).unwrap()).unwrap();
+    assert!(run().status.success());
+    let s: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("res/summary.json")).unwrap()).unwrap();
+    assert_eq!(s["mean_matches"].as_f64().unwrap(), 0.0);
+    assert!(
+        s["per_pair"][0]["error"].is_null(),
+        "no matches is a failed (infinite) estimate"
+    );
+    // ...unless --force.
+    let out = bin()
+        .args([
+            "eval",
+            "--dataset",
+            dir.join("pairs.txt").to_str().unwrap(),
+            "--ratio",
+            "0.8",
+            "--force",
+        ])
+        .args(["--out", dir.join("res").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let s: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("res/summary.json")).unwrap()).unwrap();
+    assert!(s["mean_matches"].as_f64().unwrap() > 20.0);
+}

@@ -1,0 +1,172 @@
+//! Training pieces: labels against brute force, the loss by hand, one optimizer step, synthesis.
+
+mod common;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::Optimizer;
+use clustergnn::data::labels::{self, Labels};
+use clustergnn::data::synthetic::{self, HomographyRanges};
+use clustergnn::geometry::{Mat3, apply_h, invert};
+use clustergnn::model::MatcherNet;
+use clustergnn::model::params::Params;
+use clustergnn::train::loss;
+use common::{images::texture, random_features, tiny_config};
+use rand::{Rng, SeedableRng};
+
+fn dist(a: [f64; 2], b: [f32; 2]) -> f64 {
+    ((a[0] - b[0] as f64).powi(2) + (a[1] - b[1] as f64).powi(2)).sqrt()
+}
+
+#[test]
+fn labels_agree_with_brute_force_reprojection() {
+    let h: Mat3 = [[1.05, 0.1, 12.0], [-0.08, 0.97, 5.0], [0.0001, 0.0, 1.0]];
+    let hi = invert(&h).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let k0: Vec<[f32; 2]> = (0..150)
+        .map(|_| [rng.gen_range(0.0..300.0), rng.gen_range(0.0..200.0)])
+        .collect();
+    // Image 1: reprojections of half of k0 with noise up to 6 px, plus random points.
+    let mut k1: Vec<[f32; 2]> = k0[..75]
+        .iter()
+        .map(|k| {
+            let q = apply_h(&h, [k[0] as f64, k[1] as f64]);
+            [
+                (q[0] + rng.gen_range(-4.0..4.0)) as f32,
+                (q[1] + rng.gen_range(-4.0..4.0)) as f32,
+            ]
+        })
+        .collect();
+    k1.extend((0..60).map(|_| [rng.gen_range(0.0..300.0f32), rng.gen_range(0.0..200.0f32)]));
+    let l = labels::label(&k0, &k1, &h);
+    assert!(l.matches.len() > 20 && !l.unmatched0.is_empty() && !l.unmatched1.is_empty());
+    for i in 0..k0.len() {
+        let p = apply_h(&h, [k0[i][0] as f64, k0[i][1] as f64]);
+        let (j, d) = (0..k1.len())
+            .map(|j| (j, dist(p, k1[j])))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap();
+        let back = apply_h(&hi, [k1[j][0] as f64, k1[j][1] as f64]);
+        let (i2, d2) = (0..k0.len())
+            .map(|i| (i, dist(back, k0[i])))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap();
+        let is_match = d <= 3.0 && i2 == i && d2 <= 3.0;
+        assert_eq!(l.matches.contains(&(i, j)), is_match, "keypoint {i}");
+        assert_eq!(
+            l.unmatched0.contains(&i),
+            !is_match && d > 5.0,
+            "keypoint {i}"
+        );
+    }
+}
+
+#[test]
+fn matching_loss_equals_a_hand_computation() {
+    let dev = Device::Cpu;
+    // 2 x 3 keypoints, log-assignment 3 x 4.
+    let p = Tensor::new(
+        &[
+            [-0.1f32, -2.0, -3.0, -1.5],
+            [-2.5, -0.3, -2.0, -1.0],
+            [-1.2, -2.2, -0.4, -9.0],
+        ],
+        &dev,
+    )
+    .unwrap();
+    let l = Labels {
+        matches: vec![(0, 0), (1, 1)],
+        unmatched0: vec![],
+        unmatched1: vec![2],
+    };
+    let got = loss::matching_loss(&p, &l)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let want = (0.1 + 0.3) / 2.0 + 0.4;
+    assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+    let l = Labels {
+        matches: vec![(1, 2)],
+        unmatched0: vec![0, 1],
+        unmatched1: vec![],
+    };
+    let got = loss::matching_loss(&p, &l)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let want = 2.0 + (1.5 + 1.0) / 2.0;
+    assert!((got - want).abs() < 1e-6, "{got} vs {want}");
+}
+
+#[test]
+fn one_adam_step_lowers_the_loss_on_its_batch() {
+    let cfg = tiny_config();
+    let dev = Device::Cpu;
+    let (net, params) =
+        Params::init_dtype(3, true, DType::F32, &dev, |vb| MatcherNet::new(&cfg, vb)).unwrap();
+    let f0 = random_features(20, 16, 1);
+    let mut f1 = f0.clone();
+    for k in &mut f1.keypoints {
+        k[0] += 2.0;
+    }
+    let h: Mat3 = [[1.0, 0.0, 2.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    let l = labels::label(&f0.keypoints, &f1.keypoints, &h);
+    let (t0, t1) = (f0.to_tensors(&dev).unwrap(), f1.to_tensors(&dev).unwrap());
+    let eval = || {
+        let out = net.forward(&t0, &t1, true).unwrap();
+        loss::total_loss(&net, &out, &l).unwrap()
+    };
+    let vars: Vec<candle_core::Var> = params
+        .vars()
+        .into_iter()
+        .filter(|(n, _)| !n.ends_with("centers"))
+        .map(|(_, v)| v)
+        .collect();
+    let mut opt = candle_nn::AdamW::new(
+        vars,
+        candle_nn::ParamsAdamW {
+            lr: 1e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let before = eval();
+    opt.backward_step(&before).unwrap();
+    let after = eval().to_scalar::<f32>().unwrap();
+    assert!(
+        after < before.to_scalar::<f32>().unwrap(),
+        "{after} vs {before}"
+    );
+}
+
+#[test]
+fn synthetic_pairs_are_seeded_and_consistent_with_their_homography() {
+    let photo = texture(500, 400, 7);
+    let r = HomographyRanges::default();
+    let a = synthetic::make_pair(&photo, 320, 240, &r, 11);
+    let b = synthetic::make_pair(&photo, 320, 240, &r, 11);
+    assert_eq!(a.h, b.h);
+    assert_eq!(a.view1.data, b.view1.data);
+    assert!(synthetic::overlap(&a.h, 320, 240) >= 0.5);
+    let c = synthetic::make_pair(&photo, 320, 240, &r, 12);
+    assert_ne!(a.h, c.h);
+    assert_eq!((a.view0.width, a.view0.height), (320, 240));
+    // The views really are related by H: SIFT keypoints of both label into many matches, and
+    // under a wrong homography into few.
+    let opts = clustergnn::features::sift::SiftOptions {
+        max_keypoints: 400,
+        ..Default::default()
+    };
+    let f0 = clustergnn::features::sift::extract(&a.view0, &opts).unwrap();
+    let f1 = clustergnn::features::sift::extract(&a.view1, &opts).unwrap();
+    let good = labels::label(&f0.keypoints, &f1.keypoints, &a.h)
+        .matches
+        .len();
+    let bad = labels::label(&f0.keypoints, &f1.keypoints, &c.h)
+        .matches
+        .len();
+    assert!(
+        good >= 30 && good > 3 * bad,
+        "{good} matches under H, {bad} under another"
+    );
+}
