@@ -68,6 +68,9 @@ pub fn plot_bench(rows: &[BenchRow], path: &Path) -> Result<()> {
                 .configure_mesh()
                 .x_desc("keypoints per image")
                 .y_desc(unit)
+                .x_labels(6)
+                .x_label_formatter(&|v| format!("{v:.0}"))
+                .y_label_formatter(&|v| format!("{v:.0}"))
                 .label_style(("sans-serif", 14))
                 .draw()
                 .map_err(plot_err)?;

@@ -222,7 +222,8 @@ pub struct EvalOptions {
 }
 
 /// Runs (or resumes) an evaluation: per-pair results in `out/<i>.json` (existing ones are reused
-/// unless `force`), then `summary.json` and `summary.md`. `progress` is called after each pair.
+/// unless `force`), then `summary.json` and `summary.md`. Features are computed once per image
+/// and kept in `out/features/`, so another matcher on the same folder reuses them. `progress` is called after each pair.
 pub fn run(
     opts: &EvalOptions,
     matcher: &PairMatcher,
@@ -241,7 +242,7 @@ pub fn run(
                 ))
             })?,
             _ => {
-                let r = match_pair(pair, &opts.sift, matcher)?;
+                let r = match_pair(pair, &opts.sift, matcher, &opts.out.join("features"))?;
                 let json = serde_json::to_vec(&r).expect("serializes");
                 crate::io::write_atomic(&path, &json)?;
                 r
@@ -257,9 +258,14 @@ pub fn run(
     Ok(summary)
 }
 
-fn match_pair(pair: &Pair, opts: &SiftOptions, matcher: &PairMatcher) -> Result<PairResult> {
-    let f0 = sift::extract_file(&pair.image0, opts)?;
-    let f1 = sift::extract_file(&pair.image1, opts)?;
+fn match_pair(
+    pair: &Pair,
+    opts: &SiftOptions,
+    matcher: &PairMatcher,
+    cache: &Path,
+) -> Result<PairResult> {
+    let f0 = sift::extract_file_cached(&pair.image0, opts, Some(cache))?;
+    let f1 = sift::extract_file_cached(&pair.image1, opts, Some(cache))?;
     let m = matcher.run(&f0, &f1)?;
     Ok(PairResult::new(&f0, &f1, &m))
 }

@@ -55,6 +55,43 @@ pub fn extract_file(path: &Path, opts: &SiftOptions) -> Result<Features> {
     extract(&load_gray(path)?, opts)
 }
 
+/// SIFT features of an image file, computed once: with a `cache` folder, they are read from
+/// (or written to) `cache/<stem>-<key>.sift.safetensors`, where the key hashes the image path
+/// and the options, so another setting or another image never reuses a file.
+pub fn extract_file_cached(
+    path: &Path,
+    opts: &SiftOptions,
+    cache: Option<&Path>,
+) -> Result<Features> {
+    let Some(dir) = cache else {
+        return extract_file(path, opts);
+    };
+    let meta = opts.metadata();
+    let mut key = 0xcbf29ce484222325u64;
+    for b in path
+        .to_string_lossy()
+        .bytes()
+        .chain(meta["options"].bytes())
+    {
+        key ^= b as u64;
+        key = key.wrapping_mul(0x100000001b3);
+    }
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_default();
+    let file = dir.join(format!("{stem}-{key:016x}.sift.safetensors"));
+    if let Ok((f, m)) = super::load_features(&file)
+        && m.get("options") == meta.get("options")
+    {
+        return Ok(f);
+    }
+    let f = extract_file(path, opts)?;
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    super::save_features(&file, &f, &meta)?;
+    Ok(f)
+}
+
 /// SIFT features of a grayscale image (values 0..255).
 pub fn extract(img: &GrayImage, opts: &SiftOptions) -> Result<Features> {
     let (work, sx, sy) = match opts.resize {
