@@ -16,6 +16,7 @@
 //! ```
 
 pub mod bench;
+pub mod collection;
 pub mod data;
 pub mod error;
 pub mod eval;

@@ -7,6 +7,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Parser, Subcommand};
 use clustergnn::HeadKind;
 use clustergnn::bench::{self, BenchCase, BenchRow};
+use clustergnn::collection::{self, CollectionOptions, PairSpec};
 use clustergnn::eval::{self, EvalOptions, PairMatcher, PairResult};
 use clustergnn::features::sift::{self, SiftOptions};
 use clustergnn::model::AttentionKind;
@@ -42,6 +43,49 @@ enum Cmd {
         /// Draw both images with the matches, coloured by confidence, into this PNG.
         #[arg(long)]
         viz: Option<PathBuf>,
+    },
+    /// Match a collection of images (resumable, shardable): features once per image.
+    MatchPairs {
+        /// Folder of images.
+        #[arg(long)]
+        images: PathBuf,
+        /// File of `NAME0 NAME1` lines.
+        #[arg(long, conflicts_with_all = ["exhaustive", "sequential"])]
+        pairs: Option<PathBuf>,
+        /// Every pair of images.
+        #[arg(long)]
+        exhaustive: bool,
+        /// Each image with the next W images in name order.
+        #[arg(long, value_name = "W")]
+        sequential: Option<usize>,
+        /// This job's share, I/N (0-based): pairs whose index is I modulo N.
+        #[arg(long, default_value = "0/1")]
+        shard: String,
+        #[command(flatten)]
+        m: MatcherArgs,
+        #[command(flatten)]
+        f: FeatureArgs,
+        /// Output folder: features/ and matches/.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write images, keypoints, descriptors and matches into a COLMAP database.
+    ExportColmap {
+        #[arg(long)]
+        images: PathBuf,
+        /// The output folder of match-pairs.
+        #[arg(long)]
+        matches: PathBuf,
+        #[arg(long)]
+        database: PathBuf,
+        /// Replace an existing database.
+        #[arg(long)]
+        overwrite: bool,
+        /// Also write two-view geometries (8-point RANSAC inliers, 1 px).
+        #[arg(long)]
+        two_view_geometries: bool,
+        #[command(flatten)]
+        f: FeatureArgs,
     },
     /// Evaluate a matcher on a homography or pose pairs file (resumable).
     Eval {
@@ -387,6 +431,74 @@ fn run(cli: Cli) -> Result<()> {
             out,
             force,
         } => eval_cmd(dataset, m, f, out, force),
+        Cmd::MatchPairs {
+            images,
+            pairs,
+            exhaustive,
+            sequential,
+            shard,
+            m,
+            f,
+            out,
+        } => {
+            let spec = match (pairs, exhaustive, sequential) {
+                (Some(p), _, _) => PairSpec::File(p),
+                (None, true, _) => PairSpec::Exhaustive,
+                (None, false, Some(w)) => PairSpec::Sequential(w),
+                _ => bail!("say which pairs: --pairs FILE, --exhaustive or --sequential W"),
+            };
+            let shard = shard
+                .split_once('/')
+                .and_then(|(i, n)| Some((i.parse().ok()?, n.parse().ok()?)))
+                .with_context(|| format!("--shard `{shard}` is not I/N"))?;
+            let opts = CollectionOptions {
+                images,
+                out,
+                pairs: spec,
+                sift: f.sift()?,
+                shard,
+            };
+            let matcher = PairMatcher::from_name(&m.matcher, m.ratio)?;
+            let bar = indicatif::ProgressBar::new(0).with_style(
+                indicatif::ProgressStyle::with_template(
+                    "{bar:40} {pos}/{len} pairs, {elapsed} elapsed, {eta} left",
+                )
+                .expect("valid template"),
+            );
+            let (done, skipped) = collection::match_collection(&opts, &matcher, |d, t| {
+                bar.set_length(t as u64);
+                bar.set_position(d as u64);
+            })?;
+            bar.finish_and_clear();
+            println!("{done} pairs matched, {skipped} already done");
+            Ok(())
+        }
+        Cmd::ExportColmap {
+            images,
+            matches,
+            database,
+            overwrite,
+            two_view_geometries,
+            f,
+        } => {
+            let s = collection::colmap::export(&collection::colmap::ExportOptions {
+                images: &images,
+                matches: &matches,
+                database: &database,
+                sift: f.sift()?,
+                overwrite,
+                two_view: two_view_geometries,
+            })?;
+            println!(
+                "{} images, {} pairs, {} matches, {} verified pairs -> {}",
+                s.images,
+                s.pairs,
+                s.matches,
+                s.verified_pairs,
+                database.display()
+            );
+            Ok(())
+        }
         Cmd::Bench(a) => bench_cmd(a),
         Cmd::BenchLayer {
             tokens,

@@ -136,6 +136,30 @@ pub fn ransac_homography(
     Some(Estimate { model, inliers })
 }
 
+/// Fundamental matrix by 8-point RANSAC (`threshold` in pixels, Sampson distance, seeded).
+pub fn ransac_fundamental(
+    p0: &[[f64; 2]],
+    p1: &[[f64; 2]],
+    threshold: f64,
+    seed: u64,
+) -> Option<Estimate<Mat3>> {
+    if p0.len() < 8 {
+        return None;
+    }
+    let params = RansacParams {
+        max_iterations: 2000,
+        threshold,
+        min_inliers: 8,
+        random_seed: Some(seed),
+        refit: false,
+    };
+    let r = pose::ransac_fundamental(&pts(p0), &pts(p1), &params).ok()?;
+    Some(Estimate {
+        model: from_k(&r.model),
+        inliers: r.inliers,
+    })
+}
+
 /// Mean distance between the four image corners `(0, 0), (w, 0), (w, h), (0, h)` mapped by the
 /// estimated and by the true homography (the HPatches protocol of SuperPoint and the paper).
 pub fn corner_error(h_est: &Mat3, h_true: &Mat3, (w, h): (u32, u32)) -> f64 {

@@ -1,0 +1,167 @@
+//! Matching a collection of images: pair lists (file, exhaustive, sequential), resumable and
+//! shardable matching, and export to a COLMAP database.
+
+pub mod colmap;
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+use crate::eval::PairMatcher;
+use crate::features::sift::{self, SiftOptions};
+
+/// Image files of a folder (by extension), sorted by name, as names relative to the folder.
+pub fn list_images(dir: &Path) -> Result<Vec<String>> {
+    let exts = [
+        "png", "jpg", "jpeg", "ppm", "pgm", "bmp", "tif", "tiff", "webp",
+    ];
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_file())
+        .filter(|e| {
+            e.path()
+                .extension()
+                .is_some_and(|x| exts.contains(&x.to_string_lossy().to_lowercase().as_str()))
+        })
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .collect();
+    names.sort();
+    if names.is_empty() {
+        return Err(Error::InvalidInput(format!(
+            "{} holds no images",
+            dir.display()
+        )));
+    }
+    Ok(names)
+}
+
+/// Which pairs to match.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PairSpec {
+    /// A file of `NAME0 NAME1` lines (names relative to the images folder).
+    File(PathBuf),
+    /// Every pair.
+    Exhaustive,
+    /// Each image with the next `w` images in name order (video).
+    Sequential(usize),
+}
+
+/// The pairs of `spec` over `names`, as index pairs (i < j not required for files).
+pub fn make_pairs(spec: &PairSpec, names: &[String], images: &Path) -> Result<Vec<(usize, usize)>> {
+    let n = names.len();
+    match spec {
+        PairSpec::Exhaustive => Ok((0..n)
+            .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
+            .collect()),
+        PairSpec::Sequential(w) => Ok((0..n)
+            .flat_map(|i| (i + 1..(i + 1 + w).min(n)).map(move |j| (i, j)))
+            .collect()),
+        PairSpec::File(path) => {
+            let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+            let mut out = Vec::new();
+            for (ln, line) in text.lines().enumerate() {
+                let line = line.trim();
+                if line.is_empty() || line.starts_with('#') {
+                    continue;
+                }
+                let bad = |m: String| {
+                    Error::InvalidInput(format!("{} line {}: {m}", path.display(), ln + 1))
+                };
+                let f: Vec<&str> = line.split_whitespace().collect();
+                if f.len() < 2 {
+                    return Err(bad("expected two image names".into()));
+                }
+                let find = |name: &str| {
+                    names.iter().position(|x| x == name).ok_or_else(|| {
+                        bad(format!(
+                            "image {} does not exist",
+                            images.join(name).display()
+                        ))
+                    })
+                };
+                out.push((find(f[0])?, find(f[1])?));
+            }
+            Ok(out)
+        }
+    }
+}
+
+/// The matches of one image pair, as `match-pairs` stores them.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct PairMatches {
+    pub image0: String,
+    pub image1: String,
+    pub matches: Vec<[usize; 2]>,
+    pub scores: Vec<f32>,
+}
+
+/// File name of a pair's matches (path separators replaced).
+pub fn pair_file(name0: &str, name1: &str) -> String {
+    format!(
+        "{}__{}.json",
+        name0.replace(['/', '\\'], "%"),
+        name1.replace(['/', '\\'], "%")
+    )
+}
+
+/// Settings of a collection run.
+pub struct CollectionOptions {
+    pub images: PathBuf,
+    pub out: PathBuf,
+    pub pairs: PairSpec,
+    pub sift: SiftOptions,
+    /// (I, N): this process matches the pairs whose index is I modulo N.
+    pub shard: (usize, usize),
+}
+
+/// Matches every pair of the spec that belongs to this shard and has no result yet: features
+/// once per image in `out/features/`, matches in `out/matches/`. Returns (matched now, skipped as
+/// done). `progress(done, total)` is called after each pair.
+pub fn match_collection(
+    opts: &CollectionOptions,
+    matcher: &PairMatcher,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<(usize, usize)> {
+    let (shard, shards) = opts.shard;
+    if shards == 0 || shard >= shards {
+        return Err(Error::InvalidInput(format!(
+            "shard {shard}/{shards}: need 0 <= I < N"
+        )));
+    }
+    let names = list_images(&opts.images)?;
+    let pairs: Vec<(usize, usize)> = make_pairs(&opts.pairs, &names, &opts.images)?
+        .into_iter()
+        .enumerate()
+        .filter(|(k, _)| k % shards == shard)
+        .map(|(_, p)| p)
+        .collect();
+    let mdir = opts.out.join("matches");
+    std::fs::create_dir_all(&mdir).map_err(|e| Error::io(&mdir, e))?;
+    let fdir = opts.out.join("features");
+    let (mut done, mut skipped) = (0, 0);
+    for (k, &(i, j)) in pairs.iter().enumerate() {
+        let file = mdir.join(pair_file(&names[i], &names[j]));
+        if file.exists() {
+            skipped += 1;
+        } else {
+            let f0 =
+                sift::extract_file_cached(&opts.images.join(&names[i]), &opts.sift, Some(&fdir))?;
+            let f1 =
+                sift::extract_file_cached(&opts.images.join(&names[j]), &opts.sift, Some(&fdir))?;
+            let m = matcher.run(&f0, &f1)?;
+            let pairs = m.pairs();
+            let r = PairMatches {
+                image0: names[i].clone(),
+                image1: names[j].clone(),
+                matches: pairs.iter().map(|&(a, b, _)| [a, b]).collect(),
+                scores: pairs.iter().map(|&(_, _, s)| s).collect(),
+            };
+            crate::io::write_atomic(&file, &serde_json::to_vec(&r).expect("serializes"))?;
+            done += 1;
+        }
+        progress(k + 1, pairs.len());
+    }
+    Ok((done, skipped))
+}

@@ -1,0 +1,186 @@
+//! match-pairs and export-colmap on procedurally generated images.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use common::images::{save_png, texture, warp};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_clustergnn"))
+}
+
+fn setup(tag: &str) -> (PathBuf, PathBuf) {
+    let dir = std::env::temp_dir().join(format!("cgnn-coll-{tag}-{}", std::process::id()));
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    let img = texture(360, 280, 9);
+    save_png(&img, &images.join("a.png"));
+    let h1 = [[0.95, 0.05, 10.0], [-0.04, 0.97, 6.0], [0.0, 0.0, 1.0]];
+    let h2 = [[1.05, -0.08, -8.0], [0.06, 1.02, -4.0], [0.0001, 0.0, 1.0]];
+    save_png(&warp(&img, &h1, 360, 280), &images.join("b.png"));
+    save_png(&warp(&img, &h2, 360, 280), &images.join("c.png"));
+    (dir, images)
+}
+
+fn run(args: &[&str]) -> (bool, String, String) {
+    let o = bin().args(args).output().unwrap();
+    (
+        o.status.success(),
+        String::from_utf8_lossy(&o.stdout).into(),
+        String::from_utf8_lossy(&o.stderr).into(),
+    )
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn match_pairs_resumes_shards_and_exports_to_colmap() {
+    let (dir, images) = setup("main");
+    let out = dir.join("out");
+    // Two shards split the three exhaustive pairs without overlap.
+    let (ok, o1, e) = run(&[
+        "match-pairs",
+        "--images",
+        s(&images),
+        "--exhaustive",
+        "--shard",
+        "0/2",
+        "--out",
+        s(&out),
+    ]);
+    assert!(ok, "{e}");
+    assert!(o1.starts_with("2 pairs matched"), "{o1}");
+    let (ok, o2, _) = run(&[
+        "match-pairs",
+        "--images",
+        s(&images),
+        "--exhaustive",
+        "--shard",
+        "1/2",
+        "--out",
+        s(&out),
+    ]);
+    assert!(ok && o2.starts_with("1 pairs matched"), "{o2}");
+    assert_eq!(std::fs::read_dir(out.join("matches")).unwrap().count(), 3);
+    // Features were computed once per image.
+    assert_eq!(std::fs::read_dir(out.join("features")).unwrap().count(), 3);
+    let (ok, o3, _) = run(&[
+        "match-pairs",
+        "--images",
+        s(&images),
+        "--exhaustive",
+        "--out",
+        s(&out),
+    ]);
+    assert!(
+        ok && o3.starts_with("0 pairs matched, 3 already done"),
+        "{o3}"
+    );
+
+    let db = dir.join("database.db");
+    let (ok, _, e) = run(&[
+        "export-colmap",
+        "--images",
+        s(&images),
+        "--matches",
+        s(&out),
+        "--database",
+        s(&db),
+        "--two-view-geometries",
+    ]);
+    assert!(ok, "{e}");
+    let conn = rusqlite::Connection::open(&db).unwrap();
+    let count = |t: &str| {
+        conn.query_row(&format!("SELECT COUNT(*) FROM {t}"), [], |r| {
+            r.get::<_, i64>(0)
+        })
+        .unwrap()
+    };
+    assert_eq!(count("images"), 3);
+    assert_eq!(count("cameras"), 3);
+    assert_eq!(count("keypoints"), 3);
+    assert_eq!(count("matches"), 3);
+    assert!(count("two_view_geometries") >= 2);
+    // pair_id rule: a (1) with c (3).
+    let rows: i64 = conn
+        .query_row(
+            "SELECT rows FROM matches WHERE pair_id = ?1",
+            [2147483647i64 + 3],
+            |r| r.get(0),
+        )
+        .unwrap();
+    assert!(rows > 20, "{rows} matches between a and c");
+    // Keypoints are in COLMAP's pixel-corner convention (ours + 0.5).
+    let (n, blob): (i64, Vec<u8>) = conn
+        .query_row(
+            "SELECT rows, data FROM keypoints WHERE image_id = 1",
+            [],
+            |r| Ok((r.get(0)?, r.get(1)?)),
+        )
+        .unwrap();
+    assert_eq!(blob.len() as i64, n * 8);
+    let feats = std::fs::read_dir(out.join("features"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.file_name().unwrap().to_string_lossy().starts_with("a-"))
+        .unwrap();
+    let (f, _) = clustergnn::features::load_features(&feats).unwrap();
+    let x0 = f32::from_le_bytes(blob[0..4].try_into().unwrap());
+    assert!((x0 - (f.keypoints[0][0] + 0.5)).abs() < 1e-6);
+    drop(conn);
+    // An existing database is kept unless --overwrite.
+    let (ok, _, e) = run(&[
+        "export-colmap",
+        "--images",
+        s(&images),
+        "--matches",
+        s(&out),
+        "--database",
+        s(&db),
+    ]);
+    assert!(!ok && e.contains("--overwrite"), "{e}");
+    let (ok, _, _) = run(&[
+        "export-colmap",
+        "--images",
+        s(&images),
+        "--matches",
+        s(&out),
+        "--database",
+        s(&db),
+        "--overwrite",
+    ]);
+    assert!(ok);
+}
+
+#[test]
+fn a_pairs_file_naming_a_missing_image_is_an_error_with_its_line() {
+    let (dir, images) = setup("pairs");
+    let pairs = dir.join("pairs.txt");
+    std::fs::write(&pairs, "a.png b.png\nb.png nothere.png\n").unwrap();
+    let (ok, _, e) = run(&[
+        "match-pairs",
+        "--images",
+        s(&images),
+        "--pairs",
+        s(&pairs),
+        "--out",
+        s(&dir.join("o")),
+    ]);
+    assert!(!ok);
+    assert!(e.contains("line 2") && e.contains("nothere.png"), "{e}");
+    let (ok, _, e) = run(&[
+        "match-pairs",
+        "--images",
+        s(&images),
+        "--exhaustive",
+        "--shard",
+        "3/2",
+        "--out",
+        s(&dir.join("o")),
+    ]);
+    assert!(!ok && e.contains("shard"), "{e}");
+}
