@@ -170,3 +170,109 @@ fn synthetic_pairs_are_seeded_and_consistent_with_their_homography() {
         "{good} matches under H, {bad} under another"
     );
 }
+
+/// `--resume` after an interruption ends with exactly the weights of an uninterrupted run.
+#[test]
+fn resumed_training_reproduces_the_uninterrupted_run() {
+    use clustergnn::train::{cache, trainer};
+    let dir = std::env::temp_dir().join(format!("cgnn-train-{}", std::process::id()));
+    let images = dir.join("photos");
+    std::fs::create_dir_all(&images).unwrap();
+    for s in 0..3 {
+        common::images::save_png(
+            &texture(260, 200, 20 + s),
+            &images.join(format!("p{s}.png")),
+        );
+    }
+    let opts = cache::PrepareOptions {
+        images: images.clone(),
+        out: dir.join("cache"),
+        pairs_per_image: 2,
+        size: (160, 120),
+        sift: clustergnn::features::sift::SiftOptions {
+            max_keypoints: 48,
+            ..Default::default()
+        },
+        seed: 1,
+        val_every: 3,
+    };
+    assert_eq!(cache::prepare(&opts, |_, _| {}).unwrap(), (3, 0));
+    assert_eq!(
+        cache::prepare(&opts, |_, _| {}).unwrap(),
+        (0, 3),
+        "prepare resumes"
+    );
+    let train = cache::load_split(&dir.join("cache"), "train").unwrap();
+    let val = cache::load_split(&dir.join("cache"), "val").unwrap();
+    assert_eq!((train.len(), val.len()), (4, 2));
+    let mut model = tiny_config();
+    model.descriptor_dim = 128;
+    let config = |steps| trainer::TrainConfig {
+        model: model.clone(),
+        steps,
+        batch: 2,
+        lr: 1e-3,
+        lr_decay: 0.5,
+        lr_decay_steps: 10,
+        ema_beta: 0.99,
+        seed: 3,
+        val_every: 2,
+        checkpoint_seconds: 0.0,
+    };
+    let a = trainer::train(config(4), &train, &val, &dir.join("a"), false, |_, _, _| {}).unwrap();
+    trainer::train(config(2), &train, &val, &dir.join("b"), false, |_, _, _| {}).unwrap();
+    let b = trainer::train(config(4), &train, &val, &dir.join("b"), true, |_, _, _| {}).unwrap();
+    let ta = a.params.tensors();
+    let tb = b.params.tensors();
+    for ((na, x), (nb, y)) in ta.iter().zip(&tb) {
+        assert_eq!(na, nb);
+        assert_eq!(
+            x.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            y.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            "{na}"
+        );
+    }
+    // Training moved the weights, and the log has one row per step with validation rows.
+    let fresh = trainer::Trainer::new(config(4)).unwrap();
+    assert_ne!(
+        fresh
+            .params
+            .get("final_proj.weight")
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap(),
+        a.params
+            .get("final_proj.weight")
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    );
+    let log = std::fs::read_to_string(dir.join("b/log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 5, "{log}");
+    assert!(
+        log.lines()
+            .nth(2)
+            .unwrap()
+            .split(',')
+            .nth(3)
+            .is_some_and(|v| !v.is_empty())
+    );
+    assert!(clustergnn::Matcher::from_file(dir.join("a/model.safetensors")).is_ok());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn batches_are_a_seeded_function_of_the_step() {
+    use clustergnn::train::trainer::batch_indices;
+    let a: Vec<usize> = (0..5).flat_map(|s| batch_indices(7, 3, 9, s)).collect();
+    // Every epoch of 7 is a permutation.
+    let mut first: Vec<usize> = a[..7].to_vec();
+    first.sort();
+    assert_eq!(first, (0..7).collect::<Vec<_>>());
+    assert_eq!(batch_indices(7, 3, 9, 4), a[12..15].to_vec());
+    assert_ne!(batch_indices(7, 3, 10, 0), batch_indices(7, 3, 9, 0));
+}

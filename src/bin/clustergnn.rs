@@ -87,6 +87,52 @@ enum Cmd {
         #[command(flatten)]
         f: FeatureArgs,
     },
+    /// Make the training cache: synthetic homography pairs of each photo with SIFT features
+    /// (resumable; every 10th photo is held out for validation).
+    Prepare {
+        #[arg(long)]
+        images: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        pairs_per_image: usize,
+        #[arg(long)]
+        out: PathBuf,
+        /// Crop size WxH of both views.
+        #[arg(long, default_value = "640x480")]
+        size: String,
+        #[arg(long, default_value_t = 1024)]
+        max_keypoints: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+    /// Train a matcher on a cache made by `prepare` (resumable with --resume).
+    Train {
+        /// A preset name or a JSON model configuration file.
+        #[arg(long)]
+        config: String,
+        #[arg(long)]
+        cache: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 20000)]
+        steps: usize,
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        #[arg(long, default_value_t = 1e-4)]
+        lr: f64,
+        /// The learning rate is multiplied by this every --lr-decay-steps steps.
+        #[arg(long, default_value_t = 0.5)]
+        lr_decay: f64,
+        #[arg(long, default_value_t = 10000)]
+        lr_decay_steps: usize,
+        #[arg(long, default_value_t = 500)]
+        val_every: usize,
+        #[arg(long, default_value_t = 300.0)]
+        checkpoint_seconds: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        resume: bool,
+    },
     /// Evaluate a matcher on a homography or pose pairs file (resumable).
     Eval {
         /// The pairs file (homography or SuperGlue pose format).
@@ -496,6 +542,95 @@ fn run(cli: Cli) -> Result<()> {
                 s.matches,
                 s.verified_pairs,
                 database.display()
+            );
+            Ok(())
+        }
+        Cmd::Prepare {
+            images,
+            pairs_per_image,
+            out,
+            size,
+            max_keypoints,
+            seed,
+        } => {
+            let (w, h) = size
+                .split_once('x')
+                .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+                .with_context(|| format!("--size `{size}` is not WxH"))?;
+            let opts = clustergnn::train::cache::PrepareOptions {
+                images,
+                out,
+                pairs_per_image,
+                size: (w, h),
+                sift: SiftOptions {
+                    max_keypoints,
+                    ..SiftOptions::default()
+                },
+                seed,
+                val_every: 10,
+            };
+            let bar = indicatif::ProgressBar::new(0).with_style(
+                indicatif::ProgressStyle::with_template(
+                    "{bar:40} {pos}/{len} photos, {elapsed} elapsed, {eta} left",
+                )
+                .expect("valid template"),
+            );
+            let (written, skipped) = clustergnn::train::cache::prepare(&opts, |d, t| {
+                bar.set_length(t as u64);
+                bar.set_position(d as u64);
+            })?;
+            bar.finish_and_clear();
+            println!("{written} photos prepared, {skipped} already done");
+            Ok(())
+        }
+        Cmd::Train {
+            config,
+            cache,
+            out,
+            steps,
+            batch,
+            lr,
+            lr_decay,
+            lr_decay_steps,
+            val_every,
+            checkpoint_seconds,
+            seed,
+            resume,
+        } => {
+            use clustergnn::train::{cache as tcache, trainer};
+            let model = if std::path::Path::new(&config).exists() {
+                clustergnn::ModelConfig::from_json(&std::fs::read_to_string(&config)?)?
+            } else {
+                clustergnn::ModelConfig::preset(&config)?
+            };
+            let train_pairs = tcache::load_split(&cache, "train")?;
+            let val_pairs = tcache::load_split(&cache, "val")?;
+            let cfg = trainer::TrainConfig {
+                model,
+                steps,
+                batch,
+                lr,
+                lr_decay,
+                lr_decay_steps,
+                ema_beta: 0.99,
+                seed,
+                val_every,
+                checkpoint_seconds,
+            };
+            let bar = indicatif::ProgressBar::new(steps as u64).with_style(
+                indicatif::ProgressStyle::with_template(
+                    "{bar:40} {pos}/{len} steps, loss {msg}, {elapsed} elapsed, {eta} left",
+                )
+                .expect("valid template"),
+            );
+            trainer::train(cfg, &train_pairs, &val_pairs, &out, resume, |s, _, l| {
+                bar.set_position(s as u64);
+                bar.set_message(format!("{l:.3}"));
+            })?;
+            bar.finish_and_clear();
+            println!(
+                "trained to {steps} steps: {}",
+                out.join("model.safetensors").display()
             );
             Ok(())
         }

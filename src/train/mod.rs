@@ -1,3 +1,6 @@
-//! Training: the paper's losses (the trainer itself is not written yet).
+//! Training: the training cache of synthetic pairs, the paper's losses, Adam, and the loop.
 
+pub mod adam;
+pub mod cache;
 pub mod loss;
+pub mod trainer;

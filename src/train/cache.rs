@@ -1,0 +1,172 @@
+//! The training cache: synthetic pairs with their SIFT features and homographies, one shard per
+//! photo (`train/<i>.safetensors` or `val/<i>.safetensors`), written once and resumable.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+
+use crate::Features;
+use crate::data::synthetic::{self, HomographyRanges};
+use crate::error::{Error, Result};
+use crate::features::{
+    self,
+    sift::{self, SiftOptions},
+};
+use crate::geometry::Mat3;
+
+/// One cached pair.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CachedPair {
+    pub f0: Features,
+    pub f1: Features,
+    pub h: Mat3,
+}
+
+/// Settings of `prepare`.
+pub struct PrepareOptions {
+    pub images: PathBuf,
+    pub out: PathBuf,
+    pub pairs_per_image: usize,
+    pub size: (u32, u32),
+    pub sift: SiftOptions,
+    pub seed: u64,
+    /// Every `val_every`-th photo (by name order) is held out for validation.
+    pub val_every: usize,
+}
+
+fn pair_seed(seed: u64, image: usize, k: usize) -> u64 {
+    seed.wrapping_mul(0x9e3779b97f4a7c15) ^ ((image as u64) << 20) ^ k as u64
+}
+
+/// Shard path of photo `i`.
+pub fn shard_path(out: &Path, i: usize, val_every: usize) -> PathBuf {
+    let split = if val_every > 0 && i.is_multiple_of(val_every) {
+        "val"
+    } else {
+        "train"
+    };
+    out.join(split).join(format!("{i:05}.safetensors"))
+}
+
+/// Makes the cache; photos whose shard exists are skipped (resume). Returns (written, skipped).
+pub fn prepare(
+    o: &PrepareOptions,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<(usize, usize)> {
+    let names = crate::collection::list_images(&o.images)?;
+    let (mut written, mut skipped) = (0, 0);
+    for (i, name) in names.iter().enumerate() {
+        let path = shard_path(&o.out, i, o.val_every);
+        if path.exists() {
+            skipped += 1;
+            progress(i + 1, names.len());
+            continue;
+        }
+        let photo = features::load_gray(&o.images.join(name))?;
+        let mut pairs = Vec::new();
+        for k in 0..o.pairs_per_image {
+            let p = synthetic::make_pair(
+                &photo,
+                o.size.0,
+                o.size.1,
+                &HomographyRanges::default(),
+                pair_seed(o.seed, i, k),
+            );
+            pairs.push(CachedPair {
+                f0: sift::extract(&p.view0, &o.sift)?,
+                f1: sift::extract(&p.view1, &o.sift)?,
+                h: p.h,
+            });
+        }
+        std::fs::create_dir_all(path.parent().expect("has a parent"))
+            .map_err(|e| Error::io(&path, e))?;
+        write_shard(&path, &pairs, name)?;
+        written += 1;
+        progress(i + 1, names.len());
+    }
+    Ok((written, skipped))
+}
+
+fn write_shard(path: &Path, pairs: &[CachedPair], source: &str) -> Result<()> {
+    let dev = Device::Cpu;
+    let mut tensors: Vec<(String, Tensor)> = Vec::new();
+    for (k, p) in pairs.iter().enumerate() {
+        for (tag, f) in [("0", &p.f0), ("1", &p.f1)] {
+            let t = f.to_tensors(&dev)?;
+            tensors.push((format!("{k}.keypoints{tag}"), t.keypoints));
+            tensors.push((format!("{k}.scores{tag}"), t.scores));
+            tensors.push((format!("{k}.descriptors{tag}"), t.descriptors));
+            tensors.push((
+                format!("{k}.size{tag}"),
+                Tensor::new(&[f.image_size.0, f.image_size.1], &dev)?,
+            ));
+        }
+        let h: Vec<f64> = p.h.iter().flatten().copied().collect();
+        tensors.push((format!("{k}.h"), Tensor::from_vec(h, (3, 3), &dev)?));
+    }
+    let meta: HashMap<String, String> = [
+        ("pairs".to_string(), pairs.len().to_string()),
+        ("source".to_string(), source.to_string()),
+    ]
+    .into();
+    let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), Some(meta))
+        .map_err(|e| Error::InvalidInput(format!("cannot serialize a shard: {e}")))?;
+    crate::io::write_atomic(path, &bytes)
+}
+
+/// Reads every shard of a split (`train` or `val`), in name order.
+pub fn load_split(cache: &Path, split: &str) -> Result<Vec<CachedPair>> {
+    let dir = cache.join(split);
+    let mut files: Vec<PathBuf> = match std::fs::read_dir(&dir) {
+        Ok(rd) => rd.filter_map(|e| e.ok()).map(|e| e.path()).collect(),
+        Err(_) => return Ok(vec![]),
+    };
+    files.sort();
+    let mut out = Vec::new();
+    for f in files {
+        let bytes = std::fs::read(&f).map_err(|e| Error::io(&f, e))?;
+        let bad = |m: String| Error::InvalidInput(format!("cache shard {}: {m}", f.display()));
+        let (_, meta) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let n: usize = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("pairs"))
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| bad("no pair count".into()))?;
+        let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+            .map_err(|e| bad(e.to_string()))?;
+        let get = |name: String| {
+            map.get(&name)
+                .cloned()
+                .ok_or_else(|| bad(format!("no {name}")))
+        };
+        for k in 0..n {
+            let feat = |tag: &str| -> Result<Features> {
+                let kp = get(format!("{k}.keypoints{tag}"))?.to_vec2::<f32>()?;
+                let d = get(format!("{k}.descriptors{tag}"))?;
+                let dim = d.dim(1)?;
+                let size = get(format!("{k}.size{tag}"))?.to_vec1::<u32>()?;
+                Ok(Features {
+                    keypoints: kp.into_iter().map(|r| [r[0], r[1]]).collect(),
+                    scores: get(format!("{k}.scores{tag}"))?.to_vec1()?,
+                    descriptors: d.flatten_all()?.to_vec1()?,
+                    descriptor_dim: dim,
+                    image_size: (size[0], size[1]),
+                })
+            };
+            let h = get(format!("{k}.h"))?.to_vec2::<f64>()?;
+            out.push(CachedPair {
+                f0: feat("0")?,
+                f1: feat("1")?,
+                h: [
+                    [h[0][0], h[0][1], h[0][2]],
+                    [h[1][0], h[1][1], h[1][2]],
+                    [h[2][0], h[2][1], h[2][2]],
+                ],
+            });
+        }
+    }
+    Ok(out)
+}

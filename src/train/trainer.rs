@@ -1,0 +1,371 @@
+//! The training loop: Adam with exponential decay, several pairs per step, k-means
+//! initialization and EMA updates of the cluster centers, validation precision and recall, a
+//! CSV log, and atomic checkpoints from which `--resume` continues exactly.
+//!
+//! Exact resume: the data order of step s is a function of (seed, s) only (a seeded permutation
+//! per epoch), and the checkpoint holds the weights, the centers, Adam's moments and step; so an
+//! interrupted and resumed run computes the same steps as an uninterrupted one.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::adam::Adam;
+use super::cache::CachedPair;
+use super::loss;
+use crate::data::labels;
+use crate::error::{Error, Result};
+use crate::model::cluster::ema_update;
+use crate::model::params::Params;
+use crate::model::{ModelConfig, head, matcher::MatcherNet};
+
+/// Settings of a run (stored in the checkpoint; a resumed run keeps them).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TrainConfig {
+    pub model: ModelConfig,
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f64,
+    /// Learning rate multiplied by `lr_decay` every `lr_decay_steps` steps (smoothly).
+    pub lr_decay: f64,
+    pub lr_decay_steps: usize,
+    pub ema_beta: f64,
+    pub seed: u64,
+    /// Validation every this many steps (0: never).
+    pub val_every: usize,
+    /// Checkpoint at least this often, in seconds.
+    pub checkpoint_seconds: f64,
+}
+
+/// One row of the CSV log.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LogRow {
+    pub step: usize,
+    pub loss: f64,
+    pub lr: f64,
+    pub val_precision: Option<f64>,
+    pub val_recall: Option<f64>,
+}
+
+/// The pairs of step `step`: positions in a seeded permutation of the data, epoch by epoch.
+pub fn batch_indices(n: usize, batch: usize, seed: u64, step: usize) -> Vec<usize> {
+    let mut out = Vec::with_capacity(batch);
+    let mut cache: Option<(usize, Vec<usize>)> = None;
+    for b in 0..batch {
+        let g = step * batch + b;
+        let (epoch, pos) = (g / n, g % n);
+        if cache.as_ref().is_none_or(|(e, _)| *e != epoch) {
+            let mut p: Vec<usize> = (0..n).collect();
+            p.shuffle(&mut ChaCha8Rng::seed_from_u64(
+                seed ^ (epoch as u64).wrapping_mul(0x9e3779b97f4a7c15),
+            ));
+            cache = Some((epoch, p));
+        }
+        out.push(cache.as_ref().expect("set").1[pos]);
+    }
+    out
+}
+
+/// A model being trained.
+pub struct Trainer {
+    pub config: TrainConfig,
+    pub net: MatcherNet,
+    pub params: Params,
+    pub adam: Adam,
+    centers_ready: bool,
+}
+
+const META_STEP: &str = "step";
+const META_TRAIN: &str = "train_config";
+
+impl Trainer {
+    pub fn new(config: TrainConfig) -> Result<Self> {
+        config.model.validate()?;
+        if config.batch == 0 {
+            return Err(Error::InvalidInput("batch must be at least 1".into()));
+        }
+        let (net, params) =
+            Params::init_dtype(config.seed, true, DType::F32, &Device::Cpu, |vb| {
+                MatcherNet::new(&config.model, vb)
+            })?;
+        let vars = params
+            .vars()
+            .into_iter()
+            .filter(|(n, _)| !n.ends_with(".centers"))
+            .collect();
+        let adam = Adam::new(vars, config.lr)?;
+        Ok(Self {
+            config,
+            net,
+            params,
+            adam,
+            centers_ready: false,
+        })
+    }
+
+    fn center_vars(&self) -> Vec<candle_core::Var> {
+        self.params
+            .vars()
+            .into_iter()
+            .filter(|(n, _)| n.ends_with(".centers"))
+            .map(|(_, v)| v)
+            .collect()
+    }
+
+    fn lr_at(&self, step: usize) -> f64 {
+        let c = &self.config;
+        c.lr * c
+            .lr_decay
+            .powf(step as f64 / c.lr_decay_steps.max(1) as f64)
+    }
+
+    /// One optimization step on `pairs[idx]`; returns the mean loss.
+    pub fn step(&mut self, pairs: &[CachedPair], idx: &[usize]) -> Result<f64> {
+        let dev = Device::Cpu;
+        let usable: Vec<&CachedPair> = idx
+            .iter()
+            .map(|&i| &pairs[i])
+            .filter(|p| !p.f0.is_empty() && !p.f1.is_empty())
+            .collect();
+        if usable.is_empty() {
+            self.adam.step += 1;
+            return Ok(0.0);
+        }
+        if !self.centers_ready {
+            // k-means initialization from the first batch's first pair (paper: k-means init).
+            let p = usable[0];
+            let mut fitted = self.net.clone();
+            fitted.fit_centers(
+                &p.f0.to_tensors(&dev)?,
+                &p.f1.to_tensors(&dev)?,
+                10,
+                self.config.seed,
+            )?;
+            for (var, layer) in self.center_vars().iter().zip(&fitted.cluster) {
+                var.set(&layer.centers)?;
+            }
+            self.centers_ready = true;
+        }
+        self.adam.lr = self.lr_at(self.adam.step);
+        let mut total = Tensor::zeros((), DType::F32, &dev)?;
+        let mut traces = Vec::new();
+        for p in &usable {
+            let (t0, t1) = (p.f0.to_tensors(&dev)?, p.f1.to_tensors(&dev)?);
+            let out = self.net.forward(&t0, &t1, true)?;
+            let l = labels::label(&p.f0.keypoints, &p.f1.keypoints, &p.h);
+            total = (total + loss::total_loss(&self.net, &out, &l)?)?;
+            traces.push(out.traces);
+        }
+        let mean = (total / usable.len() as f64)?;
+        let value = mean.to_scalar::<f32>()? as f64;
+        self.adam.backward_step(&mean)?;
+        // EMA update of the centers from the queries and keys each layer assigned.
+        for (l, var) in self.center_vars().iter().enumerate() {
+            let mut vecs = Vec::new();
+            let mut assign = Vec::new();
+            for tr in &traces {
+                let t = &tr[l];
+                vecs.push(t.queries.detach());
+                vecs.push(t.keys.detach());
+                assign.extend_from_slice(&t.query_assignment);
+                assign.extend_from_slice(&t.key_assignment);
+            }
+            let all = Tensor::cat(&vecs, 0)?;
+            var.set(&ema_update(
+                var.as_tensor(),
+                &all,
+                &assign,
+                self.config.ema_beta,
+            )?)?;
+        }
+        Ok(value)
+    }
+
+    /// Match precision and recall on `pairs` at the model's threshold.
+    pub fn validate(&self, pairs: &[CachedPair]) -> Result<(f64, f64)> {
+        let dev = Device::Cpu;
+        let (mut correct, mut predicted, mut truth) = (0usize, 0usize, 0usize);
+        for p in pairs
+            .iter()
+            .filter(|p| !p.f0.is_empty() && !p.f1.is_empty())
+        {
+            let out = self
+                .net
+                .forward(&p.f0.to_tensors(&dev)?, &p.f1.to_tensors(&dev)?, false)?;
+            let m = head::mutual_matches(
+                &out.log_assignment.detach(),
+                self.config.model.match_threshold,
+            )?;
+            let l = labels::label(&p.f0.keypoints, &p.f1.keypoints, &p.h);
+            let gt: std::collections::HashSet<(usize, usize)> = l.matches.iter().copied().collect();
+            truth += gt.len();
+            for (i, j, _) in m.pairs() {
+                predicted += 1;
+                correct += gt.contains(&(i, j)) as usize;
+            }
+        }
+        Ok((
+            correct as f64 / predicted.max(1) as f64,
+            correct as f64 / truth.max(1) as f64,
+        ))
+    }
+
+    /// Writes weights, centers, Adam's state and the step, atomically.
+    pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
+        let mut tensors: Vec<(String, Tensor)> = self.params.tensors();
+        for (k, (name, _)) in self.adam.vars.iter().enumerate() {
+            tensors.push((format!("adam.m.{name}"), self.adam.first[k].clone()));
+            tensors.push((format!("adam.v.{name}"), self.adam.second[k].clone()));
+        }
+        let meta: HashMap<String, String> = [
+            (
+                crate::model::params::CONFIG_KEY.to_string(),
+                self.config.model.to_json(),
+            ),
+            (META_STEP.to_string(), self.adam.step.to_string()),
+            (
+                META_TRAIN.to_string(),
+                serde_json::to_string(&self.config).expect("serializes"),
+            ),
+            ("centers_ready".to_string(), self.centers_ready.to_string()),
+        ]
+        .into();
+        let bytes =
+            safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), Some(meta))
+                .map_err(|e| Error::InvalidInput(format!("cannot serialize a checkpoint: {e}")))?;
+        crate::io::write_atomic(path, &bytes)
+    }
+
+    /// Restores a checkpoint written by [`Trainer::save_checkpoint`].
+    pub fn load_checkpoint(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let bad = |m: String| Error::InvalidInput(format!("checkpoint {}: {m}", path.display()));
+        let (_, meta) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
+        let meta = meta.metadata().clone().unwrap_or_default();
+        let config: TrainConfig = serde_json::from_str(
+            meta.get(META_TRAIN)
+                .ok_or_else(|| bad("no training config".into()))?,
+        )
+        .map_err(|e| bad(e.to_string()))?;
+        let step: usize = meta
+            .get(META_STEP)
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| bad("no step".into()))?;
+        let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+            .map_err(|e| bad(e.to_string()))?;
+        let mut t = Self::new(config)?;
+        for (name, var) in t.params.vars() {
+            var.set(
+                map.get(&name)
+                    .ok_or_else(|| bad(format!("no tensor {name}")))?,
+            )?;
+        }
+        for (k, (name, _)) in t.adam.vars.iter().enumerate() {
+            t.adam.first[k] = map
+                .get(&format!("adam.m.{name}"))
+                .ok_or_else(|| bad(format!("no Adam state of {name}")))?
+                .clone();
+            t.adam.second[k] = map
+                .get(&format!("adam.v.{name}"))
+                .ok_or_else(|| bad(format!("no Adam state of {name}")))?
+                .clone();
+        }
+        t.adam.step = step;
+        t.centers_ready = meta.get("centers_ready").is_some_and(|v| v == "true");
+        Ok(t)
+    }
+
+    /// The current model as an inference matcher.
+    pub fn matcher(&self) -> Result<crate::Matcher> {
+        let tensors: HashMap<String, Tensor> = self
+            .params
+            .tensors()
+            .into_iter()
+            .map(|(n, t)| (n, t.detach()))
+            .collect();
+        let (net, params) = Params::from_tensors(tensors, false, &Device::Cpu, |vb| {
+            MatcherNet::new(&self.config.model, vb)
+        })?;
+        Ok(crate::Matcher::assemble(net, params))
+    }
+}
+
+/// Runs (or resumes) training until `config.steps`: checkpoints to `run/checkpoint.safetensors`
+/// every `checkpoint_seconds` and at the end, appends to `run/log.csv`, saves
+/// `run/model.safetensors` at the end. `progress(step, total, loss)` after each step.
+pub fn train(
+    config: TrainConfig,
+    train_pairs: &[CachedPair],
+    val_pairs: &[CachedPair],
+    run: &Path,
+    resume: bool,
+    mut progress: impl FnMut(usize, usize, f64),
+) -> Result<Trainer> {
+    if train_pairs.is_empty() {
+        return Err(Error::InvalidInput(
+            "the training cache holds no pairs".into(),
+        ));
+    }
+    std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
+    let ckpt: PathBuf = run.join("checkpoint.safetensors");
+    let mut t = if resume && ckpt.exists() {
+        // The run continues with its own settings; only the step budget may be extended.
+        let mut t = Trainer::load_checkpoint(&ckpt)?;
+        t.config.steps = config.steps;
+        t
+    } else {
+        Trainer::new(config)?
+    };
+    let log = run.join("log.csv");
+    let mut rows = read_log(&log, t.adam.step);
+    let mut last_ckpt = Instant::now();
+    while t.adam.step < t.config.steps {
+        let step = t.adam.step;
+        let idx = batch_indices(train_pairs.len(), t.config.batch, t.config.seed, step);
+        let lr = t.lr_at(step);
+        let l = t.step(train_pairs, &idx)?;
+        let mut row = format!("{},{l:.6},{lr:.3e},,", step + 1);
+        if t.config.val_every > 0 && (step + 1) % t.config.val_every == 0 && !val_pairs.is_empty() {
+            let (p, r) = t.validate(val_pairs)?;
+            row = format!("{},{l:.6},{lr:.3e},{p:.4},{r:.4}", step + 1);
+        }
+        rows.push(row);
+        progress(t.adam.step, t.config.steps, l);
+        if last_ckpt.elapsed().as_secs_f64() >= t.config.checkpoint_seconds
+            || t.adam.step == t.config.steps
+        {
+            t.save_checkpoint(&ckpt)?;
+            let csv = format!(
+                "step,loss,lr,val_precision,val_recall\n{}\n",
+                rows.join("\n")
+            );
+            crate::io::write_atomic(&log, csv.as_bytes())?;
+            last_ckpt = Instant::now();
+        }
+    }
+    t.matcher()?.save(run.join("model.safetensors"), false)?;
+    Ok(t)
+}
+
+/// Rows of an existing log up to `step` (those after the checkpoint are dropped on resume).
+fn read_log(path: &Path, step: usize) -> Vec<String> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .skip(1)
+        .filter(|l| {
+            l.split(',')
+                .next()
+                .and_then(|s| s.parse::<usize>().ok())
+                .is_some_and(|s| s <= step)
+        })
+        .map(str::to_string)
+        .collect()
+}
