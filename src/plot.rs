@@ -104,3 +104,82 @@ pub fn plot_bench(rows: &[BenchRow], path: &Path) -> Result<()> {
     }
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
+
+/// Training curves from the trainer's `log.csv` text: loss, and validation precision and
+/// recall (right panel), against the step.
+pub fn plot_training(csv: &str, path: &Path) -> Result<()> {
+    register_font();
+    let mut loss = Vec::new();
+    let mut prec = Vec::new();
+    let mut rec = Vec::new();
+    for line in csv.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let Some(step) = f.first().and_then(|s| s.parse::<f64>().ok()) else {
+            continue;
+        };
+        if let Some(l) = f.get(1).and_then(|s| s.parse::<f64>().ok()) {
+            loss.push((step, l));
+        }
+        if let (Some(p), Some(r)) = (
+            f.get(3).and_then(|s| s.parse::<f64>().ok()),
+            f.get(4).and_then(|s| s.parse::<f64>().ok()),
+        ) {
+            prec.push((step, p));
+            rec.push((step, r));
+        }
+    }
+    if loss.is_empty() {
+        return Err(Error::InvalidInput("the training log has no rows".into()));
+    }
+    let tmp = path.with_extension("tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (1200, 450)).into_drawing_area();
+        root.fill(&WHITE).map_err(plot_err)?;
+        let panels = root.split_evenly((1, 2));
+        let xmax = loss.last().map_or(1.0, |p| p.0).max(1.0);
+        let ymax = loss.iter().map(|p| p.1).fold(0.0, f64::max).max(1e-3);
+        let mut c = ChartBuilder::on(&panels[0])
+            .caption("Training loss", ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..xmax, 0.0..ymax * 1.05)
+            .map_err(plot_err)?;
+        c.configure_mesh()
+            .x_desc("step")
+            .y_desc("loss")
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(plot_err)?;
+        c.draw_series(LineSeries::new(loss, BLUE.stroke_width(2)))
+            .map_err(plot_err)?;
+        let mut c = ChartBuilder::on(&panels[1])
+            .caption("Validation", ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..xmax, 0.0..1.0)
+            .map_err(plot_err)?;
+        c.configure_mesh()
+            .x_desc("step")
+            .label_style(("sans-serif", 13))
+            .draw()
+            .map_err(plot_err)?;
+        c.draw_series(LineSeries::new(prec, RED.stroke_width(2)))
+            .map_err(plot_err)?
+            .label("precision")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(2)));
+        c.draw_series(LineSeries::new(rec, GREEN.stroke_width(2)))
+            .map_err(plot_err)?
+            .label("recall")
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GREEN.stroke_width(2)));
+        c.configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 13))
+            .draw()
+            .map_err(plot_err)?;
+        root.present().map_err(plot_err)?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}

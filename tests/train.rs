@@ -262,6 +262,8 @@ fn resumed_training_reproduces_the_uninterrupted_run() {
             .is_some_and(|v| !v.is_empty())
     );
     assert!(clustergnn::Matcher::from_file(dir.join("a/model.safetensors")).is_ok());
+    let png = image::open(dir.join("b/curves.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (1200, 450));
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -298,7 +298,8 @@ impl Trainer {
 }
 
 /// Runs (or resumes) training until `config.steps`: checkpoints to `run/checkpoint.safetensors`
-/// every `checkpoint_seconds` and at the end, appends to `run/log.csv`, saves
+/// every `checkpoint_seconds` and at the end, appends to `run/log.csv` (drawn in
+/// `run/curves.png`), saves
 /// `run/model.safetensors` at the end. `progress(step, total, loss)` after each step.
 pub fn train(
     config: TrainConfig,
@@ -347,6 +348,7 @@ pub fn train(
                 rows.join("\n")
             );
             crate::io::write_atomic(&log, csv.as_bytes())?;
+            crate::plot::plot_training(&csv, &run.join("curves.png"))?;
             last_ckpt = Instant::now();
         }
     }
