@@ -18,9 +18,9 @@
 use rayon::prelude::*;
 
 /// Query rows per work item.
-pub const TILE_Q: usize = 64;
+pub const TILE_Q: usize = 128;
 /// Keys per score block.
-pub const TILE_K: usize = 256;
+pub const TILE_K: usize = 512;
 
 /// Queries `q_start..q_start + q_len` attend to keys `k_start..k_start + k_len`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -636,14 +636,19 @@ pub fn fast_exp(x: f32) -> f32 {
     const LN2_LO: f32 = 1.428_606_8e-6;
     let underflow = if x < -87.0 { 0.0 } else { 1.0 };
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E).round();
+    // Round to nearest by the 1.5 * 2^23 trick: vectorizes, unlike f32::round.
+    const MAGIC: f32 = 12_582_912.0;
+    let shifted = x * LOG2E + MAGIC;
+    let n = shifted - MAGIC;
+    // The integer n sits in the low mantissa bits of `shifted` (no saturating float cast).
+    let n_int = shifted.to_bits().wrapping_sub(0x4B40_0000);
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (0.166_666_67
                     + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
-    let bits = ((n as i32 + 127) as u32) << 23;
+    let bits = n_int.wrapping_add(127) << 23;
     p * f32::from_bits(bits) * underflow
 }
 
