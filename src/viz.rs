@@ -1,5 +1,6 @@
 //! Pictures of matches: both images side by side, a line per match coloured by confidence
-//! (green for low to red for high, as in the paper's figure 1), counts written on top.
+//! (green for the lowest to red for the highest confidence of the pair, as in the paper's
+//! figure 1), counts written on top.
 
 use std::path::Path;
 
@@ -43,7 +44,12 @@ pub fn draw_matches(
     {
         let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
         let pairs = m.pairs();
+        // Colours span the confidences present (nearest-neighbour similarities sit near 1).
+        let lo = pairs.iter().map(|p| p.2).fold(f32::INFINITY, f32::min);
+        let hi = pairs.iter().map(|p| p.2).fold(f32::NEG_INFINITY, f32::max);
+        let span = if hi > lo { hi - lo } else { 1.0 };
         for &(i, j, c) in &pairs {
+            let c = if hi > lo { (c - lo) / span } else { 1.0 };
             let a = f0.keypoints[i];
             let b = f1.keypoints[j];
             let p0 = (a[0].round() as i32, a[1].round() as i32);
