@@ -95,6 +95,12 @@ fn user_errors_are_messages_with_exit_code_1() {
         "not a safetensors file",
     );
     fails_with(&["match", a, a, "--matcher", "nope"], 1, "unknown matcher");
+    // An output that cannot be written is a user error naming the path.
+    fails_with(
+        &["match", a, a, "--out", "/nonexistent-dir/m.json"],
+        1,
+        "/nonexistent-dir/m.json",
+    );
     let pairs = dir.join("pairs.txt");
     std::fs::write(&pairs, "a.png b.png 1 0 0\n").unwrap();
     fails_with(
