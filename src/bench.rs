@@ -178,6 +178,19 @@ pub fn head_name(h: HeadKind) -> String {
     }
 }
 
+/// A (rows, cols) tensor of standard normal values drawn from a seeded generator.
+fn seeded_normal(rows: usize, cols: usize, seed: u64) -> Result<candle_core::Tensor> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let data: Vec<f32> = (0..rows * cols)
+        .map(|_| rand_distr::Distribution::<f32>::sample(&rand_distr::StandardNormal, &mut rng))
+        .collect();
+    Ok(candle_core::Tensor::from_vec(
+        data,
+        (rows, cols),
+        &candle_core::Device::Cpu,
+    )?)
+}
+
 /// Times one cluster-attention layer's attention (q, k, v given) on `tokens` tokens with
 /// `clusters` clusters, either balanced (round-robin assignment) or skewed: a fraction `skew`
 /// of the queries and keys in cluster 0, the rest spread evenly. Returns the median in ms.
@@ -199,25 +212,23 @@ pub fn time_cluster_attention(
         cluster::ClusterLayer::new(dim, 4, clusters, vb)
     })?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let x = candle_core::Tensor::randn(0f32, 1., (tokens, dim), &dev)?;
+    let x = seeded_normal(tokens, dim, seed)?;
     let big = (skew * tokens as f64) as usize;
     let mut assignment: Vec<u32> = (0..tokens)
         .map(|i| {
-            if i < big {
+            if skew == 0.0 {
+                i % clusters
+            } else if i < big || clusters == 1 {
                 0
-            } else if clusters > 1 {
-                1 + (i % (clusters - 1)) as u32
             } else {
-                0
+                1 + i % (clusters - 1)
             }
         })
+        .map(|c| c as u32)
         .collect();
     // Shuffle so that cluster membership is not contiguous in token order.
     for i in (1..tokens).rev() {
         assignment.swap(i, rng.gen_range(0..=i));
-    }
-    if skew == 0.0 {
-        assignment = (0..tokens).map(|i| (i % clusters) as u32).collect();
     }
     let attn = &layer.layer.attn;
     use candle_core::Module;
@@ -251,7 +262,7 @@ pub fn time_layer(
     let (layer, params) = crate::model::params::Params::init(seed, backward, &dev, |vb| {
         AttentionalLayer::new(256, 4, vb)
     })?;
-    let x = candle_core::Tensor::randn(0f32, 1., (tokens, 256), &dev)?;
+    let x = seeded_normal(tokens, 256, seed)?;
     let x = if backward {
         candle_core::Var::from_tensor(&x)?.as_tensor().clone()
     } else {
