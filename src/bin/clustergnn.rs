@@ -297,12 +297,7 @@ fn eval_cmd(
         force,
     };
     let matcher = PairMatcher::from_name(&m.matcher, m.ratio)?;
-    let bar = indicatif::ProgressBar::new(0).with_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} pairs, {elapsed} elapsed, {eta} left",
-        )
-        .expect("valid template"),
-    );
+    let bar = progress_bar(0, "pairs");
     let summary = eval::run(&opts, &matcher, |done, total| {
         bar.set_length(total as u64);
         bar.set_position(done as u64);
@@ -359,6 +354,13 @@ struct BenchArgs {
     /// Clusters of the skew measurement.
     #[arg(long, default_value_t = 64)]
     skew_clusters: usize,
+}
+
+/// A progress bar counting `unit` (e.g. "pairs"), with elapsed and remaining time.
+fn progress_bar(len: u64, unit: &str) -> indicatif::ProgressBar {
+    let template = format!("{{bar:40}} {{pos}}/{{len}} {unit}, {{elapsed}} elapsed, {{eta}} left");
+    indicatif::ProgressBar::new(len)
+        .with_style(indicatif::ProgressStyle::with_template(&template).expect("valid template"))
 }
 
 fn parse_list(s: &str) -> Result<Vec<usize>> {
@@ -505,12 +507,7 @@ fn run(cli: Cli) -> Result<()> {
                 shard,
             };
             let matcher = PairMatcher::from_name(&m.matcher, m.ratio)?;
-            let bar = indicatif::ProgressBar::new(0).with_style(
-                indicatif::ProgressStyle::with_template(
-                    "{bar:40} {pos}/{len} pairs, {elapsed} elapsed, {eta} left",
-                )
-                .expect("valid template"),
-            );
+            let bar = progress_bar(0, "pairs");
             let (done, skipped) = collection::match_collection(&opts, &matcher, |d, t| {
                 bar.set_length(t as u64);
                 bar.set_position(d as u64);
@@ -569,12 +566,7 @@ fn run(cli: Cli) -> Result<()> {
                 seed,
                 val_every: 10,
             };
-            let bar = indicatif::ProgressBar::new(0).with_style(
-                indicatif::ProgressStyle::with_template(
-                    "{bar:40} {pos}/{len} photos, {elapsed} elapsed, {eta} left",
-                )
-                .expect("valid template"),
-            );
+            let bar = progress_bar(0, "photos");
             let (written, skipped) = clustergnn::train::cache::prepare(&opts, |d, t| {
                 bar.set_length(t as u64);
                 bar.set_position(d as u64);
@@ -617,12 +609,7 @@ fn run(cli: Cli) -> Result<()> {
                 val_every,
                 checkpoint_seconds,
             };
-            let bar = indicatif::ProgressBar::new(steps as u64).with_style(
-                indicatif::ProgressStyle::with_template(
-                    "{bar:40} {pos}/{len} steps, loss {msg}, {elapsed} elapsed, {eta} left",
-                )
-                .expect("valid template"),
-            );
+            let bar = progress_bar(steps as u64, "steps, loss {msg}");
             trainer::train(cfg, &train_pairs, &val_pairs, &out, resume, |s, _, l| {
                 bar.set_position(s as u64);
                 bar.set_message(format!("{l:.3}"));
