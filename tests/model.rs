@@ -6,31 +6,16 @@ use candle_core::{DType, Device, Tensor, Var};
 use clustergnn::model::AttentionKind;
 use clustergnn::model::attention::{AttentionMode, attend_chunked};
 use clustergnn::model::cluster::{self, ClusterLayer};
+use clustergnn::model::ops::max_abs_diff;
 use clustergnn::model::params::Params;
 use clustergnn::model::{FeatureTensors, MatcherNet};
 use clustergnn::{Error, Features, Matcher};
 use common::{random_features, tiny_config};
 
 fn max_rel_diff(a: &Tensor, b: &Tensor) -> f32 {
-    let a = a.to_dtype(DType::F32).unwrap();
-    let b = b.to_dtype(DType::F32).unwrap();
-    let d = (&a - &b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
-    let s = a
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
-        .max(1e-6);
-    d / s
+    let zero = a.zeros_like().unwrap();
+    let scale = max_abs_diff(a, &zero).unwrap().max(1e-6);
+    max_abs_diff(a, b).unwrap() / scale
 }
 
 fn cluster_layer(dim: usize, heads: usize, clusters: usize, seed: u64) -> ClusterLayer {
@@ -368,27 +353,11 @@ fn outputs_are_deterministic() {
     let f1 = random_features(22, 16, 4);
     let t0 = f0.to_tensors(&Device::Cpu).unwrap();
     let t1 = f1.to_tensors(&Device::Cpu).unwrap();
-    let la = a
-        .net()
-        .forward(&t0, &t1, false)
-        .unwrap()
-        .log_assignment
-        .to_vec2::<f32>()
-        .unwrap();
-    let lb = b
-        .net()
-        .forward(&t0, &t1, false)
-        .unwrap()
-        .log_assignment
-        .to_vec2::<f32>()
-        .unwrap();
-    let lc = c
-        .net()
-        .forward(&t0, &t1, false)
-        .unwrap()
-        .log_assignment
-        .to_vec2::<f32>()
-        .unwrap();
+    let run = |m: &Matcher| {
+        let out = m.net().forward(&t0, &t1, false).unwrap();
+        out.log_assignment.to_vec2::<f32>().unwrap()
+    };
+    let (la, lb, lc) = (run(&a), run(&b), run(&c));
     assert_eq!(la, lb);
     assert_ne!(la, lc);
 }
@@ -590,22 +559,8 @@ fn fused_backward_equals_autograd_of_the_plain_reference() {
             let a = gf.get(var.as_tensor()).unwrap();
             let b = gp.get(var.as_tensor()).unwrap();
             // Relative to the gradient's scale (1x1 has dq = 0 up to rounding).
-            let scale = b
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap()
-                .max(1e-2);
-            let diff = (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let scale = max_abs_diff(b, &b.zeros_like().unwrap()).unwrap().max(1e-2);
+            let diff = max_abs_diff(a, b).unwrap();
             assert!(diff / scale < 1e-3, "{n}x{m} d{name}: {diff} of {scale}");
         }
     }

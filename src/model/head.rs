@@ -163,6 +163,7 @@ pub fn mutual_from_argmax(max0: &[f32], idx0: &[u32], idx1: &[u32], threshold: f
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::ops::max_abs_diff;
     use candle_core::Device;
 
     #[test]
@@ -215,23 +216,10 @@ mod tests {
         let sv = candle_core::Var::from_tensor(&s).unwrap();
         let aug_fast = with_dustbin(&s, &bin).unwrap();
         let aug_slow = with_dustbin(sv.as_tensor(), &bin).unwrap();
-        let d = (&aug_fast - &aug_slow)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap();
-        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0);
+        assert_eq!(max_abs_diff(&aug_fast, &aug_slow).unwrap(), 0.0);
         let fast = dual_softmax(&aug_fast).unwrap();
         let slow = dual_softmax(&aug_slow).unwrap();
-        let d = (fast - slow)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(&fast, &slow).unwrap();
         assert!(d < 1e-4, "{d}");
     }
 
@@ -244,14 +232,7 @@ mod tests {
         // A variable takes the differentiable tensor path.
         let var = candle_core::Var::from_tensor(&aug).unwrap();
         let slow = log_sinkhorn(var.as_tensor(), 20).unwrap();
-        let d = (fast - slow)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(&fast, &slow).unwrap();
         assert!(d < 1e-3, "{d}");
     }
 

@@ -41,6 +41,13 @@ pub fn log_sum_exp_keepdim(x: &Tensor, dim: usize) -> Result<Tensor> {
     s.broadcast_add(&m)
 }
 
+/// Largest absolute element of `a - b` (both converted to f32): the comparison every reference
+/// check of the model makes.
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
+    let d = (a.to_dtype(candle_core::DType::F32)? - b.to_dtype(candle_core::DType::F32)?)?;
+    d.abs()?.max_all()?.to_scalar::<f32>()
+}
+
 /// Whether `t` can take an inference-only CPU kernel: f32 on the CPU, no gradient tracked.
 pub fn lean(t: &Tensor) -> bool {
     !t.track_op() && t.device().is_cpu() && t.dtype() == candle_core::DType::F32
@@ -80,27 +87,13 @@ mod tests {
         let v = Var::from_tensor(&x).unwrap();
         let a = softmax_last(&x).unwrap();
         let b = softmax_last(v.as_tensor()).unwrap();
-        let d = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(&a, &b).unwrap();
         assert!(d < 1e-6);
         let g = Tensor::randn(1f32, 0.1, 9, &dev).unwrap();
         let bb = Tensor::randn(0f32, 0.1, 9, &dev).unwrap();
         let a = layer_norm(&x, &g, &bb).unwrap();
         let b = layer_norm(v.as_tensor(), &g, &bb).unwrap();
-        let d = (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(&a, &b).unwrap();
         assert!(d < 1e-4, "{d}");
         // log_softmax rows are log-probabilities.
         let l = log_softmax(&x, 1).unwrap().exp().unwrap().sum(1).unwrap();
