@@ -61,6 +61,28 @@ impl Features {
         self.keypoints.is_empty()
     }
 
+    /// The `n` keypoints of highest score (ties by index), in their original order; all of
+    /// them when there are at most `n`.
+    pub fn strongest(&self, n: usize) -> Features {
+        if self.len() <= n {
+            return self.clone();
+        }
+        let mut order: Vec<usize> = (0..self.len()).collect();
+        order.sort_by(|&a, &b| self.scores[b].total_cmp(&self.scores[a]).then(a.cmp(&b)));
+        let mut keep = order[..n].to_vec();
+        keep.sort_unstable();
+        Features {
+            keypoints: keep.iter().map(|&i| self.keypoints[i]).collect(),
+            scores: keep.iter().map(|&i| self.scores[i]).collect(),
+            descriptors: keep
+                .iter()
+                .flat_map(|&i| self.descriptor(i).iter().copied())
+                .collect(),
+            descriptor_dim: self.descriptor_dim,
+            image_size: self.image_size,
+        }
+    }
+
     /// Descriptor of keypoint `i`.
     pub fn descriptor(&self, i: usize) -> &[f32] {
         &self.descriptors[i * self.descriptor_dim..(i + 1) * self.descriptor_dim]
@@ -247,5 +269,28 @@ impl Matcher {
             &out.log_assignment,
             self.threshold,
         )?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Features;
+
+    #[test]
+    fn strongest_keeps_the_top_scores_in_order() {
+        let f = Features {
+            keypoints: vec![[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [3.0, 3.0]],
+            scores: vec![0.5, 0.9, 0.1, 0.9],
+            descriptors: vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0],
+            descriptor_dim: 2,
+            image_size: (10, 10),
+        };
+        let s = f.strongest(2);
+        assert_eq!(s.keypoints, vec![[1.0, 1.0], [3.0, 3.0]]);
+        assert_eq!(s.descriptors, vec![2.0, 3.0, 6.0, 7.0]);
+        assert_eq!(s.scores, vec![0.9, 0.9]);
+        let s = f.strongest(3);
+        assert_eq!(s.keypoints, vec![[0.0, 0.0], [1.0, 1.0], [3.0, 3.0]]);
+        assert_eq!(f.strongest(10), f);
     }
 }

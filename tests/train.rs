@@ -218,6 +218,7 @@ fn resumed_training_reproduces_the_uninterrupted_run() {
         seed: 3,
         val_every: 2,
         checkpoint_seconds: 0.0,
+        max_keypoints: 50,
     };
     let a = trainer::train(config(4), &train, &val, &dir.join("a"), false, |_, _, _| {}).unwrap();
     trainer::train(config(2), &train, &val, &dir.join("b"), false, |_, _, _| {}).unwrap();

@@ -130,6 +130,9 @@ enum Cmd {
         checkpoint_seconds: f64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Train on each view's this many strongest keypoints (0: all the cache holds).
+        #[arg(long, default_value_t = 0)]
+        max_keypoints: usize,
         #[arg(long)]
         resume: bool,
     },
@@ -587,6 +590,7 @@ fn run(cli: Cli) -> Result<()> {
             val_every,
             checkpoint_seconds,
             seed,
+            max_keypoints,
             resume,
         } => {
             use clustergnn::train::{cache as tcache, trainer};
@@ -608,6 +612,7 @@ fn run(cli: Cli) -> Result<()> {
                 seed,
                 val_every,
                 checkpoint_seconds,
+                max_keypoints,
             };
             let bar = progress_bar(steps as u64, "steps, loss {msg}");
             trainer::train(cfg, &train_pairs, &val_pairs, &out, resume, |s, _, l| {

@@ -5,6 +5,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
+use rayon::prelude::*;
 
 use crate::Features;
 use crate::data::synthetic::{self, HomographyRanges};
@@ -64,21 +65,25 @@ pub fn prepare(
             continue;
         }
         let photo = features::load_gray(&o.images.join(name))?;
-        let mut pairs = Vec::new();
-        for k in 0..o.pairs_per_image {
-            let p = synthetic::make_pair(
-                &photo,
-                o.size.0,
-                o.size.1,
-                &HomographyRanges::default(),
-                pair_seed(o.seed, i, k),
-            );
-            pairs.push(CachedPair {
-                f0: sift::extract(&p.view0, &o.sift)?,
-                f1: sift::extract(&p.view1, &o.sift)?,
-                h: p.h,
-            });
-        }
+        // Pairs of one photo in parallel; each has its own seed, so the order of work does not
+        // change the result.
+        let pairs = (0..o.pairs_per_image)
+            .into_par_iter()
+            .map(|k| {
+                let p = synthetic::make_pair(
+                    &photo,
+                    o.size.0,
+                    o.size.1,
+                    &HomographyRanges::default(),
+                    pair_seed(o.seed, i, k),
+                );
+                Ok(CachedPair {
+                    f0: sift::extract(&p.view0, &o.sift)?,
+                    f1: sift::extract(&p.view1, &o.sift)?,
+                    h: p.h,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
         std::fs::create_dir_all(path.parent().expect("has a parent"))
             .map_err(|e| Error::io(&path, e))?;
         write_shard(&path, &pairs, name)?;

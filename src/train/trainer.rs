@@ -19,8 +19,10 @@ use serde::{Deserialize, Serialize};
 use super::adam::Adam;
 use super::cache::CachedPair;
 use super::loss;
+use crate::Features;
 use crate::data::labels;
 use crate::error::{Error, Result};
+use crate::geometry::Mat3;
 use crate::model::cluster::ema_update;
 use crate::model::params::Params;
 use crate::model::{ModelConfig, head, matcher::MatcherNet};
@@ -41,6 +43,9 @@ pub struct TrainConfig {
     pub val_every: usize,
     /// Checkpoint at least this often, in seconds.
     pub checkpoint_seconds: f64,
+    /// Each view keeps its this many strongest keypoints (0: all of the cache's).
+    #[serde(default)]
+    pub max_keypoints: usize,
 }
 
 /// One row of the CSV log.
@@ -125,13 +130,25 @@ impl Trainer {
             .powf(step as f64 / c.lr_decay_steps.max(1) as f64)
     }
 
+    /// The features of a cached pair as this run trains on them.
+    fn views(&self, p: &CachedPair) -> (Features, Features) {
+        match self.config.max_keypoints {
+            0 => (p.f0.clone(), p.f1.clone()),
+            n => (p.f0.strongest(n), p.f1.strongest(n)),
+        }
+    }
+
     /// One optimization step on `pairs[idx]`; returns the mean loss.
     pub fn step(&mut self, pairs: &[CachedPair], idx: &[usize]) -> Result<f64> {
         let dev = Device::Cpu;
-        let usable: Vec<&CachedPair> = idx
+        let usable: Vec<(Features, Features, Mat3)> = idx
             .iter()
             .map(|&i| &pairs[i])
             .filter(|p| !p.f0.is_empty() && !p.f1.is_empty())
+            .map(|p| {
+                let (f0, f1) = self.views(p);
+                (f0, f1, p.h)
+            })
             .collect();
         if usable.is_empty() {
             self.adam.step += 1;
@@ -139,11 +156,11 @@ impl Trainer {
         }
         if !self.centers_ready {
             // k-means initialization from the first batch's first pair (paper: k-means init).
-            let p = usable[0];
+            let (f0, f1, _) = &usable[0];
             let mut fitted = self.net.clone();
             fitted.fit_centers(
-                &p.f0.to_tensors(&dev)?,
-                &p.f1.to_tensors(&dev)?,
+                &f0.to_tensors(&dev)?,
+                &f1.to_tensors(&dev)?,
                 10,
                 self.config.seed,
             )?;
@@ -155,10 +172,10 @@ impl Trainer {
         self.adam.lr = self.lr_at(self.adam.step);
         let mut total = Tensor::zeros((), DType::F32, &dev)?;
         let mut traces = Vec::new();
-        for p in &usable {
-            let (t0, t1) = (p.f0.to_tensors(&dev)?, p.f1.to_tensors(&dev)?);
+        for (f0, f1, h) in &usable {
+            let (t0, t1) = (f0.to_tensors(&dev)?, f1.to_tensors(&dev)?);
             let out = self.net.forward(&t0, &t1, true)?;
-            let l = labels::label(&p.f0.keypoints, &p.f1.keypoints, &p.h);
+            let l = labels::label(&f0.keypoints, &f1.keypoints, h);
             total = (total + loss::total_loss(&self.net, &out, &l)?)?;
             traces.push(out.traces);
         }
@@ -195,14 +212,15 @@ impl Trainer {
             .iter()
             .filter(|p| !p.f0.is_empty() && !p.f1.is_empty())
         {
+            let (f0, f1) = self.views(p);
             let out = self
                 .net
-                .forward(&p.f0.to_tensors(&dev)?, &p.f1.to_tensors(&dev)?, false)?;
+                .forward(&f0.to_tensors(&dev)?, &f1.to_tensors(&dev)?, false)?;
             let m = head::mutual_matches(
                 &out.log_assignment.detach(),
                 self.config.model.match_threshold,
             )?;
-            let l = labels::label(&p.f0.keypoints, &p.f1.keypoints, &p.h);
+            let l = labels::label(&f0.keypoints, &f1.keypoints, &p.h);
             let gt: std::collections::HashSet<(usize, usize)> = l.matches.iter().copied().collect();
             truth += gt.len();
             for (i, j, _) in m.pairs() {
