@@ -4,7 +4,8 @@
 #
 #   scripts/colmap_e2e.sh [IMAGES_DIR] [WORK_DIR] [MATCHER]
 #
-# Defaults: the 11 openmvg-sceaux photos of ../shared/data/train-images, /tmp/colmap-e2e, nn.
+# Defaults: the 11 openmvg-sceaux photos of ../shared/data/train-images, /tmp/colmap-e2e, nn
+# (or clustergnn-sift, the shipped model, trained on synthetic warps of these same photos).
 # Installs colmap (Debian package, 3.8) when missing. Prints registered images, 3-D points and
 # mean reprojection error of both reconstructions (from `colmap model_analyzer`).
 set -euo pipefail
@@ -20,7 +21,8 @@ BIN=target/release/clustergnn
 export QT_QPA_PLATFORM=offscreen
 
 # Ours: features + matches, exported with our two-view geometries, then the mapper.
-$BIN match-pairs --images "$WORK/images" --exhaustive --matcher "$MATCHER" --ratio 0.8 --out "$WORK/ours"
+RATIO=(); [ "$MATCHER" = nn ] && RATIO=(--ratio 0.8)
+$BIN match-pairs --images "$WORK/images" --exhaustive --matcher "$MATCHER" "${RATIO[@]}" --out "$WORK/ours"
 $BIN export-colmap --images "$WORK/images" --matches "$WORK/ours" --database "$WORK/ours.db" --two-view-geometries --overwrite
 mkdir -p "$WORK/ours-sparse"
 colmap mapper --database_path "$WORK/ours.db" --image_path "$WORK/images" --output_path "$WORK/ours-sparse" > "$WORK/ours-mapper.log" 2>&1

@@ -137,6 +137,16 @@ impl Features {
     }
 }
 
+/// Name of the trained model that ships inside the library (`models/clustergnn-sift.safetensors`,
+/// see `models/MODEL.md`): `clustergnn-small` trained on SIFT features of synthetic homography
+/// pairs. [`Matcher::builtin`] loads it; the command line uses it when no model is named.
+pub const BUILTIN_MODEL: &str = "clustergnn-sift";
+
+static BUILTIN_WEIGHTS: &[u8] = include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/models/clustergnn-sift.safetensors"
+));
+
 /// A ready-to-use learned matcher: network, weights and match threshold.
 #[derive(Clone)]
 pub struct Matcher {
@@ -157,6 +167,11 @@ impl Matcher {
         let (net, params) =
             Params::init(seed, false, &Device::Cpu, |vb| MatcherNet::new(config, vb))?;
         Ok(Self::assemble(net, params))
+    }
+
+    /// The shipped default model, [`BUILTIN_MODEL`], embedded in the library: needs no file.
+    pub fn builtin() -> Result<Self> {
+        Self::from_bytes(BUILTIN_WEIGHTS, format!("built-in model {BUILTIN_MODEL}"))
     }
 
     /// Loads a weights file written by [`Matcher::save`] (the configuration is in the file).
@@ -262,13 +277,9 @@ impl Matcher {
             return Ok(Matches::empty(f0.len(), f1.len()));
         }
         let dev = self.net.device();
-        let out = self
+        Ok(self
             .net
-            .forward(&f0.to_tensors(dev)?, &f1.to_tensors(dev)?, false)?;
-        Ok(model::head::mutual_matches(
-            &out.log_assignment,
-            self.threshold,
-        )?)
+            .match_pair(&f0.to_tensors(dev)?, &f1.to_tensors(dev)?, self.threshold)?)
     }
 }
 

@@ -25,18 +25,34 @@ fn pair(dir: &std::path::Path) -> (PathBuf, PathBuf) {
     (a, b)
 }
 
+/// Fraction of the JSON's matches that `h` maps to within `px` pixels.
+fn fraction_correct(json: &serde_json::Value, h: &[[f64; 3]; 3], px: f64) -> f64 {
+    let point = |v: &serde_json::Value, i: u64| {
+        let p = &v[i as usize];
+        (p[0].as_f64().unwrap(), p[1].as_f64().unwrap())
+    };
+    let matches = json["matches"].as_array().unwrap();
+    let good = matches
+        .iter()
+        .filter(|m| {
+            let (x, y) = point(&json["keypoints0"], m[0].as_u64().unwrap());
+            let (u, v) = point(&json["keypoints1"], m[1].as_u64().unwrap());
+            let w = h[2][0] * x + h[2][1] * y + h[2][2];
+            let px_ = (h[0][0] * x + h[0][1] * y + h[0][2]) / w;
+            let py_ = (h[1][0] * x + h[1][1] * y + h[1][2]) / w;
+            (px_ - u).hypot(py_ - v) < px
+        })
+        .count();
+    good as f64 / matches.len().max(1) as f64
+}
+
 #[test]
-fn match_writes_json_and_picture() {
+fn match_with_the_shipped_model_writes_correct_matches_and_a_picture() {
     let dir = workdir("match");
     let (a, b) = pair(&dir);
+    // No matcher named: the built-in trained model.
     let out = bin()
-        .args([
-            "match",
-            a.to_str().unwrap(),
-            b.to_str().unwrap(),
-            "--ratio",
-            "0.8",
-        ])
+        .args(["match", a.to_str().unwrap(), b.to_str().unwrap()])
         .args([
             "--out",
             dir.join("m.json").to_str().unwrap(),
@@ -52,6 +68,7 @@ fn match_writes_json_and_picture() {
     );
     let summary = String::from_utf8_lossy(&out.stdout);
     assert!(summary.contains("matches"), "{summary}");
+    assert!(summary.contains("clustergnn-sift"), "{summary}");
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("m.json")).unwrap()).unwrap();
     let matches = json["matches"].as_array().unwrap();
@@ -63,6 +80,9 @@ fn match_writes_json_and_picture() {
             .iter()
             .all(|m| (m[0].as_u64().unwrap() as usize) < k0)
     );
+    // The trained model's matches agree with the homography that made the pair.
+    let correct = fraction_correct(&json, &test_homography(), 3.0);
+    assert!(correct > 0.8, "{correct} of the matches within 3 px");
     let png = image::open(dir.join("m.png")).unwrap();
     assert_eq!((png.width(), png.height()), (800, 300));
     // Not blank: the picture has coloured (match line) pixels.
@@ -95,6 +115,7 @@ fn user_errors_are_messages_with_exit_code_1() {
         "not a safetensors file",
     );
     fails_with(&["match", a, a, "--matcher", "nope"], 1, "unknown matcher");
+    fails_with(&["match", a, a, "--ratio", "0.8"], 1, "--ratio");
     // An output that cannot be written is a user error naming the path.
     fails_with(
         &["match", a, a, "--out", "/nonexistent-dir/m.json"],
@@ -150,6 +171,8 @@ fn eval_resumes_and_scores_a_known_homography() {
                 "eval",
                 "--dataset",
                 dir.join("pairs.txt").to_str().unwrap(),
+                "--matcher",
+                "nn",
                 "--ratio",
                 "0.8",
             ])
@@ -188,6 +211,8 @@ fn eval_resumes_and_scores_a_known_homography() {
             "eval",
             "--dataset",
             dir.join("pairs.txt").to_str().unwrap(),
+            "--matcher",
+            "nn",
             "--ratio",
             "0.8",
             "--force",

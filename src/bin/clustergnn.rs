@@ -34,9 +34,6 @@ enum Cmd {
         m: MatcherArgs,
         #[command(flatten)]
         f: FeatureArgs,
-        /// Minimum confidence of a model's match (default: the model's own).
-        #[arg(long)]
-        threshold: Option<f32>,
         /// Write keypoints, matches and scores (original pixels) as JSON here.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -201,13 +198,29 @@ enum Cmd {
 
 #[derive(clap::Args)]
 struct MatcherArgs {
-    /// `nn` (mutual nearest neighbour) or a weights file. No trained model ships yet, so `nn` is
-    /// the default until one does.
-    #[arg(long, default_value = "nn")]
+    /// `clustergnn-sift` (the shipped model), `nn` (mutual nearest neighbour) or a weights file.
+    #[arg(long, visible_alias = "model", default_value = clustergnn::BUILTIN_MODEL)]
     matcher: String,
     /// Lowe's ratio test for `nn` (e.g. 0.8).
     #[arg(long)]
     ratio: Option<f32>,
+    /// Minimum confidence of a model's match (default: the model's own).
+    #[arg(long)]
+    threshold: Option<f32>,
+}
+
+impl MatcherArgs {
+    fn build(&self) -> Result<PairMatcher> {
+        let mut matcher = PairMatcher::from_name(&self.matcher, self.ratio)?;
+        match (&mut matcher, self.threshold) {
+            (PairMatcher::Model(model), Some(t)) => model.set_threshold(t),
+            (PairMatcher::Nn { .. }, Some(_)) => {
+                bail!("--threshold is for a learned matcher; `nn` takes --ratio")
+            }
+            _ => {}
+        }
+        Ok(matcher)
+    }
 }
 
 #[derive(clap::Args)]
@@ -245,15 +258,11 @@ fn match_cmd(
     image1: PathBuf,
     m: MatcherArgs,
     f: FeatureArgs,
-    threshold: Option<f32>,
     out: Option<PathBuf>,
     viz: Option<PathBuf>,
 ) -> Result<()> {
     let opts = f.sift()?;
-    let mut matcher = PairMatcher::from_name(&m.matcher, m.ratio)?;
-    if let (PairMatcher::Model(model), Some(t)) = (&mut matcher, threshold) {
-        model.set_threshold(t);
-    }
+    let matcher = m.build()?;
     let img0 = clustergnn::features::load_gray(&image0)?;
     let img1 = clustergnn::features::load_gray(&image1)?;
     let t = Instant::now();
@@ -293,13 +302,14 @@ fn eval_cmd(
         pairs_file: dataset,
         out,
         sift: f.sift()?,
-        matcher_name: match m.ratio {
-            Some(r) => format!("{} (ratio {r})", m.matcher),
-            None => m.matcher.clone(),
+        matcher_name: match (m.ratio, m.threshold) {
+            (Some(r), _) => format!("{} (ratio {r})", m.matcher),
+            (_, Some(t)) => format!("{} (threshold {t})", m.matcher),
+            _ => m.matcher.clone(),
         },
         force,
     };
-    let matcher = PairMatcher::from_name(&m.matcher, m.ratio)?;
+    let matcher = m.build()?;
     let bar = progress_bar(0, "pairs");
     let summary = eval::run(&opts, &matcher, |done, total| {
         bar.set_length(total as u64);
@@ -471,10 +481,9 @@ fn run(cli: Cli) -> Result<()> {
             image1,
             m,
             f,
-            threshold,
             out,
             viz,
-        } => match_cmd(image0, image1, m, f, threshold, out, viz),
+        } => match_cmd(image0, image1, m, f, out, viz),
         Cmd::Eval {
             dataset,
             m,
@@ -509,7 +518,7 @@ fn run(cli: Cli) -> Result<()> {
                 sift: f.sift()?,
                 shard,
             };
-            let matcher = PairMatcher::from_name(&m.matcher, m.ratio)?;
+            let matcher = m.build()?;
             let bar = progress_bar(0, "pairs");
             let (done, skipped) = collection::match_collection(&opts, &matcher, |d, t| {
                 bar.set_length(t as u64);

@@ -25,17 +25,26 @@ pub enum PairMatcher {
 }
 
 impl PairMatcher {
-    /// `nn`, or a weights file.
+    /// `nn`, the built-in model ([`crate::BUILTIN_MODEL`]), or a weights file.
     pub fn from_name(name: &str, ratio: Option<f32>) -> Result<Self> {
         if name == "nn" {
             return Ok(PairMatcher::Nn { ratio });
+        }
+        if ratio.is_some() {
+            return Err(Error::InvalidInput(format!(
+                "--ratio is a test of the `nn` matcher; `{name}` does not take it"
+            )));
+        }
+        if name == crate::BUILTIN_MODEL {
+            return Ok(PairMatcher::Model(Box::new(Matcher::builtin()?)));
         }
         let p = Path::new(name);
         if p.exists() {
             return Ok(PairMatcher::Model(Box::new(Matcher::from_file(p)?)));
         }
         Err(Error::InvalidInput(format!(
-            "unknown matcher `{name}`: give `nn` or the path of a weights file (no trained model ships yet)"
+            "unknown matcher `{name}`: give `{}` (the shipped model), `nn`, or the path of a weights file",
+            crate::BUILTIN_MODEL
         )))
     }
 

@@ -15,6 +15,7 @@ use super::config::AttentionKind;
 use super::encoder::Mlp;
 use super::fused::{self, Segment};
 use super::ops;
+use super::ops::contiguous_f32;
 
 /// How one attention call runs: query chunks of the plain path, and the implementation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -69,17 +70,6 @@ struct FusedAttentionOp {
     lse: std::sync::Mutex<Option<Vec<f32>>>,
 }
 
-fn contiguous_f32<'a>(
-    s: &'a candle_core::CpuStorage,
-    l: &candle_core::Layout,
-) -> Result<&'a [f32]> {
-    let data = s.as_slice::<f32>()?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&data[a..b]),
-        None => candle_core::bail!("fused attention needs contiguous inputs"),
-    }
-}
-
 impl candle_core::CustomOp3 for FusedAttentionOp {
     fn name(&self) -> &'static str {
         "fused-attention"
@@ -100,9 +90,9 @@ impl candle_core::CustomOp3 for FusedAttentionOp {
             candle_core::bail!("fused attention: q, k, v shapes do not agree");
         }
         let (q, k, v) = (
-            contiguous_f32(s1, l1)?,
-            contiguous_f32(s2, l2)?,
-            contiguous_f32(s3, l3)?,
+            contiguous_f32(s1, l1, "fused attention")?,
+            contiguous_f32(s2, l2, "fused attention")?,
+            contiguous_f32(s3, l3, "fused attention")?,
         );
         let dh = d / self.heads;
         let (out, lse) = fused::attention_with_lse(q, k, v, nq, nk, self.heads, dh, &self.segments);

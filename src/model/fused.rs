@@ -652,6 +652,50 @@ pub fn fast_exp(x: f32) -> f32 {
     p * f32::from_bits(bits) * underflow
 }
 
+/// Backward of [`row_lse`] (`rows`) or [`col_lse`]: with `y` the log-sum-exps and `g` their
+/// gradient, `dz_ij = g_k exp(z_ij + off_l - y_k)` (k the reduced index's complement, l the
+/// offset's), and the offset's gradient is `dz` summed along the reduced dimension.
+pub fn lse_backward(
+    z: &[f32],
+    n: usize,
+    m: usize,
+    off: &[f32],
+    y: &[f32],
+    g: &[f32],
+    rows: bool,
+) -> (Vec<f32>, Vec<f32>) {
+    assert!(z.len() >= n * m);
+    let mut dz = vec![0f32; n * m];
+    dz.par_chunks_mut(m.max(1))
+        .enumerate()
+        .for_each(|(i, out)| {
+            let zi = &z[i * m..(i + 1) * m];
+            if rows {
+                for ((o, &x), &c) in out.iter_mut().zip(zi).zip(off) {
+                    *o = x + c - y[i];
+                }
+                exp_inplace(out);
+                out.iter_mut().for_each(|o| *o *= g[i]);
+            } else {
+                for ((o, &x), &yj) in out.iter_mut().zip(zi).zip(y) {
+                    *o = x + off[i] - yj;
+                }
+                exp_inplace(out);
+                out.iter_mut().zip(g).for_each(|(o, &gj)| *o *= gj);
+            }
+        });
+    let doff = if rows {
+        let mut d = vec![0f32; m];
+        for row in dz.chunks_exact(m.max(1)) {
+            d.iter_mut().zip(row).for_each(|(a, &b)| *a += b);
+        }
+        d
+    } else {
+        dz.chunks_exact(m.max(1)).map(|r| r.iter().sum()).collect()
+    };
+    (dz, doff)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

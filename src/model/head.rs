@@ -3,8 +3,9 @@
 
 use candle_core::{Result, Tensor};
 
+use super::config::HeadKind;
 use super::fused;
-use super::ops::{lean, log_softmax, log_sum_exp_keepdim, with_cpu_slice};
+use super::ops::{lean, log_softmax, offset_lse, with_cpu_slice};
 
 /// Score matrix (n, m) of final descriptors: `<f0_i, f1_j> / sqrt(d)`.
 pub fn scores(desc0: &Tensor, desc1: &Tensor) -> Result<Tensor> {
@@ -49,6 +50,17 @@ pub fn dual_softmax(augmented: &Tensor) -> Result<Tensor> {
     log_softmax(augmented, 1)? + log_softmax(augmented, 0)?
 }
 
+/// Log marginals of SuperGlue's Sinkhorn for n and m keypoints (each keypoint 1, the dustbins m
+/// and n, all divided by n + m) and the log normalization `-ln(n + m)`.
+fn sinkhorn_marginals(n: usize, m: usize) -> (Vec<f32>, Vec<f32>, f32) {
+    let norm = -((n + m) as f64).ln();
+    let mut mu = vec![norm as f32; n + 1];
+    mu[n] = ((m as f64).max(1e-9).ln() + norm) as f32;
+    let mut nu = vec![norm as f32; m + 1];
+    nu[m] = ((n as f64).max(1e-9).ln() + norm) as f32;
+    (mu, nu, norm as f32)
+}
+
 /// Log-space Sinkhorn of SuperGlue on the augmented matrix (n + 1, m + 1). The marginals are 1
 /// for every keypoint, m for the dustbin row and n for the dustbin column (normalized by n + m
 /// inside the iterations); the result is returned in the units where each keypoint's row or
@@ -57,11 +69,8 @@ pub fn log_sinkhorn(augmented: &Tensor, iterations: usize) -> Result<Tensor> {
     let (n1, m1) = augmented.dims2()?;
     let (n, m) = (n1 - 1, m1 - 1);
     let dev = augmented.device();
-    let norm = -((n + m) as f64).ln();
-    let mut mu = vec![norm as f32; n1];
-    mu[n] = ((m as f64).max(1e-9).ln() + norm) as f32;
-    let mut nu = vec![norm as f32; m1];
-    nu[m] = ((n as f64).max(1e-9).ln() + norm) as f32;
+    let (mu, nu, norm) = sinkhorn_marginals(n, m);
+    let norm = norm as f64;
     if lean(augmented) {
         // Inference: the streaming kernel, same iterations, no temporaries of the matrix size.
         let out = with_cpu_slice(augmented, |z| {
@@ -76,8 +85,8 @@ pub fn log_sinkhorn(augmented: &Tensor, iterations: usize) -> Result<Tensor> {
     let mut u = Tensor::zeros((n1, 1), augmented.dtype(), dev)?;
     let mut v = Tensor::zeros((1, m1), augmented.dtype(), dev)?;
     for _ in 0..iterations {
-        u = (&log_mu - log_sum_exp_keepdim(&augmented.broadcast_add(&v)?, 1)?)?;
-        v = (&log_nu - log_sum_exp_keepdim(&augmented.broadcast_add(&u)?, 0)?)?;
+        u = (&log_mu - offset_lse(augmented, &v, 1)?)?;
+        v = (&log_nu - offset_lse(augmented, &u, 0)?)?;
     }
     augmented.broadcast_add(&u)?.broadcast_add(&v)? - norm
 }
@@ -160,11 +169,141 @@ pub fn mutual_from_argmax(max0: &[f32], idx0: &[u32], idx1: &[u32], threshold: f
     out
 }
 
+/// Rows of the score matrix computed at a time by [`stream_matches`].
+const STREAM_ROWS: usize = 256;
+
+/// Score rows `[i0, i0 + b)` of final descriptors, as a CPU vector `b x m`.
+fn score_rows(md0: &Tensor, md1t: &Tensor, i0: usize, b: usize, scale: f64) -> Result<Vec<f32>> {
+    (md0.narrow(0, i0, b)? * scale)?
+        .matmul(md1t)?
+        .flatten_all()?
+        .to_vec1::<f32>()
+}
+
+/// `log(exp(a) + exp(b))`, exact for infinities.
+fn log_add_exp(a: f32, b: f32) -> f32 {
+    let m = a.max(b);
+    if m == f32::NEG_INFINITY {
+        return m;
+    }
+    m + ((a - m).exp() + (b - m).exp()).ln()
+}
+
+/// Inference without the log-assignment matrix: the matches that [`mutual_matches`] finds on the
+/// output of [`with_dustbin`] + [`dual_softmax`] or [`log_sinkhorn`], from the final descriptors
+/// `md0` (n, d) and `md1` (m, d) and the dustbin score `bin`.
+///
+/// Dual-softmax needs only the row and column log-sum-exps of the augmented matrix: they are
+/// accumulated over blocks of score rows, and a second pass over the recomputed blocks takes the
+/// row and column argmax of `2 z_ij - r_i - c_j`, so memory is O((n + m) x block) and the cost
+/// is two n x m x d products. Sinkhorn iterates over the whole matrix, so it keeps one copy of
+/// it (filled block by block, with no second matrix-sized temporary).
+pub fn stream_matches(
+    md0: &Tensor,
+    md1: &Tensor,
+    bin: f32,
+    head: HeadKind,
+    threshold: f32,
+) -> Result<Matches> {
+    let (n, d) = md0.dims2()?;
+    let m = md1.dim(0)?;
+    if n == 0 || m == 0 {
+        return Ok(Matches::empty(n, m));
+    }
+    let scale = 1.0 / (d as f64).sqrt();
+    let md1t = md1.t()?.contiguous()?;
+    let blocks = (0..n)
+        .step_by(STREAM_ROWS)
+        .map(|i0| (i0, STREAM_ROWS.min(n - i0)));
+    // Row argmax of `z_ij + col_j` (j < m) and column argmax of `z_ij + row_i` (i < n), with
+    // `z_ij` scaled by `a`, over row blocks produced by `block`.
+    let argmaxes = |a: f32,
+                    row: &[f32],
+                    col: &[f32],
+                    block: &mut dyn FnMut(usize, usize) -> Result<Vec<f32>>|
+     -> Result<(Vec<f32>, Vec<u32>, Vec<u32>)> {
+        let mut max0 = vec![f32::NEG_INFINITY; n];
+        let mut idx0 = vec![0u32; n];
+        let mut max1 = vec![f32::NEG_INFINITY; m];
+        let mut idx1 = vec![0u32; m];
+        for (i0, b) in (0..n)
+            .step_by(STREAM_ROWS)
+            .map(|i0| (i0, STREAM_ROWS.min(n - i0)))
+        {
+            let z = block(i0, b)?;
+            for (r, zr) in z.chunks_exact(m).enumerate() {
+                let i = i0 + r;
+                for (j, &x) in zr.iter().enumerate() {
+                    let v = a * x;
+                    let rv = v + col[j];
+                    if rv > max0[i] {
+                        (max0[i], idx0[i]) = (rv, j as u32);
+                    }
+                    let cv = v + row[i];
+                    if cv > max1[j] {
+                        (max1[j], idx1[j]) = (cv, i as u32);
+                    }
+                }
+            }
+        }
+        // Row maxima as log-assignment values.
+        for (mx, r) in max0.iter_mut().zip(row) {
+            *mx += r;
+        }
+        Ok((max0, idx0, idx1))
+    };
+    let (max0, idx0, idx1) = match head {
+        HeadKind::DualSoftmax => {
+            let mut r = vec![0f32; n];
+            let mut c = vec![f32::NEG_INFINITY; m];
+            for (i0, b) in blocks {
+                let z = score_rows(md0, &md1t, i0, b, scale)?;
+                for (ri, l) in r[i0..i0 + b]
+                    .iter_mut()
+                    .zip(fused::row_lse(&z, b, m, &vec![0.0; m]))
+                {
+                    *ri = log_add_exp(l, bin);
+                }
+                for (cj, l) in c.iter_mut().zip(fused::col_lse(&z, b, m, &vec![0.0; b])) {
+                    *cj = log_add_exp(*cj, l);
+                }
+            }
+            // The dustbin row adds `bin` to every column's sum.
+            let neg_r: Vec<f32> = r.iter().map(|x| -x).collect();
+            let neg_c: Vec<f32> = c.iter().map(|x| -log_add_exp(*x, bin)).collect();
+            argmaxes(2.0, &neg_r, &neg_c, &mut |i0, b| {
+                score_rows(md0, &md1t, i0, b, scale)
+            })?
+        }
+        HeadKind::Sinkhorn { iterations } => {
+            let (n1, m1) = (n + 1, m + 1);
+            let mut z = vec![bin; n1 * m1];
+            for (i0, b) in blocks {
+                let s = score_rows(md0, &md1t, i0, b, scale)?;
+                for (r, sr) in s.chunks_exact(m).enumerate() {
+                    z[(i0 + r) * m1..(i0 + r) * m1 + m].copy_from_slice(sr);
+                }
+            }
+            let (mu, nu, norm) = sinkhorn_marginals(n, m);
+            let (u, v) = fused::log_sinkhorn_potentials(&z, n1, m1, &mu, &nu, iterations);
+            let u: Vec<f32> = u[..n].iter().map(|x| x - norm).collect();
+            argmaxes(1.0, &u, &v[..m], &mut |i0, b| {
+                let mut out = Vec::with_capacity(b * m);
+                for r in i0..i0 + b {
+                    out.extend_from_slice(&z[r * m1..r * m1 + m]);
+                }
+                Ok(out)
+            })?
+        }
+    };
+    Ok(mutual_from_argmax(&max0, &idx0, &idx1, threshold))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::model::ops::max_abs_diff;
-    use candle_core::Device;
+    use candle_core::{DType, Device};
 
     #[test]
     fn mutual_check_on_hand_built_scores() {
@@ -205,6 +344,97 @@ mod tests {
         for r in p.to_vec2::<f32>().unwrap() {
             assert!(r.iter().all(|&x| (0.0..=1.0).contains(&x)));
             assert!(r.iter().sum::<f32>() <= 1.0 + 1e-5);
+        }
+    }
+
+    #[test]
+    fn sinkhorn_gradient_through_the_offset_lse_op_equals_autograd_of_the_formula() {
+        use crate::model::ops::log_sum_exp_keepdim;
+        let dev = Device::Cpu;
+        let (n1, m1) = (38, 51);
+        let z = candle_core::Var::from_tensor(
+            &(Tensor::randn(0f32, 1., (n1, m1), &dev).unwrap() * 2.0).unwrap(),
+        )
+        .unwrap();
+        let w = Tensor::randn(0f32, 1., (n1, m1), &dev).unwrap();
+        let grad_of = |la: Tensor| {
+            let g = (la.clone() * &w)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            (la, g.get(z.as_tensor()).unwrap().clone())
+        };
+        let (fast, g_fast) = grad_of(log_sinkhorn(z.as_tensor(), 15).unwrap());
+        // The same iterations written with tensor operations only.
+        let (n, m) = (n1 - 1, m1 - 1);
+        let (mu, nu, norm) = sinkhorn_marginals(n, m);
+        let log_mu = Tensor::from_vec(mu, (n1, 1), &dev).unwrap();
+        let log_nu = Tensor::from_vec(nu, (1, m1), &dev).unwrap();
+        let zt = z.as_tensor();
+        let mut u = Tensor::zeros((n1, 1), DType::F32, &dev).unwrap();
+        let mut v = Tensor::zeros((1, m1), DType::F32, &dev).unwrap();
+        for _ in 0..15 {
+            let lse = log_sum_exp_keepdim(&zt.broadcast_add(&v).unwrap(), 1).unwrap();
+            u = (&log_mu - lse).unwrap();
+            let lse = log_sum_exp_keepdim(&zt.broadcast_add(&u).unwrap(), 0).unwrap();
+            v = (&log_nu - lse).unwrap();
+        }
+        let reference =
+            (zt.broadcast_add(&u).unwrap().broadcast_add(&v).unwrap() - norm as f64).unwrap();
+        let (slow, g_slow) = grad_of(reference);
+        assert!(max_abs_diff(&fast, &slow).unwrap() < 1e-4);
+        let scale = g_slow
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let d = max_abs_diff(&g_fast, &g_slow).unwrap();
+        assert!(scale > 1e-3 && d < 1e-3 * scale, "{d} of {scale}");
+    }
+
+    #[test]
+    fn streamed_matches_equal_those_of_the_log_assignment_matrix() {
+        let dev = Device::Cpu;
+        let d = 16;
+        // Sizes around the row block (256), including single keypoints.
+        for (n, m) in [(1, 1), (1, 9), (7, 1), (300, 333), (520, 260)] {
+            // Image 1 holds noisy copies of some of image 0's descriptors, so there are
+            // confident matches as well as ambiguous ones.
+            let md0 = (Tensor::randn(0f32, 1., (n, d), &dev).unwrap() * 3.0).unwrap();
+            let copies = n.min(m) / 2;
+            let noise = Tensor::randn(0f32, 0.3, (m, d), &dev).unwrap();
+            let mut rows = vec![];
+            if copies > 0 {
+                rows.push(md0.narrow(0, n - copies, copies).unwrap());
+            }
+            if m > copies {
+                rows.push((Tensor::randn(0f32, 1., (m - copies, d), &dev).unwrap() * 3.0).unwrap());
+            }
+            let md1 = (Tensor::cat(&rows, 0).unwrap() + noise).unwrap();
+            let bin = Tensor::new(0.5f32, &dev).unwrap();
+            let aug = with_dustbin(&scores(&md0, &md1).unwrap(), &bin).unwrap();
+            for head in [HeadKind::DualSoftmax, HeadKind::Sinkhorn { iterations: 20 }] {
+                let la = match head {
+                    HeadKind::DualSoftmax => dual_softmax(&aug).unwrap(),
+                    HeadKind::Sinkhorn { iterations } => log_sinkhorn(&aug, iterations).unwrap(),
+                };
+                for threshold in [0.0, 0.2] {
+                    let want = mutual_matches(&la, threshold).unwrap();
+                    let got = stream_matches(&md0, &md1, 0.5, head, threshold).unwrap();
+                    assert_eq!(got.matches0, want.matches0, "{n}x{m} {head:?} {threshold}");
+                    assert_eq!(got.matches1, want.matches1, "{n}x{m} {head:?} {threshold}");
+                    for (a, b) in got.scores0.iter().zip(&want.scores0) {
+                        assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+                    }
+                    if copies > 2 && threshold > 0.0 {
+                        assert!(got.len() >= copies / 2, "{} matches", got.len());
+                    }
+                }
+            }
         }
     }
 

@@ -9,6 +9,7 @@ use super::cluster::{ClusterLayer, ClusterTrace};
 use super::config::{HeadKind, ModelConfig};
 use super::encoder::KeypointEncoder;
 use super::head;
+use super::ops::lean;
 
 /// One image's features as tensors on the model's device.
 #[derive(Debug, Clone)]
@@ -157,6 +158,26 @@ impl MatcherNet {
             x = layer.forward(&x, mode, None)?;
         }
         Ok(())
+    }
+
+    /// Matches of a pair at `threshold`. At inference (f32 on the CPU, no gradient) the head
+    /// streams over blocks of the score matrix ([`head::stream_matches`]); otherwise, or in
+    /// another dtype, it is [`head::mutual_matches`] of [`MatcherNet::forward`].
+    pub fn match_pair(
+        &self,
+        f0: &FeatureTensors,
+        f1: &FeatureTensors,
+        threshold: f32,
+    ) -> Result<head::Matches> {
+        let (d0, d1) = self.descriptors(f0, f1, None)?;
+        let md0 = self.final_proj.forward(&d0)?;
+        let md1 = self.final_proj.forward(&d1)?;
+        if lean(&md0) && lean(&md1) && lean(&self.bin_score) {
+            let bin = self.bin_score.to_scalar::<f32>()?;
+            return head::stream_matches(&md0, &md1, bin, self.config.head, threshold);
+        }
+        let out = self.forward(f0, f1, false)?;
+        head::mutual_matches(&out.log_assignment, threshold)
     }
 
     /// Full forward pass: log-assignment with dustbins. Both images need at least one keypoint.

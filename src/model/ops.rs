@@ -41,6 +41,91 @@ pub fn log_sum_exp_keepdim(x: &Tensor, dim: usize) -> Result<Tensor> {
     s.broadcast_add(&m)
 }
 
+/// Log-sum-exp of `z + offset` along `dim` of a 2-D `z`, keeping the dimension; `offset` is
+/// (1, m) for `dim` 1 and (n, 1) for `dim` 0. On f32 CPU tensors it is one streaming pass with a
+/// backward that recomputes the softmax from `z`, `offset` and the result, so an iteration of
+/// Sinkhorn keeps no matrix-size tensor for autograd; other dtypes take
+/// [`log_sum_exp_keepdim`] of the broadcast sum.
+pub fn offset_lse(z: &Tensor, offset: &Tensor, dim: usize) -> Result<Tensor> {
+    let cpu_f32 = z.device().is_cpu()
+        && z.dtype() == candle_core::DType::F32
+        && offset.dtype() == candle_core::DType::F32;
+    if !cpu_f32 {
+        return log_sum_exp_keepdim(&z.broadcast_add(offset)?, dim);
+    }
+    z.contiguous()?
+        .apply_op2(&offset.contiguous()?, OffsetLse { dim })
+}
+
+/// The custom op behind [`offset_lse`].
+struct OffsetLse {
+    dim: usize,
+}
+
+/// The f32 data of a custom op's contiguous CPU input (`op` names it in the error).
+pub(crate) fn contiguous_f32<'a>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+    op: &str,
+) -> Result<&'a [f32]> {
+    let data = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => candle_core::bail!("{op} needs contiguous inputs"),
+    }
+}
+
+impl candle_core::CustomOp2 for OffsetLse {
+    fn name(&self) -> &'static str {
+        "offset-lse"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        let (n, m) = l1.shape().dims2()?;
+        let (z, off) = (
+            contiguous_f32(s1, l1, "offset-lse")?,
+            contiguous_f32(s2, l2, "offset-lse")?,
+        );
+        let (out, shape) = match self.dim {
+            1 if off.len() == m => (super::fused::row_lse(z, n, m, off), (n, 1)),
+            0 if off.len() == n => (super::fused::col_lse(z, n, m, off), (1, m)),
+            _ => candle_core::bail!("offset-lse: dim {} with offset of {}", self.dim, off.len()),
+        };
+        Ok((candle_core::CpuStorage::F32(out), shape.into()))
+    }
+
+    fn bwd(
+        &self,
+        z: &Tensor,
+        offset: &Tensor,
+        res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (n, m) = z.dims2()?;
+        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
+        let (dz, doff) = super::fused::lse_backward(
+            &flat(z)?,
+            n,
+            m,
+            &flat(offset)?,
+            &flat(res)?,
+            &flat(grad_res)?,
+            self.dim == 1,
+        );
+        let dev = z.device();
+        Ok((
+            Some(Tensor::from_vec(dz, (n, m), dev)?),
+            Some(Tensor::from_vec(doff, offset.shape(), dev)?),
+        ))
+    }
+}
+
 /// Largest absolute element of `a - b` (both converted to f32): the comparison every reference
 /// check of the model makes.
 pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {

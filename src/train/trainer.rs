@@ -77,6 +77,66 @@ pub fn batch_indices(n: usize, batch: usize, seed: u64, step: usize) -> Vec<usiz
     out
 }
 
+/// Cosine similarity of input descriptors times this is the initial matching score.
+const START_SCORE_SCALE: f64 = 10.0;
+
+/// The training start: every residual branch (the keypoint encoder's last layer and each
+/// attentional layer's last MLP layer) starts at zero, so the network starts as the identity on
+/// the descriptors; the final projection starts as `sqrt(10 sqrt(d))` x identity, so the scores
+/// start as 10 x the cosine of the descriptors, and the dustbin at 0.7 of that scale. The
+/// untrained model is then mutual nearest neighbour with a soft assignment, and training learns
+/// what the graph adds to it. (From a random start, 1000 steps on these CPUs did not recover the
+/// descriptors' own matching ability; see models/MODEL.md.)
+fn start_from_descriptors(params: &Params, dim: usize) -> Result<()> {
+    let vars = params.vars();
+    let last_layer = |prefix: &str| {
+        vars.iter()
+            .filter_map(|(n, _)| {
+                n.strip_prefix(prefix)?
+                    .split('.')
+                    .next()?
+                    .parse::<usize>()
+                    .ok()
+            })
+            .max()
+    };
+    let mut prefixes: Vec<String> = vars
+        .iter()
+        .filter_map(|(n, _)| {
+            n.find(".mlp.layers.")
+                .map(|i| format!("{}.mlp.layers.", &n[..i]))
+        })
+        .collect();
+    prefixes.push("kenc.layers.".into());
+    prefixes.sort();
+    prefixes.dedup();
+    for prefix in prefixes {
+        let Some(last) = last_layer(&prefix) else {
+            continue;
+        };
+        for (n, v) in &vars {
+            if n == &format!("{prefix}{last}.weight") || n == &format!("{prefix}{last}.bias") {
+                v.set(&v.as_tensor().zeros_like()?)?;
+            }
+        }
+    }
+    let s = (START_SCORE_SCALE * (dim as f64).sqrt()).sqrt();
+    for (n, v) in &vars {
+        match n.as_str() {
+            "final_proj.weight" => {
+                let eye = Tensor::eye(dim, v.dtype(), v.device())?;
+                v.set(&(eye * s)?)?
+            }
+            "final_proj.bias" => v.set(&v.as_tensor().zeros_like()?)?,
+            "bin_score" => {
+                v.set(&Tensor::new(0.7 * START_SCORE_SCALE, v.device())?.to_dtype(v.dtype())?)?
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 /// A model being trained.
 pub struct Trainer {
     pub config: TrainConfig,
@@ -104,6 +164,7 @@ impl Trainer {
             .into_iter()
             .filter(|(n, _)| !n.ends_with(".centers"))
             .collect();
+        start_from_descriptors(&params, config.model.dim)?;
         let adam = Adam::new(vars, config.lr)?;
         Ok(Self {
             config,
@@ -316,7 +377,8 @@ impl Trainer {
 }
 
 /// Runs (or resumes) training until `config.steps`: checkpoints to `run/checkpoint.safetensors`
-/// every `checkpoint_seconds` and at the end, appends to `run/log.csv` (drawn in
+/// every `checkpoint_seconds` and at the end, appends to `run/log.csv` (one row per step with
+/// its wall time; drawn in
 /// `run/curves.png`), saves
 /// `run/model.safetensors` at the end. `progress(step, total, loss)` after each step.
 pub fn train(
@@ -349,20 +411,22 @@ pub fn train(
         let step = t.adam.step;
         let idx = batch_indices(train_pairs.len(), t.config.batch, t.config.seed, step);
         let lr = t.lr_at(step);
+        let started = Instant::now();
         let l = t.step(train_pairs, &idx)?;
-        let mut row = format!("{},{l:.6},{lr:.3e},,", step + 1);
+        let secs = started.elapsed().as_secs_f64();
+        let (mut p, mut r) = (String::new(), String::new());
         if t.config.val_every > 0 && (step + 1) % t.config.val_every == 0 && !val_pairs.is_empty() {
-            let (p, r) = t.validate(val_pairs)?;
-            row = format!("{},{l:.6},{lr:.3e},{p:.4},{r:.4}", step + 1);
+            let v = t.validate(val_pairs)?;
+            (p, r) = (format!("{:.4}", v.0), format!("{:.4}", v.1));
         }
-        rows.push(row);
+        rows.push(format!("{},{l:.6},{lr:.3e},{p},{r},{secs:.3}", step + 1));
         progress(t.adam.step, t.config.steps, l);
         if last_ckpt.elapsed().as_secs_f64() >= t.config.checkpoint_seconds
             || t.adam.step == t.config.steps
         {
             t.save_checkpoint(&ckpt)?;
             let csv = format!(
-                "step,loss,lr,val_precision,val_recall\n{}\n",
+                "step,loss,lr,val_precision,val_recall,step_seconds\n{}\n",
                 rows.join("\n")
             );
             crate::io::write_atomic(&log, csv.as_bytes())?;
