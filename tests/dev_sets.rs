@@ -32,3 +32,29 @@ fn nn_baseline_on_the_dev_homography_set_is_near_the_opencv_reference() {
     assert!(s.mean_matches > 150.0, "{} matches", s.mean_matches);
     std::fs::remove_dir_all(&out).ok();
 }
+
+/// The shipped model on the real pose set (needs `../shared/data/dev`; skips otherwise): its pose
+/// AUC at 10 degrees is above both nearest-neighbour baselines' (24.6 and 31.1 % measured, 37.4 %
+/// for the model; see models/MODEL.md).
+#[test]
+fn shipped_model_beats_nn_on_the_dev_pose_set() {
+    let pairs = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dev/pose/pairs.txt");
+    if !pairs.exists() {
+        eprintln!("skipped: {} is absent", pairs.display());
+        return;
+    }
+    let out = std::env::temp_dir().join(format!("cgnn-dev-p-{}", std::process::id()));
+    let opts = EvalOptions {
+        pairs_file: pairs,
+        out: out.clone(),
+        sift: SiftOptions::default(),
+        matcher_name: clustergnn::BUILTIN_MODEL.into(),
+        force: true,
+    };
+    let matcher = PairMatcher::from_name(clustergnn::BUILTIN_MODEL, None).unwrap();
+    let s = eval::run(&opts, &matcher, |_, _| {}).unwrap();
+    assert_eq!(s.pairs, 11);
+    let auc10 = s.auc.iter().find(|(t, _)| *t == 10.0).unwrap().1;
+    assert!(auc10 >= 0.34, "pose AUC at 10 degrees {auc10}");
+    std::fs::remove_dir_all(&out).ok();
+}

@@ -279,3 +279,45 @@ fn batches_are_a_seeded_function_of_the_step() {
     assert_eq!(batch_indices(7, 3, 9, 4), a[12..15].to_vec());
     assert_ne!(batch_indices(7, 3, 10, 0), batch_indices(7, 3, 9, 0));
 }
+
+/// A new training run starts as the identity on the descriptors: its matches are the mutual
+/// nearest neighbours of the input descriptors.
+#[test]
+fn training_starts_from_the_descriptors() {
+    use clustergnn::train::trainer::{TrainConfig, Trainer};
+    let mut model = tiny_config();
+    model.dim = model.descriptor_dim;
+    let t = Trainer::new(TrainConfig {
+        model,
+        steps: 1,
+        batch: 1,
+        lr: 1e-4,
+        lr_decay: 1.0,
+        lr_decay_steps: 1,
+        ema_beta: 0.99,
+        seed: 5,
+        val_every: 0,
+        checkpoint_seconds: 1e9,
+        max_keypoints: 0,
+    })
+    .unwrap();
+    let f0 = random_features(40, 16, 1);
+    let f1 = random_features(30, 16, 2);
+    let dev = Device::Cpu;
+    let (d0, _) = t
+        .net
+        .descriptors(
+            &f0.to_tensors(&dev).unwrap(),
+            &f1.to_tensors(&dev).unwrap(),
+            None,
+        )
+        .unwrap();
+    let input = Tensor::from_slice(&f0.descriptors, (40, 16), &dev).unwrap();
+    let diff = (d0 - input).unwrap().abs().unwrap().max_all().unwrap();
+    assert!(diff.to_scalar::<f32>().unwrap() < 1e-6);
+    let mut m = t.matcher().unwrap();
+    m.set_threshold(0.0);
+    let learned = m.match_features(&f0, &f1).unwrap();
+    let nn = clustergnn::matching::mutual_nn(&f0, &f1, None).unwrap();
+    assert_eq!(learned.matches0, nn.matches0);
+}
