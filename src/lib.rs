@@ -138,8 +138,9 @@ impl Features {
 }
 
 /// Name of the trained model that ships inside the library (`models/clustergnn-sift.safetensors`,
-/// see `models/MODEL.md`): `clustergnn-small` trained on SIFT features of synthetic homography
-/// pairs. [`Matcher::builtin`] loads it; the command line uses it when no model is named.
+/// see `models/MODEL.md`): `clustergnn-small` with the Sinkhorn head, trained on SIFT features
+/// of synthetic homography pairs. [`Matcher::builtin`] loads it; the command line uses it when
+/// no model is named.
 pub const BUILTIN_MODEL: &str = "clustergnn-sift";
 
 static BUILTIN_WEIGHTS: &[u8] = include_bytes!(concat!(
