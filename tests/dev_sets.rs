@@ -1,28 +1,39 @@
-//! The nearest-neighbour baseline on the real development set. Needs `../shared/data/dev`
-//! (present in CI); skips with a message when it is absent.
+//! The nearest-neighbour baseline and the shipped model on the real development sets. Needs
+//! `../shared/data/dev` (present in CI); each test skips with a message when it is absent.
 
 use std::path::PathBuf;
 
 use clustergnn::eval::{self, EvalOptions, PairMatcher};
 use clustergnn::features::sift::SiftOptions;
 
-#[test]
-fn nn_baseline_on_the_dev_homography_set_is_near_the_opencv_reference() {
-    let pairs =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dev/homography/pairs.txt");
+/// `eval::run` of `matcher` on `../shared/data/dev/<set>`; `None` (and a message) when the set
+/// is absent.
+fn run_dev(set: &str, name: &str, matcher: &PairMatcher) -> Option<eval::Summary> {
+    let pairs = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join(format!("../shared/data/dev/{set}/pairs.txt"));
     if !pairs.exists() {
         eprintln!("skipped: {} is absent", pairs.display());
-        return;
+        return None;
     }
-    let out = std::env::temp_dir().join(format!("cgnn-dev-h-{}", std::process::id()));
+    let out = std::env::temp_dir().join(format!("cgnn-dev-{set}-{}", std::process::id()));
     let opts = EvalOptions {
         pairs_file: pairs,
         out: out.clone(),
         sift: SiftOptions::default(),
-        matcher_name: "nn".into(),
+        matcher_name: name.into(),
         force: true,
     };
-    let s = eval::run(&opts, &PairMatcher::Nn { ratio: Some(0.8) }, |_, _| {}).unwrap();
+    let s = eval::run(&opts, matcher, |_, _| {}).unwrap();
+    std::fs::remove_dir_all(&out).ok();
+    Some(s)
+}
+
+#[test]
+fn nn_baseline_on_the_dev_homography_set_is_near_the_opencv_reference() {
+    let nn = PairMatcher::Nn { ratio: Some(0.8) };
+    let Some(s) = run_dev("homography", "nn", &nn) else {
+        return;
+    };
     assert_eq!(s.pairs, 11);
     // OpenCV SIFT + mutual NN + ratio 0.8: accuracy at 3 px 27.3 %, AUC at 10 px 32.6 %.
     let acc3 = s.accuracy.iter().find(|(t, _)| *t == 3.0).unwrap().1;
@@ -30,7 +41,6 @@ fn nn_baseline_on_the_dev_homography_set_is_near_the_opencv_reference() {
     assert!(acc3 >= 0.18, "accuracy at 3 px {acc3}");
     assert!(auc10 >= 0.25, "AUC at 10 px {auc10}");
     assert!(s.mean_matches > 150.0, "{} matches", s.mean_matches);
-    std::fs::remove_dir_all(&out).ok();
 }
 
 /// The shipped model on the real pose set (needs `../shared/data/dev`; skips otherwise): its pose
@@ -38,23 +48,11 @@ fn nn_baseline_on_the_dev_homography_set_is_near_the_opencv_reference() {
 /// for the model; see models/MODEL.md).
 #[test]
 fn shipped_model_beats_nn_on_the_dev_pose_set() {
-    let pairs = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data/dev/pose/pairs.txt");
-    if !pairs.exists() {
-        eprintln!("skipped: {} is absent", pairs.display());
+    let name = clustergnn::BUILTIN_MODEL;
+    let Some(s) = run_dev("pose", name, &PairMatcher::from_name(name, None).unwrap()) else {
         return;
-    }
-    let out = std::env::temp_dir().join(format!("cgnn-dev-p-{}", std::process::id()));
-    let opts = EvalOptions {
-        pairs_file: pairs,
-        out: out.clone(),
-        sift: SiftOptions::default(),
-        matcher_name: clustergnn::BUILTIN_MODEL.into(),
-        force: true,
     };
-    let matcher = PairMatcher::from_name(clustergnn::BUILTIN_MODEL, None).unwrap();
-    let s = eval::run(&opts, &matcher, |_, _| {}).unwrap();
     assert_eq!(s.pairs, 11);
     let auc10 = s.auc.iter().find(|(t, _)| *t == 10.0).unwrap().1;
     assert!(auc10 >= 0.34, "pose AUC at 10 degrees {auc10}");
-    std::fs::remove_dir_all(&out).ok();
 }

@@ -212,9 +212,12 @@ pub fn stream_matches(
     }
     let scale = 1.0 / (d as f64).sqrt();
     let md1t = md1.t()?.contiguous()?;
-    let blocks = (0..n)
-        .step_by(STREAM_ROWS)
-        .map(|i0| (i0, STREAM_ROWS.min(n - i0)));
+    // (first row, rows) of each block.
+    let blocks = || {
+        (0..n)
+            .step_by(STREAM_ROWS)
+            .map(move |i0| (i0, STREAM_ROWS.min(n - i0)))
+    };
     // Row argmax of `z_ij + col_j` (j < m) and column argmax of `z_ij + row_i` (i < n), with
     // `z_ij` scaled by `a`, over row blocks produced by `block`.
     let argmaxes = |a: f32,
@@ -226,10 +229,7 @@ pub fn stream_matches(
         let mut idx0 = vec![0u32; n];
         let mut max1 = vec![f32::NEG_INFINITY; m];
         let mut idx1 = vec![0u32; m];
-        for (i0, b) in (0..n)
-            .step_by(STREAM_ROWS)
-            .map(|i0| (i0, STREAM_ROWS.min(n - i0)))
-        {
+        for (i0, b) in blocks() {
             let z = block(i0, b)?;
             for (r, zr) in z.chunks_exact(m).enumerate() {
                 let i = i0 + r;
@@ -256,15 +256,20 @@ pub fn stream_matches(
         HeadKind::DualSoftmax => {
             let mut r = vec![0f32; n];
             let mut c = vec![f32::NEG_INFINITY; m];
-            for (i0, b) in blocks {
+            let (no_col_offset, no_row_offset) = (vec![0.0; m], vec![0.0; STREAM_ROWS]);
+            for (i0, b) in blocks() {
                 let z = score_rows(md0, &md1t, i0, b, scale)?;
-                for (ri, l) in r[i0..i0 + b]
-                    .iter_mut()
-                    .zip(fused::row_lse(&z, b, m, &vec![0.0; m]))
+                for (ri, l) in
+                    r[i0..i0 + b]
+                        .iter_mut()
+                        .zip(fused::row_lse(&z, b, m, &no_col_offset))
                 {
                     *ri = log_add_exp(l, bin);
                 }
-                for (cj, l) in c.iter_mut().zip(fused::col_lse(&z, b, m, &vec![0.0; b])) {
+                for (cj, l) in c
+                    .iter_mut()
+                    .zip(fused::col_lse(&z, b, m, &no_row_offset[..b]))
+                {
                     *cj = log_add_exp(*cj, l);
                 }
             }
@@ -278,7 +283,7 @@ pub fn stream_matches(
         HeadKind::Sinkhorn { iterations } => {
             let (n1, m1) = (n + 1, m + 1);
             let mut z = vec![bin; n1 * m1];
-            for (i0, b) in blocks {
+            for (i0, b) in blocks() {
                 let s = score_rows(md0, &md1t, i0, b, scale)?;
                 for (r, sr) in s.chunks_exact(m).enumerate() {
                     z[(i0 + r) * m1..(i0 + r) * m1 + m].copy_from_slice(sr);

@@ -176,8 +176,16 @@ impl MatcherNet {
             let bin = self.bin_score.to_scalar::<f32>()?;
             return head::stream_matches(&md0, &md1, bin, self.config.head, threshold);
         }
-        let out = self.forward(f0, f1, false)?;
-        head::mutual_matches(&out.log_assignment, threshold)
+        head::mutual_matches(&self.log_assignment(&md0, &md1)?, threshold)
+    }
+
+    /// The head on final descriptors: scores, dustbins, dual-softmax or Sinkhorn.
+    fn log_assignment(&self, md0: &Tensor, md1: &Tensor) -> Result<Tensor> {
+        let aug = head::with_dustbin(&head::scores(md0, md1)?, &self.bin_score)?;
+        match self.config.head {
+            HeadKind::DualSoftmax => head::dual_softmax(&aug),
+            HeadKind::Sinkhorn { iterations } => head::log_sinkhorn(&aug, iterations),
+        }
     }
 
     /// Full forward pass: log-assignment with dustbins. Both images need at least one keypoint.
@@ -191,13 +199,8 @@ impl MatcherNet {
         let (d0, d1) = self.descriptors(f0, f1, with_traces.then_some(&mut traces))?;
         let md0 = self.final_proj.forward(&d0)?;
         let md1 = self.final_proj.forward(&d1)?;
-        let aug = head::with_dustbin(&head::scores(&md0, &md1)?, &self.bin_score)?;
-        let log_assignment = match self.config.head {
-            HeadKind::DualSoftmax => head::dual_softmax(&aug)?,
-            HeadKind::Sinkhorn { iterations } => head::log_sinkhorn(&aug, iterations)?,
-        };
         Ok(ForwardOutput {
-            log_assignment,
+            log_assignment: self.log_assignment(&md0, &md1)?,
             traces,
         })
     }
