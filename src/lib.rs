@@ -28,6 +28,7 @@ pub mod model;
 pub mod plot;
 pub mod train;
 pub mod viz;
+pub mod weights;
 
 use std::path::Path;
 

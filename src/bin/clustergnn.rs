@@ -149,6 +149,24 @@ enum Cmd {
         #[arg(long)]
         force: bool,
     },
+    /// Convert a pretrained PyTorch checkpoint (DISK or LightGlue) to safetensors with its
+    /// configuration (scripts/fetch-weights.sh runs it).
+    Convert {
+        /// The `.pth` file.
+        #[arg(long)]
+        input: PathBuf,
+        /// `disk` (disk-depth-save.pth) or `lightglue-disk` (disk_lightglue.pth).
+        #[arg(long)]
+        network: String,
+        /// Output file (default: the models folder's disk-depth.safetensors or
+        /// lightglue-disk.safetensors, where `--features disk` and `--matcher lightglue-disk`
+        /// look).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Store f16 (half the size).
+        #[arg(long)]
+        half: bool,
+    },
     /// Time the forward pass and measure peak memory, one fresh process per case.
     Bench(BenchArgs),
     /// Time one self-attention layer with its MLP and print JSON (used by
@@ -647,6 +665,19 @@ fn run(cli: Cli) -> Result<()> {
                 "{}",
                 serde_json::json!({"tokens": tokens, "median_ms": ms, "peak_mb": mb})
             );
+            Ok(())
+        }
+        Cmd::Convert {
+            input,
+            network,
+            out,
+            half,
+        } => {
+            let kind = clustergnn::weights::PretrainedKind::parse(&network)?;
+            let out =
+                out.unwrap_or_else(|| clustergnn::weights::models_dir().join(kind.file_name()));
+            let n = clustergnn::weights::convert(&input, kind, &out, half)?;
+            println!("{n} tensors -> {}", out.display());
             Ok(())
         }
         Cmd::SiftTime {

@@ -3,6 +3,7 @@
 //! Keypoints are always in the pixel frame of the original file: x right, y down, (0, 0) the
 //! center of the top-left pixel, even when the image was resized before detection.
 
+pub mod disk;
 pub mod sift;
 
 use std::collections::HashMap;
@@ -21,8 +22,8 @@ pub struct GrayImage {
     pub data: Vec<f32>,
 }
 
-/// Reads an image file as grayscale (values 0..255), with errors a user can act on.
-pub fn load_gray(path: &Path) -> Result<GrayImage> {
+/// Decodes an image file, with errors a user can act on.
+pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
     if !path.exists() {
         return Err(Error::InvalidInput(format!(
             "image {} does not exist",
@@ -40,14 +41,19 @@ pub fn load_gray(path: &Path) -> Result<GrayImage> {
                 path.display()
             ))
         })?;
-    let g = img.to_luma32f();
-    let (width, height) = g.dimensions();
-    if width == 0 || height == 0 {
+    if img.width() == 0 || img.height() == 0 {
         return Err(Error::InvalidInput(format!(
             "image {} is empty",
             path.display()
         )));
     }
+    Ok(img)
+}
+
+/// Reads an image file as grayscale (values 0..255), with errors a user can act on.
+pub fn load_gray(path: &Path) -> Result<GrayImage> {
+    let g = decode(path)?.to_luma32f();
+    let (width, height) = g.dimensions();
     Ok(GrayImage {
         width,
         height,

@@ -6,6 +6,7 @@ pub mod cluster;
 pub mod config;
 pub mod encoder;
 pub mod head;
+pub mod lightglue;
 pub mod matcher;
 pub mod ops;
 pub mod params;

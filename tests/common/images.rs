@@ -83,3 +83,24 @@ pub fn save_png(img: &GrayImage, path: &std::path::Path) {
     .unwrap();
     buf.save(path).unwrap();
 }
+
+/// The procedural pairs of the DISK and LightGlue fixtures (`scripts/reference_lightglue.py`):
+/// textures warped by known homographies, 640 x 480.
+pub fn fixture_pairs() -> Vec<(GrayImage, GrayImage, Mat3)> {
+    let strong = {
+        let (a, s) = (0.5f64, 1.1);
+        [
+            [s * a.cos(), -s * a.sin(), 150.0],
+            [s * a.sin(), s * a.cos(), -120.0],
+            [0.0002, 0.0001, 1.0],
+        ]
+    };
+    [(11, test_homography()), (29, strong)]
+        .into_iter()
+        .map(|(seed, h)| {
+            let img0 = texture(640, 480, seed);
+            let img1 = warp(&img0, &h, 640, 480);
+            (img0, img1, h)
+        })
+        .collect()
+}

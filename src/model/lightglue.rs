@@ -1,0 +1,873 @@
+//! LightGlue (Lindenberger, Sarlin and Pollefeys, ICCV 2023) for inference, on the same fused
+//! attention kernel as ClusterGNN, and its cluster-accelerated variant.
+//!
+//! Per layer: self-attention inside each image with rotary positional encoding (a learned
+//! Fourier projection of the normalized keypoint gives each 2-d pair of every head its angle),
+//! then bidirectional cross-attention (one query/key projection for both images, so
+//! `S_ij = <qk0_i, qk1_j>` is shared by the two directions). Each block updates
+//! `x <- x + FFN([x | message])` with FFN = Linear, LayerNorm, GELU, Linear.
+//!
+//! Head (after the last layer run): `sim = <P x0_i, P x1_j> / sqrt(d)` with a final projection
+//! P, matchability logits `z = w . x + b`, and the log-assignment
+//! `log softmax_row(sim) + log softmax_col(sim) + log sigmoid(z0_i) + log sigmoid(z1_j)`.
+//! Matches are the mutual row/column maxima whose probability exceeds the filter threshold.
+//!
+//! Adaptive parts (both options, as in the original): early stop when the share of confident
+//! tokens exceeds `depth_confidence`, and pruning of tokens that are confidently unmatchable
+//! (`width_confidence`).
+//!
+//! Cluster acceleration (the ClusterGNN idea applied to LightGlue): from layer `from_layer` on,
+//! self- and cross-attention run inside clusters. Query and key vectors are assigned to the
+//! nearest center by cosine similarity (one assignment shared by the heads); queries of cluster
+//! c attend only to keys of cluster c, through the fused kernel's per-query key ranges after
+//! sorting by cluster. Centers come from a few spherical k-means iterations on the pair's own
+//! vectors, or are fitted once on training photos and stored with the weights.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{Device, Module, Tensor};
+use candle_nn::{LayerNorm, Linear};
+use serde::{Deserialize, Serialize};
+
+use super::cluster::Grouping;
+use super::fused::{self, Segment};
+use crate::error::{Error, Result};
+use crate::weights;
+use crate::{Features, Matches};
+
+/// Where cluster centers come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CenterSource {
+    /// Spherical k-means on the pair's own query and key vectors, seeded deterministically.
+    Kmeans { iterations: usize },
+    /// Centers fitted on training photos, stored in the weights (`centers.<layer>.self|cross`).
+    Fitted,
+}
+
+/// Cluster-restricted attention from `from_layer` on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClusterOptions {
+    pub from_layer: usize,
+    /// Clusters of each layer from `from_layer` on (the last entry repeats).
+    pub clusters: Vec<usize>,
+    pub centers: CenterSource,
+}
+
+impl ClusterOptions {
+    /// The paper's growing counts 16, 32, 64, 128 spread over layers `from_layer..layers` (four
+    /// near-equal stages, earlier stages longer).
+    pub fn paper(from_layer: usize, layers: usize, centers: CenterSource) -> Self {
+        let rest = layers.saturating_sub(from_layer);
+        let counts = [16, 32, 64, 128];
+        let clusters = (0..4)
+            .flat_map(|s| std::iter::repeat_n(counts[s], rest / 4 + usize::from(s < rest % 4)))
+            .collect();
+        Self {
+            from_layer,
+            clusters,
+            centers,
+        }
+    }
+
+    fn clusters_at(&self, layer: usize) -> Option<usize> {
+        let i = layer.checked_sub(self.from_layer)?;
+        self.clusters.get(i).or(self.clusters.last()).copied()
+    }
+}
+
+/// The network's shape and its inference options.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LightGlueConfig {
+    pub input_dim: usize,
+    pub dim: usize,
+    pub heads: usize,
+    pub layers: usize,
+    /// Minimum match probability.
+    pub filter_threshold: f32,
+    /// Early stop when this share of tokens is confident; negative disables.
+    pub depth_confidence: f32,
+    /// Prune tokens with matchability below `1 - width_confidence`; negative disables.
+    pub width_confidence: f32,
+    pub cluster: Option<ClusterOptions>,
+}
+
+impl LightGlueConfig {
+    /// LightGlue for DISK descriptors, with the original's defaults.
+    pub fn disk() -> Self {
+        Self {
+            input_dim: 128,
+            dim: 256,
+            heads: 4,
+            layers: 9,
+            filter_threshold: 0.1,
+            depth_confidence: 0.95,
+            width_confidence: 0.99,
+            cluster: None,
+        }
+    }
+
+    /// Every layer, every token (no early stop, no pruning).
+    pub fn dense(mut self) -> Self {
+        self.depth_confidence = -1.0;
+        self.width_confidence = -1.0;
+        self
+    }
+
+    fn confidence_threshold(&self, layer: usize) -> f32 {
+        (0.8 + 0.1 * (-4.0 * layer as f32 / self.layers as f32).exp()).clamp(0.0, 1.0)
+    }
+}
+
+/// `x -> x W^T + b` followed by LayerNorm, GELU and a second linear layer: the blocks' FFN.
+#[derive(Debug, Clone)]
+struct Ffn {
+    l0: Linear,
+    norm: LayerNorm,
+    l1: Linear,
+}
+
+impl Ffn {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.norm.forward(&self.l0.forward(x)?)?.gelu_erf()?;
+        Ok(self.l1.forward(&h)?)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct SelfBlock {
+    /// Rows reordered at load time to [q | k | v], each (heads x d_head) head-major.
+    qkv: Linear,
+    out: Linear,
+    ffn: Ffn,
+}
+
+#[derive(Debug, Clone)]
+struct CrossBlock {
+    qk: Linear,
+    v: Linear,
+    out: Linear,
+    ffn: Ffn,
+}
+
+#[derive(Debug, Clone)]
+struct Assignment {
+    final_proj: Linear,
+    matchability: Linear,
+}
+
+#[derive(Debug, Clone)]
+struct Layer {
+    self_attn: SelfBlock,
+    cross_attn: CrossBlock,
+    assignment: Assignment,
+    /// Token confidence (all layers but the last).
+    token: Option<Linear>,
+    /// Fitted centers for self- and cross-attention, when the weights have them.
+    centers: Option<(Tensor, Tensor)>,
+}
+
+/// Per-token rotary angles: (n, d_head / 2).
+struct Rotary {
+    cos: Vec<f32>,
+    sin: Vec<f32>,
+    pairs: usize,
+}
+
+/// LightGlue with its weights.
+#[derive(Debug, Clone)]
+pub struct LightGlue {
+    pub config: LightGlueConfig,
+    input_proj: Linear,
+    /// Fourier projection (d_head / 2, 2).
+    wr: Tensor,
+    layers: Vec<Layer>,
+}
+
+/// Tokens of one image as the layers see them.
+struct Side {
+    x: Tensor,
+    rot: Rotary,
+    /// Original keypoint index of each token (pruning removes tokens).
+    index: Vec<usize>,
+}
+
+impl LightGlue {
+    /// Loads converted weights (`clustergnn convert`); the configuration is in the metadata.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let (map, meta) = weights::load_safetensors(path)?;
+        let bad = |m: String| Error::InvalidInput(format!("weights {}: {m}", path.display()));
+        let (network, config) = weights::pretrained_info(&meta, path)?;
+        if network != "lightglue" {
+            return Err(bad(format!("these are {network} weights, not LightGlue's")));
+        }
+        let config: LightGlueConfig = config
+            .ok_or_else(|| bad("no LightGlue configuration".into()))
+            .and_then(|c| {
+                serde_json::from_value(c).map_err(|e| bad(format!("bad config ({e})")))
+            })?;
+        Self::from_tensors(config, &map)
+    }
+
+    /// Builds the network from a state dict named as the original's
+    /// (`transformers.<i>.self_attn.Wqkv.weight`, ...; the older `self_attn.<i>.` names too).
+    pub fn from_tensors(config: LightGlueConfig, map: &HashMap<String, Tensor>) -> Result<Self> {
+        let map: HashMap<String, Tensor> = map
+            .iter()
+            .map(|(k, v)| (canonical_name(k), v.clone()))
+            .collect();
+        let (d, h) = (config.dim, config.heads);
+        if d % h != 0 || (d / h) % 2 != 0 {
+            return Err(Error::InvalidInput(format!(
+                "LightGlue config: dim {d} is not a multiple of 2 x heads {h}"
+            )));
+        }
+        let dh = d / h;
+        let lin = |name: &str, o: usize, i: usize| -> Result<Linear> {
+            Ok(Linear::new(
+                weights::get(&map, &format!("{name}.weight"), &[o, i])?,
+                Some(weights::get(&map, &format!("{name}.bias"), &[o])?),
+            ))
+        };
+        let ffn = |p: &str| -> Result<Ffn> {
+            Ok(Ffn {
+                l0: lin(&format!("{p}.ffn.0"), 2 * d, 2 * d)?,
+                norm: LayerNorm::new(
+                    weights::get(&map, &format!("{p}.ffn.1.weight"), &[2 * d])?,
+                    weights::get(&map, &format!("{p}.ffn.1.bias"), &[2 * d])?,
+                    1e-5,
+                ),
+                l1: lin(&format!("{p}.ffn.3"), d, 2 * d)?,
+            })
+        };
+        // The original splits Wqkv's output as (heads, d_head, 3): row h*3dh + 3j + c is
+        // component c (q, k, v) of dimension j of head h. Reorder to [q | k | v].
+        let perm: Vec<u32> = (0..3)
+            .flat_map(|c| {
+                (0..h).flat_map(move |hh| (0..dh).map(move |j| (hh * 3 * dh + 3 * j + c) as u32))
+            })
+            .collect();
+        let perm = Tensor::from_vec(perm, 3 * d, &Device::Cpu)?;
+        let input_proj = if config.input_dim == d && !map.contains_key("input_proj.weight") {
+            Linear::new(Tensor::eye(d, candle_core::DType::F32, &Device::Cpu)?, None)
+        } else {
+            lin("input_proj", d, config.input_dim)?
+        };
+        let mut layers = Vec::new();
+        for i in 0..config.layers {
+            let p = format!("transformers.{i}");
+            let qkv = lin(&format!("{p}.self_attn.Wqkv"), 3 * d, d)?;
+            let qkv = Linear::new(
+                qkv.weight().index_select(&perm, 0)?,
+                Some(qkv.bias().expect("bias").index_select(&perm, 0)?),
+            );
+            let centers = match (
+                map.get(&format!("centers.{i}.self")),
+                map.get(&format!("centers.{i}.cross")),
+            ) {
+                (Some(s), Some(c)) => Some((s.clone(), c.clone())),
+                _ => None,
+            };
+            layers.push(Layer {
+                self_attn: SelfBlock {
+                    qkv,
+                    out: lin(&format!("{p}.self_attn.out_proj"), d, d)?,
+                    ffn: ffn(&format!("{p}.self_attn"))?,
+                },
+                cross_attn: CrossBlock {
+                    qk: lin(&format!("{p}.cross_attn.to_qk"), d, d)?,
+                    v: lin(&format!("{p}.cross_attn.to_v"), d, d)?,
+                    out: lin(&format!("{p}.cross_attn.to_out"), d, d)?,
+                    ffn: ffn(&format!("{p}.cross_attn"))?,
+                },
+                assignment: Assignment {
+                    final_proj: lin(&format!("log_assignment.{i}.final_proj"), d, d)?,
+                    matchability: lin(&format!("log_assignment.{i}.matchability"), 1, d)?,
+                },
+                token: if i + 1 < config.layers {
+                    Some(lin(&format!("token_confidence.{i}.token.0"), 1, d)?)
+                } else {
+                    None
+                },
+                centers,
+            });
+        }
+        let wr = weights::get(&map, "posenc.Wr.weight", &[dh / 2, 2])?;
+        Ok(Self {
+            config,
+            input_proj,
+            wr,
+            layers,
+        })
+    }
+
+    /// The same network with another configuration of its inference options (threshold,
+    /// adaptivity, clusters); shape fields must agree.
+    pub fn with_options(mut self, config: LightGlueConfig) -> Result<Self> {
+        if (config.input_dim, config.dim, config.heads, config.layers)
+            != (
+                self.config.input_dim,
+                self.config.dim,
+                self.config.heads,
+                self.config.layers,
+            )
+        {
+            return Err(Error::InvalidInput(
+                "LightGlue options change the network's shape".into(),
+            ));
+        }
+        if let Some(c) = &config.cluster
+            && c.centers == CenterSource::Fitted
+            && (c.from_layer..self.config.layers).any(|i| self.layers[i].centers.is_none())
+        {
+            return Err(Error::InvalidInput(
+                "fitted cluster centers requested but the weights have none (fit them with `clustergnn fit-centers`)".into(),
+            ));
+        }
+        self.config = config;
+        Ok(self)
+    }
+
+    /// Matches two images' features (keypoints in pixels of images of the given sizes).
+    pub fn match_features(&self, f0: &Features, f1: &Features) -> Result<Matches> {
+        Ok(self.run(f0, f1)?.0)
+    }
+
+    /// As [`Self::match_features`], also returning the number of layers that ran.
+    pub fn run(&self, f0: &Features, f1: &Features) -> Result<(Matches, usize)> {
+        for (f, what) in [(f0, "image 0 features"), (f1, "image 1 features")] {
+            f.validate(what)?;
+            if f.descriptor_dim != self.config.input_dim {
+                return Err(Error::InvalidInput(format!(
+                    "{what}: descriptors of size {}, LightGlue expects {}",
+                    f.descriptor_dim, self.config.input_dim
+                )));
+            }
+        }
+        let (n, m) = (f0.len(), f1.len());
+        if n == 0 || m == 0 {
+            return Ok((Matches::empty(n, m), 0));
+        }
+        let mut s0 = self.side(f0)?;
+        let mut s1 = self.side(f1)?;
+        let c = &self.config;
+        let mut last = 0;
+        for (i, layer) in self.layers.iter().enumerate() {
+            last = i;
+            let clusters = c.cluster.as_ref().and_then(|o| o.clusters_at(i));
+            let centers = match (&c.cluster, clusters) {
+                (Some(o), Some(_)) if o.centers == CenterSource::Fitted => layer.centers.clone(),
+                _ => None,
+            };
+            let kmeans = match &c.cluster {
+                Some(ClusterOptions {
+                    centers: CenterSource::Kmeans { iterations },
+                    ..
+                }) => *iterations,
+                _ => 0,
+            };
+            let plan = clusters.map(|k| ClusterPlan {
+                clusters: k,
+                centers,
+                kmeans,
+            });
+            s0.x = layer
+                .self_attn
+                .forward(&s0.x, &s0.rot, c.heads, plan.as_ref(), 0)?;
+            s1.x = layer
+                .self_attn
+                .forward(&s1.x, &s1.rot, c.heads, plan.as_ref(), 0)?;
+            let (x0, x1) = layer
+                .cross_attn
+                .forward(&s0.x, &s1.x, c.heads, plan.as_ref())?;
+            s0.x = x0;
+            s1.x = x1;
+            if i + 1 == self.layers.len() {
+                break;
+            }
+            let token = layer
+                .token
+                .as_ref()
+                .expect("token head below the last layer");
+            let conf = |x: &Tensor| -> Result<Vec<f32>> {
+                Ok(candle_nn::ops::sigmoid(&token.forward(x)?)?
+                    .flatten_all()?
+                    .to_vec1()?)
+            };
+            let threshold = c.confidence_threshold(i);
+            let (t0, t1) = if c.depth_confidence > 0.0 {
+                let (t0, t1) = (conf(&s0.x)?, conf(&s1.x)?);
+                let unconfident = t0.iter().chain(&t1).filter(|&&t| t < threshold).count();
+                let ratio = 1.0 - unconfident as f32 / (n + m) as f32;
+                if ratio > c.depth_confidence {
+                    break;
+                }
+                (Some(t0), Some(t1))
+            } else {
+                (None, None)
+            };
+            if c.width_confidence > 0.0 {
+                for (s, t) in [(&mut s0, t0), (&mut s1, t1)] {
+                    let z = layer.assignment.matchability(&s.x)?;
+                    let keep: Vec<u32> = (0..z.len())
+                        .filter(|&k| {
+                            z[k] > 1.0 - c.width_confidence
+                                || t.as_ref().is_some_and(|t| t[k] <= threshold)
+                        })
+                        .map(|k| k as u32)
+                        .collect();
+                    if keep.len() < z.len() {
+                        s.prune(&keep)?;
+                    }
+                }
+                if s0.index.is_empty() || s1.index.is_empty() {
+                    return Ok((Matches::empty(n, m), i + 1));
+                }
+            }
+        }
+        let local = self.layers[last]
+            .assignment
+            .matches(&s0.x, &s1.x, c.filter_threshold)?;
+        let mut out = Matches::empty(n, m);
+        for (a, mb) in local.matches0.iter().enumerate() {
+            if let Some(b) = *mb {
+                let (i, j) = (s0.index[a], s1.index[b]);
+                out.matches0[i] = Some(j);
+                out.scores0[i] = local.scores0[a];
+                out.matches1[j] = Some(i);
+                out.scores1[j] = local.scores0[a];
+            }
+        }
+        Ok((out, last + 1))
+    }
+
+    fn side(&self, f: &Features) -> Result<Side> {
+        let dev = Device::Cpu;
+        let desc = Tensor::from_slice(&f.descriptors, (f.len(), f.descriptor_dim), &dev)?;
+        let x = self.input_proj.forward(&desc)?;
+        // Normalized keypoints: centered on the image, divided by half its longer side.
+        let (w, h) = (f.image_size.0 as f32, f.image_size.1 as f32);
+        let s = w.max(h) / 2.0;
+        let kn: Vec<f32> = f
+            .keypoints
+            .iter()
+            .flat_map(|k| [(k[0] - w / 2.0) / s, (k[1] - h / 2.0) / s])
+            .collect();
+        let proj: Vec<f32> = Tensor::from_vec(kn, (f.len(), 2), &dev)?
+            .matmul(&self.wr.t()?)?
+            .flatten_all()?
+            .to_vec1()?;
+        Ok(Side {
+            x,
+            rot: Rotary {
+                cos: proj.iter().map(|a| a.cos()).collect(),
+                sin: proj.iter().map(|a| a.sin()).collect(),
+                pairs: self.wr.dim(0)?,
+            },
+            index: (0..f.len()).collect(),
+        })
+    }
+}
+
+impl Side {
+    fn prune(&mut self, keep: &[u32]) -> Result<()> {
+        let idx = Tensor::from_slice(keep, keep.len(), self.x.device())?;
+        self.x = self.x.index_select(&idx, 0)?;
+        let p = self.rot.pairs;
+        let pick = |v: &[f32]| -> Vec<f32> {
+            keep.iter()
+                .flat_map(|&k| v[k as usize * p..(k as usize + 1) * p].iter().copied())
+                .collect()
+        };
+        self.rot.cos = pick(&self.rot.cos);
+        self.rot.sin = pick(&self.rot.sin);
+        self.index = keep.iter().map(|&k| self.index[k as usize]).collect();
+        Ok(())
+    }
+}
+
+/// How one layer's attention is restricted.
+struct ClusterPlan {
+    clusters: usize,
+    /// Fitted centers (self, cross); else k-means on the pair's vectors.
+    centers: Option<(Tensor, Tensor)>,
+    kmeans: usize,
+}
+
+impl SelfBlock {
+    fn forward(
+        &self,
+        x: &Tensor,
+        rot: &Rotary,
+        heads: usize,
+        plan: Option<&ClusterPlan>,
+        _side: usize,
+    ) -> Result<Tensor> {
+        let (n, d) = x.dims2()?;
+        let qkv = self.qkv.forward(x)?;
+        let mut q = qkv
+            .narrow(1, 0, d)?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let mut k = qkv
+            .narrow(1, d, d)?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let v = qkv
+            .narrow(1, 2 * d, d)?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        rotate(&mut q, rot, heads, d);
+        rotate(&mut k, rot, heads, d);
+        let context = match plan {
+            None => fused::attention(&q, &k, &v, n, n, heads, d / heads, &[whole(n, n)]),
+            Some(p) => {
+                let centers = match &p.centers {
+                    Some((s, _)) => s.flatten_all()?.to_vec1()?,
+                    None => kmeans_centers(&[&q, &k], d, p.clusters, p.kmeans),
+                };
+                clustered(&q, &k, &v, n, n, heads, d, &centers)
+            }
+        };
+        let message = self
+            .out
+            .forward(&Tensor::from_vec(context, (n, d), x.device())?)?;
+        Ok((x + self.ffn.forward(&Tensor::cat(&[x, &message], 1)?)?)?)
+    }
+}
+
+impl CrossBlock {
+    fn forward(
+        &self,
+        x0: &Tensor,
+        x1: &Tensor,
+        heads: usize,
+        plan: Option<&ClusterPlan>,
+    ) -> Result<(Tensor, Tensor)> {
+        let (n, d) = x0.dims2()?;
+        let m = x1.dim(0)?;
+        let vec = |t: Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
+        let qk0 = vec(self.qk.forward(x0)?)?;
+        let qk1 = vec(self.qk.forward(x1)?)?;
+        let v0 = vec(self.v.forward(x0)?)?;
+        let v1 = vec(self.v.forward(x1)?)?;
+        let dh = d / heads;
+        let (m0, m1) = match plan {
+            None => (
+                fused::attention(&qk0, &qk1, &v1, n, m, heads, dh, &[whole(n, m)]),
+                fused::attention(&qk1, &qk0, &v0, m, n, heads, dh, &[whole(m, n)]),
+            ),
+            Some(p) => {
+                let centers = match &p.centers {
+                    Some((_, c)) => c.flatten_all()?.to_vec1()?,
+                    None => kmeans_centers(&[&qk0, &qk1], d, p.clusters, p.kmeans),
+                };
+                (
+                    clustered(&qk0, &qk1, &v1, n, m, heads, d, &centers),
+                    clustered(&qk1, &qk0, &v0, m, n, heads, d, &centers),
+                )
+            }
+        };
+        let dev = x0.device();
+        let m0 = self.out.forward(&Tensor::from_vec(m0, (n, d), dev)?)?;
+        let m1 = self.out.forward(&Tensor::from_vec(m1, (m, d), dev)?)?;
+        let y0 = (x0 + self.ffn.forward(&Tensor::cat(&[x0, &m0], 1)?)?)?;
+        let y1 = (x1 + self.ffn.forward(&Tensor::cat(&[x1, &m1], 1)?)?)?;
+        Ok((y0, y1))
+    }
+}
+
+impl Assignment {
+    fn matchability(&self, x: &Tensor) -> Result<Vec<f32>> {
+        Ok(candle_nn::ops::sigmoid(&self.matchability.forward(x)?)?
+            .flatten_all()?
+            .to_vec1()?)
+    }
+
+    /// Mutual best matches of the log-assignment whose probability exceeds `threshold`. Rows
+    /// of the (n x m) similarity are processed in blocks; only the similarity is stored.
+    fn matches(&self, x0: &Tensor, x1: &Tensor, threshold: f32) -> Result<Matches> {
+        let (n, d) = x0.dims2()?;
+        let m = x1.dim(0)?;
+        let scale = (d as f64).powf(-0.25);
+        let md0 = (self.final_proj.forward(x0)? * scale)?;
+        let md1 = (self.final_proj.forward(x1)? * scale)?;
+        let sim: Vec<f32> = md0.matmul(&md1.t()?)?.flatten_all()?.to_vec1()?;
+        let logsig = |t: &Tensor| -> Result<Vec<f32>> {
+            let z: Vec<f32> = self.matchability.forward(t)?.flatten_all()?.to_vec1()?;
+            Ok(z.iter().map(|&z| log_sigmoid(z)).collect())
+        };
+        let (c0, c1) = (logsig(x0)?, logsig(x1)?);
+        let rl = fused::row_lse(&sim, n, m, &vec![0.0; m]);
+        let cl = fused::col_lse(&sim, n, m, &vec![0.0; n]);
+        let score = |i: usize, j: usize| 2.0 * sim[i * m + j] - rl[i] - cl[j] + c0[i] + c1[j];
+        let mut best0 = vec![(f32::NEG_INFINITY, 0usize); n];
+        let mut best1 = vec![(f32::NEG_INFINITY, 0usize); m];
+        for (i, b0) in best0.iter_mut().enumerate() {
+            for (j, b1) in best1.iter_mut().enumerate() {
+                let s = score(i, j);
+                // First maximum wins, as torch's max.
+                if s > b0.0 {
+                    *b0 = (s, j);
+                }
+                if s > b1.0 {
+                    *b1 = (s, i);
+                }
+            }
+        }
+        let mut out = Matches::empty(n, m);
+        for (i, &(s, j)) in best0.iter().enumerate() {
+            if best1[j].1 == i {
+                let p = s.exp();
+                if p > threshold {
+                    out.matches0[i] = Some(j);
+                    out.scores0[i] = p;
+                    out.matches1[j] = Some(i);
+                    out.scores1[j] = p;
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+fn log_sigmoid(z: f32) -> f32 {
+    // log(1 / (1 + e^-z)), stable for both signs.
+    if z >= 0.0 {
+        -(-z).exp().ln_1p()
+    } else {
+        z - z.exp().ln_1p()
+    }
+}
+
+fn whole(nq: usize, nk: usize) -> Segment {
+    Segment {
+        q_start: 0,
+        q_len: nq,
+        k_start: 0,
+        k_len: nk,
+    }
+}
+
+/// Rotary encoding in place on (n, heads x d_head) rows: pair (2i, 2i+1) of every head is
+/// rotated by the token's angle i.
+fn rotate(x: &mut [f32], rot: &Rotary, heads: usize, d: usize) {
+    let dh = d / heads;
+    let p = rot.pairs;
+    for (t, row) in x.chunks_exact_mut(d).enumerate() {
+        let (cos, sin) = (&rot.cos[t * p..(t + 1) * p], &rot.sin[t * p..(t + 1) * p]);
+        for h in 0..heads {
+            let hr = &mut row[h * dh..(h + 1) * dh];
+            for i in 0..p {
+                let (a, b) = (hr[2 * i], hr[2 * i + 1]);
+                hr[2 * i] = a * cos[i] - b * sin[i];
+                hr[2 * i + 1] = b * cos[i] + a * sin[i];
+            }
+        }
+    }
+}
+
+/// Index of the center (k x d, row-major) of highest cosine similarity for each row of `x`.
+fn nearest(x: &[f32], d: usize, centers: &[f32]) -> Vec<u32> {
+    let k = centers.len() / d;
+    let norms: Vec<f32> = centers
+        .chunks_exact(d)
+        .map(|c| c.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12))
+        .collect();
+    let dev = Device::Cpu;
+    let xt = Tensor::from_slice(x, (x.len() / d, d), &dev).expect("shape");
+    let ct = Tensor::from_slice(centers, (k, d), &dev).expect("shape");
+    let sims: Vec<f32> = xt
+        .matmul(&ct.t().expect("t"))
+        .and_then(|s| s.flatten_all()?.to_vec1())
+        .expect("matmul");
+    sims.chunks_exact(k)
+        .map(|row| {
+            let mut best = (f32::NEG_INFINITY, 0u32);
+            for (c, &s) in row.iter().enumerate() {
+                let s = s / norms[c];
+                if s > best.0 {
+                    best = (s, c as u32);
+                }
+            }
+            best.1
+        })
+        .collect()
+}
+
+/// Spherical k-means on the rows of the given sets (each n_i x d): centers start at evenly
+/// spaced rows of the union (deterministic), then `iterations` assign/mean steps on unit rows.
+fn kmeans_centers(sets: &[&[f32]], d: usize, k: usize, iterations: usize) -> Vec<f32> {
+    let unit: Vec<f32> = sets
+        .iter()
+        .flat_map(|s| s.chunks_exact(d))
+        .flat_map(|r| {
+            let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            r.iter().map(move |v| v / norm)
+        })
+        .collect();
+    let n = unit.len() / d;
+    let k = k.min(n).max(1);
+    let mut centers: Vec<f32> = (0..k)
+        .flat_map(|c| unit[(c * n / k) * d..(c * n / k + 1) * d].iter().copied())
+        .collect();
+    for _ in 0..iterations {
+        let a = nearest(&unit, d, &centers);
+        let mut sum = vec![0f32; k * d];
+        let mut count = vec![0usize; k];
+        for (r, &c) in a.iter().enumerate() {
+            count[c as usize] += 1;
+            for (s, v) in sum[c as usize * d..(c as usize + 1) * d]
+                .iter_mut()
+                .zip(&unit[r * d..(r + 1) * d])
+            {
+                *s += v;
+            }
+        }
+        for c in 0..k {
+            if count[c] > 0 {
+                centers[c * d..(c + 1) * d].copy_from_slice(&sum[c * d..(c + 1) * d]);
+            }
+        }
+    }
+    centers
+}
+
+/// Attention of queries (nq x d) on keys and values (nk x d) restricted to clusters: both are
+/// assigned to `centers`, sorted by cluster, and each cluster's queries attend only to that
+/// cluster's keys (a cluster with queries but no keys sends zero).
+#[allow(clippy::too_many_arguments)]
+fn clustered(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    nq: usize,
+    nk: usize,
+    heads: usize,
+    d: usize,
+    centers: &[f32],
+) -> Vec<f32> {
+    let clusters = centers.len() / d;
+    let gq = Grouping::new(&nearest(q, d, centers), clusters);
+    let gk = Grouping::new(&nearest(k, d, centers), clusters);
+    let gather = |x: &[f32], order: &[u32]| -> Vec<f32> {
+        order
+            .iter()
+            .flat_map(|&t| x[t as usize * d..(t as usize + 1) * d].iter().copied())
+            .collect()
+    };
+    let (qs, ks, vs) = (
+        gather(q, &gq.order),
+        gather(k, &gk.order),
+        gather(v, &gk.order),
+    );
+    let segments: Vec<Segment> = (0..clusters)
+        .filter(|&c| gq.len(c) > 0 && gk.len(c) > 0)
+        .map(|c| Segment {
+            q_start: gq.offsets[c],
+            q_len: gq.len(c),
+            k_start: gk.offsets[c],
+            k_len: gk.len(c),
+        })
+        .collect();
+    let sorted = fused::attention(&qs, &ks, &vs, nq, nk, heads, d / heads, &segments);
+    let mut out = vec![0f32; nq * d];
+    for (r, &t) in gq.order.iter().enumerate() {
+        out[t as usize * d..(t as usize + 1) * d].copy_from_slice(&sorted[r * d..(r + 1) * d]);
+    }
+    out
+}
+
+/// `self_attn.<i>.` and `cross_attn.<i>.` (older checkpoints) as `transformers.<i>.…`.
+fn canonical_name(k: &str) -> String {
+    for block in ["self_attn", "cross_attn"] {
+        if let Some(rest) = k.strip_prefix(&format!("{block}."))
+            && let Some((i, tail)) = rest.split_once('.')
+            && i.parse::<usize>().is_ok()
+        {
+            return format!("transformers.{i}.{block}.{tail}");
+        }
+    }
+    k.to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rotary_rotates_pairs_by_their_angle() {
+        let rot = Rotary {
+            cos: vec![0.0, 1.0],
+            sin: vec![1.0, 0.0],
+            pairs: 2,
+        };
+        // One token, one head of 4 dims: pair 0 rotated by 90 degrees, pair 1 unchanged.
+        let mut x = vec![1.0, 2.0, 3.0, 4.0];
+        rotate(&mut x, &rot, 1, 4);
+        assert_eq!(x, vec![-2.0, 1.0, 3.0, 4.0]);
+    }
+
+    #[test]
+    fn one_cluster_equals_complete_attention() {
+        let (nq, nk, heads, d) = (37, 23, 2, 8);
+        let r = |n: usize, s: f32| -> Vec<f32> {
+            (0..n * d).map(|i| (i as f32 * s).sin() * 1.3).collect()
+        };
+        let (q, k, v) = (r(nq, 0.37), r(nk, 0.71), r(nk, 1.13));
+        let full = fused::attention(&q, &k, &v, nq, nk, heads, d / heads, &[whole(nq, nk)]);
+        let centers = vec![1.0; d];
+        let one = clustered(&q, &k, &v, nq, nk, heads, d, &centers);
+        for (a, b) in full.iter().zip(&one) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+        // Two opposite centers split the tokens: the result differs from complete attention.
+        let mut two = vec![1.0; d];
+        two.extend(vec![-1.0; d]);
+        let split = clustered(&q, &k, &v, nq, nk, heads, d, &two);
+        assert!(full.iter().zip(&split).any(|(a, b)| (a - b).abs() > 1e-3));
+    }
+
+    #[test]
+    fn kmeans_separates_two_groups() {
+        let d = 4;
+        let mut x = Vec::new();
+        for i in 0..20 {
+            let e = (i as f32) * 0.01;
+            if i % 2 == 0 {
+                x.extend([1.0, e, 0.0, 0.0]);
+            } else {
+                x.extend([0.0, 0.0, 1.0, e]);
+            }
+        }
+        let c = kmeans_centers(&[&x], d, 2, 3);
+        let a = nearest(&x, d, &c);
+        for i in 0..20 {
+            assert_eq!(a[i] == a[0], i % 2 == 0);
+        }
+    }
+
+    #[test]
+    fn paper_cluster_schedule_grows() {
+        let o = ClusterOptions::paper(3, 9, CenterSource::Fitted);
+        assert_eq!(o.clusters, vec![16, 16, 32, 32, 64, 128]);
+        assert_eq!(o.clusters_at(2), None);
+        assert_eq!(o.clusters_at(3), Some(16));
+        assert_eq!(o.clusters_at(8), Some(128));
+        let o = ClusterOptions::paper(1, 9, CenterSource::Fitted);
+        assert_eq!(o.clusters, vec![16, 16, 32, 32, 64, 64, 128, 128]);
+    }
+
+    #[test]
+    fn old_names_are_renamed() {
+        assert_eq!(
+            canonical_name("self_attn.3.Wqkv.weight"),
+            "transformers.3.self_attn.Wqkv.weight"
+        );
+        assert_eq!(canonical_name("posenc.Wr.weight"), "posenc.Wr.weight");
+    }
+}
