@@ -93,6 +93,7 @@ fn disk_reproduces_pytorch() {
             let rgb = disk::load_rgb(&path).unwrap();
             let opts = DiskOptions {
                 max_keypoints: 1024,
+                resize: None,
                 ..DiskOptions::default()
             };
             let ours = net.extract(&rgb, &opts).unwrap();

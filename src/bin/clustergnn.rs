@@ -9,7 +9,10 @@ use clustergnn::HeadKind;
 use clustergnn::bench::{self, BenchCase, BenchRow};
 use clustergnn::collection::{self, CollectionOptions, PairSpec};
 use clustergnn::eval::{self, EvalOptions, PairMatcher, PairResult};
+use clustergnn::features::Extractor;
+use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::features::sift::{self, SiftOptions};
+use clustergnn::model::lightglue::{CenterSource, ClusterOptions};
 use clustergnn::model::AttentionKind;
 use std::time::Instant;
 
@@ -216,7 +219,9 @@ enum Cmd {
 
 #[derive(clap::Args)]
 struct MatcherArgs {
-    /// `clustergnn-sift` (the shipped model), `nn` (mutual nearest neighbour) or a weights file.
+    /// `clustergnn-sift` (the shipped model, for SIFT), `lightglue-disk` (pretrained LightGlue,
+    /// for `--features disk`; scripts/fetch-weights.sh gets it), `nn` (mutual nearest
+    /// neighbour) or a weights file.
     #[arg(long, visible_alias = "model", default_value = clustergnn::BUILTIN_MODEL)]
     matcher: String,
     /// Lowe's ratio test for `nn` (e.g. 0.8).
@@ -225,11 +230,25 @@ struct MatcherArgs {
     /// Minimum confidence of a model's match (default: the model's own).
     #[arg(long)]
     threshold: Option<f32>,
+    /// LightGlue: run every layer on every keypoint (no early stop, no pruning).
+    #[arg(long)]
+    dense: bool,
+    /// LightGlue: cluster-restricted attention from --cluster-from on, with centers by
+    /// `kmeans` on each pair's own vectors or `fitted` ones stored with the weights.
+    #[arg(long)]
+    clusters: Option<String>,
+    /// LightGlue: first layer with cluster attention.
+    #[arg(long, default_value_t = 3)]
+    cluster_from: usize,
+    /// LightGlue: k-means iterations for `--clusters kmeans`.
+    #[arg(long, default_value_t = 5)]
+    kmeans_iterations: usize,
 }
 
 impl MatcherArgs {
     fn build(&self) -> Result<PairMatcher> {
         let mut matcher = PairMatcher::from_name(&self.matcher, self.ratio)?;
+        let lightglue_only = self.dense || self.clusters.is_some();
         match (&mut matcher, self.threshold) {
             (PairMatcher::Model(model), Some(t)) => model.set_threshold(t),
             (PairMatcher::Nn { .. }, Some(_)) => {
@@ -237,19 +256,77 @@ impl MatcherArgs {
             }
             _ => {}
         }
+        if let PairMatcher::LightGlue(lg) = &mut matcher {
+            let mut c = lg.config.clone();
+            if let Some(t) = self.threshold {
+                c.filter_threshold = t;
+            }
+            if self.dense {
+                c = c.dense();
+            }
+            if let Some(kind) = &self.clusters {
+                let centers = match kind.as_str() {
+                    "kmeans" => CenterSource::Kmeans {
+                        iterations: self.kmeans_iterations,
+                    },
+                    "fitted" => CenterSource::Fitted,
+                    other => bail!("--clusters takes `kmeans` or `fitted`, not `{other}`"),
+                };
+                c.cluster = Some(ClusterOptions::paper(self.cluster_from, c.layers, centers));
+            }
+            **lg = (**lg).clone().with_options(c)?;
+        } else if lightglue_only {
+            bail!("--dense and --clusters are options of the `lightglue-disk` matcher");
+        }
         Ok(matcher)
+    }
+
+    /// The label of this matcher and its options in summaries.
+    fn label(&self) -> String {
+        let mut s = self.matcher.clone();
+        if let Some(r) = self.ratio {
+            s += &format!(" (ratio {r})");
+        }
+        if let Some(t) = self.threshold {
+            s += &format!(" (threshold {t})");
+        }
+        if self.dense {
+            s += " (dense)";
+        }
+        if let Some(c) = &self.clusters {
+            s += &format!(" (clusters {c} from layer {})", self.cluster_from);
+        }
+        s
+    }
+
+    /// Refuses the built-in matchers on features they were not trained for.
+    fn check_features(&self, f: &FeatureArgs) -> Result<()> {
+        let want = match self.matcher.as_str() {
+            clustergnn::BUILTIN_MODEL => "sift",
+            clustergnn::eval::LIGHTGLUE_DISK => "disk",
+            _ => return Ok(()),
+        };
+        if f.features != want {
+            bail!(
+                "`{}` was trained on {want} features; add --features {want}",
+                self.matcher
+            );
+        }
+        Ok(())
     }
 }
 
 #[derive(clap::Args)]
 struct FeatureArgs {
-    /// Feature extractor (only `sift` for now).
+    /// Feature extractor: `sift`, or `disk` (pretrained; scripts/fetch-weights.sh gets it).
     #[arg(long, default_value = "sift")]
     features: String,
     /// Keep at most this many keypoints per image, strongest first.
     #[arg(long, default_value_t = 2048)]
     max_keypoints: usize,
-    /// Resize images so that the longer side is at most this before detection.
+    /// Resize images before detection so that the longer side is this: at most this for
+    /// SIFT (default: as stored), exactly this for DISK (default 1024, as the original; 0 keeps
+    /// the stored size).
     #[arg(long)]
     resize: Option<u32>,
     /// RootSIFT descriptors.
@@ -258,16 +335,34 @@ struct FeatureArgs {
 }
 
 impl FeatureArgs {
-    fn sift(&self) -> Result<SiftOptions> {
-        if self.features != "sift" {
-            bail!("unknown features `{}` (available: sift)", self.features);
+    fn extractor(&self) -> Result<Extractor> {
+        match self.features.as_str() {
+            "sift" => Ok(Extractor::Sift(SiftOptions {
+                max_keypoints: self.max_keypoints,
+                resize: self.resize,
+                root_sift: self.root_sift,
+                ..SiftOptions::default()
+            })),
+            "disk" => {
+                if self.root_sift {
+                    bail!("--root-sift is an option of SIFT, not DISK");
+                }
+                let net = Disk::pretrained()?;
+                Ok(Extractor::Disk(
+                    std::sync::Arc::new(net),
+                    DiskOptions {
+                        max_keypoints: self.max_keypoints,
+                        resize: match self.resize {
+                            Some(0) => None,
+                            Some(r) => Some(r),
+                            None => DiskOptions::default().resize,
+                        },
+                        ..DiskOptions::default()
+                    },
+                ))
+            }
+            other => bail!("unknown features `{other}` (available: sift, disk)"),
         }
-        Ok(SiftOptions {
-            max_keypoints: self.max_keypoints,
-            resize: self.resize,
-            root_sift: self.root_sift,
-            ..SiftOptions::default()
-        })
     }
 }
 
@@ -279,13 +374,12 @@ fn match_cmd(
     out: Option<PathBuf>,
     viz: Option<PathBuf>,
 ) -> Result<()> {
-    let opts = f.sift()?;
+    m.check_features(&f)?;
+    let extractor = f.extractor()?;
     let matcher = m.build()?;
-    let img0 = clustergnn::features::load_gray(&image0)?;
-    let img1 = clustergnn::features::load_gray(&image1)?;
     let t = Instant::now();
-    let f0 = sift::extract(&img0, &opts)?;
-    let f1 = sift::extract(&img1, &opts)?;
+    let f0 = extractor.extract_file(&image0)?;
+    let f1 = extractor.extract_file(&image1)?;
     let t_features = t.elapsed();
     let t = Instant::now();
     let matches = matcher.run(&f0, &f1)?;
@@ -304,6 +398,8 @@ fn match_cmd(
         clustergnn::io::write_atomic(&p, &serde_json::to_vec(&r)?)?;
     }
     if let Some(p) = viz {
+        let img0 = clustergnn::features::load_gray(&image0)?;
+        let img1 = clustergnn::features::load_gray(&image1)?;
         clustergnn::viz::draw_matches(&img0, &img1, &f0, &f1, &matches, &p)?;
     }
     Ok(())
@@ -316,15 +412,12 @@ fn eval_cmd(
     out: PathBuf,
     force: bool,
 ) -> Result<()> {
+    m.check_features(&f)?;
     let opts = EvalOptions {
         pairs_file: dataset,
         out,
-        sift: f.sift()?,
-        matcher_name: match (m.ratio, m.threshold) {
-            (Some(r), _) => format!("{} (ratio {r})", m.matcher),
-            (_, Some(t)) => format!("{} (threshold {t})", m.matcher),
-            _ => m.matcher.clone(),
-        },
+        features: f.extractor()?,
+        matcher_name: m.label(),
         force,
     };
     let matcher = m.build()?;
@@ -529,11 +622,12 @@ fn run(cli: Cli) -> Result<()> {
                 .split_once('/')
                 .and_then(|(i, n)| Some((i.parse().ok()?, n.parse().ok()?)))
                 .with_context(|| format!("--shard `{shard}` is not I/N"))?;
+            m.check_features(&f)?;
             let opts = CollectionOptions {
                 images,
                 out,
                 pairs: spec,
-                sift: f.sift()?,
+                features: f.extractor()?,
                 shard,
             };
             let matcher = m.build()?;
@@ -558,7 +652,7 @@ fn run(cli: Cli) -> Result<()> {
                 images: &images,
                 matches: &matches,
                 database: &database,
-                sift: f.sift()?,
+                features: f.extractor()?,
                 overwrite,
                 two_view: two_view_geometries,
             })?;

@@ -14,7 +14,7 @@ use rusqlite::{Connection, params};
 
 use super::{PairMatches, list_images};
 use crate::error::{Error, Result};
-use crate::features::sift::{self, SiftOptions};
+use crate::features::Extractor;
 use crate::geometry;
 
 const SCHEMA: &str = "
@@ -55,7 +55,7 @@ pub struct ExportOptions<'a> {
     /// The `match-pairs` output folder (features/ and matches/).
     pub matches: &'a Path,
     pub database: &'a Path,
-    pub sift: SiftOptions,
+    pub features: Extractor,
     pub overwrite: bool,
     /// Also write two-view geometries: inliers of an 8-point RANSAC (1 px), config UNCALIBRATED.
     pub two_view: bool,
@@ -104,7 +104,7 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
     let mut feats = Vec::with_capacity(names.len());
     for (k, name) in names.iter().enumerate() {
         let id = k as i64 + 1;
-        let f = sift::extract_file_cached(&o.images.join(name), &o.sift, Some(&fdir))?;
+        let f = o.features.extract_file_cached(&o.images.join(name), Some(&fdir))?;
         let (w, h) = f.image_size;
         let focal = 1.2 * w.max(h) as f64;
         let params_blob = blob_f64(&[focal, w as f64 / 2.0, h as f64 / 2.0, 0.0]);

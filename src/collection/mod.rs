@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::eval::PairMatcher;
-use crate::features::sift::{self, SiftOptions};
+use crate::features::Extractor;
 
 /// Image files of a folder (by extension), sorted by name, as names relative to the folder.
 pub fn list_images(dir: &Path) -> Result<Vec<String>> {
@@ -111,7 +111,7 @@ pub struct CollectionOptions {
     pub images: PathBuf,
     pub out: PathBuf,
     pub pairs: PairSpec,
-    pub sift: SiftOptions,
+    pub features: Extractor,
     /// (I, N): this process matches the pairs whose index is I modulo N.
     pub shard: (usize, usize),
 }
@@ -146,10 +146,12 @@ pub fn match_collection(
         if file.exists() {
             skipped += 1;
         } else {
-            let f0 =
-                sift::extract_file_cached(&opts.images.join(&names[i]), &opts.sift, Some(&fdir))?;
-            let f1 =
-                sift::extract_file_cached(&opts.images.join(&names[j]), &opts.sift, Some(&fdir))?;
+            let f0 = opts
+                .features
+                .extract_file_cached(&opts.images.join(&names[i]), Some(&fdir))?;
+            let f1 = opts
+                .features
+                .extract_file_cached(&opts.images.join(&names[j]), Some(&fdir))?;
             let m = matcher.run(&f0, &f1)?;
             let pairs = m.pairs();
             let r = PairMatches {

@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::pairs::{GroundTruth, Pair, Protocol, read_pairs};
 use crate::error::{Error, Result};
-use crate::features::sift::{self, SiftOptions};
+use crate::features::Extractor;
 use crate::geometry::{self, Mat3};
 use crate::{Features, Matcher, Matches};
 
@@ -22,7 +22,12 @@ pub enum PairMatcher {
     Nn { ratio: Option<f32> },
     /// A learned matcher.
     Model(Box<Matcher>),
+    /// Pretrained LightGlue (dense, adaptive or cluster-accelerated).
+    LightGlue(Box<crate::model::lightglue::LightGlue>),
 }
+
+/// The name of the pretrained LightGlue matcher for DISK features.
+pub const LIGHTGLUE_DISK: &str = "lightglue-disk";
 
 impl PairMatcher {
     /// `nn`, the built-in model ([`crate::BUILTIN_MODEL`]), or a weights file.
@@ -35,6 +40,12 @@ impl PairMatcher {
                 "--ratio is a test of the `nn` matcher; `{name}` does not take it"
             )));
         }
+        if name == LIGHTGLUE_DISK {
+            let p = crate::weights::pretrained_path(crate::weights::PretrainedKind::LightGlueDisk)?;
+            return Ok(PairMatcher::LightGlue(Box::new(
+                crate::model::lightglue::LightGlue::from_file(&p)?,
+            )));
+        }
         if name == crate::BUILTIN_MODEL {
             return Ok(PairMatcher::Model(Box::new(Matcher::builtin()?)));
         }
@@ -43,7 +54,7 @@ impl PairMatcher {
             return Ok(PairMatcher::Model(Box::new(Matcher::from_file(p)?)));
         }
         Err(Error::InvalidInput(format!(
-            "unknown matcher `{name}`: give `{}` (the shipped model), `nn`, or the path of a weights file",
+            "unknown matcher `{name}`: give `{}` (the shipped model), `{LIGHTGLUE_DISK}`, `nn`, or the path of a weights file",
             crate::BUILTIN_MODEL
         )))
     }
@@ -52,6 +63,7 @@ impl PairMatcher {
         match self {
             PairMatcher::Nn { ratio } => crate::matching::mutual_nn(f0, f1, *ratio),
             PairMatcher::Model(m) => m.match_features(f0, f1),
+            PairMatcher::LightGlue(m) => m.match_features(f0, f1),
         }
     }
 }
@@ -225,7 +237,7 @@ impl Summary {
 pub struct EvalOptions {
     pub pairs_file: PathBuf,
     pub out: PathBuf,
-    pub sift: SiftOptions,
+    pub features: Extractor,
     pub matcher_name: String,
     pub force: bool,
 }
@@ -251,7 +263,7 @@ pub fn run(
                 ))
             })?,
             _ => {
-                let r = match_pair(pair, &opts.sift, matcher, &opts.out.join("features"))?;
+                let r = match_pair(pair, &opts.features, matcher, &opts.out.join("features"))?;
                 let json = serde_json::to_vec(&r).expect("serializes");
                 crate::io::write_atomic(&path, &json)?;
                 r
@@ -269,12 +281,12 @@ pub fn run(
 
 fn match_pair(
     pair: &Pair,
-    opts: &SiftOptions,
+    opts: &Extractor,
     matcher: &PairMatcher,
     cache: &Path,
 ) -> Result<PairResult> {
-    let f0 = sift::extract_file_cached(&pair.image0, opts, Some(cache))?;
-    let f1 = sift::extract_file_cached(&pair.image1, opts, Some(cache))?;
+    let f0 = opts.extract_file_cached(&pair.image0, Some(cache))?;
+    let f1 = opts.extract_file_cached(&pair.image1, Some(cache))?;
     let m = matcher.run(&f0, &f1)?;
     Ok(PairResult::new(&f0, &f1, &m))
 }

@@ -31,6 +31,42 @@ pub struct RgbImage {
 }
 
 impl RgbImage {
+    /// Resized (bilinear, antialiased when shrinking) so that the longer side is `long`, the
+    /// shorter one `floor(short * long / longer)`; with the scale factors (resized / original)
+    /// for x and y.
+    pub fn resized_long(&self, long: u32) -> (RgbImage, f32, f32) {
+        let (w, h) = (self.width, self.height);
+        let (nw, nh) = if w >= h {
+            (long, ((h as u64 * long as u64) / w as u64).max(1) as u32)
+        } else {
+            (((w as u64 * long as u64) / h as u64).max(1) as u32, long)
+        };
+        if (nw, nh) == (w, h) {
+            return (self.clone(), 1.0, 1.0);
+        }
+        let plane = (w * h) as usize;
+        let mut data = Vec::with_capacity((nw * nh * 3) as usize);
+        for c in 0..3 {
+            let buf = image::ImageBuffer::<image::Luma<f32>, Vec<f32>>::from_raw(
+                w,
+                h,
+                self.data[c * plane..(c + 1) * plane].to_vec(),
+            )
+            .expect("buffer matches the size");
+            let r = image::imageops::resize(&buf, nw, nh, image::imageops::FilterType::Triangle);
+            data.extend(r.into_raw());
+        }
+        (
+            RgbImage {
+                width: nw,
+                height: nh,
+                data,
+            },
+            nw as f32 / w as f32,
+            nh as f32 / h as f32,
+        )
+    }
+
     /// A gray image (values 0..255) as RGB with three equal channels.
     pub fn from_gray(g: &super::GrayImage) -> Self {
         let plane: Vec<f32> = g.data.iter().map(|v| v / 255.0).collect();
@@ -65,10 +101,13 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
     })
 }
 
-/// Detection settings.
-#[derive(Debug, Clone, PartialEq)]
+/// Detection settings; stored in feature files' metadata.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct DiskOptions {
     pub max_keypoints: usize,
+    /// Resize so that the longer side is this (up or down, as the original package does with
+    /// 1024); keypoints are mapped back to the original pixels. None: as stored.
+    pub resize: Option<u32>,
     /// Non-maximum suppression window (odd).
     pub window: usize,
     /// Keypoints need a heatmap value strictly above this.
@@ -79,6 +118,7 @@ impl Default for DiskOptions {
     fn default() -> Self {
         Self {
             max_keypoints: 2048,
+            resize: Some(1024),
             window: 5,
             score_threshold: 0.0,
         }
@@ -256,7 +296,11 @@ impl Disk {
         {
             return Err(Error::InvalidInput("DISK: empty or malformed image".into()));
         }
-        let (heat, desc) = self.maps(img)?;
+        let (work, sx, sy) = match opts.resize {
+            Some(long) if long > 0 => img.resized_long(long),
+            _ => (img.clone(), 1.0, 1.0),
+        };
+        let (heat, desc) = self.maps(&work)?;
         let (w, h) = (desc.w, desc.h);
         let picked = detect(&heat, w, h, opts);
         let dd = self.descriptor_dim;
@@ -268,9 +312,15 @@ impl Disk {
             descriptors.extend(d.iter().map(|v| v / norm));
         }
         Ok(Features {
+            // Pixel centers map as (k + 0.5) / scale - 0.5.
             keypoints: picked
                 .iter()
-                .map(|&p| [(p % w) as f32, (p / w) as f32])
+                .map(|&p| {
+                    [
+                        ((p % w) as f32 + 0.5) / sx - 0.5,
+                        ((p / w) as f32 + 0.5) / sy - 0.5,
+                    ]
+                })
                 .collect(),
             scores: picked.iter().map(|&p| heat[p]).collect(),
             descriptors,

@@ -9,10 +9,90 @@ pub mod sift;
 use std::collections::HashMap;
 use std::path::Path;
 
+use std::sync::Arc;
+
 use candle_core::{DType, Device, Tensor};
 
 use crate::Features;
 use crate::error::{Error, Result};
+
+/// A feature extractor with its settings.
+#[derive(Debug, Clone)]
+pub enum Extractor {
+    Sift(sift::SiftOptions),
+    Disk(Arc<disk::Disk>, disk::DiskOptions),
+}
+
+impl From<sift::SiftOptions> for Extractor {
+    fn from(o: sift::SiftOptions) -> Self {
+        Extractor::Sift(o)
+    }
+}
+
+impl Extractor {
+    /// `sift` or `disk`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Extractor::Sift(_) => "sift",
+            Extractor::Disk(..) => "disk",
+        }
+    }
+
+    /// The settings as feature-file metadata: `extractor` and `options` (JSON).
+    pub fn metadata(&self) -> HashMap<String, String> {
+        let options = match self {
+            Extractor::Sift(o) => serde_json::to_string(o),
+            Extractor::Disk(_, o) => serde_json::to_string(o),
+        }
+        .expect("serializes");
+        HashMap::from([
+            ("extractor".to_string(), self.name().to_string()),
+            ("options".to_string(), options),
+        ])
+    }
+
+    /// Features of an image file.
+    pub fn extract_file(&self, path: &Path) -> Result<Features> {
+        match self {
+            Extractor::Sift(o) => sift::extract_file(path, o),
+            Extractor::Disk(net, o) => net.extract(&disk::load_rgb(path)?, o),
+        }
+    }
+
+    /// Features of an image file, computed once: with a `cache` folder, they are read from (or
+    /// written to) `cache/<stem>-<key>.<extractor>.safetensors`, where the key hashes the image
+    /// path and the options, so another setting or another image never reuses a file.
+    pub fn extract_file_cached(&self, path: &Path, cache: Option<&Path>) -> Result<Features> {
+        let Some(dir) = cache else {
+            return self.extract_file(path);
+        };
+        let meta = self.metadata();
+        let mut key = 0xcbf29ce484222325u64;
+        for b in path
+            .to_string_lossy()
+            .bytes()
+            .chain(meta["options"].bytes())
+        {
+            key ^= b as u64;
+            key = key.wrapping_mul(0x100000001b3);
+        }
+        let stem = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_default();
+        let file = dir.join(format!("{stem}-{key:016x}.{}.safetensors", self.name()));
+        if let Ok((f, m)) = load_features(&file)
+            && m.get("options") == meta.get("options")
+            && m.get("extractor") == meta.get("extractor")
+        {
+            return Ok(f);
+        }
+        let f = self.extract_file(path)?;
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        save_features(&file, &f, &meta)?;
+        Ok(f)
+    }
+}
 
 /// A grayscale image with values in 0..255, row-major.
 #[derive(Debug, Clone)]

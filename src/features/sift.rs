@@ -38,15 +38,7 @@ impl Default for SiftOptions {
 impl SiftOptions {
     /// The settings as feature-file metadata.
     pub fn metadata(&self) -> HashMap<String, String> {
-        [
-            ("extractor".to_string(), "sift".to_string()),
-            (
-                "options".to_string(),
-                serde_json::to_string(self).expect("serializes"),
-            ),
-        ]
-        .into_iter()
-        .collect()
+        super::Extractor::Sift(self.clone()).metadata()
     }
 }
 
@@ -55,41 +47,13 @@ pub fn extract_file(path: &Path, opts: &SiftOptions) -> Result<Features> {
     extract(&load_gray(path)?, opts)
 }
 
-/// SIFT features of an image file, computed once: with a `cache` folder, they are read from
-/// (or written to) `cache/<stem>-<key>.sift.safetensors`, where the key hashes the image path
-/// and the options, so another setting or another image never reuses a file.
+/// SIFT features of an image file, computed once (see [`super::Extractor::extract_file_cached`]).
 pub fn extract_file_cached(
     path: &Path,
     opts: &SiftOptions,
     cache: Option<&Path>,
 ) -> Result<Features> {
-    let Some(dir) = cache else {
-        return extract_file(path, opts);
-    };
-    let meta = opts.metadata();
-    let mut key = 0xcbf29ce484222325u64;
-    for b in path
-        .to_string_lossy()
-        .bytes()
-        .chain(meta["options"].bytes())
-    {
-        key ^= b as u64;
-        key = key.wrapping_mul(0x100000001b3);
-    }
-    let stem = path
-        .file_stem()
-        .map(|s| s.to_string_lossy().to_string())
-        .unwrap_or_default();
-    let file = dir.join(format!("{stem}-{key:016x}.sift.safetensors"));
-    if let Ok((f, m)) = super::load_features(&file)
-        && m.get("options") == meta.get("options")
-    {
-        return Ok(f);
-    }
-    let f = extract_file(path, opts)?;
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    super::save_features(&file, &f, &meta)?;
-    Ok(f)
+    super::Extractor::Sift(opts.clone()).extract_file_cached(path, cache)
 }
 
 /// SIFT features of a grayscale image (values 0..255).

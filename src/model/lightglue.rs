@@ -528,7 +528,11 @@ impl SelfBlock {
             Some(p) => {
                 let centers = match &p.centers {
                     Some((s, _)) => s.flatten_all()?.to_vec1()?,
-                    None => kmeans_centers(&[&q, &k], d, p.clusters, p.kmeans),
+                    // Centers of the queries: a key joins the cluster whose center it has
+                    // the largest cosine with, i.e. the queries that attend to it most. (Keys
+                    // live in another subspace; centers of the union would separate queries
+                    // from keys.)
+                    None => kmeans_centers(&[&q], d, p.clusters, p.kmeans),
                 };
                 clustered(&q, &k, &v, n, n, heads, d, &centers)
             }
