@@ -297,3 +297,33 @@ pub fn time_layer(
         peak.saturating_sub(rss_before) as f64 / 1024.0,
     ))
 }
+
+/// Median wall time (ms) of LightGlue on the `keypoints` strongest features of each image, and
+/// the peak memory it added (MB): one warm-up, then `repeats` runs. Also returns the number of
+/// matches and of layers run.
+pub fn time_lightglue(
+    net: &crate::model::lightglue::LightGlue,
+    f0: &Features,
+    f1: &Features,
+    keypoints: usize,
+    repeats: usize,
+) -> Result<(f64, f64, usize, usize)> {
+    let (a, b) = (f0.strongest(keypoints), f1.strongest(keypoints));
+    release_free_memory();
+    let (rss_before, _) = rss_kib();
+    reset_peak_rss();
+    let (m, layers) = net.run(&a, &b)?;
+    let mut times = Vec::new();
+    for _ in 0..repeats.max(1) {
+        let t = Instant::now();
+        std::hint::black_box(net.run(&a, &b)?);
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    let (_, peak) = rss_kib();
+    Ok((
+        median(&mut times),
+        peak.saturating_sub(rss_before) as f64 / 1024.0,
+        m.len(),
+        layers,
+    ))
+}

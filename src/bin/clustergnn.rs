@@ -170,6 +170,62 @@ enum Cmd {
         #[arg(long)]
         half: bool,
     },
+    /// Extract features of one image into a feature file (safetensors: keypoints, scores,
+    /// descriptors, image_size).
+    Extract {
+        image: PathBuf,
+        #[command(flatten)]
+        f: FeatureArgs,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Time LightGlue on two feature files' strongest keypoints and print JSON (used by
+    /// scripts/bench_lightglue_torch.py).
+    BenchLightglue {
+        #[arg(long)]
+        features0: PathBuf,
+        #[arg(long)]
+        features1: PathBuf,
+        #[arg(long)]
+        keypoints: usize,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        #[command(flatten)]
+        m: MatcherArgs,
+    },
+    /// Fit cluster centers for cluster-accelerated LightGlue on training photos (one synthetic
+    /// pair each, DISK features) and write the weights with them (`--clusters fitted`).
+    FitCenters {
+        /// Folder of training photos.
+        #[arg(long)]
+        images: PathBuf,
+        /// Number of photos used.
+        #[arg(long, default_value_t = 16)]
+        photos: usize,
+        /// First layer with cluster attention.
+        #[arg(long, default_value_t = 3)]
+        cluster_from: usize,
+        #[arg(long, default_value_t = 20)]
+        kmeans_iterations: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output weights (default: replace the models folder's lightglue-disk.safetensors).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Score pair results written by another tool (`<i>.json` with keypoints and matches per
+    /// pair, as `eval` writes them; e.g. scripts/eval_lightglue_torch.py) with eval's metrics.
+    Score {
+        /// The pairs file (homography or SuperGlue pose format).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// Folder of `<i>.json` results; summary.json and summary.md are written there.
+        #[arg(long)]
+        results: PathBuf,
+        /// Name of the method in the summary.
+        #[arg(long, default_value = "external")]
+        label: String,
+    },
     /// Time the forward pass and measure peak memory, one fresh process per case.
     Bench(BenchArgs),
     /// Time one self-attention layer with its MLP and print JSON (used by
@@ -759,6 +815,78 @@ fn run(cli: Cli) -> Result<()> {
                 "{}",
                 serde_json::json!({"tokens": tokens, "median_ms": ms, "peak_mb": mb})
             );
+            Ok(())
+        }
+        Cmd::Extract { image, f, out } => {
+            let e = f.extractor()?;
+            let feats = e.extract_file(&image)?;
+            clustergnn::features::save_features(&out, &feats, &e.metadata())?;
+            println!("{} keypoints -> {}", feats.len(), out.display());
+            Ok(())
+        }
+        Cmd::BenchLightglue {
+            features0,
+            features1,
+            keypoints,
+            repeats,
+            m,
+        } => {
+            let PairMatcher::LightGlue(net) = m.build()? else {
+                bail!("bench-lightglue needs --matcher lightglue-disk");
+            };
+            let (f0, _) = clustergnn::features::load_features(&features0)?;
+            let (f1, _) = clustergnn::features::load_features(&features1)?;
+            let (ms, mb, matches, layers) =
+                bench::time_lightglue(&net, &f0, &f1, keypoints, repeats)?;
+            println!(
+                "{}",
+                serde_json::json!({"keypoints": keypoints, "median_ms": ms, "peak_mb": mb,
+                    "matches": matches, "layers": layers, "matcher": m.label()})
+            );
+            Ok(())
+        }
+        Cmd::FitCenters {
+            images,
+            photos,
+            cluster_from,
+            kmeans_iterations,
+            seed,
+            out,
+        } => {
+            use clustergnn::weights::{PretrainedKind, pretrained_path};
+            let lg_path = pretrained_path(PretrainedKind::LightGlueDisk)?;
+            let net = clustergnn::model::lightglue::LightGlue::from_file(&lg_path)?;
+            let disk = Disk::pretrained()?;
+            let fit = clustergnn::train::centers::CenterFit {
+                photos,
+                stride: 4,
+                kmeans_iterations,
+                seed,
+                options: ClusterOptions::paper(
+                    cluster_from,
+                    net.config.layers,
+                    CenterSource::Fitted,
+                ),
+                disk: DiskOptions::default(),
+            };
+            let bar = progress_bar(photos as u64, "photos");
+            let centers =
+                clustergnn::train::centers::fit_lightglue_centers(&images, &net, &disk, &fit, |d, n| {
+                    bar.set_length(n as u64);
+                    bar.set_position(d as u64);
+                })?;
+            bar.finish_and_clear();
+            let out = out.unwrap_or(lg_path.clone());
+            clustergnn::train::centers::save_with_centers(&lg_path, &centers, &out)?;
+            println!("{} center sets -> {}", centers.len(), out.display());
+            Ok(())
+        }
+        Cmd::Score {
+            dataset,
+            results,
+            label,
+        } => {
+            print!("{}", eval::score(&dataset, &results, &label)?.markdown());
             Ok(())
         }
         Cmd::Convert {

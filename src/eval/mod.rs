@@ -279,6 +279,37 @@ pub fn run(
     Ok(summary)
 }
 
+/// Scores results that another tool wrote: `dir/<i>.json` ([`PairResult`]: keypoints in
+/// original pixels and matches) for every pair of `pairs_file`, with the same RANSAC and
+/// metrics as [`run`]; writes `summary.json` and `summary.md` there.
+pub fn score(pairs_file: &Path, dir: &Path, label: &str) -> Result<Summary> {
+    let (protocol, pairs) = read_pairs(pairs_file)?;
+    let mut metrics = Vec::with_capacity(pairs.len());
+    for pair in &pairs {
+        let path = dir.join(format!("{}.json", pair.index));
+        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+        let r: PairResult = serde_json::from_slice(&bytes).map_err(|e| {
+            Error::InvalidInput(format!("{} is not a pair result ({e})", path.display()))
+        })?;
+        let bad = r
+            .matches
+            .iter()
+            .any(|&[i, j]| i >= r.keypoints0.len() || j >= r.keypoints1.len());
+        if bad || r.scores.len() != r.matches.len() {
+            return Err(Error::InvalidInput(format!(
+                "{}: matches or scores do not fit the keypoints",
+                path.display()
+            )));
+        }
+        metrics.push(pair_metrics(pair, &r)?);
+    }
+    let summary = summarize(protocol, label, metrics);
+    let json = serde_json::to_vec_pretty(&summary).expect("serializes");
+    crate::io::write_atomic(&dir.join("summary.json"), &json)?;
+    crate::io::write_atomic(&dir.join("summary.md"), summary.markdown().as_bytes())?;
+    Ok(summary)
+}
+
 fn match_pair(
     pair: &Pair,
     opts: &Extractor,

@@ -336,6 +336,18 @@ impl LightGlue {
 
     /// As [`Self::match_features`], also returning the number of layers that ran.
     pub fn run(&self, f0: &Features, f1: &Features) -> Result<(Matches, usize)> {
+        self.run_with(f0, f1, &mut |_, _, _| {})
+    }
+
+    /// As [`Self::run`], handing `collect(layer, block, vectors)` the vectors that cluster
+    /// attention assigns ((n x dim) row-major): the rotated queries of each image's
+    /// self-attention and the query/key vectors of each image in cross-attention.
+    pub fn run_with(
+        &self,
+        f0: &Features,
+        f1: &Features,
+        collect: &mut dyn FnMut(usize, Block, &[f32]),
+    ) -> Result<(Matches, usize)> {
         for (f, what) in [(f0, "image 0 features"), (f1, "image 1 features")] {
             f.validate(what)?;
             if f.descriptor_dim != self.config.input_dim {
@@ -372,15 +384,16 @@ impl LightGlue {
                 centers,
                 kmeans,
             });
+            let mut hook = |b: Block, v: &[f32]| collect(i, b, v);
             s0.x = layer
                 .self_attn
-                .forward(&s0.x, &s0.rot, c.heads, plan.as_ref(), 0)?;
+                .forward(&s0.x, &s0.rot, c.heads, plan.as_ref(), &mut hook)?;
             s1.x = layer
                 .self_attn
-                .forward(&s1.x, &s1.rot, c.heads, plan.as_ref(), 0)?;
+                .forward(&s1.x, &s1.rot, c.heads, plan.as_ref(), &mut hook)?;
             let (x0, x1) = layer
                 .cross_attn
-                .forward(&s0.x, &s1.x, c.heads, plan.as_ref())?;
+                .forward(&s0.x, &s1.x, c.heads, plan.as_ref(), &mut hook)?;
             s0.x = x0;
             s1.x = x1;
             if i + 1 == self.layers.len() {
@@ -487,6 +500,41 @@ impl Side {
     }
 }
 
+/// The attention blocks of a layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Block {
+    SelfAttention,
+    CrossAttention,
+}
+
+/// Fits cluster centers for `options` from the vectors `run_with` collected: spherical
+/// k-means (`iterations`) on each layer's self-attention queries and cross-attention vectors.
+/// Returns the tensors to store with the weights (`centers.<layer>.self|cross`).
+pub fn fit_centers(
+    options: &ClusterOptions,
+    layers: usize,
+    dim: usize,
+    vectors: &HashMap<(usize, Block), Vec<f32>>,
+    iterations: usize,
+) -> Result<Vec<(String, Tensor)>> {
+    let mut out = Vec::new();
+    for layer in options.from_layer..layers {
+        let k = options.clusters_at(layer).expect("layer in range");
+        for (block, name) in [(Block::SelfAttention, "self"), (Block::CrossAttention, "cross")] {
+            let v = vectors.get(&(layer, block)).ok_or_else(|| {
+                Error::InvalidInput(format!("no vectors collected for layer {layer}"))
+            })?;
+            let c = kmeans_centers(&[v], dim, k, iterations);
+            let rows = c.len() / dim;
+            out.push((
+                format!("centers.{layer}.{name}"),
+                Tensor::from_vec(c, (rows, dim), &Device::Cpu)?,
+            ));
+        }
+    }
+    Ok(out)
+}
+
 /// How one layer's attention is restricted.
 struct ClusterPlan {
     clusters: usize,
@@ -502,7 +550,7 @@ impl SelfBlock {
         rot: &Rotary,
         heads: usize,
         plan: Option<&ClusterPlan>,
-        _side: usize,
+        collect: &mut dyn FnMut(Block, &[f32]),
     ) -> Result<Tensor> {
         let (n, d) = x.dims2()?;
         let qkv = self.qkv.forward(x)?;
@@ -523,6 +571,7 @@ impl SelfBlock {
             .to_vec1::<f32>()?;
         rotate(&mut q, rot, heads, d);
         rotate(&mut k, rot, heads, d);
+        collect(Block::SelfAttention, &q);
         let context = match plan {
             None => fused::attention(&q, &k, &v, n, n, heads, d / heads, &[whole(n, n)]),
             Some(p) => {
@@ -551,6 +600,7 @@ impl CrossBlock {
         x1: &Tensor,
         heads: usize,
         plan: Option<&ClusterPlan>,
+        collect: &mut dyn FnMut(Block, &[f32]),
     ) -> Result<(Tensor, Tensor)> {
         let (n, d) = x0.dims2()?;
         let m = x1.dim(0)?;
@@ -559,6 +609,8 @@ impl CrossBlock {
         let qk1 = vec(self.qk.forward(x1)?)?;
         let v0 = vec(self.v.forward(x0)?)?;
         let v1 = vec(self.v.forward(x1)?)?;
+        collect(Block::CrossAttention, &qk0);
+        collect(Block::CrossAttention, &qk1);
         let dh = d / heads;
         let (m0, m1) = match plan {
             None => (

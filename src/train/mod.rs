@@ -2,5 +2,6 @@
 
 pub mod adam;
 pub mod cache;
+pub mod centers;
 pub mod loss;
 pub mod trainer;
