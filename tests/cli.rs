@@ -225,3 +225,83 @@ fn eval_resumes_and_scores_a_known_homography() {
         serde_json::from_slice(&std::fs::read(dir.join("res/summary.json")).unwrap()).unwrap();
     assert!(s["mean_matches"].as_f64().unwrap() > 20.0);
 }
+
+#[test]
+fn pretrained_networks_that_are_missing_say_how_to_fetch_them() {
+    let dir = workdir("fetch");
+    let (a, b) = pair(&dir);
+    for args in [
+        vec!["--features", "disk", "--matcher", "nn"],
+        vec!["--features", "disk", "--matcher", "lightglue-disk"],
+    ] {
+        let out = bin()
+            .env("CLUSTERGNN_MODELS", dir.join("empty"))
+            .args(["match", a.to_str().unwrap(), b.to_str().unwrap()])
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{args:?}: {err}");
+        assert!(err.contains("scripts/fetch-weights.sh"), "{err}");
+    }
+    // A built-in matcher on features it was not trained for is refused before any work.
+    let out = bin()
+        .args(["match", a.to_str().unwrap(), b.to_str().unwrap()])
+        .args(["--matcher", "lightglue-disk"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--features disk"));
+    let out = bin()
+        .args(["match", a.to_str().unwrap(), b.to_str().unwrap()])
+        .args(["--matcher", "nn", "--dense"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+}
+
+#[test]
+fn score_of_eval_results_reproduces_the_eval_summary() {
+    let dir = workdir("score");
+    pair(&dir); // a.png and b.png, named by the pairs file
+    let h = test_homography();
+    let flat: Vec<String> = h.iter().flatten().map(|v| format!("{v}")).collect();
+    let pairs = dir.join("pairs.txt");
+    std::fs::write(
+        &pairs,
+        format!("a.png b.png {}\nb.png a.png {}\n", flat.join(" "), {
+            let hi = clustergnn::geometry::invert(&h).unwrap();
+            hi.iter().flatten().map(|v| format!("{v}")).collect::<Vec<_>>().join(" ")
+        }),
+    )
+    .unwrap();
+    let out = dir.join("eval");
+    let st = bin()
+        .args(["eval", "--dataset", pairs.to_str().unwrap(), "--matcher", "nn"])
+        .args(["--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let read = |p: PathBuf| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let evaluated = read(out.join("summary.json"));
+    std::fs::remove_file(out.join("summary.json")).unwrap();
+    let st = bin()
+        .args(["score", "--dataset", pairs.to_str().unwrap(), "--label", "nn"])
+        .args(["--results", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    assert_eq!(read(out.join("summary.json")), evaluated);
+    // A result whose matches point past its keypoints is refused.
+    let bad = serde_json::json!({"keypoints0": [[0.0, 0.0]], "keypoints1": [[1.0, 1.0]],
+        "matches": [[0, 5]], "scores": [1.0]});
+    std::fs::write(out.join("1.json"), bad.to_string()).unwrap();
+    let st = bin()
+        .args(["score", "--dataset", pairs.to_str().unwrap()])
+        .args(["--results", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert_eq!(st.status.code(), Some(1));
+}

@@ -172,3 +172,89 @@ fn tempfile_dir(name: &str) -> PathBuf {
     std::fs::create_dir_all(&d).unwrap();
     d
 }
+
+/// With one cluster every query meets every key: cluster-accelerated LightGlue from layer 0
+/// gives exactly the dense matches; with the paper's counts it still finds most of them.
+#[test]
+fn one_cluster_lightglue_is_dense_lightglue() {
+    use clustergnn::model::lightglue::{CenterSource, ClusterOptions};
+    let Some(w) = weights(PretrainedKind::LightGlueDisk) else {
+        return;
+    };
+    let net = LightGlue::from_file(&w).unwrap();
+    let fx = fixture(0);
+    let f0 = fixture_features(&fx["images"][0]);
+    let f1 = fixture_features(&fx["images"][1]);
+    let dense = LightGlueConfig::disk().dense();
+    let run = |c: LightGlueConfig| {
+        let (m, _) = net.clone().with_options(c).unwrap().run(&f0, &f1).unwrap();
+        m.pairs()
+            .iter()
+            .map(|&(a, b, _)| (a, b))
+            .collect::<HashSet<_>>()
+    };
+    let reference = run(dense.clone());
+    let one = ClusterOptions {
+        from_layer: 0,
+        clusters: vec![1],
+        centers: CenterSource::Kmeans { iterations: 2 },
+        key_clusters: 1,
+    };
+    assert_eq!(
+        run(LightGlueConfig {
+            cluster: Some(one),
+            ..dense.clone()
+        }),
+        reference
+    );
+    let paper = ClusterOptions::paper(3, 9, CenterSource::Kmeans { iterations: 5 });
+    let clustered = run(LightGlueConfig {
+        cluster: Some(paper),
+        ..dense
+    });
+    let kept = clustered.intersection(&reference).count() as f64 / reference.len() as f64;
+    eprintln!(
+        "paper clusters: {} matches, {kept:.3} of the dense ones",
+        clustered.len()
+    );
+    assert!(kept > 0.7, "{kept}");
+    assert_ne!(clustered, reference);
+}
+
+/// The command line end to end: DISK + LightGlue on a procedural pair, matches that agree
+/// with the true homography.
+#[test]
+fn match_with_disk_and_lightglue() {
+    if weights(PretrainedKind::Disk).is_none() || weights(PretrainedKind::LightGlueDisk).is_none() {
+        return;
+    }
+    let dir = tempfile_dir("cli");
+    let (a, b, h) = &images::fixture_pairs()[0];
+    let (pa, pb) = (dir.join("a.png"), dir.join("b.png"));
+    images::save_png(a, &pa);
+    images::save_png(b, &pb);
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_clustergnn"))
+        .args(["match", pa.to_str().unwrap(), pb.to_str().unwrap()])
+        .args(["--features", "disk", "--matcher", "lightglue-disk", "--resize", "0"])
+        .args(["--max-keypoints", "1024", "--out"])
+        .arg(dir.join("m.json"))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: Value = serde_json::from_slice(&std::fs::read(dir.join("m.json")).unwrap()).unwrap();
+    let kp = |k: &str, i: u64| -> [f64; 2] {
+        let p = &json[k][i as usize];
+        [p[0].as_f64().unwrap(), p[1].as_f64().unwrap()]
+    };
+    let matches = json["matches"].as_array().unwrap();
+    let good = matches
+        .iter()
+        .filter(|m| {
+            let p = clustergnn::geometry::apply_h(h, kp("keypoints0", m[0].as_u64().unwrap()));
+            let q = kp("keypoints1", m[1].as_u64().unwrap());
+            (p[0] - q[0]).hypot(p[1] - q[1]) < 3.0
+        })
+        .count();
+    eprintln!("{good} of {} matches within 3 px", matches.len());
+    assert!(matches.len() > 200 && good as f64 > 0.9 * matches.len() as f64);
+}

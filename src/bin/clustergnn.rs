@@ -296,6 +296,12 @@ struct MatcherArgs {
     /// LightGlue: first layer with cluster attention.
     #[arg(long, default_value_t = 3)]
     cluster_from: usize,
+    /// LightGlue: cluster counts of the stages spread over the cluster layers.
+    #[arg(long, default_value = "16,32,64,128")]
+    cluster_counts: String,
+    /// LightGlue: each key joins its this many best clusters.
+    #[arg(long, default_value_t = 1)]
+    key_clusters: usize,
     /// LightGlue: k-means iterations for `--clusters kmeans`.
     #[arg(long, default_value_t = 5)]
     kmeans_iterations: usize,
@@ -328,7 +334,10 @@ impl MatcherArgs {
                     "fitted" => CenterSource::Fitted,
                     other => bail!("--clusters takes `kmeans` or `fitted`, not `{other}`"),
                 };
-                c.cluster = Some(ClusterOptions::paper(self.cluster_from, c.layers, centers));
+                let counts = parse_list(&self.cluster_counts)?;
+                let mut o = ClusterOptions::stages(self.cluster_from, c.layers, &counts, centers);
+                o.key_clusters = self.key_clusters;
+                c.cluster = Some(o);
             }
             **lg = (**lg).clone().with_options(c)?;
         } else if lightglue_only {
@@ -350,7 +359,10 @@ impl MatcherArgs {
             s += " (dense)";
         }
         if let Some(c) = &self.clusters {
-            s += &format!(" (clusters {c} from layer {})", self.cluster_from);
+            s += &format!(
+                " (clusters {c} {} from layer {}, keys in {})",
+                self.cluster_counts, self.cluster_from, self.key_clusters
+            );
         }
         s
     }

@@ -53,21 +53,35 @@ pub struct ClusterOptions {
     /// Clusters of each layer from `from_layer` on (the last entry repeats).
     pub clusters: Vec<usize>,
     pub centers: CenterSource,
+    /// Each key joins this many clusters (its best centers), so that a query near a cluster
+    /// border still meets it; 1 is a partition.
+    #[serde(default = "one")]
+    pub key_clusters: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl ClusterOptions {
     /// The paper's growing counts 16, 32, 64, 128 spread over layers `from_layer..layers` (four
     /// near-equal stages, earlier stages longer).
     pub fn paper(from_layer: usize, layers: usize, centers: CenterSource) -> Self {
+        Self::stages(from_layer, layers, &[16, 32, 64, 128], centers)
+    }
+
+    /// Stage counts `counts` spread over layers `from_layer..layers` as in [`Self::paper`].
+    pub fn stages(from_layer: usize, layers: usize, counts: &[usize], centers: CenterSource) -> Self {
         let rest = layers.saturating_sub(from_layer);
-        let counts = [16, 32, 64, 128];
-        let clusters = (0..4)
-            .flat_map(|s| std::iter::repeat_n(counts[s], rest / 4 + usize::from(s < rest % 4)))
+        let ns = counts.len().max(1);
+        let clusters = (0..counts.len())
+            .flat_map(|s| std::iter::repeat_n(counts[s], rest / ns + usize::from(s < rest % ns)))
             .collect();
         Self {
             from_layer,
             clusters,
             centers,
+            key_clusters: 1,
         }
     }
 
@@ -381,6 +395,7 @@ impl LightGlue {
             };
             let plan = clusters.map(|k| ClusterPlan {
                 clusters: k,
+                key_top: c.cluster.as_ref().map_or(1, |o| o.key_clusters),
                 centers,
                 kmeans,
             });
@@ -538,6 +553,7 @@ pub fn fit_centers(
 /// How one layer's attention is restricted.
 struct ClusterPlan {
     clusters: usize,
+    key_top: usize,
     /// Fitted centers (self, cross); else k-means on the pair's vectors.
     centers: Option<(Tensor, Tensor)>,
     kmeans: usize,
@@ -583,7 +599,7 @@ impl SelfBlock {
                     // from keys.)
                     None => kmeans_centers(&[&q], d, p.clusters, p.kmeans),
                 };
-                clustered(&q, &k, &v, n, n, heads, d, &centers)
+                clustered(&q, &k, &v, n, heads, d, &centers, p.key_top)
             }
         };
         let message = self
@@ -623,8 +639,8 @@ impl CrossBlock {
                     None => kmeans_centers(&[&qk0, &qk1], d, p.clusters, p.kmeans),
                 };
                 (
-                    clustered(&qk0, &qk1, &v1, n, m, heads, d, &centers),
-                    clustered(&qk1, &qk0, &v0, m, n, heads, d, &centers),
+                    clustered(&qk0, &qk1, &v1, n, heads, d, &centers, p.key_top),
+                    clustered(&qk1, &qk0, &v0, m, heads, d, &centers, p.key_top),
                 )
             }
         };
@@ -729,7 +745,14 @@ fn rotate(x: &mut [f32], rot: &Rotary, heads: usize, d: usize) {
 
 /// Index of the center (k x d, row-major) of highest cosine similarity for each row of `x`.
 fn nearest(x: &[f32], d: usize, centers: &[f32]) -> Vec<u32> {
+    nearest_top(x, d, centers, 1)
+}
+
+/// The `top` centers of highest cosine similarity for each row of `x`, best first, flattened
+/// (row-major, `top` per row; fewer centers than `top` repeat none).
+fn nearest_top(x: &[f32], d: usize, centers: &[f32], top: usize) -> Vec<u32> {
     let k = centers.len() / d;
+    let top = top.clamp(1, k.max(1));
     let norms: Vec<f32> = centers
         .chunks_exact(d)
         .map(|c| c.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12))
@@ -741,18 +764,16 @@ fn nearest(x: &[f32], d: usize, centers: &[f32]) -> Vec<u32> {
         .matmul(&ct.t().expect("t"))
         .and_then(|s| s.flatten_all()?.to_vec1())
         .expect("matmul");
-    sims.chunks_exact(k)
-        .map(|row| {
-            let mut best = (f32::NEG_INFINITY, 0u32);
-            for (c, &s) in row.iter().enumerate() {
-                let s = s / norms[c];
-                if s > best.0 {
-                    best = (s, c as u32);
-                }
-            }
-            best.1
-        })
-        .collect()
+    let mut out = Vec::with_capacity(sims.len() / k.max(1) * top);
+    let mut row_best: Vec<(f32, u32)> = Vec::with_capacity(k);
+    for row in sims.chunks_exact(k) {
+        row_best.clear();
+        row_best.extend(row.iter().enumerate().map(|(c, &s)| (s / norms[c], c as u32)));
+        // Highest first; ties by the lower index.
+        row_best.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        out.extend(row_best[..top].iter().map(|&(_, c)| c));
+    }
+    out
 }
 
 /// Spherical k-means on the rows of the given sets (each n_i x d): centers start at evenly
@@ -802,14 +823,17 @@ fn clustered(
     k: &[f32],
     v: &[f32],
     nq: usize,
-    nk: usize,
     heads: usize,
     d: usize,
     centers: &[f32],
+    key_top: usize,
 ) -> Vec<f32> {
     let clusters = centers.len() / d;
     let gq = Grouping::new(&nearest(q, d, centers), clusters);
-    let gk = Grouping::new(&nearest(k, d, centers), clusters);
+    // Each key joins its `key_top` best clusters: entry e of the assignment is key e / top.
+    let top = key_top.clamp(1, clusters.max(1));
+    let gk = Grouping::new(&nearest_top(k, d, centers, top), clusters);
+    let key_order: Vec<u32> = gk.order.iter().map(|&e| e / top as u32).collect();
     let gather = |x: &[f32], order: &[u32]| -> Vec<f32> {
         order
             .iter()
@@ -818,8 +842,8 @@ fn clustered(
     };
     let (qs, ks, vs) = (
         gather(q, &gq.order),
-        gather(k, &gk.order),
-        gather(v, &gk.order),
+        gather(k, &key_order),
+        gather(v, &key_order),
     );
     let segments: Vec<Segment> = (0..clusters)
         .filter(|&c| gq.len(c) > 0 && gk.len(c) > 0)
@@ -830,6 +854,7 @@ fn clustered(
             k_len: gk.len(c),
         })
         .collect();
+    let nk = key_order.len();
     let sorted = fused::attention(&qs, &ks, &vs, nq, nk, heads, d / heads, &segments);
     let mut out = vec![0f32; nq * d];
     for (r, &t) in gq.order.iter().enumerate() {
@@ -877,14 +902,19 @@ mod tests {
         let (q, k, v) = (r(nq, 0.37), r(nk, 0.71), r(nk, 1.13));
         let full = fused::attention(&q, &k, &v, nq, nk, heads, d / heads, &[whole(nq, nk)]);
         let centers = vec![1.0; d];
-        let one = clustered(&q, &k, &v, nq, nk, heads, d, &centers);
+        let one = clustered(&q, &k, &v, nq, heads, d, &centers, 1);
         for (a, b) in full.iter().zip(&one) {
             assert!((a - b).abs() < 1e-5, "{a} vs {b}");
         }
         // Two opposite centers split the tokens: the result differs from complete attention.
         let mut two = vec![1.0; d];
         two.extend(vec![-1.0; d]);
-        let split = clustered(&q, &k, &v, nq, nk, heads, d, &two);
+        let split = clustered(&q, &k, &v, nq, heads, d, &two, 1);
+        // Keys in both clusters: every query meets every key again.
+        let both = clustered(&q, &k, &v, nq, heads, d, &two, 2);
+        for (a, b) in full.iter().zip(&both) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
         assert!(full.iter().zip(&split).any(|(a, b)| (a - b).abs() > 1e-3));
     }
 
