@@ -7,7 +7,8 @@ procedural pairs; writes the JSON fixtures that tests/pretrained.rs compares our
     python3 scripts/reference_lightglue.py /tmp/fixture-images tests/fixtures/lightglue
 
 Per image: DISK keypoints (integer pixels), scores and descriptors (f16, base64) with at most
-1024 keypoints and no resizing. Per pair: LightGlue's matches on those descriptors rounded to
+1024 keypoints and no resizing; image 0 also resized to a longer side of 512 (the package's
+antialiased resizing, keypoints mapped back to the original pixels). Per pair: LightGlue's matches on those descriptors rounded to
 f16 (so the Rust side sees exactly the same input), dense (no early stop, no pruning) and with
 the package defaults (adaptive). torchvision is only needed by the package's ALIKED, which is
 not used; a stand-in module is installed when it is missing.
@@ -57,15 +58,19 @@ def main(images: Path, out: Path) -> None:
             img = load_image(images / f"{name}_{k}.png")
             f = disk.extract(img, resize=None)
             feats.append(f)
-        record = {"images": []}
-        for f in feats:
-            d16 = f["descriptors"][0].numpy().astype(np.float16)
-            record["images"].append({
+        def entry(f):
+            return {
                 "image_size": [int(v) for v in f["image_size"][0].tolist()],
                 "keypoints": f["keypoints"][0].tolist(),
                 "scores": f["keypoint_scores"][0].tolist(),
-                "descriptors_f16": b64_f16(d16),
-            })
+                "descriptors_f16": b64_f16(f["descriptors"][0].numpy().astype(np.float16)),
+            }
+
+        record = {"images": [entry(f) for f in feats]}
+        # The package's resizing path (antialiased shrinking, keypoints mapped back).
+        record["image0_resized_512"] = entry(disk.extract(load_image(images / f"{name}_0.png"), resize=512))
+        for f in feats:
+            d16 = f["descriptors"][0].numpy().astype(np.float16)
             f["descriptors"] = torch.from_numpy(d16.astype(np.float32))[None]
         for label, lg in (("dense", dense), ("adaptive", adaptive)):
             r = lg({"image0": feats[0], "image1": feats[1]})

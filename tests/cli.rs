@@ -271,28 +271,52 @@ fn score_of_eval_results_reproduces_the_eval_summary() {
         &pairs,
         format!("a.png b.png {}\nb.png a.png {}\n", flat.join(" "), {
             let hi = clustergnn::geometry::invert(&h).unwrap();
-            hi.iter().flatten().map(|v| format!("{v}")).collect::<Vec<_>>().join(" ")
+            hi.iter()
+                .flatten()
+                .map(|v| format!("{v}"))
+                .collect::<Vec<_>>()
+                .join(" ")
         }),
     )
     .unwrap();
     let out = dir.join("eval");
     let st = bin()
-        .args(["eval", "--dataset", pairs.to_str().unwrap(), "--matcher", "nn"])
+        .args([
+            "eval",
+            "--dataset",
+            pairs.to_str().unwrap(),
+            "--matcher",
+            "nn",
+        ])
         .args(["--out", out.to_str().unwrap()])
         .output()
         .unwrap();
-    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
     let read = |p: PathBuf| -> serde_json::Value {
         serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
     };
     let evaluated = read(out.join("summary.json"));
     std::fs::remove_file(out.join("summary.json")).unwrap();
     let st = bin()
-        .args(["score", "--dataset", pairs.to_str().unwrap(), "--label", "nn"])
+        .args([
+            "score",
+            "--dataset",
+            pairs.to_str().unwrap(),
+            "--label",
+            "nn",
+        ])
         .args(["--results", out.to_str().unwrap()])
         .output()
         .unwrap();
-    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    assert!(
+        st.status.success(),
+        "{}",
+        String::from_utf8_lossy(&st.stderr)
+    );
     assert_eq!(read(out.join("summary.json")), evaluated);
     // A result whose matches point past its keypoints is refused.
     let bad = serde_json::json!({"keypoints0": [[0.0, 0.0]], "keypoints1": [[1.0, 1.0]],

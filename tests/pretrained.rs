@@ -98,39 +98,57 @@ fn disk_reproduces_pytorch() {
             };
             let ours = net.extract(&rgb, &opts).unwrap();
             let reference = fixture_features(&fx["images"][k]);
-            let mut found = 0;
-            let mut worst_cos = 1.0f32;
-            for (r, kr) in reference.keypoints.iter().enumerate() {
-                let hit = ours
-                    .keypoints
-                    .iter()
-                    .position(|ko| (ko[0] - kr[0]).abs() <= 0.5 && (ko[1] - kr[1]).abs() <= 0.5);
-                if let Some(o) = hit {
-                    found += 1;
-                    let cos: f32 = ours
-                        .descriptor(o)
-                        .iter()
-                        .zip(reference.descriptor(r))
-                        .map(|(x, y)| x * y)
-                        .sum();
-                    worst_cos = worst_cos.min(cos);
-                }
+            compare(&ours, &reference, &format!("pair {i} image {k}"));
+            if k == 0 {
+                // The package's resizing: antialiased shrinking, keypoints mapped back.
+                let opts = DiskOptions {
+                    resize: Some(512),
+                    ..opts
+                };
+                let ours = net.extract(&rgb, &opts).unwrap();
+                let reference = fixture_features(&fx["image0_resized_512"]);
+                compare(
+                    &ours,
+                    &reference,
+                    &format!("pair {i} image 0 resized to 512"),
+                );
             }
-            let share = found as f64 / reference.len() as f64;
-            eprintln!(
-                "pair {i} image {k}: {} ours, {} reference, {:.4} found, worst cosine {worst_cos:.6}",
-                ours.len(),
-                reference.len(),
-                share
-            );
-            assert!(
-                share >= 0.99,
-                "only {share:.4} of PyTorch's keypoints found"
-            );
-            // The reference descriptors are stored in f16 (relative rounding 5e-4).
-            assert!(worst_cos > 0.999, "descriptor cosine {worst_cos}");
         }
     }
+}
+
+/// At least 99 % of the reference keypoints have one of ours within 0.5 px, with descriptors of
+/// cosine above 0.999 (the reference is stored in f16: relative rounding 5e-4).
+fn compare(ours: &Features, reference: &Features, what: &str) {
+    let mut found = 0;
+    let mut worst_cos = 1.0f32;
+    for (r, kr) in reference.keypoints.iter().enumerate() {
+        let hit = ours
+            .keypoints
+            .iter()
+            .position(|ko| (ko[0] - kr[0]).abs() <= 0.5 && (ko[1] - kr[1]).abs() <= 0.5);
+        if let Some(o) = hit {
+            found += 1;
+            let cos: f32 = ours
+                .descriptor(o)
+                .iter()
+                .zip(reference.descriptor(r))
+                .map(|(x, y)| x * y)
+                .sum();
+            worst_cos = worst_cos.min(cos);
+        }
+    }
+    let share = found as f64 / reference.len() as f64;
+    eprintln!(
+        "{what}: {} ours, {} reference, {share:.4} found, worst cosine {worst_cos:.6}",
+        ours.len(),
+        reference.len(),
+    );
+    assert!(
+        share >= 0.99,
+        "{what}: only {share:.4} of PyTorch's keypoints found"
+    );
+    assert!(worst_cos > 0.999, "{what}: descriptor cosine {worst_cos}");
 }
 
 #[test]
@@ -235,12 +253,23 @@ fn match_with_disk_and_lightglue() {
     images::save_png(b, &pb);
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_clustergnn"))
         .args(["match", pa.to_str().unwrap(), pb.to_str().unwrap()])
-        .args(["--features", "disk", "--matcher", "lightglue-disk", "--resize", "0"])
+        .args([
+            "--features",
+            "disk",
+            "--matcher",
+            "lightglue-disk",
+            "--resize",
+            "0",
+        ])
         .args(["--max-keypoints", "1024", "--out"])
         .arg(dir.join("m.json"))
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let json: Value = serde_json::from_slice(&std::fs::read(dir.join("m.json")).unwrap()).unwrap();
     let kp = |k: &str, i: u64| -> [f64; 2] {
         let p = &json[k][i as usize];

@@ -12,8 +12,8 @@ use clustergnn::eval::{self, EvalOptions, PairMatcher, PairResult};
 use clustergnn::features::Extractor;
 use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::features::sift::{self, SiftOptions};
-use clustergnn::model::lightglue::{CenterSource, ClusterOptions};
 use clustergnn::model::AttentionKind;
+use clustergnn::model::lightglue::{CenterSource, ClusterOptions};
 use std::time::Instant;
 
 #[derive(Parser)]
@@ -882,11 +882,16 @@ fn run(cli: Cli) -> Result<()> {
                 disk: DiskOptions::default(),
             };
             let bar = progress_bar(photos as u64, "photos");
-            let centers =
-                clustergnn::train::centers::fit_lightglue_centers(&images, &net, &disk, &fit, |d, n| {
+            let centers = clustergnn::train::centers::fit_lightglue_centers(
+                &images,
+                &net,
+                &disk,
+                &fit,
+                |d, n| {
                     bar.set_length(n as u64);
                     bar.set_position(d as u64);
-                })?;
+                },
+            )?;
             bar.finish_and_clear();
             let out = out.unwrap_or(lg_path.clone());
             clustergnn::train::centers::save_with_centers(&lg_path, &centers, &out)?;

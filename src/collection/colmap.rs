@@ -104,7 +104,9 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
     let mut feats = Vec::with_capacity(names.len());
     for (k, name) in names.iter().enumerate() {
         let id = k as i64 + 1;
-        let f = o.features.extract_file_cached(&o.images.join(name), Some(&fdir))?;
+        let f = o
+            .features
+            .extract_file_cached(&o.images.join(name), Some(&fdir))?;
         let (w, h) = f.image_size;
         let focal = 1.2 * w.max(h) as f64;
         let params_blob = blob_f64(&[focal, w as f64 / 2.0, h as f64 / 2.0, 0.0]);

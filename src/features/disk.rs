@@ -61,7 +61,10 @@ impl RgbImage {
                     if k % 2 == 0 { k + 1 } else { k }
                 };
                 let (sy, sx) = (sig(fy), sig(fx));
-                let (ky, kx) = (if h == 1 { 1 } else { ks(sy) }, if w == 1 { 1 } else { ks(sx) });
+                let (ky, kx) = (
+                    if h == 1 { 1 } else { ks(sy) },
+                    if w == 1 { 1 } else { ks(sx) },
+                );
                 p = blur_separable(&p, w, h, &gaussian_kernel(kx, sx), &gaussian_kernel(ky, sy));
             }
             data.extend(bilinear(&p, w, h, nw, nh));
@@ -515,12 +518,7 @@ fn upsample2(x: &Map) -> Map {
         .into_par_iter()
         .flat_map_iter(|c| bilinear(&x.data[c * plane..(c + 1) * plane], x.w, x.h, w, h))
         .collect();
-    Map {
-        c: x.c,
-        h,
-        w,
-        data,
-    }
+    Map { c: x.c, h, w, data }
 }
 
 /// Same-padded k x k convolution (stride 1): bands of rows are unfolded into

@@ -71,7 +71,12 @@ impl ClusterOptions {
     }
 
     /// Stage counts `counts` spread over layers `from_layer..layers` as in [`Self::paper`].
-    pub fn stages(from_layer: usize, layers: usize, counts: &[usize], centers: CenterSource) -> Self {
+    pub fn stages(
+        from_layer: usize,
+        layers: usize,
+        counts: &[usize],
+        centers: CenterSource,
+    ) -> Self {
         let rest = layers.saturating_sub(from_layer);
         let ns = counts.len().max(1);
         let clusters = (0..counts.len())
@@ -406,9 +411,10 @@ impl LightGlue {
             s1.x = layer
                 .self_attn
                 .forward(&s1.x, &s1.rot, c.heads, plan.as_ref(), &mut hook)?;
-            let (x0, x1) = layer
-                .cross_attn
-                .forward(&s0.x, &s1.x, c.heads, plan.as_ref(), &mut hook)?;
+            let (x0, x1) =
+                layer
+                    .cross_attn
+                    .forward(&s0.x, &s1.x, c.heads, plan.as_ref(), &mut hook)?;
             s0.x = x0;
             s1.x = x1;
             if i + 1 == self.layers.len() {
@@ -535,7 +541,10 @@ pub fn fit_centers(
     let mut out = Vec::new();
     for layer in options.from_layer..layers {
         let k = options.clusters_at(layer).expect("layer in range");
-        for (block, name) in [(Block::SelfAttention, "self"), (Block::CrossAttention, "cross")] {
+        for (block, name) in [
+            (Block::SelfAttention, "self"),
+            (Block::CrossAttention, "cross"),
+        ] {
             let v = vectors.get(&(layer, block)).ok_or_else(|| {
                 Error::InvalidInput(format!("no vectors collected for layer {layer}"))
             })?;
@@ -768,7 +777,11 @@ fn nearest_top(x: &[f32], d: usize, centers: &[f32], top: usize) -> Vec<u32> {
     let mut row_best: Vec<(f32, u32)> = Vec::with_capacity(k);
     for row in sims.chunks_exact(k) {
         row_best.clear();
-        row_best.extend(row.iter().enumerate().map(|(c, &s)| (s / norms[c], c as u32)));
+        row_best.extend(
+            row.iter()
+                .enumerate()
+                .map(|(c, &s)| (s / norms[c], c as u32)),
+        );
         // Highest first; ties by the lower index.
         row_best.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
         out.extend(row_best[..top].iter().map(|&(_, c)| c));

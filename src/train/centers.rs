@@ -47,7 +47,13 @@ pub fn fit_lightglue_centers(
     for k in 0..n {
         let name = &names[k * names.len() / n];
         let photo = crate::features::load_gray(&images.join(name))?;
-        let pair = make_pair(&photo, 640, 480, &HomographyRanges::default(), fit.seed + k as u64);
+        let pair = make_pair(
+            &photo,
+            640,
+            480,
+            &HomographyRanges::default(),
+            fit.seed + k as u64,
+        );
         let f0 = disk.extract(&RgbImage::from_gray(&pair.view0), &fit.disk)?;
         let f1 = disk.extract(&RgbImage::from_gray(&pair.view1), &fit.disk)?;
         let from = fit.options.from_layer;
