@@ -302,17 +302,7 @@ pub fn ema_update(
         .to_dtype(DType::F32)?
         .flatten_all()?
         .to_vec1()?;
-    let mut sums = vec![0f32; k * d];
-    let mut counts = vec![0usize; k];
-    for (i, &a) in assignment.iter().enumerate() {
-        counts[a as usize] += 1;
-        for (s, v) in sums[a as usize * d..(a as usize + 1) * d]
-            .iter_mut()
-            .zip(&x[i * d..(i + 1) * d])
-        {
-            *s += v;
-        }
-    }
+    let (sums, counts) = cluster_sums(&x, d, assignment, k);
     for j in 0..k {
         if counts[j] > 0 {
             let inv = 1.0 / counts[j] as f32;
@@ -325,6 +315,22 @@ pub fn ema_update(
         }
     }
     Tensor::from_vec(c, (k, d), &dev)?.to_dtype(centers.dtype())
+}
+
+/// Sum and count of the rows of `x` (row-major, `d` wide) assigned to each of `k` clusters.
+pub fn cluster_sums(x: &[f32], d: usize, assignment: &[u32], k: usize) -> (Vec<f32>, Vec<usize>) {
+    let mut sums = vec![0f32; k * d];
+    let mut counts = vec![0usize; k];
+    for (i, &a) in assignment.iter().enumerate() {
+        counts[a as usize] += 1;
+        for (s, v) in sums[a as usize * d..(a as usize + 1) * d]
+            .iter_mut()
+            .zip(&x[i * d..(i + 1) * d])
+        {
+            *s += v;
+        }
+    }
+    (sums, counts)
 }
 
 /// Clustering loss of one layer (paper eq. 8, read as the k-means objective over assigned

@@ -807,17 +807,7 @@ fn kmeans_centers(sets: &[&[f32]], d: usize, k: usize, iterations: usize) -> Vec
         .collect();
     for _ in 0..iterations {
         let a = nearest(&unit, d, &centers);
-        let mut sum = vec![0f32; k * d];
-        let mut count = vec![0usize; k];
-        for (r, &c) in a.iter().enumerate() {
-            count[c as usize] += 1;
-            for (s, v) in sum[c as usize * d..(c as usize + 1) * d]
-                .iter_mut()
-                .zip(&unit[r * d..(r + 1) * d])
-            {
-                *s += v;
-            }
-        }
+        let (sum, count) = super::cluster::cluster_sums(&unit, d, &a, k);
         for c in 0..k {
             if count[c] > 0 {
                 centers[c * d..(c + 1) * d].copy_from_slice(&sum[c * d..(c + 1) * d]);
