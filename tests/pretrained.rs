@@ -287,3 +287,54 @@ fn match_with_disk_and_lightglue() {
     eprintln!("{good} of {} matches within 3 px", matches.len());
     assert!(matches.len() > 200 && good as f64 > 0.9 * matches.len() as f64);
 }
+
+/// Fitted centers travel with the weights: without them `--clusters fitted` is refused; with
+/// centers fitted on one pair's own vectors the matcher runs and keeps most dense matches.
+#[test]
+fn fitted_centers_are_stored_with_the_weights() {
+    use clustergnn::model::lightglue::{CenterSource, ClusterOptions, fit_centers};
+    use std::collections::HashMap;
+    let Some(w) = weights(PretrainedKind::LightGlueDisk) else {
+        return;
+    };
+    let (mut map, _) = clustergnn::weights::load_safetensors(&w).unwrap();
+    map.retain(|k, _| !k.starts_with("centers."));
+    let config = LightGlueConfig::disk().dense();
+    let plain = LightGlue::from_tensors(config.clone(), &map).unwrap();
+    let options = ClusterOptions::paper(3, 9, CenterSource::Fitted);
+    let fitted_config = LightGlueConfig {
+        cluster: Some(options.clone()),
+        ..config.clone()
+    };
+    assert!(plain.clone().with_options(fitted_config.clone()).is_err());
+    let fx = fixture(1);
+    let f0 = fixture_features(&fx["images"][0]);
+    let f1 = fixture_features(&fx["images"][1]);
+    let mut vectors: HashMap<_, Vec<f32>> = HashMap::new();
+    let (dense, _) = plain
+        .run_with(&f0, &f1, &mut |layer, block, v| {
+            vectors
+                .entry((layer, block))
+                .or_default()
+                .extend_from_slice(v)
+        })
+        .unwrap();
+    let centers = fit_centers(&options, 9, 256, &vectors, 10).unwrap();
+    assert_eq!(centers.len(), 12);
+    assert_eq!(centers[0].1.dims(), &[16, 256]);
+    assert_eq!(centers[11].1.dims(), &[128, 256]);
+    map.extend(centers);
+    let net = LightGlue::from_tensors(config, &map)
+        .unwrap()
+        .with_options(fitted_config)
+        .unwrap();
+    let (m, _) = net.run(&f0, &f1).unwrap();
+    let d: HashSet<_> = dense.pairs().iter().map(|&(a, b, _)| (a, b)).collect();
+    let c: HashSet<_> = m.pairs().iter().map(|&(a, b, _)| (a, b)).collect();
+    let kept = c.intersection(&d).count() as f64 / d.len() as f64;
+    eprintln!(
+        "fitted on the pair itself: {} matches, {kept:.3} of the dense ones",
+        c.len()
+    );
+    assert!(kept > 0.5, "{kept}");
+}
