@@ -19,7 +19,7 @@ fn run_dev(set: &str, name: &str, matcher: &PairMatcher) -> Option<eval::Summary
     let opts = EvalOptions {
         pairs_file: pairs,
         out: out.clone(),
-        sift: SiftOptions::default(),
+        features: SiftOptions::default().into(),
         matcher_name: name.into(),
         force: true,
     };

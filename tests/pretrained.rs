@@ -217,6 +217,7 @@ fn one_cluster_lightglue_is_dense_lightglue() {
         clusters: vec![1],
         centers: CenterSource::Kmeans { iterations: 2 },
         key_clusters: 1,
+        blocks: Default::default(),
     };
     assert_eq!(
         run(LightGlueConfig {

@@ -13,7 +13,7 @@ use clustergnn::features::Extractor;
 use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::features::sift::{self, SiftOptions};
 use clustergnn::model::AttentionKind;
-use clustergnn::model::lightglue::{CenterSource, ClusterOptions};
+use clustergnn::model::lightglue::{CenterSource, ClusterBlocks, ClusterOptions};
 use std::time::Instant;
 
 #[derive(Parser)]
@@ -302,6 +302,9 @@ struct MatcherArgs {
     /// LightGlue: each key joins its this many best clusters.
     #[arg(long, default_value_t = 1)]
     key_clusters: usize,
+    /// LightGlue: the blocks with cluster attention: `both`, `self-only` or `cross-only`.
+    #[arg(long, default_value = "both")]
+    cluster_blocks: String,
     /// LightGlue: k-means iterations for `--clusters kmeans`.
     #[arg(long, default_value_t = 5)]
     kmeans_iterations: usize,
@@ -337,6 +340,14 @@ impl MatcherArgs {
                 let counts = parse_list(&self.cluster_counts)?;
                 let mut o = ClusterOptions::stages(self.cluster_from, c.layers, &counts, centers);
                 o.key_clusters = self.key_clusters;
+                o.blocks = match self.cluster_blocks.as_str() {
+                    "both" => ClusterBlocks::Both,
+                    "self-only" => ClusterBlocks::SelfOnly,
+                    "cross-only" => ClusterBlocks::CrossOnly,
+                    other => {
+                        bail!("--cluster-blocks takes both, self-only or cross-only, not `{other}`")
+                    }
+                };
                 c.cluster = Some(o);
             }
             **lg = (**lg).clone().with_options(c)?;
@@ -360,8 +371,8 @@ impl MatcherArgs {
         }
         if let Some(c) = &self.clusters {
             s += &format!(
-                " (clusters {c} {} from layer {}, keys in {})",
-                self.cluster_counts, self.cluster_from, self.key_clusters
+                " (clusters {c} {} from layer {}, keys in {}, {})",
+                self.cluster_counts, self.cluster_from, self.key_clusters, self.cluster_blocks
             );
         }
         s

@@ -58,7 +58,7 @@ impl RgbImage {
                 let sig = |f: f64| ((f - 1.0) / 2.0).max(0.001);
                 let ks = |s: f64| {
                     let k = (4.0 * s).max(3.0) as usize;
-                    if k % 2 == 0 { k + 1 } else { k }
+                    if k.is_multiple_of(2) { k + 1 } else { k }
                 };
                 let (sy, sx) = (sig(fy), sig(fx));
                 let (ky, kx) = (
@@ -418,7 +418,7 @@ fn gaussian_kernel(k: usize, sigma: f64) -> Vec<f32> {
     let s = sigma as f32;
     let g: Vec<f32> = (0..k)
         .map(|i| {
-            let x = i as f32 - (k / 2) as f32 + if k % 2 == 0 { 0.5 } else { 0.0 };
+            let x = i as f32 - (k / 2) as f32 + if k.is_multiple_of(2) { 0.5 } else { 0.0 };
             (-(x * x) / (2.0 * s * s)).exp()
         })
         .collect();

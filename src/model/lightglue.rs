@@ -57,6 +57,19 @@ pub struct ClusterOptions {
     /// border still meets it; 1 is a partition.
     #[serde(default = "one")]
     pub key_clusters: usize,
+    /// Which attention blocks run inside clusters (the others stay complete).
+    #[serde(default)]
+    pub blocks: ClusterBlocks,
+}
+
+/// The attention blocks that cluster attention replaces.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ClusterBlocks {
+    #[default]
+    Both,
+    SelfOnly,
+    CrossOnly,
 }
 
 fn one() -> usize {
@@ -87,6 +100,7 @@ impl ClusterOptions {
             clusters,
             centers,
             key_clusters: 1,
+            blocks: ClusterBlocks::Both,
         }
     }
 
