@@ -225,6 +225,10 @@ enum Cmd {
         /// Name of the method in the summary.
         #[arg(long, default_value = "external")]
         label: String,
+        /// Seed of the RANSACs (eval uses 0); other seeds show how much a result owes to
+        /// RANSAC's luck.
+        #[arg(long, default_value_t = clustergnn::eval::RANSAC_SEED)]
+        ransac_seed: u64,
     },
     /// Time the forward pass and measure peak memory, one fresh process per case.
     Bench(BenchArgs),
@@ -913,8 +917,12 @@ fn run(cli: Cli) -> Result<()> {
             dataset,
             results,
             label,
+            ransac_seed,
         } => {
-            print!("{}", eval::score(&dataset, &results, &label)?.markdown());
+            print!(
+                "{}",
+                eval::score(&dataset, &results, &label, ransac_seed)?.markdown()
+            );
             Ok(())
         }
         Cmd::Convert {

@@ -108,9 +108,14 @@ pub struct PairMetrics {
 }
 
 /// Corner error and match precision at 3 px of a homography pair; `size0` is IMG0's size.
-pub fn homography_metrics(r: &PairResult, h_true: &Mat3, size0: (u32, u32)) -> PairMetrics {
+pub fn homography_metrics(
+    r: &PairResult,
+    h_true: &Mat3,
+    size0: (u32, u32),
+    seed: u64,
+) -> PairMetrics {
     let (p0, p1) = r.matched_points();
-    let error = match geometry::ransac_homography(&p0, &p1, 3.0, RANSAC_SEED) {
+    let error = match geometry::ransac_homography(&p0, &p1, 3.0, seed) {
         Some(e) => geometry::corner_error(&e.model, h_true, size0),
         None => f64::INFINITY,
     };
@@ -136,11 +141,12 @@ pub fn pose_metrics(
     k1: &Mat3,
     r_true: &Mat3,
     t_true: &[f64; 3],
+    seed: u64,
 ) -> PairMetrics {
     let (p0, p1) = r.matched_points();
     // 1 px divided by the mean focal length in normalized coordinates is 1 px in pixels for the
     // pixel-space Sampson error kornia scores with.
-    let error = match geometry::estimate_pose(&p0, &p1, k0, k1, 1.0, RANSAC_SEED) {
+    let error = match geometry::estimate_pose(&p0, &p1, k0, k1, 1.0, seed) {
         Some(e) => geometry::pose_error_deg(&e.model, r_true, t_true),
         None => f64::INFINITY,
     };
@@ -269,7 +275,7 @@ pub fn run(
                 r
             }
         };
-        metrics.push(pair_metrics(pair, &result)?);
+        metrics.push(pair_metrics(pair, &result, RANSAC_SEED)?);
         progress(done + 1, pairs.len());
     }
     let summary = summarize(protocol, &opts.matcher_name, metrics);
@@ -281,8 +287,9 @@ pub fn run(
 
 /// Scores results that another tool wrote: `dir/<i>.json` ([`PairResult`]: keypoints in
 /// original pixels and matches) for every pair of `pairs_file`, with the same RANSAC and
-/// metrics as [`run`]; writes `summary.json` and `summary.md` there.
-pub fn score(pairs_file: &Path, dir: &Path, label: &str) -> Result<Summary> {
+/// metrics as [`run`] (RANSAC seeded with `seed`; [`RANSAC_SEED`] is eval's); writes
+/// `summary.json` and `summary.md` there.
+pub fn score(pairs_file: &Path, dir: &Path, label: &str, seed: u64) -> Result<Summary> {
     let (protocol, pairs) = read_pairs(pairs_file)?;
     let mut metrics = Vec::with_capacity(pairs.len());
     for pair in &pairs {
@@ -301,7 +308,7 @@ pub fn score(pairs_file: &Path, dir: &Path, label: &str) -> Result<Summary> {
                 path.display()
             )));
         }
-        metrics.push(pair_metrics(pair, &r)?);
+        metrics.push(pair_metrics(pair, &r, seed)?);
     }
     let summary = summarize(protocol, label, metrics);
     let json = serde_json::to_vec_pretty(&summary).expect("serializes");
@@ -322,14 +329,14 @@ fn match_pair(
     Ok(PairResult::new(&f0, &f1, &m))
 }
 
-fn pair_metrics(pair: &Pair, r: &PairResult) -> Result<PairMetrics> {
+fn pair_metrics(pair: &Pair, r: &PairResult, seed: u64) -> Result<PairMetrics> {
     Ok(match &pair.truth {
         GroundTruth::Homography(h) => {
             let (w, h0) = image::image_dimensions(&pair.image0).map_err(|e| {
                 Error::InvalidInput(format!("cannot read {} ({e})", pair.image0.display()))
             })?;
-            homography_metrics(r, h, (w, h0))
+            homography_metrics(r, h, (w, h0), seed)
         }
-        GroundTruth::Pose { k0, k1, r: rt, t } => pose_metrics(r, k0, k1, rt, t),
+        GroundTruth::Pose { k0, k1, r: rt, t } => pose_metrics(r, k0, k1, rt, t, seed),
     })
 }

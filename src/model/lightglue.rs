@@ -418,17 +418,19 @@ impl LightGlue {
                 centers,
                 kmeans,
             });
+            let blocks = c.cluster.as_ref().map_or(ClusterBlocks::Both, |o| o.blocks);
+            let self_plan = plan.as_ref().filter(|_| blocks != ClusterBlocks::CrossOnly);
+            let cross_plan = plan.as_ref().filter(|_| blocks != ClusterBlocks::SelfOnly);
             let mut hook = |b: Block, v: &[f32]| collect(i, b, v);
             s0.x = layer
                 .self_attn
-                .forward(&s0.x, &s0.rot, c.heads, plan.as_ref(), &mut hook)?;
+                .forward(&s0.x, &s0.rot, c.heads, self_plan, &mut hook)?;
             s1.x = layer
                 .self_attn
-                .forward(&s1.x, &s1.rot, c.heads, plan.as_ref(), &mut hook)?;
-            let (x0, x1) =
-                layer
-                    .cross_attn
-                    .forward(&s0.x, &s1.x, c.heads, plan.as_ref(), &mut hook)?;
+                .forward(&s1.x, &s1.rot, c.heads, self_plan, &mut hook)?;
+            let (x0, x1) = layer
+                .cross_attn
+                .forward(&s0.x, &s1.x, c.heads, cross_plan, &mut hook)?;
             s0.x = x0;
             s1.x = x1;
             if i + 1 == self.layers.len() {
