@@ -57,21 +57,26 @@ def main():
     ap.add_argument("--binary", default="target/release/clustergnn")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--keypoints", default="1024,2048,4096,8192")
+    ap.add_argument("--ours", action="append",
+                    help="NAME=ARGS: one of our variants (repeatable; default: dense, and cluster "
+                         "attention with k-means centers in both blocks)")
     a = ap.parse_args()
     torch.set_grad_enabled(False)
     torch.set_num_threads(1)
     f0, f1 = load_file(a.features0), load_file(a.features1)
     lg = LightGlue(features="disk", depth_confidence=-1, width_confidence=-1).eval()
-    variants = [["--dense"], ["--dense", "--clusters", "kmeans"]]
+    variants = [v.split("=", 1) for v in a.ours] if a.ours else [
+        ["dense", "--dense"], ["cluster", "--dense --clusters kmeans"]]
     for n in [int(k) for k in a.keypoints.split(",")]:
         t_torch, m_torch = time_torch(lg, strongest(f0, n), strongest(f1, n), a.repeats)
         row = {"keypoints": n, "torch_dense_ms": t_torch, "torch_matches": m_torch}
-        for v in variants:
+        for name, args in variants:
             cmd = [a.binary, "bench-lightglue", "--features0", a.features0, "--features1", a.features1,
-                   "--keypoints", str(n), "--repeats", str(a.repeats), "--matcher", "lightglue-disk", *v]
+                   "--keypoints", str(n), "--repeats", str(a.repeats), "--matcher", "lightglue-disk",
+                   *args.split()]
             out = subprocess.run(cmd, env={"RAYON_NUM_THREADS": "1"}, capture_output=True, text=True, check=True)
             ours = json.loads(out.stdout)
-            key = "ours_" + ("cluster" if "--clusters" in v else "dense")
+            key = "ours_" + name
             row[key + "_ms"] = ours["median_ms"]
             row[key + "_peak_mb"] = ours["peak_mb"]
             row[key + "_matches"] = ours["matches"]

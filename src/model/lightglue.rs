@@ -17,11 +17,15 @@
 //! (`width_confidence`).
 //!
 //! Cluster acceleration (the ClusterGNN idea applied to LightGlue): from layer `from_layer` on,
-//! self- and cross-attention run inside clusters. Query and key vectors are assigned to the
-//! nearest center by cosine similarity (one assignment shared by the heads); queries of cluster
-//! c attend only to keys of cluster c, through the fused kernel's per-query key ranges after
-//! sorting by cluster. Centers come from a few spherical k-means iterations on the pair's own
-//! vectors, or are fitted once on training photos and stored with the weights.
+//! self- and/or cross-attention (`blocks`) run inside clusters. Query and key vectors are
+//! assigned to the nearest center by cosine similarity (one assignment shared by the heads; a
+//! key may join its `key_clusters` best clusters); queries of cluster c attend only to keys of
+//! cluster c, through the fused kernel's per-query key ranges after sorting by cluster. In
+//! self-attention the centers describe the queries (keys live in another subspace, and centers
+//! of the union would put queries and keys in different clusters), so a key joins the queries
+//! it is most aligned with; in cross-attention both images' vectors share one space. Centers
+//! come from a few spherical k-means iterations on the pair's own vectors, or are fitted once
+//! on training photos (`fit_centers`) and stored with the weights.
 
 use std::collections::HashMap;
 use std::path::Path;
