@@ -821,7 +821,10 @@ fn kmeans_centers(sets: &[&[f32]], d: usize, k: usize, iterations: usize) -> Vec
         })
         .collect();
     let n = unit.len() / d;
-    let k = k.min(n).max(1);
+    if n == 0 || k == 0 {
+        return Vec::new();
+    }
+    let k = k.min(n);
     let mut centers: Vec<f32> = (0..k)
         .flat_map(|c| unit[(c * n / k) * d..(c * n / k + 1) * d].iter().copied())
         .collect();
@@ -852,6 +855,9 @@ fn clustered(
     key_top: usize,
 ) -> Vec<f32> {
     let clusters = centers.len() / d;
+    if clusters == 0 || q.is_empty() || k.is_empty() {
+        return vec![0.0; nq * d];
+    }
     let gq = Grouping::new(&nearest(q, d, centers), clusters);
     // Each key joins its `key_top` best clusters: entry e of the assignment is key e / top.
     let top = key_top.clamp(1, clusters.max(1));
