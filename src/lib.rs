@@ -17,6 +17,7 @@
 
 pub mod bench;
 pub mod collection;
+pub mod convert;
 pub mod data;
 pub mod error;
 pub mod eval;

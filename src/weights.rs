@@ -1,6 +1,7 @@
 //! Pretrained weights from PyTorch: reading `.pth` files (the zip format of torch >= 1.6, which
-//! candle reads, and the legacy pickle stream that DISK's checkpoint still uses) and writing
-//! them as safetensors with the network's configuration in the metadata.
+//! candle reads, and the legacy pickle stream that DISK's checkpoint still uses), safetensors
+//! files with the network's configuration in the metadata, and where converted files live.
+//! (`crate::convert` builds the networks to check a conversion; this module depends on none.)
 
 use std::collections::HashMap;
 use std::io::{Cursor, Read};
@@ -238,46 +239,6 @@ impl PretrainedKind {
             Self::LightGlueDisk => "lightglue-disk.safetensors",
         }
     }
-}
-
-/// Converts a PyTorch checkpoint to safetensors with its configuration in the metadata, after
-/// checking that the network builds from it. Returns the number of tensors.
-pub fn convert(input: &Path, kind: PretrainedKind, out: &Path, half: bool) -> Result<usize> {
-    let key = match kind {
-        PretrainedKind::Disk => Some("extractor"),
-        PretrainedKind::LightGlueDisk => None,
-    };
-    let tensors = read_pth(input, key)?;
-    let map: HashMap<String, Tensor> = tensors.iter().cloned().collect();
-    // One metadata entry (a JSON object with sorted keys), so the file is byte-identical
-    // from run to run.
-    let mut info = serde_json::Map::new();
-    let source = input
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    info.insert("source".into(), source.into());
-    match kind {
-        PretrainedKind::Disk => {
-            crate::features::disk::Disk::from_tensors(&map)?;
-            info.insert("network".into(), "disk".into());
-        }
-        PretrainedKind::LightGlueDisk => {
-            let config = crate::model::lightglue::LightGlueConfig::disk();
-            crate::model::lightglue::LightGlue::from_tensors(config.clone(), &map)?;
-            info.insert("network".into(), "lightglue".into());
-            info.insert(
-                "config".into(),
-                serde_json::to_value(&config).expect("config serializes"),
-            );
-        }
-    }
-    let meta = HashMap::from([(
-        METADATA_KEY.to_string(),
-        serde_json::Value::Object(info).to_string(),
-    )]);
-    save_safetensors(out, &tensors, meta, half)?;
-    Ok(tensors.len())
 }
 
 /// The folder where converted pretrained weights are looked up: `$CLUSTERGNN_MODELS`, else

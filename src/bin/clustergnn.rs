@@ -934,7 +934,7 @@ fn run(cli: Cli) -> Result<()> {
             let kind = clustergnn::weights::PretrainedKind::parse(&network)?;
             let out =
                 out.unwrap_or_else(|| clustergnn::weights::models_dir().join(kind.file_name()));
-            let n = clustergnn::weights::convert(&input, kind, &out, half)?;
+            let n = clustergnn::convert::convert(&input, kind, &out, half)?;
             println!("{n} tensors -> {}", out.display());
             Ok(())
         }
