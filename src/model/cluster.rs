@@ -27,6 +27,9 @@ use super::ops;
 /// assignment (every token in one cluster) still has bounded attention scratch.
 const MAX_CLUSTER_QUERY_ROWS: usize = 2048;
 
+/// Row chunks of a cluster layer's update (MLP on [x | message]).
+const UPDATE_CHUNKS: usize = 4;
+
 /// What one cluster layer saw, kept for the training losses and the center updates.
 #[derive(Debug, Clone)]
 pub struct ClusterTrace {
@@ -88,8 +91,29 @@ impl ClusterLayer {
                 query_assignment: qa,
                 key_assignment: ka,
             });
+        } else {
+            // Not needed any more: free them before the update's activations exist.
+            drop((q, k));
         }
-        self.layer.update(x, &attn.merge(&message)?)
+        drop(v);
+        let merged = attn.merge(&message)?;
+        drop(message);
+        // The update is per token: rows in chunks bound its activations (the union of both
+        // images is twice the tokens a complete-graph layer sees).
+        let n = x.dim(0)?;
+        let chunk = n.div_ceil(UPDATE_CHUNKS).max(1);
+        if n <= chunk {
+            return self.layer.update(x, &merged);
+        }
+        let parts = (0..n)
+            .step_by(chunk)
+            .map(|s| {
+                let len = chunk.min(n - s);
+                self.layer
+                    .update(&x.narrow(0, s, len)?, &merged.narrow(0, s, len)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Tensor::cat(&parts, 0)
     }
 }
 
