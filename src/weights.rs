@@ -162,15 +162,25 @@ pub fn save_safetensors(
     crate::io::write_atomic(path, &bytes)
 }
 
-/// Reads a safetensors weights file: tensors in f32 and the metadata.
-pub fn load_safetensors(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+/// The tensors (as stored) and the metadata of a safetensors file; `what` names the file in
+/// errors ("weights", "feature file").
+pub fn read_safetensors(
+    path: &Path,
+    what: &str,
+) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let bad = |m: String| Error::InvalidInput(format!("weights {}: {m}", path.display()));
+    let bad = |m: String| Error::InvalidInput(format!("{what} {}: {m}", path.display()));
     let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
         .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
     let metadata = meta.metadata().clone().unwrap_or_default();
     let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
         .map_err(|e| bad(e.to_string()))?;
+    Ok((map, metadata))
+}
+
+/// Reads a safetensors weights file: tensors in f32 and the metadata.
+pub fn load_safetensors(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+    let (map, metadata) = read_safetensors(path, "weights")?;
     let map = map
         .into_iter()
         .map(|(n, t)| Ok((n, t.to_dtype(DType::F32)?)))

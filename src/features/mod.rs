@@ -192,13 +192,8 @@ pub fn save_features(path: &Path, f: &Features, metadata: &HashMap<String, Strin
 
 /// Reads a feature file written by [`save_features`], with its metadata.
 pub fn load_features(path: &Path) -> Result<(Features, HashMap<String, String>)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let bad = |m: String| Error::InvalidInput(format!("feature file {}: {m}", path.display()));
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
-        .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
-    let metadata = meta.metadata().clone().unwrap_or_default();
-    let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
-        .map_err(|e| bad(e.to_string()))?;
+    let (map, metadata) = crate::weights::read_safetensors(path, "feature file")?;
     let get = |n: &str| map.get(n).ok_or_else(|| bad(format!("no `{n}` tensor")));
     let kp = get("keypoints")?.to_dtype(DType::F32)?;
     let desc = get("descriptors")?.to_dtype(DType::F32)?;

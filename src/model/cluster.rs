@@ -157,6 +157,21 @@ impl Grouping {
     pub fn len(&self, c: usize) -> usize {
         self.offsets[c + 1] - self.offsets[c]
     }
+
+    /// The fused kernel's segments for queries grouped by `self` and keys by `keys`: cluster
+    /// c's queries against cluster c's keys, for the clusters that have both (queries of the
+    /// others are covered by no segment, so their message is zero).
+    pub fn segments(&self, keys: &Grouping) -> Vec<Segment> {
+        (0..self.offsets.len() - 1)
+            .filter(|&c| self.len(c) > 0 && keys.len(c) > 0)
+            .map(|c| Segment {
+                q_start: self.offsets[c],
+                q_len: self.len(c),
+                k_start: keys.offsets[c],
+                k_len: keys.len(c),
+            })
+            .collect()
+    }
 }
 
 /// Cluster-restricted multi-head attention before the merge projection: for q, k, v (N, d) and
@@ -182,14 +197,7 @@ pub fn cluster_attention(
         inverse[t as usize] = r as u32;
     }
     if mode.use_fused(q, k, v) {
-        let segments: Vec<Segment> = (0..clusters)
-            .map(|c| Segment {
-                q_start: gq.offsets[c],
-                q_len: gq.len(c),
-                k_start: gk.offsets[c],
-                k_len: gk.len(c),
-            })
-            .collect();
+        let segments = gq.segments(&gk);
         let qs = q.index_select(&idx(&gq.order)?, 0)?;
         let ks = k.index_select(&idx(&gk.order)?, 0)?;
         let vs = v.index_select(&idx(&gk.order)?, 0)?;

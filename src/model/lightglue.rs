@@ -874,15 +874,7 @@ fn clustered(
         gather(k, &key_order),
         gather(v, &key_order),
     );
-    let segments: Vec<Segment> = (0..clusters)
-        .filter(|&c| gq.len(c) > 0 && gk.len(c) > 0)
-        .map(|c| Segment {
-            q_start: gq.offsets[c],
-            q_len: gq.len(c),
-            k_start: gk.offsets[c],
-            k_len: gk.len(c),
-        })
-        .collect();
+    let segments = gq.segments(&gk);
     let nk = key_order.len();
     let sorted = fused::attention(&qs, &ks, &vs, nq, nk, heads, d / heads, &segments);
     let mut out = vec![0f32; nq * d];
