@@ -193,6 +193,7 @@ fn resumed_training_reproduces_the_uninterrupted_run() {
             max_keypoints: 48,
             ..Default::default()
         },
+        ranges: Default::default(),
         seed: 1,
         val_every: 3,
     };

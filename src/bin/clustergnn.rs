@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 use clustergnn::HeadKind;
 use clustergnn::bench::{self, BenchCase, BenchRow};
 use clustergnn::collection::{self, CollectionOptions, PairSpec};
+use clustergnn::data::synthetic::HomographyRanges;
 use clustergnn::eval::{self, EvalOptions, PairMatcher, PairResult};
 use clustergnn::features::Extractor;
 use clustergnn::features::disk::{Disk, DiskOptions};
@@ -101,6 +102,13 @@ enum Cmd {
         size: String,
         #[arg(long, default_value_t = 1024)]
         max_keypoints: usize,
+        /// Perspective of the random homographies: each corner moves by up to this fraction of
+        /// the crop size.
+        #[arg(long, default_value_t = HomographyRanges::default().perspective)]
+        perspective: f64,
+        /// In-plane rotation of the random homographies, up to this many degrees either way.
+        #[arg(long, default_value_t = HomographyRanges::default().max_rotation_deg)]
+        max_rotation: f64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -755,8 +763,13 @@ fn run(cli: Cli) -> Result<()> {
             out,
             size,
             max_keypoints,
+            perspective,
+            max_rotation,
             seed,
         } => {
+            if !(0.0..0.5).contains(&perspective) || !(0.0..=180.0).contains(&max_rotation) {
+                bail!("--perspective must be in [0, 0.5) and --max-rotation in [0, 180]");
+            }
             let (w, h) = size
                 .split_once('x')
                 .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
@@ -769,6 +782,11 @@ fn run(cli: Cli) -> Result<()> {
                 sift: SiftOptions {
                     max_keypoints,
                     ..SiftOptions::default()
+                },
+                ranges: HomographyRanges {
+                    perspective,
+                    max_rotation_deg: max_rotation,
+                    ..HomographyRanges::default()
                 },
                 seed,
                 val_every: 10,

@@ -461,6 +461,7 @@ unsafe fn tile(
     }
 }
 
+#[inline(always)]
 fn max_of(x: &[f32]) -> f32 {
     // Eight lanes so that the compiler vectorizes the reduction.
     let mut m = [f32::NEG_INFINITY; 8];
@@ -501,15 +502,39 @@ pub fn exp_inplace(x: &mut [f32]) {
     exp_shift_sum(x, 0.0);
 }
 
+/// An element of a matrix that the log-sum-exp reductions read: `f32`, or `f16` where a large
+/// matrix is kept at half the memory (the reductions still compute in f32).
+pub trait Entry: Copy + Send + Sync {
+    /// `src` as f32: `src` itself for f32, otherwise converted into `buf` (same length).
+    fn as_f32<'a>(src: &'a [Self], buf: &'a mut [f32]) -> &'a [f32];
+}
+
+impl Entry for f32 {
+    #[inline]
+    fn as_f32<'a>(src: &'a [f32], _buf: &'a mut [f32]) -> &'a [f32] {
+        src
+    }
+}
+
+impl Entry for half::f16 {
+    #[inline]
+    fn as_f32<'a>(src: &'a [half::f16], buf: &'a mut [f32]) -> &'a [f32] {
+        use half::slice::HalfFloatSliceExt;
+        // F16C conversion where the CPU has it (detected at run time by `half`).
+        src.convert_to_f32_slice(&mut buf[..src.len()]);
+        &buf[..src.len()]
+    }
+}
+
 /// Row log-sum-exps of a row-major (n1 x m1) matrix `z` with a per-column offset:
 /// `lse_j(z_ij + col_offset_j)` for each row i. Rows in parallel, no matrix-size temporary.
-pub fn row_lse(z: &[f32], n1: usize, m1: usize, col_offset: &[f32]) -> Vec<f32> {
+pub fn row_lse<T: Entry>(z: &[T], n1: usize, m1: usize, col_offset: &[f32]) -> Vec<f32> {
     assert!(z.len() >= n1 * m1 && col_offset.len() == m1);
     let mut out = vec![0f32; n1];
     out.par_iter_mut().enumerate().for_each_init(
-        || vec![0f32; m1],
-        |tmp, (i, o)| {
-            let row = &z[i * m1..(i + 1) * m1];
+        || (vec![0f32; m1], vec![0f32; m1]),
+        |(tmp, buf), (i, o)| {
+            let row = T::as_f32(&z[i * m1..(i + 1) * m1], buf);
             for ((t, &a), &b) in tmp.iter_mut().zip(row).zip(col_offset) {
                 *t = a + b;
             }
@@ -522,16 +547,17 @@ pub fn row_lse(z: &[f32], n1: usize, m1: usize, col_offset: &[f32]) -> Vec<f32> 
 
 /// Column log-sum-exps of a row-major (n1 x m1) matrix `z` with a per-row offset:
 /// `lse_i(z_ij + row_offset_i)` for each column j. Blocks of columns in parallel.
-pub fn col_lse(z: &[f32], n1: usize, m1: usize, row_offset: &[f32]) -> Vec<f32> {
+pub fn col_lse<T: Entry>(z: &[T], n1: usize, m1: usize, row_offset: &[f32]) -> Vec<f32> {
     assert!(z.len() >= n1 * m1 && row_offset.len() == n1);
     const COLS: usize = 512;
     let mut out = vec![0f32; m1];
     out.par_chunks_mut(COLS).enumerate().for_each(|(b, ob)| {
         let j0 = b * COLS;
         let w = ob.len();
+        let mut buf = vec![0f32; w];
         let mut mx = vec![f32::NEG_INFINITY; w];
         for (i, &ui) in row_offset.iter().enumerate() {
-            let row = &z[i * m1 + j0..i * m1 + j0 + w];
+            let row = T::as_f32(&z[i * m1 + j0..i * m1 + j0 + w], &mut buf);
             for (m, &a) in mx.iter_mut().zip(row) {
                 *m = m.max(a + ui);
             }
@@ -539,7 +565,7 @@ pub fn col_lse(z: &[f32], n1: usize, m1: usize, row_offset: &[f32]) -> Vec<f32> 
         let mut sum = vec![0f32; w];
         let mut tmp = vec![0f32; w];
         for (i, &ui) in row_offset.iter().enumerate() {
-            let row = &z[i * m1 + j0..i * m1 + j0 + w];
+            let row = T::as_f32(&z[i * m1 + j0..i * m1 + j0 + w], &mut buf);
             for ((t, &a), &m) in tmp.iter_mut().zip(row).zip(&mx) {
                 *t = a + ui - m;
             }
@@ -555,11 +581,135 @@ pub fn col_lse(z: &[f32], n1: usize, m1: usize, row_offset: &[f32]) -> Vec<f32> 
     out
 }
 
+/// Column sums in this range are accepted by [`sinkhorn_sweep`]; outside it (a shift far from
+/// the true maximum: overflow, or underflow of the terms that matter) the exact two-pass
+/// reduction is redone.
+const SHIFTED_SUM_RANGE: std::ops::Range<f32> = 1e-20..1e20;
+
+/// Rows per work item of [`sinkhorn_sweep`].
+const SWEEP_ROWS: usize = 64;
+
+/// One Sinkhorn iteration in a single read of the matrix. Each row is read once: its exact
+/// log-sum-exp with `v` gives `u_i` (kept in cache), and the same row then adds
+/// `exp(z_ij + u_i - shift_j)` to the column sums, with `shift` the previous iteration's column
+/// log-sum-exps. Returns (u, column log-sum-exps); columns whose sum leaves
+/// [`SHIFTED_SUM_RANGE`] are reduced exactly by [`col_lse`].
+fn sinkhorn_sweep<T: Entry>(
+    z: &[T],
+    n1: usize,
+    m1: usize,
+    log_mu: &[f32],
+    v: &[f32],
+    shift: &[f32],
+) -> (Vec<f32>, Vec<f32>) {
+    let mut u = vec![0f32; n1];
+    // Per work item: its rows' u and its partial column sums.
+    let partial: Vec<Vec<f32>> = u
+        .par_chunks_mut(SWEEP_ROWS)
+        .enumerate()
+        .map(|(c, uc)| {
+            let (mut buf, mut tmp, mut sum) = (vec![0f32; m1], vec![0f32; m1], vec![0f32; m1]);
+            for (r, ui) in uc.iter_mut().enumerate() {
+                let i = c * SWEEP_ROWS + r;
+                let row = T::as_f32(&z[i * m1..(i + 1) * m1], &mut buf);
+                *ui = sweep_row(row, v, shift, log_mu[i], &mut tmp, &mut sum);
+            }
+            sum
+        })
+        .collect();
+    let mut sum = vec![0f32; m1];
+    for p in &partial {
+        for (s, &x) in sum.iter_mut().zip(p) {
+            *s += x;
+        }
+    }
+    let lse = if sum.iter().all(|s| SHIFTED_SUM_RANGE.contains(s)) {
+        sum.iter().zip(shift).map(|(s, c)| c + s.ln()).collect()
+    } else {
+        col_lse(z, n1, m1, &u)
+    };
+    (u, lse)
+}
+
+/// One row of [`sinkhorn_sweep`]: returns `u = log_mu - lse_j(row_j + v_j)` and adds
+/// `exp(row_j + u - shift_j)` to `sum`. Dispatches to AVX-512 or AVX2 code at run time.
+fn sweep_row(
+    row: &[f32],
+    v: &[f32],
+    shift: &[f32],
+    mu: f32,
+    tmp: &mut [f32],
+    sum: &mut [f32],
+) -> f32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the features the function is compiled for.
+            return unsafe { sweep_row_avx512(row, v, shift, mu, tmp, sum) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { sweep_row_avx2(row, v, shift, mu, tmp, sum) };
+        }
+    }
+    sweep_row_generic(row, v, shift, mu, tmp, sum)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn sweep_row_avx512(
+    row: &[f32],
+    v: &[f32],
+    shift: &[f32],
+    mu: f32,
+    tmp: &mut [f32],
+    sum: &mut [f32],
+) -> f32 {
+    sweep_row_generic(row, v, shift, mu, tmp, sum)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn sweep_row_avx2(
+    row: &[f32],
+    v: &[f32],
+    shift: &[f32],
+    mu: f32,
+    tmp: &mut [f32],
+    sum: &mut [f32],
+) -> f32 {
+    sweep_row_generic(row, v, shift, mu, tmp, sum)
+}
+
+#[inline(always)]
+fn sweep_row_generic(
+    row: &[f32],
+    v: &[f32],
+    shift: &[f32],
+    mu: f32,
+    tmp: &mut [f32],
+    sum: &mut [f32],
+) -> f32 {
+    for ((t, &a), &b) in tmp.iter_mut().zip(row).zip(v) {
+        *t = a + b;
+    }
+    let mx = max_of(tmp);
+    let u = mu - (mx + exp_shift_sum_generic(tmp, mx).ln());
+    for ((s, &a), &c) in sum.iter_mut().zip(row).zip(shift) {
+        *s += fast_exp(a + u - c);
+    }
+    u
+}
+
 /// Log-space Sinkhorn on a row-major (n1 x m1) matrix `z` with log-marginals `log_mu` (n1) and
 /// `log_nu` (m1): returns the potentials (u, v) after `iterations` row-then-column updates,
 /// `u_i = log_mu_i - lse_j(z_ij + v_j)`, `v_j = log_nu_j - lse_i(z_ij + u_i)`.
-pub fn log_sinkhorn_potentials(
-    z: &[f32],
+///
+/// The first iteration reduces rows and columns exactly ([`row_lse`], [`col_lse`]); the others
+/// read the matrix once each ([`sinkhorn_sweep`]).
+pub fn log_sinkhorn_potentials<T: Entry>(
+    z: &[T],
     n1: usize,
     m1: usize,
     log_mu: &[f32],
@@ -569,13 +719,25 @@ pub fn log_sinkhorn_potentials(
     assert!(z.len() >= n1 * m1 && log_mu.len() == n1 && log_nu.len() == m1);
     let mut u = vec![0f32; n1];
     let mut v = vec![0f32; m1];
+    let mut col_prev: Option<Vec<f32>> = None;
     for _ in 0..iterations {
-        for (ui, (mu, l)) in u.iter_mut().zip(log_mu.iter().zip(row_lse(z, n1, m1, &v))) {
-            *ui = mu - l;
-        }
-        for (vj, (nu, l)) in v.iter_mut().zip(log_nu.iter().zip(col_lse(z, n1, m1, &u))) {
+        let cl = match &col_prev {
+            None => {
+                for (ui, (mu, l)) in u.iter_mut().zip(log_mu.iter().zip(row_lse(z, n1, m1, &v))) {
+                    *ui = mu - l;
+                }
+                col_lse(z, n1, m1, &u)
+            }
+            Some(shift) => {
+                let (nu_, cl) = sinkhorn_sweep(z, n1, m1, log_mu, &v, shift);
+                u = nu_;
+                cl
+            }
+        };
+        for (vj, (nu, l)) in v.iter_mut().zip(log_nu.iter().zip(&cl)) {
             *vj = nu - l;
         }
+        col_prev = Some(cl);
     }
     (u, v)
 }
@@ -700,6 +862,36 @@ pub fn lse_backward(
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn a_sinkhorn_sweep_equals_exact_reductions_whatever_its_shift() {
+        // (u, column lse) of one sweep against row_lse then col_lse, with a good shift (the
+        // single pass), shifts that overflow or underflow the sums (the exact fallback), and
+        // f16 storage, at sizes around the work items' row count.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        for (n1, m1) in [(1, 1), (65, 3), (130, 517)] {
+            let z: Vec<f32> = (0..n1 * m1).map(|_| rng.gen_range(-8.0..8.0)).collect();
+            let mu: Vec<f32> = (0..n1).map(|_| rng.gen_range(-3.0..0.0)).collect();
+            let v: Vec<f32> = (0..m1).map(|_| rng.gen_range(-2.0..2.0)).collect();
+            let u: Vec<f32> = row_lse(&z, n1, m1, &v)
+                .iter()
+                .zip(&mu)
+                .map(|(l, m)| m - l)
+                .collect();
+            let want = col_lse(&z, n1, m1, &u);
+            for shift in [want.clone(), vec![90.0; m1], vec![-90.0; m1]] {
+                let (gu, gl) = sinkhorn_sweep(&z, n1, m1, &mu, &v, &shift);
+                for (a, b) in gu.iter().zip(&u).chain(gl.iter().zip(&want)) {
+                    assert!((a - b).abs() < 1e-4, "{n1}x{m1}: {a} vs {b}");
+                }
+            }
+            let zh: Vec<half::f16> = z.iter().map(|&x| half::f16::from_f32(x)).collect();
+            let (_, gl) = sinkhorn_sweep(&zh, n1, m1, &mu, &v, &want);
+            for (a, b) in gl.iter().zip(&want) {
+                assert!((a - b).abs() < 1e-2, "f16 {n1}x{m1}: {a} vs {b}");
+            }
+        }
+    }
 
     #[test]
     fn fast_exp_is_accurate() {

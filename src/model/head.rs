@@ -189,6 +189,94 @@ fn log_add_exp(a: f32, b: f32) -> f32 {
     m + ((a - m).exp() + (b - m).exp()).ln()
 }
 
+/// Entries of the augmented Sinkhorn matrix that [`stream_matches`] keeps in f32 (128 MB, about
+/// 5800 x 5800 keypoints). A larger matrix is kept in f16 with each row shifted by its maximum:
+/// the log-assignment `z_ij + u_i + v_j` does not change when a row is shifted (its potential
+/// `u_i` absorbs the shift), the entries that decide the matches are then those near 0, and
+/// f16's relative error (2^-11) is an absolute error below 5e-4 for entries above -1.
+pub const SINKHORN_F32_ENTRIES: usize = 1 << 25;
+
+/// Row argmax of `a z_ij + col_j` (j < m) and column argmax of `a z_ij + row_i` (i < n) over the
+/// row blocks that `block(i0, rows)` produces (`rows x m`, row-major), with the row maxima
+/// returned as log-assignment values (`row_i` added).
+fn argmaxes(
+    n: usize,
+    m: usize,
+    a: f32,
+    row: &[f32],
+    col: &[f32],
+    block: &mut dyn FnMut(usize, usize) -> Result<Vec<f32>>,
+) -> Result<(Vec<f32>, Vec<u32>, Vec<u32>)> {
+    let mut max0 = vec![f32::NEG_INFINITY; n];
+    let mut idx0 = vec![0u32; n];
+    let mut max1 = vec![f32::NEG_INFINITY; m];
+    let mut idx1 = vec![0u32; m];
+    for i0 in (0..n).step_by(STREAM_ROWS) {
+        let b = STREAM_ROWS.min(n - i0);
+        let z = block(i0, b)?;
+        for (r, zr) in z.chunks_exact(m).enumerate() {
+            let i = i0 + r;
+            for (j, &x) in zr.iter().enumerate() {
+                let v = a * x;
+                let rv = v + col[j];
+                if rv > max0[i] {
+                    (max0[i], idx0[i]) = (rv, j as u32);
+                }
+                let cv = v + row[i];
+                if cv > max1[j] {
+                    (max1[j], idx1[j]) = (cv, i as u32);
+                }
+            }
+        }
+    }
+    for (mx, r) in max0.iter_mut().zip(row) {
+        *mx += r;
+    }
+    Ok((max0, idx0, idx1))
+}
+
+/// Sinkhorn's row and column argmaxes with the augmented matrix `[[z, bin], [bin, bin]]` kept in
+/// `T`; `shift` subtracts each row's maximum before storing (see [`SINKHORN_F32_ENTRIES`]).
+#[allow(clippy::too_many_arguments)]
+fn sinkhorn_argmaxes<T: fused::Entry>(
+    score_block: &dyn Fn(usize, usize) -> Result<Vec<f32>>,
+    n: usize,
+    m: usize,
+    bin: f32,
+    iterations: usize,
+    shift: bool,
+    store: impl Fn(f32) -> T,
+) -> Result<(Vec<f32>, Vec<u32>, Vec<u32>)> {
+    let (n1, m1) = (n + 1, m + 1);
+    let mut z: Vec<T> = Vec::with_capacity(n1 * m1);
+    for i0 in (0..n).step_by(STREAM_ROWS) {
+        let b = STREAM_ROWS.min(n - i0);
+        let s = score_block(i0, b)?;
+        for sr in s.chunks_exact(m) {
+            let off = if shift {
+                sr.iter().copied().fold(bin, f32::max)
+            } else {
+                0.0
+            };
+            z.extend(sr.iter().map(|&x| store(x - off)));
+            z.push(store(bin - off));
+        }
+    }
+    let off = if shift { bin } else { 0.0 };
+    z.extend((0..m1).map(|_| store(bin - off)));
+    let (mu, nu, norm) = sinkhorn_marginals(n, m);
+    let (u, v) = fused::log_sinkhorn_potentials(&z, n1, m1, &mu, &nu, iterations);
+    let u: Vec<f32> = u[..n].iter().map(|x| x - norm).collect();
+    let mut buf = vec![0f32; m];
+    argmaxes(n, m, 1.0, &u, &v[..m], &mut |i0, b| {
+        let mut out = Vec::with_capacity(b * m);
+        for r in i0..i0 + b {
+            out.extend_from_slice(T::as_f32(&z[r * m1..r * m1 + m], &mut buf));
+        }
+        Ok(out)
+    })
+}
+
 /// Inference without the log-assignment matrix: the matches that [`mutual_matches`] finds on the
 /// output of [`with_dustbin`] + [`dual_softmax`] or [`log_sinkhorn`], from the final descriptors
 /// `md0` (n, d) and `md1` (m, d) and the dustbin score `bin`.
@@ -197,13 +285,25 @@ fn log_add_exp(a: f32, b: f32) -> f32 {
 /// accumulated over blocks of score rows, and a second pass over the recomputed blocks takes the
 /// row and column argmax of `2 z_ij - r_i - c_j`, so memory is O((n + m) x block) and the cost
 /// is two n x m x d products. Sinkhorn iterates over the whole matrix, so it keeps one copy of
-/// it (filled block by block, with no second matrix-sized temporary).
+/// it, filled block by block: f32 up to [`SINKHORN_F32_ENTRIES`], f16 beyond.
 pub fn stream_matches(
     md0: &Tensor,
     md1: &Tensor,
     bin: f32,
     head: HeadKind,
     threshold: f32,
+) -> Result<Matches> {
+    stream_matches_within(md0, md1, bin, head, threshold, SINKHORN_F32_ENTRIES)
+}
+
+/// [`stream_matches`] with the f32 budget of Sinkhorn's matrix given (entries).
+pub(crate) fn stream_matches_within(
+    md0: &Tensor,
+    md1: &Tensor,
+    bin: f32,
+    head: HeadKind,
+    threshold: f32,
+    f32_entries: usize,
 ) -> Result<Matches> {
     let (n, d) = md0.dims2()?;
     let m = md1.dim(0)?;
@@ -212,53 +312,15 @@ pub fn stream_matches(
     }
     let scale = 1.0 / (d as f64).sqrt();
     let md1t = md1.t()?.contiguous()?;
-    // (first row, rows) of each block.
-    let blocks = || {
-        (0..n)
-            .step_by(STREAM_ROWS)
-            .map(move |i0| (i0, STREAM_ROWS.min(n - i0)))
-    };
-    // Row argmax of `z_ij + col_j` (j < m) and column argmax of `z_ij + row_i` (i < n), with
-    // `z_ij` scaled by `a`, over row blocks produced by `block`.
-    let argmaxes = |a: f32,
-                    row: &[f32],
-                    col: &[f32],
-                    block: &mut dyn FnMut(usize, usize) -> Result<Vec<f32>>|
-     -> Result<(Vec<f32>, Vec<u32>, Vec<u32>)> {
-        let mut max0 = vec![f32::NEG_INFINITY; n];
-        let mut idx0 = vec![0u32; n];
-        let mut max1 = vec![f32::NEG_INFINITY; m];
-        let mut idx1 = vec![0u32; m];
-        for (i0, b) in blocks() {
-            let z = block(i0, b)?;
-            for (r, zr) in z.chunks_exact(m).enumerate() {
-                let i = i0 + r;
-                for (j, &x) in zr.iter().enumerate() {
-                    let v = a * x;
-                    let rv = v + col[j];
-                    if rv > max0[i] {
-                        (max0[i], idx0[i]) = (rv, j as u32);
-                    }
-                    let cv = v + row[i];
-                    if cv > max1[j] {
-                        (max1[j], idx1[j]) = (cv, i as u32);
-                    }
-                }
-            }
-        }
-        // Row maxima as log-assignment values.
-        for (mx, r) in max0.iter_mut().zip(row) {
-            *mx += r;
-        }
-        Ok((max0, idx0, idx1))
-    };
+    let score_block = |i0: usize, b: usize| score_rows(md0, &md1t, i0, b, scale);
     let (max0, idx0, idx1) = match head {
         HeadKind::DualSoftmax => {
             let mut r = vec![0f32; n];
             let mut c = vec![f32::NEG_INFINITY; m];
             let (no_col_offset, no_row_offset) = (vec![0.0; m], vec![0.0; STREAM_ROWS]);
-            for (i0, b) in blocks() {
-                let z = score_rows(md0, &md1t, i0, b, scale)?;
+            for i0 in (0..n).step_by(STREAM_ROWS) {
+                let b = STREAM_ROWS.min(n - i0);
+                let z = score_block(i0, b)?;
                 for (ri, l) in
                     r[i0..i0 + b]
                         .iter_mut()
@@ -276,30 +338,20 @@ pub fn stream_matches(
             // The dustbin row adds `bin` to every column's sum.
             let neg_r: Vec<f32> = r.iter().map(|x| -x).collect();
             let neg_c: Vec<f32> = c.iter().map(|x| -log_add_exp(*x, bin)).collect();
-            argmaxes(2.0, &neg_r, &neg_c, &mut |i0, b| {
-                score_rows(md0, &md1t, i0, b, scale)
-            })?
+            argmaxes(n, m, 2.0, &neg_r, &neg_c, &mut |i0, b| score_block(i0, b))?
         }
-        HeadKind::Sinkhorn { iterations } => {
-            let (n1, m1) = (n + 1, m + 1);
-            let mut z = vec![bin; n1 * m1];
-            for (i0, b) in blocks() {
-                let s = score_rows(md0, &md1t, i0, b, scale)?;
-                for (r, sr) in s.chunks_exact(m).enumerate() {
-                    z[(i0 + r) * m1..(i0 + r) * m1 + m].copy_from_slice(sr);
-                }
-            }
-            let (mu, nu, norm) = sinkhorn_marginals(n, m);
-            let (u, v) = fused::log_sinkhorn_potentials(&z, n1, m1, &mu, &nu, iterations);
-            let u: Vec<f32> = u[..n].iter().map(|x| x - norm).collect();
-            argmaxes(1.0, &u, &v[..m], &mut |i0, b| {
-                let mut out = Vec::with_capacity(b * m);
-                for r in i0..i0 + b {
-                    out.extend_from_slice(&z[r * m1..r * m1 + m]);
-                }
-                Ok(out)
-            })?
+        HeadKind::Sinkhorn { iterations } if (n + 1) * (m + 1) <= f32_entries => {
+            sinkhorn_argmaxes(&score_block, n, m, bin, iterations, false, |x| x)?
         }
+        HeadKind::Sinkhorn { iterations } => sinkhorn_argmaxes(
+            &score_block,
+            n,
+            m,
+            bin,
+            iterations,
+            true,
+            half::f16::from_f32,
+        )?,
     };
     Ok(mutual_from_argmax(&max0, &idx0, &idx1, threshold))
 }
@@ -441,6 +493,40 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn sinkhorn_on_the_half_precision_matrix_finds_the_same_matches() {
+        // The f16 matrix (with its rows shifted) of a large pair, forced here by a zero f32
+        // budget, against the f32 log-assignment matrix.
+        let dev = Device::Cpu;
+        let (n, m, d) = (400, 300, 32);
+        let md0 = (Tensor::randn(0f32, 1., (n, d), &dev).unwrap() * 3.0).unwrap();
+        let md1 = Tensor::cat(
+            &[
+                md0.narrow(0, 0, 200).unwrap(),
+                (Tensor::randn(0f32, 1., (m - 200, d), &dev).unwrap() * 3.0).unwrap(),
+            ],
+            0,
+        )
+        .unwrap();
+        let md1 = (md1 + Tensor::randn(0f32, 0.5, (m, d), &dev).unwrap()).unwrap();
+        let bin = Tensor::new(1.0f32, &dev).unwrap();
+        let aug = with_dustbin(&scores(&md0, &md1).unwrap(), &bin).unwrap();
+        let head = HeadKind::Sinkhorn { iterations: 50 };
+        let want = mutual_matches(&log_sinkhorn(&aug, 50).unwrap(), 0.2).unwrap();
+        let got = stream_matches_within(&md0, &md1, 1.0, head, 0.2, 0).unwrap();
+        assert!(want.len() > 150, "{} matches", want.len());
+        assert_eq!(got.matches0, want.matches0);
+        assert_eq!(got.matches1, want.matches1);
+        let worst = got
+            .scores0
+            .iter()
+            .zip(&want.scores0)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 2e-3, "confidence off by {worst}");
+        assert!(worst > 0.0, "the f16 path was not taken");
     }
 
     #[test]

@@ -31,6 +31,8 @@ pub struct PrepareOptions {
     pub pairs_per_image: usize,
     pub size: (u32, u32),
     pub sift: SiftOptions,
+    /// Ranges of the random homographies.
+    pub ranges: HomographyRanges,
     pub seed: u64,
     /// Every `val_every`-th photo (by name order) is held out for validation.
     pub val_every: usize,
@@ -74,7 +76,7 @@ pub fn prepare(
                     &photo,
                     o.size.0,
                     o.size.1,
-                    &HomographyRanges::default(),
+                    &o.ranges,
                     pair_seed(o.seed, i, k),
                 );
                 Ok(CachedPair {
