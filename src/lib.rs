@@ -15,6 +15,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod alloc;
 pub mod bench;
 pub mod collection;
 pub mod convert;

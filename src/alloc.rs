@@ -1,0 +1,40 @@
+//! Allocator settings for the CPU tensor work.
+//!
+//! candle allocates a fresh buffer for every operation's output. With glibc's default dynamic
+//! thresholds, buffers of a few hundred KB to a few MB are mapped and unmapped again and again:
+//! each new page is a page fault plus zeroing, and each unmap with several threads a TLB
+//! shootdown. Measured on one self-attention layer (d = 256, 2048 tokens, `clustergnn
+//! bench-layer`, alternating): forward 7-11 % and forward + backward 15-30 % faster with the
+//! settings below, for 6-8 MB more peak memory.
+
+/// Keeps freed memory in the process (no trimming) and serves allocations up to 32 MB from the
+/// heap, so that the buffers of one forward pass are reused by the next operations. Call it once,
+/// early, before threads start (the binary does). Returns whether the settings were applied
+/// (false on platforms other than Linux with glibc, where it does nothing).
+pub fn tune_allocator() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        unsafe extern "C" {
+            fn mallopt(param: std::ffi::c_int, value: std::ffi::c_int) -> std::ffi::c_int;
+        }
+        const M_TRIM_THRESHOLD: std::ffi::c_int = -1;
+        const M_MMAP_THRESHOLD: std::ffi::c_int = -3;
+        // SAFETY: mallopt takes two ints and only changes the allocator's parameters.
+        unsafe {
+            mallopt(M_MMAP_THRESHOLD, 32 << 20) == 1 && mallopt(M_TRIM_THRESHOLD, i32::MAX) == 1
+        }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    fn glibc_accepts_the_settings() {
+        assert!(super::tune_allocator());
+    }
+}
