@@ -30,6 +30,23 @@ pub fn tune_allocator() -> bool {
     }
 }
 
+/// Returns freed heap memory to the system (glibc's `malloc_trim`; nothing elsewhere). With
+/// [`tune_allocator`] freed buffers stay in the process, so code that is about to make one large
+/// allocation after many small ones (Sinkhorn's matrix after the network) calls this first, and
+/// the peak memory is the larger of the two phases instead of their sum.
+pub fn release_free_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        unsafe extern "C" {
+            fn malloc_trim(pad: usize) -> std::ffi::c_int;
+        }
+        // SAFETY: malloc_trim has no preconditions.
+        unsafe {
+            malloc_trim(0);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]

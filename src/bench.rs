@@ -90,21 +90,6 @@ pub fn rss_kib() -> (u64, u64) {
     (field("VmRSS:"), field("VmHWM:"))
 }
 
-/// Returns freed heap memory to the system (glibc's `malloc_trim`), so that the RSS before a
-/// measurement does not hold memory the measured code would reuse instead of allocating.
-fn release_free_memory() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    {
-        unsafe extern "C" {
-            fn malloc_trim(pad: usize) -> i32;
-        }
-        // SAFETY: malloc_trim has no preconditions.
-        unsafe {
-            malloc_trim(0);
-        }
-    }
-}
-
 /// Resets the peak-RSS counter so that VmHWM restarts from the current RSS.
 fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
@@ -143,7 +128,7 @@ pub fn run_case(case: &BenchCase) -> Result<BenchRow> {
     if case.fit_centers {
         matcher.fit_cluster_centers(&f0, &f1, 5, case.seed)?;
     }
-    release_free_memory();
+    crate::alloc::release_free_memory();
     let (rss_before, _) = rss_kib();
     reset_peak_rss();
     matcher.match_features(&f0, &f1)?; // warm-up
@@ -281,7 +266,7 @@ pub fn time_layer(
         Ok(())
     };
     std::hint::black_box(&params);
-    release_free_memory();
+    crate::alloc::release_free_memory();
     let (rss_before, _) = rss_kib();
     reset_peak_rss();
     run()?;
@@ -309,7 +294,7 @@ pub fn time_lightglue(
     repeats: usize,
 ) -> Result<(f64, f64, usize, usize)> {
     let (a, b) = (f0.strongest(keypoints), f1.strongest(keypoints));
-    release_free_memory();
+    crate::alloc::release_free_memory();
     let (rss_before, _) = rss_kib();
     reset_peak_rss();
     let (m, layers) = net.run(&a, &b)?;

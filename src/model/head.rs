@@ -248,6 +248,8 @@ fn sinkhorn_argmaxes<T: fused::Entry>(
     store: impl Fn(f32) -> T,
 ) -> Result<(Vec<f32>, Vec<u32>, Vec<u32>)> {
     let (n1, m1) = (n + 1, m + 1);
+    // The network's freed buffers go back to the system before the matrix is allocated.
+    crate::alloc::release_free_memory();
     let mut z: Vec<T> = Vec::with_capacity(n1 * m1);
     for i0 in (0..n).step_by(STREAM_ROWS) {
         let b = STREAM_ROWS.min(n - i0);
