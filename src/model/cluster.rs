@@ -283,17 +283,7 @@ pub fn kmeans_init(
             .matmul(&ops::l2_normalize_rows(&c)?.t()?)?
             .flatten_all()?
             .to_vec1()?;
-        let mut sums = vec![0f32; clusters * d];
-        let mut counts = vec![0usize; clusters];
-        for (i, &ai) in a.iter().enumerate() {
-            counts[ai as usize] += 1;
-            for (s, v) in sums[ai as usize * d..(ai as usize + 1) * d]
-                .iter_mut()
-                .zip(row(i))
-            {
-                *s += v;
-            }
-        }
+        let (mut sums, counts) = cluster_sums(&xv, d, &a, clusters);
         // Re-seed empty clusters at the worst-fitting points.
         let mut fit: Vec<(f32, usize)> = a
             .iter()

@@ -479,22 +479,63 @@ fn max_of(x: &[f32]) -> f32 {
     r
 }
 
-/// `x[i] = exp(x[i] - shift)` in place; returns the sum. Dispatches at run time to AVX-512 or
-/// AVX2 code, with a portable fallback.
-pub fn exp_shift_sum(x: &mut [f32], shift: f32) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the features the function is compiled for.
-            return unsafe { exp_shift_sum_avx512(x, shift) };
+/// `fn name / portable(args) -> ret { body }` defines `portable`, the body as an
+/// `#[inline(always)]` function, and `name`, which runs copies of it compiled for AVX-512 or
+/// for AVX2 + FMA when the CPU has them (detected at run time), else the portable one.
+macro_rules! dispatched {
+    ($(#[$m:meta])* $vis:vis fn $name:ident / $portable:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
+        #[inline(always)]
+        fn $portable($($arg: $ty),*) -> $ret $body
+
+        $(#[$m])*
+        $vis fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) -> $ret {
+                    $portable($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) -> $ret {
+                    $portable($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports the features the copy is compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: as above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $portable($($arg),*)
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: as above.
-            return unsafe { exp_shift_sum_avx2(x, shift) };
+    };
+}
+
+dispatched! {
+    /// `x[i] = exp(x[i] - shift)` in place; returns the sum. Dispatches at run time to AVX-512
+    /// or AVX2 code, with a portable fallback.
+    pub fn exp_shift_sum / exp_shift_sum_generic(x: &mut [f32], shift: f32) -> f32 {
+        let mut acc = [0f32; 16];
+        let mut chunks = x.chunks_exact_mut(16);
+        for c in &mut chunks {
+            for i in 0..16 {
+                let e = fast_exp(c[i] - shift);
+                c[i] = e;
+                acc[i] += e;
+            }
         }
+        let mut total: f32 = acc.iter().sum();
+        for v in chunks.into_remainder() {
+            let e = fast_exp(*v - shift);
+            *v = e;
+            total += e;
+        }
+        total
     }
-    exp_shift_sum_generic(x, shift)
 }
 
 /// `x[i] = exp(x[i])` in place, with the same run-time dispatch as [`exp_shift_sum`].
@@ -631,75 +672,27 @@ fn sinkhorn_sweep<T: Entry>(
     (u, lse)
 }
 
-/// One row of [`sinkhorn_sweep`]: returns `u = log_mu - lse_j(row_j + v_j)` and adds
-/// `exp(row_j + u - shift_j)` to `sum`. Dispatches to AVX-512 or AVX2 code at run time.
-fn sweep_row(
-    row: &[f32],
-    v: &[f32],
-    shift: &[f32],
-    mu: f32,
-    tmp: &mut [f32],
-    sum: &mut [f32],
-) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports the features the function is compiled for.
-            return unsafe { sweep_row_avx512(row, v, shift, mu, tmp, sum) };
+dispatched! {
+    /// One row of [`sinkhorn_sweep`]: returns `u = log_mu - lse_j(row_j + v_j)` and adds
+    /// `exp(row_j + u - shift_j)` to `sum`. Dispatches to AVX-512 or AVX2 code at run time.
+    fn sweep_row / sweep_row_generic(
+        row: &[f32],
+        v: &[f32],
+        shift: &[f32],
+        mu: f32,
+        tmp: &mut [f32],
+        sum: &mut [f32],
+    ) -> f32 {
+        for ((t, &a), &b) in tmp.iter_mut().zip(row).zip(v) {
+            *t = a + b;
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: as above.
-            return unsafe { sweep_row_avx2(row, v, shift, mu, tmp, sum) };
+        let mx = max_of(tmp);
+        let u = mu - (mx + exp_shift_sum_generic(tmp, mx).ln());
+        for ((s, &a), &c) in sum.iter_mut().zip(row).zip(shift) {
+            *s += fast_exp(a + u - c);
         }
+        u
     }
-    sweep_row_generic(row, v, shift, mu, tmp, sum)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn sweep_row_avx512(
-    row: &[f32],
-    v: &[f32],
-    shift: &[f32],
-    mu: f32,
-    tmp: &mut [f32],
-    sum: &mut [f32],
-) -> f32 {
-    sweep_row_generic(row, v, shift, mu, tmp, sum)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn sweep_row_avx2(
-    row: &[f32],
-    v: &[f32],
-    shift: &[f32],
-    mu: f32,
-    tmp: &mut [f32],
-    sum: &mut [f32],
-) -> f32 {
-    sweep_row_generic(row, v, shift, mu, tmp, sum)
-}
-
-#[inline(always)]
-fn sweep_row_generic(
-    row: &[f32],
-    v: &[f32],
-    shift: &[f32],
-    mu: f32,
-    tmp: &mut [f32],
-    sum: &mut [f32],
-) -> f32 {
-    for ((t, &a), &b) in tmp.iter_mut().zip(row).zip(v) {
-        *t = a + b;
-    }
-    let mx = max_of(tmp);
-    let u = mu - (mx + exp_shift_sum_generic(tmp, mx).ln());
-    for ((s, &a), &c) in sum.iter_mut().zip(row).zip(shift) {
-        *s += fast_exp(a + u - c);
-    }
-    u
 }
 
 /// Log-space Sinkhorn on a row-major (n1 x m1) matrix `z` with log-marginals `log_mu` (n1) and
@@ -754,38 +747,6 @@ pub fn affine_rows_cols(z: &[f32], n1: usize, m1: usize, a: f32, r: &[f32], c: &
             }
         });
     out
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn exp_shift_sum_avx512(x: &mut [f32], shift: f32) -> f32 {
-    exp_shift_sum_generic(x, shift)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn exp_shift_sum_avx2(x: &mut [f32], shift: f32) -> f32 {
-    exp_shift_sum_generic(x, shift)
-}
-
-#[inline(always)]
-fn exp_shift_sum_generic(x: &mut [f32], shift: f32) -> f32 {
-    let mut acc = [0f32; 16];
-    let mut chunks = x.chunks_exact_mut(16);
-    for c in &mut chunks {
-        for i in 0..16 {
-            let e = fast_exp(c[i] - shift);
-            c[i] = e;
-            acc[i] += e;
-        }
-    }
-    let mut total: f32 = acc.iter().sum();
-    for v in chunks.into_remainder() {
-        let e = fast_exp(*v - shift);
-        *v = e;
-        total += e;
-    }
-    total
 }
 
 /// exp(x) for x <= 0 (and moderate positive x), relative error below 2e-7; exp(-inf) = 0.
