@@ -237,7 +237,6 @@ fn argmaxes(
 
 /// Sinkhorn's row and column argmaxes with the augmented matrix `[[z, bin], [bin, bin]]` kept in
 /// `T`; `shift` subtracts each row's maximum before storing (see [`SINKHORN_F32_ENTRIES`]).
-#[allow(clippy::too_many_arguments)]
 fn sinkhorn_argmaxes<T: fused::Entry>(
     score_block: &dyn Fn(usize, usize) -> Result<Vec<f32>>,
     n: usize,
@@ -500,24 +499,31 @@ mod tests {
     #[test]
     fn sinkhorn_on_the_half_precision_matrix_finds_the_same_matches() {
         // The f16 matrix (with its rows shifted) of a large pair, forced here by a zero f32
-        // budget, against the f32 log-assignment matrix.
+        // budget, against the f32 log-assignment matrix, on seeded inputs.
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
         let dev = Device::Cpu;
         let (n, m, d) = (400, 300, 32);
-        let md0 = (Tensor::randn(0f32, 1., (n, d), &dev).unwrap() * 3.0).unwrap();
-        let md1 = Tensor::cat(
-            &[
-                md0.narrow(0, 0, 200).unwrap(),
-                (Tensor::randn(0f32, 1., (m - 200, d), &dev).unwrap() * 3.0).unwrap(),
-            ],
-            0,
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mut normal = |rows: usize, sd: f32| {
+            let v: Vec<f32> = (0..rows * d)
+                .map(|_| Normal::new(0.0, sd).unwrap().sample(&mut rng))
+                .collect();
+            Tensor::from_vec(v, (rows, d), &dev).unwrap()
+        };
+        let md0 = normal(n, 3.0);
+        let md1 = Tensor::cat(&[md0.narrow(0, 0, 200).unwrap(), normal(m - 200, 3.0)], 0).unwrap();
+        let md1 = (md1 + normal(m, 0.5)).unwrap();
+        let bin = Tensor::new(1.0f32, &dev).unwrap();
+        let la = log_sinkhorn(
+            &with_dustbin(&scores(&md0, &md1).unwrap(), &bin).unwrap(),
+            50,
         )
         .unwrap();
-        let md1 = (md1 + Tensor::randn(0f32, 0.5, (m, d), &dev).unwrap()).unwrap();
-        let bin = Tensor::new(1.0f32, &dev).unwrap();
-        let aug = with_dustbin(&scores(&md0, &md1).unwrap(), &bin).unwrap();
         let head = HeadKind::Sinkhorn { iterations: 50 };
-        let want = mutual_matches(&log_sinkhorn(&aug, 50).unwrap(), 0.2).unwrap();
-        let got = stream_matches_within(&md0, &md1, 1.0, head, 0.2, 0).unwrap();
+        // Every mutual pair, with its confidence.
+        let want = mutual_matches(&la, 0.0).unwrap();
+        let got = stream_matches_within(&md0, &md1, 1.0, head, 0.0, 0).unwrap();
         assert!(want.len() > 150, "{} matches", want.len());
         assert_eq!(got.matches0, want.matches0);
         assert_eq!(got.matches1, want.matches1);
@@ -529,6 +535,18 @@ mod tests {
             .fold(0f32, f32::max);
         assert!(worst < 2e-3, "confidence off by {worst}");
         assert!(worst > 0.0, "the f16 path was not taken");
+        // At a threshold, only pairs whose confidence is that close to it may differ.
+        let (t, want_t) = (0.2, mutual_matches(&la, 0.2).unwrap());
+        let got_t = stream_matches_within(&md0, &md1, 1.0, head, t, 0).unwrap();
+        for i in 0..n {
+            if got_t.matches0[i] != want_t.matches0[i] {
+                let c = want.scores0[i];
+                assert!(
+                    (c - t).abs() < 2e-3,
+                    "keypoint {i}: confidence {c} vs threshold {t}"
+                );
+            }
+        }
     }
 
     #[test]
