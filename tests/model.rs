@@ -520,7 +520,8 @@ fn fused_backward_equals_autograd_of_the_plain_reference() {
     use clustergnn::model::fused::Segment;
     let dev = Device::Cpu;
     let heads = 4;
-    for (n, m) in [(1usize, 1usize), (7, 7), (63, 300), (1000, 63)] {
+    // (130, 1030): a partial query tile and three key blocks, the last one partial.
+    for (n, m) in [(1usize, 1usize), (7, 7), (63, 300), (1000, 63), (130, 1030)] {
         let q = Var::from_tensor(&Tensor::randn(0f32, 1., (n, 32), &dev).unwrap()).unwrap();
         let k = Var::from_tensor(&Tensor::randn(0f32, 1., (m, 32), &dev).unwrap()).unwrap();
         let v = Var::from_tensor(&Tensor::randn(0f32, 1., (m, 32), &dev).unwrap()).unwrap();

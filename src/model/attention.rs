@@ -14,8 +14,8 @@ use candle_nn::{Linear, VarBuilder, linear};
 use super::config::AttentionKind;
 use super::encoder::Mlp;
 use super::fused::{self, Segment};
-use super::ops;
 use super::ops::contiguous_f32;
+use super::{dense, ops};
 
 /// How one attention call runs: query chunks of the plain path, and the implementation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -183,14 +183,14 @@ impl MultiHeadAttention {
 
     /// Output projection of the concatenated heads.
     pub(crate) fn merge(&self, x: &Tensor) -> Result<Tensor> {
-        self.merge.forward(x)
+        dense::linear(&self.merge, x)
     }
 
     /// Full message of queries `x` (n, d) attending to `source` (m, d).
     pub fn forward(&self, x: &Tensor, source: &Tensor, mode: AttentionMode) -> Result<Tensor> {
-        let q = self.q.forward(x)?;
-        let k = self.k.forward(source)?;
-        let v = self.v.forward(source)?;
+        let q = dense::linear(&self.q, x)?;
+        let k = dense::linear(&self.k, source)?;
+        let v = dense::linear(&self.v, source)?;
         let o = if mode.use_fused(&q, &k, &v) {
             let all = Segment {
                 q_start: 0,

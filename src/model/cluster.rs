@@ -12,7 +12,7 @@
 //! [`ema_update`] (`c = beta c + (1 - beta) mean(assigned)`, beta = 0.99 in the paper) and
 //! [`clustering_loss`]. At inference the centers are fixed model state.
 
-use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -21,7 +21,7 @@ use super::attention::{
     AttentionMode, AttentionalLayer, MultiHeadAttention, attend_chunked, fused_attention,
 };
 use super::fused::Segment;
-use super::ops;
+use super::{dense, ops};
 
 /// At most this many query rows of one cluster are processed at once, so that a degenerate
 /// assignment (every token in one cluster) still has bounded attention scratch.
@@ -76,9 +76,9 @@ impl ClusterLayer {
         trace: Option<&mut Vec<ClusterTrace>>,
     ) -> Result<Tensor> {
         let attn = &self.layer.attn;
-        let q = attn.q.forward(x)?;
-        let k = attn.k.forward(x)?;
-        let v = attn.v.forward(x)?;
+        let q = dense::linear(&attn.q, x)?;
+        let k = dense::linear(&attn.k, x)?;
+        let v = dense::linear(&attn.v, x)?;
         // Centers are state, not a gradient path.
         let centers = self.centers.detach();
         let qa = assign(&q, &centers)?;

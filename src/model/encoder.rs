@@ -7,7 +7,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 
-use super::ops;
+use super::dense;
 
 /// A multi-layer perceptron: Linear, then LayerNorm and ReLU before every layer but the last.
 ///
@@ -56,9 +56,9 @@ impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut x = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
-            x = l.forward(&x)?;
+            x = dense::linear(l, &x)?;
             if let Some((g, b)) = self.norms.get(i) {
-                x = ops::layer_norm(&x, g, b)?.relu()?;
+                x = dense::layer_norm_relu(&x, g, b)?;
             }
         }
         Ok(x)
@@ -106,7 +106,7 @@ impl KeypointEncoder {
         let kn = normalize_keypoints(keypoints, image_size)?;
         let input = Tensor::cat(&[&kn, &scores.unsqueeze(1)?], 1)?;
         let d = match &self.descriptor_proj {
-            Some(p) => p.forward(descriptors)?,
+            Some(p) => dense::linear(p, descriptors)?,
             None => descriptors.clone(),
         };
         d + self.mlp.forward(&input)?

@@ -22,6 +22,42 @@ pub const TILE_Q: usize = 128;
 /// Keys per score block.
 pub const TILE_K: usize = 512;
 
+/// `fn name / portable(args) -> ret { body }` defines `portable`, the body as an
+/// `#[inline(always)]` function, and `name`, which runs copies of it compiled for AVX-512 or
+/// for AVX2 + FMA when the CPU has them (detected at run time), else the portable one.
+macro_rules! dispatched {
+    ($(#[$m:meta])* $vis:vis fn $name:ident / $portable:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
+        #[inline(always)]
+        fn $portable($($arg: $ty),*) -> $ret $body
+
+        $(#[$m])*
+        $vis fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) -> $ret {
+                    $portable($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) -> $ret {
+                    $portable($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports the features the copy is compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: as above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $portable($($arg),*)
+        }
+    };
+}
+
 /// Queries `q_start..q_start + q_len` attend to keys `k_start..k_start + k_len`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Segment {
@@ -182,11 +218,13 @@ pub fn attention_backward(
         .flat_map(|s| (0..heads).map(move |h| (h, *s)))
         .collect();
     let work = |&(h, s): &(usize, Segment)| {
+        // P and dP (then dS) blocks, column-major as in [`tile`].
         let mut p = vec![0f32; TILE_Q * TILE_K];
         let mut dp = vec![0f32; TILE_Q * TILE_K];
         let mut dsum = vec![0f32; TILE_Q];
+        let mut row_lse = vec![0f32; TILE_Q];
         let rs = d as isize;
-        let tk = TILE_K as isize;
+        let tq = TILE_Q as isize;
         let (dq, dk, dv) = (ptrs.0.get(), ptrs.1.get(), ptrs.2.get());
         let mut row0 = s.q_start;
         while row0 < s.q_start + s.q_len {
@@ -194,6 +232,7 @@ pub fn attention_backward(
             for r in 0..rows {
                 let i = (row0 + r) * d + h * dh;
                 dsum[r] = (0..dh).map(|c| dout[i + c] * out[i + c]).sum();
+                row_lse[r] = lse[(row0 + r) * heads + h];
             }
             let qp = unsafe { q.as_ptr().add(row0 * d + h * dh) };
             let dop = unsafe { dout.as_ptr().add(row0 * d + h * dh) };
@@ -211,8 +250,8 @@ pub fn attention_backward(
                         bk,
                         dh,
                         p.as_mut_ptr(),
+                        tq,
                         1,
-                        tk,
                         false,
                         qp,
                         1,
@@ -228,14 +267,7 @@ pub fn attention_backward(
                         gemm::Parallelism::None,
                     );
                 }
-                for r in 0..rows {
-                    let l = lse[(row0 + r) * heads + h];
-                    let row = &mut p[r * TILE_K..r * TILE_K + bk];
-                    for x in row.iter_mut() {
-                        *x -= l;
-                    }
-                    exp_inplace(row);
-                }
+                cols_exp_sub(&mut p, rows, bk, TILE_Q, &row_lse, None);
                 unsafe {
                     // dV_b += P^T dO
                     gemm::gemm(
@@ -247,8 +279,8 @@ pub fn attention_backward(
                         rs,
                         true,
                         p.as_ptr(),
-                        tk,
                         1,
+                        tq,
                         dop,
                         1,
                         rs,
@@ -265,8 +297,8 @@ pub fn attention_backward(
                         bk,
                         dh,
                         dp.as_mut_ptr(),
+                        tq,
                         1,
-                        tk,
                         false,
                         dop,
                         1,
@@ -282,12 +314,7 @@ pub fn attention_backward(
                         gemm::Parallelism::None,
                     );
                 }
-                for r in 0..rows {
-                    for j in 0..bk {
-                        let idx = r * TILE_K + j;
-                        dp[idx] = p[idx] * (dp[idx] - dsum[r]);
-                    }
-                }
+                cols_softmax_grad(&mut dp, &p, rows, bk, TILE_Q, &dsum);
                 unsafe {
                     // dQ += scale dS K ; dK_b += scale dS^T Q
                     gemm::gemm(
@@ -299,8 +326,8 @@ pub fn attention_backward(
                         rs,
                         true,
                         dp.as_ptr(),
+                        tq,
                         1,
-                        tk,
                         kp,
                         1,
                         rs,
@@ -320,8 +347,8 @@ pub fn attention_backward(
                         rs,
                         true,
                         dp.as_ptr(),
-                        tk,
                         1,
+                        tq,
                         qp,
                         1,
                         rs,
@@ -347,10 +374,13 @@ pub fn attention_backward(
 }
 
 struct Scratch {
+    /// Score block, column-major: entry (row r, key j) at `j * TILE_Q + r`.
     scores: Vec<f32>,
     acc: Vec<f32>,
     max: Vec<f32>,
     sum: Vec<f32>,
+    block_max: Vec<f32>,
+    corr: Vec<f32>,
 }
 
 impl Scratch {
@@ -360,12 +390,19 @@ impl Scratch {
             acc: vec![0.0; TILE_Q * dh],
             max: vec![f32::NEG_INFINITY; TILE_Q],
             sum: vec![0.0; TILE_Q],
+            block_max: vec![0.0; TILE_Q],
+            corr: vec![0.0; TILE_Q],
         }
     }
 }
 
 /// One query tile of one head against all keys of its segment. `rs` is the row stride of q, k,
 /// v and out.
+///
+/// The score block is written column-major (a query's scores for one key are `TILE_Q` apart,
+/// the queries of one key contiguous): `gemm` writes such a block about a quarter faster than
+/// a row-major one when the inner dimension is `d_head`, the block feeds the product with V
+/// without being repacked, and the softmax's per-row max and sum vectorize across rows.
 #[allow(clippy::too_many_arguments)]
 unsafe fn tile(
     q: *const f32,
@@ -380,6 +417,7 @@ unsafe fn tile(
     out: *mut f32,
 ) {
     let rs_i = rs as isize;
+    let tq = TILE_Q as isize;
     let mut kb = 0;
     while kb < keys {
         let bk = TILE_K.min(keys - kb);
@@ -390,8 +428,8 @@ unsafe fn tile(
                 bk,
                 dh,
                 s.scores.as_mut_ptr(),
+                tq,
                 1,
-                TILE_K as isize,
                 false,
                 q,
                 1,
@@ -407,22 +445,25 @@ unsafe fn tile(
                 gemm::Parallelism::None,
             );
         }
+        s.block_max[..rows].copy_from_slice(&s.max[..rows]);
+        cols_max(&s.scores, rows, bk, TILE_Q, &mut s.block_max);
         for r in 0..rows {
-            let row = &mut s.scores[r * TILE_K..r * TILE_K + bk];
-            let m_block = max_of(row);
-            let m_old = s.max[r];
-            let m_new = m_old.max(m_block);
-            let corr = if m_old == f32::NEG_INFINITY {
+            let (m_old, m_new) = (s.max[r], s.block_max[r]);
+            s.corr[r] = if m_old == f32::NEG_INFINITY {
                 0.0
             } else {
                 (m_old - m_new).exp()
             };
-            let block_sum = exp_shift_sum(row, m_new);
-            s.sum[r] = s.sum[r] * corr + block_sum;
+            s.sum[r] *= s.corr[r];
             s.max[r] = m_new;
-            if corr != 1.0 {
-                for a in &mut s.acc[r * dh..(r + 1) * dh] {
-                    *a *= corr;
+        }
+        cols_exp_sub(&mut s.scores, rows, bk, TILE_Q, &s.max, Some(&mut s.sum));
+        if kb > 0 {
+            for r in 0..rows {
+                if s.corr[r] != 1.0 {
+                    for a in &mut s.acc[r * dh..(r + 1) * dh] {
+                        *a *= s.corr[r];
+                    }
                 }
             }
         }
@@ -437,8 +478,8 @@ unsafe fn tile(
                 dh as isize,
                 kb > 0,
                 s.scores.as_ptr(),
+                tq,
                 1,
-                TILE_K as isize,
                 v.add(kb * rs),
                 1,
                 rs_i,
@@ -461,6 +502,82 @@ unsafe fn tile(
     }
 }
 
+dispatched! {
+    /// Folds the row maxima of a column-major block (`rows` valid rows per column, columns
+    /// `stride` apart) into `max`.
+    fn cols_max / cols_max_generic(
+        s: &[f32],
+        rows: usize,
+        cols: usize,
+        stride: usize,
+        max: &mut [f32],
+    ) -> () {
+        let max = &mut max[..rows];
+        for j in 0..cols {
+            for (m, &x) in max.iter_mut().zip(&s[j * stride..j * stride + rows]) {
+                *m = if x > *m { x } else { *m };
+            }
+        }
+    }
+}
+
+dispatched! {
+    /// `s[r, j] = exp(s[r, j] - shift[r])` on a column-major block (as [`cols_max`]), adding
+    /// each row's new entries to `sums[r]` when given.
+    fn cols_exp_sub / cols_exp_sub_generic(
+        s: &mut [f32],
+        rows: usize,
+        cols: usize,
+        stride: usize,
+        shift: &[f32],
+        sums: Option<&mut [f32]>,
+    ) -> () {
+        let shift = &shift[..rows];
+        match sums {
+            Some(sums) => {
+                let sums = &mut sums[..rows];
+                for j in 0..cols {
+                    let col = &mut s[j * stride..j * stride + rows];
+                    for ((x, &sh), acc) in col.iter_mut().zip(shift).zip(sums.iter_mut()) {
+                        let e = fast_exp(*x - sh);
+                        *x = e;
+                        *acc += e;
+                    }
+                }
+            }
+            None => {
+                for j in 0..cols {
+                    let col = &mut s[j * stride..j * stride + rows];
+                    for (x, &sh) in col.iter_mut().zip(shift) {
+                        *x = fast_exp(*x - sh);
+                    }
+                }
+            }
+        }
+    }
+}
+
+dispatched! {
+    /// `ds[r, j] = p[r, j] (ds[r, j] - dsum[r])` on column-major blocks (as [`cols_max`]): the
+    /// softmax backward of a block.
+    fn cols_softmax_grad / cols_softmax_grad_generic(
+        ds: &mut [f32],
+        p: &[f32],
+        rows: usize,
+        cols: usize,
+        stride: usize,
+        dsum: &[f32],
+    ) -> () {
+        let dsum = &dsum[..rows];
+        for j in 0..cols {
+            let at = j * stride..j * stride + rows;
+            for ((d, &pv), &ds0) in ds[at.clone()].iter_mut().zip(&p[at]).zip(dsum) {
+                *d = pv * (*d - ds0);
+            }
+        }
+    }
+}
+
 #[inline(always)]
 fn max_of(x: &[f32]) -> f32 {
     // Eight lanes so that the compiler vectorizes the reduction.
@@ -477,42 +594,6 @@ fn max_of(x: &[f32]) -> f32 {
         r = r.max(v);
     }
     r
-}
-
-/// `fn name / portable(args) -> ret { body }` defines `portable`, the body as an
-/// `#[inline(always)]` function, and `name`, which runs copies of it compiled for AVX-512 or
-/// for AVX2 + FMA when the CPU has them (detected at run time), else the portable one.
-macro_rules! dispatched {
-    ($(#[$m:meta])* $vis:vis fn $name:ident / $portable:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
-        #[inline(always)]
-        fn $portable($($arg: $ty),*) -> $ret $body
-
-        $(#[$m])*
-        $vis fn $name($($arg: $ty),*) -> $ret {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                unsafe fn avx512($($arg: $ty),*) -> $ret {
-                    $portable($($arg),*)
-                }
-                #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2($($arg: $ty),*) -> $ret {
-                    $portable($($arg),*)
-                }
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU supports the features the copy is compiled for.
-                    return unsafe { avx512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                {
-                    // SAFETY: as above.
-                    return unsafe { avx2($($arg),*) };
-                }
-            }
-            $portable($($arg),*)
-        }
-    };
 }
 
 dispatched! {

@@ -1,15 +1,15 @@
 //! The whole network (paper figure 2): keypoint encoder, complete-graph initialization, cluster
 //! module, matching head.
 
-use candle_core::{Device, Module, Result, Tensor};
+use candle_core::{Device, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 
 use super::attention::{AttentionMode, AttentionalLayer};
 use super::cluster::{ClusterLayer, ClusterTrace};
 use super::config::{HeadKind, ModelConfig};
 use super::encoder::KeypointEncoder;
-use super::head;
 use super::ops::lean;
+use super::{dense, head};
 
 /// One image's features as tensors on the model's device.
 #[derive(Debug, Clone)]
@@ -149,8 +149,8 @@ impl MatcherNet {
         let (d0, d1) = self.complete_graph(f0, f1)?;
         let mut x = Tensor::cat(&[&d0, &d1], 0)?;
         for (l, layer) in self.cluster.iter_mut().enumerate() {
-            let q = layer.layer.attn.q.forward(&x)?;
-            let k = layer.layer.attn.k.forward(&x)?;
+            let q = dense::linear(&layer.layer.attn.q, &x)?;
+            let k = dense::linear(&layer.layer.attn.k, &x)?;
             let both = Tensor::cat(&[&q, &k], 0)?;
             let clusters = layer.clusters();
             layer.centers =
@@ -170,8 +170,8 @@ impl MatcherNet {
         threshold: f32,
     ) -> Result<head::Matches> {
         let (d0, d1) = self.descriptors(f0, f1, None)?;
-        let md0 = self.final_proj.forward(&d0)?;
-        let md1 = self.final_proj.forward(&d1)?;
+        let md0 = dense::linear(&self.final_proj, &d0)?;
+        let md1 = dense::linear(&self.final_proj, &d1)?;
         if lean(&md0) && lean(&md1) && lean(&self.bin_score) {
             let bin = self.bin_score.to_scalar::<f32>()?;
             return head::stream_matches(&md0, &md1, bin, self.config.head, threshold);
@@ -197,8 +197,8 @@ impl MatcherNet {
     ) -> Result<ForwardOutput> {
         let mut traces = Vec::new();
         let (d0, d1) = self.descriptors(f0, f1, with_traces.then_some(&mut traces))?;
-        let md0 = self.final_proj.forward(&d0)?;
-        let md1 = self.final_proj.forward(&d1)?;
+        let md0 = dense::linear(&self.final_proj, &d0)?;
+        let md1 = dense::linear(&self.final_proj, &d1)?;
         Ok(ForwardOutput {
             log_assignment: self.log_assignment(&md0, &md1)?,
             traces,

@@ -4,6 +4,7 @@
 pub mod attention;
 pub mod cluster;
 pub mod config;
+pub mod dense;
 pub mod encoder;
 pub mod head;
 pub mod lightglue;
