@@ -8,6 +8,8 @@ PyTorch's F.scaled_dot_product_attention, alternating, at 1 and 2 threads.
 Forward at 1024, 2048, 4096, 8192 tokens; forward + backward at 1024 and 2048. Ours runs in a
 child process per measurement (`clustergnn bench-layer`, median of --repeats after a warm-up,
 peak RSS minus RSS before); PyTorch in this process, median of the same number of repeats.
+Each case alternates the two --rounds times; a row gives the median over rounds of each side,
+their ratio, and every round's ratio (the machine is noisy).
 """
 import argparse
 import json
@@ -58,23 +60,29 @@ def main():
     ap.add_argument("--binary", default="target/release/clustergnn")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", default="1,2")
+    ap.add_argument("--rounds", type=int, default=1)
     a = ap.parse_args()
     rows = []
     for threads in [int(t) for t in a.threads.split(",")]:
         torch.set_num_threads(threads)
         cases = [(n, False) for n in (1024, 2048, 4096, 8192)] + [(n, True) for n in (1024, 2048)]
         for n, backward in cases:
-            t_torch = time_torch(n, backward, a.repeats)
             cmd = [a.binary, "bench-layer", "--tokens", str(n), "--repeats", str(a.repeats)]
             if backward:
                 cmd.append("--backward")
-            out = subprocess.run(cmd, env={"RAYON_NUM_THREADS": str(threads)}, capture_output=True, text=True, check=True)
-            ours = json.loads(out.stdout)
-            row = {"threads": threads, "tokens": n, "backward": backward, "torch_sdpa_ms": t_torch,
-                   "ours_ms": ours["median_ms"], "ours_peak_mb": ours["peak_mb"], "ours_over_torch": ours["median_ms"] / t_torch}
+            t_torch, t_ours, peaks = [], [], []
+            for _ in range(a.rounds):
+                t_torch.append(time_torch(n, backward, a.repeats))
+                out = subprocess.run(cmd, env={"RAYON_NUM_THREADS": str(threads)}, capture_output=True, text=True, check=True)
+                ours = json.loads(out.stdout)
+                t_ours.append(ours["median_ms"])
+                peaks.append(ours["peak_mb"])
+            tt, to = statistics.median(t_torch), statistics.median(t_ours)
+            row = {"threads": threads, "tokens": n, "backward": backward, "torch_sdpa_ms": tt,
+                   "ours_ms": to, "ours_peak_mb": max(peaks), "ours_over_torch": to / tt,
+                   "round_ratios": [round(o / t, 3) for o, t in zip(t_ours, t_torch)]}
             rows.append(row)
             print(json.dumps(row), flush=True)
-
 
 if __name__ == "__main__":
     main()

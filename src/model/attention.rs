@@ -110,29 +110,37 @@ impl candle_core::CustomOp3 for FusedAttentionOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (nq, d) = q.dims2()?;
         let nk = k.dim(0)?;
-        let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
-        let (qv, kv, vv) = (flat(q)?, flat(k)?, flat(v)?);
         let dh = d / self.heads;
         let saved = self.lse.lock().expect("lse lock").clone();
-        let lse = match saved {
-            Some(l) => l,
-            None => {
-                fused::attention_with_lse(&qv, &kv, &vv, nq, nk, self.heads, dh, &self.segments).1
-            }
-        };
-        let (dq, dk, dv) = fused::attention_backward(
-            &qv,
-            &kv,
-            &vv,
-            &flat(res)?,
-            &flat(grad_res)?,
-            &lse,
-            nq,
-            nk,
-            self.heads,
-            dh,
-            &self.segments,
-        );
+        // The inputs are read in place (no copies); the forward's row statistics are reused.
+        let (dq, dk, dv) = ops::with_cpu_slice(q, |qv| {
+            ops::with_cpu_slice(k, |kv| {
+                ops::with_cpu_slice(v, |vv| {
+                    ops::with_cpu_slice(res, |ov| {
+                        ops::with_cpu_slice(grad_res, |gv| {
+                            let lse = saved.unwrap_or_else(|| {
+                                let segs = &self.segments;
+                                fused::attention_with_lse(qv, kv, vv, nq, nk, self.heads, dh, segs)
+                                    .1
+                            });
+                            fused::attention_backward(
+                                qv,
+                                kv,
+                                vv,
+                                ov,
+                                gv,
+                                &lse,
+                                nq,
+                                nk,
+                                self.heads,
+                                dh,
+                                &self.segments,
+                            )
+                        })
+                    })
+                })
+            })
+        })?????;
         let dev = q.device();
         Ok((
             Some(Tensor::from_vec(dq, (nq, d), dev)?),
