@@ -1,4 +1,5 @@
-//! Allocator settings for the CPU tensor work.
+//! Process settings for the CPU tensor work: the allocator, and how long idle candle workers
+//! spin.
 //!
 //! candle allocates a fresh buffer for every operation's output. With glibc's default dynamic
 //! thresholds, buffers of a few hundred KB to a few MB are mapped and unmapped again and again:
@@ -27,6 +28,26 @@ pub fn tune_allocator() -> bool {
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
     {
         false
+    }
+}
+
+/// How many times an idle worker of candle's element-wise thread pool spins before it sleeps,
+/// unless `CANDLE_BARRIER_POOL_SPIN_LIMIT` is set (candle's default: 25 000).
+pub const CANDLE_SPIN_LIMIT: u32 = 100;
+
+/// Makes candle's element-wise workers sleep soon after their work instead of spinning. With
+/// as many threads as cores, a spinning candle worker takes a core from the rayon workers of
+/// the next matrix product or attention call: perf on one attention layer (2048 tokens, 2
+/// threads) put 6 % of the samples in that spin loop, and the layer's forward ran 8-10 % faster
+/// with the limit (medians of six alternating runs at 1024 and 2048 tokens). Nothing changes
+/// with one thread (the pool then has no workers). Call it first thing in `main`, before any
+/// thread starts: it sets an environment variable that candle reads once.
+pub fn quiet_idle_workers() {
+    const VAR: &str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
+    if std::env::var_os(VAR).is_none() {
+        // SAFETY: called at start-up, before other threads exist, so nothing reads or writes
+        // the environment concurrently.
+        unsafe { std::env::set_var(VAR, CANDLE_SPIN_LIMIT.to_string()) };
     }
 }
 
