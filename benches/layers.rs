@@ -1,11 +1,11 @@
 //! One complete (self-attention) layer and one cluster layer, d = 256, 4 heads, forward.
 //! `cargo bench --bench layers`
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use clustergnn::model::AttentionKind;
 use clustergnn::model::attention::{AttentionMode, AttentionalLayer};
 use clustergnn::model::cluster::ClusterLayer;
-use clustergnn::model::params::Params;
+use clustergnn::model::params::{Params, seeded_randn};
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 
 fn layers(c: &mut Criterion) {
@@ -17,7 +17,7 @@ fn layers(c: &mut Criterion) {
     let mut g = c.benchmark_group("layer");
     g.sample_size(10);
     for n in [1024usize, 2048, 4096] {
-        let x = Tensor::randn(0f32, 1., (n, 256), &dev).unwrap();
+        let x = seeded_randn(1, 0.0, 1.0, (n, 256), DType::F32, &dev).unwrap();
         for kind in [AttentionKind::Plain, AttentionKind::Fused] {
             let mode = AttentionMode {
                 query_chunks: 4,

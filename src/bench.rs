@@ -165,15 +165,16 @@ pub fn head_name(h: HeadKind) -> String {
 
 /// A (rows, cols) tensor of standard normal values drawn from a seeded generator.
 fn seeded_normal(rows: usize, cols: usize, seed: u64) -> Result<candle_core::Tensor> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
-    let data: Vec<f32> = (0..rows * cols)
-        .map(|_| rand_distr::Distribution::<f32>::sample(&rand_distr::StandardNormal, &mut rng))
-        .collect();
-    Ok(candle_core::Tensor::from_vec(
-        data,
+    let dev = candle_core::Device::Cpu;
+    let t = crate::model::params::seeded_randn(
+        seed ^ 0x5eed,
+        0.0,
+        1.0,
         (rows, cols),
-        &candle_core::Device::Cpu,
-    )?)
+        candle_core::DType::F32,
+        &dev,
+    )?;
+    Ok(t)
 }
 
 /// Times one cluster-attention layer's attention (q, k, v given) on `tokens` tokens with

@@ -7,7 +7,7 @@ use clustergnn::model::AttentionKind;
 use clustergnn::model::attention::{AttentionMode, attend_chunked};
 use clustergnn::model::cluster::{self, ClusterLayer};
 use clustergnn::model::ops::max_abs_diff;
-use clustergnn::model::params::Params;
+use clustergnn::model::params::{Params, seeded_randn};
 use clustergnn::model::{FeatureTensors, MatcherNet};
 use clustergnn::{Error, Features, Matcher};
 use common::{random_features, tiny_config};
@@ -31,7 +31,7 @@ fn one_cluster_equals_complete_attention_over_the_union() {
     let dev = Device::Cpu;
     let layer = cluster_layer(32, 4, 1, 3);
     // Union of 23 + 14 tokens of two images.
-    let x = Tensor::randn(0f32, 1., (37, 32), &dev).unwrap();
+    let x = seeded_randn(1, 0.0, 1.0, (37, 32), DType::F32, &dev).unwrap();
     for kind in [AttentionKind::Plain, AttentionKind::Fused] {
         let mode = AttentionMode {
             query_chunks: 1,
@@ -50,9 +50,9 @@ fn one_cluster_equals_complete_attention_over_the_union() {
 #[test]
 fn query_chunks_do_not_change_attention() {
     let dev = Device::Cpu;
-    let q = Tensor::randn(0f32, 1., (4, 61, 8), &dev).unwrap();
-    let k = Tensor::randn(0f32, 1., (4, 29, 8), &dev).unwrap();
-    let v = Tensor::randn(0f32, 1., (4, 29, 8), &dev).unwrap();
+    let q = seeded_randn(2, 0.0, 1.0, (4, 61, 8), DType::F32, &dev).unwrap();
+    let k = seeded_randn(3, 0.0, 1.0, (4, 29, 8), DType::F32, &dev).unwrap();
+    let v = seeded_randn(4, 0.0, 1.0, (4, 29, 8), DType::F32, &dev).unwrap();
     let one = attend_chunked(&q, &k, &v, 1).unwrap();
     for chunks in [2, 4, 7, 61, 100] {
         assert!(max_rel_diff(&one, &attend_chunked(&q, &k, &v, chunks).unwrap()) < 1e-6);
@@ -108,9 +108,9 @@ fn cluster_attention_matches_masked_dense_reference() {
     let dev = Device::Cpu;
     let layer = cluster_layer(16, 2, 5, 1);
     let n = 40;
-    let q = Tensor::randn(0f32, 1., (n, 16), &dev).unwrap();
-    let k = Tensor::randn(0f32, 1., (n, 16), &dev).unwrap();
-    let v = Tensor::randn(0f32, 1., (n, 16), &dev).unwrap();
+    let q = seeded_randn(5, 0.0, 1.0, (n, 16), DType::F32, &dev).unwrap();
+    let k = seeded_randn(6, 0.0, 1.0, (n, 16), DType::F32, &dev).unwrap();
+    let v = seeded_randn(7, 0.0, 1.0, (n, 16), DType::F32, &dev).unwrap();
     // Cluster 0: queries and keys; 1: queries only (zero message); 2: keys only; 3: empty;
     // 4: queries and keys.
     let qa: Vec<u32> = (0..n).map(|i| [0, 1, 4][i % 3]).collect();
@@ -378,7 +378,7 @@ fn gradients_match_finite_differences() {
         .unwrap();
         let f0 = tensors(&random_features(9, 16, 1), DType::F64);
         let f1 = tensors(&random_features(7, 16, 2), DType::F64);
-        let w = Tensor::randn(0f64, 1., (10, 8), &Device::Cpu).unwrap();
+        let w = seeded_randn(8, 0.0, 1.0, (10, 8), DType::F64, &Device::Cpu).unwrap();
         let loss = |net: &MatcherNet| -> Tensor {
             let out = net.forward(&f0, &f1, true).unwrap();
             let mut l = (out.log_assignment * &w).unwrap().sum_all().unwrap();
@@ -522,10 +522,13 @@ fn fused_backward_equals_autograd_of_the_plain_reference() {
     let heads = 4;
     // (130, 1030): a partial query tile and three key blocks, the last one partial.
     for (n, m) in [(1usize, 1usize), (7, 7), (63, 300), (1000, 63), (130, 1030)] {
-        let q = Var::from_tensor(&Tensor::randn(0f32, 1., (n, 32), &dev).unwrap()).unwrap();
-        let k = Var::from_tensor(&Tensor::randn(0f32, 1., (m, 32), &dev).unwrap()).unwrap();
-        let v = Var::from_tensor(&Tensor::randn(0f32, 1., (m, 32), &dev).unwrap()).unwrap();
-        let w = Tensor::randn(0f32, 1., (n, 32), &dev).unwrap();
+        let q = Var::from_tensor(&seeded_randn(9, 0.0, 1.0, (n, 32), DType::F32, &dev).unwrap())
+            .unwrap();
+        let k = Var::from_tensor(&seeded_randn(10, 0.0, 1.0, (m, 32), DType::F32, &dev).unwrap())
+            .unwrap();
+        let v = Var::from_tensor(&seeded_randn(11, 0.0, 1.0, (m, 32), DType::F32, &dev).unwrap())
+            .unwrap();
+        let w = seeded_randn(12, 0.0, 1.0, (n, 32), DType::F32, &dev).unwrap();
         let seg = [Segment {
             q_start: 0,
             q_len: n,
@@ -568,10 +571,11 @@ fn fused_backward_equals_autograd_of_the_plain_reference() {
     // Cluster attention through the kernel, with gradients, equals the plain cluster path.
     let layer = cluster_layer(16, 2, 5, 1);
     let n = 50;
-    let x = Var::from_tensor(&Tensor::randn(0f32, 1., (n, 16), &dev).unwrap()).unwrap();
+    let x =
+        Var::from_tensor(&seeded_randn(13, 0.0, 1.0, (n, 16), DType::F32, &dev).unwrap()).unwrap();
     let qa: Vec<u32> = (0..n).map(|i| [0, 1, 4][i % 3]).collect();
     let ka: Vec<u32> = (0..n).map(|i| [0, 2, 4, 4][i % 4]).collect();
-    let w = Tensor::randn(0f32, 1., (n, 16), &dev).unwrap();
+    let w = seeded_randn(14, 0.0, 1.0, (n, 16), DType::F32, &dev).unwrap();
     let grads = |kind| {
         let mode = AttentionMode {
             query_chunks: 1,

@@ -502,14 +502,10 @@ impl candle_core::CustomOp3 for LayerNormRelu {
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
-    use rand::SeedableRng;
-    use rand_distr::{Distribution, Normal};
 
-    fn seeded(shape: (usize, usize), seed: u64, mean: f32, std: f32) -> Tensor {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let d = Normal::new(mean, std).unwrap();
-        let v: Vec<f32> = (0..shape.0 * shape.1).map(|_| d.sample(&mut rng)).collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+    fn seeded(shape: (usize, usize), seed: u64, mean: f64, std: f64) -> Tensor {
+        let dev = Device::Cpu;
+        crate::model::params::seeded_randn(seed, mean, std, shape, DType::F32, &dev).unwrap()
     }
 
     fn rel(a: &Tensor, b: &Tensor) -> f32 {

@@ -361,6 +361,7 @@ pub(crate) fn stream_matches_within(
 mod tests {
     use super::*;
     use crate::model::ops::max_abs_diff;
+    use crate::model::params::seeded_randn;
     use candle_core::{DType, Device};
 
     #[test]
@@ -389,7 +390,7 @@ mod tests {
     #[test]
     fn dual_softmax_rows_are_log_probabilities() {
         let dev = Device::Cpu;
-        let s = Tensor::randn(0f32, 2., (5, 7), &dev).unwrap();
+        let s = seeded_randn(1, 0.0, 2.0, (5, 7), DType::F32, &dev).unwrap();
         let bin = Tensor::new(1.0f32, &dev).unwrap();
         let aug = with_dustbin(&s, &bin).unwrap();
         assert_eq!(aug.dims(), &[6, 8]);
@@ -411,10 +412,10 @@ mod tests {
         let dev = Device::Cpu;
         let (n1, m1) = (38, 51);
         let z = candle_core::Var::from_tensor(
-            &(Tensor::randn(0f32, 1., (n1, m1), &dev).unwrap() * 2.0).unwrap(),
+            &(seeded_randn(2, 0.0, 1.0, (n1, m1), DType::F32, &dev).unwrap() * 2.0).unwrap(),
         )
         .unwrap();
-        let w = Tensor::randn(0f32, 1., (n1, m1), &dev).unwrap();
+        let w = seeded_randn(3, 0.0, 1.0, (n1, m1), DType::F32, &dev).unwrap();
         let grad_of = |la: Tensor| {
             let g = (la.clone() * &w)
                 .unwrap()
@@ -462,15 +463,18 @@ mod tests {
         for (n, m) in [(1, 1), (1, 9), (7, 1), (300, 333), (520, 260)] {
             // Image 1 holds noisy copies of some of image 0's descriptors, so there are
             // confident matches as well as ambiguous ones.
-            let md0 = (Tensor::randn(0f32, 1., (n, d), &dev).unwrap() * 3.0).unwrap();
+            let md0 = (seeded_randn(4, 0.0, 1.0, (n, d), DType::F32, &dev).unwrap() * 3.0).unwrap();
             let copies = n.min(m) / 2;
-            let noise = Tensor::randn(0f32, 0.3, (m, d), &dev).unwrap();
+            let noise = seeded_randn(5, 0.0, 0.3, (m, d), DType::F32, &dev).unwrap();
             let mut rows = vec![];
             if copies > 0 {
                 rows.push(md0.narrow(0, n - copies, copies).unwrap());
             }
             if m > copies {
-                rows.push((Tensor::randn(0f32, 1., (m - copies, d), &dev).unwrap() * 3.0).unwrap());
+                rows.push(
+                    (seeded_randn(6, 0.0, 1.0, (m - copies, d), DType::F32, &dev).unwrap() * 3.0)
+                        .unwrap(),
+                );
             }
             let md1 = (Tensor::cat(&rows, 0).unwrap() + noise).unwrap();
             let bin = Tensor::new(0.5f32, &dev).unwrap();
@@ -552,7 +556,7 @@ mod tests {
     #[test]
     fn streaming_dual_softmax_and_dustbin_equal_the_tensor_ones() {
         let dev = Device::Cpu;
-        let s = Tensor::randn(0f32, 2., (45, 700), &dev).unwrap();
+        let s = seeded_randn(7, 0.0, 2.0, (45, 700), DType::F32, &dev).unwrap();
         let bin = Tensor::new(0.7f32, &dev).unwrap();
         let sv = candle_core::Var::from_tensor(&s).unwrap();
         let aug_fast = with_dustbin(&s, &bin).unwrap();
@@ -567,7 +571,7 @@ mod tests {
     #[test]
     fn streaming_sinkhorn_equals_the_tensor_one() {
         let dev = Device::Cpu;
-        let s = Tensor::randn(0f32, 2., (37, 1100), &dev).unwrap();
+        let s = seeded_randn(8, 0.0, 2.0, (37, 1100), DType::F32, &dev).unwrap();
         let aug = with_dustbin(&s, &Tensor::new(0.3f32, &dev).unwrap()).unwrap();
         let fast = log_sinkhorn(&aug, 20).unwrap();
         // A variable takes the differentiable tensor path.
@@ -581,7 +585,7 @@ mod tests {
     fn sinkhorn_meets_its_marginals() {
         let dev = Device::Cpu;
         let (n, m) = (6, 9);
-        let s = Tensor::randn(0f32, 1., (n, m), &dev).unwrap();
+        let s = seeded_randn(9, 0.0, 1.0, (n, m), DType::F32, &dev).unwrap();
         let aug = with_dustbin(&s, &Tensor::new(0.5f32, &dev).unwrap()).unwrap();
         let p = log_sinkhorn(&aug, 200).unwrap().exp().unwrap();
         let rows: Vec<f32> = p.sum(1).unwrap().to_vec1().unwrap();

@@ -163,19 +163,20 @@ pub fn l2_normalize_rows(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::{Device, Var};
+    use crate::model::params::seeded_randn;
+    use candle_core::{DType, Device, Var};
 
     #[test]
     fn fast_and_differentiable_paths_agree() {
         let dev = Device::Cpu;
-        let x = Tensor::randn(0f32, 3., (5, 9), &dev).unwrap();
+        let x = seeded_randn(1, 0.0, 3.0, (5, 9), DType::F32, &dev).unwrap();
         let v = Var::from_tensor(&x).unwrap();
         let a = softmax_last(&x).unwrap();
         let b = softmax_last(v.as_tensor()).unwrap();
         let d = max_abs_diff(&a, &b).unwrap();
         assert!(d < 1e-6);
-        let g = Tensor::randn(1f32, 0.1, 9, &dev).unwrap();
-        let bb = Tensor::randn(0f32, 0.1, 9, &dev).unwrap();
+        let g = seeded_randn(2, 1.0, 0.1, 9, DType::F32, &dev).unwrap();
+        let bb = seeded_randn(3, 0.0, 0.1, 9, DType::F32, &dev).unwrap();
         let a = layer_norm(&x, &g, &bb).unwrap();
         let b = layer_norm(v.as_tensor(), &g, &bb).unwrap();
         let d = max_abs_diff(&a, &b).unwrap();
@@ -190,8 +191,9 @@ mod tests {
     #[test]
     fn softmax_gradient_flows() {
         let dev = Device::Cpu;
-        let v = Var::from_tensor(&Tensor::randn(0f32, 1., (3, 4), &dev).unwrap()).unwrap();
-        let w = Tensor::randn(0f32, 1., (3, 4), &dev).unwrap();
+        let v = Var::from_tensor(&seeded_randn(4, 0.0, 1.0, (3, 4), DType::F32, &dev).unwrap())
+            .unwrap();
+        let w = seeded_randn(5, 0.0, 1.0, (3, 4), DType::F32, &dev).unwrap();
         let loss = (softmax_last(v.as_tensor()).unwrap() * w)
             .unwrap()
             .sum_all()

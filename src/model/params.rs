@@ -45,6 +45,28 @@ fn name_seed(seed: u64, name: &str) -> u64 {
     h
 }
 
+/// The seeded counterpart of `Tensor::randn`, which draws from the thread's unseeded generator:
+/// normal values of `mean` and `std` in `dtype`, the same for the same seed and shape. For
+/// tests and benchmarks, whose inputs must not change from run to run.
+pub fn seeded_randn(
+    seed: u64,
+    mean: f64,
+    std: f64,
+    shape: impl Into<Shape>,
+    dtype: DType,
+    dev: &Device,
+) -> candle_core::Result<Tensor> {
+    let shape = shape.into();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let data: Vec<f64> = (0..shape.elem_count())
+        .map(|_| {
+            let z: f64 = StandardNormal.sample(&mut rng);
+            mean + std * z
+        })
+        .collect();
+    Tensor::from_vec(data, shape, dev)?.to_dtype(dtype)
+}
+
 fn seeded_init(shape: &Shape, init: Init, seed: u64, dev: &Device) -> candle_core::Result<Tensor> {
     let n = shape.elem_count();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
