@@ -1,4 +1,5 @@
-//! One complete (self-attention) layer and one cluster layer, d = 256, 4 heads, forward.
+//! One complete (self-attention) layer and one cluster layer, d = 256, 4 heads, forward; and
+//! the complete layer's forward + backward (to its input and weights), as in training.
 //! `cargo bench --bench layers`
 
 use candle_core::{DType, Device, Tensor};
@@ -40,5 +41,37 @@ fn layers(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, layers);
+fn training(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let (layer, params) =
+        Params::init(0, true, &dev, |vb| AttentionalLayer::new(256, 4, vb)).unwrap();
+    let mut g = c.benchmark_group("layer-train");
+    g.sample_size(10);
+    for n in [1024usize, 2048] {
+        let x = candle_core::Var::from_tensor(
+            &seeded_randn(1, 0.0, 1.0, (n, 256), DType::F32, &dev).unwrap(),
+        )
+        .unwrap();
+        for kind in [AttentionKind::Plain, AttentionKind::Fused] {
+            let mode = AttentionMode {
+                query_chunks: 1,
+                kind,
+            };
+            g.bench_with_input(
+                BenchmarkId::new(format!("complete-{kind:?}"), n),
+                x.as_tensor(),
+                |b, x| {
+                    b.iter(|| {
+                        let y = layer.forward(x, x, mode).unwrap();
+                        y.sum_all().unwrap().backward().unwrap()
+                    })
+                },
+            );
+        }
+    }
+    std::hint::black_box(&params);
+    g.finish();
+}
+
+criterion_group!(benches, layers, training);
 criterion_main!(benches);
