@@ -605,37 +605,42 @@ mod tests {
         assert_eq!(db, vec![5.0; 3]);
     }
 
-    /// Gradients do not depend on the thread count (fixed chunks, summed in order).
+    /// Gradients do not depend on the thread count (fixed chunks summed in order; `gemm` splits
+    /// its output, not its inner dimension), for sizes where the products run in parallel.
     #[test]
     fn gradients_do_not_depend_on_the_thread_count() {
         let n = 5 * ROWS_PER_CHUNK + 3;
-        let x = Var::from_tensor(&seeded((n, 32), 7, 0.0, 1.0)).unwrap();
+        let x = Var::from_tensor(&seeded((n, 96), 7, 0.0, 1.0)).unwrap();
+        let w = Var::from_tensor(&seeded((32, 96), 11, 0.0, 0.2)).unwrap();
+        let lb = Var::from_tensor(&seeded((1, 32), 12, 0.0, 0.2).flatten_all().unwrap()).unwrap();
         let g = Var::from_tensor(&seeded((1, 32), 8, 1.0, 0.2).flatten_all().unwrap()).unwrap();
         let b = Var::from_tensor(&seeded((1, 32), 9, 0.0, 0.2).flatten_all().unwrap()).unwrap();
         let weights = seeded((n, 32), 10, 0.0, 1.0);
+        let lin = Linear::new(w.as_tensor().clone(), Some(lb.as_tensor().clone()));
         let grads = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
                 .unwrap();
             pool.install(|| {
-                let y = layer_norm_relu(x.as_tensor(), g.as_tensor(), b.as_tensor()).unwrap();
+                let h = linear(&lin, x.as_tensor()).unwrap();
+                let y = layer_norm_relu(&h, g.as_tensor(), b.as_tensor()).unwrap();
                 let gs = (y * &weights)
                     .unwrap()
                     .sum_all()
                     .unwrap()
                     .backward()
                     .unwrap();
-                [x.as_tensor(), g.as_tensor(), b.as_tensor()].map(|t| {
-                    gs.get(t)
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1::<f32>()
-                        .unwrap()
+                [&x, &w, &lb, &g, &b].map(|v| {
+                    let t = gs.get(v.as_tensor()).unwrap();
+                    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
                 })
             })
         };
+        assert!(
+            (n * 32 * 96) >= 1 << 18,
+            "the products must take the parallel path"
+        );
         assert_eq!(grads(1), grads(3));
     }
 }
