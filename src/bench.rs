@@ -165,16 +165,15 @@ pub fn head_name(h: HeadKind) -> String {
 
 /// A (rows, cols) tensor of standard normal values drawn from a seeded generator.
 fn seeded_normal(rows: usize, cols: usize, seed: u64) -> Result<candle_core::Tensor> {
-    let dev = candle_core::Device::Cpu;
-    let t = crate::model::params::seeded_randn(
+    let (f32, cpu) = (candle_core::DType::F32, &candle_core::Device::Cpu);
+    Ok(crate::model::params::seeded_randn(
         seed ^ 0x5eed,
         0.0,
         1.0,
         (rows, cols),
-        candle_core::DType::F32,
-        &dev,
-    )?;
-    Ok(t)
+        f32,
+        cpu,
+    )?)
 }
 
 /// Times one cluster-attention layer's attention (q, k, v given) on `tokens` tokens with

@@ -13,6 +13,7 @@
 //! Row-parallel reductions use fixed chunks of [`ROWS_PER_CHUNK`] rows summed in order, so the
 //! gradients are the same whatever the thread count.
 
+use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, DType, Layout, Module, Result, Shape, Tensor, WithDType};
 use candle_nn::Linear;
 use rayon::prelude::*;
@@ -161,6 +162,39 @@ fn storage<T: WithDType>(v: Vec<T>) -> CpuStorage {
     T::to_cpu_storage_owned(v)
 }
 
+/// Evaluates `$body` with the type `$t` standing for f32 or f64, as `$dtype` says; other dtypes
+/// are an error naming `$op`.
+macro_rules! with_float {
+    ($dtype:expr, $op:literal, |$t:ident| $body:expr) => {
+        match $dtype {
+            DType::F32 => {
+                type $t = f32;
+                $body
+            }
+            DType::F64 => {
+                type $t = f64;
+                $body
+            }
+            dt => candle_core::bail!("{}: f32 or f64 only, not {dt:?}", $op),
+        }
+    };
+}
+
+/// The gradients of a three-input op as tensors shaped like its inputs (the first one absent
+/// when its input needs none).
+fn gradient_tensors<T: WithDType>(
+    (d1, d2, d3): Grads3<T>,
+    [a1, a2, a3]: [&Tensor; 3],
+) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let dev = a1.device();
+    Ok((
+        d1.map(|v| Tensor::from_vec(v, a1.shape(), dev))
+            .transpose()?,
+        Some(Tensor::from_vec(d2, a2.shape(), dev)?),
+        Some(Tensor::from_vec(d3, a3.shape(), dev)?),
+    ))
+}
+
 /// The custom op behind [`linear`]: inputs x (n, in), W (out, in), b (out).
 struct LinearOp {
     /// Whether `x` needs its gradient (not for the first layer fed by data).
@@ -252,23 +286,13 @@ impl candle_core::CustomOp3 for LinearOp {
                 l3.shape()
             );
         }
-        let y = match s1 {
-            CpuStorage::F32(_) => storage(linear_forward::<f32>(
-                data(s1, l1)?,
-                data(s2, l2)?,
-                data(s3, l3)?,
-                n,
-                inp,
-            )),
-            CpuStorage::F64(_) => storage(linear_forward::<f64>(
-                data(s1, l1)?,
-                data(s2, l2)?,
-                data(s3, l3)?,
-                n,
-                inp,
-            )),
-            _ => candle_core::bail!("linear: f32 or f64 only"),
-        };
+        let y = with_float!(s1.dtype(), "linear", |T| storage(linear_forward::<T>(
+            data(s1, l1)?,
+            data(s2, l2)?,
+            data(s3, l3)?,
+            n,
+            inp,
+        )));
         Ok((y, (n, out).into()))
     }
 
@@ -282,36 +306,16 @@ impl candle_core::CustomOp3 for LinearOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (n, inp) = x.dims2()?;
         let out = w.dim(0)?;
-        let dev = x.device();
-        fn run<T: WithDType>(
-            op: &LinearOp,
-            (x, w, dy): (&Tensor, &Tensor, &Tensor),
-            (n, inp, out): (usize, usize, usize),
-        ) -> Result<Grads3<T>> {
-            with_data::<T, _>(x, |x| {
-                with_data::<T, _>(w, |w| {
-                    with_data::<T, _>(dy, |dy| {
-                        linear_backward(x, w, dy, n, inp, out, op.input_grad)
+        with_float!(x.dtype(), "linear", |T| {
+            let grads = with_data::<T, _>(x, |xs| {
+                with_data::<T, _>(w, |ws| {
+                    with_data::<T, _>(dy, |dys| {
+                        linear_backward(xs, ws, dys, n, inp, out, self.input_grad)
                     })
                 })
-            })??
-        }
-        macro_rules! finish {
-            ($t:ty) => {{
-                let (dx, dw, db) = run::<$t>(self, (x, w, dy), (n, inp, out))?;
-                let dx = dx.map(|v| Tensor::from_vec(v, (n, inp), dev)).transpose()?;
-                Ok((
-                    dx,
-                    Some(Tensor::from_vec(dw, (out, inp), dev)?),
-                    Some(Tensor::from_vec(db, b.shape(), dev)?),
-                ))
-            }};
-        }
-        match x.dtype() {
-            DType::F32 => finish!(f32),
-            DType::F64 => finish!(f64),
-            dt => candle_core::bail!("linear: {dt:?}"),
-        }
+            })???;
+            gradient_tensors(grads, [x, w, b])
+        })
     }
 }
 
@@ -438,19 +442,9 @@ impl candle_core::CustomOp3 for LayerNormRelu {
         if l2.shape().elem_count() != c || l3.shape().elem_count() != c {
             candle_core::bail!("layer norm: x {:?}, gain {:?}", l1.shape(), l2.shape());
         }
-        let y = match s1 {
-            CpuStorage::F32(_) => storage(layer_norm_relu_forward::<f32>(
-                data(s1, l1)?,
-                data(s2, l2)?,
-                data(s3, l3)?,
-            )),
-            CpuStorage::F64(_) => storage(layer_norm_relu_forward::<f64>(
-                data(s1, l1)?,
-                data(s2, l2)?,
-                data(s3, l3)?,
-            )),
-            _ => candle_core::bail!("layer norm: f32 or f64 only"),
-        };
+        let y = with_float!(s1.dtype(), "layer norm", |T| storage(
+            layer_norm_relu_forward::<T>(data(s1, l1)?, data(s2, l2)?, data(s3, l3)?)
+        ));
         Ok((y, l1.shape().clone()))
     }
 
@@ -462,39 +456,18 @@ impl candle_core::CustomOp3 for LayerNormRelu {
         y: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let dev = x.device();
-        fn run<T: WithDType>(
-            op: &LayerNormRelu,
-            (x, g, y, dy): (&Tensor, &Tensor, &Tensor, &Tensor),
-        ) -> Result<Grads3<T>> {
-            with_data::<T, _>(x, |x| {
-                with_data::<T, _>(g, |g| {
-                    with_data::<T, _>(y, |y| {
-                        with_data::<T, _>(dy, |dy| {
-                            layer_norm_relu_backward(x, g, y, dy, op.input_grad)
+        with_float!(x.dtype(), "layer norm", |T| {
+            let grads = with_data::<T, _>(x, |xs| {
+                with_data::<T, _>(g, |gs| {
+                    with_data::<T, _>(y, |ys| {
+                        with_data::<T, _>(dy, |dys| {
+                            layer_norm_relu_backward(xs, gs, ys, dys, self.input_grad)
                         })
                     })
                 })
-            })???
-        }
-        macro_rules! finish {
-            ($t:ty) => {{
-                let (dx, dg, db) = run::<$t>(self, (x, g, y, dy))?;
-                let dx = dx
-                    .map(|v| Tensor::from_vec(v, x.shape(), dev))
-                    .transpose()?;
-                Ok((
-                    dx,
-                    Some(Tensor::from_vec(dg, g.shape(), dev)?),
-                    Some(Tensor::from_vec(db, b.shape(), dev)?),
-                ))
-            }};
-        }
-        match x.dtype() {
-            DType::F32 => finish!(f32),
-            DType::F64 => finish!(f64),
-            dt => candle_core::bail!("layer norm: {dt:?}"),
-        }
+            })????;
+            gradient_tensors(grads, [x, g, b])
+        })
     }
 }
 
@@ -509,13 +482,7 @@ mod tests {
     }
 
     fn rel(a: &Tensor, b: &Tensor) -> f32 {
-        let scale = b
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let scale = super::super::ops::max_abs(b).unwrap();
         super::super::ops::max_abs_diff(a, b).unwrap() / scale.max(1e-6)
     }
 

@@ -444,13 +444,7 @@ mod tests {
             (zt.broadcast_add(&u).unwrap().broadcast_add(&v).unwrap() - norm as f64).unwrap();
         let (slow, g_slow) = grad_of(reference);
         assert!(max_abs_diff(&fast, &slow).unwrap() < 1e-4);
-        let scale = g_slow
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let scale = crate::model::ops::max_abs(&g_slow).unwrap();
         let d = max_abs_diff(&g_fast, &g_slow).unwrap();
         assert!(scale > 1e-3 && d < 1e-3 * scale, "{d} of {scale}");
     }

@@ -129,8 +129,15 @@ impl candle_core::CustomOp2 for OffsetLse {
 /// Largest absolute element of `a - b` (both converted to f32): the comparison every reference
 /// check of the model makes.
 pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
-    let d = (a.to_dtype(candle_core::DType::F32)? - b.to_dtype(candle_core::DType::F32)?)?;
-    d.abs()?.max_all()?.to_scalar::<f32>()
+    max_abs(&(a.to_dtype(candle_core::DType::F32)? - b.to_dtype(candle_core::DType::F32)?)?)
+}
+
+/// Largest absolute element of `t` (converted to f32): the scale of a relative comparison.
+pub fn max_abs(t: &Tensor) -> Result<f32> {
+    t.to_dtype(candle_core::DType::F32)?
+        .abs()?
+        .max_all()?
+        .to_scalar::<f32>()
 }
 
 /// Whether `t` can take an inference-only CPU kernel: f32 on the CPU, no gradient tracked.
