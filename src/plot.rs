@@ -105,10 +105,20 @@ pub fn plot_bench(rows: &[BenchRow], path: &Path) -> Result<()> {
     std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
-/// Training curves from the trainer's `log.csv` text: loss, and validation precision and
-/// recall (right panel), against the step.
+/// Training curves from the trainer's `log.csv` text: loss, and the two validation columns
+/// (4th and 5th, named by the header: precision and recall, or teacher agreement and
+/// precision) in the right panel, against the step.
 pub fn plot_training(csv: &str, path: &Path) -> Result<()> {
     register_font();
+    let header: Vec<String> = csv
+        .lines()
+        .next()
+        .unwrap_or("")
+        .split(',')
+        .map(|h| h.trim_start_matches("val_").to_string())
+        .collect();
+    let name = |i: usize, default: &str| header.get(i).cloned().unwrap_or(default.into());
+    let (name3, name4) = (name(3, "precision"), name(4, "recall"));
     let mut loss = Vec::new();
     let mut prec = Vec::new();
     let mut rec = Vec::new();
@@ -167,11 +177,11 @@ pub fn plot_training(csv: &str, path: &Path) -> Result<()> {
             .map_err(plot_err)?;
         c.draw_series(LineSeries::new(prec, RED.stroke_width(2)))
             .map_err(plot_err)?
-            .label("precision")
+            .label(name3)
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED.stroke_width(2)));
         c.draw_series(LineSeries::new(rec, GREEN.stroke_width(2)))
             .map_err(plot_err)?
-            .label("recall")
+            .label(name4)
             .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GREEN.stroke_width(2)));
         c.configure_series_labels()
             .background_style(WHITE.mix(0.8))

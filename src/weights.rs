@@ -259,6 +259,24 @@ pub fn models_dir() -> std::path::PathBuf {
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("models"))
 }
 
+/// A model shipped in the repository's `models/` folder: looked up in [`models_dir`] first (so
+/// that `CLUSTERGNN_MODELS` can hold it beside the fetched weights), then in the crate's own
+/// `models/`.
+pub fn shipped_path(file: &str) -> Result<std::path::PathBuf> {
+    let own = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models")
+        .join(file);
+    [models_dir().join(file), own.clone()]
+        .into_iter()
+        .find(|p| p.exists())
+        .ok_or_else(|| {
+            Error::InvalidInput(format!(
+                "the shipped model {} is missing (it is part of the repository)",
+                own.display()
+            ))
+        })
+}
+
 /// The converted weights of `kind`, or an error that says how to get them.
 pub fn pretrained_path(kind: PretrainedKind) -> Result<std::path::PathBuf> {
     let p = models_dir().join(kind.file_name());

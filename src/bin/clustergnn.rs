@@ -15,6 +15,7 @@ use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::features::sift::{self, SiftOptions};
 use clustergnn::model::AttentionKind;
 use clustergnn::model::lightglue::{CenterSource, ClusterBlocks, ClusterOptions};
+use clustergnn::weights::{PretrainedKind, pretrained_path};
 use std::time::Instant;
 
 #[derive(Parser)]
@@ -111,6 +112,57 @@ enum Cmd {
         max_rotation: f64,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// `sift`, or `disk`: DISK features (pretrained, at the crop size) with the targets of
+        /// the dense pretrained LightGlue teacher, for `clustergnn distill`.
+        #[arg(long, default_value = "sift")]
+        features: String,
+        /// DISK: real pairs (teacher targets only) of consecutive photos (name order) whose
+        /// name prefix before `__` starts with one of these, comma-separated; `none` for none.
+        #[arg(long, default_value = DEFAULT_REAL_SCENES)]
+        real_scenes: String,
+    },
+    /// Distil dense pretrained LightGlue-DISK into a student with cluster attention (the
+    /// clustergnn-disk recipe) on a cache of `prepare --features disk` (resumable).
+    Distill {
+        #[arg(long)]
+        cache: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 4000)]
+        steps: usize,
+        #[arg(long, default_value_t = 1)]
+        batch: usize,
+        #[arg(long, default_value_t = 1e-5)]
+        lr: f64,
+        #[arg(long, default_value_t = 0.5)]
+        lr_decay: f64,
+        #[arg(long, default_value_t = 4000)]
+        lr_decay_steps: usize,
+        /// Validation (teacher agreement, precision) every this many steps on the val split.
+        #[arg(long, default_value_t = 250)]
+        val_every: usize,
+        #[arg(long, default_value_t = 300.0)]
+        checkpoint_seconds: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Train on each view's this many strongest keypoints (0: all the cache holds).
+        #[arg(long, default_value_t = 0)]
+        max_keypoints: usize,
+        /// First layer with cluster attention.
+        #[arg(long, default_value_t = 3)]
+        cluster_from: usize,
+        /// Cluster counts of the stages, spread over the cluster layers.
+        #[arg(long, default_value = "16,32,64,128")]
+        cluster_counts: String,
+        /// Each key joins its this many best clusters.
+        #[arg(long, default_value_t = 2)]
+        key_clusters: usize,
+        /// Start from this student (weights with centers) instead of the pretrained teacher;
+        /// Adam's state starts afresh. For continuing from shipped weights in a new session.
+        #[arg(long)]
+        init: Option<PathBuf>,
+        #[arg(long)]
+        resume: bool,
     },
     /// Train a matcher on a cache made by `prepare` (resumable with --resume).
     Train {
@@ -287,11 +339,12 @@ enum Cmd {
 
 #[derive(clap::Args)]
 struct MatcherArgs {
-    /// `clustergnn-sift` (the shipped model, for SIFT), `lightglue-disk` (pretrained LightGlue,
-    /// for `--features disk`; scripts/fetch-weights.sh gets it), `nn` (mutual nearest
-    /// neighbour) or a weights file.
-    #[arg(long, visible_alias = "model", default_value = clustergnn::BUILTIN_MODEL)]
-    matcher: String,
+    /// `clustergnn-sift` (the shipped model, for SIFT; the default with `--features sift`),
+    /// `clustergnn-disk` (the shipped cluster-attention LightGlue, for DISK; the default with
+    /// `--features disk`), `lightglue-disk` (pretrained dense LightGlue, for `--features disk`;
+    /// scripts/fetch-weights.sh gets it), `nn` (mutual nearest neighbour) or a weights file.
+    #[arg(long, visible_alias = "model")]
+    matcher: Option<String>,
     /// Lowe's ratio test for `nn` (e.g. 0.8).
     #[arg(long)]
     ratio: Option<f32>,
@@ -324,7 +377,7 @@ struct MatcherArgs {
 
 impl MatcherArgs {
     fn build(&self) -> Result<PairMatcher> {
-        let mut matcher = PairMatcher::from_name(&self.matcher, self.ratio)?;
+        let mut matcher = PairMatcher::from_name(self.name(), self.ratio)?;
         let lightglue_only = self.dense || self.clusters.is_some();
         match (&mut matcher, self.threshold) {
             (PairMatcher::Model(model), Some(t)) => model.set_threshold(t),
@@ -364,14 +417,16 @@ impl MatcherArgs {
             }
             **lg = (**lg).clone().with_options(c)?;
         } else if lightglue_only {
-            bail!("--dense and --clusters are options of the `lightglue-disk` matcher");
+            bail!(
+                "--dense and --clusters are options of the LightGlue matchers (lightglue-disk, clustergnn-disk)"
+            );
         }
         Ok(matcher)
     }
 
     /// The label of this matcher and its options in summaries.
     fn label(&self) -> String {
-        let mut s = self.matcher.clone();
+        let mut s = self.name().to_string();
         if let Some(r) = self.ratio {
             s += &format!(" (ratio {r})");
         }
@@ -390,17 +445,29 @@ impl MatcherArgs {
         s
     }
 
-    /// Refuses the built-in matchers on features they were not trained for.
-    fn check_features(&self, f: &FeatureArgs) -> Result<()> {
-        let want = match self.matcher.as_str() {
+    /// The matcher's name (the default of the features when none was given).
+    fn name(&self) -> &str {
+        self.matcher.as_deref().unwrap_or(clustergnn::BUILTIN_MODEL)
+    }
+
+    /// Chooses the default matcher of the features when none was named, and refuses the
+    /// built-in matchers on features they were not trained for.
+    fn check_features(&mut self, f: &FeatureArgs) -> Result<()> {
+        if self.matcher.is_none() {
+            self.matcher = Some(match f.features.as_str() {
+                "disk" => clustergnn::eval::CLUSTERGNN_DISK.to_string(),
+                _ => clustergnn::BUILTIN_MODEL.to_string(),
+            });
+        }
+        let want = match self.name() {
             clustergnn::BUILTIN_MODEL => "sift",
-            clustergnn::eval::LIGHTGLUE_DISK => "disk",
+            clustergnn::eval::LIGHTGLUE_DISK | clustergnn::eval::CLUSTERGNN_DISK => "disk",
             _ => return Ok(()),
         };
         if f.features != want {
             bail!(
                 "`{}` was trained on {want} features; add --features {want}",
-                self.matcher
+                self.name()
             );
         }
         Ok(())
@@ -460,7 +527,7 @@ impl FeatureArgs {
 fn match_cmd(
     image0: PathBuf,
     image1: PathBuf,
-    m: MatcherArgs,
+    mut m: MatcherArgs,
     f: FeatureArgs,
     out: Option<PathBuf>,
     viz: Option<PathBuf>,
@@ -480,7 +547,7 @@ fn match_cmd(
         f0.len(),
         f1.len(),
         matches.len(),
-        m.matcher,
+        m.name(),
         t_features.as_secs_f64(),
         t_match.as_secs_f64()
     );
@@ -498,7 +565,7 @@ fn match_cmd(
 
 fn eval_cmd(
     dataset: PathBuf,
-    m: MatcherArgs,
+    mut m: MatcherArgs,
     f: FeatureArgs,
     out: PathBuf,
     force: bool,
@@ -572,6 +639,60 @@ struct BenchArgs {
 }
 
 /// A progress bar counting `unit` (e.g. "pairs"), with elapsed and remaining time.
+/// Name prefixes of the training photos' multi-view scenes (real pairs for distillation).
+const DEFAULT_REAL_SCENES: &str =
+    "openmvg-sceaux,opensfm-lund,vggsfm-,hloc,superglue,lightglue,roma,imcui,pyslam";
+
+#[allow(clippy::too_many_arguments)]
+fn prepare_disk(
+    images: PathBuf,
+    out: PathBuf,
+    pairs_per_image: usize,
+    size: (u32, u32),
+    max_keypoints: usize,
+    ranges: HomographyRanges,
+    seed: u64,
+    real_scenes: &str,
+) -> Result<()> {
+    use clustergnn::train::distill;
+    if max_keypoints == 0 {
+        bail!("--max-keypoints must be at least 1");
+    }
+    let disk = Disk::pretrained()?;
+    let teacher = clustergnn::model::lightglue::LightGlue::from_file(&pretrained_path(
+        PretrainedKind::LightGlueDisk,
+    )?)?;
+    let names = clustergnn::collection::list_images(&images)?;
+    let scenes: Vec<&str> = if real_scenes == "none" {
+        vec![]
+    } else {
+        real_scenes.split(',').filter(|s| !s.is_empty()).collect()
+    };
+    let opts = distill::DistillPrepare {
+        images,
+        out,
+        pairs_per_image,
+        size,
+        disk: DiskOptions {
+            max_keypoints,
+            resize: None,
+            ..DiskOptions::default()
+        },
+        ranges,
+        seed,
+        val_every: 10,
+        real_pairs: distill::consecutive_pairs(&names, &scenes),
+    };
+    let bar = progress_bar(0, "photos and real pairs");
+    let (written, skipped) = distill::prepare(&opts, &disk, &teacher, |d, t| {
+        bar.set_length(t as u64);
+        bar.set_position(d as u64);
+    })?;
+    bar.finish_and_clear();
+    println!("{written} shards prepared, {skipped} already done");
+    Ok(())
+}
+
 fn progress_bar(len: u64, unit: &str) -> indicatif::ProgressBar {
     let template = format!("{{bar:40}} {{pos}}/{{len}} {unit}, {{elapsed}} elapsed, {{eta}} left");
     indicatif::ProgressBar::new(len)
@@ -713,6 +834,7 @@ fn run(cli: Cli) -> Result<()> {
                 .split_once('/')
                 .and_then(|(i, n)| Some((i.parse().ok()?, n.parse().ok()?)))
                 .with_context(|| format!("--shard `{shard}` is not I/N"))?;
+            let mut m = m;
             m.check_features(&f)?;
             let opts = CollectionOptions {
                 images,
@@ -766,14 +888,40 @@ fn run(cli: Cli) -> Result<()> {
             perspective,
             max_rotation,
             seed,
+            features,
+            real_scenes,
         } => {
             if !(0.0..0.5).contains(&perspective) || !(0.0..=180.0).contains(&max_rotation) {
                 bail!("--perspective must be in [0, 0.5) and --max-rotation in [0, 180]");
             }
-            let (w, h) = size
+            let (w, h): (u32, u32) = size
                 .split_once('x')
                 .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
                 .with_context(|| format!("--size `{size}` is not WxH"))?;
+            if !(16..=4096).contains(&w) || !(16..=4096).contains(&h) {
+                bail!("--size {w}x{h}: each side must be in 16..=4096 pixels");
+            }
+            let ranges = HomographyRanges {
+                perspective,
+                max_rotation_deg: max_rotation,
+                ..HomographyRanges::default()
+            };
+            match features.as_str() {
+                "sift" => {}
+                "disk" => {
+                    return prepare_disk(
+                        images,
+                        out,
+                        pairs_per_image,
+                        (w, h),
+                        max_keypoints,
+                        ranges,
+                        seed,
+                        &real_scenes,
+                    );
+                }
+                other => bail!("--features `{other}`: prepare takes sift or disk"),
+            }
             let opts = clustergnn::train::cache::PrepareOptions {
                 images,
                 out,
@@ -783,11 +931,7 @@ fn run(cli: Cli) -> Result<()> {
                     max_keypoints,
                     ..SiftOptions::default()
                 },
-                ranges: HomographyRanges {
-                    perspective,
-                    max_rotation_deg: max_rotation,
-                    ..HomographyRanges::default()
-                },
+                ranges,
                 seed,
                 val_every: 10,
             };
@@ -848,6 +992,85 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
+        Cmd::Distill {
+            cache,
+            out,
+            steps,
+            batch,
+            lr,
+            lr_decay,
+            lr_decay_steps,
+            val_every,
+            checkpoint_seconds,
+            seed,
+            max_keypoints,
+            cluster_from,
+            cluster_counts,
+            key_clusters,
+            init,
+            resume,
+        } => {
+            use clustergnn::train::distill;
+            let teacher_path = match &init {
+                Some(p) => p.clone(),
+                None => pretrained_path(PretrainedKind::LightGlueDisk)?,
+            };
+            let (teacher, _) = clustergnn::weights::load_safetensors(&teacher_path)?;
+            let mut model = clustergnn::model::lightglue::LightGlueConfig::disk();
+            let counts = parse_list(&cluster_counts)?;
+            if counts.is_empty() || counts.contains(&0) {
+                bail!("--cluster-counts needs positive counts");
+            }
+            if !(1..=8).contains(&key_clusters) {
+                bail!("--key-clusters must be in 1..=8");
+            }
+            let mut o =
+                ClusterOptions::stages(cluster_from, model.layers, &counts, CenterSource::Fitted);
+            o.key_clusters = key_clusters;
+            model.cluster = Some(o);
+            let mut train_pairs = distill::load_split(&cache, "train")?;
+            train_pairs.extend(distill::load_split(&cache, "real")?);
+            let val_pairs = distill::load_split(&cache, "val")?;
+            let cfg = distill::DistillConfig {
+                model,
+                steps,
+                batch,
+                lr,
+                lr_decay,
+                lr_decay_steps,
+                ema_beta: 0.99,
+                seed,
+                val_every,
+                checkpoint_seconds,
+                max_keypoints,
+                kmeans_iterations: 10,
+            };
+            println!(
+                "{} training pairs, {} validation pairs; teacher/start {}",
+                train_pairs.len(),
+                val_pairs.len(),
+                teacher_path.display()
+            );
+            let bar = progress_bar(steps as u64, "steps, loss {msg}");
+            distill::train(
+                cfg,
+                &teacher,
+                &train_pairs,
+                &val_pairs,
+                &out,
+                resume,
+                |s, _, l| {
+                    bar.set_position(s as u64);
+                    bar.set_message(format!("{l:.3}"));
+                },
+            )?;
+            bar.finish_and_clear();
+            println!(
+                "trained to {steps} steps: {}",
+                out.join("model.safetensors").display()
+            );
+            Ok(())
+        }
         Cmd::Bench(a) => bench_cmd(a),
         Cmd::BenchLayer {
             tokens,
@@ -898,7 +1121,6 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             out,
         } => {
-            use clustergnn::weights::{PretrainedKind, pretrained_path};
             let lg_path = pretrained_path(PretrainedKind::LightGlueDisk)?;
             let net = clustergnn::model::lightglue::LightGlue::from_file(&lg_path)?;
             let disk = Disk::pretrained()?;

@@ -29,6 +29,10 @@ pub enum PairMatcher {
 /// The name of the pretrained LightGlue matcher for DISK features.
 pub const LIGHTGLUE_DISK: &str = "lightglue-disk";
 
+/// The name of the shipped cluster-attention LightGlue for DISK features
+/// (`models/clustergnn-disk.safetensors`, see models/MODEL.md).
+pub const CLUSTERGNN_DISK: &str = "clustergnn-disk";
+
 impl PairMatcher {
     /// `nn`, the built-in model ([`crate::BUILTIN_MODEL`]), or a weights file.
     pub fn from_name(name: &str, ratio: Option<f32>) -> Result<Self> {
@@ -46,6 +50,12 @@ impl PairMatcher {
                 crate::model::lightglue::LightGlue::from_file(&p)?,
             )));
         }
+        if name == CLUSTERGNN_DISK {
+            let p = crate::weights::shipped_path("clustergnn-disk.safetensors")?;
+            return Ok(PairMatcher::LightGlue(Box::new(
+                crate::model::lightglue::LightGlue::from_file(&p)?,
+            )));
+        }
         if name == crate::BUILTIN_MODEL {
             return Ok(PairMatcher::Model(Box::new(Matcher::builtin()?)));
         }
@@ -54,7 +64,7 @@ impl PairMatcher {
             return Ok(PairMatcher::Model(Box::new(Matcher::from_file(p)?)));
         }
         Err(Error::InvalidInput(format!(
-            "unknown matcher `{name}`: give `{}` (the shipped model), `{LIGHTGLUE_DISK}`, `nn`, or the path of a weights file",
+            "unknown matcher `{name}`: give `{}` (the shipped SIFT model), `{CLUSTERGNN_DISK}`, `{LIGHTGLUE_DISK}`, `nn`, or the path of a weights file",
             crate::BUILTIN_MODEL
         )))
     }

@@ -108,7 +108,7 @@ impl ClusterOptions {
         }
     }
 
-    fn clusters_at(&self, layer: usize) -> Option<usize> {
+    pub fn clusters_at(&self, layer: usize) -> Option<usize> {
         let i = layer.checked_sub(self.from_layer)?;
         self.clusters.get(i).or(self.clusters.last()).copied()
     }
@@ -230,6 +230,22 @@ struct Side {
     index: Vec<usize>,
 }
 
+/// Where the layers ended: the tokens after the last layer that ran, or no tokens left.
+enum States {
+    Done(Side, Side, usize),
+    Empty(usize),
+}
+
+/// A teacher's output on one pair: the entries of its final log-assignment whose probability
+/// passed a floor, `(i, j, p_ij)`, and its matchability logits of both images (`sigmoid(z)` is
+/// the probability that a keypoint has a match).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct TeacherTargets {
+    pub entries: Vec<(u32, u32, f32)>,
+    pub z0: Vec<f32>,
+    pub z1: Vec<f32>,
+}
+
 impl LightGlue {
     /// Loads converted weights (`clustergnn convert`); the configuration is in the metadata.
     pub fn from_file(path: &Path) -> Result<Self> {
@@ -278,14 +294,7 @@ impl LightGlue {
                 l1: lin(&format!("{p}.ffn.3"), d, 2 * d)?,
             })
         };
-        // The original splits Wqkv's output as (heads, d_head, 3): row h*3dh + 3j + c is
-        // component c (q, k, v) of dimension j of head h. Reorder to [q | k | v].
-        let perm: Vec<u32> = (0..3)
-            .flat_map(|c| {
-                (0..h).flat_map(move |hh| (0..dh).map(move |j| (hh * 3 * dh + 3 * j + c) as u32))
-            })
-            .collect();
-        let perm = Tensor::from_vec(perm, 3 * d, &Device::Cpu)?;
+        let perm = Tensor::from_vec(qkv_order(d, h), 3 * d, &Device::Cpu)?;
         let input_proj = if config.input_dim == d && !map.contains_key("input_proj.weight") {
             Linear::new(Tensor::eye(d, candle_core::DType::F32, &Device::Cpu)?, None)
         } else {
@@ -385,6 +394,75 @@ impl LightGlue {
         f1: &Features,
         collect: &mut dyn FnMut(usize, Block, &[f32]),
     ) -> Result<(Matches, usize)> {
+        let (n, m) = (f0.len(), f1.len());
+        let (s0, s1, last, ran) = match self.run_states(f0, f1, collect)? {
+            States::Done(s0, s1, last) => (s0, s1, last, last + 1),
+            States::Empty(ran) => return Ok((Matches::empty(n, m), ran)),
+        };
+        let local =
+            self.layers[last]
+                .assignment
+                .matches(&s0.x, &s1.x, self.config.filter_threshold)?;
+        let mut out = Matches::empty(n, m);
+        for (a, mb) in local.matches0.iter().enumerate() {
+            if let Some(b) = *mb {
+                let (i, j) = (s0.index[a], s1.index[b]);
+                out.matches0[i] = Some(j);
+                out.scores0[i] = local.scores0[a];
+                out.matches1[j] = Some(i);
+                out.scores1[j] = local.scores0[a];
+            }
+        }
+        Ok((out, ran))
+    }
+
+    /// The dense network's (every layer, every token, complete attention) final assignment of
+    /// a pair: what a student is distilled towards. Entries of the (n x m) log-assignment whose
+    /// probability is at least `min_probability` are kept, with the matchability logits.
+    pub fn teacher_targets(
+        &self,
+        f0: &Features,
+        f1: &Features,
+        min_probability: f32,
+    ) -> Result<TeacherTargets> {
+        let mut dense = self.config.clone().dense();
+        dense.cluster = None;
+        let net = self.clone().with_options(dense)?;
+        let (n, m) = (f0.len(), f1.len());
+        let (s0, s1, last) = match net.run_states(f0, f1, &mut |_, _, _| {})? {
+            States::Done(s0, s1, last) => (s0, s1, last),
+            States::Empty(_) => {
+                return Ok(TeacherTargets {
+                    entries: vec![],
+                    z0: vec![0.0; n],
+                    z1: vec![0.0; m],
+                });
+            }
+        };
+        let a = &net.layers[last].assignment;
+        let (la, z0, z1) = a.log_assignment(&s0.x, &s1.x)?;
+        let floor = min_probability.max(f32::MIN_POSITIVE).ln();
+        let mut entries = Vec::new();
+        for i in 0..n {
+            let li = log_sigmoid(z0[i]);
+            for j in 0..m {
+                let l = la[i * m + j] + li + log_sigmoid(z1[j]);
+                if l >= floor {
+                    entries.push((i as u32, j as u32, l.exp()));
+                }
+            }
+        }
+        Ok(TeacherTargets { entries, z0, z1 })
+    }
+
+    /// Runs the layers (with early stop and pruning as configured) and returns the tokens
+    /// after the last layer that ran.
+    fn run_states(
+        &self,
+        f0: &Features,
+        f1: &Features,
+        collect: &mut dyn FnMut(usize, Block, &[f32]),
+    ) -> Result<States> {
         for (f, what) in [(f0, "image 0 features"), (f1, "image 1 features")] {
             f.validate(what)?;
             if f.descriptor_dim != self.config.input_dim {
@@ -396,7 +474,7 @@ impl LightGlue {
         }
         let (n, m) = (f0.len(), f1.len());
         if n == 0 || m == 0 {
-            return Ok((Matches::empty(n, m), 0));
+            return Ok(States::Empty(0));
         }
         let mut s0 = self.side(f0)?;
         let mut s1 = self.side(f1)?;
@@ -476,38 +554,18 @@ impl LightGlue {
                     }
                 }
                 if s0.index.is_empty() || s1.index.is_empty() {
-                    return Ok((Matches::empty(n, m), i + 1));
+                    return Ok(States::Empty(i + 1));
                 }
             }
         }
-        let local = self.layers[last]
-            .assignment
-            .matches(&s0.x, &s1.x, c.filter_threshold)?;
-        let mut out = Matches::empty(n, m);
-        for (a, mb) in local.matches0.iter().enumerate() {
-            if let Some(b) = *mb {
-                let (i, j) = (s0.index[a], s1.index[b]);
-                out.matches0[i] = Some(j);
-                out.scores0[i] = local.scores0[a];
-                out.matches1[j] = Some(i);
-                out.scores1[j] = local.scores0[a];
-            }
-        }
-        Ok((out, last + 1))
+        Ok(States::Done(s0, s1, last))
     }
 
     fn side(&self, f: &Features) -> Result<Side> {
         let dev = Device::Cpu;
         let desc = Tensor::from_slice(&f.descriptors, (f.len(), f.descriptor_dim), &dev)?;
         let x = self.input_proj.forward(&desc)?;
-        // Normalized keypoints: centered on the image, divided by half its longer side.
-        let (w, h) = (f.image_size.0 as f32, f.image_size.1 as f32);
-        let s = w.max(h) / 2.0;
-        let kn: Vec<f32> = f
-            .keypoints
-            .iter()
-            .flat_map(|k| [(k[0] - w / 2.0) / s, (k[1] - h / 2.0) / s])
-            .collect();
+        let kn = normalized_keypoints(f);
         let proj: Vec<f32> = Tensor::from_vec(kn, (f.len(), 2), &dev)?
             .matmul(&self.wr.t()?)?
             .flatten_all()?
@@ -689,23 +747,38 @@ impl Assignment {
             .to_vec1()?)
     }
 
-    /// Mutual best matches of the log-assignment whose probability exceeds `threshold`. Rows
-    /// of the (n x m) similarity are processed in blocks; only the similarity is stored.
-    fn matches(&self, x0: &Tensor, x1: &Tensor, threshold: f32) -> Result<Matches> {
+    /// The (n x m) log dual-softmax `log softmax_row(sim) + log softmax_col(sim)` (row-major)
+    /// and the matchability logits of both images; the log-assignment adds
+    /// `log sigmoid(z0_i) + log sigmoid(z1_j)`.
+    fn log_assignment(&self, x0: &Tensor, x1: &Tensor) -> Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
         let (n, d) = x0.dims2()?;
         let m = x1.dim(0)?;
         let scale = (d as f64).powf(-0.25);
         let md0 = (self.final_proj.forward(x0)? * scale)?;
         let md1 = (self.final_proj.forward(x1)? * scale)?;
-        let sim: Vec<f32> = md0.matmul(&md1.t()?)?.flatten_all()?.to_vec1()?;
-        let logsig = |t: &Tensor| -> Result<Vec<f32>> {
-            let z: Vec<f32> = self.matchability.forward(t)?.flatten_all()?.to_vec1()?;
-            Ok(z.iter().map(|&z| log_sigmoid(z)).collect())
+        let mut sim: Vec<f32> = md0.matmul(&md1.t()?)?.flatten_all()?.to_vec1()?;
+        let z = |t: &Tensor| -> Result<Vec<f32>> {
+            Ok(self.matchability.forward(t)?.flatten_all()?.to_vec1()?)
         };
-        let (c0, c1) = (logsig(x0)?, logsig(x1)?);
         let rl = fused::row_lse(&sim, n, m, &vec![0.0; m]);
         let cl = fused::col_lse(&sim, n, m, &vec![0.0; n]);
-        let score = |i: usize, j: usize| 2.0 * sim[i * m + j] - rl[i] - cl[j] + c0[i] + c1[j];
+        for (i, row) in sim.chunks_exact_mut(m.max(1)).enumerate().take(n) {
+            for (j, s) in row.iter_mut().enumerate() {
+                *s = 2.0 * *s - rl[i] - cl[j];
+            }
+        }
+        Ok((sim, z(x0)?, z(x1)?))
+    }
+
+    /// Mutual best matches of the log-assignment whose probability exceeds `threshold`. The
+    /// full (n x m) matrix is built.
+    fn matches(&self, x0: &Tensor, x1: &Tensor, threshold: f32) -> Result<Matches> {
+        let n = x0.dim(0)?;
+        let m = x1.dim(0)?;
+        let (la, z0, z1) = self.log_assignment(x0, x1)?;
+        let c0: Vec<f32> = z0.iter().map(|&z| log_sigmoid(z)).collect();
+        let c1: Vec<f32> = z1.iter().map(|&z| log_sigmoid(z)).collect();
+        let score = |i: usize, j: usize| la[i * m + j] + c0[i] + c1[j];
         let mut best0 = vec![(f32::NEG_INFINITY, 0usize); n];
         let mut best1 = vec![(f32::NEG_INFINITY, 0usize); m];
         for (i, b0) in best0.iter_mut().enumerate() {
@@ -736,7 +809,7 @@ impl Assignment {
     }
 }
 
-fn log_sigmoid(z: f32) -> f32 {
+pub(crate) fn log_sigmoid(z: f32) -> f32 {
     // log(1 / (1 + e^-z)), stable for both signs.
     if z >= 0.0 {
         -(-z).exp().ln_1p()
@@ -773,13 +846,13 @@ fn rotate(x: &mut [f32], rot: &Rotary, heads: usize, d: usize) {
 }
 
 /// Index of the center (k x d, row-major) of highest cosine similarity for each row of `x`.
-fn nearest(x: &[f32], d: usize, centers: &[f32]) -> Vec<u32> {
+pub(crate) fn nearest(x: &[f32], d: usize, centers: &[f32]) -> Vec<u32> {
     nearest_top(x, d, centers, 1)
 }
 
 /// The `top` centers of highest cosine similarity for each row of `x`, best first, flattened
 /// (row-major, `top` per row; fewer centers than `top` repeat none).
-fn nearest_top(x: &[f32], d: usize, centers: &[f32], top: usize) -> Vec<u32> {
+pub(crate) fn nearest_top(x: &[f32], d: usize, centers: &[f32], top: usize) -> Vec<u32> {
     let k = centers.len() / d;
     let top = top.clamp(1, k.max(1));
     let norms: Vec<f32> = centers
@@ -884,8 +957,31 @@ fn clustered(
     out
 }
 
+/// Keypoints as LightGlue sees them, (n x 2) row-major: centered on the image and divided by
+/// half its longer side.
+pub(crate) fn normalized_keypoints(f: &Features) -> Vec<f32> {
+    let (w, h) = (f.image_size.0 as f32, f.image_size.1 as f32);
+    let s = w.max(h) / 2.0;
+    f.keypoints
+        .iter()
+        .flat_map(|k| [(k[0] - w / 2.0) / s, (k[1] - h / 2.0) / s])
+        .collect()
+}
+
+/// The rows of the original `Wqkv` in the order [q | k | v] (each heads x d_head, head-major):
+/// the original splits its output as (heads, d_head, 3), so row `h*3dh + 3j + c` is component
+/// c (q, k, v) of dimension j of head h.
+pub(crate) fn qkv_order(d: usize, heads: usize) -> Vec<u32> {
+    let dh = d / heads;
+    (0..3)
+        .flat_map(|c| {
+            (0..heads).flat_map(move |hh| (0..dh).map(move |j| (hh * 3 * dh + 3 * j + c) as u32))
+        })
+        .collect()
+}
+
 /// `self_attn.<i>.` and `cross_attn.<i>.` (older checkpoints) as `transformers.<i>.…`.
-fn canonical_name(k: &str) -> String {
+pub(crate) fn canonical_name(k: &str) -> String {
     for block in ["self_attn", "cross_attn"] {
         if let Some(rest) = k.strip_prefix(&format!("{block}."))
             && let Some((i, tail)) = rest.split_once('.')

@@ -1,6 +1,8 @@
 //! Adam with its state exposed, so that checkpoints can store it and `--resume` continues
 //! exactly (candle's optimizer keeps its moments private).
 
+use std::collections::HashMap;
+
 use candle_core::{Result, Tensor, Var};
 
 /// Adam (Kingma and Ba) without weight decay.
@@ -54,6 +56,41 @@ impl Adam {
             self.first[k] = m;
             self.second[k] = v;
         }
+        Ok(())
+    }
+
+    /// The moments as named tensors for a checkpoint (`adam.m.<var>`, `adam.v.<var>`).
+    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(2 * self.vars.len());
+        for (k, (name, _)) in self.vars.iter().enumerate() {
+            out.push((format!("adam.m.{name}"), self.first[k].clone()));
+            out.push((format!("adam.v.{name}"), self.second[k].clone()));
+        }
+        out
+    }
+
+    /// Restores the moments written by [`Adam::state_tensors`] and the step; the message
+    /// names what is missing or misshapen.
+    pub fn load_state(
+        &mut self,
+        map: &HashMap<String, Tensor>,
+        step: usize,
+    ) -> std::result::Result<(), String> {
+        for (k, (name, var)) in self.vars.iter().enumerate() {
+            for (key, slot) in [
+                (format!("adam.m.{name}"), &mut self.first[k]),
+                (format!("adam.v.{name}"), &mut self.second[k]),
+            ] {
+                let t = map
+                    .get(&key)
+                    .ok_or_else(|| format!("no Adam state {key}"))?;
+                if t.dims() != var.dims() {
+                    return Err(format!("Adam state {key} has shape {:?}", t.dims()));
+                }
+                *slot = t.clone();
+            }
+        }
+        self.step = step;
         Ok(())
     }
 }

@@ -99,16 +99,7 @@ fn write_shard(path: &Path, pairs: &[CachedPair], source: &str) -> Result<()> {
     let dev = Device::Cpu;
     let mut tensors: Vec<(String, Tensor)> = Vec::new();
     for (k, p) in pairs.iter().enumerate() {
-        for (tag, f) in [("0", &p.f0), ("1", &p.f1)] {
-            let t = f.to_tensors(&dev)?;
-            tensors.push((format!("{k}.keypoints{tag}"), t.keypoints));
-            tensors.push((format!("{k}.scores{tag}"), t.scores));
-            tensors.push((format!("{k}.descriptors{tag}"), t.descriptors));
-            tensors.push((
-                format!("{k}.size{tag}"),
-                Tensor::new(&[f.image_size.0, f.image_size.1], &dev)?,
-            ));
-        }
+        push_features(&mut tensors, k, &p.f0, &p.f1)?;
         let h: Vec<f64> = p.h.iter().flatten().copied().collect();
         tensors.push((format!("{k}.h"), Tensor::from_vec(h, (3, 3), &dev)?));
     }
@@ -150,23 +141,11 @@ pub fn load_split(cache: &Path, split: &str) -> Result<Vec<CachedPair>> {
                 .ok_or_else(|| bad(format!("no {name}")))
         };
         for k in 0..n {
-            let feat = |tag: &str| -> Result<Features> {
-                let kp = get(format!("{k}.keypoints{tag}"))?.to_vec2::<f32>()?;
-                let d = get(format!("{k}.descriptors{tag}"))?;
-                let dim = d.dim(1)?;
-                let size = get(format!("{k}.size{tag}"))?.to_vec1::<u32>()?;
-                Ok(Features {
-                    keypoints: kp.into_iter().map(|r| [r[0], r[1]]).collect(),
-                    scores: get(format!("{k}.scores{tag}"))?.to_vec1()?,
-                    descriptors: d.flatten_all()?.to_vec1()?,
-                    descriptor_dim: dim,
-                    image_size: (size[0], size[1]),
-                })
-            };
+            let (f0, f1) = read_features(&map, k, &bad)?;
             let h = get(format!("{k}.h"))?.to_vec2::<f64>()?;
             out.push(CachedPair {
-                f0: feat("0")?,
-                f1: feat("1")?,
+                f0,
+                f1,
                 h: [
                     [h[0][0], h[0][1], h[0][2]],
                     [h[1][0], h[1][1], h[1][2]],
@@ -176,4 +155,59 @@ pub fn load_split(cache: &Path, split: &str) -> Result<Vec<CachedPair>> {
         }
     }
     Ok(out)
+}
+
+/// Appends pair `k`'s features as shard tensors (`<k>.keypoints0`, `.scores0`,
+/// `.descriptors0`, `.size0`, and the same with 1).
+pub(crate) fn push_features(
+    tensors: &mut Vec<(String, Tensor)>,
+    k: usize,
+    f0: &Features,
+    f1: &Features,
+) -> Result<()> {
+    let dev = Device::Cpu;
+    for (tag, f) in [("0", f0), ("1", f1)] {
+        let t = f.to_tensors(&dev)?;
+        tensors.push((format!("{k}.keypoints{tag}"), t.keypoints));
+        tensors.push((format!("{k}.scores{tag}"), t.scores));
+        tensors.push((format!("{k}.descriptors{tag}"), t.descriptors));
+        tensors.push((
+            format!("{k}.size{tag}"),
+            Tensor::new(&[f.image_size.0, f.image_size.1], &dev)?,
+        ));
+    }
+    Ok(())
+}
+
+/// Reads pair `k`'s features written by [`push_features`], checked by
+/// [`Features::validate`]; `bad` makes the error of a missing or damaged entry.
+pub(crate) fn read_features(
+    map: &HashMap<String, Tensor>,
+    k: usize,
+    bad: &dyn Fn(String) -> Error,
+) -> Result<(Features, Features)> {
+    let get = |name: String| {
+        map.get(&name)
+            .cloned()
+            .ok_or_else(|| bad(format!("no {name}")))
+    };
+    let feat = |tag: &str| -> Result<Features> {
+        let kp = get(format!("{k}.keypoints{tag}"))?.to_vec2::<f32>()?;
+        let d = get(format!("{k}.descriptors{tag}"))?;
+        let size = get(format!("{k}.size{tag}"))?.to_vec1::<u32>()?;
+        if d.rank() != 2 || size.len() != 2 {
+            return Err(bad(format!("pair {k}: misshapen features")));
+        }
+        let f = Features {
+            keypoints: kp.into_iter().map(|r| [r[0], r[1]]).collect(),
+            scores: get(format!("{k}.scores{tag}"))?.to_vec1()?,
+            descriptors: d.flatten_all()?.to_vec1()?,
+            descriptor_dim: d.dim(1)?,
+            image_size: (size[0], size[1]),
+        };
+        f.validate(&format!("pair {k} view {tag}"))
+            .map_err(|e| bad(e.to_string()))?;
+        Ok(f)
+    };
+    Ok((feat("0")?, feat("1")?))
 }

@@ -3,5 +3,7 @@
 pub mod adam;
 pub mod cache;
 pub mod centers;
+pub mod distill;
 pub mod loss;
+pub mod student;
 pub mod trainer;

@@ -298,10 +298,7 @@ impl Trainer {
     /// Writes weights, centers, Adam's state and the step, atomically.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
         let mut tensors: Vec<(String, Tensor)> = self.params.tensors();
-        for (k, (name, _)) in self.adam.vars.iter().enumerate() {
-            tensors.push((format!("adam.m.{name}"), self.adam.first[k].clone()));
-            tensors.push((format!("adam.v.{name}"), self.adam.second[k].clone()));
-        }
+        tensors.extend(self.adam.state_tensors());
         let meta: HashMap<String, String> = [
             (
                 crate::model::params::CONFIG_KEY.to_string(),
@@ -346,17 +343,7 @@ impl Trainer {
                     .ok_or_else(|| bad(format!("no tensor {name}")))?,
             )?;
         }
-        for (k, (name, _)) in t.adam.vars.iter().enumerate() {
-            t.adam.first[k] = map
-                .get(&format!("adam.m.{name}"))
-                .ok_or_else(|| bad(format!("no Adam state of {name}")))?
-                .clone();
-            t.adam.second[k] = map
-                .get(&format!("adam.v.{name}"))
-                .ok_or_else(|| bad(format!("no Adam state of {name}")))?
-                .clone();
-        }
-        t.adam.step = step;
+        t.adam.load_state(&map, step).map_err(bad)?;
         t.centers_ready = meta.get("centers_ready").is_some_and(|v| v == "true");
         Ok(t)
     }
@@ -439,7 +426,7 @@ pub fn train(
 }
 
 /// Rows of an existing log up to `step` (those after the checkpoint are dropped on resume).
-fn read_log(path: &Path, step: usize) -> Vec<String> {
+pub(crate) fn read_log(path: &Path, step: usize) -> Vec<String> {
     std::fs::read_to_string(path)
         .unwrap_or_default()
         .lines()
