@@ -203,6 +203,14 @@ fn resumed_training_reproduces_the_uninterrupted_run() {
         (0, 3),
         "prepare resumes"
     );
+    // The hidden temporary file of an interrupted shard write is not a shard.
+    let shard = std::fs::read_dir(dir.join("cache/train"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    std::fs::copy(&shard, dir.join("cache/train/.00009.safetensors.tmp4242")).unwrap();
     let train = cache::load_split(&dir.join("cache"), "train").unwrap();
     let val = cache::load_split(&dir.join("cache"), "val").unwrap();
     assert_eq!((train.len(), val.len()), (4, 2));
@@ -223,6 +231,28 @@ fn resumed_training_reproduces_the_uninterrupted_run() {
     };
     let a = trainer::train(config(4), &train, &val, &dir.join("a"), false, |_, _, _| {}).unwrap();
     trainer::train(config(2), &train, &val, &dir.join("b"), false, |_, _, _| {}).unwrap();
+    // A folder that holds a run is refused without --resume (its work is kept), and --resume
+    // of a folder without a checkpoint is an error.
+    let before = std::fs::read(dir.join("b/checkpoint.safetensors")).unwrap();
+    let e = trainer::train(config(4), &train, &val, &dir.join("b"), false, |_, _, _| {})
+        .err()
+        .unwrap();
+    assert!(e.to_string().contains("already holds a run"), "{e}");
+    assert_eq!(
+        std::fs::read(dir.join("b/checkpoint.safetensors")).unwrap(),
+        before
+    );
+    assert!(
+        trainer::train(
+            config(4),
+            &train,
+            &val,
+            &dir.join("none"),
+            true,
+            |_, _, _| {}
+        )
+        .is_err()
+    );
     let b = trainer::train(config(4), &train, &val, &dir.join("b"), true, |_, _, _| {}).unwrap();
     let ta = a.params.tensors();
     let tb = b.params.tensors();

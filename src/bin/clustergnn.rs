@@ -120,6 +120,10 @@ enum Cmd {
         /// name prefix before `__` starts with one of these, comma-separated; `none` for none.
         #[arg(long, default_value = DEFAULT_REAL_SCENES)]
         real_scenes: String,
+        /// DISK: this job's share, I/N (0-based): photos and real pairs whose index is I modulo
+        /// N, so that N jobs fill one cache together.
+        #[arg(long, default_value = "0/1")]
+        shard: String,
     },
     /// Distil dense pretrained LightGlue-DISK into a student with cluster attention (the
     /// clustergnn-disk recipe) on a cache of `prepare --features disk` (resumable).
@@ -653,6 +657,7 @@ fn prepare_disk(
     ranges: HomographyRanges,
     seed: u64,
     real_scenes: &str,
+    shard: (usize, usize),
 ) -> Result<()> {
     use clustergnn::train::distill;
     if max_keypoints == 0 {
@@ -682,6 +687,7 @@ fn prepare_disk(
         seed,
         val_every: 10,
         real_pairs: distill::consecutive_pairs(&names, &scenes),
+        shard,
     };
     let bar = progress_bar(0, "photos and real pairs");
     let (written, skipped) = distill::prepare(&opts, &disk, &teacher, |d, t| {
@@ -691,6 +697,18 @@ fn prepare_disk(
     bar.finish_and_clear();
     println!("{written} shards prepared, {skipped} already done");
     Ok(())
+}
+
+/// `I/N` with `I < N`.
+fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let (i, n): (usize, usize) = s
+        .split_once('/')
+        .and_then(|(i, n)| Some((i.parse().ok()?, n.parse().ok()?)))
+        .with_context(|| format!("--shard `{s}` is not I/N"))?;
+    if n == 0 || i >= n {
+        bail!("--shard {i}/{n}: need 0 <= I < N");
+    }
+    Ok((i, n))
 }
 
 fn progress_bar(len: u64, unit: &str) -> indicatif::ProgressBar {
@@ -830,10 +848,7 @@ fn run(cli: Cli) -> Result<()> {
                 (None, false, Some(w)) => PairSpec::Sequential(w),
                 _ => bail!("say which pairs: --pairs FILE, --exhaustive or --sequential W"),
             };
-            let shard = shard
-                .split_once('/')
-                .and_then(|(i, n)| Some((i.parse().ok()?, n.parse().ok()?)))
-                .with_context(|| format!("--shard `{shard}` is not I/N"))?;
+            let shard = parse_shard(&shard)?;
             let mut m = m;
             m.check_features(&f)?;
             let opts = CollectionOptions {
@@ -890,6 +905,7 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             features,
             real_scenes,
+            shard,
         } => {
             if !(0.0..0.5).contains(&perspective) || !(0.0..=180.0).contains(&max_rotation) {
                 bail!("--perspective must be in [0, 0.5) and --max-rotation in [0, 180]");
@@ -918,6 +934,7 @@ fn run(cli: Cli) -> Result<()> {
                         ranges,
                         seed,
                         &real_scenes,
+                        parse_shard(&shard)?,
                     );
                 }
                 other => bail!("--features `{other}`: prepare takes sift or disk"),

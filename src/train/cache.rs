@@ -113,14 +113,30 @@ fn write_shard(path: &Path, pairs: &[CachedPair], source: &str) -> Result<()> {
     crate::io::write_atomic(path, &bytes)
 }
 
+/// The shard files of a split folder in name order: `*.safetensors`, without the hidden
+/// temporary files of an interrupted atomic write (`.<name>.tmp<pid>`).
+pub(crate) fn shard_files(dir: &Path) -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> = match std::fs::read_dir(dir) {
+        Ok(rd) => rd
+            .filter_map(|e| e.ok())
+            .map(|e| e.path())
+            .filter(|p| {
+                p.extension().is_some_and(|x| x == "safetensors")
+                    && !p
+                        .file_name()
+                        .is_some_and(|n| n.to_string_lossy().starts_with('.'))
+            })
+            .collect(),
+        Err(_) => return vec![],
+    };
+    files.sort();
+    files
+}
+
 /// Reads every shard of a split (`train` or `val`), in name order.
 pub fn load_split(cache: &Path, split: &str) -> Result<Vec<CachedPair>> {
     let dir = cache.join(split);
-    let mut files: Vec<PathBuf> = match std::fs::read_dir(&dir) {
-        Ok(rd) => rd.filter_map(|e| e.ok()).map(|e| e.path()).collect(),
-        Err(_) => return Ok(vec![]),
-    };
-    files.sort();
+    let files = shard_files(&dir);
     let mut out = Vec::new();
     for f in files {
         let bytes = std::fs::read(&f).map_err(|e| Error::io(&f, e))?;

@@ -68,6 +68,8 @@ pub struct DistillPrepare {
     pub val_every: usize,
     /// Real pairs (file names in `images`) with the teacher as their only target.
     pub real_pairs: Vec<(String, String)>,
+    /// This job's share (I, N): photos and real pairs whose index is I modulo N.
+    pub shard: (usize, usize),
 }
 
 fn pair_seed(seed: u64, image: usize, k: usize) -> u64 {
@@ -111,8 +113,12 @@ pub fn prepare(
         let teacher = teacher.teacher_targets(&f0, &f1, TEACHER_MIN_PROBABILITY)?;
         Ok(DistillPair { f0, f1, h, teacher })
     };
+    let (part, parts) = (o.shard.0, o.shard.1.max(1));
     for (i, name) in names.iter().enumerate() {
         let path = super::cache::shard_path(&o.out, i, o.val_every);
+        if i % parts != part {
+            continue;
+        }
         if path.exists() {
             skipped += 1;
             progress(i + 1, total);
@@ -140,6 +146,9 @@ pub fn prepare(
     }
     for (k, (a, b)) in o.real_pairs.iter().enumerate() {
         let path = o.out.join("real").join(format!("{k:05}.safetensors"));
+        if k % parts != part {
+            continue;
+        }
         if path.exists() {
             skipped += 1;
             progress(names.len() + k + 1, total);
@@ -200,15 +209,7 @@ pub fn write_shard(path: &Path, pairs: &[DistillPair], source: &str) -> Result<(
 /// checked (sizes, indices in range, finite values), so a damaged cache is an error.
 pub fn load_split(cache: &Path, split: &str) -> Result<Vec<DistillPair>> {
     let dir = cache.join(split);
-    let mut files: Vec<PathBuf> = match std::fs::read_dir(&dir) {
-        Ok(rd) => rd
-            .filter_map(|e| e.ok())
-            .map(|e| e.path())
-            .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
-            .collect(),
-        Err(_) => return Ok(vec![]),
-    };
-    files.sort();
+    let files = super::cache::shard_files(&dir);
     let mut out = Vec::new();
     for f in files {
         let (map, meta) = crate::weights::read_safetensors(&f, "cache shard")?;

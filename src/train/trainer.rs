@@ -383,7 +383,20 @@ pub fn train(
     }
     std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
     let ckpt: PathBuf = run.join("checkpoint.safetensors");
-    let mut t = if resume && ckpt.exists() {
+    let log = run.join("log.csv");
+    if resume && !ckpt.exists() {
+        return Err(Error::InvalidInput(format!(
+            "--resume: {} has no checkpoint",
+            run.display()
+        )));
+    }
+    if !resume && (ckpt.exists() || log.exists()) {
+        return Err(Error::InvalidInput(format!(
+            "{} already holds a run; add --resume to continue it, or choose another --out",
+            run.display()
+        )));
+    }
+    let mut t = if resume {
         // The run continues with its own settings; only the step budget may be extended.
         let mut t = Trainer::load_checkpoint(&ckpt)?;
         t.config.steps = config.steps;
@@ -391,7 +404,6 @@ pub fn train(
     } else {
         Trainer::new(config)?
     };
-    let log = run.join("log.csv");
     let mut rows = read_log(&log, t.adam.step);
     let mut last_ckpt = Instant::now();
     while t.adam.step < t.config.steps {
@@ -411,12 +423,15 @@ pub fn train(
         if last_ckpt.elapsed().as_secs_f64() >= t.config.checkpoint_seconds
             || t.adam.step == t.config.steps
         {
-            t.save_checkpoint(&ckpt)?;
+            // The log first, then the checkpoint: a kill between them leaves the log ahead,
+            // and a resume drops its extra rows and computes them again (the steps are
+            // deterministic); the other order would lose rows for good.
             let csv = format!(
                 "step,loss,lr,val_precision,val_recall,step_seconds\n{}\n",
                 rows.join("\n")
             );
             crate::io::write_atomic(&log, csv.as_bytes())?;
+            t.save_checkpoint(&ckpt)?;
             crate::plot::plot_training(&csv, &run.join("curves.png"))?;
             last_ckpt = Instant::now();
         }
