@@ -59,7 +59,8 @@ def main():
     ap.add_argument("--keypoints", default="1024,2048,4096,8192")
     ap.add_argument("--ours", action="append",
                     help="NAME=ARGS: one of our variants (repeatable; default: dense, and cluster "
-                         "attention with k-means centers in both blocks)")
+                         "attention with k-means centers in both blocks); ARGS may name its own "
+                         "--matcher, else lightglue-disk")
     a = ap.parse_args()
     torch.set_grad_enabled(False)
     torch.set_num_threads(1)
@@ -71,9 +72,11 @@ def main():
         t_torch, m_torch = time_torch(lg, strongest(f0, n), strongest(f1, n), a.repeats)
         row = {"keypoints": n, "torch_dense_ms": t_torch, "torch_matches": m_torch}
         for name, args in variants:
+            extra = args.split()
+            # A variant may name its own matcher (e.g. `--matcher clustergnn-disk`).
+            matcher = [] if "--matcher" in extra else ["--matcher", "lightglue-disk"]
             cmd = [a.binary, "bench-lightglue", "--features0", a.features0, "--features1", a.features1,
-                   "--keypoints", str(n), "--repeats", str(a.repeats), "--matcher", "lightglue-disk",
-                   *args.split()]
+                   "--keypoints", str(n), "--repeats", str(a.repeats), *matcher, *extra]
             out = subprocess.run(cmd, env={"RAYON_NUM_THREADS": "1"}, capture_output=True, text=True, check=True)
             ours = json.loads(out.stdout)
             key = "ours_" + name

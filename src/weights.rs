@@ -178,6 +178,30 @@ pub fn read_safetensors(
     Ok((map, metadata))
 }
 
+/// The metadata of a safetensors file (reads only its header), and the header's length.
+pub fn read_safetensors_metadata(path: &Path) -> Result<(usize, HashMap<String, String>)> {
+    use std::io::Read;
+    let bad = |m: String| Error::InvalidInput(format!("weights {}: {m}", path.display()));
+    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len)
+        .map_err(|_| bad("not a safetensors file (shorter than its header)".into()))?;
+    let n = u64::from_le_bytes(len);
+    if n > 100_000_000 {
+        return Err(bad(format!("a header of {n} bytes is not plausible")));
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header)
+        .map_err(|_| bad("not a safetensors file (truncated header)".into()))?;
+    let v: serde_json::Value = serde_json::from_slice(&header)
+        .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
+    let meta = v
+        .get("__metadata__")
+        .and_then(|m| serde_json::from_value(m.clone()).ok())
+        .unwrap_or_default();
+    Ok((n as usize, meta))
+}
+
 /// Reads a safetensors weights file: tensors in f32 and the metadata.
 pub fn load_safetensors(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
     let (map, metadata) = read_safetensors(path, "weights")?;

@@ -61,6 +61,15 @@ impl PairMatcher {
         }
         let p = Path::new(name);
         if p.exists() {
+            // Converted or distilled LightGlue weights say so in their metadata.
+            let (_, meta) = crate::weights::read_safetensors_metadata(p)?;
+            let lightglue = crate::weights::pretrained_info(&meta, p)
+                .is_ok_and(|(network, _)| network == "lightglue");
+            if lightglue {
+                return Ok(PairMatcher::LightGlue(Box::new(
+                    crate::model::lightglue::LightGlue::from_file(p)?,
+                )));
+            }
             return Ok(PairMatcher::Model(Box::new(Matcher::from_file(p)?)));
         }
         Err(Error::InvalidInput(format!(
