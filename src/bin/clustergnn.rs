@@ -1063,9 +1063,10 @@ fn run(cli: Cli) -> Result<()> {
                 kmeans_iterations: 10,
             };
             println!(
-                "{} training pairs, {} validation pairs; teacher/start {}",
+                "{} training pairs, {} validation pairs (teacher's precision there {:.4}); teacher/start {}",
                 train_pairs.len(),
                 val_pairs.len(),
+                distill::teacher_precision(&val_pairs, max_keypoints, cfg.model.filter_threshold),
                 teacher_path.display()
             );
             let bar = progress_bar(steps as u64, "steps, loss {msg}");

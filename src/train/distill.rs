@@ -770,6 +770,24 @@ impl DistillTrainer {
     }
 }
 
+/// The precision against ground truth of the teacher's matches (its mutual best entries above
+/// `threshold`) on the pairs with a homography, each view restricted to `max_keypoints`: the
+/// reference for the student's validation precision.
+pub fn teacher_precision(pairs: &[DistillPair], max_keypoints: usize, threshold: f32) -> f64 {
+    let (mut correct, mut predicted) = (0usize, 0usize);
+    for p in pairs.iter().filter(|p| p.h.is_some()) {
+        let p = restrict(p, max_keypoints);
+        let h = p.h.expect("filtered");
+        let l = labels::label(&p.f0.keypoints, &p.f1.keypoints, &h);
+        let gt: std::collections::HashSet<(usize, usize)> = l.matches.iter().copied().collect();
+        for m in teacher_matches(&p.teacher, threshold) {
+            predicted += 1;
+            correct += gt.contains(&m) as usize;
+        }
+    }
+    correct as f64 / predicted.max(1) as f64
+}
+
 /// The teacher's mutual best entries above `threshold`, as matches.
 pub fn teacher_matches(t: &TeacherTargets, threshold: f32) -> Vec<(usize, usize)> {
     let (n, m) = (t.z0.len(), t.z1.len());
