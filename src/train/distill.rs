@@ -373,9 +373,12 @@ pub fn distill_loss(dual: &Tensor, z0: &Tensor, z1: &Tensor, t: &TeacherTargets)
     Ok((total + ((b0 + b1)? * 0.25)?)?)
 }
 
+/// Per token, the index it is matched to, or `None` for its dustbin.
+type Predictions = Vec<Option<u32>>;
+
 /// Each token's prediction from one layer's output: the column (row) of its row's (column's)
 /// maximum of the log-assignment, or `None` when its dustbin is larger.
-fn predictions(o: &LayerOutput) -> Result<(Vec<Option<u32>>, Vec<Option<u32>>)> {
+fn predictions(o: &LayerOutput) -> Result<(Predictions, Predictions)> {
     let dual = o.dual.detach().to_dtype(DType::F32)?;
     let (n, m) = dual.dims2()?;
     let d: Vec<f32> = dual.flatten_all()?.to_vec1()?;

@@ -593,11 +593,8 @@ pub fn random_weights(config: &LightGlueConfig, seed: u64) -> Result<HashMap<Str
         out.insert(name, t);
         Ok(())
     };
-    let lin = |put: &mut dyn FnMut(String, &[usize], f64) -> Result<()>,
-               name: &str,
-               o: usize,
-               inp: usize|
-     -> Result<()> {
+    type Put<'a> = dyn FnMut(String, &[usize], f64) -> Result<()> + 'a;
+    let lin = |put: &mut Put, name: &str, o: usize, inp: usize| -> Result<()> {
         put(
             format!("{name}.weight"),
             &[o, inp],
