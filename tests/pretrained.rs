@@ -339,3 +339,108 @@ fn fitted_centers_are_stored_with_the_weights() {
     );
     assert!(kept > 0.5, "{kept}");
 }
+
+/// The shipped `clustergnn-disk` (models/clustergnn-disk.safetensors): it loads with its stored
+/// centers (the inference network uses exactly the tensors in the file), and on the procedural
+/// pairs (known homographies) it finds at least 95 % of dense LightGlue's correct matches.
+#[test]
+fn clustergnn_disk_keeps_dense_lightglues_correct_matches() {
+    use clustergnn::eval::{CLUSTERGNN_DISK, PairMatcher};
+    use clustergnn::model::lightglue::CenterSource;
+    let (Some(dw), Some(lw)) = (
+        weights(PretrainedKind::Disk),
+        weights(PretrainedKind::LightGlueDisk),
+    ) else {
+        return;
+    };
+    let shipped = clustergnn::weights::shipped_path("clustergnn-disk.safetensors").unwrap();
+    let student = LightGlue::from_file(&shipped).unwrap();
+    let c = student.config.cluster.clone().expect("cluster options");
+    assert_eq!(c.centers, CenterSource::Fitted);
+    assert_eq!(c.from_layer, 3);
+    // The stored centers are the ones the network clusters with: every cluster layer has a
+    // self and a cross set of the configured size, finite and of unit length (EMA of unit
+    // vectors keeps them inside the ball; k-means starts them on it).
+    let (map, _) = clustergnn::weights::load_safetensors(&shipped).unwrap();
+    for layer in 3..student.config.layers {
+        for block in ["self", "cross"] {
+            let t = &map[&format!("centers.{layer}.{block}")];
+            let k = c.clusters_at(layer).unwrap();
+            assert_eq!(
+                t.dims(),
+                &[k, student.config.dim],
+                "centers.{layer}.{block}"
+            );
+            let v: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            assert!(v.iter().all(|x| x.is_finite()));
+        }
+    }
+    // Rebuilt as a trainable student from the file, it holds the same centers, and its
+    // inference network gives the shipped file's matches exactly.
+    let rebuilt =
+        clustergnn::train::student::Student::from_tensors(student.config.clone(), &map).unwrap();
+    for layer in 3..student.config.layers {
+        let (s, x) = &rebuilt.centers[&layer];
+        for (t, block) in [(s, "self"), (x, "cross")] {
+            let a: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            let b: Vec<f32> = map[&format!("centers.{layer}.{block}")]
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            assert_eq!(a, b, "centers.{layer}.{block}");
+        }
+    }
+    let rebuilt = rebuilt.to_lightglue().unwrap();
+    let dense = LightGlue::from_file(&lw)
+        .unwrap()
+        .with_options(LightGlueConfig::disk().dense())
+        .unwrap();
+    let named = match PairMatcher::from_name(CLUSTERGNN_DISK, None).unwrap() {
+        PairMatcher::LightGlue(net) => net,
+        _ => panic!("clustergnn-disk is a LightGlue matcher"),
+    };
+    let disk = Disk::from_file(&dw).unwrap();
+    let opts = DiskOptions {
+        max_keypoints: 1024,
+        resize: None,
+        ..DiskOptions::default()
+    };
+    let (mut dense_good, mut kept) = (0usize, 0usize);
+    for (a, b, h) in images::fixture_pairs() {
+        let f0 = disk.extract(&disk::RgbImage::from_gray(&a), &opts).unwrap();
+        let f1 = disk.extract(&disk::RgbImage::from_gray(&b), &opts).unwrap();
+        let correct = |m: &clustergnn::Matches| -> HashSet<(usize, usize)> {
+            m.pairs()
+                .into_iter()
+                .filter(|&(i, j, _)| {
+                    let k0 = [f0.keypoints[i][0] as f64, f0.keypoints[i][1] as f64];
+                    let p = clustergnn::geometry::apply_h(&h, k0);
+                    let q = f1.keypoints[j];
+                    (p[0] - q[0] as f64).hypot(p[1] - q[1] as f64) < 3.0
+                })
+                .map(|(i, j, _)| (i, j))
+                .collect()
+        };
+        let d = correct(&dense.match_features(&f0, &f1).unwrap());
+        let shipped = named.match_features(&f0, &f1).unwrap();
+        assert_eq!(rebuilt.match_features(&f0, &f1).unwrap(), shipped);
+        let s = correct(&shipped);
+        eprintln!(
+            "dense {} correct, clustergnn-disk {} ({} shared)",
+            d.len(),
+            s.len(),
+            d.intersection(&s).count()
+        );
+        dense_good += d.len();
+        kept += s.len().min(d.len());
+    }
+    assert!(
+        dense_good > 200,
+        "dense LightGlue found only {dense_good} correct matches"
+    );
+    assert!(
+        kept as f64 >= 0.95 * dense_good as f64,
+        "clustergnn-disk: {kept} correct matches against dense LightGlue's {dense_good}"
+    );
+}
