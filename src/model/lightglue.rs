@@ -818,7 +818,8 @@ pub(crate) fn log_sigmoid(z: f32) -> f32 {
     }
 }
 
-fn whole(nq: usize, nk: usize) -> Segment {
+/// One segment: every query attends to every key.
+pub(crate) fn whole(nq: usize, nk: usize) -> Segment {
     Segment {
         q_start: 0,
         q_len: nq,

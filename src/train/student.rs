@@ -23,10 +23,9 @@ use candle_nn::Linear;
 use crate::Features;
 use crate::error::{Error, Result};
 use crate::model::cluster::Grouping;
-use crate::model::fused::Segment;
 use crate::model::lightglue::{
     Block, CenterSource, ClusterBlocks, LightGlue, LightGlueConfig, canonical_name, nearest,
-    nearest_top, normalized_keypoints, qkv_order,
+    nearest_top, normalized_keypoints, qkv_order, whole,
 };
 use crate::model::{attention::fused_attention, dense, ops};
 
@@ -497,15 +496,6 @@ impl Student {
         let y0 = (x0 + l.cross_ffn.forward(&Tensor::cat(&[x0, &m0], 1)?)?)?;
         let y1 = (x1 + l.cross_ffn.forward(&Tensor::cat(&[x1, &m1], 1)?)?)?;
         Ok((y0, y1))
-    }
-}
-
-fn whole(nq: usize, nk: usize) -> Segment {
-    Segment {
-        q_start: 0,
-        q_len: nq,
-        k_start: 0,
-        k_len: nk,
     }
 }
 
