@@ -9,7 +9,7 @@ mod images;
 
 use clustergnn::features::sift::{self, SiftOptions};
 use clustergnn::geometry::apply_h;
-use clustergnn::{Matcher, viz};
+use clustergnn::{ClusterGnn, viz};
 
 fn main() -> anyhow::Result<()> {
     let out = std::env::args()
@@ -20,7 +20,7 @@ fn main() -> anyhow::Result<()> {
     let img1 = images::warp(&img0, &h, 640, 480);
     let opts = SiftOptions::default();
     let (f0, f1) = (sift::extract(&img0, &opts)?, sift::extract(&img1, &opts)?);
-    let m = Matcher::builtin()?.match_features(&f0, &f1)?;
+    let m = ClusterGnn::builtin()?.match_features(&f0, &f1)?;
     let correct = m
         .pairs()
         .iter()

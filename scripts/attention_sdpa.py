@@ -6,7 +6,7 @@ PyTorch's F.scaled_dot_product_attention, alternating, at 1 and 2 threads.
     python3 scripts/attention_sdpa.py --binary target/release/clustergnn
 
 Forward at 1024, 2048, 4096, 8192 tokens; forward + backward at 1024 and 2048. Ours runs in a
-child process per measurement (`clustergnn bench-layer`, median of --repeats after a warm-up,
+child process per measurement (`clustergnn dev bench-layer`, median of --repeats after a warm-up,
 peak RSS minus RSS before); PyTorch in this process, median of the same number of repeats.
 Each case alternates the two --rounds times; a row gives the median over rounds of each side,
 their ratio, and every round's ratio (the machine is noisy).
@@ -67,7 +67,7 @@ def main():
         torch.set_num_threads(threads)
         cases = [(n, False) for n in (1024, 2048, 4096, 8192)] + [(n, True) for n in (1024, 2048)]
         for n, backward in cases:
-            cmd = [a.binary, "bench-layer", "--tokens", str(n), "--repeats", str(a.repeats)]
+            cmd = [a.binary, "dev", "bench-layer", "--tokens", str(n), "--repeats", str(a.repeats)]
             if backward:
                 cmd.append("--backward")
             t_torch, t_ours, peaks = [], [], []

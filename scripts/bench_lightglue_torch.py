@@ -7,7 +7,7 @@ cluster-accelerated), alternating, on the same DISK features, one thread.
     python3 scripts/bench_lightglue_torch.py f0.safetensors f1.safetensors --binary target/release/clustergnn
 
 For each keypoint count both images keep their strongest keypoints (ties by index, original
-order), as `clustergnn bench-lightglue` does. PyTorch runs in this process (median of
+order), as `clustergnn dev bench-lightglue` does. PyTorch runs in this process (median of
 --repeats after a warm-up, `torch.set_num_threads(1)`); ours in a child process per case with
 RAYON_NUM_THREADS=1. Prints one JSON row per case.
 """
@@ -75,7 +75,7 @@ def main():
             extra = args.split()
             # A variant may name its own matcher (e.g. `--matcher clustergnn-disk`).
             matcher = [] if "--matcher" in extra else ["--matcher", "lightglue-disk"]
-            cmd = [a.binary, "bench-lightglue", "--features0", a.features0, "--features1", a.features1,
+            cmd = [a.binary, "dev", "bench-lightglue", "--features0", a.features0, "--features1", a.features1,
                    "--keypoints", str(n), "--repeats", str(a.repeats), *matcher, *extra]
             out = subprocess.run(cmd, env={"RAYON_NUM_THREADS": "1"}, capture_output=True, text=True, check=True)
             ours = json.loads(out.stdout)

@@ -5,7 +5,7 @@
     python3 scripts/sift_opencv.py --image ../shared/data/train-images/<some photo>.jpg \
         --binary target/release/clustergnn --rounds 5
 
-Ours is timed by `clustergnn sift-time` (one extraction after loading, in-process timing), so
+Ours is timed by `clustergnn dev sift-time` (one extraction after loading, in-process timing), so
 neither side counts image decoding. Both keep at most 2048 keypoints and upsample the first
 octave (OpenCV's default).
 """
@@ -37,7 +37,7 @@ def main():
             t = time.perf_counter()
             kp, _ = sift.detectAndCompute(img, None)
             times["opencv"].append((time.perf_counter() - t) * 1e3)
-            out = subprocess.run([a.binary, "sift-time", f.name, "--max-keypoints", "2048"],
+            out = subprocess.run([a.binary, "dev", "sift-time", f.name, "--max-keypoints", "2048"],
                                  env={"RAYON_NUM_THREADS": str(a.threads)}, capture_output=True, text=True, check=True)
             row = json.loads(out.stdout)
             times["ours"].append(row["ms"])

@@ -123,7 +123,7 @@ def main():
             print(json.dumps({"round": r, "impl": "torch", "ms": times["torch"][-1]}), flush=True)
             for attention in ["plain", "fused"]:
                 out = subprocess.run(
-                    [a.binary, "bench-one", "--preset", "superglue", "--keypoints", str(a.keypoints),
+                    [a.binary, "dev", "bench-one", "--preset", "superglue", "--keypoints", str(a.keypoints),
                      "--repeats", "1", "--attention", attention, "--head", a.head],
                     env={"RAYON_NUM_THREADS": "1"}, capture_output=True, text=True, check=True)
                 row = json.loads(out.stdout)

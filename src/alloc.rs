@@ -5,7 +5,7 @@
 //! thresholds, buffers of a few hundred KB to a few MB are mapped and unmapped again and again:
 //! each new page is a page fault plus zeroing, and each unmap with several threads a TLB
 //! shootdown. Measured on one self-attention layer (d = 256, 2048 tokens, `clustergnn
-//! bench-layer`, alternating): forward 7-11 % and forward + backward 15-30 % faster with the
+//! dev bench-layer`, alternating): forward 7-11 % and forward + backward 15-30 % faster with the
 //! settings below, for 6-8 MB more peak memory.
 
 /// Keeps freed memory in the process (no trimming) and serves allocations up to 32 MB from the

@@ -12,8 +12,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
+use crate::matchers::ClusterGnn;
 use crate::model::cluster;
-use crate::{Features, HeadKind, Matcher, ModelConfig};
+use crate::types::Features;
+use crate::{HeadKind, ModelConfig};
 
 /// One measured case.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -48,7 +50,7 @@ pub struct BenchCase {
     pub max_seconds: f64,
     pub seed: u64,
     /// Fit the cluster centers to the inputs by k-means before timing (see
-    /// [`Matcher::fit_cluster_centers`]); without it, random centers give degenerate clusters.
+    /// [`ClusterGnn::fit_cluster_centers`]); without it, random centers give degenerate clusters.
     pub fit_centers: bool,
 }
 
@@ -122,7 +124,7 @@ pub fn run_case(case: &BenchCase) -> Result<BenchRow> {
     if let Some(a) = case.attention {
         config.attention = a;
     }
-    let mut matcher = Matcher::from_config(&config, case.seed)?;
+    let mut matcher = ClusterGnn::from_config(&config, case.seed)?;
     let f0 = random_features(case.keypoints, config.descriptor_dim, case.seed + 1);
     let f1 = random_features(case.keypoints, config.descriptor_dim, case.seed + 2);
     if case.fit_centers {

@@ -34,6 +34,32 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
+/// Image files of a folder (by extension), sorted by name, as names relative to the folder.
+pub fn list_images(dir: &Path) -> Result<Vec<String>> {
+    let exts = [
+        "png", "jpg", "jpeg", "ppm", "pgm", "bmp", "tif", "tiff", "webp",
+    ];
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().is_file())
+        .filter(|e| {
+            e.path()
+                .extension()
+                .is_some_and(|x| exts.contains(&x.to_string_lossy().to_lowercase().as_str()))
+        })
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .collect();
+    names.sort();
+    if names.is_empty() {
+        return Err(Error::InvalidInput(format!(
+            "{} holds no images",
+            dir.display()
+        )));
+    }
+    Ok(names)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

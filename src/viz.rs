@@ -8,7 +8,7 @@ use plotters::prelude::*;
 
 use crate::error::{Error, Result};
 use crate::features::GrayImage;
-use crate::{Features, Matches};
+use crate::types::{Features, Matches};
 
 fn err(e: impl std::fmt::Display) -> Error {
     Error::InvalidInput(format!("cannot draw the matches: {e}"))

@@ -248,10 +248,12 @@ pub fn pretrained_info(
 
 /// The pretrained networks `convert` knows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum PretrainedKind {
     /// DISK's U-Net (`disk-depth-save.pth`, weights under `extractor`).
     Disk,
     /// LightGlue trained on DISK features (`disk_lightglue.pth`).
+    #[cfg_attr(feature = "cli", value(name = "lightglue-disk"))]
     LightGlueDisk,
 }
 

@@ -3,12 +3,14 @@
 
 use std::path::PathBuf;
 
-use clustergnn::eval::{self, EvalOptions, PairMatcher};
+use clustergnn::Matcher;
+use clustergnn::eval::{self, EvalOptions};
 use clustergnn::features::sift::SiftOptions;
+use clustergnn::matchers::{self, Nn};
 
 /// `eval::run` of `matcher` on `../shared/data/dev/<set>`; `None` (and a message) when the set
 /// is absent.
-fn run_dev(set: &str, name: &str, matcher: &PairMatcher) -> Option<eval::Summary> {
+fn run_dev(set: &str, name: &str, matcher: &dyn Matcher) -> Option<eval::Summary> {
     let pairs = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join(format!("../shared/data/dev/{set}/pairs.txt"));
     if !pairs.exists() {
@@ -30,7 +32,7 @@ fn run_dev(set: &str, name: &str, matcher: &PairMatcher) -> Option<eval::Summary
 
 #[test]
 fn nn_baseline_on_the_dev_homography_set_is_near_the_opencv_reference() {
-    let nn = PairMatcher::Nn { ratio: Some(0.8) };
+    let nn = Nn { ratio: Some(0.8) };
     let Some(s) = run_dev("homography", "nn", &nn) else {
         return;
     };
@@ -49,7 +51,11 @@ fn nn_baseline_on_the_dev_homography_set_is_near_the_opencv_reference() {
 #[test]
 fn shipped_model_beats_nn_on_the_dev_pose_set() {
     let name = clustergnn::BUILTIN_MODEL;
-    let Some(s) = run_dev("pose", name, &PairMatcher::from_name(name, None).unwrap()) else {
+    let Some(s) = run_dev(
+        "pose",
+        name,
+        matchers::load(name, &Default::default()).unwrap().as_ref(),
+    ) else {
         return;
     };
     assert_eq!(s.pairs, 11);

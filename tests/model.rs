@@ -9,7 +9,7 @@ use clustergnn::model::cluster::{self, ClusterLayer};
 use clustergnn::model::ops::max_abs_diff;
 use clustergnn::model::params::{Params, seeded_randn};
 use clustergnn::model::{FeatureTensors, MatcherNet};
-use clustergnn::{Error, Features, Matcher};
+use clustergnn::{ClusterGnn, Error, Features};
 use common::{random_features, tiny_config};
 
 fn max_rel_diff(a: &Tensor, b: &Tensor) -> f32 {
@@ -206,11 +206,11 @@ fn permuting_keypoints_permutes_the_assignment() {
 
 #[test]
 fn safetensors_round_trip_gives_identical_outputs() {
-    let m = Matcher::from_config(&tiny_config(), 11).unwrap();
+    let m = ClusterGnn::from_config(&tiny_config(), 11).unwrap();
     let dir = tempdir("roundtrip");
     let path = dir.join("m.safetensors");
     m.save(&path, false).unwrap();
-    let back = Matcher::from_file(&path).unwrap();
+    let back = ClusterGnn::from_file(&path).unwrap();
     assert_eq!(back.config(), m.config());
     let f0 = random_features(20, 16, 3);
     let f1 = random_features(18, 16, 4);
@@ -225,7 +225,7 @@ fn safetensors_round_trip_gives_identical_outputs() {
     );
     // Half precision loads and stays close.
     m.save(dir.join("h.safetensors"), true).unwrap();
-    let half = Matcher::from_file(dir.join("h.safetensors")).unwrap();
+    let half = ClusterGnn::from_file(dir.join("h.safetensors")).unwrap();
     let c = half.net().forward(&t0, &t1, false).unwrap().log_assignment;
     assert!(max_rel_diff(&a, &c) < 2e-2);
     assert!(
@@ -245,12 +245,12 @@ fn corrupt_or_mismatched_weights_are_clear_errors() {
     let dir = tempdir("corrupt");
     let bad = dir.join("bad.safetensors");
     std::fs::write(&bad, b"this is not a weights file").unwrap();
-    let e = Matcher::from_file(&bad).err().unwrap();
+    let e = ClusterGnn::from_file(&bad).err().unwrap();
     assert!(matches!(e, Error::Weights { .. }), "{e}");
-    assert!(Matcher::from_file(dir.join("missing.safetensors")).is_err());
+    assert!(ClusterGnn::from_file(dir.join("missing.safetensors")).is_err());
 
     // A tensor whose shape does not fit the configuration is named.
-    let m = Matcher::from_config(&tiny_config(), 1).unwrap();
+    let m = ClusterGnn::from_config(&tiny_config(), 1).unwrap();
     let mut ts = m.params().tensors();
     let victim = ts
         .iter()
@@ -259,7 +259,7 @@ fn corrupt_or_mismatched_weights_are_clear_errors() {
     ts[victim].1 = Tensor::zeros((3, 3), DType::F32, &Device::Cpu).unwrap();
     let p = dir.join("shape.safetensors");
     clustergnn::model::params::save_safetensors(&p, m.config(), &ts, DType::F32).unwrap();
-    let msg = Matcher::from_file(&p).err().unwrap().to_string();
+    let msg = ClusterGnn::from_file(&p).err().unwrap().to_string();
     assert!(
         msg.contains("final_proj.weight") && msg.contains("shape"),
         "{msg}"
@@ -268,14 +268,14 @@ fn corrupt_or_mismatched_weights_are_clear_errors() {
     // A missing tensor is named too.
     ts.remove(victim);
     clustergnn::model::params::save_safetensors(&p, m.config(), &ts, DType::F32).unwrap();
-    let msg = Matcher::from_file(&p).err().unwrap().to_string();
+    let msg = ClusterGnn::from_file(&p).err().unwrap().to_string();
     assert!(
         msg.contains("final_proj.weight") && msg.contains("missing"),
         "{msg}"
     );
 
     // A file of a bigger model does not load as a smaller one's tensors.
-    let other = Matcher::from_preset("superglue-small", 0).unwrap();
+    let other = ClusterGnn::from_preset("superglue-small", 0).unwrap();
     let p2 = dir.join("mix.safetensors");
     clustergnn::model::params::save_safetensors(
         &p2,
@@ -284,12 +284,12 @@ fn corrupt_or_mismatched_weights_are_clear_errors() {
         DType::F32,
     )
     .unwrap();
-    assert!(Matcher::from_file(&p2).is_err());
+    assert!(ClusterGnn::from_file(&p2).is_err());
 }
 
 #[test]
 fn edge_cases_of_keypoint_counts() {
-    let m = Matcher::from_config(&tiny_config(), 2).unwrap();
+    let m = ClusterGnn::from_config(&tiny_config(), 2).unwrap();
     let empty = random_features(0, 16, 0);
     let some = random_features(12, 16, 1);
     let r = m.match_features(&empty, &some).unwrap();
@@ -305,7 +305,7 @@ fn edge_cases_of_keypoint_counts() {
 
 #[test]
 fn bad_descriptors_are_clear_errors() {
-    let m = Matcher::from_config(&tiny_config(), 2).unwrap();
+    let m = ClusterGnn::from_config(&tiny_config(), 2).unwrap();
     let good = random_features(10, 16, 1);
     let mut nan = good.clone();
     nan.descriptors[37] = f32::NAN;
@@ -329,9 +329,9 @@ fn bad_descriptors_are_clear_errors() {
 fn fused_and_plain_attention_give_the_same_model_output() {
     let mut cfg = tiny_config();
     cfg.attention = AttentionKind::Plain;
-    let plain = Matcher::from_config(&cfg, 3).unwrap();
+    let plain = ClusterGnn::from_config(&cfg, 3).unwrap();
     cfg.attention = AttentionKind::Fused;
-    let fused = Matcher::from_config(&cfg, 3).unwrap();
+    let fused = ClusterGnn::from_config(&cfg, 3).unwrap();
     let t0 = random_features(300, 16, 1)
         .to_tensors(&Device::Cpu)
         .unwrap();
@@ -346,14 +346,14 @@ fn fused_and_plain_attention_give_the_same_model_output() {
 
 #[test]
 fn outputs_are_deterministic() {
-    let a = Matcher::from_config(&tiny_config(), 7).unwrap();
-    let b = Matcher::from_config(&tiny_config(), 7).unwrap();
-    let c = Matcher::from_config(&tiny_config(), 8).unwrap();
+    let a = ClusterGnn::from_config(&tiny_config(), 7).unwrap();
+    let b = ClusterGnn::from_config(&tiny_config(), 7).unwrap();
+    let c = ClusterGnn::from_config(&tiny_config(), 8).unwrap();
     let f0 = random_features(20, 16, 3);
     let f1 = random_features(22, 16, 4);
     let t0 = f0.to_tensors(&Device::Cpu).unwrap();
     let t1 = f1.to_tensors(&Device::Cpu).unwrap();
-    let run = |m: &Matcher| {
+    let run = |m: &ClusterGnn| {
         let out = m.net().forward(&t0, &t1, false).unwrap();
         out.log_assignment.to_vec2::<f32>().unwrap()
     };

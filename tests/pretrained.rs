@@ -345,7 +345,7 @@ fn fitted_centers_are_stored_with_the_weights() {
 /// pairs (known homographies) it finds at least 95 % of dense LightGlue's correct matches.
 #[test]
 fn clustergnn_disk_keeps_dense_lightglues_correct_matches() {
-    use clustergnn::eval::{CLUSTERGNN_DISK, PairMatcher};
+    use clustergnn::matchers::{self, CLUSTERGNN_DISK};
     use clustergnn::model::lightglue::CenterSource;
     let (Some(dw), Some(lw)) = (
         weights(PretrainedKind::Disk),
@@ -396,10 +396,11 @@ fn clustergnn_disk_keeps_dense_lightglues_correct_matches() {
         .unwrap()
         .with_options(LightGlueConfig::disk().dense())
         .unwrap();
-    let named = match PairMatcher::from_name(CLUSTERGNN_DISK, None).unwrap() {
-        PairMatcher::LightGlue(net) => net,
-        _ => panic!("clustergnn-disk is a LightGlue matcher"),
-    };
+    let named = matchers::load(CLUSTERGNN_DISK, &Default::default()).unwrap();
+    let named = named
+        .as_any()
+        .downcast_ref::<LightGlue>()
+        .expect("clustergnn-disk is a LightGlue matcher");
     let disk = Disk::from_file(&dw).unwrap();
     let opts = DiskOptions {
         max_keypoints: 1024,

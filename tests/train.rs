@@ -293,7 +293,7 @@ fn resumed_training_reproduces_the_uninterrupted_run() {
             .nth(3)
             .is_some_and(|v| !v.is_empty())
     );
-    assert!(clustergnn::Matcher::from_file(dir.join("a/model.safetensors")).is_ok());
+    assert!(clustergnn::ClusterGnn::from_file(dir.join("a/model.safetensors")).is_ok());
     let png = image::open(dir.join("b/curves.png")).unwrap();
     assert_eq!((png.width(), png.height()), (1200, 450));
     std::fs::remove_dir_all(&dir).ok();
@@ -349,6 +349,6 @@ fn training_starts_from_the_descriptors() {
     let mut m = t.matcher().unwrap();
     m.set_threshold(0.0);
     let learned = m.match_features(&f0, &f1).unwrap();
-    let nn = clustergnn::matching::mutual_nn(&f0, &f1, None).unwrap();
+    let nn = clustergnn::matchers::nn::mutual_nn(&f0, &f1, None).unwrap();
     assert_eq!(learned.matches0, nn.matches0);
 }

@@ -1,6 +1,7 @@
 //! Matching a collection of images: pair lists (file, exhaustive, sequential), resumable and
 //! shardable matching, and export to a COLMAP database.
 
+#[cfg(feature = "colmap")]
 pub mod colmap;
 
 use std::path::{Path, PathBuf};
@@ -8,34 +9,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::eval::PairMatcher;
 use crate::features::Extractor;
+use crate::matchers::Matcher;
 
-/// Image files of a folder (by extension), sorted by name, as names relative to the folder.
-pub fn list_images(dir: &Path) -> Result<Vec<String>> {
-    let exts = [
-        "png", "jpg", "jpeg", "ppm", "pgm", "bmp", "tif", "tiff", "webp",
-    ];
-    let mut names: Vec<String> = std::fs::read_dir(dir)
-        .map_err(|e| Error::io(dir, e))?
-        .filter_map(|e| e.ok())
-        .filter(|e| e.path().is_file())
-        .filter(|e| {
-            e.path()
-                .extension()
-                .is_some_and(|x| exts.contains(&x.to_string_lossy().to_lowercase().as_str()))
-        })
-        .map(|e| e.file_name().to_string_lossy().to_string())
-        .collect();
-    names.sort();
-    if names.is_empty() {
-        return Err(Error::InvalidInput(format!(
-            "{} holds no images",
-            dir.display()
-        )));
-    }
-    Ok(names)
-}
+pub use crate::io::list_images;
 
 /// Which pairs to match.
 #[derive(Debug, Clone, PartialEq)]
@@ -121,7 +98,7 @@ pub struct CollectionOptions {
 /// done). `progress(done, total)` is called after each pair.
 pub fn match_collection(
     opts: &CollectionOptions,
-    matcher: &PairMatcher,
+    matcher: &dyn Matcher,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(usize, usize)> {
     let (shard, shards) = opts.shard;
@@ -152,7 +129,7 @@ pub fn match_collection(
             let f1 = opts
                 .features
                 .extract_file_cached(&opts.images.join(&names[j]), Some(&fdir))?;
-            let m = matcher.run(&f0, &f1)?;
+            let m = matcher.match_features(&f0, &f1)?;
             let pairs = m.pairs();
             let r = PairMatches {
                 image0: names[i].clone(),

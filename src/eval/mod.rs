@@ -10,82 +10,13 @@ use crate::data::pairs::{GroundTruth, Pair, Protocol, read_pairs};
 use crate::error::{Error, Result};
 use crate::features::Extractor;
 use crate::geometry::{self, Mat3};
-use crate::{Features, Matcher, Matches};
+use crate::matchers::Matcher;
+use crate::types::{Features, Matches};
 
 /// Seed of every RANSAC in the evaluation.
 pub const RANSAC_SEED: u64 = 0;
 
-/// What matches the features of a pair.
-#[derive(Clone)]
-pub enum PairMatcher {
-    /// Mutual nearest neighbour, optionally with Lowe's ratio test.
-    Nn { ratio: Option<f32> },
-    /// A learned matcher.
-    Model(Box<Matcher>),
-    /// Pretrained LightGlue (dense, adaptive or cluster-accelerated).
-    LightGlue(Box<crate::model::lightglue::LightGlue>),
-}
-
-/// The name of the pretrained LightGlue matcher for DISK features.
-pub const LIGHTGLUE_DISK: &str = "lightglue-disk";
-
-/// The name of the shipped cluster-attention LightGlue for DISK features
-/// (`models/clustergnn-disk.safetensors`, see models/MODEL.md).
-pub const CLUSTERGNN_DISK: &str = "clustergnn-disk";
-
-impl PairMatcher {
-    /// `nn`, the built-in model ([`crate::BUILTIN_MODEL`]), or a weights file.
-    pub fn from_name(name: &str, ratio: Option<f32>) -> Result<Self> {
-        if name == "nn" {
-            return Ok(PairMatcher::Nn { ratio });
-        }
-        if ratio.is_some() {
-            return Err(Error::InvalidInput(format!(
-                "--ratio is a test of the `nn` matcher; `{name}` does not take it"
-            )));
-        }
-        if name == LIGHTGLUE_DISK {
-            let p = crate::weights::pretrained_path(crate::weights::PretrainedKind::LightGlueDisk)?;
-            return Ok(PairMatcher::LightGlue(Box::new(
-                crate::model::lightglue::LightGlue::from_file(&p)?,
-            )));
-        }
-        if name == CLUSTERGNN_DISK {
-            let p = crate::weights::shipped_path("clustergnn-disk.safetensors")?;
-            return Ok(PairMatcher::LightGlue(Box::new(
-                crate::model::lightglue::LightGlue::from_file(&p)?,
-            )));
-        }
-        if name == crate::BUILTIN_MODEL {
-            return Ok(PairMatcher::Model(Box::new(Matcher::builtin()?)));
-        }
-        let p = Path::new(name);
-        if p.exists() {
-            // Converted or distilled LightGlue weights say so in their metadata.
-            let (_, meta) = crate::weights::read_safetensors_metadata(p)?;
-            let lightglue = crate::weights::pretrained_info(&meta, p)
-                .is_ok_and(|(network, _)| network == "lightglue");
-            if lightglue {
-                return Ok(PairMatcher::LightGlue(Box::new(
-                    crate::model::lightglue::LightGlue::from_file(p)?,
-                )));
-            }
-            return Ok(PairMatcher::Model(Box::new(Matcher::from_file(p)?)));
-        }
-        Err(Error::InvalidInput(format!(
-            "unknown matcher `{name}`: give `{}` (the shipped SIFT model), `{CLUSTERGNN_DISK}`, `{LIGHTGLUE_DISK}`, `nn`, or the path of a weights file",
-            crate::BUILTIN_MODEL
-        )))
-    }
-
-    pub fn run(&self, f0: &Features, f1: &Features) -> Result<Matches> {
-        match self {
-            PairMatcher::Nn { ratio } => crate::matching::mutual_nn(f0, f1, *ratio),
-            PairMatcher::Model(m) => m.match_features(f0, f1),
-            PairMatcher::LightGlue(m) => m.match_features(f0, f1),
-        }
-    }
-}
+pub use crate::matchers::{CLUSTERGNN_DISK, LIGHTGLUE_DISK};
 
 /// The per-pair result file, `<i>.json`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -272,7 +203,7 @@ pub struct EvalOptions {
 /// and kept in `out/features/`, so another matcher on the same folder reuses them. `progress` is called after each pair.
 pub fn run(
     opts: &EvalOptions,
-    matcher: &PairMatcher,
+    matcher: &dyn Matcher,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Summary> {
     let (protocol, pairs) = read_pairs(&opts.pairs_file)?;
@@ -339,12 +270,12 @@ pub fn score(pairs_file: &Path, dir: &Path, label: &str, seed: u64) -> Result<Su
 fn match_pair(
     pair: &Pair,
     opts: &Extractor,
-    matcher: &PairMatcher,
+    matcher: &dyn Matcher,
     cache: &Path,
 ) -> Result<PairResult> {
     let f0 = opts.extract_file_cached(&pair.image0, Some(cache))?;
     let f1 = opts.extract_file_cached(&pair.image1, Some(cache))?;
-    let m = matcher.run(&f0, &f1)?;
+    let m = matcher.match_features(&f0, &f1)?;
     Ok(PairResult::new(&f0, &f1, &m))
 }
 

@@ -18,8 +18,8 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 
-use crate::Features;
 use crate::error::{Error, Result};
+use crate::types::Features;
 use crate::weights;
 
 /// An RGB image, channel-major (3 x height x width), values in 0..1.

@@ -13,8 +13,8 @@ use std::sync::Arc;
 
 use candle_core::{DType, Device, Tensor};
 
-use crate::Features;
 use crate::error::{Error, Result};
+use crate::types::Features;
 
 /// A feature extractor with its settings.
 #[derive(Debug, Clone)]

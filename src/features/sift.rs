@@ -8,8 +8,8 @@ use kornia_imgproc::features::{FirstOctave, SiftConfig, SiftWorkspace, sift_dete
 use serde::{Deserialize, Serialize};
 
 use super::{GrayImage, load_gray};
-use crate::Features;
 use crate::error::{Error, Result};
+use crate::types::Features;
 
 /// Extraction settings; stored in feature files' metadata.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

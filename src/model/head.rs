@@ -6,6 +6,7 @@ use candle_core::{Result, Tensor};
 use super::config::HeadKind;
 use super::fused;
 use super::ops::{lean, log_softmax, offset_lse, with_cpu_slice};
+use crate::types::Matches;
 
 /// Score matrix (n, m) of final descriptors: `<f0_i, f1_j> / sqrt(d)`.
 pub fn scores(desc0: &Tensor, desc1: &Tensor) -> Result<Tensor> {
@@ -91,49 +92,6 @@ pub fn log_sinkhorn(augmented: &Tensor, iterations: usize) -> Result<Tensor> {
     augmented.broadcast_add(&u)?.broadcast_add(&v)? - norm
 }
 
-/// Matches extracted from a log-assignment matrix, from both images' sides.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct Matches {
-    /// For each keypoint of image 0, its match in image 1.
-    pub matches0: Vec<Option<usize>>,
-    /// Confidence of each image-0 keypoint's match (0 where unmatched).
-    pub scores0: Vec<f32>,
-    /// For each keypoint of image 1, its match in image 0.
-    pub matches1: Vec<Option<usize>>,
-    /// Confidence of each image-1 keypoint's match (0 where unmatched).
-    pub scores1: Vec<f32>,
-}
-
-impl Matches {
-    /// No matches between `n` and `m` keypoints.
-    pub fn empty(n: usize, m: usize) -> Self {
-        Self {
-            matches0: vec![None; n],
-            scores0: vec![0.0; n],
-            matches1: vec![None; m],
-            scores1: vec![0.0; m],
-        }
-    }
-
-    /// The matches as (index in image 0, index in image 1, confidence).
-    pub fn pairs(&self) -> Vec<(usize, usize, f32)> {
-        self.matches0
-            .iter()
-            .enumerate()
-            .filter_map(|(i, m)| m.map(|j| (i, j, self.scores0[i])))
-            .collect()
-    }
-
-    /// Number of matches.
-    pub fn len(&self) -> usize {
-        self.matches0.iter().filter(|m| m.is_some()).count()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-}
-
 /// Mutual argmax over the keypoint part of `log_assignment` (n + 1, m + 1): i and j match when
 /// each is the other's best, and `exp(P_ij)` exceeds `threshold`.
 pub fn mutual_matches(log_assignment: &Tensor, threshold: f32) -> Result<Matches> {
@@ -160,10 +118,7 @@ pub fn mutual_from_argmax(max0: &[f32], idx0: &[u32], idx1: &[u32], threshold: f
         let j = j as usize;
         let conf = max0[i].exp();
         if idx1[j] as usize == i && conf > threshold && conf.is_finite() {
-            out.matches0[i] = Some(j);
-            out.scores0[i] = conf;
-            out.matches1[j] = Some(i);
-            out.scores1[j] = conf;
+            out.insert(i, j, conf);
         }
     }
     out

@@ -37,8 +37,8 @@ use serde::{Deserialize, Serialize};
 use super::cluster::Grouping;
 use super::fused::{self, Segment};
 use crate::error::{Error, Result};
+use crate::types::{Features, Matches};
 use crate::weights;
-use crate::{Features, Matches};
 
 /// Where cluster centers come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -69,6 +69,7 @@ pub struct ClusterOptions {
 /// The attention blocks that cluster attention replaces.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum ClusterBlocks {
     #[default]
     Both,
@@ -368,7 +369,7 @@ impl LightGlue {
             && (c.from_layer..self.config.layers).any(|i| self.layers[i].centers.is_none())
         {
             return Err(Error::InvalidInput(
-                "fitted cluster centers requested but the weights have none (fit them with `clustergnn fit-centers`)".into(),
+                "fitted cluster centers requested but the weights have none (fit them with `clustergnn dev fit-centers`)".into(),
             ));
         }
         self.config = config;
@@ -406,11 +407,7 @@ impl LightGlue {
         let mut out = Matches::empty(n, m);
         for (a, mb) in local.matches0.iter().enumerate() {
             if let Some(b) = *mb {
-                let (i, j) = (s0.index[a], s1.index[b]);
-                out.matches0[i] = Some(j);
-                out.scores0[i] = local.scores0[a];
-                out.matches1[j] = Some(i);
-                out.scores1[j] = local.scores0[a];
+                out.insert(s0.index[a], s1.index[b], local.scores0[a]);
             }
         }
         Ok((out, ran))
@@ -798,10 +795,7 @@ impl Assignment {
             if best1[j].1 == i {
                 let p = s.exp();
                 if p > threshold {
-                    out.matches0[i] = Some(j);
-                    out.scores0[i] = p;
-                    out.matches1[j] = Some(i);
-                    out.scores1[j] = p;
+                    out.insert(i, j, p);
                 }
             }
         }

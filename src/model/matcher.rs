@@ -168,7 +168,7 @@ impl MatcherNet {
         f0: &FeatureTensors,
         f1: &FeatureTensors,
         threshold: f32,
-    ) -> Result<head::Matches> {
+    ) -> Result<crate::types::Matches> {
         let (d0, d1) = self.descriptors(f0, f1, None)?;
         let md0 = dense::linear(&self.final_proj, &d0)?;
         let md1 = dense::linear(&self.final_proj, &d1)?;

@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 
-use crate::Features;
 use crate::data::synthetic::{self, HomographyRanges};
 use crate::error::{Error, Result};
 use crate::features::{
@@ -15,6 +14,7 @@ use crate::features::{
     sift::{self, SiftOptions},
 };
 use crate::geometry::Mat3;
+use crate::types::Features;
 
 /// One cached pair.
 #[derive(Debug, Clone, PartialEq)]
@@ -57,7 +57,7 @@ pub fn prepare(
     o: &PrepareOptions,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(usize, usize)> {
-    let names = crate::collection::list_images(&o.images)?;
+    let names = crate::io::list_images(&o.images)?;
     let (mut written, mut skipped) = (0, 0);
     for (i, name) in names.iter().enumerate() {
         let path = shard_path(&o.out, i, o.val_every);

@@ -33,7 +33,7 @@ pub fn fit_lightglue_centers(
     fit: &CenterFit,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Vec<(String, Tensor)>> {
-    let names = crate::collection::list_images(images)?;
+    let names = crate::io::list_images(images)?;
     if names.is_empty() {
         return Err(Error::InvalidInput(format!(
             "no images in {}",

@@ -27,7 +27,6 @@ use serde::{Deserialize, Serialize};
 use super::adam::Adam;
 use super::student::{LayerOutput, Student, StudentOutput, dense_vectors};
 use super::trainer::{batch_indices, read_log};
-use crate::Features;
 use crate::data::labels::{self, Labels};
 use crate::data::synthetic::{self, HomographyRanges};
 use crate::error::{Error, Result};
@@ -35,6 +34,7 @@ use crate::features::disk::{Disk, DiskOptions, RgbImage, load_rgb};
 use crate::geometry::Mat3;
 use crate::model::cluster::{clustering_loss, ema_update, kmeans_init};
 use crate::model::lightglue::{Block, LightGlue, LightGlueConfig, TeacherTargets};
+use crate::types::Features;
 
 /// Weight of the clustering loss (gamma in the paper's eq. 11).
 pub const CLUSTER_WEIGHT: f64 = 0.1;
@@ -100,7 +100,7 @@ pub fn prepare(
     teacher: &LightGlue,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(usize, usize)> {
-    let names = crate::collection::list_images(&o.images)?;
+    let names = crate::io::list_images(&o.images)?;
     if names.is_empty() {
         return Err(Error::InvalidInput(format!(
             "no images in {}",
@@ -520,6 +520,26 @@ pub struct DistillConfig {
     pub kmeans_iterations: usize,
 }
 
+impl DistillConfig {
+    /// The clustergnn-disk recipe (models/MODEL.md) for the student `model`.
+    pub fn new(model: LightGlueConfig) -> Self {
+        Self {
+            model,
+            steps: 3000,
+            batch: 1,
+            lr: 2e-5,
+            lr_decay: 0.5,
+            lr_decay_steps: 1500,
+            ema_beta: 0.99,
+            seed: 0,
+            val_every: 200,
+            checkpoint_seconds: 300.0,
+            max_keypoints: 0,
+            kmeans_iterations: 10,
+        }
+    }
+}
+
 /// The features of a pair restricted to each view's `n` strongest keypoints, and the teacher's
 /// targets on them.
 pub fn restrict(p: &DistillPair, n: usize) -> DistillPair {
@@ -888,6 +908,7 @@ pub fn train(
             );
             crate::io::write_atomic(&log, csv.as_bytes())?;
             t.save_checkpoint(&ckpt)?;
+            #[cfg(feature = "plot")]
             crate::plot::plot_training(&csv, &run.join("curves.png"))?;
             last_ckpt = Instant::now();
         }

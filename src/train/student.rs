@@ -20,7 +20,6 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::Linear;
 
-use crate::Features;
 use crate::error::{Error, Result};
 use crate::model::cluster::Grouping;
 use crate::model::lightglue::{
@@ -28,6 +27,7 @@ use crate::model::lightglue::{
     nearest_top, normalized_keypoints, qkv_order, whole,
 };
 use crate::model::{attention::fused_attention, dense, ops};
+use crate::types::Features;
 
 /// One trainable linear layer: the var names of its weight and bias.
 #[derive(Debug, Clone)]

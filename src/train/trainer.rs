@@ -19,13 +19,13 @@ use serde::{Deserialize, Serialize};
 use super::adam::Adam;
 use super::cache::CachedPair;
 use super::loss;
-use crate::Features;
 use crate::data::labels;
 use crate::error::{Error, Result};
 use crate::geometry::Mat3;
 use crate::model::cluster::ema_update;
 use crate::model::params::Params;
 use crate::model::{ModelConfig, head, matcher::MatcherNet};
+use crate::types::Features;
 
 /// Settings of a run (stored in the checkpoint; a resumed run keeps them).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -46,6 +46,25 @@ pub struct TrainConfig {
     /// Each view keeps its this many strongest keypoints (0: all of the cache's).
     #[serde(default)]
     pub max_keypoints: usize,
+}
+
+impl TrainConfig {
+    /// The SIFT recipe's schedule (models/MODEL.md) for `model`.
+    pub fn new(model: ModelConfig) -> Self {
+        Self {
+            model,
+            steps: 20000,
+            batch: 4,
+            lr: 1e-4,
+            lr_decay: 0.5,
+            lr_decay_steps: 10000,
+            ema_beta: 0.99,
+            seed: 0,
+            val_every: 500,
+            checkpoint_seconds: 300.0,
+            max_keypoints: 0,
+        }
+    }
 }
 
 /// One row of the CSV log.
@@ -349,7 +368,7 @@ impl Trainer {
     }
 
     /// The current model as an inference matcher.
-    pub fn matcher(&self) -> Result<crate::Matcher> {
+    pub fn matcher(&self) -> Result<crate::matchers::ClusterGnn> {
         let tensors: HashMap<String, Tensor> = self
             .params
             .tensors()
@@ -359,7 +378,7 @@ impl Trainer {
         let (net, params) = Params::from_tensors(tensors, false, &Device::Cpu, |vb| {
             MatcherNet::new(&self.config.model, vb)
         })?;
-        Ok(crate::Matcher::assemble(net, params))
+        Ok(crate::matchers::ClusterGnn::assemble(net, params))
     }
 }
 
@@ -432,6 +451,7 @@ pub fn train(
             );
             crate::io::write_atomic(&log, csv.as_bytes())?;
             t.save_checkpoint(&ckpt)?;
+            #[cfg(feature = "plot")]
             crate::plot::plot_training(&csv, &run.join("curves.png"))?;
             last_ckpt = Instant::now();
         }

@@ -2,8 +2,36 @@
 
 use candle_core::{Device, Tensor};
 
+use super::{Entry, Matcher, MatcherOptions};
 use crate::error::{Error, Result};
-use crate::{Features, Matches};
+use crate::types::{Features, Matches};
+
+/// The registry's entry: `nn`, on any descriptors, with `--ratio`.
+pub const ENTRY: Entry = Entry {
+    name: "nn",
+    about: "mutual nearest neighbour (with Lowe's ratio test if a ratio is given)",
+    features: None,
+    load: |o: &MatcherOptions| {
+        o.refuse("nn", &["ratio"])?;
+        Ok(Box::new(Nn { ratio: o.ratio }))
+    },
+};
+
+/// Mutual nearest neighbour, optionally with Lowe's ratio test.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Nn {
+    pub ratio: Option<f32>,
+}
+
+impl Matcher for Nn {
+    fn match_features(&self, f0: &Features, f1: &Features) -> Result<Matches> {
+        mutual_nn(f0, f1, self.ratio)
+    }
+
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
+    }
+}
 
 /// Mutual nearest neighbours by L2 distance; with `ratio`, a match also needs
 /// `d(best) < ratio * d(second best)` among image 1's descriptors (the test from image 0's side,
@@ -57,10 +85,7 @@ pub fn mutual_nn(f0: &Features, f1: &Features, ratio: Option<f32>) -> Result<Mat
             let s0n = s0[i].sqrt().max(1e-12);
             let s1n = s1[j].sqrt().max(1e-12);
             let c = dots[i * m + j] / (s0n * s1n);
-            out.matches0[i] = Some(j);
-            out.scores0[i] = c;
-            out.matches1[j] = Some(i);
-            out.scores1[j] = c;
+            out.insert(i, j, c);
         }
     }
     Ok(out)

@@ -1,0 +1,101 @@
+//! `match-pairs` (a collection, resumable and shardable) and `export-colmap`.
+
+use std::path::PathBuf;
+
+use anyhow::{Result, bail};
+use clustergnn::collection::{self, CollectionOptions, PairSpec};
+
+use crate::common::{FeatureArgs, MatcherArgs, Shard, follow, progress_bar};
+
+/// Match a collection of images (resumable, shardable): features once per image.
+#[derive(clap::Args)]
+pub struct MatchPairsArgs {
+    /// Folder of images.
+    #[arg(long)]
+    images: PathBuf,
+    /// File of `NAME0 NAME1` lines.
+    #[arg(long, conflicts_with_all = ["exhaustive", "sequential"])]
+    pairs: Option<PathBuf>,
+    /// Every pair of images.
+    #[arg(long)]
+    exhaustive: bool,
+    /// Each image with the next W images in name order.
+    #[arg(long, value_name = "W")]
+    sequential: Option<usize>,
+    /// This job's share, I/N (0-based): pairs whose index is I modulo N.
+    #[arg(long, default_value = "0/1")]
+    shard: Shard,
+    #[command(flatten)]
+    m: MatcherArgs,
+    #[command(flatten)]
+    f: FeatureArgs,
+    /// Output folder: features/ and matches/.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl MatchPairsArgs {
+    pub fn run(self) -> Result<()> {
+        let spec = match (self.pairs, self.exhaustive, self.sequential) {
+            (Some(p), _, _) => PairSpec::File(p),
+            (None, true, _) => PairSpec::Exhaustive,
+            (None, false, Some(w)) => PairSpec::Sequential(w),
+            _ => bail!("say which pairs: --pairs FILE, --exhaustive or --sequential W"),
+        };
+        let (_, matcher) = self.m.build(self.f.features)?;
+        let opts = CollectionOptions {
+            images: self.images,
+            out: self.out,
+            pairs: spec,
+            features: self.f.extractor()?,
+            shard: (self.shard.0, self.shard.1),
+        };
+        let bar = progress_bar(0, "pairs");
+        let (done, skipped) = collection::match_collection(&opts, matcher.as_ref(), follow(&bar))?;
+        bar.finish_and_clear();
+        println!("{done} pairs matched, {skipped} already done");
+        Ok(())
+    }
+}
+
+/// Write images, keypoints, descriptors and matches into a COLMAP database.
+#[derive(clap::Args)]
+pub struct ExportColmapArgs {
+    #[arg(long)]
+    images: PathBuf,
+    /// The output folder of match-pairs.
+    #[arg(long)]
+    matches: PathBuf,
+    #[arg(long)]
+    database: PathBuf,
+    /// Replace an existing database.
+    #[arg(long)]
+    overwrite: bool,
+    /// Also write two-view geometries (8-point RANSAC inliers, 1 px).
+    #[arg(long)]
+    two_view_geometries: bool,
+    #[command(flatten)]
+    f: FeatureArgs,
+}
+
+impl ExportColmapArgs {
+    pub fn run(self) -> Result<()> {
+        let s = collection::colmap::export(&collection::colmap::ExportOptions {
+            images: &self.images,
+            matches: &self.matches,
+            database: &self.database,
+            features: self.f.extractor()?,
+            overwrite: self.overwrite,
+            two_view: self.two_view_geometries,
+        })?;
+        println!(
+            "{} images, {} pairs, {} matches, {} verified pairs -> {}",
+            s.images,
+            s.pairs,
+            s.matches,
+            s.verified_pairs,
+            self.database.display()
+        );
+        Ok(())
+    }
+}

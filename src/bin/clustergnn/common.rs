@@ -1,0 +1,234 @@
+//! Options shared by several commands: the matcher, the features, shards and progress bars.
+
+use anyhow::{Result, bail};
+use clustergnn::FeatureKind;
+use clustergnn::features::Extractor;
+use clustergnn::features::disk::{Disk, DiskOptions};
+use clustergnn::features::sift::SiftOptions;
+use clustergnn::matchers::{self, ClusterRequest, Matcher, MatcherOptions};
+use clustergnn::model::lightglue::{CenterSource, ClusterBlocks};
+
+/// Where cluster centers come from (`--clusters`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Centers {
+    /// Spherical k-means on each pair's own vectors.
+    Kmeans,
+    /// Centers stored with the weights (`clustergnn dev fit-centers`, or trained).
+    Fitted,
+}
+
+#[derive(clap::Args, Clone)]
+pub struct MatcherArgs {
+    /// `clustergnn-sift` (the shipped model, for SIFT; the default with `--features sift`),
+    /// `clustergnn-disk` (the shipped cluster-attention LightGlue, for DISK; the default with
+    /// `--features disk`), `lightglue-disk` (pretrained dense LightGlue, for `--features disk`;
+    /// scripts/fetch-weights.sh gets it), `nn` (mutual nearest neighbour) or a weights file.
+    #[arg(long, visible_alias = "model")]
+    pub matcher: Option<String>,
+    /// Lowe's ratio test for `nn` (e.g. 0.8), in (0, 1].
+    #[arg(long)]
+    pub ratio: Option<f32>,
+    /// Minimum confidence of a learned matcher's match, in [0, 1) (default: the model's own).
+    #[arg(long)]
+    pub threshold: Option<f32>,
+    /// LightGlue: run every layer on every keypoint (no early stop, no pruning).
+    #[arg(long)]
+    pub dense: bool,
+    /// LightGlue: cluster-restricted attention from --cluster-from on.
+    #[arg(long, value_enum)]
+    pub clusters: Option<Centers>,
+    /// LightGlue: first layer with cluster attention.
+    #[arg(long, default_value_t = ClusterRequest::default().from_layer)]
+    pub cluster_from: usize,
+    /// LightGlue: cluster counts of the stages spread over the cluster layers.
+    #[arg(long, value_delimiter = ',', default_values_t = ClusterRequest::default().counts)]
+    pub cluster_counts: Vec<usize>,
+    /// LightGlue: each key joins its this many best clusters.
+    #[arg(long, default_value_t = ClusterRequest::default().key_clusters)]
+    pub key_clusters: usize,
+    /// LightGlue: the blocks with cluster attention.
+    #[arg(long, value_enum, default_value_t = ClusterBlocks::Both)]
+    pub cluster_blocks: ClusterBlocks,
+    /// LightGlue: k-means iterations for `--clusters kmeans`.
+    #[arg(long, default_value_t = 5)]
+    pub kmeans_iterations: usize,
+}
+
+impl MatcherArgs {
+    pub fn options(&self) -> MatcherOptions {
+        MatcherOptions {
+            ratio: self.ratio,
+            threshold: self.threshold,
+            dense: self.dense,
+            clusters: self.clusters.map(|c| ClusterRequest {
+                centers: match c {
+                    Centers::Kmeans => CenterSource::Kmeans {
+                        iterations: self.kmeans_iterations,
+                    },
+                    Centers::Fitted => CenterSource::Fitted,
+                },
+                from_layer: self.cluster_from,
+                counts: self.cluster_counts.clone(),
+                key_clusters: self.key_clusters,
+                blocks: self.cluster_blocks,
+            }),
+        }
+    }
+
+    /// The matcher for these features (the features' default when none was named) and its
+    /// name; a built-in matcher is refused on features it was not trained for.
+    pub fn build(&self, features: FeatureKind) -> Result<(String, Box<dyn Matcher>)> {
+        Ok(matchers::load_for(
+            self.matcher.as_deref(),
+            features,
+            &self.options(),
+        )?)
+    }
+
+    /// The label of `name` with these options in summaries.
+    pub fn label(&self, name: &str) -> String {
+        let mut s = name.to_string();
+        if let Some(r) = self.ratio {
+            s += &format!(" (ratio {r})");
+        }
+        if let Some(t) = self.threshold {
+            s += &format!(" (threshold {t})");
+        }
+        if self.dense {
+            s += " (dense)";
+        }
+        if let Some(c) = self.clusters {
+            let counts: Vec<String> = self.cluster_counts.iter().map(|c| c.to_string()).collect();
+            s += &format!(
+                " (clusters {} {} from layer {}, keys in {}, {})",
+                match c {
+                    Centers::Kmeans => "kmeans",
+                    Centers::Fitted => "fitted",
+                },
+                counts.join(","),
+                self.cluster_from,
+                self.key_clusters,
+                match self.cluster_blocks {
+                    ClusterBlocks::Both => "both",
+                    ClusterBlocks::SelfOnly => "self-only",
+                    ClusterBlocks::CrossOnly => "cross-only",
+                }
+            );
+        }
+        s
+    }
+}
+
+#[derive(clap::Args, Clone)]
+pub struct FeatureArgs {
+    /// Feature extractor (DISK is pretrained; scripts/fetch-weights.sh gets it).
+    #[arg(long, value_enum, default_value_t = FeatureKind::Sift)]
+    pub features: FeatureKind,
+    /// Keep at most this many keypoints per image, strongest first.
+    #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    pub max_keypoints: u32,
+    /// Resize images before detection so that the longer side is this: at most this for
+    /// SIFT (default: as stored), exactly this for DISK (default 1024, as the original; 0 keeps
+    /// the stored size).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(0..=16384))]
+    pub resize: Option<u32>,
+    /// RootSIFT descriptors.
+    #[arg(long)]
+    pub root_sift: bool,
+}
+
+impl FeatureArgs {
+    pub fn extractor(&self) -> Result<Extractor> {
+        let max_keypoints = self.max_keypoints as usize;
+        match self.features {
+            FeatureKind::Sift => Ok(Extractor::Sift(SiftOptions {
+                max_keypoints,
+                resize: self.resize,
+                root_sift: self.root_sift,
+                ..SiftOptions::default()
+            })),
+            FeatureKind::Disk => {
+                if self.root_sift {
+                    bail!("--root-sift is an option of SIFT, not DISK");
+                }
+                let net = Disk::pretrained()?;
+                Ok(Extractor::Disk(
+                    std::sync::Arc::new(net),
+                    DiskOptions {
+                        max_keypoints,
+                        resize: match self.resize {
+                            Some(0) => None,
+                            Some(r) => Some(r),
+                            None => DiskOptions::default().resize,
+                        },
+                        ..DiskOptions::default()
+                    },
+                ))
+            }
+        }
+    }
+}
+
+/// `I/N`, this job's share: items whose index is I modulo N.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard(pub usize, pub usize);
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let (i, n): (usize, usize) = s
+            .split_once('/')
+            .and_then(|(i, n)| Some((i.parse().ok()?, n.parse().ok()?)))
+            .ok_or_else(|| format!("`{s}` is not I/N"))?;
+        if n == 0 || i >= n {
+            return Err(format!("{i}/{n}: need 0 <= I < N"));
+        }
+        Ok(Shard(i, n))
+    }
+}
+
+impl std::fmt::Display for Shard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.0, self.1)
+    }
+}
+
+/// `WxH` in pixels, each side in 16..=4096.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Size(pub u32, pub u32);
+
+impl std::str::FromStr for Size {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let (w, h): (u32, u32) = s
+            .split_once('x')
+            .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+            .ok_or_else(|| format!("`{s}` is not WxH"))?;
+        if !(16..=4096).contains(&w) || !(16..=4096).contains(&h) {
+            return Err(format!("{w}x{h}: each side must be in 16..=4096 pixels"));
+        }
+        Ok(Size(w, h))
+    }
+}
+
+impl std::fmt::Display for Size {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}x{}", self.0, self.1)
+    }
+}
+
+/// A progress bar counting `unit` (e.g. "pairs"), with elapsed and remaining time.
+pub fn progress_bar(len: u64, unit: &str) -> indicatif::ProgressBar {
+    let template = format!("{{bar:40}} {{pos}}/{{len}} {unit}, {{elapsed}} elapsed, {{eta}} left");
+    let style = indicatif::ProgressStyle::with_template(&template)
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    indicatif::ProgressBar::new(len).with_style(style)
+}
+
+/// A progress callback `(done, total)` that drives `bar`.
+pub fn follow(bar: &indicatif::ProgressBar) -> impl FnMut(usize, usize) + '_ {
+    |done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    }
+}

@@ -1,0 +1,210 @@
+//! `clustergnn dev ...`: the developers' commands (benchmark children for scripts, fitting
+//! centers), kept out of the user's `--help`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::{Result, bail};
+use clustergnn::HeadKind;
+use clustergnn::bench::{self, BenchCase};
+use clustergnn::features::disk::{Disk, DiskOptions};
+use clustergnn::features::sift::{self, SiftOptions};
+use clustergnn::model::AttentionKind;
+use clustergnn::model::lightglue::{CenterSource, ClusterOptions, LightGlue};
+use clustergnn::train::centers;
+use clustergnn::weights::{PretrainedKind, pretrained_path};
+
+use crate::common::{MatcherArgs, follow, progress_bar};
+
+#[derive(clap::Subcommand)]
+pub enum DevCmd {
+    /// Time LightGlue on two feature files' strongest keypoints and print JSON (used by
+    /// scripts/bench_lightglue_torch.py).
+    BenchLightglue {
+        #[arg(long)]
+        features0: PathBuf,
+        #[arg(long)]
+        features1: PathBuf,
+        #[arg(long)]
+        keypoints: usize,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        #[command(flatten)]
+        m: MatcherArgs,
+    },
+    /// Fit cluster centers for cluster-accelerated LightGlue on training photos (one synthetic
+    /// pair each, DISK features) and write the weights with them (`--clusters fitted`).
+    FitCenters {
+        /// Folder of training photos.
+        #[arg(long)]
+        images: PathBuf,
+        /// Number of photos used.
+        #[arg(long, default_value_t = 16)]
+        photos: usize,
+        /// First layer with cluster attention.
+        #[arg(long, default_value_t = 3)]
+        cluster_from: usize,
+        #[arg(long, default_value_t = 20)]
+        kmeans_iterations: usize,
+        /// Keep every this many vectors of each attention call (bounds memory).
+        #[arg(long, default_value_t = 4)]
+        stride: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output weights (default: replace the models folder's lightglue-disk.safetensors).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Time one self-attention layer with its MLP and print JSON (used by
+    /// scripts/attention_sdpa.py).
+    BenchLayer {
+        #[arg(long)]
+        tokens: usize,
+        #[arg(long, default_value = "fused")]
+        attention: AttentionKind,
+        #[arg(long)]
+        backward: bool,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
+    /// Time one SIFT extraction of an image (decoding excluded) and print JSON (used by
+    /// scripts/sift_opencv.py).
+    SiftTime {
+        image: PathBuf,
+        #[arg(long, default_value_t = 2048)]
+        max_keypoints: usize,
+    },
+    /// Measure one case in this process and print its JSON row (used by `bench`).
+    BenchOne {
+        #[arg(long)]
+        preset: String,
+        #[arg(long)]
+        keypoints: usize,
+        #[arg(long)]
+        head: Option<HeadKind>,
+        #[arg(long)]
+        query_chunks: Option<usize>,
+        #[arg(long)]
+        attention: Option<AttentionKind>,
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        #[arg(long, default_value_t = 60.0)]
+        max_seconds: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        random_centers: bool,
+    },
+}
+
+impl DevCmd {
+    pub fn run(self) -> Result<()> {
+        match self {
+            DevCmd::BenchLightglue {
+                features0,
+                features1,
+                keypoints,
+                repeats,
+                m,
+            } => {
+                let (name, matcher) = m.build(clustergnn::FeatureKind::Disk)?;
+                let Some(net) = matcher.as_any().downcast_ref::<LightGlue>() else {
+                    bail!(
+                        "bench-lightglue needs a LightGlue matcher (lightglue-disk, clustergnn-disk)"
+                    );
+                };
+                let (f0, _) = clustergnn::features::load_features(&features0)?;
+                let (f1, _) = clustergnn::features::load_features(&features1)?;
+                let (ms, mb, matches, layers) =
+                    bench::time_lightglue(net, &f0, &f1, keypoints, repeats)?;
+                println!(
+                    "{}",
+                    serde_json::json!({"keypoints": keypoints, "median_ms": ms, "peak_mb": mb,
+                        "matches": matches, "layers": layers, "matcher": m.label(&name)})
+                );
+            }
+            DevCmd::FitCenters {
+                images,
+                photos,
+                cluster_from,
+                kmeans_iterations,
+                stride,
+                seed,
+                out,
+            } => {
+                let lg_path = pretrained_path(PretrainedKind::LightGlueDisk)?;
+                let net = LightGlue::from_file(&lg_path)?;
+                let disk = Disk::pretrained()?;
+                let fit = centers::CenterFit {
+                    photos,
+                    stride,
+                    kmeans_iterations,
+                    seed,
+                    options: ClusterOptions::paper(
+                        cluster_from,
+                        net.config.layers,
+                        CenterSource::Fitted,
+                    ),
+                    disk: DiskOptions::default(),
+                };
+                let bar = progress_bar(photos as u64, "photos");
+                let c = centers::fit_lightglue_centers(&images, &net, &disk, &fit, follow(&bar))?;
+                bar.finish_and_clear();
+                let out = out.unwrap_or(lg_path.clone());
+                centers::save_with_centers(&lg_path, &c, &out)?;
+                println!("{} center sets -> {}", c.len(), out.display());
+            }
+            DevCmd::BenchLayer {
+                tokens,
+                attention,
+                backward,
+                repeats,
+            } => {
+                let (ms, mb) = bench::time_layer(tokens, attention, backward, repeats, 0)?;
+                println!(
+                    "{}",
+                    serde_json::json!({"tokens": tokens, "median_ms": ms, "peak_mb": mb})
+                );
+            }
+            DevCmd::SiftTime {
+                image,
+                max_keypoints,
+            } => {
+                let img = clustergnn::features::load_gray(&image)?;
+                let opts = SiftOptions {
+                    max_keypoints,
+                    ..SiftOptions::default()
+                };
+                let t = Instant::now();
+                let f = sift::extract(&img, &opts)?;
+                let ms = t.elapsed().as_secs_f64() * 1e3;
+                println!("{}", serde_json::json!({"ms": ms, "keypoints": f.len()}));
+            }
+            DevCmd::BenchOne {
+                preset,
+                keypoints,
+                head,
+                query_chunks,
+                attention,
+                repeats,
+                max_seconds,
+                seed,
+                random_centers,
+            } => {
+                let row = bench::run_case(&BenchCase {
+                    preset,
+                    keypoints,
+                    head,
+                    query_chunks,
+                    attention,
+                    repeats,
+                    max_seconds,
+                    seed,
+                    fit_centers: !random_centers,
+                })?;
+                println!("{}", serde_json::to_string(&row)?);
+            }
+        }
+        Ok(())
+    }
+}

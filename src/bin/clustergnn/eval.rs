@@ -1,0 +1,71 @@
+//! `eval` (a matcher on a pairs file, resumable) and `score` (results of another tool).
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clustergnn::eval::{self, EvalOptions};
+
+use crate::common::{FeatureArgs, MatcherArgs, follow, progress_bar};
+
+/// Evaluate a matcher on a homography or pose pairs file (resumable).
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// The pairs file (homography or SuperGlue pose format).
+    #[arg(long)]
+    dataset: PathBuf,
+    #[command(flatten)]
+    m: MatcherArgs,
+    #[command(flatten)]
+    f: FeatureArgs,
+    /// Results folder: <i>.json per pair, summary.json, summary.md.
+    #[arg(long)]
+    out: PathBuf,
+    /// Recompute pairs that already have a result file.
+    #[arg(long)]
+    force: bool,
+}
+
+impl EvalArgs {
+    pub fn run(self) -> Result<()> {
+        let (name, matcher) = self.m.build(self.f.features)?;
+        let opts = EvalOptions {
+            pairs_file: self.dataset,
+            out: self.out,
+            features: self.f.extractor()?,
+            matcher_name: self.m.label(&name),
+            force: self.force,
+        };
+        let bar = progress_bar(0, "pairs");
+        let summary = eval::run(&opts, matcher.as_ref(), follow(&bar))?;
+        bar.finish_and_clear();
+        print!("{}", summary.markdown());
+        Ok(())
+    }
+}
+
+/// Score pair results written by another tool (`<i>.json` with keypoints and matches per
+/// pair, as `eval` writes them; e.g. scripts/eval_lightglue_torch.py) with eval's metrics.
+#[derive(clap::Args)]
+pub struct ScoreArgs {
+    /// The pairs file (homography or SuperGlue pose format).
+    #[arg(long)]
+    dataset: PathBuf,
+    /// Folder of `<i>.json` results; summary.json and summary.md are written there.
+    #[arg(long)]
+    results: PathBuf,
+    /// Name of the method in the summary.
+    #[arg(long, default_value = "external")]
+    label: String,
+    /// Seed of the RANSACs (eval uses 0); other seeds show how much a result owes to
+    /// RANSAC's luck.
+    #[arg(long, default_value_t = eval::RANSAC_SEED)]
+    ransac_seed: u64,
+}
+
+impl ScoreArgs {
+    pub fn run(self) -> Result<()> {
+        let s = eval::score(&self.dataset, &self.results, &self.label, self.ransac_seed)?;
+        print!("{}", s.markdown());
+        Ok(())
+    }
+}

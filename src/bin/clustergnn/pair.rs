@@ -1,0 +1,79 @@
+//! `match` (two images) and `extract` (one image's features).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Result;
+use clustergnn::eval::PairResult;
+
+use crate::common::{FeatureArgs, MatcherArgs};
+
+/// Match two images: features, then the matcher; prints a one-line summary.
+#[derive(clap::Args)]
+pub struct MatchArgs {
+    image0: PathBuf,
+    image1: PathBuf,
+    #[command(flatten)]
+    m: MatcherArgs,
+    #[command(flatten)]
+    f: FeatureArgs,
+    /// Write keypoints, matches and scores (original pixels) as JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Draw both images with the matches, coloured by confidence, into this PNG.
+    #[arg(long)]
+    viz: Option<PathBuf>,
+}
+
+impl MatchArgs {
+    pub fn run(self) -> Result<()> {
+        let (name, matcher) = self.m.build(self.f.features)?;
+        let extractor = self.f.extractor()?;
+        let t = Instant::now();
+        let f0 = extractor.extract_file(&self.image0)?;
+        let f1 = extractor.extract_file(&self.image1)?;
+        let t_features = t.elapsed();
+        let t = Instant::now();
+        let matches = matcher.match_features(&f0, &f1)?;
+        let t_match = t.elapsed();
+        println!(
+            "{} keypoints / {} keypoints, {} matches ({name}); features {:.2} s, matching {:.3} s",
+            f0.len(),
+            f1.len(),
+            matches.len(),
+            t_features.as_secs_f64(),
+            t_match.as_secs_f64()
+        );
+        if let Some(p) = &self.out {
+            let r = PairResult::new(&f0, &f1, &matches);
+            clustergnn::io::write_atomic(p, &serde_json::to_vec(&r)?)?;
+        }
+        if let Some(p) = &self.viz {
+            let img0 = clustergnn::features::load_gray(&self.image0)?;
+            let img1 = clustergnn::features::load_gray(&self.image1)?;
+            clustergnn::viz::draw_matches(&img0, &img1, &f0, &f1, &matches, p)?;
+        }
+        Ok(())
+    }
+}
+
+/// Extract features of one image into a feature file (safetensors: keypoints, scores,
+/// descriptors, image_size).
+#[derive(clap::Args)]
+pub struct ExtractArgs {
+    image: PathBuf,
+    #[command(flatten)]
+    f: FeatureArgs,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl ExtractArgs {
+    pub fn run(self) -> Result<()> {
+        let e = self.f.extractor()?;
+        let feats = e.extract_file(&self.image)?;
+        clustergnn::features::save_features(&self.out, &feats, &e.metadata())?;
+        println!("{} keypoints -> {}", feats.len(), self.out.display());
+        Ok(())
+    }
+}

@@ -1,0 +1,75 @@
+//! LightGlue (Lindenberger et al., ICCV 2023) as a matcher: the pretrained DISK network and the
+//! shipped cluster-attention student `clustergnn-disk`. The network itself is
+//! [`crate::model::lightglue`]; this file applies the user's options to it.
+
+use std::path::Path;
+
+use super::{Entry, Matcher, MatcherOptions};
+use crate::error::Result;
+use crate::model::lightglue::{ClusterOptions, LightGlue};
+use crate::types::{FeatureKind, Features, Matches};
+use crate::weights::{self, PretrainedKind};
+
+/// The name of the pretrained LightGlue matcher for DISK features.
+pub const LIGHTGLUE_DISK: &str = "lightglue-disk";
+
+/// The name of the shipped cluster-attention LightGlue for DISK features
+/// (`models/clustergnn-disk.safetensors`, see models/MODEL.md).
+pub const CLUSTERGNN_DISK: &str = "clustergnn-disk";
+
+/// The options LightGlue takes.
+const TAKES: &[&str] = &["threshold", "dense", "clusters"];
+
+/// Pretrained dense LightGlue-DISK (`scripts/fetch-weights.sh` gets it).
+pub const PRETRAINED_DISK: Entry = Entry {
+    name: LIGHTGLUE_DISK,
+    about: "pretrained LightGlue for DISK (scripts/fetch-weights.sh gets it)",
+    features: Some(FeatureKind::Disk),
+    load: |o| {
+        o.refuse(LIGHTGLUE_DISK, TAKES)?;
+        let p = weights::pretrained_path(PretrainedKind::LightGlueDisk)?;
+        Ok(Box::new(load_file(&p, o)?))
+    },
+};
+
+/// The shipped LightGlue-DISK with trained cluster attention.
+pub const SHIPPED_DISK: Entry = Entry {
+    name: CLUSTERGNN_DISK,
+    about: "the shipped cluster-attention LightGlue for DISK (models/MODEL.md)",
+    features: Some(FeatureKind::Disk),
+    load: |o| {
+        o.refuse(CLUSTERGNN_DISK, TAKES)?;
+        let p = weights::shipped_path("clustergnn-disk.safetensors")?;
+        Ok(Box::new(load_file(&p, o)?))
+    },
+};
+
+/// LightGlue weights from a file, with the options applied.
+pub fn load_file(path: &Path, o: &MatcherOptions) -> Result<LightGlue> {
+    let net = LightGlue::from_file(path)?;
+    let mut c = net.config.clone();
+    if let Some(t) = o.threshold {
+        c.filter_threshold = t;
+    }
+    if o.dense {
+        c = c.dense();
+    }
+    if let Some(r) = &o.clusters {
+        // The stage layout needs the network's depth.
+        let mut clusters = ClusterOptions::stages(r.from_layer, c.layers, &r.counts, r.centers);
+        clusters.key_clusters = r.key_clusters;
+        clusters.blocks = r.blocks;
+        c.cluster = Some(clusters);
+    }
+    net.with_options(c)
+}
+
+impl Matcher for LightGlue {
+    fn match_features(&self, f0: &Features, f1: &Features) -> Result<Matches> {
+        LightGlue::match_features(self, f0, f1)
+    }
+
+    fn as_any(&self) -> &dyn std::any::Any {
+        self
+    }
+}

@@ -1,0 +1,287 @@
+//! Every matcher in one place: the [`Matcher`] trait, the options a user can give, and the
+//! registry by name that the evaluation, the collection tools and the command line share.
+//!
+//! A new matcher is one file here (its type, `impl Matcher`, and an [`Entry`]) plus one line in
+//! [`REGISTRY`].
+
+pub mod clustergnn;
+pub mod lightglue;
+pub mod nn;
+
+use std::path::Path;
+
+pub use clustergnn::{BUILTIN_MODEL, ClusterGnn};
+pub use lightglue::{CLUSTERGNN_DISK, LIGHTGLUE_DISK};
+pub use nn::Nn;
+
+use crate::error::{Error, Result};
+use crate::model::lightglue::{CenterSource, ClusterBlocks};
+use crate::types::{FeatureKind, Features, Matches};
+
+/// What matches the features of a pair of images.
+pub trait Matcher: Send + Sync {
+    /// Matches two images' features (mutual: each keypoint at most once).
+    fn match_features(&self, f0: &Features, f1: &Features) -> Result<Matches>;
+
+    /// The concrete matcher, for tools that need one kind (e.g. LightGlue's benchmark).
+    fn as_any(&self) -> &dyn std::any::Any;
+}
+
+/// A matcher known by name.
+pub struct Entry {
+    /// The name users give (`--matcher NAME`).
+    pub name: &'static str,
+    /// One line for help texts.
+    pub about: &'static str,
+    /// The features it was trained on (`None`: any descriptors). The first entry of a kind is
+    /// that kind's default matcher.
+    pub features: Option<FeatureKind>,
+    /// Builds it with the user's options (refusing the options it does not take).
+    pub load: fn(&MatcherOptions) -> Result<Box<dyn Matcher>>,
+}
+
+/// The named matchers, defaults first.
+pub static REGISTRY: &[Entry] = &[
+    clustergnn::SHIPPED,
+    lightglue::SHIPPED_DISK,
+    lightglue::PRETRAINED_DISK,
+    nn::ENTRY,
+];
+
+/// Cluster-restricted attention requested for a LightGlue network, whose depth places the
+/// stages.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClusterRequest {
+    pub centers: CenterSource,
+    /// First layer with cluster attention.
+    pub from_layer: usize,
+    /// Cluster counts of the stages, spread over the cluster layers.
+    pub counts: Vec<usize>,
+    /// Each key joins its this many best clusters.
+    pub key_clusters: usize,
+    pub blocks: ClusterBlocks,
+}
+
+impl Default for ClusterRequest {
+    /// The paper's stages 16, 32, 64, 128 from layer 3, centers stored with the weights.
+    fn default() -> Self {
+        Self {
+            centers: CenterSource::Fitted,
+            from_layer: 3,
+            counts: vec![16, 32, 64, 128],
+            key_clusters: 1,
+            blocks: ClusterBlocks::Both,
+        }
+    }
+}
+
+/// The options a user can give a matcher; each matcher refuses those it does not take.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MatcherOptions {
+    /// Lowe's ratio test (`nn`), in (0, 1].
+    pub ratio: Option<f32>,
+    /// Minimum match confidence of a learned matcher, in [0, 1).
+    pub threshold: Option<f32>,
+    /// LightGlue: every layer on every keypoint (no early stop, no pruning).
+    pub dense: bool,
+    /// LightGlue: cluster-restricted attention.
+    pub clusters: Option<ClusterRequest>,
+}
+
+impl MatcherOptions {
+    /// The names of the options that are set.
+    fn given(&self) -> Vec<&'static str> {
+        let mut v = Vec::new();
+        if self.ratio.is_some() {
+            v.push("ratio");
+        }
+        if self.threshold.is_some() {
+            v.push("threshold");
+        }
+        if self.dense {
+            v.push("dense");
+        }
+        if self.clusters.is_some() {
+            v.push("clusters");
+        }
+        v
+    }
+
+    /// Checks the values, and that `matcher` takes every option given (`takes`).
+    pub fn refuse(&self, matcher: &str, takes: &[&str]) -> Result<()> {
+        if let Some(o) = self.given().into_iter().find(|o| !takes.contains(o)) {
+            let takes = if takes.is_empty() {
+                "no options".to_string()
+            } else {
+                takes
+                    .iter()
+                    .map(|t| format!("--{t}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            return Err(Error::InvalidInput(format!(
+                "--{o} is not an option of `{matcher}` (it takes {takes})"
+            )));
+        }
+        if let Some(r) = self.ratio
+            && !(r > 0.0 && r <= 1.0)
+        {
+            return Err(Error::InvalidInput(format!(
+                "--ratio {r}: the ratio test needs a ratio in (0, 1]"
+            )));
+        }
+        if let Some(t) = self.threshold
+            && !(0.0..1.0).contains(&t)
+        {
+            return Err(Error::InvalidInput(format!(
+                "--threshold {t}: a match confidence threshold is in [0, 1)"
+            )));
+        }
+        if let Some(c) = &self.clusters {
+            if c.counts.is_empty() || c.counts.contains(&0) {
+                return Err(Error::InvalidInput(
+                    "cluster counts must be positive, at least one".into(),
+                ));
+            }
+            if !(1..=8).contains(&c.key_clusters) {
+                return Err(Error::InvalidInput(format!(
+                    "keys join 1 to 8 clusters, not {}",
+                    c.key_clusters
+                )));
+            }
+            if let CenterSource::Kmeans { iterations } = c.centers
+                && !(1..=1000).contains(&iterations)
+            {
+                return Err(Error::InvalidInput(format!(
+                    "k-means iterations must be in 1..=1000, not {iterations}"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The registry's entry called `name`.
+pub fn entry(name: &str) -> Option<&'static Entry> {
+    REGISTRY.iter().find(|e| e.name == name)
+}
+
+/// The default matcher of `features`.
+pub fn default_for(features: FeatureKind) -> &'static Entry {
+    REGISTRY
+        .iter()
+        .find(|e| e.features == Some(features))
+        .or_else(|| REGISTRY.iter().find(|e| e.features.is_none()))
+        .expect("the registry has a matcher for any features")
+}
+
+/// Loads a named matcher, or a weights file (ClusterGNN's, or LightGlue's: their metadata says
+/// which).
+pub fn load(name: &str, options: &MatcherOptions) -> Result<Box<dyn Matcher>> {
+    if let Some(e) = entry(name) {
+        return (e.load)(options);
+    }
+    let p = Path::new(name);
+    if p.exists() {
+        let (_, meta) = crate::weights::read_safetensors_metadata(p)?;
+        let is_lightglue = crate::weights::pretrained_info(&meta, p)
+            .is_ok_and(|(network, _)| network == "lightglue");
+        if is_lightglue {
+            options.refuse(name, &["threshold", "dense", "clusters"])?;
+            return Ok(Box::new(lightglue::load_file(p, options)?));
+        }
+        options.refuse(name, &["threshold"])?;
+        let mut m = ClusterGnn::from_file(p)?;
+        if let Some(t) = options.threshold {
+            m.set_threshold(t);
+        }
+        return Ok(Box::new(m));
+    }
+    Err(Error::InvalidInput(format!(
+        "unknown matcher `{name}`: give {}, or the path of a weights file",
+        REGISTRY
+            .iter()
+            .map(|e| format!("`{}`", e.name))
+            .collect::<Vec<_>>()
+            .join(", ")
+    )))
+}
+
+/// The matcher for `features`: `name` if given (refused if it was trained on other features),
+/// else the features' default.
+pub fn load_for(
+    name: Option<&str>,
+    features: FeatureKind,
+    options: &MatcherOptions,
+) -> Result<(String, Box<dyn Matcher>)> {
+    let name = name.unwrap_or(default_for(features).name);
+    if let Some(e) = entry(name)
+        && let Some(want) = e.features
+        && want != features
+    {
+        return Err(Error::InvalidInput(format!(
+            "`{name}` was trained on {want} features; add --features {want}"
+        )));
+    }
+    Ok((name.to_string(), load(name, options)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn registry_names_are_unique_and_every_kind_has_a_default() {
+        for (i, e) in REGISTRY.iter().enumerate() {
+            assert!(
+                REGISTRY[i + 1..].iter().all(|o| o.name != e.name),
+                "{}",
+                e.name
+            );
+        }
+        assert_eq!(default_for(FeatureKind::Sift).name, BUILTIN_MODEL);
+        assert_eq!(default_for(FeatureKind::Disk).name, CLUSTERGNN_DISK);
+    }
+
+    #[test]
+    fn options_a_matcher_does_not_take_are_refused() {
+        let o = MatcherOptions {
+            threshold: Some(0.2),
+            ..Default::default()
+        };
+        let e = load("nn", &o).err().unwrap().to_string();
+        assert!(e.contains("--threshold is not an option of `nn`"), "{e}");
+        let o = MatcherOptions {
+            ratio: Some(f32::NAN),
+            ..Default::default()
+        };
+        assert!(load("nn", &o).err().unwrap().to_string().contains("(0, 1]"));
+        let o = MatcherOptions {
+            threshold: Some(2.0),
+            ..Default::default()
+        };
+        assert!(load(BUILTIN_MODEL, &o).is_err());
+        let e = load_for(Some(BUILTIN_MODEL), FeatureKind::Disk, &Default::default())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("--features sift"), "{e}");
+        let e = load("no-such-matcher", &Default::default())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("`nn`") && e.contains("weights file"), "{e}");
+    }
+
+    #[test]
+    fn the_builtin_model_loads_by_name_with_its_threshold() {
+        let o = MatcherOptions {
+            threshold: Some(0.5),
+            ..Default::default()
+        };
+        let (name, m) = load_for(None, FeatureKind::Sift, &o).unwrap();
+        assert_eq!(name, BUILTIN_MODEL);
+        let m = m.as_any().downcast_ref::<ClusterGnn>().unwrap();
+        assert_eq!(m.threshold(), 0.5);
+    }
+}

@@ -1,0 +1,221 @@
+//! The plain values every layer shares: one image's [`Features`], a pair's [`Matches`], and the
+//! [`FeatureKind`] a matcher was trained on. Nothing here depends on another module but the
+//! error type.
+
+use crate::error::{Error, Result};
+
+/// The feature extractors a matcher can be trained on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
+pub enum FeatureKind {
+    /// SIFT (OpenCV-style, 128-d).
+    Sift,
+    /// DISK (pretrained depth model, 128-d).
+    Disk,
+}
+
+impl FeatureKind {
+    /// The name on the command line and in files: `sift`, `disk`.
+    pub fn name(self) -> &'static str {
+        match self {
+            FeatureKind::Sift => "sift",
+            FeatureKind::Disk => "disk",
+        }
+    }
+}
+
+impl std::fmt::Display for FeatureKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for FeatureKind {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "sift" => Ok(FeatureKind::Sift),
+            "disk" => Ok(FeatureKind::Disk),
+            other => Err(Error::InvalidInput(format!(
+                "unknown features `{other}` (available: sift, disk)"
+            ))),
+        }
+    }
+}
+
+/// Keypoints, scores and descriptors of one image.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Features {
+    /// (x, y) in pixels of the original image: x right, y down, (0, 0) the center of the
+    /// top-left pixel.
+    pub keypoints: Vec<[f32; 2]>,
+    /// Detector response of each keypoint.
+    pub scores: Vec<f32>,
+    /// Row-major `keypoints.len() x descriptor_dim` descriptors.
+    pub descriptors: Vec<f32>,
+    pub descriptor_dim: usize,
+    /// (width, height) of the image in pixels.
+    pub image_size: (u32, u32),
+}
+
+impl Features {
+    pub fn len(&self) -> usize {
+        self.keypoints.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keypoints.is_empty()
+    }
+
+    /// The `n` keypoints of highest score (ties by index), in their original order; all of
+    /// them when there are at most `n`.
+    pub fn strongest(&self, n: usize) -> Features {
+        if self.len() <= n {
+            return self.clone();
+        }
+        let mut order: Vec<usize> = (0..self.len()).collect();
+        order.sort_by(|&a, &b| self.scores[b].total_cmp(&self.scores[a]).then(a.cmp(&b)));
+        let mut keep = order[..n].to_vec();
+        keep.sort_unstable();
+        Features {
+            keypoints: keep.iter().map(|&i| self.keypoints[i]).collect(),
+            scores: keep.iter().map(|&i| self.scores[i]).collect(),
+            descriptors: keep
+                .iter()
+                .flat_map(|&i| self.descriptor(i).iter().copied())
+                .collect(),
+            descriptor_dim: self.descriptor_dim,
+            image_size: self.image_size,
+        }
+    }
+
+    /// Descriptor of keypoint `i`.
+    pub fn descriptor(&self, i: usize) -> &[f32] {
+        &self.descriptors[i * self.descriptor_dim..(i + 1) * self.descriptor_dim]
+    }
+
+    /// Checks sizes and values; `what` names the features in the message.
+    pub fn validate(&self, what: &str) -> Result<()> {
+        let bad = |m: String| Err(Error::InvalidInput(format!("{what}: {m}")));
+        let n = self.keypoints.len();
+        if self.scores.len() != n {
+            return bad(format!("{n} keypoints but {} scores", self.scores.len()));
+        }
+        if self.descriptor_dim == 0 || self.descriptors.len() != n * self.descriptor_dim {
+            return bad(format!(
+                "{} descriptor values do not make {n} descriptors of size {}",
+                self.descriptors.len(),
+                self.descriptor_dim
+            ));
+        }
+        if self.image_size.0 == 0 || self.image_size.1 == 0 {
+            return bad(format!("image size {:?} is empty", self.image_size));
+        }
+        if let Some(i) = self
+            .keypoints
+            .iter()
+            .position(|k| !k[0].is_finite() || !k[1].is_finite())
+        {
+            return bad(format!("keypoint {i} is not finite"));
+        }
+        if let Some(i) = self.scores.iter().position(|s| !s.is_finite()) {
+            return bad(format!("score {i} is not finite"));
+        }
+        if let Some(v) = self.descriptors.iter().position(|d| !d.is_finite()) {
+            return bad(format!(
+                "descriptor {} has a non-finite value (NaN or infinity)",
+                v / self.descriptor_dim
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// A pair's matches, from both images' sides (always mutual: `matches0[i] == Some(j)` exactly
+/// when `matches1[j] == Some(i)`; [`Matches::insert`] keeps it so).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Matches {
+    /// For each keypoint of image 0, its match in image 1.
+    pub matches0: Vec<Option<usize>>,
+    /// Confidence of each image-0 keypoint's match (0 where unmatched).
+    pub scores0: Vec<f32>,
+    /// For each keypoint of image 1, its match in image 0.
+    pub matches1: Vec<Option<usize>>,
+    /// Confidence of each image-1 keypoint's match (0 where unmatched).
+    pub scores1: Vec<f32>,
+}
+
+impl Matches {
+    /// No matches between `n` and `m` keypoints.
+    pub fn empty(n: usize, m: usize) -> Self {
+        Self {
+            matches0: vec![None; n],
+            scores0: vec![0.0; n],
+            matches1: vec![None; m],
+            scores1: vec![0.0; m],
+        }
+    }
+
+    /// Records the mutual match `i <-> j` with `confidence` on both sides. Callers match each
+    /// `i` and each `j` at most once (a mutual check or a one-to-one assignment).
+    pub fn insert(&mut self, i: usize, j: usize, confidence: f32) {
+        debug_assert!(self.matches0[i].is_none() && self.matches1[j].is_none());
+        self.matches0[i] = Some(j);
+        self.scores0[i] = confidence;
+        self.matches1[j] = Some(i);
+        self.scores1[j] = confidence;
+    }
+
+    /// The matches as (index in image 0, index in image 1, confidence).
+    pub fn pairs(&self) -> Vec<(usize, usize, f32)> {
+        self.matches0
+            .iter()
+            .enumerate()
+            .filter_map(|(i, m)| m.map(|j| (i, j, self.scores0[i])))
+            .collect()
+    }
+
+    /// Number of matches.
+    pub fn len(&self) -> usize {
+        self.matches0.iter().filter(|m| m.is_some()).count()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Features, Matches};
+
+    #[test]
+    fn strongest_keeps_the_top_scores_in_order() {
+        let f = Features {
+            keypoints: vec![[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [3.0, 3.0]],
+            scores: vec![0.5, 0.9, 0.1, 0.9],
+            descriptors: vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0],
+            descriptor_dim: 2,
+            image_size: (10, 10),
+        };
+        let s = f.strongest(2);
+        assert_eq!(s.keypoints, vec![[1.0, 1.0], [3.0, 3.0]]);
+        assert_eq!(s.descriptors, vec![2.0, 3.0, 6.0, 7.0]);
+        assert_eq!(s.scores, vec![0.9, 0.9]);
+        let s = f.strongest(3);
+        assert_eq!(s.keypoints, vec![[0.0, 0.0], [1.0, 1.0], [3.0, 3.0]]);
+        assert_eq!(f.strongest(10), f);
+    }
+
+    #[test]
+    fn insert_keeps_both_sides_mutual() {
+        let mut m = Matches::empty(3, 2);
+        m.insert(2, 0, 0.7);
+        m.insert(0, 1, 0.4);
+        assert_eq!(m.matches0, vec![Some(1), None, Some(0)]);
+        assert_eq!(m.matches1, vec![Some(2), Some(0)]);
+        assert_eq!(m.scores1, vec![0.7, 0.4]);
+        assert_eq!(m.pairs(), vec![(0, 1, 0.4), (2, 0, 0.7)]);
+        assert_eq!(m.len(), 2);
+    }
+}
