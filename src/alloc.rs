@@ -40,13 +40,17 @@ pub const CANDLE_SPIN_LIMIT: u32 = 100;
 /// the next matrix product or attention call: perf on one attention layer (2048 tokens, 2
 /// threads) put 6 % of the samples in that spin loop, and the layer's forward ran 8-10 % faster
 /// with the limit (medians of six alternating runs at 1024 and 2048 tokens). Nothing changes
-/// with one thread (the pool then has no workers). Call it first thing in `main`, before any
-/// thread starts: it sets an environment variable that candle reads once.
-pub fn quiet_idle_workers() {
+/// with one thread (the pool then has no workers). It sets an environment variable that candle
+/// reads once.
+///
+/// # Safety
+/// Call it first thing in `main`, before any other thread exists: setting an environment
+/// variable while another thread reads or writes the environment is undefined behaviour (the
+/// contract of [`std::env::set_var`]).
+pub unsafe fn quiet_idle_workers() {
     const VAR: &str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
     if std::env::var_os(VAR).is_none() {
-        // SAFETY: called at start-up, before other threads exist, so nothing reads or writes
-        // the environment concurrently.
+        // SAFETY: the caller guarantees that no other thread exists yet.
         unsafe { std::env::set_var(VAR, CANDLE_SPIN_LIMIT.to_string()) };
     }
 }

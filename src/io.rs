@@ -5,6 +5,19 @@ use std::path::Path;
 
 use crate::error::{Error, Result};
 
+/// The FNV-1a hash's initial state.
+pub(crate) const FNV_OFFSET: u64 = 0xcbf29ce484222325;
+
+/// FNV-1a of `bytes` from the state `h` ([`FNV_OFFSET`], or a seeded one): a hash that is
+/// stable across platforms and Rust versions (unlike `DefaultHasher`), for seeds and file keys.
+pub(crate) fn fnv1a(mut h: u64, bytes: impl IntoIterator<Item = u8>) -> u64 {
+    for b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    h
+}
+
 /// Writes `bytes` to `path` atomically: a temporary file in the same folder is written, synced
 /// and renamed over `path`, so a reader never sees a half-written file and an interrupted write
 /// leaves the old file intact.

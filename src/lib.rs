@@ -31,6 +31,7 @@ pub mod eval;
 pub mod features;
 pub mod geometry;
 pub mod io;
+pub(crate) mod kernels;
 pub mod matchers;
 pub mod model;
 #[cfg(feature = "plot")]

@@ -16,7 +16,10 @@ use crate::error::{Error, Result};
 /// checkpoint keeps its weights under `extractor`).
 pub fn read_pth(path: &Path, key: Option<&str>) -> Result<Vec<(String, Tensor)>> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let bad = |m: String| Error::InvalidInput(format!("weights {}: {m}", path.display()));
+    let bad = |msg: String| Error::Weights {
+        path: path.to_path_buf(),
+        msg,
+    };
     let tensors = if bytes.starts_with(b"PK") {
         candle_core::pickle::read_all_with_key(path, key).map_err(|e| bad(e.to_string()))?
     } else {
@@ -158,7 +161,10 @@ pub fn save_safetensors(
         .map(|(n, t)| Ok((n.clone(), t.to_dtype(dtype)?.contiguous()?)))
         .collect::<Result<Vec<_>>>()?;
     let bytes = safetensors::serialize(conv.iter().map(|(n, t)| (n.as_str(), t)), Some(metadata))
-        .map_err(|e| Error::InvalidInput(format!("cannot serialize weights: {e}")))?;
+        .map_err(|e| Error::Weights {
+        path: path.to_path_buf(),
+        msg: format!("cannot serialize the tensors ({e})"),
+    })?;
     crate::io::write_atomic(path, &bytes)
 }
 
@@ -169,19 +175,60 @@ pub fn read_safetensors(
     what: &str,
 ) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let bad = |m: String| Error::InvalidInput(format!("{what} {}: {m}", path.display()));
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)
+    read_safetensors_bytes(&bytes, path, what)
+}
+
+/// As [`read_safetensors`], from bytes in memory (`label` names them in errors).
+pub fn read_safetensors_bytes(
+    bytes: &[u8],
+    label: &Path,
+    what: &str,
+) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+    let bad = |msg: String| match what {
+        "weights" => Error::Weights {
+            path: label.to_path_buf(),
+            msg,
+        },
+        _ => Error::InvalidInput(format!("{what} {}: {msg}", label.display())),
+    };
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
         .map_err(|e| bad(format!("not a safetensors file ({e})")))?;
     let metadata = meta.metadata().clone().unwrap_or_default();
-    let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
+    let map = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
         .map_err(|e| bad(e.to_string()))?;
     Ok((map, metadata))
+}
+
+/// The tensors of `map` in f32, refusing any NaN or infinite value (a corrupted or diverged
+/// file would otherwise give silently wrong matches).
+pub fn finite_f32(map: HashMap<String, Tensor>, label: &Path) -> Result<HashMap<String, Tensor>> {
+    map.into_iter()
+        .map(|(n, t)| {
+            let t = t.to_dtype(DType::F32)?;
+            let bad = t
+                .flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .filter(|v| !v.is_finite())
+                .count();
+            if bad > 0 {
+                return Err(Error::Weights {
+                    path: label.to_path_buf(),
+                    msg: format!("tensor `{n}` has {bad} NaN or infinite values"),
+                });
+            }
+            Ok((n, t))
+        })
+        .collect()
 }
 
 /// The metadata of a safetensors file (reads only its header), and the header's length.
 pub fn read_safetensors_metadata(path: &Path) -> Result<(usize, HashMap<String, String>)> {
     use std::io::Read;
-    let bad = |m: String| Error::InvalidInput(format!("weights {}: {m}", path.display()));
+    let bad = |msg: String| Error::Weights {
+        path: path.to_path_buf(),
+        msg,
+    };
     let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let mut len = [0u8; 8];
     f.read_exact(&mut len)
@@ -205,11 +252,7 @@ pub fn read_safetensors_metadata(path: &Path) -> Result<(usize, HashMap<String, 
 /// Reads a safetensors weights file: tensors in f32 and the metadata.
 pub fn load_safetensors(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
     let (map, metadata) = read_safetensors(path, "weights")?;
-    let map = map
-        .into_iter()
-        .map(|(n, t)| Ok((n, t.to_dtype(DType::F32)?)))
-        .collect::<Result<HashMap<_, _>>>()?;
-    Ok((map, metadata))
+    Ok((finite_f32(map, path)?, metadata))
 }
 
 /// A tensor of a loaded weight map, checked for shape, with a message naming what is missing.
@@ -234,7 +277,10 @@ pub fn pretrained_info(
     meta: &HashMap<String, String>,
     path: &Path,
 ) -> Result<(String, Option<serde_json::Value>)> {
-    let bad = |m: &str| Error::InvalidInput(format!("weights {}: {m}", path.display()));
+    let bad = |m: &str| Error::Weights {
+        path: path.to_path_buf(),
+        msg: m.to_string(),
+    };
     let v: serde_json::Value = meta
         .get(METADATA_KEY)
         .ok_or_else(|| bad("no clustergnn metadata (convert them with `clustergnn convert`)"))
@@ -321,6 +367,26 @@ pub fn pretrained_path(kind: PretrainedKind) -> Result<std::path::PathBuf> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn weights_with_nan_or_infinity_are_refused_by_name() {
+        let dir = std::env::temp_dir().join(format!("cgnn-nan-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("w.safetensors");
+        let dev = Device::Cpu;
+        let good = Tensor::from_slice(&[1f32, 2.0], 2, &dev).unwrap();
+        for (bad, half) in [(f32::NAN, false), (f32::INFINITY, true)] {
+            let t = Tensor::from_slice(&[0.5f32, bad, 1.0], 3, &dev).unwrap();
+            let tensors = vec![("a".to_string(), good.clone()), ("b.weight".to_string(), t)];
+            save_safetensors(&p, &tensors, HashMap::new(), half).unwrap();
+            let e = load_safetensors(&p).err().unwrap().to_string();
+            assert!(e.contains("`b.weight` has 1 NaN or infinite"), "{e}");
+        }
+        let tensors = vec![("a".to_string(), good)];
+        save_safetensors(&p, &tensors, HashMap::new(), false).unwrap();
+        assert_eq!(load_safetensors(&p).unwrap().0.len(), 1);
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     /// A legacy-format file written by hand: the reader recovers names, shapes and values.
     #[test]

@@ -516,8 +516,8 @@ fn clustering_loss_is_zero_at_the_centers_and_positive_elsewhere() {
 /// awkward sizes, for complete attention and for cluster segments.
 #[test]
 fn fused_backward_equals_autograd_of_the_plain_reference() {
+    use clustergnn::model::Segment;
     use clustergnn::model::attention::fused_attention;
-    use clustergnn::model::fused::Segment;
     let dev = Device::Cpu;
     let heads = 4;
     // (130, 1030): a partial query tile and three key blocks, the last one partial.

@@ -1,4 +1,5 @@
-//! Image features: SIFT from an image file, and the feature file format.
+//! Image features: SIFT and DISK from an image file ([`Extractor`]), image loading, and the
+//! feature file format.
 //!
 //! Keypoints are always in the pixel frame of the original file: x right, y down, (0, 0) the
 //! center of the top-left pixel, even when the image was resized before detection.
@@ -67,15 +68,12 @@ impl Extractor {
             return self.extract_file(path);
         };
         let meta = self.metadata();
-        let mut key = 0xcbf29ce484222325u64;
-        for b in path
-            .to_string_lossy()
-            .bytes()
-            .chain(meta["options"].bytes())
-        {
-            key ^= b as u64;
-            key = key.wrapping_mul(0x100000001b3);
-        }
+        let key = crate::io::fnv1a(
+            crate::io::FNV_OFFSET,
+            path.to_string_lossy()
+                .bytes()
+                .chain(meta["options"].bytes()),
+        );
         let stem = path
             .file_stem()
             .map(|s| s.to_string_lossy().to_string())

@@ -13,9 +13,9 @@ use candle_nn::{Linear, VarBuilder, linear};
 
 use super::config::AttentionKind;
 use super::encoder::Mlp;
-use super::fused::{self, Segment};
 use super::ops::contiguous_f32;
 use super::{dense, ops};
+use crate::kernels::attention::{self as fused, Segment, Shape};
 
 /// How one attention call runs: query chunks of the plain path, and the implementation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -70,6 +70,18 @@ struct FusedAttentionOp {
     lse: std::sync::Mutex<Option<Vec<f32>>>,
 }
 
+impl FusedAttentionOp {
+    /// The kernel's sizes for `nq` queries, `nk` keys and rows of `d` values.
+    fn shape(&self, nq: usize, nk: usize, d: usize) -> Shape {
+        Shape {
+            nq,
+            nk,
+            heads: self.heads,
+            dh: d / self.heads,
+        }
+    }
+}
+
 impl candle_core::CustomOp3 for FusedAttentionOp {
     fn name(&self) -> &'static str {
         "fused-attention"
@@ -94,8 +106,7 @@ impl candle_core::CustomOp3 for FusedAttentionOp {
             contiguous_f32(s2, l2, "fused attention")?,
             contiguous_f32(s3, l3, "fused attention")?,
         );
-        let dh = d / self.heads;
-        let (out, lse) = fused::attention_with_lse(q, k, v, nq, nk, self.heads, dh, &self.segments);
+        let (out, lse) = fused::attention_with_lse(q, k, v, self.shape(nq, nk, d), &self.segments);
         *self.lse.lock().expect("lse lock") = Some(lse);
         Ok((candle_core::CpuStorage::F32(out), (nq, d).into()))
     }
@@ -110,7 +121,6 @@ impl candle_core::CustomOp3 for FusedAttentionOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (nq, d) = q.dims2()?;
         let nk = k.dim(0)?;
-        let dh = d / self.heads;
         let saved = self.lse.lock().expect("lse lock").clone();
         // The inputs are read in place (no copies); the forward's row statistics are reused.
         let (dq, dk, dv) = ops::with_cpu_slice(q, |qv| {
@@ -120,8 +130,7 @@ impl candle_core::CustomOp3 for FusedAttentionOp {
                         ops::with_cpu_slice(grad_res, |gv| {
                             let lse = saved.unwrap_or_else(|| {
                                 let segs = &self.segments;
-                                fused::attention_with_lse(qv, kv, vv, nq, nk, self.heads, dh, segs)
-                                    .1
+                                fused::attention_with_lse(qv, kv, vv, self.shape(nq, nk, d), segs).1
                             });
                             fused::attention_backward(
                                 qv,
@@ -130,10 +139,7 @@ impl candle_core::CustomOp3 for FusedAttentionOp {
                                 ov,
                                 gv,
                                 &lse,
-                                nq,
-                                nk,
-                                self.heads,
-                                dh,
+                                self.shape(nq, nk, d),
                                 &self.segments,
                             )
                         })

@@ -8,6 +8,10 @@
 //! that cluster's keys only, so a layer costs `sum_c nq_c nk_c d` multiply-adds, about `n^2 / k`
 //! when clusters are balanced. A cluster with queries but no keys sends a zero message.
 //!
+//! The crate's one cluster toolkit: [`nearest`] / [`nearest_top`] (assignment by cosine),
+//! [`spherical_kmeans`] (with [`KmeansInit`]), [`Grouping`] and the grouped attention, used by
+//! ClusterGNN and by cluster-accelerated LightGlue alike.
+//!
 //! Training-time pieces: [`kmeans_init`] (seeded spherical k-means for the initial centers),
 //! [`ema_update`] (`c = beta c + (1 - beta) mean(assigned)`, beta = 0.99 in the paper) and
 //! [`clustering_loss`]. At inference the centers are fixed model state.
@@ -20,8 +24,8 @@ use rand_chacha::ChaCha8Rng;
 use super::attention::{
     AttentionMode, AttentionalLayer, MultiHeadAttention, attend_chunked, fused_attention,
 };
-use super::fused::Segment;
 use super::{dense, ops};
+use crate::kernels::Segment;
 
 /// At most this many query rows of one cluster are processed at once, so that a degenerate
 /// assignment (every token in one cluster) still has bounded attention scratch.
@@ -122,9 +126,11 @@ pub fn assign(vectors: &Tensor, centers: &Tensor) -> Result<Vec<u32>> {
     if vectors.dim(0)? == 0 {
         return Ok(vec![]);
     }
-    let vn = ops::l2_normalize_rows(&vectors.detach())?;
-    let cn = ops::l2_normalize_rows(centers)?;
-    vn.matmul(&cn.t()?)?.argmax(1)?.to_vec1::<u32>()
+    let d = vectors.dim(1)?;
+    let flat = |t: &Tensor| -> Result<Vec<f32>> {
+        t.detach().to_dtype(DType::F32)?.flatten_all()?.to_vec1()
+    };
+    nearest(&flat(vectors)?, d, &flat(centers)?)
 }
 
 /// Tokens grouped by cluster: `order` lists token indices cluster by cluster (ascending index
@@ -234,9 +240,144 @@ pub fn cluster_attention(
     sorted.index_select(&idx(&inverse)?, 0)
 }
 
-/// Spherical k-means on the rows of `vectors` (N, d): `clusters` unit centers, seeded, with
-/// k-means++ seeding and `iterations` Lloyd steps. Clusters that lose all members are re-seeded
-/// at the point farthest from its center.
+/// How spherical k-means places its first centers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KmeansInit {
+    /// Evenly spaced rows (deterministic, no seed): per-pair clustering at inference.
+    Spread,
+    /// k-means++ on cosine distance, seeded: the initial centers of training.
+    PlusPlus { seed: u64 },
+}
+
+/// Unit-length copies of the rows (`d` wide) of all `sets`, one after another.
+fn unit_rows(sets: &[&[f32]], d: usize) -> Vec<f32> {
+    sets.iter()
+        .flat_map(|s| s.chunks_exact(d))
+        .flat_map(|r| {
+            let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            r.iter().map(move |v| v / norm)
+        })
+        .collect()
+}
+
+/// The first `k` centers (rows of `unit`, n x d) by `init`.
+fn initial_centers(unit: &[f32], d: usize, k: usize, init: KmeansInit) -> Vec<f32> {
+    let n = unit.len() / d;
+    let row = |i: usize| &unit[i * d..(i + 1) * d];
+    match init {
+        KmeansInit::Spread => (0..k)
+            .flat_map(|c| row(c * n / k).iter().copied())
+            .collect(),
+        KmeansInit::PlusPlus { seed } => {
+            let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut centers: Vec<f32> = Vec::with_capacity(k * d);
+            centers.extend_from_slice(row(rng.gen_range(0..n)));
+            let mut best = vec![f32::INFINITY; n];
+            for c in 1..k {
+                let last = centers[(c - 1) * d..c * d].to_vec();
+                for (i, b) in best.iter_mut().enumerate() {
+                    *b = b.min((1.0 - dot(row(i), &last)).max(0.0));
+                }
+                let total: f32 = best.iter().sum();
+                let pick = if total > 0.0 {
+                    let mut r = rng.gen_range(0.0..total);
+                    best.iter()
+                        .position(|&b| {
+                            r -= b;
+                            r <= 0.0
+                        })
+                        .unwrap_or(n - 1)
+                } else {
+                    rng.gen_range(0..n)
+                };
+                centers.extend_from_slice(row(pick));
+            }
+            centers
+        }
+    }
+}
+
+/// Spherical k-means on the rows (`d` wide) of the union of `sets`, the one k-means of the
+/// crate: `min(k, n)` centers placed by `init`, then `iterations` Lloyd steps on the unit rows
+/// (assign to the nearest center by cosine, [`nearest`]; a center becomes its members' sum,
+/// which cosine assignment does not need normalized). A cluster that loses every member keeps
+/// its center. Row-major centers; empty when there are no rows or `k` is 0.
+pub fn spherical_kmeans(
+    sets: &[&[f32]],
+    d: usize,
+    k: usize,
+    iterations: usize,
+    init: KmeansInit,
+) -> Result<Vec<f32>> {
+    let unit = unit_rows(sets, d);
+    let n = unit.len() / d.max(1);
+    if n == 0 || k == 0 {
+        return Ok(Vec::new());
+    }
+    let k = k.min(n);
+    let mut centers = initial_centers(&unit, d, k, init);
+    for _ in 0..iterations {
+        let a = nearest(&unit, d, &centers)?;
+        let (sum, count) = cluster_sums(&unit, d, &a, k);
+        for c in 0..k {
+            if count[c] > 0 {
+                centers[c * d..(c + 1) * d].copy_from_slice(&sum[c * d..(c + 1) * d]);
+            }
+        }
+    }
+    Ok(centers)
+}
+
+/// Index of the center (k x d, row-major) of highest cosine similarity for each row of `x`.
+pub fn nearest(x: &[f32], d: usize, centers: &[f32]) -> Result<Vec<u32>> {
+    nearest_top(x, d, centers, 1)
+}
+
+/// The `top` centers of highest cosine similarity for each row of `x`, best first, flattened
+/// (row-major, `top` per row; fewer centers than `top` repeat none).
+pub fn nearest_top(x: &[f32], d: usize, centers: &[f32], top: usize) -> Result<Vec<u32>> {
+    if d == 0
+        || centers.is_empty()
+        || !x.len().is_multiple_of(d)
+        || !centers.len().is_multiple_of(d)
+    {
+        candle_core::bail!(
+            "nearest centers: {} values and {} center values are not rows of {d}",
+            x.len(),
+            centers.len()
+        );
+    }
+    let k = centers.len() / d;
+    let top = top.clamp(1, k);
+    let norms: Vec<f32> = centers
+        .chunks_exact(d)
+        .map(|c| c.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12))
+        .collect();
+    let dev = Device::Cpu;
+    let xt = Tensor::from_slice(x, (x.len() / d, d), &dev)?;
+    let ct = Tensor::from_slice(centers, (k, d), &dev)?;
+    let sims: Vec<f32> = xt.matmul(&ct.t()?)?.flatten_all()?.to_vec1()?;
+    let mut out = Vec::with_capacity(sims.len() / k * top);
+    let mut row_best: Vec<(f32, u32)> = Vec::with_capacity(k);
+    for row in sims.chunks_exact(k) {
+        row_best.clear();
+        row_best.extend(
+            row.iter()
+                .enumerate()
+                .map(|(c, &s)| (s / norms[c], c as u32)),
+        );
+        // Highest first; ties by the lower index.
+        row_best.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        out.extend(row_best[..top].iter().map(|&(_, c)| c));
+    }
+    Ok(out)
+}
+
+/// Spherical k-means on the rows of `vectors` (N, d) for training: `clusters` unit centers,
+/// seeded k-means++ ([`KmeansInit::PlusPlus`]) then `iterations` Lloyd steps of
+/// [`spherical_kmeans`]; fewer rows than clusters repeat the last centers. Returns (clusters, d)
+/// in `vectors`' dtype.
 pub fn kmeans_init(
     vectors: &Tensor,
     clusters: usize,
@@ -247,61 +388,25 @@ pub fn kmeans_init(
     if n == 0 || clusters == 0 {
         candle_core::bail!("k-means needs at least one vector and one cluster");
     }
-    let dev = vectors.device().clone();
-    let x = ops::l2_normalize_rows(&vectors.detach().to_dtype(DType::F32)?)?;
-    let xv: Vec<f32> = x.flatten_all()?.to_vec1()?;
-    let row = |i: usize| &xv[i * d..(i + 1) * d];
-    let dot = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f32>();
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    // k-means++ on cosine distance.
-    let mut centers: Vec<f32> = Vec::with_capacity(clusters * d);
-    centers.extend_from_slice(row(rng.gen_range(0..n)));
-    let mut best = vec![f32::INFINITY; n];
-    for c in 1..clusters {
-        let last = centers[(c - 1) * d..c * d].to_vec();
-        for (i, b) in best.iter_mut().enumerate() {
-            *b = b.min((1.0 - dot(row(i), &last)).max(0.0));
-        }
-        let total: f32 = best.iter().sum();
-        let pick = if total > 0.0 {
-            let mut r = rng.gen_range(0.0..total);
-            best.iter()
-                .position(|&b| {
-                    r -= b;
-                    r <= 0.0
-                })
-                .unwrap_or(n - 1)
-        } else {
-            rng.gen_range(0..n)
-        };
-        centers.extend_from_slice(row(pick));
+    let x: Vec<f32> = vectors
+        .detach()
+        .to_dtype(DType::F32)?
+        .flatten_all()?
+        .to_vec1()?;
+    let mut c = spherical_kmeans(
+        &[&x],
+        d,
+        clusters,
+        iterations,
+        KmeansInit::PlusPlus { seed },
+    )?;
+    for r in 0..clusters.saturating_sub(c.len() / d) {
+        let from = (r % (c.len() / d)) * d;
+        let row = c[from..from + d].to_vec();
+        c.extend(row);
     }
-    let mut c = Tensor::from_vec(centers, (clusters, d), &dev)?;
-    for _ in 0..iterations {
-        let a = assign(&x, &c)?;
-        let sims: Vec<f32> = x
-            .matmul(&ops::l2_normalize_rows(&c)?.t()?)?
-            .flatten_all()?
-            .to_vec1()?;
-        let (mut sums, counts) = cluster_sums(&xv, d, &a, clusters);
-        // Re-seed empty clusters at the worst-fitting points.
-        let mut fit: Vec<(f32, usize)> = a
-            .iter()
-            .enumerate()
-            .map(|(i, &ai)| (sims[i * clusters + ai as usize], i))
-            .collect();
-        fit.sort_by(|p, q| p.0.total_cmp(&q.0));
-        let mut worst = fit.into_iter().map(|(_, i)| i);
-        for k in 0..clusters {
-            if counts[k] == 0
-                && let Some(i) = worst.next()
-            {
-                sums[k * d..(k + 1) * d].copy_from_slice(row(i));
-            }
-        }
-        c = ops::l2_normalize_rows(&Tensor::from_vec(sums, (clusters, d), &dev)?)?;
-    }
-    c.to_dtype(vectors.dtype())
+    let c = Tensor::from_vec(c, (clusters, d), vectors.device())?;
+    ops::l2_normalize_rows(&c)?.to_dtype(vectors.dtype())
 }
 
 /// EMA update of the centers (k, d) from `vectors` (N, d) and their assignment:

@@ -35,15 +35,15 @@ impl std::str::FromStr for HeadKind {
     }
 }
 
-/// How attention is computed. Both give the same result (to rounding); `Fused` never writes the
-/// score matrix and is used at inference only (training always takes the candle path, which has
-/// a backward pass).
+/// How attention is computed. Both give the same result (to rounding) and both have a backward
+/// pass; `Fused` never writes the score matrix (its backward recomputes score tiles from the
+/// saved row log-sum-exps, as FlashAttention does).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum AttentionKind {
     /// candle operations; materializes `heads x (n / query_chunks) x m` scores. The reference.
     Plain,
-    /// The tiled online-softmax kernel of `fused.rs`.
+    /// The tiled online-softmax kernel of `kernels/attention.rs`.
     #[default]
     Fused,
 }

@@ -4,8 +4,8 @@
 use candle_core::{Result, Tensor};
 
 use super::config::HeadKind;
-use super::fused;
 use super::ops::{lean, log_softmax, offset_lse, with_cpu_slice};
+use crate::kernels::lse as kernels;
 use crate::types::Matches;
 
 /// Score matrix (n, m) of final descriptors: `<f0_i, f1_j> / sqrt(d)`.
@@ -41,10 +41,10 @@ pub fn dual_softmax(augmented: &Tensor) -> Result<Tensor> {
         // Inference: streaming row and column log-sum-exps, one output allocation.
         let (n1, m1) = augmented.dims2()?;
         let out = with_cpu_slice(augmented, |z| {
-            let r = fused::row_lse(z, n1, m1, &vec![0.0; m1]);
-            let c = fused::col_lse(z, n1, m1, &vec![0.0; n1]);
+            let r = kernels::row_lse(z, n1, m1, &vec![0.0; m1]);
+            let c = kernels::col_lse(z, n1, m1, &vec![0.0; n1]);
             let neg = |v: Vec<f32>| v.into_iter().map(|x| -x).collect::<Vec<_>>();
-            fused::affine_rows_cols(z, n1, m1, 2.0, &neg(r), &neg(c))
+            kernels::affine_rows_cols(z, n1, m1, 2.0, &neg(r), &neg(c))
         })?;
         return Tensor::from_vec(out, (n1, m1), augmented.device());
     }
@@ -75,9 +75,9 @@ pub fn log_sinkhorn(augmented: &Tensor, iterations: usize) -> Result<Tensor> {
     if lean(augmented) {
         // Inference: the streaming kernel, same iterations, no temporaries of the matrix size.
         let out = with_cpu_slice(augmented, |z| {
-            let (u, v) = fused::log_sinkhorn_potentials(z, n1, m1, &mu, &nu, iterations);
+            let (u, v) = kernels::log_sinkhorn_potentials(z, n1, m1, &mu, &nu, iterations);
             let u: Vec<f32> = u.iter().map(|x| x - norm as f32).collect();
-            fused::affine_rows_cols(z, n1, m1, 1.0, &u, &v)
+            kernels::affine_rows_cols(z, n1, m1, 1.0, &u, &v)
         })?;
         return Tensor::from_vec(out, (n1, m1), dev);
     }
@@ -192,7 +192,7 @@ fn argmaxes(
 
 /// Sinkhorn's row and column argmaxes with the augmented matrix `[[z, bin], [bin, bin]]` kept in
 /// `T`; `shift` subtracts each row's maximum before storing (see [`SINKHORN_F32_ENTRIES`]).
-fn sinkhorn_argmaxes<T: fused::Entry>(
+fn sinkhorn_argmaxes<T: kernels::Entry>(
     score_block: &dyn Fn(usize, usize) -> Result<Vec<f32>>,
     n: usize,
     m: usize,
@@ -221,7 +221,7 @@ fn sinkhorn_argmaxes<T: fused::Entry>(
     let off = if shift { bin } else { 0.0 };
     z.extend((0..m1).map(|_| store(bin - off)));
     let (mu, nu, norm) = sinkhorn_marginals(n, m);
-    let (u, v) = fused::log_sinkhorn_potentials(&z, n1, m1, &mu, &nu, iterations);
+    let (u, v) = kernels::log_sinkhorn_potentials(&z, n1, m1, &mu, &nu, iterations);
     let u: Vec<f32> = u[..n].iter().map(|x| x - norm).collect();
     let mut buf = vec![0f32; m];
     argmaxes(n, m, 1.0, &u, &v[..m], &mut |i0, b| {
@@ -280,13 +280,13 @@ pub(crate) fn stream_matches_within(
                 for (ri, l) in
                     r[i0..i0 + b]
                         .iter_mut()
-                        .zip(fused::row_lse(&z, b, m, &no_col_offset))
+                        .zip(kernels::row_lse(&z, b, m, &no_col_offset))
                 {
                     *ri = log_add_exp(l, bin);
                 }
                 for (cj, l) in c
                     .iter_mut()
-                    .zip(fused::col_lse(&z, b, m, &no_row_offset[..b]))
+                    .zip(kernels::col_lse(&z, b, m, &no_row_offset[..b]))
                 {
                     *cj = log_add_exp(*cj, l);
                 }

@@ -34,9 +34,10 @@ use candle_core::{Device, Module, Tensor};
 use candle_nn::{LayerNorm, Linear};
 use serde::{Deserialize, Serialize};
 
-use super::cluster::Grouping;
-use super::fused::{self, Segment};
+use super::cluster::{Grouping, KmeansInit, nearest, nearest_top, spherical_kmeans};
 use crate::error::{Error, Result};
+use crate::kernels::attention::{self as fused, Segment, Shape};
+use crate::kernels::lse;
 use crate::types::{Features, Matches};
 use crate::weights;
 
@@ -153,6 +154,53 @@ impl LightGlueConfig {
         self
     }
 
+    /// Checks every field before anything is allocated: sizes in range (a configuration read
+    /// from a file may say anything), thresholds finite, cluster options consistent.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::InvalidInput(format!("LightGlue config: {m}")));
+        let (d, h) = (self.dim, self.heads);
+        if !(1..=64).contains(&h) || !(2..=4096).contains(&d) || d % h != 0 || (d / h) % 2 != 0 {
+            return bad(format!(
+                "dim {d} and heads {h}: need 1..=64 heads and a dim up to 4096 that is a multiple of 2 x heads"
+            ));
+        }
+        if !(1..=4096).contains(&self.input_dim) || !(1..=64).contains(&self.layers) {
+            return bad(format!(
+                "input_dim {} (1..=4096) or layers {} (1..=64) out of range",
+                self.input_dim, self.layers
+            ));
+        }
+        if !(0.0..1.0).contains(&self.filter_threshold)
+            || !self.depth_confidence.is_finite()
+            || !self.width_confidence.is_finite()
+        {
+            return bad(format!(
+                "filter_threshold {} must be in [0, 1), the confidences finite",
+                self.filter_threshold
+            ));
+        }
+        if let Some(c) = &self.cluster {
+            if c.clusters.is_empty() || c.clusters.iter().any(|&k| !(1..=65536).contains(&k)) {
+                return bad(format!(
+                    "cluster counts {:?}: need at least one, each in 1..=65536",
+                    c.clusters
+                ));
+            }
+            if !(1..=8).contains(&c.key_clusters) || c.from_layer > self.layers {
+                return bad(format!(
+                    "key_clusters {} (1..=8) or from_layer {} (at most {} layers) out of range",
+                    c.key_clusters, c.from_layer, self.layers
+                ));
+            }
+            if let CenterSource::Kmeans { iterations } = c.centers
+                && !(1..=1000).contains(&iterations)
+            {
+                return bad(format!("k-means iterations {iterations}: need 1..=1000"));
+            }
+        }
+        Ok(())
+    }
+
     fn confidence_threshold(&self, layer: usize) -> f32 {
         (0.8 + 0.1 * (-4.0 * layer as f32 / self.layers as f32).exp()).clamp(0.0, 1.0)
     }
@@ -251,7 +299,10 @@ impl LightGlue {
     /// Loads converted weights (`clustergnn convert`); the configuration is in the metadata.
     pub fn from_file(path: &Path) -> Result<Self> {
         let (map, meta) = weights::load_safetensors(path)?;
-        let bad = |m: String| Error::InvalidInput(format!("weights {}: {m}", path.display()));
+        let bad = |msg: String| Error::Weights {
+            path: path.to_path_buf(),
+            msg,
+        };
         let (network, config) = weights::pretrained_info(&meta, path)?;
         if network != "lightglue" {
             return Err(bad(format!("these are {network} weights, not LightGlue's")));
@@ -271,12 +322,8 @@ impl LightGlue {
             .iter()
             .map(|(k, v)| (canonical_name(k), v.clone()))
             .collect();
+        config.validate()?;
         let (d, h) = (config.dim, config.heads);
-        if d % h != 0 || (d / h) % 2 != 0 {
-            return Err(Error::InvalidInput(format!(
-                "LightGlue config: dim {d} is not a multiple of 2 x heads {h}"
-            )));
-        }
         let dh = d / h;
         let lin = |name: &str, o: usize, i: usize| -> Result<Linear> {
             Ok(Linear::new(
@@ -352,6 +399,7 @@ impl LightGlue {
     /// The same network with another configuration of its inference options (threshold,
     /// adaptivity, clusters); shape fields must agree.
     pub fn with_options(mut self, config: LightGlueConfig) -> Result<Self> {
+        config.validate()?;
         if (config.input_dim, config.dim, config.heads, config.layers)
             != (
                 self.config.input_dim,
@@ -615,7 +663,9 @@ pub fn fit_centers(
 ) -> Result<Vec<(String, Tensor)>> {
     let mut out = Vec::new();
     for layer in options.from_layer..layers {
-        let k = options.clusters_at(layer).expect("layer in range");
+        let k = options
+            .clusters_at(layer)
+            .ok_or_else(|| Error::InvalidInput("cluster options list no counts".into()))?;
         for (block, name) in [
             (Block::SelfAttention, "self"),
             (Block::CrossAttention, "cross"),
@@ -623,7 +673,7 @@ pub fn fit_centers(
             let v = vectors.get(&(layer, block)).ok_or_else(|| {
                 Error::InvalidInput(format!("no vectors collected for layer {layer}"))
             })?;
-            let c = kmeans_centers(&[v], dim, k, iterations);
+            let c = kmeans_centers(&[v], dim, k, iterations)?;
             let rows = c.len() / dim;
             out.push((
                 format!("centers.{layer}.{name}"),
@@ -673,7 +723,18 @@ impl SelfBlock {
         rotate(&mut k, rot, heads, d);
         collect(Block::SelfAttention, &q);
         let context = match plan {
-            None => fused::attention(&q, &k, &v, n, n, heads, d / heads, &[whole(n, n)]),
+            None => fused::attention(
+                &q,
+                &k,
+                &v,
+                Shape {
+                    nq: n,
+                    nk: n,
+                    heads,
+                    dh: d / heads,
+                },
+                &[whole(n, n)],
+            ),
             Some(p) => {
                 let centers = match &p.centers {
                     Some((s, _)) => s.flatten_all()?.to_vec1()?,
@@ -681,9 +742,9 @@ impl SelfBlock {
                     // the largest cosine with, i.e. the queries that attend to it most. (Keys
                     // live in another subspace; centers of the union would separate queries
                     // from keys.)
-                    None => kmeans_centers(&[&q], d, p.clusters, p.kmeans),
+                    None => kmeans_centers(&[&q], d, p.clusters, p.kmeans)?,
                 };
-                clustered(&q, &k, &v, n, heads, d, &centers, p.key_top)
+                clustered(&q, &k, &v, n, heads, d, &centers, p.key_top)?
             }
         };
         let message = self
@@ -714,17 +775,39 @@ impl CrossBlock {
         let dh = d / heads;
         let (m0, m1) = match plan {
             None => (
-                fused::attention(&qk0, &qk1, &v1, n, m, heads, dh, &[whole(n, m)]),
-                fused::attention(&qk1, &qk0, &v0, m, n, heads, dh, &[whole(m, n)]),
+                fused::attention(
+                    &qk0,
+                    &qk1,
+                    &v1,
+                    Shape {
+                        nq: n,
+                        nk: m,
+                        heads,
+                        dh,
+                    },
+                    &[whole(n, m)],
+                ),
+                fused::attention(
+                    &qk1,
+                    &qk0,
+                    &v0,
+                    Shape {
+                        nq: m,
+                        nk: n,
+                        heads,
+                        dh,
+                    },
+                    &[whole(m, n)],
+                ),
             ),
             Some(p) => {
                 let centers = match &p.centers {
                     Some((_, c)) => c.flatten_all()?.to_vec1()?,
-                    None => kmeans_centers(&[&qk0, &qk1], d, p.clusters, p.kmeans),
+                    None => kmeans_centers(&[&qk0, &qk1], d, p.clusters, p.kmeans)?,
                 };
                 (
-                    clustered(&qk0, &qk1, &v1, n, heads, d, &centers, p.key_top),
-                    clustered(&qk1, &qk0, &v0, m, heads, d, &centers, p.key_top),
+                    clustered(&qk0, &qk1, &v1, n, heads, d, &centers, p.key_top)?,
+                    clustered(&qk1, &qk0, &v0, m, heads, d, &centers, p.key_top)?,
                 )
             }
         };
@@ -757,8 +840,8 @@ impl Assignment {
         let z = |t: &Tensor| -> Result<Vec<f32>> {
             Ok(self.matchability.forward(t)?.flatten_all()?.to_vec1()?)
         };
-        let rl = fused::row_lse(&sim, n, m, &vec![0.0; m]);
-        let cl = fused::col_lse(&sim, n, m, &vec![0.0; n]);
+        let rl = lse::row_lse(&sim, n, m, &vec![0.0; m]);
+        let cl = lse::col_lse(&sim, n, m, &vec![0.0; n]);
         for (i, row) in sim.chunks_exact_mut(m.max(1)).enumerate().take(n) {
             for (j, s) in row.iter_mut().enumerate() {
                 *s = 2.0 * *s - rl[i] - cl[j];
@@ -840,72 +923,15 @@ fn rotate(x: &mut [f32], rot: &Rotary, heads: usize, d: usize) {
     }
 }
 
-/// Index of the center (k x d, row-major) of highest cosine similarity for each row of `x`.
-pub(crate) fn nearest(x: &[f32], d: usize, centers: &[f32]) -> Vec<u32> {
-    nearest_top(x, d, centers, 1)
-}
-
-/// The `top` centers of highest cosine similarity for each row of `x`, best first, flattened
-/// (row-major, `top` per row; fewer centers than `top` repeat none).
-pub(crate) fn nearest_top(x: &[f32], d: usize, centers: &[f32], top: usize) -> Vec<u32> {
-    let k = centers.len() / d;
-    let top = top.clamp(1, k.max(1));
-    let norms: Vec<f32> = centers
-        .chunks_exact(d)
-        .map(|c| c.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12))
-        .collect();
-    let dev = Device::Cpu;
-    let xt = Tensor::from_slice(x, (x.len() / d, d), &dev).expect("shape");
-    let ct = Tensor::from_slice(centers, (k, d), &dev).expect("shape");
-    let sims: Vec<f32> = xt
-        .matmul(&ct.t().expect("t"))
-        .and_then(|s| s.flatten_all()?.to_vec1())
-        .expect("matmul");
-    let mut out = Vec::with_capacity(sims.len() / k.max(1) * top);
-    let mut row_best: Vec<(f32, u32)> = Vec::with_capacity(k);
-    for row in sims.chunks_exact(k) {
-        row_best.clear();
-        row_best.extend(
-            row.iter()
-                .enumerate()
-                .map(|(c, &s)| (s / norms[c], c as u32)),
-        );
-        // Highest first; ties by the lower index.
-        row_best.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-        out.extend(row_best[..top].iter().map(|&(_, c)| c));
-    }
-    out
-}
-
-/// Spherical k-means on the rows of the given sets (each n_i x d): centers start at evenly
-/// spaced rows of the union (deterministic), then `iterations` assign/mean steps on unit rows.
-fn kmeans_centers(sets: &[&[f32]], d: usize, k: usize, iterations: usize) -> Vec<f32> {
-    let unit: Vec<f32> = sets
-        .iter()
-        .flat_map(|s| s.chunks_exact(d))
-        .flat_map(|r| {
-            let norm = r.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-            r.iter().map(move |v| v / norm)
-        })
-        .collect();
-    let n = unit.len() / d;
-    if n == 0 || k == 0 {
-        return Vec::new();
-    }
-    let k = k.min(n);
-    let mut centers: Vec<f32> = (0..k)
-        .flat_map(|c| unit[(c * n / k) * d..(c * n / k + 1) * d].iter().copied())
-        .collect();
-    for _ in 0..iterations {
-        let a = nearest(&unit, d, &centers);
-        let (sum, count) = super::cluster::cluster_sums(&unit, d, &a, k);
-        for c in 0..k {
-            if count[c] > 0 {
-                centers[c * d..(c + 1) * d].copy_from_slice(&sum[c * d..(c + 1) * d]);
-            }
-        }
-    }
-    centers
+/// Spherical k-means from evenly spaced rows (deterministic): per-pair centers.
+fn kmeans_centers(sets: &[&[f32]], d: usize, k: usize, iterations: usize) -> Result<Vec<f32>> {
+    Ok(spherical_kmeans(
+        sets,
+        d,
+        k,
+        iterations,
+        KmeansInit::Spread,
+    )?)
 }
 
 /// Attention of queries (nq x d) on keys and values (nk x d) restricted to clusters: both are
@@ -921,15 +947,15 @@ fn clustered(
     d: usize,
     centers: &[f32],
     key_top: usize,
-) -> Vec<f32> {
+) -> Result<Vec<f32>> {
     let clusters = centers.len() / d;
     if clusters == 0 || q.is_empty() || k.is_empty() {
-        return vec![0.0; nq * d];
+        return Ok(vec![0.0; nq * d]);
     }
-    let gq = Grouping::new(&nearest(q, d, centers), clusters);
+    let gq = Grouping::new(&nearest(q, d, centers)?, clusters);
     // Each key joins its `key_top` best clusters: entry e of the assignment is key e / top.
     let top = key_top.clamp(1, clusters.max(1));
-    let gk = Grouping::new(&nearest_top(k, d, centers, top), clusters);
+    let gk = Grouping::new(&nearest_top(k, d, centers, top)?, clusters);
     let key_order: Vec<u32> = gk.order.iter().map(|&e| e / top as u32).collect();
     let gather = |x: &[f32], order: &[u32]| -> Vec<f32> {
         order
@@ -944,12 +970,23 @@ fn clustered(
     );
     let segments = gq.segments(&gk);
     let nk = key_order.len();
-    let sorted = fused::attention(&qs, &ks, &vs, nq, nk, heads, d / heads, &segments);
+    let sorted = fused::attention(
+        &qs,
+        &ks,
+        &vs,
+        Shape {
+            nq,
+            nk,
+            heads,
+            dh: d / heads,
+        },
+        &segments,
+    );
     let mut out = vec![0f32; nq * d];
     for (r, &t) in gq.order.iter().enumerate() {
         out[t as usize * d..(t as usize + 1) * d].copy_from_slice(&sorted[r * d..(r + 1) * d]);
     }
-    out
+    Ok(out)
 }
 
 /// Keypoints as LightGlue sees them, (n x 2) row-major: centered on the image and divided by
@@ -993,6 +1030,44 @@ mod tests {
     use super::*;
 
     #[test]
+    fn hostile_configurations_are_refused_before_any_allocation() {
+        let empty = HashMap::new();
+        let mut c = LightGlueConfig::disk();
+        c.heads = 0;
+        let e = LightGlue::from_tensors(c, &empty)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("heads 0"), "{e}");
+        let mut c = LightGlueConfig::disk();
+        c.dim = 1 << 40;
+        assert!(LightGlue::from_tensors(c, &empty).is_err());
+        let mut c = LightGlueConfig::disk();
+        c.cluster = Some(ClusterOptions {
+            clusters: vec![],
+            ..ClusterOptions::paper(3, 9, CenterSource::Fitted)
+        });
+        assert!(
+            c.validate()
+                .err()
+                .unwrap()
+                .to_string()
+                .contains("cluster counts")
+        );
+        let mut c = LightGlueConfig::disk();
+        c.filter_threshold = f32::NAN;
+        assert!(c.validate().is_err());
+        assert!(LightGlueConfig::disk().validate().is_ok());
+        let mut c = LightGlueConfig::disk();
+        c.cluster = Some(ClusterOptions::paper(
+            3,
+            9,
+            CenterSource::Kmeans { iterations: 5 },
+        ));
+        assert!(c.validate().is_ok());
+    }
+
+    #[test]
     fn rotary_rotates_pairs_by_their_angle() {
         let rot = Rotary {
             cos: vec![0.0, 1.0],
@@ -1012,18 +1087,29 @@ mod tests {
             (0..n * d).map(|i| (i as f32 * s).sin() * 1.3).collect()
         };
         let (q, k, v) = (r(nq, 0.37), r(nk, 0.71), r(nk, 1.13));
-        let full = fused::attention(&q, &k, &v, nq, nk, heads, d / heads, &[whole(nq, nk)]);
+        let full = fused::attention(
+            &q,
+            &k,
+            &v,
+            Shape {
+                nq,
+                nk,
+                heads,
+                dh: d / heads,
+            },
+            &[whole(nq, nk)],
+        );
         let centers = vec![1.0; d];
-        let one = clustered(&q, &k, &v, nq, heads, d, &centers, 1);
+        let one = clustered(&q, &k, &v, nq, heads, d, &centers, 1).unwrap();
         for (a, b) in full.iter().zip(&one) {
             assert!((a - b).abs() < 1e-5, "{a} vs {b}");
         }
         // Two opposite centers split the tokens: the result differs from complete attention.
         let mut two = vec![1.0; d];
         two.extend(vec![-1.0; d]);
-        let split = clustered(&q, &k, &v, nq, heads, d, &two, 1);
+        let split = clustered(&q, &k, &v, nq, heads, d, &two, 1).unwrap();
         // Keys in both clusters: every query meets every key again.
-        let both = clustered(&q, &k, &v, nq, heads, d, &two, 2);
+        let both = clustered(&q, &k, &v, nq, heads, d, &two, 2).unwrap();
         for (a, b) in full.iter().zip(&both) {
             assert!((a - b).abs() < 1e-5, "{a} vs {b}");
         }
@@ -1042,8 +1128,8 @@ mod tests {
                 x.extend([0.0, 0.0, 1.0, e]);
             }
         }
-        let c = kmeans_centers(&[&x], d, 2, 3);
-        let a = nearest(&x, d, &c);
+        let c = kmeans_centers(&[&x], d, 2, 3).unwrap();
+        let a = nearest(&x, d, &c).unwrap();
         for i in 0..20 {
             assert_eq!(a[i] == a[0], i % 2 == 0);
         }

@@ -12,6 +12,7 @@ pub mod matcher;
 pub mod ops;
 pub mod params;
 
+pub use crate::kernels::{Segment, Shape};
 pub use config::{AttentionKind, ClusterStage, HeadKind, ModelConfig, PRESETS};
 pub use matcher::{FeatureTensors, ForwardOutput, MatcherNet};
 
@@ -32,5 +33,3 @@ impl crate::types::Features {
         })
     }
 }
-
-pub mod fused;

@@ -93,8 +93,8 @@ impl candle_core::CustomOp2 for OffsetLse {
             contiguous_f32(s2, l2, "offset-lse")?,
         );
         let (out, shape) = match self.dim {
-            1 if off.len() == m => (super::fused::row_lse(z, n, m, off), (n, 1)),
-            0 if off.len() == n => (super::fused::col_lse(z, n, m, off), (1, m)),
+            1 if off.len() == m => (crate::kernels::lse::row_lse(z, n, m, off), (n, 1)),
+            0 if off.len() == n => (crate::kernels::lse::col_lse(z, n, m, off), (1, m)),
             _ => candle_core::bail!("offset-lse: dim {} with offset of {}", self.dim, off.len()),
         };
         Ok((candle_core::CpuStorage::F32(out), shape.into()))
@@ -109,7 +109,7 @@ impl candle_core::CustomOp2 for OffsetLse {
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (n, m) = z.dims2()?;
         let flat = |t: &Tensor| t.flatten_all()?.to_vec1::<f32>();
-        let (dz, doff) = super::fused::lse_backward(
+        let (dz, doff) = crate::kernels::lse::lse_backward(
             &flat(z)?,
             n,
             m,

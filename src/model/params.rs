@@ -37,12 +37,10 @@ pub struct ParamSource {
 
 fn name_seed(seed: u64, name: &str) -> u64 {
     // FNV-1a: stable across platforms and Rust versions (unlike DefaultHasher).
-    let mut h = 0xcbf29ce484222325u64 ^ seed.wrapping_mul(0x9e3779b97f4a7c15);
-    for b in name.bytes() {
-        h ^= b as u64;
-        h = h.wrapping_mul(0x100000001b3);
-    }
-    h
+    crate::io::fnv1a(
+        crate::io::FNV_OFFSET ^ seed.wrapping_mul(0x9e3779b97f4a7c15),
+        name.bytes(),
+    )
 }
 
 /// The seeded counterpart of `Tensor::randn`, which draws from the thread's unseeded generator:
@@ -295,25 +293,13 @@ pub fn save_safetensors(
     tensors: &[(String, Tensor)],
     dtype: DType,
 ) -> Result<()> {
-    let converted = tensors
-        .iter()
-        .map(|(n, t)| Ok((n.clone(), t.to_dtype(dtype)?.contiguous()?)))
-        .collect::<candle_core::Result<Vec<_>>>()?;
     let metadata: HashMap<String, String> = [
         (CONFIG_KEY.to_string(), config.to_json()),
         ("format".to_string(), "clustergnn".to_string()),
     ]
     .into_iter()
     .collect();
-    let bytes = safetensors::serialize(
-        converted.iter().map(|(n, t)| (n.as_str(), t)),
-        Some(metadata),
-    )
-    .map_err(|e| Error::Weights {
-        path: path.to_path_buf(),
-        msg: e.to_string(),
-    })?;
-    crate::io::write_atomic(path, &bytes)
+    crate::weights::save_safetensors(path, tensors, metadata, dtype == DType::F16)
 }
 
 /// Reads a weights file: its configuration (from the metadata) and its tensors as F32.
@@ -335,18 +321,14 @@ pub fn load_safetensors_bytes(
         path: path.to_path_buf(),
         msg,
     };
-    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes)
-        .map_err(|e| werr(format!("not a safetensors file ({e})")))?;
+    let (map, meta) = crate::weights::read_safetensors_bytes(bytes, path, "weights")?;
     let json = meta
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get(CONFIG_KEY))
+        .get(CONFIG_KEY)
         .ok_or_else(|| werr(format!("no `{CONFIG_KEY}` entry in the metadata")))?;
     let config = ModelConfig::from_json(json).map_err(|e| werr(e.to_string()))?;
-    let tensors = candle_core::safetensors::load_buffer(bytes, dev)
-        .map_err(|e| werr(format!("unreadable tensors ({e})")))?
+    let tensors = crate::weights::finite_f32(map, path)?
         .into_iter()
-        .map(|(n, t)| Ok((n, t.to_dtype(DType::F32)?)))
+        .map(|(n, t)| Ok((n, t.to_device(dev)?)))
         .collect::<candle_core::Result<HashMap<_, _>>>()?;
     Ok((config, tensors))
 }

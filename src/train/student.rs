@@ -21,10 +21,10 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::Linear;
 
 use crate::error::{Error, Result};
-use crate::model::cluster::Grouping;
+use crate::model::cluster::{Grouping, nearest, nearest_top};
 use crate::model::lightglue::{
-    Block, CenterSource, ClusterBlocks, LightGlue, LightGlueConfig, canonical_name, nearest,
-    nearest_top, normalized_keypoints, qkv_order, whole,
+    Block, CenterSource, ClusterBlocks, LightGlue, LightGlueConfig, canonical_name,
+    normalized_keypoints, qkv_order, whole,
 };
 use crate::model::{attention::fused_attention, dense, ops};
 use crate::types::Features;
@@ -517,9 +517,9 @@ fn clustered(
     let clusters = cv.len() / d;
     let qv: Vec<f32> = q.detach().flatten_all()?.to_vec1()?;
     let kv: Vec<f32> = k.detach().flatten_all()?.to_vec1()?;
-    let qa = nearest(&qv, d, &cv);
+    let qa = nearest(&qv, d, &cv)?;
     let top = key_top.clamp(1, clusters.max(1));
-    let ka_top = nearest_top(&kv, d, &cv, top);
+    let ka_top = nearest_top(&kv, d, &cv, top)?;
     let gq = Grouping::new(&qa, clusters);
     let gk = Grouping::new(&ka_top, clusters);
     let key_order: Vec<u32> = gk.order.iter().map(|&e| e / top as u32).collect();

@@ -72,7 +72,8 @@ fn exit_code(e: &anyhow::Error) -> u8 {
 
 fn main() -> ExitCode {
     clustergnn::alloc::tune_allocator();
-    clustergnn::alloc::quiet_idle_workers();
+    // SAFETY: the first statements of `main`: no other thread exists yet.
+    unsafe { clustergnn::alloc::quiet_idle_workers() };
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)

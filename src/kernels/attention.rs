@@ -14,49 +14,14 @@
 //!
 //! Inputs and output are (tokens, heads x d_head) row-major, the layout of the projections, so
 //! heads are never transposed.
-
 use rayon::prelude::*;
+
+use super::{SendPtr, fast_exp};
 
 /// Query rows per work item.
 pub const TILE_Q: usize = 128;
 /// Keys per score block.
 pub const TILE_K: usize = 512;
-
-/// `fn name / portable(args) -> ret { body }` defines `portable`, the body as an
-/// `#[inline(always)]` function, and `name`, which runs copies of it compiled for AVX-512 or
-/// for AVX2 + FMA when the CPU has them (detected at run time), else the portable one.
-macro_rules! dispatched {
-    ($(#[$m:meta])* $vis:vis fn $name:ident / $portable:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
-        #[inline(always)]
-        fn $portable($($arg: $ty),*) -> $ret $body
-
-        $(#[$m])*
-        $vis fn $name($($arg: $ty),*) -> $ret {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                unsafe fn avx512($($arg: $ty),*) -> $ret {
-                    $portable($($arg),*)
-                }
-                #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2($($arg: $ty),*) -> $ret {
-                    $portable($($arg),*)
-                }
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU supports the features the copy is compiled for.
-                    return unsafe { avx512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                {
-                    // SAFETY: as above.
-                    return unsafe { avx2($($arg),*) };
-                }
-            }
-            $portable($($arg),*)
-        }
-    };
-}
 
 /// Queries `q_start..q_start + q_len` attend to keys `k_start..k_start + k_len`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -67,16 +32,14 @@ pub struct Segment {
     pub k_len: usize,
 }
 
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-impl SendPtr {
-    /// A method (not the field) so that closures capture the whole `Sync` wrapper.
-    fn get(&self) -> *mut f32 {
-        self.0
-    }
+/// The sizes of one attention call: `nq` queries and `nk` keys of `heads` heads of `dh`
+/// dimensions each.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shape {
+    pub nq: usize,
+    pub nk: usize,
+    pub heads: usize,
+    pub dh: usize,
 }
 
 /// Fused attention over `segments`. `q` is (nq, heads * dh), `k` and `v` are (nk, heads * dh),
@@ -84,33 +47,20 @@ impl SendPtr {
 ///
 /// # Panics
 /// If the slices are shorter than the shapes say or a segment is out of range.
-#[allow(clippy::too_many_arguments)]
-pub fn attention(
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    nq: usize,
-    nk: usize,
-    heads: usize,
-    dh: usize,
-    segments: &[Segment],
-) -> Vec<f32> {
-    attention_with_lse(q, k, v, nq, nk, heads, dh, segments).0
+pub fn attention(q: &[f32], k: &[f32], v: &[f32], shape: Shape, segments: &[Segment]) -> Vec<f32> {
+    attention_with_lse(q, k, v, shape, segments).0
 }
 
 /// As [`attention`], also returning the log-sum-exp of each (query, head) row of scaled scores,
 /// (nq, heads) row-major (minus infinity for queries without keys): what the backward needs.
-#[allow(clippy::too_many_arguments)]
 pub fn attention_with_lse(
     q: &[f32],
     k: &[f32],
     v: &[f32],
-    nq: usize,
-    nk: usize,
-    heads: usize,
-    dh: usize,
+    shape: Shape,
     segments: &[Segment],
 ) -> (Vec<f32>, Vec<f32>) {
+    let Shape { nq, nk, heads, dh } = shape;
     let d = heads * dh;
     assert!(q.len() >= nq * d && k.len() >= nk * d && v.len() >= nk * d);
     for s in segments {
@@ -179,12 +129,10 @@ pub fn attention_backward(
     out: &[f32],
     dout: &[f32],
     lse: &[f32],
-    nq: usize,
-    nk: usize,
-    heads: usize,
-    dh: usize,
+    shape: Shape,
     segments: &[Segment],
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let Shape { nq, nk, heads, dh } = shape;
     let d = heads * dh;
     assert!(q.len() >= nq * d && k.len() >= nk * d && v.len() >= nk * d);
     assert!(out.len() >= nq * d && dout.len() >= nq * d && lse.len() >= nq * heads);
@@ -578,377 +526,10 @@ dispatched! {
     }
 }
 
-#[inline(always)]
-fn max_of(x: &[f32]) -> f32 {
-    // Eight lanes so that the compiler vectorizes the reduction.
-    let mut m = [f32::NEG_INFINITY; 8];
-    let chunks = x.chunks_exact(8);
-    let rest = chunks.remainder();
-    for c in chunks {
-        for i in 0..8 {
-            m[i] = m[i].max(c[i]);
-        }
-    }
-    let mut r = m.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    for &v in rest {
-        r = r.max(v);
-    }
-    r
-}
-
-dispatched! {
-    /// `x[i] = exp(x[i] - shift)` in place; returns the sum. Dispatches at run time to AVX-512
-    /// or AVX2 code, with a portable fallback.
-    pub fn exp_shift_sum / exp_shift_sum_generic(x: &mut [f32], shift: f32) -> f32 {
-        let mut acc = [0f32; 16];
-        let mut chunks = x.chunks_exact_mut(16);
-        for c in &mut chunks {
-            for i in 0..16 {
-                let e = fast_exp(c[i] - shift);
-                c[i] = e;
-                acc[i] += e;
-            }
-        }
-        let mut total: f32 = acc.iter().sum();
-        for v in chunks.into_remainder() {
-            let e = fast_exp(*v - shift);
-            *v = e;
-            total += e;
-        }
-        total
-    }
-}
-
-/// `x[i] = exp(x[i])` in place, with the same run-time dispatch as [`exp_shift_sum`].
-pub fn exp_inplace(x: &mut [f32]) {
-    exp_shift_sum(x, 0.0);
-}
-
-/// An element of a matrix that the log-sum-exp reductions read: `f32`, or `f16` where a large
-/// matrix is kept at half the memory (the reductions still compute in f32).
-pub trait Entry: Copy + Send + Sync {
-    /// `src` as f32: `src` itself for f32, otherwise converted into `buf` (same length).
-    fn as_f32<'a>(src: &'a [Self], buf: &'a mut [f32]) -> &'a [f32];
-}
-
-impl Entry for f32 {
-    #[inline]
-    fn as_f32<'a>(src: &'a [f32], _buf: &'a mut [f32]) -> &'a [f32] {
-        src
-    }
-}
-
-impl Entry for half::f16 {
-    #[inline]
-    fn as_f32<'a>(src: &'a [half::f16], buf: &'a mut [f32]) -> &'a [f32] {
-        use half::slice::HalfFloatSliceExt;
-        // F16C conversion where the CPU has it (detected at run time by `half`).
-        src.convert_to_f32_slice(&mut buf[..src.len()]);
-        &buf[..src.len()]
-    }
-}
-
-/// Row log-sum-exps of a row-major (n1 x m1) matrix `z` with a per-column offset:
-/// `lse_j(z_ij + col_offset_j)` for each row i. Rows in parallel, no matrix-size temporary.
-pub fn row_lse<T: Entry>(z: &[T], n1: usize, m1: usize, col_offset: &[f32]) -> Vec<f32> {
-    assert!(z.len() >= n1 * m1 && col_offset.len() == m1);
-    let mut out = vec![0f32; n1];
-    out.par_iter_mut().enumerate().for_each_init(
-        || (vec![0f32; m1], vec![0f32; m1]),
-        |(tmp, buf), (i, o)| {
-            let row = T::as_f32(&z[i * m1..(i + 1) * m1], buf);
-            for ((t, &a), &b) in tmp.iter_mut().zip(row).zip(col_offset) {
-                *t = a + b;
-            }
-            let mx = max_of(tmp);
-            *o = mx + exp_shift_sum(tmp, mx).ln();
-        },
-    );
-    out
-}
-
-/// Column log-sum-exps of a row-major (n1 x m1) matrix `z` with a per-row offset:
-/// `lse_i(z_ij + row_offset_i)` for each column j. Blocks of columns in parallel.
-pub fn col_lse<T: Entry>(z: &[T], n1: usize, m1: usize, row_offset: &[f32]) -> Vec<f32> {
-    assert!(z.len() >= n1 * m1 && row_offset.len() == n1);
-    const COLS: usize = 512;
-    let mut out = vec![0f32; m1];
-    out.par_chunks_mut(COLS).enumerate().for_each(|(b, ob)| {
-        let j0 = b * COLS;
-        let w = ob.len();
-        let mut buf = vec![0f32; w];
-        let mut mx = vec![f32::NEG_INFINITY; w];
-        for (i, &ui) in row_offset.iter().enumerate() {
-            let row = T::as_f32(&z[i * m1 + j0..i * m1 + j0 + w], &mut buf);
-            for (m, &a) in mx.iter_mut().zip(row) {
-                *m = m.max(a + ui);
-            }
-        }
-        let mut sum = vec![0f32; w];
-        let mut tmp = vec![0f32; w];
-        for (i, &ui) in row_offset.iter().enumerate() {
-            let row = T::as_f32(&z[i * m1 + j0..i * m1 + j0 + w], &mut buf);
-            for ((t, &a), &m) in tmp.iter_mut().zip(row).zip(&mx) {
-                *t = a + ui - m;
-            }
-            exp_inplace(&mut tmp);
-            for (s, &t) in sum.iter_mut().zip(&tmp) {
-                *s += t;
-            }
-        }
-        for (k, o) in ob.iter_mut().enumerate() {
-            *o = mx[k] + sum[k].ln();
-        }
-    });
-    out
-}
-
-/// Column sums in this range are accepted by [`sinkhorn_sweep`]; outside it (a shift far from
-/// the true maximum: overflow, or underflow of the terms that matter) the exact two-pass
-/// reduction is redone.
-const SHIFTED_SUM_RANGE: std::ops::Range<f32> = 1e-20..1e20;
-
-/// Rows per work item of [`sinkhorn_sweep`].
-const SWEEP_ROWS: usize = 64;
-
-/// One Sinkhorn iteration in a single read of the matrix. Each row is read once: its exact
-/// log-sum-exp with `v` gives `u_i` (kept in cache), and the same row then adds
-/// `exp(z_ij + u_i - shift_j)` to the column sums, with `shift` the previous iteration's column
-/// log-sum-exps. Returns (u, column log-sum-exps); columns whose sum leaves
-/// [`SHIFTED_SUM_RANGE`] are reduced exactly by [`col_lse`].
-fn sinkhorn_sweep<T: Entry>(
-    z: &[T],
-    n1: usize,
-    m1: usize,
-    log_mu: &[f32],
-    v: &[f32],
-    shift: &[f32],
-) -> (Vec<f32>, Vec<f32>) {
-    let mut u = vec![0f32; n1];
-    // Per work item: its rows' u and its partial column sums.
-    let partial: Vec<Vec<f32>> = u
-        .par_chunks_mut(SWEEP_ROWS)
-        .enumerate()
-        .map(|(c, uc)| {
-            let (mut buf, mut tmp, mut sum) = (vec![0f32; m1], vec![0f32; m1], vec![0f32; m1]);
-            for (r, ui) in uc.iter_mut().enumerate() {
-                let i = c * SWEEP_ROWS + r;
-                let row = T::as_f32(&z[i * m1..(i + 1) * m1], &mut buf);
-                *ui = sweep_row(row, v, shift, log_mu[i], &mut tmp, &mut sum);
-            }
-            sum
-        })
-        .collect();
-    let mut sum = vec![0f32; m1];
-    for p in &partial {
-        for (s, &x) in sum.iter_mut().zip(p) {
-            *s += x;
-        }
-    }
-    let lse = if sum.iter().all(|s| SHIFTED_SUM_RANGE.contains(s)) {
-        sum.iter().zip(shift).map(|(s, c)| c + s.ln()).collect()
-    } else {
-        col_lse(z, n1, m1, &u)
-    };
-    (u, lse)
-}
-
-dispatched! {
-    /// One row of [`sinkhorn_sweep`]: returns `u = log_mu - lse_j(row_j + v_j)` and adds
-    /// `exp(row_j + u - shift_j)` to `sum`. Dispatches to AVX-512 or AVX2 code at run time.
-    fn sweep_row / sweep_row_generic(
-        row: &[f32],
-        v: &[f32],
-        shift: &[f32],
-        mu: f32,
-        tmp: &mut [f32],
-        sum: &mut [f32],
-    ) -> f32 {
-        for ((t, &a), &b) in tmp.iter_mut().zip(row).zip(v) {
-            *t = a + b;
-        }
-        let mx = max_of(tmp);
-        let u = mu - (mx + exp_shift_sum_generic(tmp, mx).ln());
-        for ((s, &a), &c) in sum.iter_mut().zip(row).zip(shift) {
-            *s += fast_exp(a + u - c);
-        }
-        u
-    }
-}
-
-/// Log-space Sinkhorn on a row-major (n1 x m1) matrix `z` with log-marginals `log_mu` (n1) and
-/// `log_nu` (m1): returns the potentials (u, v) after `iterations` row-then-column updates,
-/// `u_i = log_mu_i - lse_j(z_ij + v_j)`, `v_j = log_nu_j - lse_i(z_ij + u_i)`.
-///
-/// The first iteration reduces rows and columns exactly ([`row_lse`], [`col_lse`]); the others
-/// read the matrix once each ([`sinkhorn_sweep`]).
-pub fn log_sinkhorn_potentials<T: Entry>(
-    z: &[T],
-    n1: usize,
-    m1: usize,
-    log_mu: &[f32],
-    log_nu: &[f32],
-    iterations: usize,
-) -> (Vec<f32>, Vec<f32>) {
-    assert!(z.len() >= n1 * m1 && log_mu.len() == n1 && log_nu.len() == m1);
-    let mut u = vec![0f32; n1];
-    let mut v = vec![0f32; m1];
-    let mut col_prev: Option<Vec<f32>> = None;
-    for _ in 0..iterations {
-        let cl = match &col_prev {
-            None => {
-                for (ui, (mu, l)) in u.iter_mut().zip(log_mu.iter().zip(row_lse(z, n1, m1, &v))) {
-                    *ui = mu - l;
-                }
-                col_lse(z, n1, m1, &u)
-            }
-            Some(shift) => {
-                let (nu_, cl) = sinkhorn_sweep(z, n1, m1, log_mu, &v, shift);
-                u = nu_;
-                cl
-            }
-        };
-        for (vj, (nu, l)) in v.iter_mut().zip(log_nu.iter().zip(&cl)) {
-            *vj = nu - l;
-        }
-        col_prev = Some(cl);
-    }
-    (u, v)
-}
-
-/// `out_ij = a z_ij + r_i + c_j` in one pass (rows in parallel).
-pub fn affine_rows_cols(z: &[f32], n1: usize, m1: usize, a: f32, r: &[f32], c: &[f32]) -> Vec<f32> {
-    let mut out = vec![0f32; n1 * m1];
-    out.par_chunks_mut(m1.max(1))
-        .enumerate()
-        .for_each(|(i, row)| {
-            let zi = &z[i * m1..(i + 1) * m1];
-            for ((o, &x), &cj) in row.iter_mut().zip(zi).zip(c) {
-                *o = a * x + r[i] + cj;
-            }
-        });
-    out
-}
-
-/// exp(x) for x <= 0 (and moderate positive x), relative error below 2e-7; exp(-inf) = 0.
-/// Branch-free so that it vectorizes: x = n ln2 + r, exp(r) by a degree-6 polynomial, 2^n
-/// from the exponent bits.
-#[inline(always)]
-pub fn fast_exp(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
-    let underflow = if x < -87.0 { 0.0 } else { 1.0 };
-    let x = x.clamp(-87.0, 88.0);
-    // Round to nearest by the 1.5 * 2^23 trick: vectorizes, unlike f32::round.
-    const MAGIC: f32 = 12_582_912.0;
-    let shifted = x * LOG2E + MAGIC;
-    let n = shifted - MAGIC;
-    // The integer n sits in the low mantissa bits of `shifted` (no saturating float cast).
-    let n_int = shifted.to_bits().wrapping_sub(0x4B40_0000);
-    let r = x - n * LN2_HI - n * LN2_LO;
-    let p = 1.0
-        + r * (1.0
-            + r * (0.5
-                + r * (0.166_666_67
-                    + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
-    let bits = n_int.wrapping_add(127) << 23;
-    p * f32::from_bits(bits) * underflow
-}
-
-/// Backward of [`row_lse`] (`rows`) or [`col_lse`]: with `y` the log-sum-exps and `g` their
-/// gradient, `dz_ij = g_k exp(z_ij + off_l - y_k)` (k the reduced index's complement, l the
-/// offset's), and the offset's gradient is `dz` summed along the reduced dimension.
-pub fn lse_backward(
-    z: &[f32],
-    n: usize,
-    m: usize,
-    off: &[f32],
-    y: &[f32],
-    g: &[f32],
-    rows: bool,
-) -> (Vec<f32>, Vec<f32>) {
-    assert!(z.len() >= n * m);
-    let mut dz = vec![0f32; n * m];
-    dz.par_chunks_mut(m.max(1))
-        .enumerate()
-        .for_each(|(i, out)| {
-            let zi = &z[i * m..(i + 1) * m];
-            if rows {
-                for ((o, &x), &c) in out.iter_mut().zip(zi).zip(off) {
-                    *o = x + c - y[i];
-                }
-                exp_inplace(out);
-                out.iter_mut().for_each(|o| *o *= g[i]);
-            } else {
-                for ((o, &x), &yj) in out.iter_mut().zip(zi).zip(y) {
-                    *o = x + off[i] - yj;
-                }
-                exp_inplace(out);
-                out.iter_mut().zip(g).for_each(|(o, &gj)| *o *= gj);
-            }
-        });
-    let doff = if rows {
-        let mut d = vec![0f32; m];
-        for row in dz.chunks_exact(m.max(1)) {
-            d.iter_mut().zip(row).for_each(|(a, &b)| *a += b);
-        }
-        d
-    } else {
-        dz.chunks_exact(m.max(1)).map(|r| r.iter().sum()).collect()
-    };
-    (dz, doff)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
-
-    #[test]
-    fn a_sinkhorn_sweep_equals_exact_reductions_whatever_its_shift() {
-        // (u, column lse) of one sweep against row_lse then col_lse, with a good shift (the
-        // single pass), shifts that overflow or underflow the sums (the exact fallback), and
-        // f16 storage, at sizes around the work items' row count.
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-        for (n1, m1) in [(1, 1), (65, 3), (130, 517)] {
-            let z: Vec<f32> = (0..n1 * m1).map(|_| rng.gen_range(-8.0..8.0)).collect();
-            let mu: Vec<f32> = (0..n1).map(|_| rng.gen_range(-3.0..0.0)).collect();
-            let v: Vec<f32> = (0..m1).map(|_| rng.gen_range(-2.0..2.0)).collect();
-            let u: Vec<f32> = row_lse(&z, n1, m1, &v)
-                .iter()
-                .zip(&mu)
-                .map(|(l, m)| m - l)
-                .collect();
-            let want = col_lse(&z, n1, m1, &u);
-            for shift in [want.clone(), vec![90.0; m1], vec![-90.0; m1]] {
-                let (gu, gl) = sinkhorn_sweep(&z, n1, m1, &mu, &v, &shift);
-                for (a, b) in gu.iter().zip(&u).chain(gl.iter().zip(&want)) {
-                    assert!((a - b).abs() < 1e-4, "{n1}x{m1}: {a} vs {b}");
-                }
-            }
-            let zh: Vec<half::f16> = z.iter().map(|&x| half::f16::from_f32(x)).collect();
-            let (_, gl) = sinkhorn_sweep(&zh, n1, m1, &mu, &v, &want);
-            for (a, b) in gl.iter().zip(&want) {
-                assert!((a - b).abs() < 1e-2, "f16 {n1}x{m1}: {a} vs {b}");
-            }
-        }
-    }
-
-    #[test]
-    fn fast_exp_is_accurate() {
-        for i in 0..20000 {
-            let x = -87.0 + i as f32 * 0.0044;
-            let want = (x as f64).exp();
-            let got = fast_exp(x) as f64;
-            assert!(
-                ((got - want) / want).abs() < 5e-7,
-                "exp({x}) = {got}, want {want}"
-            );
-        }
-        assert_eq!(fast_exp(f32::NEG_INFINITY), 0.0);
-        assert_eq!(fast_exp(-200.0), 0.0);
-    }
 
     fn reference(
         q: &[f32],
@@ -1002,7 +583,7 @@ mod tests {
                 k_start: 0,
                 k_len: nk,
             }];
-            let got = attention(&q, &k, &v, nq, nk, heads, dh, &segs);
+            let got = attention(&q, &k, &v, Shape { nq, nk, heads, dh }, &segs);
             let want = reference(&q, &k, &v, heads, dh, &segs, nq);
             let scale = want.iter().fold(0f32, |a, b| a.max(b.abs()));
             let err = got
@@ -1041,7 +622,18 @@ mod tests {
                 k_len: 80,
             },
         ];
-        let got = attention(&q, &k, &v, n, n, heads, dh, &segs);
+        let got = attention(
+            &q,
+            &k,
+            &v,
+            Shape {
+                nq: n,
+                nk: n,
+                heads,
+                dh,
+            },
+            &segs,
+        );
         let want = reference(&q, &k, &v, heads, dh, &segs, n);
         let err = got
             .iter()

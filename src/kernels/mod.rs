@@ -1,0 +1,154 @@
+//! The CPU kernels under the networks: run-time SIMD dispatch, a vectorized exponential, the
+//! fused attention ([`attention`]) and the log-sum-exp / Sinkhorn reductions of the matching
+//! heads ([`lse`]). Plain slices in and out; the candle ops that wrap them live in `model`.
+
+/// `fn name / portable(args) -> ret { body }` defines `portable`, the body as an
+/// `#[inline(always)]` function, and `name`, which runs copies of it compiled for AVX-512 or
+/// for AVX2 + FMA when the CPU has them (detected at run time), else the portable one.
+macro_rules! dispatched {
+    ($(#[$m:meta])* $vis:vis fn $name:ident / $portable:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty $body:block) => {
+        #[inline(always)]
+        pub(crate) fn $portable($($arg: $ty),*) -> $ret $body
+
+        $(#[$m])*
+        $vis fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                #[target_feature(enable = "avx512f")]
+                unsafe fn avx512($($arg: $ty),*) -> $ret {
+                    $portable($($arg),*)
+                }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) -> $ret {
+                    $portable($($arg),*)
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports the features the copy is compiled for.
+                    return unsafe { avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+                {
+                    // SAFETY: as above.
+                    return unsafe { avx2($($arg),*) };
+                }
+            }
+            $portable($($arg),*)
+        }
+    };
+}
+
+pub mod attention;
+pub mod lse;
+
+pub use attention::{Segment, Shape};
+
+/// A raw pointer that workers share; each writes a disjoint part of the buffer it points to.
+#[derive(Clone, Copy)]
+pub(crate) struct SendPtr(pub(crate) *mut f32);
+// SAFETY: the pointer is only dereferenced by workers that write disjoint index ranges of a
+// buffer that outlives the parallel loop (the callers split the output by rows or tiles), so
+// sharing it between threads creates no aliasing writes.
+unsafe impl Send for SendPtr {}
+// SAFETY: as for `Send`: shared references only hand out the pointer; the writes through it
+// are disjoint.
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    /// A method (not the field) so that closures capture the whole `Sync` wrapper.
+    pub(crate) fn get(&self) -> *mut f32 {
+        self.0
+    }
+}
+
+#[inline(always)]
+pub(crate) fn max_of(x: &[f32]) -> f32 {
+    // Eight lanes so that the compiler vectorizes the reduction.
+    let mut m = [f32::NEG_INFINITY; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for i in 0..8 {
+            m[i] = m[i].max(c[i]);
+        }
+    }
+    let mut r = m.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    for &v in rest {
+        r = r.max(v);
+    }
+    r
+}
+
+dispatched! {
+    /// `x[i] = exp(x[i] - shift)` in place; returns the sum. Dispatches at run time to AVX-512
+    /// or AVX2 code, with a portable fallback.
+    pub fn exp_shift_sum / exp_shift_sum_generic(x: &mut [f32], shift: f32) -> f32 {
+        let mut acc = [0f32; 16];
+        let mut chunks = x.chunks_exact_mut(16);
+        for c in &mut chunks {
+            for i in 0..16 {
+                let e = fast_exp(c[i] - shift);
+                c[i] = e;
+                acc[i] += e;
+            }
+        }
+        let mut total: f32 = acc.iter().sum();
+        for v in chunks.into_remainder() {
+            let e = fast_exp(*v - shift);
+            *v = e;
+            total += e;
+        }
+        total
+    }
+}
+
+/// `x[i] = exp(x[i])` in place, with the same run-time dispatch as [`exp_shift_sum`].
+pub fn exp_inplace(x: &mut [f32]) {
+    exp_shift_sum(x, 0.0);
+}
+
+/// exp(x) for x <= 0 (and moderate positive x), relative error below 2e-7; exp(-inf) = 0.
+/// Branch-free so that it vectorizes: x = n ln2 + r, exp(r) by a degree-6 polynomial, 2^n
+/// from the exponent bits.
+#[inline(always)]
+pub fn fast_exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let underflow = if x < -87.0 { 0.0 } else { 1.0 };
+    let x = x.clamp(-87.0, 88.0);
+    // Round to nearest by the 1.5 * 2^23 trick: vectorizes, unlike f32::round.
+    const MAGIC: f32 = 12_582_912.0;
+    let shifted = x * LOG2E + MAGIC;
+    let n = shifted - MAGIC;
+    // The integer n sits in the low mantissa bits of `shifted` (no saturating float cast).
+    let n_int = shifted.to_bits().wrapping_sub(0x4B40_0000);
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (0.166_666_67
+                    + r * (0.041_666_668 + r * (0.008_333_334 + r * 0.001_388_889)))));
+    let bits = n_int.wrapping_add(127) << 23;
+    p * f32::from_bits(bits) * underflow
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_exp_is_accurate() {
+        for i in 0..20000 {
+            let x = -87.0 + i as f32 * 0.0044;
+            let want = (x as f64).exp();
+            let got = fast_exp(x) as f64;
+            assert!(
+                ((got - want) / want).abs() < 5e-7,
+                "exp({x}) = {got}, want {want}"
+            );
+        }
+        assert_eq!(fast_exp(f32::NEG_INFINITY), 0.0);
+        assert_eq!(fast_exp(-200.0), 0.0);
+    }
+}
