@@ -14,12 +14,12 @@ pub enum Error {
     /// A weights file does not fit the model it describes.
     #[error("weights file {path}: {msg}")]
     Weights { path: PathBuf, msg: String },
-    /// A file could not be read or written.
-    #[error("{path}: {source}")]
+    /// A file could not be read or written. (The OS error is part of the message, not a
+    /// separate `source`, so that an error chain prints it once.)
+    #[error("{}: {error}", path.display())]
     Io {
         path: PathBuf,
-        #[source]
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// A tensor operation failed (a bug, or memory exhaustion).
     #[error("tensor operation failed: {0}")]
@@ -30,7 +30,7 @@ impl Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
-            source,
+            error: source,
         }
     }
 }

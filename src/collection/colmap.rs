@@ -101,6 +101,7 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
     let tx = conn.transaction().map_err(sql)?;
     tx.execute_batch(SCHEMA).map_err(sql)?;
     let fdir = o.matches.join("features");
+    super::check_features_record(o.matches, &o.features, false)?;
     let mut feats = Vec::with_capacity(names.len());
     for (k, name) in names.iter().enumerate() {
         let id = k as i64 + 1;

@@ -38,6 +38,9 @@ pub fn make_pairs(spec: &PairSpec, names: &[String], images: &Path) -> Result<Ve
         PairSpec::File(path) => {
             let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
             let mut out = Vec::new();
+            // A pair listed twice (in either order) is matched once: COLMAP keys pairs without
+            // order.
+            let mut seen = std::collections::HashSet::new();
             for (ln, line) in text.lines().enumerate() {
                 let line = line.trim();
                 if line.is_empty() || line.starts_with('#') {
@@ -58,10 +61,61 @@ pub fn make_pairs(spec: &PairSpec, names: &[String], images: &Path) -> Result<Ve
                         ))
                     })
                 };
-                out.push((find(f[0])?, find(f[1])?));
+                let (i, j) = (find(f[0])?, find(f[1])?);
+                if i == j {
+                    return Err(bad(format!("pairs the image {} with itself", f[0])));
+                }
+                if seen.insert((i.min(j), i.max(j))) {
+                    out.push((i, j));
+                } else {
+                    tracing::warn!(
+                        "{} line {}: the pair is listed already; skipped",
+                        path.display(),
+                        ln + 1
+                    );
+                }
             }
             Ok(out)
         }
+    }
+}
+
+/// The file of a `match-pairs` folder that records its extractor and options: the matches index
+/// those features, so resuming or exporting with other features is refused.
+pub const FEATURES_RECORD: &str = "features.json";
+
+/// Checks `dir`'s [`FEATURES_RECORD`] against `features`; with `write`, records them when the
+/// folder has none yet (a new run).
+pub fn check_features_record(dir: &Path, features: &Extractor, write: bool) -> Result<()> {
+    let path = dir.join(FEATURES_RECORD);
+    let want: std::collections::BTreeMap<String, String> =
+        features.metadata().into_iter().collect();
+    match std::fs::read(&path) {
+        Ok(bytes) => {
+            let have: std::collections::BTreeMap<String, String> = serde_json::from_slice(&bytes)
+                .map_err(|e| {
+                Error::InvalidInput(format!("{} is corrupt ({e})", path.display()))
+            })?;
+            if have != want {
+                return Err(Error::InvalidInput(format!(
+                    "{} was matched with other features ({} {}); give the same feature options (this run: {} {})",
+                    dir.display(),
+                    have.get("extractor").map_or("?", |s| s.as_str()),
+                    have.get("options").map_or("?", |s| s.as_str()),
+                    want["extractor"],
+                    want["options"],
+                )));
+            }
+            Ok(())
+        }
+        Err(_) if write => crate::io::write_atomic(
+            &path,
+            &serde_json::to_vec_pretty(&want).expect("serializes"),
+        ),
+        Err(_) => Err(Error::InvalidInput(format!(
+            "{} has no {FEATURES_RECORD}: it does not say which features its matches index (match it again with `match-pairs`)",
+            dir.display()
+        ))),
     }
 }
 
@@ -117,6 +171,7 @@ pub fn match_collection(
     let mdir = opts.out.join("matches");
     std::fs::create_dir_all(&mdir).map_err(|e| Error::io(&mdir, e))?;
     let fdir = opts.out.join("features");
+    check_features_record(&opts.out, &opts.features, true)?;
     let (mut done, mut skipped) = (0, 0);
     for (k, &(i, j)) in pairs.iter().enumerate() {
         let file = mdir.join(pair_file(&names[i], &names[j]));

@@ -84,16 +84,44 @@ pub fn parse_pairs(text: &str, base: &Path, origin: &str) -> Result<(Protocol, V
             })
             .collect::<Result<Vec<f64>>>()?;
         let truth = match p {
-            Protocol::Homography => GroundTruth::Homography(mat3(&nums)),
+            Protocol::Homography => {
+                let h = mat3(&nums);
+                if det3(&h).abs() < 1e-12 * frobenius(&h).powi(3).max(f64::MIN_POSITIVE) {
+                    return Err(bad(
+                        "the homography is singular (not an invertible mapping)".into(),
+                    ));
+                }
+                GroundTruth::Homography(h)
+            }
             Protocol::Pose => {
                 let t = &nums[20..36];
                 if t[12..] != [0.0, 0.0, 0.0, 1.0] {
                     return Err(bad("the last row of T_0to1 is not 0 0 0 1".into()));
                 }
+                let (k0, k1) = (mat3(&nums[2..11]), mat3(&nums[11..20]));
+                for (k, name) in [(&k0, "K0"), (&k1, "K1")] {
+                    let upper =
+                        k[1][0] == 0.0 && k[2][0] == 0.0 && k[2][1] == 0.0 && k[2][2] == 1.0;
+                    if !(k[0][0] > 0.0 && k[1][1] > 0.0 && upper) {
+                        return Err(bad(format!(
+                            "{name} is not an intrinsic matrix (positive focal lengths, last row 0 0 1)"
+                        )));
+                    }
+                }
+                let r = [[t[0], t[1], t[2]], [t[4], t[5], t[6]], [t[8], t[9], t[10]]];
+                let orthogonal = (0..3).all(|a| {
+                    (0..3).all(|b| {
+                        let dot: f64 = (0..3).map(|i| r[i][a] * r[i][b]).sum();
+                        (dot - if a == b { 1.0 } else { 0.0 }).abs() < 1e-3
+                    })
+                });
+                if !orthogonal || (det3(&r) - 1.0).abs() > 1e-3 {
+                    return Err(bad("the rotation of T_0to1 is not a rotation matrix".into()));
+                }
                 GroundTruth::Pose {
-                    k0: mat3(&nums[2..11]),
-                    k1: mat3(&nums[11..20]),
-                    r: [[t[0], t[1], t[2]], [t[4], t[5], t[6]], [t[8], t[9], t[10]]],
+                    k0,
+                    k1,
+                    r,
                     t: [t[3], t[7], t[11]],
                 }
             }
@@ -109,6 +137,16 @@ pub fn parse_pairs(text: &str, base: &Path, origin: &str) -> Result<(Protocol, V
     let protocol =
         protocol.ok_or_else(|| Error::InvalidInput(format!("{origin} lists no pairs")))?;
     Ok((protocol, pairs))
+}
+
+fn det3(m: &Mat3) -> f64 {
+    m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+}
+
+fn frobenius(m: &Mat3) -> f64 {
+    m.iter().flatten().map(|v| v * v).sum::<f64>().sqrt()
 }
 
 /// Reads a pairs file.

@@ -38,6 +38,27 @@ impl PairResult {
         }
     }
 
+    /// Checks that the matches index the keypoints, one score per match, finite keypoints;
+    /// `path` names the file in the message.
+    pub fn validate(&self, path: &Path) -> Result<()> {
+        let bad = self
+            .matches
+            .iter()
+            .any(|&[i, j]| i >= self.keypoints0.len() || j >= self.keypoints1.len());
+        let finite = self
+            .keypoints0
+            .iter()
+            .chain(&self.keypoints1)
+            .all(|k| k[0].is_finite() && k[1].is_finite());
+        if bad || self.scores.len() != self.matches.len() || !finite {
+            return Err(Error::InvalidInput(format!(
+                "{}: matches or scores do not fit the keypoints (rerun with --force)",
+                path.display()
+            )));
+        }
+        Ok(())
+    }
+
     fn matched_points(&self) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
         let p = |k: [f32; 2]| [k[0] as f64, k[1] as f64];
         self.matches
@@ -198,9 +219,21 @@ pub struct EvalOptions {
     pub force: bool,
 }
 
+/// What a results folder was made with (`run.json`): a resumed evaluation must be the same.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RunManifest {
+    pub matcher: String,
+    /// The pairs file's content hash (FNV-1a, hex).
+    pub pairs_hash: String,
+    /// The extractor's name and options.
+    pub features: std::collections::BTreeMap<String, String>,
+}
+
 /// Runs (or resumes) an evaluation: per-pair results in `out/<i>.json` (existing ones are reused
 /// unless `force`), then `summary.json` and `summary.md`. Features are computed once per image
-/// and kept in `out/features/`, so another matcher on the same folder reuses them. `progress` is called after each pair.
+/// and kept in `out/features/`, so another matcher on the same folder reuses them. `out/run.json`
+/// records the matcher, the pairs file and the features: resuming with other ones is refused
+/// (with `force` everything is recomputed). `progress` is called after each pair.
 pub fn run(
     opts: &EvalOptions,
     matcher: &dyn Matcher,
@@ -208,16 +241,58 @@ pub fn run(
 ) -> Result<Summary> {
     let (protocol, pairs) = read_pairs(&opts.pairs_file)?;
     std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
+    let pairs_bytes =
+        std::fs::read(&opts.pairs_file).map_err(|e| Error::io(&opts.pairs_file, e))?;
+    let manifest = RunManifest {
+        matcher: opts.matcher_name.clone(),
+        pairs_hash: format!(
+            "{:016x}",
+            crate::io::fnv1a(crate::io::FNV_OFFSET, pairs_bytes)
+        ),
+        features: opts.features.metadata().into_iter().collect(),
+    };
+    let manifest_path = opts.out.join("run.json");
+    let has_results = pairs
+        .iter()
+        .any(|p| opts.out.join(format!("{}.json", p.index)).exists());
+    if !opts.force && has_results {
+        let old: Option<RunManifest> = std::fs::read(&manifest_path)
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok());
+        if old.as_ref() != Some(&manifest) {
+            return Err(Error::InvalidInput(format!(
+                "{} holds results made {} (this run: matcher `{}`, features {}); use another --out, or --force to recompute them",
+                opts.out.display(),
+                match &old {
+                    Some(o) => format!("with matcher `{}` and other settings or pairs", o.matcher),
+                    None => "without a run.json (another tool or version)".to_string(),
+                },
+                manifest.matcher,
+                manifest
+                    .features
+                    .get("extractor")
+                    .map_or("?", |s| s.as_str()),
+            )));
+        }
+    }
+    crate::io::write_atomic(
+        &manifest_path,
+        &serde_json::to_vec_pretty(&manifest).expect("serializes"),
+    )?;
     let mut metrics = Vec::with_capacity(pairs.len());
     for (done, pair) in pairs.iter().enumerate() {
         let path = opts.out.join(format!("{}.json", pair.index));
         let result = match (opts.force, std::fs::read(&path)) {
-            (false, Ok(bytes)) => serde_json::from_slice::<PairResult>(&bytes).map_err(|e| {
-                Error::InvalidInput(format!(
-                    "{} is corrupt ({e}); rerun with --force",
-                    path.display()
-                ))
-            })?,
+            (false, Ok(bytes)) => {
+                let r = serde_json::from_slice::<PairResult>(&bytes).map_err(|e| {
+                    Error::InvalidInput(format!(
+                        "{} is corrupt ({e}); rerun with --force",
+                        path.display()
+                    ))
+                })?;
+                r.validate(&path)?;
+                r
+            }
             _ => {
                 let r = match_pair(pair, &opts.features, matcher, &opts.out.join("features"))?;
                 let json = serde_json::to_vec(&r).expect("serializes");
@@ -248,16 +323,7 @@ pub fn score(pairs_file: &Path, dir: &Path, label: &str, seed: u64) -> Result<Su
         let r: PairResult = serde_json::from_slice(&bytes).map_err(|e| {
             Error::InvalidInput(format!("{} is not a pair result ({e})", path.display()))
         })?;
-        let bad = r
-            .matches
-            .iter()
-            .any(|&[i, j]| i >= r.keypoints0.len() || j >= r.keypoints1.len());
-        if bad || r.scores.len() != r.matches.len() {
-            return Err(Error::InvalidInput(format!(
-                "{}: matches or scores do not fit the keypoints",
-                path.display()
-            )));
-        }
+        r.validate(&path)?;
         metrics.push(pair_metrics(pair, &r, seed)?);
     }
     let summary = summarize(protocol, label, metrics);

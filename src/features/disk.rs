@@ -313,6 +313,7 @@ impl Disk {
             Some(long) if long > 0 => img.resized_long(long),
             _ => (img.clone(), 1.0, 1.0),
         };
+        super::check_work_size(work.width, work.height, "DISK")?;
         let (heat, desc) = self.maps(&work)?;
         let (w, h) = (desc.w, desc.h);
         let picked = detect(&heat, w, h, opts);

@@ -62,12 +62,23 @@ impl Extractor {
 
     /// Features of an image file, computed once: with a `cache` folder, they are read from (or
     /// written to) `cache/<stem>-<key>.<extractor>.safetensors`, where the key hashes the image
-    /// path and the options, so another setting or another image never reuses a file.
+    /// path and the options, so another setting or another image never reuses a file; the file
+    /// also records the image's content hash, so an image replaced under the same name is
+    /// extracted again.
     pub fn extract_file_cached(&self, path: &Path, cache: Option<&Path>) -> Result<Features> {
         let Some(dir) = cache else {
             return self.extract_file(path);
         };
-        let meta = self.metadata();
+        if !path.is_file() {
+            // Missing, a folder or a FIFO (which a read would block on): the decoder says which.
+            return self.extract_file(path);
+        }
+        let mut meta = self.metadata();
+        let content = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        meta.insert(
+            "image_hash".to_string(),
+            format!("{:016x}", crate::io::fnv1a(crate::io::FNV_OFFSET, content)),
+        );
         let key = crate::io::fnv1a(
             crate::io::FNV_OFFSET,
             path.to_string_lossy()
@@ -82,6 +93,7 @@ impl Extractor {
         if let Ok((f, m)) = load_features(&file)
             && m.get("options") == meta.get("options")
             && m.get("extractor") == meta.get("extractor")
+            && m.get("image_hash") == meta.get("image_hash")
         {
             return Ok(f);
         }
@@ -100,18 +112,58 @@ pub struct GrayImage {
     pub data: Vec<f32>,
 }
 
-/// Decodes an image file, with errors a user can act on.
-pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
-    if !path.exists() {
+/// The largest image decoded, in pixels (a 40 Mpx RGB image takes 120 MB decoded); larger
+/// ones are refused from their header, before any pixel is read.
+pub const MAX_IMAGE_PIXELS: u64 = 40_000_000;
+
+/// The largest image a detector works on, in pixels: SIFT's scale space and DISK's U-Net take
+/// about 250 bytes per pixel, so 16 Mpx is about 4 GB. Larger images need `--resize`.
+pub const MAX_WORK_PIXELS: u64 = 16_000_000;
+
+/// Refuses a detector's working image of `w x h` above [`MAX_WORK_PIXELS`].
+pub(crate) fn check_work_size(w: u32, h: u32, what: &str) -> Result<()> {
+    let px = w as u64 * h as u64;
+    if px > MAX_WORK_PIXELS {
         return Err(Error::InvalidInput(format!(
-            "image {} does not exist",
+            "{what} on a {w} x {h} image ({:.1} Mpx) needs about {:.0} GB; the limit is {} Mpx: \
+             pass --resize (e.g. --resize 4096) to work on a smaller copy",
+            px as f64 / 1e6,
+            px as f64 * 250.0 / 1e9,
+            MAX_WORK_PIXELS / 1_000_000
+        )));
+    }
+    Ok(())
+}
+
+/// Decodes an image file, with errors a user can act on: a missing file, something that is not
+/// a regular file (a FIFO would block for ever), an image above [`MAX_IMAGE_PIXELS`], a
+/// truncated or corrupt file (decoder errors are errors, never a partial image).
+pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
+    let meta = std::fs::metadata(path)
+        .map_err(|_| Error::InvalidInput(format!("image {} does not exist", path.display())))?;
+    if !meta.is_file() {
+        return Err(Error::InvalidInput(format!(
+            "image {} is not a regular file",
             path.display()
         )));
     }
-    let img = image::ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?
+    let reader = || -> Result<_> {
+        image::ImageReader::open(path)
+            .map_err(|e| Error::io(path, e))?
+            .with_guessed_format()
+            .map_err(|e| Error::io(path, e))
+    };
+    if let Ok((w, h)) = reader()?.into_dimensions()
+        && w as u64 * h as u64 > MAX_IMAGE_PIXELS
+    {
+        return Err(Error::InvalidInput(format!(
+            "image {} is {w} x {h} ({:.0} Mpx), above the {} Mpx this tool decodes; downscale it first",
+            path.display(),
+            w as f64 * h as f64 / 1e6,
+            MAX_IMAGE_PIXELS / 1_000_000
+        )));
+    }
+    let img = reader()?
         .decode()
         .map_err(|e| {
             Error::InvalidInput(format!(

@@ -62,6 +62,7 @@ pub fn extract(img: &GrayImage, opts: &SiftOptions) -> Result<Features> {
         Some(long) => img.resized_to(long),
         None => (img.clone(), 1.0, 1.0),
     };
+    super::check_work_size(work.width, work.height, "SIFT")?;
     let cfg = SiftConfig::default();
     let mut ws = SiftWorkspace::new();
     let first = if opts.double_first_octave {

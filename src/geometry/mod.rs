@@ -295,7 +295,7 @@ pub fn skew(t: &[f64; 3]) -> Mat3 {
     [[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]]
 }
 
-/// Symmetric epipolar distance of normalized correspondences under E = [t]x R (SuperGlue's
+/// Symmetric epipolar distance of normalized correspondences under `E = [t]x R` (SuperGlue's
 /// definition, squared-distance form in normalized coordinates).
 pub fn symmetric_epipolar_distance(x0: [f64; 2], x1: [f64; 2], e: &Mat3) -> f64 {
     let p0 = [x0[0], x0[1], 1.0];

@@ -8,6 +8,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 
+/// The most Sinkhorn iterations a configuration may ask for (SuperGlue uses 100; a bound keeps a
+/// hostile file from running for ever).
+pub const MAX_SINKHORN_ITERATIONS: usize = 10_000;
+
 /// How the score matrix with its dustbins is turned into an assignment.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case", tag = "kind")]
@@ -26,7 +30,9 @@ impl std::str::FromStr for HeadKind {
             "dual-softmax" => Ok(HeadKind::DualSoftmax),
             "sinkhorn" => Ok(HeadKind::Sinkhorn { iterations: 100 }),
             _ => match s.strip_prefix("sinkhorn:").map(str::parse::<usize>) {
-                Some(Ok(iterations)) => Ok(HeadKind::Sinkhorn { iterations }),
+                Some(Ok(iterations)) if (1..=MAX_SINKHORN_ITERATIONS).contains(&iterations) => {
+                    Ok(HeadKind::Sinkhorn { iterations })
+                }
                 _ => Err(Error::Config(format!(
                     "unknown head `{s}` (expected dual-softmax, sinkhorn or sinkhorn:ITERATIONS)"
                 ))),
@@ -163,8 +169,33 @@ impl ModelConfig {
                 self.dim, self.heads
             ));
         }
-        if self.descriptor_dim == 0 {
-            return fail("descriptor_dim must be positive".into());
+        // Bounds before anything is allocated: a configuration read from a file may say
+        // anything (a dim of 2^40 would abort on allocation).
+        if self.dim > 4096 || self.heads > 64 {
+            return fail(format!(
+                "dim {} (at most 4096) or heads {} (at most 64) out of range",
+                self.dim, self.heads
+            ));
+        }
+        if !(1..=4096).contains(&self.descriptor_dim) {
+            return fail(format!(
+                "descriptor_dim {} must be in 1..=4096",
+                self.descriptor_dim
+            ));
+        }
+        if self.encoder_channels.len() > 16 || self.encoder_channels.iter().any(|&c| c > 4096) {
+            return fail("encoder_channels: at most 16 layers of at most 4096 channels".into());
+        }
+        let layers =
+            self.complete_pairs + self.cluster_stages.iter().map(|s| s.layers).sum::<usize>();
+        if self.complete_pairs > 64 || layers > 128 || self.query_chunks > 4096 {
+            return fail(format!(
+                "{} complete pairs (at most 64), {layers} layers (at most 128) or {} query chunks (at most 4096) out of range",
+                self.complete_pairs, self.query_chunks
+            ));
+        }
+        if let Some(s) = self.cluster_stages.iter().find(|s| s.clusters > 65536) {
+            return fail(format!("cluster stage {s:?}: at most 65536 clusters"));
         }
         if self.query_chunks == 0 {
             return fail("query_chunks must be at least 1".into());
@@ -181,8 +212,12 @@ impl ModelConfig {
                 "cluster stage {s:?} needs clusters >= 1 and layers >= 1"
             ));
         }
-        if let HeadKind::Sinkhorn { iterations: 0 } = self.head {
-            return fail("sinkhorn needs at least one iteration".into());
+        if let HeadKind::Sinkhorn { iterations } = self.head
+            && !(1..=MAX_SINKHORN_ITERATIONS).contains(&iterations)
+        {
+            return fail(format!(
+                "sinkhorn needs 1..={MAX_SINKHORN_ITERATIONS} iterations, not {iterations}"
+            ));
         }
         if !(0.0..=1.0).contains(&self.match_threshold) {
             return fail(format!(

@@ -67,21 +67,12 @@ fn own_kernel(ts: &[&Tensor]) -> bool {
 
 /// The data of a contiguous CPU input of a custom op.
 fn data<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
-    let d = T::cpu_storage_as_slice(s)?;
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&d[a..b]),
-        None => candle_core::bail!("dense op needs contiguous inputs"),
-    }
+    super::ops::contiguous_slice(s, l, "dense op")
 }
 
 /// The data of a CPU tensor, copied only when not contiguous.
 fn with_data<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> R) -> Result<R> {
-    let t = t.contiguous()?;
-    let (storage, layout) = t.storage_and_layout();
-    let candle_core::Storage::Cpu(cpu) = &*storage else {
-        candle_core::bail!("dense op: expected a CPU tensor");
-    };
-    Ok(f(data::<T>(cpu, layout)?))
+    super::ops::with_cpu_data(t, f)
 }
 
 /// `dst (m x n, row stride dst_rs) [+]= lhs . rhs`, with `lhs(i, p) = lhs[i lrs + p lcs]` and

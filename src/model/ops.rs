@@ -68,7 +68,16 @@ pub(crate) fn contiguous_f32<'a>(
     l: &candle_core::Layout,
     op: &str,
 ) -> Result<&'a [f32]> {
-    let data = s.as_slice::<f32>()?;
+    contiguous_slice::<f32>(s, l, op)
+}
+
+/// The data (of type `T`) of a custom op's contiguous CPU input (`op` names it in the error).
+pub(crate) fn contiguous_slice<'a, T: candle_core::WithDType>(
+    s: &'a candle_core::CpuStorage,
+    l: &candle_core::Layout,
+    op: &str,
+) -> Result<&'a [T]> {
+    let data = T::cpu_storage_as_slice(s)?;
     match l.contiguous_offsets() {
         Some((a, b)) => Ok(&data[a..b]),
         None => candle_core::bail!("{op} needs contiguous inputs"),
@@ -147,14 +156,21 @@ pub fn lean(t: &Tensor) -> bool {
 
 /// Runs `f` on the f32 data of a CPU tensor, borrowing it when contiguous.
 pub fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    with_cpu_data::<f32, R>(t, f)
+}
+
+/// Runs `f` on the data (of type `T`) of a CPU tensor, borrowing it when contiguous and copying
+/// it otherwise: the one way the crate's kernels read a tensor.
+pub(crate) fn with_cpu_data<T: candle_core::WithDType, R>(
+    t: &Tensor,
+    f: impl FnOnce(&[T]) -> R,
+) -> Result<R> {
     let t = t.contiguous()?;
     let (storage, layout) = t.storage_and_layout();
     let candle_core::Storage::Cpu(cpu) = &*storage else {
         candle_core::bail!("expected a CPU tensor");
     };
-    let data = cpu.as_slice::<f32>()?;
-    let start = layout.start_offset();
-    Ok(f(&data[start..start + t.elem_count()]))
+    Ok(f(contiguous_slice::<T>(cpu, layout, "a CPU kernel")?))
 }
 
 /// Rows scaled to unit L2 norm (zero rows stay zero).

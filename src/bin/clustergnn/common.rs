@@ -217,6 +217,26 @@ impl std::fmt::Display for Size {
     }
 }
 
+/// Refuses an output file whose folder does not exist (or that is a folder), before any work is
+/// done, so that a typo does not cost the whole run.
+pub fn check_output_file(path: &std::path::Path, option: &str) -> Result<()> {
+    if path.is_dir() {
+        bail!("{option} {} is a folder; give a file name", path.display());
+    }
+    let parent = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => std::path::Path::new("."),
+    };
+    if !parent.is_dir() {
+        bail!(
+            "{option} {}: the folder {} does not exist",
+            path.display(),
+            parent.display()
+        );
+    }
+    Ok(())
+}
+
 /// A progress bar counting `unit` (e.g. "pairs"), with elapsed and remaining time.
 pub fn progress_bar(len: u64, unit: &str) -> indicatif::ProgressBar {
     let template = format!("{{bar:40}} {{pos}}/{{len}} {unit}, {{elapsed}} elapsed, {{eta}} left");

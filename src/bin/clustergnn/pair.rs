@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::Result;
 use clustergnn::eval::PairResult;
 
-use crate::common::{FeatureArgs, MatcherArgs};
+use crate::common::{FeatureArgs, MatcherArgs, check_output_file};
 
 /// Match two images: features, then the matcher; prints a one-line summary.
 #[derive(clap::Args)]
@@ -27,6 +27,12 @@ pub struct MatchArgs {
 
 impl MatchArgs {
     pub fn run(self) -> Result<()> {
+        if let Some(p) = &self.out {
+            check_output_file(p, "--out")?;
+        }
+        if let Some(p) = &self.viz {
+            check_output_file(p, "--viz")?;
+        }
         let (name, matcher) = self.m.build(self.f.features)?;
         let extractor = self.f.extractor()?;
         let t = Instant::now();
@@ -70,6 +76,7 @@ pub struct ExtractArgs {
 
 impl ExtractArgs {
     pub fn run(self) -> Result<()> {
+        check_output_file(&self.out, "--out")?;
         let e = self.f.extractor()?;
         let feats = e.extract_file(&self.image)?;
         clustergnn::features::save_features(&self.out, &feats, &e.metadata())?;

@@ -1,0 +1,279 @@
+//! Hostile inputs against the binary, one test per class of the reliability probe: each asserts a
+//! non-zero exit and a message that says what is wrong (never a panic, a hang or a silent
+//! success).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+use common::images::{save_png, test_homography, texture, warp};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_clustergnn"))
+}
+
+fn workdir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("cgnn-hostile-{tag}-{}", std::process::id()));
+    std::fs::remove_dir_all(&d).ok();
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Runs `cmd` and asserts exit code 1 (a user error, not a panic's 101) with `needle` in the
+/// message.
+fn refused(cmd: &mut Command, needle: &str) -> Output {
+    let out = cmd.output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "stderr: {err}");
+    assert!(err.contains(needle), "`{needle}` not in: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+    out
+}
+
+/// A procedural pair and a homography pairs file naming it.
+fn pair_file(dir: &Path) -> PathBuf {
+    let img = texture(320, 240, 3);
+    save_png(&img, &dir.join("a.png"));
+    save_png(
+        &warp(&img, &test_homography(), 320, 240),
+        &dir.join("b.png"),
+    );
+    let h = test_homography();
+    let nums: Vec<String> = h.iter().flatten().map(|v| format!("{v:.12}")).collect();
+    let p = dir.join("pairs.txt");
+    std::fs::write(&p, format!("a.png b.png {}\n", nums.join(" "))).unwrap();
+    p
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn options_out_of_range_are_refused_before_any_work() {
+    let dir = workdir("options");
+    let (a, b) = (dir.join("a.png"), dir.join("b.png"));
+    save_png(&texture(64, 64, 1), &a);
+    save_png(&texture(64, 64, 2), &b);
+    let m = |extra: &[&str]| {
+        let mut c = bin();
+        c.args(["match", s(&a), s(&b)]).args(extra);
+        c
+    };
+    refused(&mut m(&["--threshold", "2"]), "[0, 1)");
+    refused(&mut m(&["--threshold", "NaN"]), "[0, 1)");
+    refused(&mut m(&["--matcher", "nn", "--ratio", "NaN"]), "(0, 1]");
+    refused(
+        &mut m(&["--matcher", "nn", "--threshold", "0.2"]),
+        "not an option of `nn`",
+    );
+    // clap's own range checks: exit 2 is clap's usage error, also with a message.
+    let out = m(&["--max-keypoints", "0"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--max-keypoints"));
+    let out = bin()
+        .args(["prepare", "--images", s(&dir), "--out", s(&dir.join("c"))])
+        .args(["--size", "0x0"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("16..=4096"));
+    refused(
+        bin()
+            .args(["train", "--config", "clustergnn-small", "--cache", s(&dir)])
+            .args(["--out", s(&dir.join("run")), "--lr", "NaN"]),
+        "--lr NaN",
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn images_that_would_hang_or_exhaust_memory_are_refused_quickly() {
+    let dir = workdir("images");
+    let ok = dir.join("ok.png");
+    save_png(&texture(64, 64, 1), &ok);
+    // A 12000 x 9000 (108 Mpx) image: only its header is read.
+    let big = dir.join("big.ppm");
+    let mut bytes = b"P6\n12000 9000\n255\n".to_vec();
+    bytes.extend(std::iter::repeat_n(0u8, 1000));
+    std::fs::write(&big, bytes).unwrap();
+    let t = Instant::now();
+    refused(bin().args(["match", s(&big), s(&ok)]), "108 Mpx");
+    assert!(t.elapsed() < Duration::from_secs(5), "{:?}", t.elapsed());
+    // A FIFO would block a reader for ever.
+    #[cfg(unix)]
+    {
+        let fifo = dir.join("fifo.png");
+        let made = Command::new("mkfifo").arg(&fifo).status();
+        if made.is_ok_and(|s| s.success()) {
+            refused(
+                bin().args(["match", s(&fifo), s(&ok)]),
+                "not a regular file",
+            );
+        }
+    }
+    refused(
+        bin().args(["match", s(&dir.join("missing.png")), s(&ok)]),
+        "does not exist",
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn eval_never_resumes_over_results_it_cannot_trust() {
+    let dir = workdir("eval");
+    let pairs = pair_file(&dir);
+    let out = dir.join("out");
+    let eval = |matcher: &str| {
+        let mut c = bin();
+        c.args(["eval", "--dataset", s(&pairs), "--out", s(&out)])
+            .args(["--matcher", matcher, "--max-keypoints", "300"]);
+        c
+    };
+    assert!(eval("nn").output().unwrap().status.success());
+    // Another matcher over the same results folder: refused, not labelled with the new name.
+    refused(&mut eval("clustergnn-sift"), "with matcher `nn`");
+    // A result whose match indexes a keypoint that does not exist: refused, not a panic.
+    let r = out.join("0.json");
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&r).unwrap()).unwrap();
+    v["matches"][0][0] = serde_json::json!(1_000_000);
+    std::fs::write(&r, serde_json::to_vec(&v).unwrap()).unwrap();
+    refused(&mut eval("nn"), "do not fit the keypoints");
+    // --force recomputes.
+    assert!(eval("nn").arg("--force").output().unwrap().status.success());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn collection_pairs_of_an_image_with_itself_are_refused_and_repeats_matched_once() {
+    let dir = workdir("pairs");
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    let img = texture(200, 150, 4);
+    save_png(&img, &images.join("a.png"));
+    save_png(
+        &warp(&img, &test_homography(), 200, 150),
+        &images.join("b.png"),
+    );
+    let pairs = dir.join("pairs.txt");
+    std::fs::write(&pairs, "a.png a.png\n").unwrap();
+    let run = |out: &str| {
+        let mut c = bin();
+        c.args(["match-pairs", "--images", s(&images), "--pairs", s(&pairs)])
+            .args(["--out", s(&dir.join(out)), "--matcher", "nn"]);
+        c
+    };
+    refused(&mut run("o1"), "with itself");
+    std::fs::write(&pairs, "a.png b.png\nb.png a.png\na.png b.png\n").unwrap();
+    let out = run("o2").output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("1 pairs matched"));
+    // Exporting (or resuming) with other feature options would pair these match indices with
+    // other keypoints: refused.
+    let export = |extra: &[&str]| {
+        let mut c = bin();
+        c.args([
+            "export-colmap",
+            "--images",
+            s(&images),
+            "--matches",
+            s(&dir.join("o2")),
+        ])
+        .args(["--database", s(&dir.join("db.sqlite"))])
+        .args(extra);
+        c
+    };
+    refused(&mut export(&["--max-keypoints", "100"]), "other features");
+    refused(run("o2").args(["--max-keypoints", "100"]), "other features");
+    let out = export(&[]).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn output_paths_are_checked_first_and_os_errors_named_once() {
+    let dir = workdir("paths");
+    let ok = dir.join("ok.png");
+    save_png(&texture(64, 64, 1), &ok);
+    let missing = dir.join("no/such/folder/m.json");
+    refused(
+        bin().args(["match", s(&ok), s(&ok), "--out", s(&missing)]),
+        "does not exist",
+    );
+    let out = refused(
+        bin().args([
+            "eval",
+            "--dataset",
+            s(&dir.join("none.txt")),
+            "--out",
+            s(&dir),
+        ]),
+        "none.txt",
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.matches("os error").count(), 1, "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn degenerate_ground_truth_and_unbounded_configurations_are_refused() {
+    use clustergnn::data::pairs::parse_pairs;
+    let base = Path::new(".");
+    let zero_h = "a.png b.png 0 0 0 0 0 0 0 0 0";
+    let e = parse_pairs(zero_h, base, "t").err().unwrap().to_string();
+    assert!(e.contains("singular"), "{e}");
+    let k = "500 0 320 0 500 240 0 0 1";
+    let t = |r: &str| format!("a.png b.png 0 0 {k} {k} {r}");
+    let good = t("1 0 0 0.1 0 1 0 0 0 0 1 0 0 0 0 1");
+    assert!(parse_pairs(&good, base, "t").is_ok());
+    let scaled = t("2 0 0 0.1 0 2 0 0 0 0 2 0 0 0 0 1");
+    let e = parse_pairs(&scaled, base, "t").err().unwrap().to_string();
+    assert!(e.contains("not a rotation"), "{e}");
+    let zero_k = good.replacen("500 0 320", "0 0 320", 1);
+    let e = parse_pairs(&zero_k, base, "t").err().unwrap().to_string();
+    assert!(e.contains("K0 is not an intrinsic matrix"), "{e}");
+
+    let preset = clustergnn::ModelConfig::preset("clustergnn-small").unwrap();
+    let mut c = preset.clone();
+    c.dim = 1 << 40;
+    assert!(c.validate().err().unwrap().to_string().contains("dim"));
+    let mut c = preset.clone();
+    c.head = clustergnn::HeadKind::Sinkhorn {
+        iterations: 1_000_000_000_000,
+    };
+    assert!(
+        c.validate()
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("iterations")
+    );
+    assert!(
+        "sinkhorn:1000000000000"
+            .parse::<clustergnn::HeadKind>()
+            .is_err()
+    );
+    // The same through the command line: refused before any allocation or data loading.
+    let dir = workdir("config");
+    let mut v: serde_json::Value = serde_json::from_str(&preset.to_json()).unwrap();
+    v["dim"] = serde_json::json!(1u64 << 40);
+    let file = dir.join("huge.json");
+    std::fs::write(&file, v.to_string()).unwrap();
+    refused(
+        bin()
+            .args(["train", "--config", s(&file), "--cache", s(&dir)])
+            .args(["--out", s(&dir.join("run"))]),
+        "dim",
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
