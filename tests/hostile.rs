@@ -277,3 +277,46 @@ fn degenerate_ground_truth_and_unbounded_configurations_are_refused() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A JPEG of `w x h` with an EXIF APP1 segment whose orientation tag is `orientation`.
+fn jpeg_with_orientation(w: u32, h: u32, orientation: u16) -> Vec<u8> {
+    let img = texture(w, h, 9);
+    let buf =
+        image::GrayImage::from_raw(w, h, img.data.iter().map(|v| *v as u8).collect()).unwrap();
+    let mut jpeg = Vec::new();
+    image::DynamicImage::ImageLuma8(buf)
+        .write_to(
+            &mut std::io::Cursor::new(&mut jpeg),
+            image::ImageFormat::Jpeg,
+        )
+        .unwrap();
+    // TIFF header (little endian), one IFD entry: tag 0x0112 (orientation), SHORT, count 1.
+    let mut tiff = b"II*\0\x08\0\0\0\x01\0\x12\x01\x03\0\x01\0\0\0".to_vec();
+    tiff.extend(orientation.to_le_bytes());
+    tiff.extend([0, 0, 0, 0, 0, 0]);
+    let mut app1 = b"Exif\0\0".to_vec();
+    app1.extend(tiff);
+    let mut out = jpeg[..2].to_vec(); // SOI
+    out.extend([0xFF, 0xE1]);
+    out.extend(((app1.len() + 2) as u16).to_be_bytes());
+    out.extend(app1);
+    out.extend(&jpeg[2..]);
+    out
+}
+
+#[test]
+fn exif_orientation_is_applied_as_opencv_does() {
+    let dir = workdir("exif");
+    let p = dir.join("rotated.jpg");
+    std::fs::write(&p, jpeg_with_orientation(120, 80, 6)).unwrap();
+    let g = clustergnn::features::load_gray(&p).unwrap();
+    assert_eq!(
+        (g.width, g.height),
+        (80, 120),
+        "orientation 6 turns the image by 90 degrees"
+    );
+    std::fs::write(&p, jpeg_with_orientation(120, 80, 1)).unwrap();
+    let g = clustergnn::features::load_gray(&p).unwrap();
+    assert_eq!((g.width, g.height), (120, 80));
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -163,14 +163,20 @@ pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
             MAX_IMAGE_PIXELS / 1_000_000
         )));
     }
-    let img = reader()?
-        .decode()
-        .map_err(|e| {
-            Error::InvalidInput(format!(
-                "cannot decode image {} ({e}); supported formats include PNG, JPEG, PPM, TIFF, BMP, WebP",
-                path.display()
-            ))
-        })?;
+    let cannot = |e: image::ImageError| {
+        Error::InvalidInput(format!(
+            "cannot decode image {} ({e}); supported formats include PNG, JPEG, PPM, TIFF, BMP, WebP",
+            path.display()
+        ))
+    };
+    // EXIF orientation is applied, as OpenCV's imread and photo viewers do: keypoints are in
+    // the frame the photo is meant to be seen in.
+    let mut decoder = reader()?.into_decoder().map_err(cannot)?;
+    let orientation = image::ImageDecoder::orientation(&mut decoder).ok();
+    let mut img = image::DynamicImage::from_decoder(decoder).map_err(cannot)?;
+    if let Some(o) = orientation {
+        img.apply_orientation(o);
+    }
     if img.width() == 0 || img.height() == 0 {
         return Err(Error::InvalidInput(format!(
             "image {} is empty",
