@@ -27,6 +27,8 @@ pub const SHIPPED: Entry = Entry {
 
 impl Matcher for ClusterGnn {
     fn match_features(&self, f0: &Features, f1: &Features) -> Result<Matches> {
+        // The Sinkhorn head keeps the (n + 1) x (m + 1) matrix (f16) and its potentials' work.
+        super::check_match_size(f0.len() + 1, f1.len() + 1, 6, "clustergnn")?;
         ClusterGnn::match_features(self, f0, f1)
     }
 

@@ -66,6 +66,7 @@ pub fn load_file(path: &Path, o: &MatcherOptions) -> Result<LightGlue> {
 
 impl Matcher for LightGlue {
     fn match_features(&self, f0: &Features, f1: &Features) -> Result<Matches> {
+        super::check_match_size(f0.len(), f1.len(), 12, "lightglue")?;
         LightGlue::match_features(self, f0, f1)
     }
 

@@ -161,6 +161,25 @@ impl MatcherOptions {
     }
 }
 
+/// The most memory a matcher's (n x m) matrices may take for one pair.
+pub const MAX_MATCH_BYTES: u64 = 8 << 30;
+
+/// Refuses a pair whose `n x m` matrices at `bytes_per_cell` would exceed [`MAX_MATCH_BYTES`]
+/// (measured: LightGlue's peak at 8192 x 8192 keypoints is about 10 bytes per cell), before any
+/// of it is allocated.
+pub fn check_match_size(n: usize, m: usize, bytes_per_cell: u64, matcher: &str) -> Result<()> {
+    let need = n as u64 * m as u64 * bytes_per_cell;
+    if need > MAX_MATCH_BYTES {
+        return Err(Error::InvalidInput(format!(
+            "`{matcher}` on {n} x {m} keypoints needs about {:.1} GB for its score matrices \
+             (limit {} GB): keep fewer keypoints (--max-keypoints)",
+            need as f64 / 1e9,
+            MAX_MATCH_BYTES >> 30
+        )));
+    }
+    Ok(())
+}
+
 /// The registry's entry called `name`.
 pub fn entry(name: &str) -> Option<&'static Entry> {
     REGISTRY.iter().find(|e| e.name == name)
@@ -271,6 +290,28 @@ mod tests {
             .unwrap()
             .to_string();
         assert!(e.contains("`nn`") && e.contains("weights file"), "{e}");
+    }
+
+    #[test]
+    fn pairs_too_large_for_memory_are_refused_before_allocation() {
+        let f = |n: usize| Features {
+            keypoints: vec![[0.0, 0.0]; n],
+            scores: vec![0.5; n],
+            descriptors: vec![0.1; n * 2],
+            descriptor_dim: 2,
+            image_size: (10, 10),
+        };
+        // 60 000 x 60 000 cells at 4 bytes: 14 GB.
+        let e = Nn { ratio: None }
+            .match_features(&f(60_000), &f(60_000))
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            e.contains("--max-keypoints") && e.contains("14.4 GB"),
+            "{e}"
+        );
+        assert!(check_match_size(8192, 8192, 12, "x").is_ok());
     }
 
     #[test]

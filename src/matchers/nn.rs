@@ -25,6 +25,8 @@ pub struct Nn {
 
 impl Matcher for Nn {
     fn match_features(&self, f0: &Features, f1: &Features) -> Result<Matches> {
+        // The descriptor products are one f32 (n x m) matrix.
+        super::check_match_size(f0.len(), f1.len(), 4, "nn")?;
         mutual_nn(f0, f1, self.ratio)
     }
 
