@@ -47,6 +47,37 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
+/// Removes the temporary files that [`write_atomic`] left in `dir` when its process was killed
+/// (`.<name>.tmp<pid>` whose process is gone; on Linux, where `/proc` says which processes
+/// live). A live process's temporary file is left alone, so sharded jobs that share a folder do
+/// not disturb each other. Returns how many were removed.
+pub fn remove_stale_temps(dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    if !Path::new("/proc/self").exists() {
+        return 0;
+    }
+    let mut removed = 0;
+    for e in entries.filter_map(|e| e.ok()) {
+        let name = e.file_name().to_string_lossy().to_string();
+        let Some(pid) = name
+            .strip_prefix('.')
+            .and_then(|n| n.rsplit_once(".tmp"))
+            .and_then(|(_, pid)| pid.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid != std::process::id()
+            && !Path::new(&format!("/proc/{pid}")).exists()
+            && std::fs::remove_file(e.path()).is_ok()
+        {
+            removed += 1;
+        }
+    }
+    removed
+}
+
 /// Image files of a folder (by extension), sorted by name, as names relative to the folder.
 pub fn list_images(dir: &Path) -> Result<Vec<String>> {
     let exts = [
@@ -86,6 +117,15 @@ mod tests {
         write_atomic(&p, b"two").unwrap();
         assert_eq!(std::fs::read(&p).unwrap(), b"two");
         assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
+        // A dead process's temporary file is removed, a live one's (ours) is kept.
+        std::fs::write(dir.join(".x.json.tmp4000000000"), b"partial").unwrap();
+        let mine = dir.join(format!(".y.json.tmp{}", std::process::id()));
+        std::fs::write(&mine, b"partial").unwrap();
+        if Path::new("/proc/self").exists() {
+            assert_eq!(remove_stale_temps(&dir), 1);
+            assert!(mine.exists());
+        }
+        std::fs::remove_file(&mine).unwrap();
         assert!(write_atomic(&dir.join("missing/x.txt"), b"x").is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -172,6 +172,9 @@ pub fn match_collection(
     std::fs::create_dir_all(&mdir).map_err(|e| Error::io(&mdir, e))?;
     let fdir = opts.out.join("features");
     check_features_record(&opts.out, &opts.features, true)?;
+    for d in [&mdir, &fdir] {
+        crate::io::remove_stale_temps(d);
+    }
     let (mut done, mut skipped) = (0, 0);
     for (k, &(i, j)) in pairs.iter().enumerate() {
         let file = mdir.join(pair_file(&names[i], &names[j]));

@@ -251,6 +251,8 @@ pub fn run(
         ),
         features: opts.features.metadata().into_iter().collect(),
     };
+    crate::io::remove_stale_temps(&opts.out);
+    crate::io::remove_stale_temps(&opts.out.join("features"));
     let manifest_path = opts.out.join("run.json");
     let has_results = pairs
         .iter()
