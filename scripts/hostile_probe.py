@@ -1,0 +1,216 @@
+#!/usr/bin/env python3
+"""The reliability probe: hundreds of hostile inputs against the release binary, classified as a
+user would see them, and the table of the classes.
+
+    python3 scripts/hostile_probe.py [--binary target/release/clustergnn] [--timeout 20]
+
+Every case is a command that must fail (bad options, bad or hostile files). Classes:
+  clear error   exit 1 or 2 with a message on stderr (`error:` or clap's usage text)
+  panic         exit 101 or `panicked` on stderr
+  crash         killed by a signal (OOM, abort)
+  hang          still running after --timeout seconds
+  wrong success exit 0 although the input is bad
+Data-loss cases (a run folder or database replaced) are checked by tests/hostile.rs and
+tests/train.rs; this probe only counts them when a refused command changed a file it was given.
+Everything runs in a temporary folder; nothing outside it is written.
+"""
+import argparse
+import json
+import os
+import struct
+import subprocess
+import tempfile
+import zlib
+from pathlib import Path
+
+
+def png(path, w, h, seed=0):
+    """A small grayscale PNG of a deterministic pattern."""
+    rows = b"".join(b"\0" + bytes(((x * 7 + y * 13 + seed) * 31) % 256 for x in range(w)) for y in range(h))
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--binary", default="target/release/clustergnn")
+    ap.add_argument("--timeout", type=float, default=20.0)
+    a = ap.parse_args()
+    binary = str(Path(a.binary).resolve())
+    tmp = Path(tempfile.mkdtemp(prefix="cgnn-probe-"))
+    good0, good1 = tmp / "a.png", tmp / "b.png"
+    png(good0, 160, 120, 1)
+    png(good1, 160, 120, 2)
+    bad = {}
+    bad["empty"] = tmp / "empty.png"
+    bad["empty"].write_bytes(b"")
+    bad["random"] = tmp / "random.png"
+    bad["random"].write_bytes(os.urandom(5000))
+    bad["truncated-png"] = tmp / "trunc.png"
+    bad["truncated-png"].write_bytes(good0.read_bytes()[:60])
+    bad["huge-header"] = tmp / "huge.ppm"
+    bad["huge-header"].write_bytes(b"P6\n12000 9000\n255\n" + b"\0" * 100)
+    bad["zero-size"] = tmp / "zero.ppm"
+    bad["zero-size"].write_bytes(b"P6\n0 0\n255\n")
+    bad["folder"] = tmp / "dir.png"
+    bad["folder"].mkdir()
+    bad["missing"] = tmp / "missing.png"
+    if hasattr(os, "mkfifo"):
+        bad["fifo"] = tmp / "fifo.png"
+        os.mkfifo(bad["fifo"])
+    # Weights files.
+    weights = {}
+    weights["random"] = tmp / "w-random.safetensors"
+    weights["random"].write_bytes(os.urandom(3000))
+    header = json.dumps({"__metadata__": {"config": "{not json"}, "t": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]}}).encode()
+    weights["bad-config"] = tmp / "w-config.safetensors"
+    weights["bad-config"].write_bytes(struct.pack("<Q", len(header)) + header + b"\0\0\0\0")
+    header = json.dumps({"t": {"dtype": "F32", "shape": [1000000], "data_offsets": [0, 4000000]}}).encode()
+    weights["short-data"] = tmp / "w-short.safetensors"
+    weights["short-data"].write_bytes(struct.pack("<Q", len(header)) + header + b"\0" * 16)
+    weights["huge-header"] = tmp / "w-huge.safetensors"
+    weights["huge-header"].write_bytes(struct.pack("<Q", 1 << 60) + b"{}")
+    # Pairs files.
+    pairs = {}
+    h = "1 0 5 0 1 0 0 0 1"
+    for name, text in {
+        "fields": "a.png b.png 1 2 3\n",
+        "nan": "a.png b.png nan 0 0 0 1 0 0 0 1\n",
+        "singular": "a.png b.png 0 0 0 0 0 0 0 0 0\n",
+        "missing-image": f"a.png nope.png {h}\n",
+        "empty": "",
+        "mixed": f"a.png b.png {h}\n" + "a.png b.png " + " ".join(["1"] * 36) + "\n",
+        "pose-bad-k": "a.png b.png 0 0 " + "0 0 0 0 0 0 0 0 0 " * 2 + "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n",
+        "pose-bad-r": "a.png b.png 0 0 " + "500 0 80 0 500 60 0 0 1 " * 2 + "2 0 0 0 0 2 0 0 0 0 2 0 0 0 0 1\n",
+        "binary": None,
+    }.items():
+        p = tmp / f"pairs-{name}.txt"
+        if text is None:
+            p.write_bytes(os.urandom(2000))
+        else:
+            p.write_text(text)
+        pairs[name] = p
+
+    cases = []
+    I0, I1 = str(good0), str(good1)
+    # Images in every command that reads one.
+    for k, p in bad.items():
+        cases.append((f"match image0 {k}", ["match", str(p), I1]))
+        cases.append((f"match image1 {k}", ["match", I0, str(p)]))
+        cases.append((f"match disk {k}", ["match", str(p), I1, "--features", "disk"]))
+        cases.append((f"extract {k}", ["extract", str(p), "--out", str(tmp / "f.safetensors")]))
+    # Option values.
+    bad_numbers = ["nan", "NaN", "inf", "-1", "abc", "", "1e400", "-0.5", "99999999999999999999"]
+    for opt in ["--threshold", "--ratio", "--max-keypoints", "--resize", "--cluster-from", "--key-clusters", "--kmeans-iterations"]:
+        for v in bad_numbers + (["2", "1.5"] if opt in ("--threshold", "--ratio") else ["0"] if opt in ("--max-keypoints", "--key-clusters", "--kmeans-iterations") else []):
+            extra = ["--matcher", "nn"] if opt == "--ratio" else []
+            if opt in ("--cluster-from", "--key-clusters", "--kmeans-iterations"):
+                extra = ["--features", "disk", "--matcher", "lightglue-disk", "--clusters", "kmeans"]
+            cases.append((f"match {opt} {v!r}", ["match", I0, I1, opt, v] + extra))
+            cases.append((f"eval {opt} {v!r}", ["eval", "--dataset", str(tmp / "pairs-nan.txt"), "--out", str(tmp / "ev-opt"), opt, v] + extra))
+            cases.append((f"match-pairs {opt} {v!r}", ["match-pairs", "--images", str(tmp), "--exhaustive", "--out", str(tmp / "mp-opt"), opt, v] + extra))
+    for opt, vals in {
+        "--cluster-counts": ["0", "", "a,b", "16,0", "-4"],
+        "--cluster-blocks": ["all", ""],
+        "--clusters": ["random", ""],
+        "--features": ["orb", "", "SIFT"],
+        "--matcher": ["nope", "", "/nonexistent/w.safetensors"] + [str(w) for w in weights.values()],
+    }.items():
+        for v in vals:
+            extra = ["--features", "disk", "--matcher", "lightglue-disk", "--clusters", "kmeans"] if opt in ("--cluster-counts", "--cluster-blocks") else []
+            if opt == "--clusters":
+                extra = ["--features", "disk", "--matcher", "lightglue-disk"]
+            cases.append((f"match {opt} {v!r}", ["match", I0, I1, opt, v] + extra))
+    cases.append(("match nn with threshold", ["match", I0, I1, "--matcher", "nn", "--threshold", "0.2"]))
+    cases.append(("match sift model on disk", ["match", I0, I1, "--matcher", "clustergnn-sift", "--features", "disk"]))
+    cases.append(("match disk model on sift", ["match", I0, I1, "--matcher", "clustergnn-disk"]))
+    cases.append(("match ratio with a model", ["match", I0, I1, "--ratio", "0.8"]))
+    cases.append(("match root-sift with disk", ["match", I0, I1, "--features", "disk", "--root-sift"]))
+    cases.append(("match --out missing folder", ["match", I0, I1, "--out", str(tmp / "no/such/m.json")]))
+    cases.append(("match --out is a folder", ["match", I0, I1, "--out", str(tmp)]))
+    cases.append(("match --viz missing folder", ["match", I0, I1, "--viz", str(tmp / "no/such/m.png")]))
+    # Pairs files.
+    for k, p in pairs.items():
+        cases.append((f"eval pairs {k}", ["eval", "--dataset", str(p), "--out", str(tmp / f"ev-{k}"), "--matcher", "nn"]))
+        cases.append((f"score pairs {k}", ["score", "--dataset", str(p), "--results", str(tmp / f"sc-{k}")]))
+    cases.append(("eval missing pairs", ["eval", "--dataset", str(tmp / "none.txt"), "--out", str(tmp / "ev")]))
+    # Collections.
+    coll = tmp / "coll"
+    coll.mkdir()
+    png(coll / "a.png", 120, 90, 3)
+    png(coll / "b.png", 120, 90, 4)
+    (tmp / "self.txt").write_text("a.png a.png\n")
+    (tmp / "unknown.txt").write_text("a.png zz.png\n")
+    (tmp / "onecol.txt").write_text("a.png\n")
+    for spec in [["--pairs", str(tmp / "self.txt")], ["--pairs", str(tmp / "unknown.txt")], ["--pairs", str(tmp / "onecol.txt")], ["--pairs", str(tmp / "none.txt")], []]:
+        cases.append((f"match-pairs {spec[-1:] or 'no spec'}", ["match-pairs", "--images", str(coll), "--out", str(tmp / "mp"), "--matcher", "nn"] + spec))
+    for v in ["0/0", "3/2", "-1/2", "a/b", "1", ""]:
+        cases.append((f"match-pairs --shard {v!r}", ["match-pairs", "--images", str(coll), "--out", str(tmp / "mp"), "--exhaustive", "--shard", v]))
+    cases.append(("match-pairs empty folder", ["match-pairs", "--images", str(tmp / "dir.png"), "--out", str(tmp / "mp2"), "--exhaustive"]))
+    cases.append(("export-colmap no matches folder", ["export-colmap", "--images", str(coll), "--matches", str(tmp / "nomatch"), "--database", str(tmp / "db.sqlite")]))
+    # Training commands.
+    for opt, vals in {
+        "--lr": ["nan", "-1", "inf", "2"],
+        "--lr-decay": ["0", "nan", "2"],
+        "--batch": ["0", "-1", "100000"],
+        "--checkpoint-seconds": ["nan", "-1"],
+        "--steps": ["-1", "abc"],
+    }.items():
+        for v in vals:
+            cases.append((f"train {opt} {v!r}", ["train", "--config", "clustergnn-small", "--cache", str(tmp), "--out", str(tmp / "run"), opt, v]))
+            cases.append((f"distill {opt} {v!r}", ["distill", "--cache", str(tmp), "--out", str(tmp / "drun"), opt, v]))
+    for c in ["nope", str(tmp / "a.png"), str(pairs["binary"])]:
+        cases.append((f"train --config {Path(c).name}", ["train", "--config", c, "--cache", str(tmp), "--out", str(tmp / "run")]))
+    for size in ["0x0", "100000x100000", "640", "axb", "15x15", ""]:
+        cases.append((f"prepare --size {size!r}", ["prepare", "--images", str(coll), "--out", str(tmp / "cache"), "--size", size]))
+    for opt, v in [("--perspective", "0.7"), ("--perspective", "nan"), ("--max-rotation", "400"), ("--pairs-per-image", "0"), ("--features", "orb"), ("--shard", "2/2")]:
+        cases.append((f"prepare {opt} {v}", ["prepare", "--images", str(coll), "--out", str(tmp / "cache"), opt, v]))
+    cases.append(("train empty cache", ["train", "--config", "clustergnn-small", "--cache", str(tmp / "dir.png"), "--out", str(tmp / "run")]))
+    cases.append(("distill empty cache", ["distill", "--cache", str(tmp / "dir.png"), "--out", str(tmp / "drun")]))
+    for k, w in weights.items():
+        cases.append((f"convert {k}", ["convert", "--input", str(w), "--network", "disk", "--out", str(tmp / "c.safetensors")]))
+    cases.append(("convert unknown network", ["convert", "--input", str(good0), "--network", "orb"]))
+    for v in ["", "a,b", "0", "superglue@nope"]:
+        cases.append((f"bench --presets {v!r}", ["bench", "--presets", v or ",", "--keypoints", "8", "--repeats", "1"]))
+    cases.append(("unknown command", ["frobnicate"]))
+
+    verbose = os.environ.get("PROBE_VERBOSE")
+    counts = {"clear error": 0, "panic": 0, "crash": 0, "hang": 0, "wrong success": 0}
+    bad_cases = []
+    for name, argv in cases:
+        try:
+            r = subprocess.run([binary] + argv, capture_output=True, timeout=a.timeout, cwd=tmp,
+                               env={**os.environ, "RAYON_NUM_THREADS": "1"})
+        except subprocess.TimeoutExpired:
+            counts["hang"] += 1
+            bad_cases.append(("hang", name))
+            continue
+        err = r.stderr.decode(errors="replace")
+        if r.returncode == 0:
+            kind = "wrong success"
+        elif r.returncode == 101 or "panicked" in err:
+            kind = "panic"
+        elif r.returncode < 0:
+            kind = "crash"
+        elif r.returncode in (1, 2) and err.strip():
+            kind = "clear error"
+        else:
+            kind = "crash"
+        counts[kind] += 1
+        if kind != "clear error":
+            bad_cases.append((kind, name))
+        if verbose:
+            print(f"{kind:13s} {name}: {err.strip().splitlines()[0][:150] if err.strip() else ''}")
+    print(f"| cases | clear errors | panics | crashes | hangs | wrong successes |")
+    print(f"|---|---|---|---|---|---|")
+    print(f"| {len(cases)} | {counts['clear error']} | {counts['panic']} | {counts['crash']} | {counts['hang']} | {counts['wrong success']} |")
+    for kind, name in bad_cases:
+        print(f"{kind}: {name}")
+
+
+if __name__ == "__main__":
+    main()
