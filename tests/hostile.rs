@@ -320,3 +320,21 @@ fn exif_orientation_is_applied_as_opencv_does() {
     assert_eq!((g.width, g.height), (120, 80));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_replaced_image_is_extracted_again_not_served_from_the_cache() {
+    use clustergnn::features::Extractor;
+    use clustergnn::features::sift::SiftOptions;
+    let dir = workdir("cache");
+    let (img, cache) = (dir.join("photo.png"), dir.join("features"));
+    let e: Extractor = SiftOptions::default().into();
+    save_png(&texture(200, 150, 1), &img);
+    let first = e.extract_file_cached(&img, Some(&cache)).unwrap();
+    assert_eq!(e.extract_file_cached(&img, Some(&cache)).unwrap(), first);
+    // The same name, other content: the cache entry (keyed by path and options) is stale.
+    save_png(&texture(200, 150, 2), &img);
+    let second = e.extract_file_cached(&img, Some(&cache)).unwrap();
+    assert_ne!(second, first);
+    assert_eq!(second, e.extract_file(&img).unwrap());
+    std::fs::remove_dir_all(&dir).ok();
+}
