@@ -5,7 +5,7 @@ use std::path::Path;
 
 use candle_core::{DType, Device};
 
-use super::{Entry, Matcher};
+use super::{Entry, Matcher, MatcherOptions};
 use crate::error::{Error, Result};
 use crate::model::{MatcherNet, ModelConfig, params::Params};
 use crate::types::{FeatureKind, Features, Matches};
@@ -16,14 +16,23 @@ pub const SHIPPED: Entry = Entry {
     about: "the shipped ClusterGNN model for SIFT (built into the library)",
     features: Some(FeatureKind::Sift),
     load: |o| {
-        o.refuse(BUILTIN_MODEL, &["threshold"])?;
-        let mut m = ClusterGnn::builtin()?;
-        if let Some(t) = o.threshold {
-            m.set_threshold(t);
-        }
-        Ok(Box::new(m))
+        Ok(Box::new(
+            ClusterGnn::builtin()?.with_options(BUILTIN_MODEL, o)?,
+        ))
     },
 };
+
+impl ClusterGnn {
+    /// This model with the user's options (only `threshold` is one of ClusterGNN's; the others
+    /// are refused in the name of the matcher `name`).
+    pub fn with_options(mut self, name: &str, o: &MatcherOptions) -> Result<Self> {
+        o.refuse(name, &["threshold"])?;
+        if let Some(t) = o.threshold {
+            self.set_threshold(t);
+        }
+        Ok(self)
+    }
+}
 
 impl Matcher for ClusterGnn {
     fn match_features(&self, f0: &Features, f1: &Features) -> Result<Matches> {

@@ -26,9 +26,8 @@ pub const PRETRAINED_DISK: Entry = Entry {
     about: "pretrained LightGlue for DISK (scripts/fetch-weights.sh gets it)",
     features: Some(FeatureKind::Disk),
     load: |o| {
-        o.refuse(LIGHTGLUE_DISK, TAKES)?;
         let p = weights::pretrained_path(PretrainedKind::LightGlueDisk)?;
-        Ok(Box::new(load_file(&p, o)?))
+        Ok(Box::new(load_file(LIGHTGLUE_DISK, &p, o)?))
     },
 };
 
@@ -38,14 +37,15 @@ pub const SHIPPED_DISK: Entry = Entry {
     about: "the shipped cluster-attention LightGlue for DISK (models/MODEL.md)",
     features: Some(FeatureKind::Disk),
     load: |o| {
-        o.refuse(CLUSTERGNN_DISK, TAKES)?;
         let p = weights::shipped_path("clustergnn-disk.safetensors")?;
-        Ok(Box::new(load_file(&p, o)?))
+        Ok(Box::new(load_file(CLUSTERGNN_DISK, &p, o)?))
     },
 };
 
-/// LightGlue weights from a file, with the options applied.
-pub fn load_file(path: &Path, o: &MatcherOptions) -> Result<LightGlue> {
+/// LightGlue weights from a file, with the options applied (those LightGlue does not take are
+/// refused in the name of the matcher `name`).
+pub fn load_file(name: &str, path: &Path, o: &MatcherOptions) -> Result<LightGlue> {
+    o.refuse(name, TAKES)?;
     let net = LightGlue::from_file(path)?;
     let mut c = net.config.clone();
     if let Some(t) = o.threshold {

@@ -206,15 +206,11 @@ pub fn load(name: &str, options: &MatcherOptions) -> Result<Box<dyn Matcher>> {
         let is_lightglue = crate::weights::pretrained_info(&meta, p)
             .is_ok_and(|(network, _)| network == "lightglue");
         if is_lightglue {
-            options.refuse(name, &["threshold", "dense", "clusters"])?;
-            return Ok(Box::new(lightglue::load_file(p, options)?));
+            return Ok(Box::new(lightglue::load_file(name, p, options)?));
         }
-        options.refuse(name, &["threshold"])?;
-        let mut m = ClusterGnn::from_file(p)?;
-        if let Some(t) = options.threshold {
-            m.set_threshold(t);
-        }
-        return Ok(Box::new(m));
+        return Ok(Box::new(
+            ClusterGnn::from_file(p)?.with_options(name, options)?,
+        ));
     }
     Err(Error::InvalidInput(format!(
         "unknown matcher `{name}`: give {}, or the path of a weights file",

@@ -376,7 +376,8 @@ pub fn nearest_top(x: &[f32], d: usize, centers: &[f32], top: usize) -> Result<V
 
 /// Spherical k-means on the rows of `vectors` (N, d) for training: `clusters` unit centers,
 /// seeded k-means++ ([`KmeansInit::PlusPlus`]) then `iterations` Lloyd steps of
-/// [`spherical_kmeans`]; fewer rows than clusters repeat the last centers. Returns (clusters, d)
+/// [`spherical_kmeans`]; with fewer rows than clusters, the centers found are repeated in turn
+/// to fill the count. Returns (clusters, d)
 /// in `vectors`' dtype.
 pub fn kmeans_init(
     vectors: &Tensor,
