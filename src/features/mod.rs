@@ -52,6 +52,15 @@ impl Extractor {
         ])
     }
 
+    /// Features of a grayscale image in memory (DISK sees it as gray RGB); keypoints in its
+    /// pixel frame.
+    pub fn extract(&self, img: &GrayImage) -> Result<Features> {
+        match self {
+            Extractor::Sift(o) => sift::extract(img, o),
+            Extractor::Disk(net, o) => net.extract(&disk::RgbImage::from_gray(img), o),
+        }
+    }
+
     /// Features of an image file.
     pub fn extract_file(&self, path: &Path) -> Result<Features> {
         match self {

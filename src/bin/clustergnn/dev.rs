@@ -5,7 +5,6 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Result, bail};
-use clustergnn::HeadKind;
 use clustergnn::bench::{self, BenchCase};
 use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::features::sift::{self, SiftOptions};
@@ -75,26 +74,7 @@ pub enum DevCmd {
         max_keypoints: usize,
     },
     /// Measure one case in this process and print its JSON row (used by `bench`).
-    BenchOne {
-        #[arg(long)]
-        preset: String,
-        #[arg(long)]
-        keypoints: usize,
-        #[arg(long)]
-        head: Option<HeadKind>,
-        #[arg(long)]
-        query_chunks: Option<usize>,
-        #[arg(long)]
-        attention: Option<AttentionKind>,
-        #[arg(long, default_value_t = 5)]
-        repeats: usize,
-        #[arg(long, default_value_t = 60.0)]
-        max_seconds: f64,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long)]
-        random_centers: bool,
-    },
+    BenchOne(BenchCase),
 }
 
 impl DevCmd {
@@ -180,28 +160,8 @@ impl DevCmd {
                 let ms = t.elapsed().as_secs_f64() * 1e3;
                 println!("{}", serde_json::json!({"ms": ms, "keypoints": f.len()}));
             }
-            DevCmd::BenchOne {
-                preset,
-                keypoints,
-                head,
-                query_chunks,
-                attention,
-                repeats,
-                max_seconds,
-                seed,
-                random_centers,
-            } => {
-                let row = bench::run_case(&BenchCase {
-                    preset,
-                    keypoints,
-                    head,
-                    query_chunks,
-                    attention,
-                    repeats,
-                    max_seconds,
-                    seed,
-                    fit_centers: !random_centers,
-                })?;
+            DevCmd::BenchOne(case) => {
+                let row = bench::run_case(&case)?;
                 println!("{}", serde_json::to_string(&row)?);
             }
         }
