@@ -21,6 +21,9 @@
 //! file per section of the papers); [`matchers`] (every matcher behind one trait, by name);
 //! [`features`], [`geometry`], [`data`]; then [`eval`], [`train`] and [`collection`].
 
+#[macro_use]
+pub(crate) mod kernels;
+
 pub mod alloc;
 pub mod bench;
 pub mod collection;
@@ -31,7 +34,6 @@ pub mod eval;
 pub mod features;
 pub mod geometry;
 pub mod io;
-pub(crate) mod kernels;
 pub mod matchers;
 pub mod model;
 #[cfg(feature = "plot")]

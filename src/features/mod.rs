@@ -5,6 +5,7 @@
 //! center of the top-left pixel, even when the image was resized before detection.
 
 pub mod disk;
+pub mod gray;
 pub mod sift;
 
 use std::collections::HashMap;
@@ -148,6 +149,13 @@ pub(crate) fn check_work_size(w: u32, h: u32, what: &str) -> Result<()> {
 /// a regular file (a FIFO would block for ever), an image above [`MAX_IMAGE_PIXELS`], a
 /// truncated or corrupt file (decoder errors are errors, never a partial image).
 pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
+    check_image_file(path)?;
+    decode_checked(path)
+}
+
+/// Refuses what [`decode`] refuses before decoding: a missing or irregular file, a header
+/// above [`MAX_IMAGE_PIXELS`].
+fn check_image_file(path: &Path) -> Result<()> {
     let meta = std::fs::metadata(path)
         .map_err(|_| Error::InvalidInput(format!("image {} does not exist", path.display())))?;
     if !meta.is_file() {
@@ -156,13 +164,7 @@ pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
             path.display()
         )));
     }
-    let reader = || -> Result<_> {
-        image::ImageReader::open(path)
-            .map_err(|e| Error::io(path, e))?
-            .with_guessed_format()
-            .map_err(|e| Error::io(path, e))
-    };
-    if let Ok((w, h)) = reader()?.into_dimensions()
+    if let Ok((w, h)) = reader(path)?.into_dimensions()
         && w as u64 * h as u64 > MAX_IMAGE_PIXELS
     {
         return Err(Error::InvalidInput(format!(
@@ -172,6 +174,17 @@ pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
             MAX_IMAGE_PIXELS / 1_000_000
         )));
     }
+    Ok(())
+}
+
+fn reader(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::File>>> {
+    image::ImageReader::open(path)
+        .map_err(|e| Error::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))
+}
+
+fn decode_checked(path: &Path) -> Result<image::DynamicImage> {
     let cannot = |e: image::ImageError| {
         Error::InvalidInput(format!(
             "cannot decode image {} ({e}); supported formats include PNG, JPEG, PPM, TIFF, BMP, WebP",
@@ -180,7 +193,7 @@ pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
     };
     // EXIF orientation is applied, as OpenCV's imread and photo viewers do: keypoints are in
     // the frame the photo is meant to be seen in.
-    let mut decoder = reader()?.into_decoder().map_err(cannot)?;
+    let mut decoder = reader(path)?.into_decoder().map_err(cannot)?;
     let orientation = image::ImageDecoder::orientation(&mut decoder).ok();
     let mut img = image::DynamicImage::from_decoder(decoder).map_err(cannot)?;
     if let Some(o) = orientation {
@@ -195,14 +208,54 @@ pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
     Ok(img)
 }
 
-/// Reads an image file as grayscale (values 0..255), with errors a user can act on.
+/// Reads an image file as grayscale (values 0..255), with errors a user can act on, as OpenCV's
+/// `imread(path, IMREAD_GRAYSCALE)` reads it (see [`gray`]): SIFT then sees the pixels that
+/// `cv2.SIFT` sees on the same file, up to the JPEG decoders' rounding.
 pub fn load_gray(path: &Path) -> Result<GrayImage> {
-    let g = decode(path)?.to_luma32f();
-    let (width, height) = g.dimensions();
+    check_image_file(path)?;
+    let mut head = [0u8; 2];
+    let is_jpeg = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
+        .is_ok()
+        && head == [0xff, 0xd8];
+    if is_jpeg && let Some(g) = jpeg_gray(path) {
+        return Ok(g);
+    }
+    let img = decode_checked(path)?;
+    let conversion = if img.color().has_color() {
+        gray::Conversion::for_file(&std::fs::read(path).map_err(|e| Error::io(path, e))?)
+    } else {
+        gray::Conversion::Cv
+    };
     Ok(GrayImage {
-        width,
-        height,
-        data: g.into_raw().into_iter().map(|v| v * 255.0).collect(),
+        width: img.width(),
+        height: img.height(),
+        data: conversion.apply(&img),
+    })
+}
+
+/// A JPEG's luma channel with its EXIF orientation applied; None when the luma decoder fails
+/// (the caller then decodes it the usual way, with the usual errors).
+fn jpeg_gray(path: &Path) -> Option<GrayImage> {
+    let bytes = std::fs::read(path).ok()?;
+    let (w, h, luma) = gray::jpeg_luma(&bytes)?;
+    let mut img = image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(w, h, luma)?);
+    let mut decoder = reader(path).ok()?.into_decoder().ok()?;
+    if let Ok(o) = image::ImageDecoder::orientation(&mut decoder) {
+        img.apply_orientation(o);
+    }
+    if img.width() == 0 || img.height() == 0 {
+        return None;
+    }
+    Some(GrayImage {
+        width: img.width(),
+        height: img.height(),
+        data: img
+            .to_luma8()
+            .into_raw()
+            .into_iter()
+            .map(f32::from)
+            .collect(),
     })
 }
 

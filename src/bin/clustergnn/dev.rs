@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Result, bail};
 use clustergnn::bench::{self, BenchCase};
 use clustergnn::features::disk::{Disk, DiskOptions};
-use clustergnn::features::sift::{self, SiftOptions};
+use clustergnn::features::sift::{self, SiftImpl, SiftOptions};
 use clustergnn::model::AttentionKind;
 use clustergnn::model::lightglue::{CenterSource, ClusterOptions, LightGlue};
 use clustergnn::train::centers;
@@ -72,6 +72,23 @@ pub enum DevCmd {
         image: PathBuf,
         #[arg(long, default_value_t = 2048)]
         max_keypoints: usize,
+        #[arg(long, value_enum, default_value_t = SiftImpl::Native)]
+        implementation: SiftImpl,
+        /// Extractions timed (the median is printed) after one untimed.
+        #[arg(long, default_value_t = 1)]
+        repeats: usize,
+    },
+    /// Raw SIFT of an image as OpenCV reports it (keypoints x, y, size, angle, response,
+    /// octave; 0..255 descriptors) into a JSON file (used by scripts/sift_opencv.py).
+    SiftDump {
+        image: PathBuf,
+        /// Keep the strongest this many (0: all).
+        #[arg(long, default_value_t = 0)]
+        max_keypoints: usize,
+        #[arg(long, value_enum, default_value_t = SiftImpl::Native)]
+        implementation: SiftImpl,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Measure one case in this process and print its JSON row (used by `bench`).
     BenchOne(BenchCase),
@@ -149,16 +166,55 @@ impl DevCmd {
             DevCmd::SiftTime {
                 image,
                 max_keypoints,
+                implementation,
+                repeats,
             } => {
                 let img = clustergnn::features::load_gray(&image)?;
                 let opts = SiftOptions {
                     max_keypoints,
+                    implementation,
                     ..SiftOptions::default()
                 };
-                let t = Instant::now();
-                let f = sift::extract(&img, &opts)?;
-                let ms = t.elapsed().as_secs_f64() * 1e3;
-                println!("{}", serde_json::json!({"ms": ms, "keypoints": f.len()}));
+                let mut n = sift::extract(&img, &opts)?.len();
+                let mut times = Vec::new();
+                for _ in 0..repeats.max(1) {
+                    let t = Instant::now();
+                    n = sift::extract(&img, &opts)?.len();
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                times.sort_by(f64::total_cmp);
+                let ms = times[times.len() / 2];
+                println!("{}", serde_json::json!({"ms": ms, "keypoints": n}));
+            }
+            DevCmd::SiftDump {
+                image,
+                max_keypoints,
+                implementation,
+                out,
+            } => {
+                let img = clustergnn::features::load_gray(&image)?;
+                let raw = match implementation {
+                    SiftImpl::Native => sift::detect_and_compute(
+                        &img,
+                        &sift::SiftParams {
+                            n_features: max_keypoints,
+                            ..Default::default()
+                        },
+                    )?,
+                    SiftImpl::Kornia => bail!("sift-dump reads the native implementation only"),
+                };
+                let kps: Vec<[f32; 6]> = raw
+                    .keypoints
+                    .iter()
+                    .map(|k| [k.x, k.y, k.size, k.angle, k.response, k.octave as f32])
+                    .collect();
+                let desc: Vec<Vec<u8>> = raw
+                    .descriptors
+                    .chunks_exact(sift::DESCR_LEN)
+                    .map(|d| d.iter().map(|&v| v as u8).collect())
+                    .collect();
+                let json = serde_json::json!({"keypoints": kps, "descriptors": desc});
+                clustergnn::io::write_atomic(&out, &serde_json::to_vec(&json)?)?;
             }
             DevCmd::BenchOne(case) => {
                 let row = bench::run_case(&case)?;

@@ -1,0 +1,345 @@
+//! The scale space (Lowe 2004, section 3, in OpenCV's layout): the base image (doubled by
+//! linear interpolation, then blurred to `sigma`), octaves of `layers + 3` Gaussian images, each
+//! octave's first image the previous octave's image `layers` taken at every other pixel, and the
+//! `layers + 2` differences of adjacent Gaussians.
+//!
+//! The blurs are separable (a row pass that accumulates the taps in order, then a column pass
+//! that adds symmetric rows before multiplying, as OpenCV's filter engine does), vectorized by
+//! the compiler inside run-time dispatched AVX-512 / AVX2 copies, and parallel over rows.
+
+use rayon::prelude::*;
+
+/// One f32 image plane, row-major.
+#[derive(Debug, Clone)]
+pub(crate) struct Plane {
+    pub w: usize,
+    pub h: usize,
+    pub data: Vec<f32>,
+}
+
+impl Plane {
+    #[inline(always)]
+    pub fn row(&self, y: usize) -> &[f32] {
+        &self.data[y * self.w..(y + 1) * self.w]
+    }
+
+    #[inline(always)]
+    pub fn at(&self, x: usize, y: usize) -> f32 {
+        self.data[y * self.w + x]
+    }
+}
+
+/// Rows per parallel task: enough work per task to hide rayon's overhead on small octaves.
+const ROWS: usize = 8;
+
+/// Reflect-101 border index (`2 1 | 0 1 2 .. n-1 | n-2`), OpenCV's default border.
+#[inline]
+pub(crate) fn refl101(mut i: isize, n: usize) -> usize {
+    if n == 1 {
+        return 0;
+    }
+    let n = n as isize;
+    while i < 0 || i >= n {
+        i = if i < 0 { -i } else { 2 * n - 2 - i };
+    }
+    i as usize
+}
+
+/// `cvRound`: to nearest, ties to even.
+#[inline]
+pub(crate) fn cv_round(v: f64) -> i64 {
+    v.round_ties_even() as i64
+}
+
+/// The number of taps OpenCV's `GaussianBlur` gives a float image for `sigma`.
+pub(crate) fn kernel_size(sigma: f64) -> usize {
+    (cv_round(sigma * 8.0 + 1.0) | 1) as usize
+}
+
+/// The normalized Gaussian kernel of [`kernel_size`] taps (computed in f64, stored as f32).
+pub(crate) fn gaussian_kernel(sigma: f64) -> Vec<f32> {
+    let n = kernel_size(sigma);
+    let scale = -0.5 / (sigma * sigma);
+    let c = (n - 1) as f64 * 0.5;
+    let k: Vec<f64> = (0..n)
+        .map(|i| {
+            let x = i as f64 - c;
+            (scale * x * x).exp()
+        })
+        .collect();
+    let inv = 1.0 / k.iter().sum::<f64>();
+    k.iter().map(|v| (v * inv) as f32).collect()
+}
+
+dispatched! {
+    /// `out[x] = sum_j k[j] * ext[x + j]`, the taps accumulated in order.
+    fn row_pass / row_pass_portable(ext: &[f32], k: &[f32], out: &mut [f32]) -> () {
+        let w = out.len();
+        let k0 = k[0];
+        for (o, &e) in out.iter_mut().zip(&ext[..w]) {
+            *o = e * k0;
+        }
+        for (j, &kj) in k.iter().enumerate().skip(1) {
+            for (o, &e) in out.iter_mut().zip(&ext[j..j + w]) {
+                *o += e * kj;
+            }
+        }
+    }
+}
+
+dispatched! {
+    /// `out = k[r] rows[r] + sum_j k[r + j] (rows[r - j] + rows[r + j])`, `r` the center.
+    fn col_pass / col_pass_portable(rows: &[&[f32]], k: &[f32], out: &mut [f32]) -> () {
+        let r = k.len() / 2;
+        let kc = k[r];
+        for (o, &s) in out.iter_mut().zip(rows[r]) {
+            *o = s * kc;
+        }
+        for j in 1..=r {
+            let kj = k[r + j];
+            for ((o, &a), &b) in out.iter_mut().zip(rows[r - j]).zip(rows[r + j]) {
+                *o += (a + b) * kj;
+            }
+        }
+    }
+}
+
+/// `src` blurred by a Gaussian of `sigma` (reflect-101 borders), as OpenCV's
+/// `GaussianBlur(src, dst, Size(), sigma, sigma)` on a float image.
+pub(crate) fn blur(src: &Plane, sigma: f64) -> Plane {
+    let k = gaussian_kernel(sigma);
+    let r = k.len() / 2;
+    let (w, h) = (src.w, src.h);
+    let mut tmp = vec![0f32; w * h];
+    tmp.par_chunks_mut(w * ROWS)
+        .enumerate()
+        .for_each(|(ci, chunk)| {
+            let mut ext = vec![0f32; w + 2 * r];
+            for (ri, out) in chunk.chunks_mut(w).enumerate() {
+                let row = src.row(ci * ROWS + ri);
+                ext[r..r + w].copy_from_slice(row);
+                for i in 0..r {
+                    ext[i] = row[refl101(i as isize - r as isize, w)];
+                    ext[r + w + i] = row[refl101((w + i) as isize, w)];
+                }
+                row_pass(&ext, &k, out);
+            }
+        });
+    let mut data = vec![0f32; w * h];
+    data.par_chunks_mut(w * ROWS)
+        .enumerate()
+        .for_each(|(ci, chunk)| {
+            let mut rows: Vec<&[f32]> = Vec::with_capacity(k.len());
+            for (ri, out) in chunk.chunks_mut(w).enumerate() {
+                let y = ci * ROWS + ri;
+                rows.clear();
+                rows.extend((0..k.len()).map(|j| {
+                    let yy = refl101(y as isize + j as isize - r as isize, h);
+                    &tmp[yy * w..(yy + 1) * w]
+                }));
+                col_pass(&rows, &k, out);
+            }
+        });
+    Plane { w, h, data }
+}
+
+/// Source index and weight of the second tap of OpenCV's linear 2x upsampling at output `d`
+/// (pixel centers aligned; the borders repeat the edge pixel).
+fn upsample_tap(d: usize, n: usize) -> (usize, f32) {
+    let f = ((d as f64 + 0.5) * 0.5 - 0.5) as f32;
+    let s = f.floor();
+    let (s, f) = (s as isize, f - s);
+    if s < 0 {
+        (0, 0.0)
+    } else if s as usize >= n - 1 {
+        (n - 1, 0.0)
+    } else {
+        (s as usize, f)
+    }
+}
+
+/// `src` at twice the size, by OpenCV's `resize(.., INTER_LINEAR)`: rows interpolated, then
+/// columns.
+pub(crate) fn upsample2(src: &Plane) -> Plane {
+    let (w, h) = (src.w, src.h);
+    let (w2, h2) = (2 * w, 2 * h);
+    let xs: Vec<(usize, f32)> = (0..w2).map(|d| upsample_tap(d, w)).collect();
+    let hrow = |y: usize, out: &mut [f32]| {
+        let row = src.row(y);
+        for (o, &(s, f)) in out.iter_mut().zip(&xs) {
+            let b = row[(s + 1).min(w - 1)];
+            *o = row[s] * (1.0 - f) + b * f;
+        }
+    };
+    let mut data = vec![0f32; w2 * h2];
+    data.par_chunks_mut(w2 * ROWS)
+        .enumerate()
+        .for_each(|(ci, chunk)| {
+            let (mut a, mut b) = (vec![0f32; w2], vec![0f32; w2]);
+            for (ri, out) in chunk.chunks_mut(w2).enumerate() {
+                let (s, f) = upsample_tap(ci * ROWS + ri, h);
+                hrow(s, &mut a);
+                hrow((s + 1).min(h - 1), &mut b);
+                for ((o, &p), &q) in out.iter_mut().zip(&a).zip(&b) {
+                    *o = p * (1.0 - f) + q * f;
+                }
+            }
+        });
+    Plane { w: w2, h: h2, data }
+}
+
+/// Every other pixel of `src` (OpenCV's `resize(.., Size(w / 2, h / 2), INTER_NEAREST)`).
+pub(crate) fn downsample2(src: &Plane) -> Plane {
+    let (w, h) = (src.w / 2, src.h / 2);
+    let mut data = Vec::with_capacity(w * h);
+    for y in 0..h {
+        let row = src.row(2 * y);
+        data.extend((0..w).map(|x| row[2 * x]));
+    }
+    Plane { w, h, data }
+}
+
+/// The Gaussian and difference-of-Gaussian pyramids.
+pub(crate) struct ScaleSpace {
+    /// `octaves x (layers + 3)` Gaussian images.
+    pub gauss: Vec<Plane>,
+    /// `octaves x (layers + 2)` differences, `dog[o][i] = gauss[o][i + 1] - gauss[o][i]`.
+    pub dog: Vec<Plane>,
+    pub octaves: usize,
+    pub layers: usize,
+}
+
+impl ScaleSpace {
+    pub fn gauss(&self, o: usize, i: usize) -> &Plane {
+        &self.gauss[o * (self.layers + 3) + i]
+    }
+
+    pub fn dog(&self, o: usize, i: usize) -> &Plane {
+        &self.dog[o * (self.layers + 2) + i]
+    }
+}
+
+/// The incremental blur from layer `i - 1` to layer `i` of an octave (layer 0: `sigma` itself).
+pub(crate) fn layer_sigmas(sigma: f64, layers: usize) -> Vec<f64> {
+    let k = 2f64.powf(1.0 / layers as f64);
+    let mut s = vec![sigma; layers + 3];
+    for (i, v) in s.iter_mut().enumerate().skip(1) {
+        let prev = k.powf(i as f64 - 1.0) * sigma;
+        let total = prev * k;
+        *v = (total * total - prev * prev).sqrt();
+    }
+    s
+}
+
+/// The pyramids of `base` (already at blur `sigma`).
+pub(crate) fn build(base: Plane, octaves: usize, layers: usize, sigma: f64) -> ScaleSpace {
+    let sig = layer_sigmas(sigma, layers);
+    let mut gauss: Vec<Plane> = Vec::with_capacity(octaves * (layers + 3));
+    let mut base = Some(base);
+    for o in 0..octaves {
+        for i in 0..layers + 3 {
+            let p = if i == 0 {
+                match base.take() {
+                    Some(b) => b,
+                    None => downsample2(&gauss[(o - 1) * (layers + 3) + layers]),
+                }
+            } else {
+                blur(&gauss[o * (layers + 3) + i - 1], sig[i])
+            };
+            gauss.push(p);
+        }
+    }
+    let dog: Vec<Plane> = (0..octaves * (layers + 2))
+        .into_par_iter()
+        .map(|idx| {
+            let (o, i) = (idx / (layers + 2), idx % (layers + 2));
+            let (a, b) = (
+                &gauss[o * (layers + 3) + i],
+                &gauss[o * (layers + 3) + i + 1],
+            );
+            Plane {
+                w: a.w,
+                h: a.h,
+                data: b.data.iter().zip(&a.data).map(|(q, p)| q - p).collect(),
+            }
+        })
+        .collect();
+    ScaleSpace {
+        gauss,
+        dog,
+        octaves,
+        layers,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kernels_match_opencv_sizes_and_sum_to_one() {
+        // OpenCV's float GaussianBlur: cvRound(8 sigma + 1) | 1 taps (13.8 -> 14 -> 15).
+        assert_eq!(kernel_size(1.6), 15);
+        assert_eq!(kernel_size(1.2489996), 11);
+        assert_eq!(kernel_size(3.0), 25);
+        let k = gaussian_kernel(1.6);
+        let s: f32 = k.iter().sum();
+        assert!((s - 1.0).abs() < 1e-6);
+        assert_eq!(k[0], k[14]);
+        assert!(k[7] > k[6] && k[6] > k[5]);
+    }
+
+    #[test]
+    fn reflect101_indices() {
+        let v: Vec<usize> = (-3..8).map(|i| refl101(i, 5)).collect();
+        assert_eq!(v, [3, 2, 1, 0, 1, 2, 3, 4, 3, 2, 1]);
+        assert_eq!(refl101(-7, 3), 1);
+        assert_eq!(refl101(5, 1), 0);
+    }
+
+    #[test]
+    fn blur_matches_a_direct_two_dimensional_sum() {
+        let (w, h) = (23, 17);
+        let src = Plane {
+            w,
+            h,
+            data: (0..w * h).map(|i| ((i * 7919) % 251) as f32).collect(),
+        };
+        let sigma = 1.9;
+        let out = blur(&src, sigma);
+        let k = gaussian_kernel(sigma);
+        let r = k.len() as isize / 2;
+        for y in 0..h {
+            for x in 0..w {
+                let mut s = 0f64;
+                for (dy, ky) in k.iter().enumerate() {
+                    for (dx, kx) in k.iter().enumerate() {
+                        let yy = refl101(y as isize + dy as isize - r, h);
+                        let xx = refl101(x as isize + dx as isize - r, w);
+                        s += (*ky as f64) * (*kx as f64) * src.at(xx, yy) as f64;
+                    }
+                }
+                assert!((out.at(x, y) as f64 - s).abs() < 1e-3, "{x} {y}");
+            }
+        }
+    }
+
+    #[test]
+    fn upsampling_interpolates_and_clamps_like_opencv() {
+        let src = Plane {
+            w: 3,
+            h: 2,
+            data: vec![0.0, 4.0, 8.0, 16.0, 20.0, 24.0],
+        };
+        let up = upsample2(&src);
+        assert_eq!((up.w, up.h), (6, 4));
+        // Row 0 of the output is the first source row resampled: 0, 1, 3, 5, 7, 8.
+        assert_eq!(up.row(0), &[0.0, 1.0, 3.0, 5.0, 7.0, 8.0]);
+        // Row 1 is 3/4 of row 0 and 1/4 of row 1 (16 further): +4.
+        assert_eq!(up.row(1), &[4.0, 5.0, 7.0, 9.0, 11.0, 12.0]);
+        assert_eq!(up.row(3), &[16.0, 17.0, 19.0, 21.0, 23.0, 24.0]);
+        // Row 2 is 1/4 of row 0 and 3/4 of row 1 (+12); every other pixel of it.
+        let down = downsample2(&up);
+        assert_eq!(down.row(1), &[12.0, 15.0, 19.0]);
+    }
+}
