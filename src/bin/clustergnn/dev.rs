@@ -78,6 +78,15 @@ pub enum DevCmd {
         #[arg(long, default_value_t = 1)]
         repeats: usize,
     },
+    /// Time DISK extraction of an image (decoding excluded; the median of `--repeats` after
+    /// one untimed) and print JSON (used by scripts/disk_torch.py).
+    DiskTime {
+        image: PathBuf,
+        #[arg(long, default_value_t = 2048)]
+        max_keypoints: usize,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
     /// Raw SIFT of an image as OpenCV reports it (keypoints x, y, size, angle, response,
     /// octave; 0..255 descriptors) into a JSON file (used by scripts/sift_opencv.py).
     SiftDump {
@@ -180,6 +189,28 @@ impl DevCmd {
                 for _ in 0..repeats.max(1) {
                     let t = Instant::now();
                     n = sift::extract(&img, &opts)?.len();
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                times.sort_by(f64::total_cmp);
+                let ms = times[times.len() / 2];
+                println!("{}", serde_json::json!({"ms": ms, "keypoints": n}));
+            }
+            DevCmd::DiskTime {
+                image,
+                max_keypoints,
+                repeats,
+            } => {
+                let net = Disk::pretrained()?;
+                let img = clustergnn::features::disk::load_rgb(&image)?;
+                let opts = DiskOptions {
+                    max_keypoints,
+                    ..DiskOptions::default()
+                };
+                let mut n = net.extract(&img, &opts)?.len();
+                let mut times = Vec::new();
+                for _ in 0..repeats.max(1) {
+                    let t = Instant::now();
+                    n = net.extract(&img, &opts)?.len();
                     times.push(t.elapsed().as_secs_f64() * 1e3);
                 }
                 times.sort_by(f64::total_cmp);

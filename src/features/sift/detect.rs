@@ -7,6 +7,7 @@
 use rayon::prelude::*;
 
 use super::SiftParams;
+use super::gradient::weighted_gradients;
 use super::pyramid::{Plane, ScaleSpace, cv_round};
 
 /// Pixels this close to an octave's border are not searched.
@@ -47,37 +48,6 @@ impl SiftKeypoint {
     }
 }
 
-/// OpenCV's `fastAtan2`: degrees in [0, 360), a 7th-order polynomial (error about 0.01 deg).
-#[inline]
-#[allow(clippy::excessive_precision)]
-pub(crate) fn fast_atan2(y: f32, x: f32) -> f32 {
-    const D: f32 = (180.0 / std::f64::consts::PI) as f32;
-    let (p1, p3, p5, p7) = (
-        0.9997878412794807 * D,
-        -0.3258083974640975 * D,
-        0.1555786518463281 * D,
-        -0.04432655554792128 * D,
-    );
-    let (ax, ay) = (x.abs(), y.abs());
-    let eps = f64::EPSILON as f32;
-    let mut a = if ax >= ay {
-        let c = ay / (ax + eps);
-        let c2 = c * c;
-        (((p7 * c2 + p5) * c2 + p3) * c2 + p1) * c
-    } else {
-        let c = ax / (ay + eps);
-        let c2 = c * c;
-        90.0 - (((p7 * c2 + p5) * c2 + p3) * c2 + p1) * c
-    };
-    if x < 0.0 {
-        a = 180.0 - a;
-    }
-    if y < 0.0 {
-        a = 360.0 - a;
-    }
-    a
-}
-
 /// Every keypoint of the scale space, one per orientation, in the order of (octave, layer,
 /// row, column, orientation bin).
 pub(crate) fn keypoints(ss: &ScaleSpace, p: &SiftParams) -> Vec<SiftKeypoint> {
@@ -92,7 +62,9 @@ pub(crate) fn keypoints(ss: &ScaleSpace, p: &SiftParams) -> Vec<SiftKeypoint> {
             let rows: Vec<Vec<SiftKeypoint>> = (IMG_BORDER..img.h - IMG_BORDER)
                 .into_par_iter()
                 .with_min_len(4)
-                .map(|r| row_keypoints(ss, p, o, layer, r, threshold))
+                .map_init(OriScratch::default, |s, r| {
+                    row_keypoints(ss, p, o, layer, r, threshold, s)
+                })
                 .collect();
             out.extend(rows.into_iter().flatten());
         }
@@ -100,32 +72,57 @@ pub(crate) fn keypoints(ss: &ScaleSpace, p: &SiftParams) -> Vec<SiftKeypoint> {
     out
 }
 
-#[inline(always)]
-fn is_extremum(prev: &Plane, cur: &Plane, next: &Plane, r: usize, c: usize, v: f32) -> bool {
-    let w = cur.w;
+dispatched! {
+    /// `mask[k]` = 1 where the sample at column `k + 1` of `here` passes the in-plane half of
+    /// the extremum test: above `thr` and >= its 8 neighbors, or below `-thr` and <= them.
+    fn plane_candidates / plane_candidates_portable(
+        above: &[f32],
+        here: &[f32],
+        below: &[f32],
+        thr: f32,
+        mask: &mut [u8],
+    ) -> () {
+        let n = here.len() - 2;
+        let (a0, a1, a2) = (&above[..n], &above[1..n + 1], &above[2..n + 2]);
+        let (h0, h1, h2) = (&here[..n], &here[1..n + 1], &here[2..n + 2]);
+        let (b0, b1, b2) = (&below[..n], &below[1..n + 1], &below[2..n + 2]);
+        let mask = &mut mask[..n];
+        let mx = |a: f32, b: f32| if a > b { a } else { b };
+        let mn = |a: f32, b: f32| if a < b { a } else { b };
+        for k in 0..n {
+            let hi = mx(mx(mx(a0[k], a1[k]), mx(a2[k], h0[k])), mx(mx(h2[k], b0[k]), mx(b1[k], b2[k])));
+            let lo = mn(mn(mn(a0[k], a1[k]), mn(a2[k], h0[k])), mn(mn(h2[k], b0[k]), mn(b1[k], b2[k])));
+            let v = h1[k];
+            mask[k] = (((v > thr) & (v >= hi)) | ((v < -thr) & (v <= lo))) as u8;
+        }
+    }
+}
+
+/// The other half of the test: `v` against the 9 samples around (`r`, `c`) in the layers
+/// below and above.
+#[inline]
+fn beats_neighbor_layers(prev: &Plane, next: &Plane, r: usize, c: usize, v: f32) -> bool {
+    let w = prev.w;
     let i = r * w + c;
-    let around = |p: &Plane, center: bool| -> [f32; 9] {
-        let d = &p.data;
-        [
-            d[i - w - 1],
-            d[i - w],
-            d[i - w + 1],
-            d[i - 1],
-            if center { d[i] } else { d[i - 1] },
-            d[i + 1],
-            d[i + w - 1],
-            d[i + w],
-            d[i + w + 1],
-        ]
-    };
+    let offsets = [
+        i - w - 1,
+        i - w,
+        i - w + 1,
+        i - 1,
+        i,
+        i + 1,
+        i + w - 1,
+        i + w,
+        i + w + 1,
+    ];
     if v > 0.0 {
-        around(cur, false).iter().all(|&n| v >= n)
-            && around(prev, true).iter().all(|&n| v >= n)
-            && around(next, true).iter().all(|&n| v >= n)
+        offsets
+            .iter()
+            .all(|&k| v >= prev.data[k] && v >= next.data[k])
     } else {
-        around(cur, false).iter().all(|&n| v <= n)
-            && around(prev, true).iter().all(|&n| v <= n)
-            && around(next, true).iter().all(|&n| v <= n)
+        offsets
+            .iter()
+            .all(|&k| v <= prev.data[k] && v <= next.data[k])
     }
 }
 
@@ -136,18 +133,27 @@ fn row_keypoints(
     layer: usize,
     r: usize,
     threshold: f32,
+    scratch: &mut OriScratch,
 ) -> Vec<SiftKeypoint> {
     let (prev, cur, next) = (ss.dog(o, layer - 1), ss.dog(o, layer), ss.dog(o, layer + 1));
     let row = cur.row(r);
     let mut out = Vec::new();
     let mut hist = [0f32; ORI_HIST_BINS];
+    scratch.mask.resize(cur.w, 0);
+    plane_candidates(
+        cur.row(r - 1),
+        row,
+        cur.row(r + 1),
+        threshold,
+        &mut scratch.mask,
+    );
     for (c, &v) in row
         .iter()
         .enumerate()
         .take(cur.w - IMG_BORDER)
         .skip(IMG_BORDER)
     {
-        if v.abs() <= threshold || !is_extremum(prev, cur, next, r, c, v) {
+        if scratch.mask[c - 1] == 0 || !beats_neighbor_layers(prev, next, r, c, v) {
             continue;
         }
         let Some((kpt, layer1, r1, c1)) = refine(ss, p, o, layer, r, c) else {
@@ -160,6 +166,7 @@ fn row_keypoints(
             r1,
             cv_round((ORI_RADIUS * scl_octv) as f64),
             ORI_SIG_FCTR * scl_octv,
+            scratch,
             &mut hist,
         );
         let mag_thr = omax * ORI_PEAK_RATIO;
@@ -333,46 +340,74 @@ fn solve3(h: &[[f32; 3]; 3], d: &[f32; 3]) -> [f32; 3] {
     x
 }
 
+dispatched! {
+    /// Adds each sample's weighted magnitude to its nearest of the 36 orientation bins
+    /// (`temp[2..38]`, two guard bins each side).
+    fn bin_orientations / bin_orientations_portable(ori: &[f32], mag: &[f32], temp: &mut [f32]) -> () {
+        let n = ORI_HIST_BINS as f32;
+        for (&o, &m) in ori.iter().zip(mag) {
+            let mut bin = ((n / 360.0) * o).round_ties_even();
+            if bin >= n {
+                bin -= n;
+            }
+            if bin < 0.0 {
+                bin += n;
+            }
+            temp[bin as usize + 2] += m;
+        }
+    }
+}
+
+/// Per-task buffers for the orientation histograms: the disc's samples as columns.
+#[derive(Default)]
+pub(crate) struct OriScratch {
+    mask: Vec<u8>,
+    dx: Vec<f32>,
+    dy: Vec<f32>,
+    w: Vec<f32>,
+    ori: Vec<f32>,
+}
+
 /// The smoothed 36-bin histogram of gradient orientations (weighted by magnitude and a
-/// Gaussian of `sigma`) in the disc of `radius` around (`x`, `y`); returns its maximum.
+/// Gaussian of `sigma`) in the square of `radius` around (`x`, `y`); returns its maximum.
 fn orientation_histogram(
     img: &Plane,
     x: usize,
     y: usize,
     radius: i64,
     sigma: f32,
+    s: &mut OriScratch,
     hist: &mut [f32; ORI_HIST_BINS],
 ) -> f32 {
     let n = ORI_HIST_BINS;
     let expf_scale = -1.0 / (2.0 * sigma * sigma);
-    let mut temp = [0f32; ORI_HIST_BINS + 4];
     let (rows, cols) = (img.h as i64, img.w as i64);
-    for i in -radius..=radius {
-        let yy = y as i64 + i;
-        if yy <= 0 || yy >= rows - 1 {
-            continue;
-        }
-        for j in -radius..=radius {
-            let xx = x as i64 + j;
-            if xx <= 0 || xx >= cols - 1 {
-                continue;
-            }
-            let (xu, yu) = (xx as usize, yy as usize);
-            let dx = img.at(xu + 1, yu) - img.at(xu - 1, yu);
-            let dy = img.at(xu, yu - 1) - img.at(xu, yu + 1);
-            let w = (((i * i + j * j) as f32) * expf_scale).exp();
-            let ori = fast_atan2(dy, dx);
-            let mag = (dx * dx + dy * dy).sqrt();
-            let mut bin = cv_round(((n as f32 / 360.0) * ori) as f64);
-            if bin >= n as i64 {
-                bin -= n as i64;
-            }
-            if bin < 0 {
-                bin += n as i64;
-            }
-            temp[bin as usize + 2] += w * mag;
+    let (x, y) = (x as i64, y as i64);
+    s.dx.clear();
+    s.dy.clear();
+    s.w.clear();
+    // OpenCV's window: rows and columns 1..size-2 of the image.
+    let (i0, i1) = ((1 - y).max(-radius), (rows - 2 - y).min(radius));
+    let (j0, j1) = ((1 - x).max(-radius), (cols - 2 - x).min(radius));
+    if j0 <= j1 {
+        let (a, b) = ((x + j0) as usize, (x + j1) as usize + 1);
+        for i in i0..=i1 {
+            let yu = (y + i) as usize;
+            let (above, here, below) = (img.row(yu - 1), img.row(yu), img.row(yu + 1));
+            s.dx.extend(
+                here[a + 1..b + 1]
+                    .iter()
+                    .zip(&here[a - 1..b - 1])
+                    .map(|(p, q)| p - q),
+            );
+            s.dy.extend(above[a..b].iter().zip(&below[a..b]).map(|(p, q)| p - q));
+            s.w.extend((j0..=j1).map(|j| ((i * i + j * j) as f32) * expf_scale));
         }
     }
+    s.ori.resize(s.dx.len(), 0.0);
+    weighted_gradients(&s.dx, &s.dy, &mut s.w, &mut s.ori);
+    let mut temp = [0f32; ORI_HIST_BINS + 4];
+    bin_orientations(&s.ori, &s.w, &mut temp);
     temp[1] = temp[n + 1];
     temp[0] = temp[n];
     temp[n + 2] = temp[2];
@@ -391,18 +426,6 @@ fn orientation_histogram(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn fast_atan2_is_within_a_hundredth_of_a_degree() {
-        for k in 0..720 {
-            let a = (k as f64 + 0.3) * std::f64::consts::PI / 360.0;
-            let (x, y) = (a.cos() as f32 * 3.0, a.sin() as f32 * 3.0);
-            let want = a.to_degrees();
-            let got = fast_atan2(y, x) as f64;
-            let diff = (got - want + 540.0).rem_euclid(360.0) - 180.0;
-            assert!(diff.abs() < 0.01, "{want} {got}");
-        }
-    }
 
     #[test]
     fn cramer_solves_and_singular_gives_zero() {

@@ -10,6 +10,7 @@
 
 pub mod descriptor;
 pub mod detect;
+mod gradient;
 mod pyramid;
 
 use std::collections::HashMap;
