@@ -145,6 +145,8 @@ struct ConvBlock {
     prelu: Option<Vec<f32>>,
     /// (out, in x k x k) row-major.
     weight: Tensor,
+    /// The same, as a slice for the shifted-GEMM path.
+    weight_data: Vec<f32>,
     bias: Vec<f32>,
     cin: usize,
     cout: usize,
@@ -197,9 +199,11 @@ impl Disk {
                 None
             };
             let w = weights::get(map, &format!("{p}.3.weight"), &[cout, cin, k, k])?;
+            let weight = w.reshape((cout, cin * k * k))?;
             Ok(ConvBlock {
                 prelu,
-                weight: w.reshape((cout, cin * k * k))?,
+                weight_data: weight.flatten_all()?.to_vec1()?,
+                weight,
                 bias: weights::get(map, &format!("{p}.3.bias"), &[cout])?.to_vec1()?,
                 cin,
                 cout,
@@ -256,29 +260,28 @@ impl Disk {
         let mut features = vec![x];
         for (i, b) in self.down.iter().enumerate() {
             let last = features.last().expect("input");
-            let input = if i == 0 {
-                last.clone()
+            let out = if i == 0 {
+                b.forward(&[last])?
             } else {
-                avg_pool2(last)
+                b.forward(&[&avg_pool2(last)])?
             };
-            features.push(b.forward(&input)?);
+            features.push(out);
         }
         let mut bot = features.pop().expect("bottom");
         for b in &self.up {
             let hor = features.pop().expect("skip");
             let upsampled = upsample2(&bot);
-            let mut data = upsampled.data;
-            data.extend_from_slice(&hor.data);
-            let cat = Map {
-                c: upsampled.c + hor.c,
-                h: hor.h,
-                w: hor.w,
-                data,
-            };
-            bot = b.forward(&cat)?;
+            bot = b.forward(&[&upsampled, &hor])?;
         }
         // Crop back to the image: channels 0..128 descriptors, 128 the heatmap.
         let dd = self.descriptor_dim;
+        if (pw, ph) == (w, h) {
+            let plane = w * h;
+            let mut data = bot.data;
+            let heat = data[dd * plane..(dd + 1) * plane].to_vec();
+            data.truncate(dd * plane);
+            return Ok((heat, Map { c: dd, h, w, data }));
+        }
         let crop = |c: usize| -> Vec<f32> {
             (0..h)
                 .flat_map(|y| {
@@ -383,11 +386,31 @@ fn detect(heat: &[f32], w: usize, h: usize, opts: &DiskOptions) -> Vec<usize> {
 }
 
 impl ConvBlock {
-    fn forward(&self, x: &Map) -> Result<Map> {
-        debug_assert_eq!(x.c, self.cin);
+    /// The block on the channel concatenation of `parts` (the U-Net's skip connections are
+    /// never copied into one map): instance norm + PReLU (when the block has them), then the
+    /// convolution.
+    fn forward(&self, parts: &[&Map]) -> Result<Map> {
+        debug_assert_eq!(parts.iter().map(|p| p.c).sum::<usize>(), self.cin);
+        if self.cin >= SHIFTED_MIN_CIN {
+            return Ok(conv_shifted(
+                parts,
+                self.prelu.as_deref(),
+                &self.weight_data,
+                &self.bias,
+                self.cout,
+                self.k,
+            ));
+        }
+        let (h, w) = (parts[0].h, parts[0].w);
+        let x = Map {
+            c: self.cin,
+            h,
+            w,
+            data: parts.iter().flat_map(|p| p.data.iter().copied()).collect(),
+        };
         let input = match &self.prelu {
-            Some(a) => instance_norm_prelu(x, a),
-            None => x.clone(),
+            Some(a) => instance_norm_prelu(&x, a),
+            None => x,
         };
         conv_same(&input, &self.weight, &self.bias, self.cout, self.k)
     }
@@ -400,17 +423,26 @@ fn instance_norm_prelu(x: &Map, slopes: &[f32]) -> Map {
     data.par_chunks_mut(plane)
         .zip(slopes.par_iter())
         .for_each(|(ch, &a)| {
-            let n = ch.len() as f64;
-            let mean = ch.iter().map(|&v| v as f64).sum::<f64>() / n;
-            let var = ch.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
-            let inv = 1.0 / (var + 1e-5).sqrt();
-            let (mean, inv) = (mean as f32, inv as f32);
+            let (mean, inv) = channel_stats(ch);
             for v in ch.iter_mut() {
-                let y = (*v - mean) * inv;
-                *v = if y > 0.0 { y } else { a * y };
+                *v = norm_prelu(*v, mean, inv, a);
             }
         });
     Map { data, ..*x }
+}
+
+/// A channel's mean and 1 / sqrt(biased variance + 1e-5), accumulated in f64.
+fn channel_stats(ch: &[f32]) -> (f32, f32) {
+    let n = ch.len() as f64;
+    let mean = ch.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let var = ch.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+    (mean as f32, (1.0 / (var + 1e-5).sqrt()) as f32)
+}
+
+#[inline(always)]
+fn norm_prelu(v: f32, mean: f32, inv: f32, slope: f32) -> f32 {
+    let y = (v - mean) * inv;
+    if y > 0.0 { y } else { slope * y }
 }
 
 /// Normalized Gaussian taps `exp(-x^2 / (2 sigma^2))`, x centered on the middle tap (f32, as
@@ -524,6 +556,139 @@ fn upsample2(x: &Map) -> Map {
 
 /// Same-padded k x k convolution (stride 1): bands of rows are unfolded into
 /// (cin k k) x (rows w) columns and multiplied by the (cout x cin k k) weight.
+/// Below this many input channels a layer is convolved by [`conv_same`] (one GEMM with
+/// `K = cin k k`): the shifted GEMMs of [`conv_shifted`] would each have a tiny `K`.
+const SHIFTED_MIN_CIN: usize = 8;
+
+/// Output columns per task of [`conv_shifted`] (measured on DISK's last layer, 80 -> 129
+/// channels at 1024 x 576, one thread: 256 5.2 s, 1024 5.4 s, 4096 4.2 s, 16384 4.7 s).
+const SHIFTED_COLUMNS: usize = 4096;
+
+/// "Same" convolution (zero padding k / 2) plus bias, as `k x k` GEMMs of shifted views of
+/// the zero-padded input, with no im2col buffer: on the padded grid (width `w + 2r`) the input
+/// of tap (ky, kx) for output pixel p is the padded sample at `p + ky (w + 2r) + kx`, so each
+/// tap is `out += W[:, :, ky, kx] (cout x cin) * X[:, shifted]` with the channel stride as row
+/// stride. Outputs are computed on the padded width (2r extra columns per row, dropped) in
+/// tasks of [`SHIFTED_COLUMNS`] columns, parallel over tasks.
+fn conv_shifted(
+    parts: &[&Map],
+    prelu: Option<&[f32]>,
+    weight: &[f32],
+    bias: &[f32],
+    cout: usize,
+    k: usize,
+) -> Map {
+    let (h, w) = (parts[0].h, parts[0].w);
+    let c: usize = parts.iter().map(|p| p.c).sum();
+    let r = k / 2;
+    let (wp, hp) = (w + 2 * r, h + 2 * r);
+    let cs = wp * hp;
+    // The input channels (normalized and activated when the block has PReLU slopes) written
+    // straight into the zero-padded grid; one spare row keeps the garbage columns of the last
+    // rows inside the buffer.
+    let channels: Vec<&[f32]> = parts
+        .iter()
+        .flat_map(|p| p.data.chunks_exact(h * w))
+        .collect();
+    let mut xp = vec![0f32; c * cs + wp];
+    xp[..c * cs]
+        .par_chunks_mut(cs)
+        .zip(channels.par_iter())
+        .enumerate()
+        .for_each(|(ci, (dst, src))| {
+            let act = prelu.map(|a| {
+                let (mean, inv) = channel_stats(src);
+                (mean, inv, a[ci])
+            });
+            for y in 0..h {
+                let d = &mut dst[(y + r) * wp + r..(y + r) * wp + r + w];
+                let s = &src[y * w..(y + 1) * w];
+                match act {
+                    Some((mean, inv, a)) => {
+                        for (d, &v) in d.iter_mut().zip(s) {
+                            *d = norm_prelu(v, mean, inv, a);
+                        }
+                    }
+                    None => d.copy_from_slice(s),
+                }
+            }
+        });
+    let wide = h * wp;
+    let tasks = wide.div_ceil(SHIFTED_COLUMNS);
+    let mut out = vec![0f32; cout * h * w];
+    let out_ptr = crate::kernels::SendPtr(out.as_mut_ptr());
+    let kk = c * k * k;
+    (0..tasks)
+        .into_par_iter()
+        .for_each_init(Vec::new, |acc: &mut Vec<f32>, t| {
+            let n0 = t * SHIFTED_COLUMNS;
+            let len = SHIFTED_COLUMNS.min(wide - n0);
+            acc.clear();
+            acc.resize(cout * len, 0.0);
+            for tap in 0..k * k {
+                let (ky, kx) = (tap / k, tap % k);
+                // SAFETY: lhs reads weight[co * kk + ci * k * k + tap] for co < cout, ci < c, inside
+                // `weight` (cout x kk); rhs reads xp[ci * cs + ky * wp + kx + n0 + n] for n < len,
+                // at most (c - 1) cs + (k - 1)(wp + 1) + wide - 1 < c cs + wp = xp.len(); dst is
+                // this task's own cout x len buffer.
+                unsafe {
+                    gemm::gemm(
+                        cout,
+                        len,
+                        c,
+                        acc.as_mut_ptr(),
+                        1,
+                        len as isize,
+                        tap > 0,
+                        weight.as_ptr().add(tap),
+                        (k * k) as isize,
+                        kk as isize,
+                        xp.as_ptr().add(ky * wp + kx + n0),
+                        1,
+                        cs as isize,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    );
+                }
+            }
+            // Scatter the valid columns of the padded grid (x < w) into the output, plus bias.
+            for (co, &b) in bias.iter().enumerate().take(cout) {
+                let row = &acc[co * len..(co + 1) * len];
+                let mut n = n0;
+                while n < n0 + len {
+                    let (y, xw) = (n / wp, n % wp);
+                    let run = (wp - xw).min(n0 + len - n);
+                    if xw < w {
+                        let valid = (w - xw).min(run);
+                        let src = &row[n - n0..n - n0 + valid];
+                        // SAFETY: output pixels (co, y, xw..xw + valid) belong to this task alone
+                        // (its columns n0..n0 + len of the padded grid), inside `out`.
+                        let dst = unsafe {
+                            std::slice::from_raw_parts_mut(
+                                out_ptr.get().add((co * h + y) * w + xw),
+                                valid,
+                            )
+                        };
+                        for (d, v) in dst.iter_mut().zip(src) {
+                            *d = v + b;
+                        }
+                    }
+                    n += run;
+                }
+            }
+        });
+    Map {
+        c: cout,
+        h,
+        w,
+        data: out,
+    }
+}
+
 fn conv_same(x: &Map, weight: &Tensor, bias: &[f32], cout: usize, k: usize) -> Result<Map> {
     let (c, h, w) = (x.c, x.h, x.w);
     let r = k / 2;
@@ -597,6 +762,7 @@ mod tests {
             .collect();
         let wt = Tensor::from_vec(wv.clone(), (cout, c * k * k), &Device::Cpu).unwrap();
         let y = conv_same(&x, &wt, &[0.5, -1.0], cout, k).unwrap();
+        let shifted = conv_shifted(&[&x], None, &wv, &[0.5, -1.0], cout, k);
         for o in 0..cout {
             for yy in 0..h {
                 for xx in 0..w {
@@ -615,9 +781,44 @@ mod tests {
                     }
                     let got = y.data[(o * h + yy) * w + xx];
                     assert!((got - s).abs() < 1e-4, "{o} {yy} {xx}: {got} vs {s}");
+                    let got = shifted.data[(o * h + yy) * w + xx];
+                    assert!(
+                        (got - s).abs() < 1e-4,
+                        "shifted {o} {yy} {xx}: {got} vs {s}"
+                    );
                 }
             }
         }
+    }
+
+    /// Across task boundaries (several tasks, rows split between them) the shifted GEMMs equal
+    /// the im2col path.
+    #[test]
+    fn shifted_conv_equals_im2col_conv_across_tasks() {
+        let (c, h, w, cout, k) = (9, 80, 120, 5, 5);
+        assert!(h * (w + 4) > 2 * SHIFTED_COLUMNS);
+        let x = Map {
+            c,
+            h,
+            w,
+            data: (0..c * h * w)
+                .map(|i| ((i * 7919 % 101) as f32) * 0.02 - 1.0)
+                .collect(),
+        };
+        let wv: Vec<f32> = (0..cout * c * k * k)
+            .map(|i| ((i * 31 % 17) as f32) * 0.05 - 0.4)
+            .collect();
+        let bias = [0.1, -0.2, 0.3, 0.0, 1.0];
+        let wt = Tensor::from_vec(wv.clone(), (cout, c * k * k), &Device::Cpu).unwrap();
+        let a = conv_same(&x, &wt, &bias, cout, k).unwrap();
+        let b = conv_shifted(&[&x], None, &wv, &bias, cout, k);
+        let worst = a
+            .data
+            .iter()
+            .zip(&b.data)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-4, "max difference {worst}");
     }
 
     #[test]
