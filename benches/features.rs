@@ -1,13 +1,13 @@
-//! Feature extraction per image size and thread count: SIFT (ours; kornia-imgproc's for
-//! comparison at 1024 x 768) on a procedural texture, and DISK at 1024 px when its weights
-//! are fetched (`scripts/fetch-weights.sh`). `cargo bench --bench features`
+//! Feature extraction per image size and thread count: SIFT on a procedural texture, and DISK
+//! at 1024 px when its weights are fetched (`scripts/fetch-weights.sh`).
+//! `cargo bench --bench features`
 //!
 //! OpenCV's and PyTorch's times on the same sizes: `scripts/sift_opencv.py`,
 //! `scripts/disk_torch.py` (alternating with ours in one run).
 
 use clustergnn::features::GrayImage;
 use clustergnn::features::disk::{Disk, DiskOptions, RgbImage};
-use clustergnn::features::sift::{self, SiftImpl, SiftOptions};
+use clustergnn::features::sift::{self, SiftOptions};
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 
 /// Smooth gradients with sharp-edged blobs, values 0..255 (deterministic).
@@ -36,21 +36,12 @@ fn features(c: &mut Criterion) {
             .unwrap();
         for (w, h) in [(640u32, 480u32), (1024, 768), (1600, 1200)] {
             let img = texture(w, h);
-            let mut impls = vec![SiftImpl::Native];
-            if (w, h) == (1024, 768) {
-                impls.push(SiftImpl::Kornia);
-            }
-            for imp in impls {
-                let opts = SiftOptions {
-                    implementation: imp,
-                    ..SiftOptions::default()
-                };
-                g.bench_with_input(
-                    BenchmarkId::new(format!("sift-{imp:?}-{threads}t"), format!("{w}x{h}")),
-                    &img,
-                    |b, img| b.iter(|| pool.install(|| sift::extract(img, &opts).unwrap())),
-                );
-            }
+            let opts = SiftOptions::default();
+            g.bench_with_input(
+                BenchmarkId::new(format!("sift-{threads}t"), format!("{w}x{h}")),
+                &img,
+                |b, img| b.iter(|| pool.install(|| sift::extract(img, &opts).unwrap())),
+            );
         }
         if let Ok(net) = Disk::pretrained() {
             let img = RgbImage::from_gray(&texture(1024, 768));

@@ -9,8 +9,8 @@ The photo is resized (INTER_AREA) to each size and written as a gray PNG, so bot
 same pixels. Ours is timed by `clustergnn dev sift-time` (in-process, decoding excluded, the
 median of `--repeats` extractions after one untimed); OpenCV's the same way in this process.
 Each round times OpenCV then ours, so drifts of the machine hit both. Both keep at most 2048
-keypoints and upsample the first octave (OpenCV's default). `--implementation kornia` times
-kornia-imgproc's SIFT instead of ours.
+keypoints and upsample the first octave (OpenCV's default). (`--implementation kornia` timed
+kornia-imgproc's SIFT in the versions that still had it, up to git ed4e958.)
 """
 import argparse
 import json

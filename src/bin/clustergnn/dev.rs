@@ -232,7 +232,7 @@ impl DevCmd {
                             ..Default::default()
                         },
                     )?,
-                    SiftImpl::Kornia => bail!("sift-dump reads the native implementation only"),
+                    SiftImpl::Kornia => bail!("kornia's SIFT is no longer built in"),
                 };
                 let kps: Vec<[f32; 6]> = raw
                     .keypoints

@@ -5,8 +5,8 @@
 //! sigma 1.6, 3 layers per octave, contrast threshold 0.04, edge threshold 10). On top of that:
 //! a keypoint budget (strongest first), resizing and RootSIFT.
 //!
-//! `kornia-imgproc`'s SIFT (also OpenCV's algorithm, scalar on x86) stays selectable with
-//! [`SiftImpl::Kornia`] for comparison.
+//! This replaced `kornia-imgproc`'s SIFT (the same algorithm, scalar on x86: 7-10x OpenCV's
+//! time); [`SiftImpl::Kornia`] remains only as the label of records it made.
 
 pub mod descriptor;
 pub mod detect;
@@ -16,7 +16,6 @@ mod pyramid;
 use std::collections::HashMap;
 use std::path::Path;
 
-use kornia_imgproc::features::{FirstOctave, SiftConfig, SiftWorkspace, sift_detect_and_compute};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -34,7 +33,8 @@ pub enum SiftImpl {
     /// This crate's ([`detect_and_compute`]).
     #[default]
     Native,
-    /// `kornia-imgproc`'s, for comparison.
+    /// `kornia-imgproc`'s, which earlier versions used: records without an `implementation`
+    /// field were made by it. It is no longer built in; extracting with it is an error.
     Kornia,
 }
 
@@ -251,7 +251,13 @@ pub fn extract(img: &GrayImage, opts: &SiftOptions) -> Result<Features> {
                 ..SiftParams::default()
             },
         )?,
-        SiftImpl::Kornia => kornia_sift(&work, opts)?,
+        SiftImpl::Kornia => {
+            return Err(Error::InvalidInput(
+                "kornia-imgproc's SIFT is no longer built in (this version has its own, \
+                 OpenCV-compatible SIFT): extract these features again"
+                    .into(),
+            ));
+        }
     };
     let n = raw.keypoints.len();
     let mut f = Features {
@@ -276,55 +282,6 @@ pub fn extract(img: &GrayImage, opts: &SiftOptions) -> Result<Features> {
             .extend(normalize_descriptor(d, opts.root_sift));
     }
     Ok(f)
-}
-
-/// kornia-imgproc's SIFT, the strongest `max_keypoints` (a strict cut), as [`RawSift`].
-fn kornia_sift(work: &GrayImage, opts: &SiftOptions) -> Result<RawSift> {
-    super::check_work_size(work.width, work.height, "SIFT")?;
-    let cfg = SiftConfig::default();
-    let mut ws = SiftWorkspace::new();
-    let first = if opts.double_first_octave {
-        FirstOctave::Double
-    } else {
-        FirstOctave::Native
-    };
-    let raw = sift_detect_and_compute(
-        &mut ws,
-        &work.data,
-        work.width as usize,
-        work.height as usize,
-        &cfg,
-        first,
-        usize::MAX,
-        false,
-    )
-    .map_err(|e| Error::InvalidInput(format!("SIFT failed: {e}")))?;
-    let dim = kornia_imgproc::features::DESCR_LEN;
-    let mut order: Vec<usize> = (0..raw.keypoints.len()).collect();
-    order.sort_by(|&a, &b| {
-        raw.keypoints[b]
-            .response
-            .total_cmp(&raw.keypoints[a].response)
-            .then(a.cmp(&b))
-    });
-    if opts.max_keypoints > 0 {
-        order.truncate(opts.max_keypoints);
-    }
-    let mut out = RawSift::default();
-    for i in order {
-        let k = &raw.keypoints[i];
-        out.keypoints.push(SiftKeypoint {
-            x: k.x,
-            y: k.y,
-            size: k.size,
-            angle: k.angle,
-            response: k.response,
-            octave: k.octave,
-        });
-        out.descriptors
-            .extend_from_slice(&raw.descriptors[i * dim..(i + 1) * dim]);
-    }
-    Ok(out)
 }
 
 /// L2-normalized SIFT, or RootSIFT (square root of the L1-normalized descriptor).
