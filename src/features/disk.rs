@@ -241,8 +241,8 @@ impl Disk {
         })
     }
 
-    /// Heatmap (h x w) and dense descriptors (128 x h x w, not normalized) of an image.
-    fn maps(&self, img: &RgbImage) -> Result<(Vec<f32>, Map)> {
+    /// The heatmap (h x w) of an image and what its descriptors are computed from.
+    fn maps(&self, img: &RgbImage) -> Result<Heads<'_>> {
         let (w, h) = (img.width as usize, img.height as usize);
         let (pw, ph) = (w.div_ceil(16) * 16, h.div_ceil(16) * 16);
         let mut x = Map {
@@ -268,42 +268,66 @@ impl Disk {
             features.push(out);
         }
         let mut bot = features.pop().expect("bottom");
-        for b in &self.up {
+        let (last, inner) = self.up.split_last().expect("four up blocks");
+        for b in inner {
             let hor = features.pop().expect("skip");
             let upsampled = upsample2(&bot);
             bot = b.forward(&[&upsampled, &hor])?;
         }
-        // Crop back to the image: channels 0..128 descriptors, 128 the heatmap.
+        // The last block's 129 outputs are 128 descriptor channels and the heatmap; only the
+        // heatmap is needed everywhere, the descriptors only at the keypoints.
+        let hor = features.pop().expect("skip");
+        let upsampled = upsample2(&bot);
+        let input = Padded::new(&[&upsampled, &hor], last.prelu.as_deref(), last.k);
         let dd = self.descriptor_dim;
-        if (pw, ph) == (w, h) {
-            let plane = w * h;
-            let mut data = bot.data;
-            let heat = data[dd * plane..(dd + 1) * plane].to_vec();
-            data.truncate(dd * plane);
-            return Ok((heat, Map { c: dd, h, w, data }));
-        }
-        let crop = |c: usize| -> Vec<f32> {
-            (0..h)
-                .flat_map(|y| {
-                    bot.data[(c * ph + y) * pw..(c * ph + y) * pw + w]
-                        .iter()
-                        .copied()
-                })
-                .collect()
-        };
-        let heat = crop(dd);
-        let desc: Vec<f32> = (0..dd).into_par_iter().flat_map_iter(crop).collect();
-        Ok((
+        let kk = last.cin * last.k * last.k;
+        let heat_full = conv_padded(
+            &input,
+            &last.weight_data[dd * kk..(dd + 1) * kk],
+            &last.bias[dd..dd + 1],
+            1,
+        );
+        // Crop the heatmap back to the image.
+        let heat: Vec<f32> = (0..h)
+            .flat_map(|y| heat_full.data[y * pw..y * pw + w].iter().copied())
+            .collect();
+        Ok(Heads {
             heat,
-            Map {
-                c: dd,
-                h,
-                w,
-                data: desc,
-            },
-        ))
+            input,
+            last,
+            width: w,
+        })
     }
+}
 
+/// What [`Disk::maps`] leaves: the heatmap (image size) and the last block's padded input,
+/// from which descriptors are computed where keypoints are.
+struct Heads<'a> {
+    heat: Vec<f32>,
+    input: Padded,
+    last: &'a ConvBlock,
+    /// The image's width (the network's grid may be wider: padded to a multiple of 16).
+    width: usize,
+}
+
+impl Heads<'_> {
+    /// Raw (not normalized) descriptors at image pixels `picked` (flat, image width).
+    fn descriptors(&self, picked: &[usize], dd: usize) -> Vec<f32> {
+        let kk = self.last.cin * self.last.k * self.last.k;
+        let grid: Vec<usize> = picked
+            .iter()
+            .map(|&p| (p / self.width) * self.input.w + p % self.width)
+            .collect();
+        self.input.conv_at(
+            &grid,
+            &self.last.weight_data[..dd * kk],
+            &self.last.bias[..dd],
+            dd,
+        )
+    }
+}
+
+impl Disk {
     /// Keypoints, scores (heatmap values) and unit descriptors of an RGB image.
     pub fn extract(&self, img: &RgbImage, opts: &DiskOptions) -> Result<Features> {
         if img.width == 0
@@ -317,16 +341,15 @@ impl Disk {
             _ => (img.clone(), 1.0, 1.0),
         };
         super::check_work_size(work.width, work.height, "DISK")?;
-        let (heat, desc) = self.maps(&work)?;
-        let (w, h) = (desc.w, desc.h);
-        let picked = detect(&heat, w, h, opts);
+        let heads = self.maps(&work)?;
+        let (w, h) = (work.width as usize, work.height as usize);
+        let heat = &heads.heat;
+        let picked = detect(heat, w, h, opts);
         let dd = self.descriptor_dim;
-        let plane = w * h;
-        let mut descriptors = Vec::with_capacity(picked.len() * dd);
-        for &p in &picked {
-            let d: Vec<f32> = (0..dd).map(|c| desc.data[c * plane + p]).collect();
+        let mut descriptors = heads.descriptors(&picked, dd);
+        for d in descriptors.chunks_exact_mut(dd) {
             let norm = d.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
-            descriptors.extend(d.iter().map(|v| v / norm));
+            d.iter_mut().for_each(|v| *v /= norm);
         }
         Ok(Features {
             // Pixel centers map as (k + 0.5) / scale - 0.5.
@@ -578,41 +601,132 @@ fn conv_shifted(
     cout: usize,
     k: usize,
 ) -> Map {
-    let (h, w) = (parts[0].h, parts[0].w);
-    let c: usize = parts.iter().map(|p| p.c).sum();
-    let r = k / 2;
-    let (wp, hp) = (w + 2 * r, h + 2 * r);
-    let cs = wp * hp;
-    // The input channels (normalized and activated when the block has PReLU slopes) written
-    // straight into the zero-padded grid; one spare row keeps the garbage columns of the last
-    // rows inside the buffer.
-    let channels: Vec<&[f32]> = parts
-        .iter()
-        .flat_map(|p| p.data.chunks_exact(h * w))
-        .collect();
-    let mut xp = vec![0f32; c * cs + wp];
-    xp[..c * cs]
-        .par_chunks_mut(cs)
-        .zip(channels.par_iter())
-        .enumerate()
-        .for_each(|(ci, (dst, src))| {
-            let act = prelu.map(|a| {
-                let (mean, inv) = channel_stats(src);
-                (mean, inv, a[ci])
-            });
-            for y in 0..h {
-                let d = &mut dst[(y + r) * wp + r..(y + r) * wp + r + w];
-                let s = &src[y * w..(y + 1) * w];
-                match act {
-                    Some((mean, inv, a)) => {
-                        for (d, &v) in d.iter_mut().zip(s) {
-                            *d = norm_prelu(v, mean, inv, a);
+    conv_padded(&Padded::new(parts, prelu, k), weight, bias, cout)
+}
+
+/// A block's input on the zero-padded grid (`c` channels of `(h + 2r) x (w + 2r)`, plus one
+/// spare row that keeps the garbage columns of the last rows inside the buffer), normalized
+/// and activated when the block has PReLU slopes.
+struct Padded {
+    xp: Vec<f32>,
+    c: usize,
+    h: usize,
+    w: usize,
+    k: usize,
+}
+
+impl Padded {
+    fn new(parts: &[&Map], prelu: Option<&[f32]>, k: usize) -> Self {
+        let (h, w) = (parts[0].h, parts[0].w);
+        let c: usize = parts.iter().map(|p| p.c).sum();
+        let r = k / 2;
+        let (wp, hp) = (w + 2 * r, h + 2 * r);
+        let cs = wp * hp;
+        let channels: Vec<&[f32]> = parts
+            .iter()
+            .flat_map(|p| p.data.chunks_exact(h * w))
+            .collect();
+        let mut xp = vec![0f32; c * cs + wp];
+        xp[..c * cs]
+            .par_chunks_mut(cs)
+            .zip(channels.par_iter())
+            .enumerate()
+            .for_each(|(ci, (dst, src))| {
+                let act = prelu.map(|a| {
+                    let (mean, inv) = channel_stats(src);
+                    (mean, inv, a[ci])
+                });
+                for y in 0..h {
+                    let d = &mut dst[(y + r) * wp + r..(y + r) * wp + r + w];
+                    let s = &src[y * w..(y + 1) * w];
+                    match act {
+                        Some((mean, inv, a)) => {
+                            for (d, &v) in d.iter_mut().zip(s) {
+                                *d = norm_prelu(v, mean, inv, a);
+                            }
                         }
+                        None => d.copy_from_slice(s),
                     }
-                    None => d.copy_from_slice(s),
                 }
+            });
+        Padded { xp, c, h, w, k }
+    }
+
+    /// The padded width and the channel stride.
+    fn strides(&self) -> (usize, usize) {
+        let wp = self.w + 2 * (self.k / 2);
+        (wp, wp * (self.h + 2 * (self.k / 2)))
+    }
+
+    /// The convolution's outputs (bias included) at the pixels `at` (flat indices of the
+    /// unpadded h x w grid) only, `at.len() x cout` row-major: the k x k patch of each pixel
+    /// gathered (c k k values, in the weights' order) and one GEMM with the weights.
+    fn conv_at(&self, at: &[usize], weight: &[f32], bias: &[f32], cout: usize) -> Vec<f32> {
+        let (k, c) = (self.k, self.c);
+        let kk = c * k * k;
+        let (wp, cs) = self.strides();
+        let mut patches = vec![0f32; at.len() * kk];
+        patches
+            .par_chunks_mut(kk)
+            .zip(at.par_iter())
+            .for_each(|(dst, &p)| {
+                let (y, x) = (p / self.w, p % self.w);
+                for ci in 0..c {
+                    for ky in 0..k {
+                        let src = ci * cs + (y + ky) * wp + x;
+                        dst[(ci * k + ky) * k..(ci * k + ky + 1) * k]
+                            .copy_from_slice(&self.xp[src..src + k]);
+                    }
+                }
+            });
+        let mut out: Vec<f32> = (0..at.len())
+            .flat_map(|_| bias[..cout].iter().copied())
+            .collect();
+        if !at.is_empty() {
+            // SAFETY: dst is at.len() x cout row-major (rs cout, cs 1); lhs the at.len() x kk
+            // patches (rs kk, cs 1); rhs element (q, co) = weight[co * kk + q] for q < kk,
+            // co < cout, inside the cout x kk weights.
+            unsafe {
+                gemm::gemm(
+                    at.len(),
+                    cout,
+                    kk,
+                    out.as_mut_ptr(),
+                    1,
+                    cout as isize,
+                    true,
+                    patches.as_ptr(),
+                    1,
+                    kk as isize,
+                    weight.as_ptr(),
+                    kk as isize,
+                    1,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    parallelism(),
+                );
             }
-        });
+        }
+        out
+    }
+}
+
+/// gemm's parallelism for the current rayon pool.
+fn parallelism() -> gemm::Parallelism {
+    match rayon::current_num_threads() {
+        1 => gemm::Parallelism::None,
+        n => gemm::Parallelism::Rayon(n),
+    }
+}
+
+/// The convolution of a padded input (see [`conv_shifted`]), `cout` output channels.
+fn conv_padded(input: &Padded, weight: &[f32], bias: &[f32], cout: usize) -> Map {
+    let (c, h, w, k) = (input.c, input.h, input.w, input.k);
+    let (wp, cs) = input.strides();
+    let xp = &input.xp;
     let wide = h * wp;
     let tasks = wide.div_ceil(SHIFTED_COLUMNS);
     let mut out = vec![0f32; cout * h * w];
@@ -819,6 +933,42 @@ mod tests {
             .map(|(p, q)| (p - q).abs())
             .fold(0f32, f32::max);
         assert!(worst < 1e-4, "max difference {worst}");
+    }
+
+    /// Outputs computed only at chosen pixels (the descriptors' path) equal the dense
+    /// convolution there, with two input parts, PReLU, and pixels at the borders.
+    #[test]
+    fn convolution_at_pixels_equals_the_dense_one() {
+        let (h, w, cout, k) = (13, 21, 6, 5);
+        let part = |c: usize, seed: usize| Map {
+            c,
+            h,
+            w,
+            data: (0..c * h * w)
+                .map(|i| (((i + seed) * 7919 % 97) as f32) * 0.03 - 1.2)
+                .collect(),
+        };
+        let (a, b) = (part(5, 1), part(4, 2));
+        let slopes: Vec<f32> = (0..9).map(|i| 0.1 * i as f32 - 0.3).collect();
+        let kk = 9 * k * k;
+        let wv: Vec<f32> = (0..cout * kk)
+            .map(|i| ((i * 31 % 23) as f32) * 0.02 - 0.2)
+            .collect();
+        let bias: Vec<f32> = (0..cout).map(|i| i as f32 * 0.1).collect();
+        let input = Padded::new(&[&a, &b], Some(&slopes), k);
+        let dense = conv_padded(&input, &wv, &bias, cout);
+        let at = [0, w - 1, 5 * w + 7, (h - 1) * w, h * w - 1, 6 * w + 10];
+        let sparse = input.conv_at(&at, &wv, &bias, cout);
+        for (i, &p) in at.iter().enumerate() {
+            for co in 0..cout {
+                let (want, got) = (dense.data[co * h * w + p], sparse[i * cout + co]);
+                assert!(
+                    (want - got).abs() < 1e-4,
+                    "pixel {p} channel {co}: {got} vs {want}"
+                );
+            }
+        }
+        assert!(input.conv_at(&[], &wv, &bias, cout).is_empty());
     }
 
     #[test]
