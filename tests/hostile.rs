@@ -338,3 +338,21 @@ fn a_replaced_image_is_extracted_again_not_served_from_the_cache() {
     assert_eq!(second, e.extract_file(&img).unwrap());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn truncated_jpegs_are_refused_not_half_decoded() {
+    let dir = workdir("trunc-jpeg");
+    let full = jpeg_with_orientation(120, 80, 1);
+    let (a, cut) = (dir.join("a.jpg"), dir.join("cut.jpg"));
+    std::fs::write(&a, &full).unwrap();
+    std::fs::write(&cut, &full[..full.len() * 2 / 3]).unwrap();
+    assert!(clustergnn::features::load_gray(&a).is_ok());
+    refused(
+        bin().args(["match", s(&a), s(&cut), "--out", s(&dir.join("m.json"))]),
+        "truncated JPEG",
+    );
+    // The RGB path (DISK's) refuses it too.
+    let e = clustergnn::features::disk::load_rgb(&cut).unwrap_err();
+    assert!(e.to_string().contains("truncated JPEG"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

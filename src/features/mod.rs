@@ -153,14 +153,28 @@ pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
     decode_checked(path)
 }
 
-/// Refuses what [`decode`] refuses before decoding: a missing or irregular file, a header
-/// above [`MAX_IMAGE_PIXELS`].
-fn check_image_file(path: &Path) -> Result<()> {
+/// Refuses what [`decode`] refuses before decoding: a missing or irregular file, a truncated
+/// JPEG, a header above [`MAX_IMAGE_PIXELS`].
+/// Returns whether the file is a JPEG.
+fn check_image_file(path: &Path) -> Result<bool> {
     let meta = std::fs::metadata(path)
         .map_err(|_| Error::InvalidInput(format!("image {} does not exist", path.display())))?;
     if !meta.is_file() {
         return Err(Error::InvalidInput(format!(
             "image {} is not a regular file",
+            path.display()
+        )));
+    }
+    // A JPEG cut short decodes "successfully" with the rest of the image gray: refuse it.
+    let mut head = [0u8; 2];
+    let is_jpeg = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
+        .is_ok()
+        && head == [0xff, 0xd8];
+    if is_jpeg && gray::jpeg_truncated(&std::fs::read(path).map_err(|e| Error::io(path, e))?) {
+        return Err(Error::InvalidInput(format!(
+            "image {} is a truncated JPEG (no end-of-image marker after its last scan); \
+             copy or export it again",
             path.display()
         )));
     }
@@ -174,7 +188,7 @@ fn check_image_file(path: &Path) -> Result<()> {
             MAX_IMAGE_PIXELS / 1_000_000
         )));
     }
-    Ok(())
+    Ok(is_jpeg)
 }
 
 fn reader(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::File>>> {
@@ -212,13 +226,9 @@ fn decode_checked(path: &Path) -> Result<image::DynamicImage> {
 /// `imread(path, IMREAD_GRAYSCALE)` reads it (see [`gray`]): SIFT then sees the pixels that
 /// `cv2.SIFT` sees on the same file, up to the JPEG decoders' rounding.
 pub fn load_gray(path: &Path) -> Result<GrayImage> {
-    check_image_file(path)?;
-    let mut head = [0u8; 2];
-    let is_jpeg = std::fs::File::open(path)
-        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
-        .is_ok()
-        && head == [0xff, 0xd8];
-    if is_jpeg && let Some(g) = jpeg_gray(path) {
+    if check_image_file(path)?
+        && let Some(g) = jpeg_gray(path)
+    {
         return Ok(g);
     }
     let img = decode_checked(path)?;
