@@ -9,8 +9,8 @@ The photo is resized (INTER_AREA) to each size and written as a gray PNG, so bot
 same pixels. Ours is timed by `clustergnn dev sift-time` (in-process, decoding excluded, the
 median of `--repeats` extractions after one untimed); OpenCV's the same way in this process.
 Each round times OpenCV then ours, so drifts of the machine hit both. Both keep at most 2048
-keypoints and upsample the first octave (OpenCV's default). (`--implementation kornia` timed
-kornia-imgproc's SIFT in the versions that still had it, up to git ed4e958.)
+keypoints and upsample the first octave (OpenCV's default). (kornia-imgproc's SIFT, which ours
+replaced, was timed with `--implementation kornia` at git ed4e958.)
 """
 import argparse
 import json
@@ -30,7 +30,6 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--sizes", nargs="+", default=["1024x768"])
     ap.add_argument("--threads", type=int, nargs="+", default=[1])
-    ap.add_argument("--implementation", default="native")
     a = ap.parse_args()
     src = cv2.imread(a.image, cv2.IMREAD_GRAYSCALE)
     for size in a.sizes:
@@ -51,13 +50,13 @@ def main():
                         ts.append((time.perf_counter() - t) * 1e3)
                     times["opencv"].append(statistics.median(ts))
                     out = subprocess.run([a.binary, "dev", "sift-time", f.name, "--max-keypoints", "2048",
-                                          "--implementation", a.implementation, "--repeats", str(a.repeats)],
+                                          "--repeats", str(a.repeats)],
                                          env={"RAYON_NUM_THREADS": str(threads)}, capture_output=True, text=True,
                                          check=True)
                     row = json.loads(out.stdout)
                     times["ours"].append(row["ms"])
                 med = {k: round(statistics.median(v), 1) for k, v in times.items()}
-                print(json.dumps({"size": size, "threads": threads, "implementation": a.implementation,
+                print(json.dumps({"size": size, "threads": threads,
                                   "opencv_keypoints": len(kp), "ours_keypoints": row["keypoints"],
                                   "median_ms": med, "ours_over_opencv": round(med["ours"] / med["opencv"], 2)}),
                       flush=True)

@@ -18,6 +18,8 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 
+use crate::model::dense::matmul_on;
+
 use crate::error::{Error, Result};
 use crate::types::Features;
 use crate::weights;
@@ -485,18 +487,7 @@ fn gaussian_kernel(k: usize, sigma: f64) -> Vec<f32> {
 /// Separable filtering of a (h x w) plane with reflected borders (`abcd|cba`): rows by `kx`,
 /// then columns by `ky`.
 fn blur_separable(p: &[f32], w: usize, h: usize, kx: &[f32], ky: &[f32]) -> Vec<f32> {
-    let reflect = |i: isize, n: usize| -> usize {
-        let n = n as isize;
-        if n == 1 {
-            return 0;
-        }
-        let period = 2 * (n - 1);
-        let mut i = i.rem_euclid(period);
-        if i >= n {
-            i = period - i;
-        }
-        i as usize
-    };
+    let reflect = super::reflect101;
     let (rx, ry) = ((kx.len() / 2) as isize, (ky.len() / 2) as isize);
     let mut tmp = vec![0f32; w * h];
     tmp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
@@ -687,38 +678,18 @@ impl Padded {
             // patches (rs kk, cs 1); rhs element (q, co) = weight[co * kk + q] for q < kk,
             // co < cout, inside the cout x kk weights.
             unsafe {
-                gemm::gemm(
-                    at.len(),
-                    cout,
-                    kk,
+                matmul_on(
+                    (at.len(), cout, kk),
                     out.as_mut_ptr(),
-                    1,
-                    cout as isize,
+                    cout,
                     true,
-                    patches.as_ptr(),
-                    1,
-                    kk as isize,
-                    weight.as_ptr(),
-                    kk as isize,
-                    1,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    parallelism(),
+                    (patches.as_ptr(), kk, 1),
+                    (weight.as_ptr(), 1, kk),
+                    true,
                 );
             }
         }
         out
-    }
-}
-
-/// gemm's parallelism for the current rayon pool.
-fn parallelism() -> gemm::Parallelism {
-    match rayon::current_num_threads() {
-        1 => gemm::Parallelism::None,
-        n => gemm::Parallelism::Rayon(n),
     }
 }
 
@@ -746,26 +717,14 @@ fn conv_padded(input: &Padded, weight: &[f32], bias: &[f32], cout: usize) -> Map
                 // at most (c - 1) cs + (k - 1)(wp + 1) + wide - 1 < c cs + wp = xp.len(); dst is
                 // this task's own cout x len buffer.
                 unsafe {
-                    gemm::gemm(
-                        cout,
-                        len,
-                        c,
+                    matmul_on(
+                        (cout, len, c),
                         acc.as_mut_ptr(),
-                        1,
-                        len as isize,
+                        len,
                         tap > 0,
-                        weight.as_ptr().add(tap),
-                        (k * k) as isize,
-                        kk as isize,
-                        xp.as_ptr().add(ky * wp + kx + n0),
-                        1,
-                        cs as isize,
-                        1.0,
-                        1.0,
+                        (weight.as_ptr().add(tap), kk, k * k),
+                        (xp.as_ptr().add(ky * wp + kx + n0), cs, 1),
                         false,
-                        false,
-                        false,
-                        gemm::Parallelism::None,
                     );
                 }
             }

@@ -154,8 +154,7 @@ fn png_gamma(bytes: &[u8]) -> Option<u32> {
 /// marker, so `FF D9` there is the end of the image; a file cut inside a scan has none. (An
 /// EXIF thumbnail's markers come before the main image's scans.)
 pub(crate) fn jpeg_truncated(bytes: &[u8]) -> bool {
-    let find_last = |pat: &[u8; 2]| bytes.windows(2).rposition(|w| w == pat);
-    match find_last(&[0xff, 0xda]) {
+    match bytes.windows(2).rposition(|w| w == [0xff, 0xda]) {
         None => true,
         Some(sos) => !bytes[sos..].windows(2).any(|w| w == [0xff, 0xd9]),
     }

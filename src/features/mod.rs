@@ -114,6 +114,21 @@ impl Extractor {
     }
 }
 
+/// Reflect-101 border index (`2 1 | 0 1 2 .. n-1 | n-2`, the edge not repeated; OpenCV's
+/// default border, PyTorch's "reflect"), for any distance outside.
+pub(crate) fn reflect101(i: isize, n: usize) -> usize {
+    let n = n as isize;
+    if n == 1 {
+        return 0;
+    }
+    let period = 2 * (n - 1);
+    let mut i = i.rem_euclid(period);
+    if i >= n {
+        i = period - i;
+    }
+    i as usize
+}
+
 /// A grayscale image with values in 0..255, row-major.
 #[derive(Debug, Clone)]
 pub struct GrayImage {
@@ -155,8 +170,8 @@ pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
 
 /// Refuses what [`decode`] refuses before decoding: a missing or irregular file, a truncated
 /// JPEG, a header above [`MAX_IMAGE_PIXELS`].
-/// Returns whether the file is a JPEG.
-fn check_image_file(path: &Path) -> Result<bool> {
+/// Returns the file's bytes when it is a JPEG (read whole for the truncation check).
+fn check_image_file(path: &Path) -> Result<Option<Vec<u8>>> {
     let meta = std::fs::metadata(path)
         .map_err(|_| Error::InvalidInput(format!("image {} does not exist", path.display())))?;
     if !meta.is_file() {
@@ -171,7 +186,11 @@ fn check_image_file(path: &Path) -> Result<bool> {
         .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
         .is_ok()
         && head == [0xff, 0xd8];
-    if is_jpeg && gray::jpeg_truncated(&std::fs::read(path).map_err(|e| Error::io(path, e))?) {
+    let jpeg = match is_jpeg {
+        true => Some(std::fs::read(path).map_err(|e| Error::io(path, e))?),
+        false => None,
+    };
+    if jpeg.as_deref().is_some_and(gray::jpeg_truncated) {
         return Err(Error::InvalidInput(format!(
             "image {} is a truncated JPEG (no end-of-image marker after its last scan); \
              copy or export it again",
@@ -188,7 +207,7 @@ fn check_image_file(path: &Path) -> Result<bool> {
             MAX_IMAGE_PIXELS / 1_000_000
         )));
     }
-    Ok(is_jpeg)
+    Ok(jpeg)
 }
 
 fn reader(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::File>>> {
@@ -226,8 +245,8 @@ fn decode_checked(path: &Path) -> Result<image::DynamicImage> {
 /// `imread(path, IMREAD_GRAYSCALE)` reads it (see [`gray`]): SIFT then sees the pixels that
 /// `cv2.SIFT` sees on the same file, up to the JPEG decoders' rounding.
 pub fn load_gray(path: &Path) -> Result<GrayImage> {
-    if check_image_file(path)?
-        && let Some(g) = jpeg_gray(path)
+    if let Some(bytes) = check_image_file(path)?
+        && let Some(g) = jpeg_gray(&bytes)
     {
         return Ok(g);
     }
@@ -246,11 +265,14 @@ pub fn load_gray(path: &Path) -> Result<GrayImage> {
 
 /// A JPEG's luma channel with its EXIF orientation applied; None when the luma decoder fails
 /// (the caller then decodes it the usual way, with the usual errors).
-fn jpeg_gray(path: &Path) -> Option<GrayImage> {
-    let bytes = std::fs::read(path).ok()?;
-    let (w, h, luma) = gray::jpeg_luma(&bytes)?;
+fn jpeg_gray(bytes: &[u8]) -> Option<GrayImage> {
+    let (w, h, luma) = gray::jpeg_luma(bytes)?;
     let mut img = image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(w, h, luma)?);
-    let mut decoder = reader(path).ok()?.into_decoder().ok()?;
+    let mut decoder = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .ok()?
+        .into_decoder()
+        .ok()?;
     if let Ok(o) = image::ImageDecoder::orientation(&mut decoder) {
         img.apply_orientation(o);
     }

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Result, bail};
 use clustergnn::bench::{self, BenchCase};
 use clustergnn::features::disk::{Disk, DiskOptions};
-use clustergnn::features::sift::{self, SiftImpl, SiftOptions};
+use clustergnn::features::sift::{self, SiftOptions};
 use clustergnn::model::AttentionKind;
 use clustergnn::model::lightglue::{CenterSource, ClusterOptions, LightGlue};
 use clustergnn::train::centers;
@@ -72,8 +72,6 @@ pub enum DevCmd {
         image: PathBuf,
         #[arg(long, default_value_t = 2048)]
         max_keypoints: usize,
-        #[arg(long, value_enum, default_value_t = SiftImpl::Native)]
-        implementation: SiftImpl,
         /// Extractions timed (the median is printed) after one untimed.
         #[arg(long, default_value_t = 1)]
         repeats: usize,
@@ -94,8 +92,6 @@ pub enum DevCmd {
         /// Keep the strongest this many (0: all).
         #[arg(long, default_value_t = 0)]
         max_keypoints: usize,
-        #[arg(long, value_enum, default_value_t = SiftImpl::Native)]
-        implementation: SiftImpl,
         #[arg(long)]
         out: PathBuf,
     },
@@ -175,25 +171,14 @@ impl DevCmd {
             DevCmd::SiftTime {
                 image,
                 max_keypoints,
-                implementation,
                 repeats,
             } => {
                 let img = clustergnn::features::load_gray(&image)?;
                 let opts = SiftOptions {
                     max_keypoints,
-                    implementation,
                     ..SiftOptions::default()
                 };
-                let mut n = sift::extract(&img, &opts)?.len();
-                let mut times = Vec::new();
-                for _ in 0..repeats.max(1) {
-                    let t = Instant::now();
-                    n = sift::extract(&img, &opts)?.len();
-                    times.push(t.elapsed().as_secs_f64() * 1e3);
-                }
-                times.sort_by(f64::total_cmp);
-                let ms = times[times.len() / 2];
-                println!("{}", serde_json::json!({"ms": ms, "keypoints": n}));
+                print_median_time(repeats, || Ok(sift::extract(&img, &opts)?.len()))?;
             }
             DevCmd::DiskTime {
                 image,
@@ -206,34 +191,21 @@ impl DevCmd {
                     max_keypoints,
                     ..DiskOptions::default()
                 };
-                let mut n = net.extract(&img, &opts)?.len();
-                let mut times = Vec::new();
-                for _ in 0..repeats.max(1) {
-                    let t = Instant::now();
-                    n = net.extract(&img, &opts)?.len();
-                    times.push(t.elapsed().as_secs_f64() * 1e3);
-                }
-                times.sort_by(f64::total_cmp);
-                let ms = times[times.len() / 2];
-                println!("{}", serde_json::json!({"ms": ms, "keypoints": n}));
+                print_median_time(repeats, || Ok(net.extract(&img, &opts)?.len()))?;
             }
             DevCmd::SiftDump {
                 image,
                 max_keypoints,
-                implementation,
                 out,
             } => {
                 let img = clustergnn::features::load_gray(&image)?;
-                let raw = match implementation {
-                    SiftImpl::Native => sift::detect_and_compute(
-                        &img,
-                        &sift::SiftParams {
-                            n_features: max_keypoints,
-                            ..Default::default()
-                        },
-                    )?,
-                    SiftImpl::Kornia => bail!("kornia's SIFT is no longer built in"),
-                };
+                let raw = sift::detect_and_compute(
+                    &img,
+                    &sift::SiftParams {
+                        n_features: max_keypoints,
+                        ..Default::default()
+                    },
+                )?;
                 let kps: Vec<[f32; 6]> = raw
                     .keypoints
                     .iter()
@@ -254,4 +226,20 @@ impl DevCmd {
         }
         Ok(())
     }
+}
+
+/// Runs `f` once untimed, then `repeats` (at least 1) times, and prints the median time in ms
+/// with the keypoint count `f` returns, as JSON.
+fn print_median_time(repeats: usize, mut f: impl FnMut() -> Result<usize>) -> Result<()> {
+    let mut n = f()?;
+    let mut times = Vec::new();
+    for _ in 0..repeats.max(1) {
+        let t = Instant::now();
+        n = f()?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    let ms = times[times.len() / 2];
+    println!("{}", serde_json::json!({"ms": ms, "keypoints": n}));
+    Ok(())
 }

@@ -27,7 +27,6 @@ pub use detect::SiftKeypoint;
 
 /// Which implementation computes SIFT.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "lowercase")]
 pub enum SiftImpl {
     /// This crate's ([`detect_and_compute`]).

@@ -9,6 +9,8 @@
 
 use rayon::prelude::*;
 
+use crate::features::reflect101;
+
 /// One f32 image plane, row-major.
 #[derive(Debug, Clone)]
 pub(crate) struct Plane {
@@ -31,19 +33,6 @@ impl Plane {
 
 /// Rows per parallel task: enough work per task to hide rayon's overhead on small octaves.
 const ROWS: usize = 8;
-
-/// Reflect-101 border index (`2 1 | 0 1 2 .. n-1 | n-2`), OpenCV's default border.
-#[inline]
-pub(crate) fn refl101(mut i: isize, n: usize) -> usize {
-    if n == 1 {
-        return 0;
-    }
-    let n = n as isize;
-    while i < 0 || i >= n {
-        i = if i < 0 { -i } else { 2 * n - 2 - i };
-    }
-    i as usize
-}
 
 /// `cvRound`: to nearest, ties to even.
 #[inline]
@@ -119,8 +108,8 @@ pub(crate) fn blur(src: &Plane, sigma: f64) -> Plane {
                 let row = src.row(ci * ROWS + ri);
                 ext[r..r + w].copy_from_slice(row);
                 for i in 0..r {
-                    ext[i] = row[refl101(i as isize - r as isize, w)];
-                    ext[r + w + i] = row[refl101((w + i) as isize, w)];
+                    ext[i] = row[reflect101(i as isize - r as isize, w)];
+                    ext[r + w + i] = row[reflect101((w + i) as isize, w)];
                 }
                 row_pass(&ext, &k, out);
             }
@@ -134,7 +123,7 @@ pub(crate) fn blur(src: &Plane, sigma: f64) -> Plane {
                 let y = ci * ROWS + ri;
                 rows.clear();
                 rows.extend((0..k.len()).map(|j| {
-                    let yy = refl101(y as isize + j as isize - r as isize, h);
+                    let yy = reflect101(y as isize + j as isize - r as isize, h);
                     &tmp[yy * w..(yy + 1) * w]
                 }));
                 col_pass(&rows, &k, out);
@@ -291,10 +280,10 @@ mod tests {
 
     #[test]
     fn reflect101_indices() {
-        let v: Vec<usize> = (-3..8).map(|i| refl101(i, 5)).collect();
+        let v: Vec<usize> = (-3..8).map(|i| reflect101(i, 5)).collect();
         assert_eq!(v, [3, 2, 1, 0, 1, 2, 3, 4, 3, 2, 1]);
-        assert_eq!(refl101(-7, 3), 1);
-        assert_eq!(refl101(5, 1), 0);
+        assert_eq!(reflect101(-7, 3), 1);
+        assert_eq!(reflect101(5, 1), 0);
     }
 
     #[test]
@@ -314,8 +303,8 @@ mod tests {
                 let mut s = 0f64;
                 for (dy, ky) in k.iter().enumerate() {
                     for (dx, kx) in k.iter().enumerate() {
-                        let yy = refl101(y as isize + dy as isize - r, h);
-                        let xx = refl101(x as isize + dx as isize - r, w);
+                        let yy = reflect101(y as isize + dy as isize - r, h);
+                        let xx = reflect101(x as isize + dx as isize - r, w);
                         s += (*ky as f64) * (*kx as f64) * src.at(xx, yy) as f64;
                     }
                 }
