@@ -48,9 +48,9 @@ pub mod weights;
 // geometry. Everything else stays reachable through its module (model internals for research,
 // eval/train/collection for the CLI's jobs), but these names are the ones the docs promise.
 pub use error::{Error, Result};
-pub use features::disk::{Disk, DiskOptions, RgbImage, load_rgb};
+pub use features::disk::{Disk, DiskOptions, RgbImage, load_rgb, load_rgb_with};
 pub use features::sift::SiftOptions;
-pub use features::{Extractor, GrayImage, load_features, load_gray, save_features};
+pub use features::{Extractor, GrayImage, load_features, load_gray, load_gray_with, save_features};
 pub use geometry::{Estimate, Mat3, Pose, estimate_pose, ransac_homography};
 pub use matchers::{BUILTIN_MODEL, ClusterGnn, Matcher, MatcherOptions};
 pub use model::{HeadKind, ModelConfig};

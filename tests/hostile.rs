@@ -315,9 +315,58 @@ fn exif_orientation_is_applied_as_opencv_does() {
         (80, 120),
         "orientation 6 turns the image by 90 degrees"
     );
+    // Ignored on request (the library's flag, and the CLI's, which records it).
+    let g = clustergnn::features::load_gray_with(&p, false).unwrap();
+    assert_eq!((g.width, g.height), (120, 80));
+    let rgb = clustergnn::load_rgb_with(&p, false).unwrap();
+    assert_eq!((rgb.width, rgb.height), (120, 80));
+    assert_eq!(clustergnn::load_rgb(&p).unwrap().width, 80);
+    for (flag, size) in [(None, (80, 120)), (Some("--ignore-exif"), (120, 80))] {
+        let out = dir.join(format!("f{}.safetensors", flag.is_some()));
+        let mut cmd = bin();
+        cmd.args(["extract", s(&p), "--out", s(&out)]);
+        cmd.args(flag);
+        assert!(cmd.output().unwrap().status.success());
+        let (f, meta) = clustergnn::load_features(&out).unwrap();
+        assert_eq!(f.image_size, size, "{flag:?}");
+        assert_eq!(
+            meta["options"].contains("\"apply_exif\":false"),
+            flag.is_some()
+        );
+    }
     std::fs::write(&p, jpeg_with_orientation(120, 80, 1)).unwrap();
     let g = clustergnn::features::load_gray(&p).unwrap();
     assert_eq!((g.width, g.height), (120, 80));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn cached_features_of_another_extractor_version_are_extracted_again() {
+    use clustergnn::features::Extractor;
+    use clustergnn::features::sift::SiftOptions;
+    let dir = workdir("cache-version");
+    let (img, cache) = (dir.join("photo.png"), dir.join("features"));
+    let e: Extractor = SiftOptions::default().into();
+    save_png(&texture(200, 150, 3), &img);
+    let fresh = e.extract_file_cached(&img, Some(&cache)).unwrap();
+    let file = std::fs::read_dir(&cache)
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path();
+    let (_, meta) = clustergnn::load_features(&file).unwrap();
+    assert_eq!(meta["extractor_version"], e.version());
+    assert!(meta["written_by"].starts_with("clustergnn "));
+    // The same file as an older SIFT would have written it: other keypoints, version 1.
+    let other = e.extract(&texture(200, 150, 4)).unwrap();
+    let mut old = meta.clone();
+    old.insert("extractor_version".into(), "1".into());
+    clustergnn::save_features(&file, &other, &old).unwrap();
+    assert_eq!(e.extract_file_cached(&img, Some(&cache)).unwrap(), fresh);
+    // Recorded with the right version, the same file would have been served.
+    clustergnn::save_features(&file, &other, &meta).unwrap();
+    assert_eq!(e.extract_file_cached(&img, Some(&cache)).unwrap(), other);
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -203,6 +203,40 @@ fn resumed_training_reproduces_the_uninterrupted_run() {
         (0, 3),
         "prepare resumes"
     );
+    // ... but never over a cache of other settings or photos: its pairs would be mixed in.
+    let refused = |o: &cache::PrepareOptions, needle: &str| {
+        let e = cache::prepare(o, |_, _| {})
+            .expect_err("refused")
+            .to_string();
+        assert!(e.contains(needle), "{e}");
+    };
+    refused(
+        &cache::PrepareOptions {
+            seed: 2,
+            ..opts.clone()
+        },
+        "differing: seed",
+    );
+    let mut fewer = opts.sift.clone();
+    fewer.max_keypoints = 47;
+    refused(
+        &cache::PrepareOptions {
+            sift: fewer,
+            ..opts.clone()
+        },
+        "differing: options",
+    );
+    let photo = images.join("p1.png");
+    let kept = std::fs::read(&photo).unwrap();
+    common::images::save_png(&texture(260, 200, 99), &photo);
+    refused(&opts, "differing: photos");
+    std::fs::write(&photo, kept).unwrap();
+    // A folder with other files and no record is not taken for a cache.
+    let other = cache::PrepareOptions {
+        out: images.clone(),
+        ..opts.clone()
+    };
+    refused(&other, "has no prepare.json");
     // The hidden temporary file of an interrupted shard write is not a shard.
     let shard = std::fs::read_dir(dir.join("cache/train"))
         .unwrap()

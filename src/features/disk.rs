@@ -99,7 +99,13 @@ impl RgbImage {
 
 /// Reads an image file as RGB (0..1), with errors a user can act on.
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
-    let img = super::decode(path)?.to_rgb32f();
+    load_rgb_with(path, true)
+}
+
+/// [`load_rgb`], applying the EXIF orientation only with `apply_exif` (false: the pixels as
+/// stored).
+pub fn load_rgb_with(path: &Path, apply_exif: bool) -> Result<RgbImage> {
+    let img = super::decode(path, apply_exif)?.to_rgb32f();
     let (width, height) = img.dimensions();
     let raw = img.into_raw();
     let plane = (width * height) as usize;
@@ -127,6 +133,17 @@ pub struct DiskOptions {
     pub window: usize,
     /// Keypoints need a heatmap value strictly above this.
     pub score_threshold: f32,
+    /// Apply the image file's EXIF orientation (as photo viewers and COLMAP do); false takes
+    /// the pixels as stored. Records written before this field existed applied it.
+    #[serde(default = "crate::features::yes")]
+    pub apply_exif: bool,
+}
+
+impl DiskOptions {
+    /// The settings as feature-file metadata (see [`super::Extractor::metadata`]).
+    pub fn metadata(&self) -> std::collections::HashMap<String, String> {
+        super::metadata_of("disk", super::DISK_VERSION, self)
+    }
 }
 
 impl Default for DiskOptions {
@@ -136,6 +153,7 @@ impl Default for DiskOptions {
             resize: Some(1024),
             window: 5,
             score_threshold: 0.0,
+            apply_exif: true,
         }
     }
 }

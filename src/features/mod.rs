@@ -18,6 +18,35 @@ use candle_core::{DType, Device, Tensor};
 use crate::error::{Error, Result};
 use crate::types::Features;
 
+/// The version of each extractor's output, recorded in every feature file and match folder:
+/// bumped whenever a change moves keypoints or descriptors, so that cached features and matches
+/// made by an older extractor are recomputed or refused, never mixed with new ones. SIFT 1 was
+/// kornia's, 2 is ours (OpenCV 4's); DISK 1 the port of the original.
+pub const SIFT_VERSION: &str = "2";
+/// See [`SIFT_VERSION`].
+pub const DISK_VERSION: &str = "1";
+
+/// Serde default of the flags that are on unless a record says otherwise.
+pub(crate) fn yes() -> bool {
+    true
+}
+
+/// [`Extractor::metadata`] of an extractor's name, version and options.
+pub(crate) fn metadata_of(
+    name: &str,
+    version: &str,
+    options: &impl serde::Serialize,
+) -> HashMap<String, String> {
+    HashMap::from([
+        ("extractor".to_string(), name.to_string()),
+        ("extractor_version".to_string(), version.to_string()),
+        (
+            "options".to_string(),
+            serde_json::to_string(options).expect("serializes"),
+        ),
+    ])
+}
+
 /// A feature extractor with its settings.
 #[derive(Debug, Clone)]
 pub enum Extractor {
@@ -40,17 +69,29 @@ impl Extractor {
         }
     }
 
-    /// The settings as feature-file metadata: `extractor` and `options` (JSON).
-    pub fn metadata(&self) -> HashMap<String, String> {
-        let options = match self {
-            Extractor::Sift(o) => serde_json::to_string(o),
-            Extractor::Disk(_, o) => serde_json::to_string(o),
+    /// The version of this extractor's output ([`SIFT_VERSION`], [`DISK_VERSION`]).
+    pub fn version(&self) -> &'static str {
+        match self {
+            Extractor::Sift(_) => SIFT_VERSION,
+            Extractor::Disk(..) => DISK_VERSION,
         }
-        .expect("serializes");
-        HashMap::from([
-            ("extractor".to_string(), self.name().to_string()),
-            ("options".to_string(), options),
-        ])
+    }
+
+    /// Whether image files' EXIF orientation is applied before detection.
+    pub fn apply_exif(&self) -> bool {
+        match self {
+            Extractor::Sift(o) => o.apply_exif,
+            Extractor::Disk(_, o) => o.apply_exif,
+        }
+    }
+
+    /// The settings as feature-file metadata: `extractor`, `extractor_version` and `options`
+    /// (JSON). Two feature sets are interchangeable only when all three are equal.
+    pub fn metadata(&self) -> HashMap<String, String> {
+        match self {
+            Extractor::Sift(o) => metadata_of(self.name(), self.version(), o),
+            Extractor::Disk(_, o) => metadata_of(self.name(), self.version(), o),
+        }
     }
 
     /// Features of a grayscale image in memory (DISK sees it as gray RGB); keypoints in its
@@ -66,15 +107,15 @@ impl Extractor {
     pub fn extract_file(&self, path: &Path) -> Result<Features> {
         match self {
             Extractor::Sift(o) => sift::extract_file(path, o),
-            Extractor::Disk(net, o) => net.extract(&disk::load_rgb(path)?, o),
+            Extractor::Disk(net, o) => net.extract(&disk::load_rgb_with(path, o.apply_exif)?, o),
         }
     }
 
     /// Features of an image file, computed once: with a `cache` folder, they are read from (or
     /// written to) `cache/<stem>-<key>.<extractor>.safetensors`, where the key hashes the image
     /// path and the options, so another setting or another image never reuses a file; the file
-    /// also records the image's content hash, so an image replaced under the same name is
-    /// extracted again.
+    /// also records the image's content hash and the extractor's version, so an image replaced
+    /// under the same name, or features of an older extractor, are extracted again.
     pub fn extract_file_cached(&self, path: &Path, cache: Option<&Path>) -> Result<Features> {
         let Some(dir) = cache else {
             return self.extract_file(path);
@@ -100,14 +141,21 @@ impl Extractor {
             .map(|s| s.to_string_lossy().to_string())
             .unwrap_or_default();
         let file = dir.join(format!("{stem}-{key:016x}.{}.safetensors", self.name()));
+        let same = |m: &HashMap<String, String>| {
+            ["options", "extractor", "extractor_version", "image_hash"]
+                .iter()
+                .all(|k| m.get(*k) == meta.get(*k))
+        };
         if let Ok((f, m)) = load_features(&file)
-            && m.get("options") == meta.get("options")
-            && m.get("extractor") == meta.get("extractor")
-            && m.get("image_hash") == meta.get("image_hash")
+            && same(&m)
         {
             return Ok(f);
         }
         let f = self.extract_file(path)?;
+        meta.insert(
+            "written_by".to_string(),
+            concat!("clustergnn ", env!("CARGO_PKG_VERSION")).to_string(),
+        );
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         save_features(&file, &f, &meta)?;
         Ok(f)
@@ -163,9 +211,12 @@ pub(crate) fn check_work_size(w: u32, h: u32, what: &str) -> Result<()> {
 /// Decodes an image file, with errors a user can act on: a missing file, something that is not
 /// a regular file (a FIFO would block for ever), an image above [`MAX_IMAGE_PIXELS`], a
 /// truncated or corrupt file (decoder errors are errors, never a partial image).
-pub(crate) fn decode(path: &Path) -> Result<image::DynamicImage> {
+/// With `apply_exif`, the EXIF orientation is applied, as OpenCV's `imread`, COLMAP and photo
+/// viewers do (keypoints are then in the frame the photo is meant to be seen in); without it,
+/// the pixels are taken as stored.
+pub(crate) fn decode(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> {
     check_image_file(path)?;
-    decode_checked(path)
+    decode_checked(path, apply_exif)
 }
 
 /// Refuses what [`decode`] refuses before decoding: a missing or irregular file, a truncated
@@ -217,19 +268,19 @@ fn reader(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::
         .map_err(|e| Error::io(path, e))
 }
 
-fn decode_checked(path: &Path) -> Result<image::DynamicImage> {
+fn decode_checked(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> {
     let cannot = |e: image::ImageError| {
         Error::InvalidInput(format!(
             "cannot decode image {} ({e}); supported formats include PNG, JPEG, PPM, TIFF, BMP, WebP",
             path.display()
         ))
     };
-    // EXIF orientation is applied, as OpenCV's imread and photo viewers do: keypoints are in
-    // the frame the photo is meant to be seen in.
     let mut decoder = reader(path)?.into_decoder().map_err(cannot)?;
     let orientation = image::ImageDecoder::orientation(&mut decoder).ok();
     let mut img = image::DynamicImage::from_decoder(decoder).map_err(cannot)?;
-    if let Some(o) = orientation {
+    if let Some(o) = orientation
+        && apply_exif
+    {
         img.apply_orientation(o);
     }
     if img.width() == 0 || img.height() == 0 {
@@ -243,14 +294,21 @@ fn decode_checked(path: &Path) -> Result<image::DynamicImage> {
 
 /// Reads an image file as grayscale (values 0..255), with errors a user can act on, as OpenCV's
 /// `imread(path, IMREAD_GRAYSCALE)` reads it (see [`gray`]): SIFT then sees the pixels that
-/// `cv2.SIFT` sees on the same file, up to the JPEG decoders' rounding.
+/// `cv2.SIFT` sees on the same file, up to the JPEG decoders' rounding. The EXIF orientation
+/// is applied (as `imread` does); [`load_gray_with`] can ignore it.
 pub fn load_gray(path: &Path) -> Result<GrayImage> {
+    load_gray_with(path, true)
+}
+
+/// [`load_gray`], applying the EXIF orientation only with `apply_exif` (false: the pixels as
+/// stored, as `cv2.IMREAD_IGNORE_ORIENTATION` reads them).
+pub fn load_gray_with(path: &Path, apply_exif: bool) -> Result<GrayImage> {
     if let Some(bytes) = check_image_file(path)?
-        && let Some(g) = jpeg_gray(&bytes)
+        && let Some(g) = jpeg_gray(&bytes, apply_exif)
     {
         return Ok(g);
     }
-    let img = decode_checked(path)?;
+    let img = decode_checked(path, apply_exif)?;
     let conversion = if img.color().has_color() {
         gray::Conversion::for_file(&std::fs::read(path).map_err(|e| Error::io(path, e))?)
     } else {
@@ -263,9 +321,9 @@ pub fn load_gray(path: &Path) -> Result<GrayImage> {
     })
 }
 
-/// A JPEG's luma channel with its EXIF orientation applied; None when the luma decoder fails
-/// (the caller then decodes it the usual way, with the usual errors).
-fn jpeg_gray(bytes: &[u8]) -> Option<GrayImage> {
+/// A JPEG's luma channel, with its EXIF orientation applied if `apply_exif`; None when the luma
+/// decoder fails (the caller then decodes it the usual way, with the usual errors).
+fn jpeg_gray(bytes: &[u8], apply_exif: bool) -> Option<GrayImage> {
     let (w, h, luma) = gray::jpeg_luma(bytes)?;
     let mut img = image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(w, h, luma)?);
     let mut decoder = image::ImageReader::new(std::io::Cursor::new(bytes))
@@ -273,7 +331,9 @@ fn jpeg_gray(bytes: &[u8]) -> Option<GrayImage> {
         .ok()?
         .into_decoder()
         .ok()?;
-    if let Ok(o) = image::ImageDecoder::orientation(&mut decoder) {
+    if let Ok(o) = image::ImageDecoder::orientation(&mut decoder)
+        && apply_exif
+    {
         img.apply_orientation(o);
     }
     if img.width() == 0 || img.height() == 0 {

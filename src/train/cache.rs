@@ -1,7 +1,7 @@
 //! The training cache: synthetic pairs with their SIFT features and homographies, one shard per
 //! photo (`train/<i>.safetensors` or `val/<i>.safetensors`), written once and resumable.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
@@ -25,6 +25,7 @@ pub struct CachedPair {
 }
 
 /// Settings of `prepare`.
+#[derive(Debug, Clone)]
 pub struct PrepareOptions {
     pub images: PathBuf,
     pub out: PathBuf,
@@ -52,12 +53,109 @@ pub fn shard_path(out: &Path, i: usize, val_every: usize) -> PathBuf {
     out.join(split).join(format!("{i:05}.safetensors"))
 }
 
-/// Makes the cache; photos whose shard exists are skipped (resume). Returns (written, skipped).
+/// The file of a cache folder that records what its shards were made from.
+pub const PREPARE_RECORD: &str = "prepare.json";
+
+/// A fingerprint of the photos a cache is made from: their names, in order (a shard's index is
+/// its photo's), and their contents.
+pub(crate) fn photos_fingerprint(images: &Path, names: &[String]) -> Result<String> {
+    let mut h = crate::io::FNV_OFFSET;
+    for n in names {
+        let path = images.join(n);
+        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+        h = crate::io::fnv1a(h, n.bytes().chain([0]));
+        h = crate::io::fnv1a(
+            h,
+            crate::io::fnv1a(crate::io::FNV_OFFSET, bytes).to_le_bytes(),
+        );
+    }
+    Ok(format!("{h:016x}"))
+}
+
+/// The [`PREPARE_RECORD`] entries of the synthetic pairs' recipe.
+pub(crate) fn synthetic_record(
+    pairs_per_image: usize,
+    size: (u32, u32),
+    ranges: &HomographyRanges,
+    seed: u64,
+    val_every: usize,
+) -> [(String, String); 5] {
+    [
+        ("pairs_per_image".to_string(), pairs_per_image.to_string()),
+        ("size".to_string(), format!("{}x{}", size.0, size.1)),
+        ("ranges".to_string(), format!("{ranges:?}")),
+        ("seed".to_string(), seed.to_string()),
+        ("val_every".to_string(), val_every.to_string()),
+    ]
+}
+
+/// Checks `out`'s [`PREPARE_RECORD`] against `record` (the settings and photos that decide every
+/// shard), or writes it for a new cache. Resuming a cache made from other settings or other
+/// photos would mix two recipes (or serve a replaced photo's stale pairs), and a folder that
+/// holds files but no record is not a cache of this version: both are refused.
+pub(crate) fn check_prepare_record(out: &Path, record: &BTreeMap<String, String>) -> Result<()> {
+    let path = out.join(PREPARE_RECORD);
+    match std::fs::read(&path) {
+        Ok(bytes) => {
+            let have: BTreeMap<String, String> = serde_json::from_slice(&bytes)
+                .map_err(|e| Error::InvalidInput(format!("{} is corrupt ({e})", path.display())))?;
+            let differ: Vec<&str> = record
+                .keys()
+                .chain(have.keys())
+                .filter(|k| have.get(*k) != record.get(*k))
+                .map(String::as_str)
+                .collect::<std::collections::BTreeSet<_>>()
+                .into_iter()
+                .collect();
+            if !differ.is_empty() {
+                return Err(Error::InvalidInput(format!(
+                    "{} was prepared from other settings or photos (differing: {}); prepare into \
+                     a new --out folder, or delete this one",
+                    out.display(),
+                    differ.join(", ")
+                )));
+            }
+            Ok(())
+        }
+        Err(_) => {
+            let occupied = std::fs::read_dir(out).is_ok_and(|mut d| d.next().is_some());
+            if occupied {
+                return Err(Error::InvalidInput(format!(
+                    "{} is not empty and has no {PREPARE_RECORD}: not a cache this version can \
+                     resume; prepare into a new --out folder",
+                    out.display()
+                )));
+            }
+            std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+            crate::io::write_atomic(
+                &path,
+                &serde_json::to_vec_pretty(record).expect("serializes"),
+            )
+        }
+    }
+}
+
+/// Makes the cache; photos whose shard exists are skipped (resume), after checking that the
+/// cache was made from the same settings and photos ([`PREPARE_RECORD`]). Returns (written,
+/// skipped).
 pub fn prepare(
     o: &PrepareOptions,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(usize, usize)> {
     let names = crate::io::list_images(&o.images)?;
+    let mut record: BTreeMap<String, String> = o.sift.metadata().into_iter().collect();
+    record.extend(synthetic_record(
+        o.pairs_per_image,
+        o.size,
+        &o.ranges,
+        o.seed,
+        o.val_every,
+    ));
+    record.extend([
+        ("kind".to_string(), "sift".to_string()),
+        ("photos".to_string(), photos_fingerprint(&o.images, &names)?),
+    ]);
+    check_prepare_record(&o.out, &record)?;
     let (mut written, mut skipped) = (0, 0);
     for (i, name) in names.iter().enumerate() {
         let path = shard_path(&o.out, i, o.val_every);

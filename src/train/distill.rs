@@ -93,7 +93,8 @@ pub fn consecutive_pairs(names: &[String], scenes: &[&str]) -> Vec<(String, Stri
 /// Makes the cache: `train/<i>.safetensors` and `val/<i>.safetensors` per photo (synthetic
 /// pairs) and `real/<k>.safetensors` per real pair. Existing shards are kept (resume); a
 /// shard is written under a temporary name and renamed, so a killed run leaves none half
-/// written. Returns (written, skipped).
+/// written; a cache made from other settings or photos is refused
+/// ([`super::cache::PREPARE_RECORD`]). Returns (written, skipped).
 pub fn prepare(
     o: &DistillPrepare,
     disk: &Disk,
@@ -107,6 +108,33 @@ pub fn prepare(
             o.images.display()
         )));
     }
+    let mut record: std::collections::BTreeMap<String, String> =
+        o.disk.metadata().into_iter().collect();
+    let real: Vec<String> = o
+        .real_pairs
+        .iter()
+        .map(|(a, b)| format!("{a} {b}"))
+        .collect();
+    record.extend(super::cache::synthetic_record(
+        o.pairs_per_image,
+        o.size,
+        &o.ranges,
+        o.seed,
+        o.val_every,
+    ));
+    record.extend([
+        ("kind".to_string(), "distill".to_string()),
+        ("real_pairs".to_string(), real.join(", ")),
+        (
+            "teacher_min_probability".to_string(),
+            TEACHER_MIN_PROBABILITY.to_string(),
+        ),
+        (
+            "photos".to_string(),
+            super::cache::photos_fingerprint(&o.images, &names)?,
+        ),
+    ]);
+    super::cache::check_prepare_record(&o.out, &record)?;
     let total = names.len() + o.real_pairs.len();
     let (mut written, mut skipped) = (0, 0);
     let teach = |f0: Features, f1: Features, h: Option<Mat3>| -> Result<DistillPair> {

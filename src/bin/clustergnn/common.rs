@@ -128,13 +128,17 @@ pub struct FeatureArgs {
     #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     pub max_keypoints: u32,
     /// Resize images before detection so that the longer side is this: at most this for
-    /// SIFT (default: as stored), exactly this for DISK (default 1024, as the original; 0 keeps
-    /// the stored size).
+    /// SIFT (default 3200, as COLMAP), exactly this for DISK (default 1024, as the original);
+    /// 0 keeps the stored size.
     #[arg(long, value_parser = clap::value_parser!(u32).range(0..=16384))]
     pub resize: Option<u32>,
     /// RootSIFT descriptors.
     #[arg(long)]
     pub root_sift: bool,
+    /// Take the pixels as stored, ignoring the images' EXIF orientation (applied by default,
+    /// as OpenCV, COLMAP and photo viewers do).
+    #[arg(long)]
+    pub ignore_exif: bool,
 }
 
 impl FeatureArgs {
@@ -143,8 +147,13 @@ impl FeatureArgs {
         match self.features {
             FeatureKind::Sift => Ok(Extractor::Sift(SiftOptions {
                 max_keypoints,
-                resize: self.resize,
+                resize: match self.resize {
+                    Some(0) => None,
+                    Some(r) => Some(r),
+                    None => SiftOptions::default().resize,
+                },
                 root_sift: self.root_sift,
+                apply_exif: !self.ignore_exif,
                 ..SiftOptions::default()
             })),
             FeatureKind::Disk => {
@@ -161,6 +170,7 @@ impl FeatureArgs {
                             Some(r) => Some(r),
                             None => DiskOptions::default().resize,
                         },
+                        apply_exif: !self.ignore_exif,
                         ..DiskOptions::default()
                     },
                 ))

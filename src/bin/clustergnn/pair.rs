@@ -55,8 +55,9 @@ impl MatchArgs {
             clustergnn::io::write_atomic(p, &serde_json::to_vec(&r)?)?;
         }
         if let Some(p) = &self.viz {
-            let img0 = clustergnn::features::load_gray(&self.image0)?;
-            let img1 = clustergnn::features::load_gray(&self.image1)?;
+            let exif = extractor.apply_exif();
+            let img0 = clustergnn::features::load_gray_with(&self.image0, exif)?;
+            let img1 = clustergnn::features::load_gray_with(&self.image1, exif)?;
             clustergnn::viz::draw_matches(&img0, &img1, &f0, &f1, &matches, p)?;
         }
         Ok(())

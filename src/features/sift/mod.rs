@@ -19,7 +19,7 @@ use std::path::Path;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{GrayImage, load_gray};
+use super::{GrayImage, load_gray_with};
 use crate::error::{Error, Result};
 use crate::types::Features;
 pub use descriptor::DESCR_LEN;
@@ -187,7 +187,9 @@ pub struct SiftOptions {
     /// implementation keeps OpenCV's ties at the cut (a keypoint with two orientations has two
     /// entries of one response), so a few more can come back.
     pub max_keypoints: usize,
-    /// Resize so that the longer side is at most this (None: as stored).
+    /// Resize so that the longer side is at most this (None: as stored). The default, 3200, is
+    /// COLMAP's `max_image_size`: a 24 Mpx photo is worked on at 7 Mpx (about 1.7 GB) instead of
+    /// being refused by the working-size limit, and images up to 3200 px are untouched.
     pub resize: Option<u32>,
     /// RootSIFT (L1-normalize, square root) instead of L2-normalized SIFT.
     pub root_sift: bool,
@@ -196,20 +198,28 @@ pub struct SiftOptions {
     /// Which implementation (records written before this field existed were kornia's).
     #[serde(default = "kornia")]
     pub implementation: SiftImpl,
+    /// Apply the image file's EXIF orientation (as OpenCV's `imread` and COLMAP do); false
+    /// takes the pixels as stored. Records written before this field existed applied it.
+    #[serde(default = "crate::features::yes")]
+    pub apply_exif: bool,
 }
 
 fn kornia() -> SiftImpl {
     SiftImpl::Kornia
 }
 
+/// The default longest side of SIFT's working image ([`SiftOptions::resize`]).
+pub const DEFAULT_RESIZE: u32 = 3200;
+
 impl Default for SiftOptions {
     fn default() -> Self {
         Self {
             max_keypoints: 2048,
-            resize: None,
+            resize: Some(DEFAULT_RESIZE),
             root_sift: false,
             double_first_octave: true,
             implementation: SiftImpl::Native,
+            apply_exif: true,
         }
     }
 }
@@ -223,7 +233,7 @@ impl SiftOptions {
 
 /// SIFT features of an image file.
 pub fn extract_file(path: &Path, opts: &SiftOptions) -> Result<Features> {
-    extract(&load_gray(path)?, opts)
+    extract(&load_gray_with(path, opts.apply_exif)?, opts)
 }
 
 /// SIFT features of an image file, computed once (see [`super::Extractor::extract_file_cached`]).
