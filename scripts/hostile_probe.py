@@ -17,6 +17,7 @@ Everything runs in a temporary folder; nothing outside it is written.
 import argparse
 import json
 import os
+import shutil
 import struct
 import subprocess
 import tempfile
@@ -151,6 +152,32 @@ def main():
     for v in ["0/0", "3/2", "-1/2", "a/b", "1", ""]:
         cases.append((f"match-pairs --shard {v!r}", ["match-pairs", "--images", str(coll), "--out", str(tmp / "mp"), "--exhaustive", "--shard", v]))
     cases.append(("match-pairs empty folder", ["match-pairs", "--images", str(tmp / "dir.png"), "--out", str(tmp / "mp2"), "--exhaustive"]))
+    # Work already on disk (made here by commands that must succeed), then hostile reuses of it.
+    def setup(argv):
+        subprocess.run([binary] + argv, check=True, capture_output=True, cwd=tmp)
+    setup(["prepare", "--images", str(coll), "--out", str(tmp / "pcache"), "--pairs-per-image", "1", "--size", "64x48", "--max-keypoints", "64"])
+    for opt, v in [("--seed", "5"), ("--max-keypoints", "65"), ("--size", "80x48"), ("--pairs-per-image", "2"), ("--perspective", "0.2")]:
+        argv = ["prepare", "--images", str(coll), "--out", str(tmp / "pcache"), "--pairs-per-image", "1", "--size", "64x48", "--max-keypoints", "64"]
+        i = argv.index(opt) if opt in argv else None
+        if i is None:
+            argv += [opt, v]
+        else:
+            argv[i + 1] = v
+        cases.append((f"prepare resumes a cache of another recipe ({opt} {v})", argv))
+    cases.append(("prepare into a folder of other files", ["prepare", "--images", str(coll), "--out", str(coll)]))
+    setup(["match-pairs", "--images", str(coll), "--exhaustive", "--matcher", "nn", "--out", str(tmp / "mpok")])
+    good_match = next((tmp / "mpok" / "matches").glob("*__*.json"))
+    pm = json.loads(good_match.read_text())
+    for tag, edit in [
+        ("a keypoint matched twice", lambda m: {**m, "matches": [[0, 0], [0, 1]], "scores": [0.5, 0.5]}),
+        ("more scores than matches", lambda m: {**m, "scores": m["scores"] + [0.1]}),
+        ("an index of 2^32", lambda m: {**m, "matches": [[2**32, 0]], "scores": [0.5]}),
+        ("a NaN score", lambda m: {**m, "matches": [[0, 0]], "scores": [float("nan")]}),
+    ]:
+        d = tmp / ("mpbad-" + tag.replace(" ", "-").replace("^", ""))
+        shutil.copytree(tmp / "mpok", d)
+        (d / "matches" / good_match.name).write_text(json.dumps(edit(pm)))
+        cases.append((f"export-colmap match file with {tag}", ["export-colmap", "--images", str(coll), "--matches", str(d), "--database", str(tmp / f"db-{d.name}.sqlite")]))
     cases.append(("export-colmap no matches folder", ["export-colmap", "--images", str(coll), "--matches", str(tmp / "nomatch"), "--database", str(tmp / "db.sqlite")]))
     # Training commands.
     for opt, vals in {

@@ -172,6 +172,7 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
             })
         };
         let (i, j) = (find(&pm.image0)?, find(&pm.image1)?);
+        pm.validate(feats[i].len(), feats[j].len(), &file)?;
         let (id0, id1) = (i as i64 + 1, j as i64 + 1);
         // Oriented so that the first column is the smaller image id.
         let m: Vec<[u32; 2]> = pm
@@ -186,14 +187,6 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
             })
             .collect();
         let (lo, hi) = if id0 < id1 { (i, j) } else { (j, i) };
-        if m.iter()
-            .any(|&[a, b]| a as usize >= feats[lo].len() || b as usize >= feats[hi].len())
-        {
-            return Err(Error::InvalidInput(format!(
-                "{} has match indices beyond the features",
-                file.display()
-            )));
-        }
         let blob: Vec<u8> = m.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
         let pid = pair_id(id0, id1);
         tx.execute(

@@ -128,6 +128,33 @@ pub struct PairMatches {
     pub scores: Vec<f32>,
 }
 
+impl PairMatches {
+    /// Checks the record against the features it indexes (`len0`, `len1` keypoints): every
+    /// index in range, one score per match, scores finite, no keypoint matched twice.
+    pub fn validate(&self, len0: usize, len1: usize, file: &Path) -> Result<()> {
+        let bad = |m: &str| Err(Error::InvalidInput(format!("{}: {m}", file.display())));
+        if self.scores.len() != self.matches.len() {
+            return bad("not one score per match");
+        }
+        if self.matches.iter().any(|&[a, b]| a >= len0 || b >= len1) {
+            return bad("match indices beyond the features");
+        }
+        if self.scores.iter().any(|s| !s.is_finite()) {
+            return bad("scores that are not finite");
+        }
+        let mut seen0 = std::collections::HashSet::new();
+        let mut seen1 = std::collections::HashSet::new();
+        if !self
+            .matches
+            .iter()
+            .all(|&[a, b]| seen0.insert(a) && seen1.insert(b))
+        {
+            return bad("a keypoint matched twice");
+        }
+        Ok(())
+    }
+}
+
 /// File name of a pair's matches (path separators replaced).
 pub fn pair_file(name0: &str, name1: &str) -> String {
     format!(
@@ -201,4 +228,63 @@ pub fn match_collection(
         progress(k + 1, pairs.len());
     }
     Ok((done, skipped))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn match_records_are_checked_against_their_features() {
+        let file = Path::new("x.json");
+        let ok = PairMatches {
+            image0: "a".into(),
+            image1: "b".into(),
+            matches: vec![[0, 2], [3, 1]],
+            scores: vec![0.5, 0.25],
+        };
+        assert!(ok.validate(4, 3, file).is_ok());
+        let refused = |m: PairMatches, needle: &str| {
+            let e = m.validate(4, 3, file).unwrap_err().to_string();
+            assert!(e.contains(needle), "{e}");
+        };
+        refused(
+            PairMatches {
+                matches: vec![[4, 0]],
+                scores: vec![0.5],
+                ..ok.clone()
+            },
+            "beyond the features",
+        );
+        // An index that a 32-bit column would wrap into range is still out of range.
+        refused(
+            PairMatches {
+                matches: vec![[(1usize << 32) + 1, 0]],
+                scores: vec![0.5],
+                ..ok.clone()
+            },
+            "beyond the features",
+        );
+        refused(
+            PairMatches {
+                matches: vec![[0, 2], [0, 1]],
+                ..ok.clone()
+            },
+            "matched twice",
+        );
+        refused(
+            PairMatches {
+                scores: vec![0.5],
+                ..ok.clone()
+            },
+            "one score per match",
+        );
+        refused(
+            PairMatches {
+                scores: vec![0.5, f32::INFINITY],
+                ..ok.clone()
+            },
+            "not finite",
+        );
+    }
 }

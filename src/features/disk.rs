@@ -15,11 +15,13 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use rayon::prelude::*;
 
-use crate::model::dense::matmul_on;
-
+use super::conv::{
+    Map, Padded, SHIFTED_MIN_CIN, avg_pool, channel_stats, conv_padded, conv_same, conv_shifted,
+    norm_prelu,
+};
 use crate::error::{Error, Result};
 use crate::types::Features;
 use crate::weights;
@@ -181,15 +183,6 @@ pub struct Disk {
     pub descriptor_dim: usize,
 }
 
-/// A feature map: channels x height x width.
-#[derive(Debug, Clone)]
-struct Map {
-    c: usize,
-    h: usize,
-    w: usize,
-    data: Vec<f32>,
-}
-
 impl Disk {
     /// Loads converted weights (`clustergnn convert --network disk`).
     pub fn from_file(path: &Path) -> Result<Self> {
@@ -283,7 +276,7 @@ impl Disk {
             let out = if i == 0 {
                 b.forward(&[last])?
             } else {
-                b.forward(&[&avg_pool2(last)])?
+                b.forward(&[&avg_pool(last, 2)])?
             };
             features.push(out);
         }
@@ -474,20 +467,6 @@ fn instance_norm_prelu(x: &Map, slopes: &[f32]) -> Map {
     Map { data, ..*x }
 }
 
-/// A channel's mean and 1 / sqrt(biased variance + 1e-5), accumulated in f64.
-fn channel_stats(ch: &[f32]) -> (f32, f32) {
-    let n = ch.len() as f64;
-    let mean = ch.iter().map(|&v| v as f64).sum::<f64>() / n;
-    let var = ch.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
-    (mean as f32, (1.0 / (var + 1e-5).sqrt()) as f32)
-}
-
-#[inline(always)]
-fn norm_prelu(v: f32, mean: f32, inv: f32, slope: f32) -> f32 {
-    let y = (v - mean) * inv;
-    if y > 0.0 { y } else { slope * y }
-}
-
 /// Normalized Gaussian taps `exp(-x^2 / (2 sigma^2))`, x centered on the middle tap (f32, as
 /// kornia computes them).
 fn gaussian_kernel(k: usize, sigma: f64) -> Vec<f32> {
@@ -558,22 +537,6 @@ fn bilinear(p: &[f32], w: usize, h: usize, nw: usize, nh: usize) -> Vec<f32> {
     out
 }
 
-/// 2 x 2 average pooling.
-fn avg_pool2(x: &Map) -> Map {
-    let (h, w) = (x.h / 2, x.w / 2);
-    let mut data = vec![0f32; x.c * h * w];
-    data.par_chunks_mut(h * w).enumerate().for_each(|(c, out)| {
-        let src = &x.data[c * x.h * x.w..(c + 1) * x.h * x.w];
-        for y in 0..h {
-            for xx in 0..w {
-                let s = |dy: usize, dx: usize| src[(2 * y + dy) * x.w + 2 * xx + dx];
-                out[y * w + xx] = (s(0, 0) + s(0, 1) + s(1, 0) + s(1, 1)) * 0.25;
-            }
-        }
-    });
-    Map { c: x.c, h, w, data }
-}
-
 /// Bilinear 2x upsampling with `align_corners = false` (PyTorch's convention: source
 /// coordinate `(dst + 0.5) / 2 - 0.5`, clamped at 0).
 fn upsample2(x: &Map) -> Map {
@@ -586,367 +549,9 @@ fn upsample2(x: &Map) -> Map {
     Map { c: x.c, h, w, data }
 }
 
-/// Same-padded k x k convolution (stride 1): bands of rows are unfolded into
-/// (cin k k) x (rows w) columns and multiplied by the (cout x cin k k) weight.
-/// Below this many input channels a layer is convolved by [`conv_same`] (one GEMM with
-/// `K = cin k k`): the shifted GEMMs of [`conv_shifted`] would each have a tiny `K`.
-const SHIFTED_MIN_CIN: usize = 8;
-
-/// Output columns per task of [`conv_shifted`] (measured on DISK's last layer, 80 -> 129
-/// channels at 1024 x 576, one thread: 256 5.2 s, 1024 5.4 s, 4096 4.2 s, 16384 4.7 s).
-const SHIFTED_COLUMNS: usize = 4096;
-
-/// "Same" convolution (zero padding k / 2) plus bias, as `k x k` GEMMs of shifted views of
-/// the zero-padded input, with no im2col buffer: on the padded grid (width `w + 2r`) the input
-/// of tap (ky, kx) for output pixel p is the padded sample at `p + ky (w + 2r) + kx`, so each
-/// tap is `out += W[:, :, ky, kx] (cout x cin) * X[:, shifted]` with the channel stride as row
-/// stride. Outputs are computed on the padded width (2r extra columns per row, dropped) in
-/// tasks of [`SHIFTED_COLUMNS`] columns, parallel over tasks.
-fn conv_shifted(
-    parts: &[&Map],
-    prelu: Option<&[f32]>,
-    weight: &[f32],
-    bias: &[f32],
-    cout: usize,
-    k: usize,
-) -> Map {
-    conv_padded(&Padded::new(parts, prelu, k), weight, bias, cout)
-}
-
-/// A block's input on the zero-padded grid (`c` channels of `(h + 2r) x (w + 2r)`, plus one
-/// spare row that keeps the garbage columns of the last rows inside the buffer), normalized
-/// and activated when the block has PReLU slopes.
-struct Padded {
-    xp: Vec<f32>,
-    c: usize,
-    h: usize,
-    w: usize,
-    k: usize,
-}
-
-impl Padded {
-    fn new(parts: &[&Map], prelu: Option<&[f32]>, k: usize) -> Self {
-        let (h, w) = (parts[0].h, parts[0].w);
-        let c: usize = parts.iter().map(|p| p.c).sum();
-        let r = k / 2;
-        let (wp, hp) = (w + 2 * r, h + 2 * r);
-        let cs = wp * hp;
-        let channels: Vec<&[f32]> = parts
-            .iter()
-            .flat_map(|p| p.data.chunks_exact(h * w))
-            .collect();
-        let mut xp = vec![0f32; c * cs + wp];
-        xp[..c * cs]
-            .par_chunks_mut(cs)
-            .zip(channels.par_iter())
-            .enumerate()
-            .for_each(|(ci, (dst, src))| {
-                let act = prelu.map(|a| {
-                    let (mean, inv) = channel_stats(src);
-                    (mean, inv, a[ci])
-                });
-                for y in 0..h {
-                    let d = &mut dst[(y + r) * wp + r..(y + r) * wp + r + w];
-                    let s = &src[y * w..(y + 1) * w];
-                    match act {
-                        Some((mean, inv, a)) => {
-                            for (d, &v) in d.iter_mut().zip(s) {
-                                *d = norm_prelu(v, mean, inv, a);
-                            }
-                        }
-                        None => d.copy_from_slice(s),
-                    }
-                }
-            });
-        Padded { xp, c, h, w, k }
-    }
-
-    /// The padded width and the channel stride.
-    fn strides(&self) -> (usize, usize) {
-        let wp = self.w + 2 * (self.k / 2);
-        (wp, wp * (self.h + 2 * (self.k / 2)))
-    }
-
-    /// The convolution's outputs (bias included) at the pixels `at` (flat indices of the
-    /// unpadded h x w grid) only, `at.len() x cout` row-major: the k x k patch of each pixel
-    /// gathered (c k k values, in the weights' order) and one GEMM with the weights.
-    fn conv_at(&self, at: &[usize], weight: &[f32], bias: &[f32], cout: usize) -> Vec<f32> {
-        let (k, c) = (self.k, self.c);
-        let kk = c * k * k;
-        let (wp, cs) = self.strides();
-        let mut patches = vec![0f32; at.len() * kk];
-        patches
-            .par_chunks_mut(kk)
-            .zip(at.par_iter())
-            .for_each(|(dst, &p)| {
-                let (y, x) = (p / self.w, p % self.w);
-                for ci in 0..c {
-                    for ky in 0..k {
-                        let src = ci * cs + (y + ky) * wp + x;
-                        dst[(ci * k + ky) * k..(ci * k + ky + 1) * k]
-                            .copy_from_slice(&self.xp[src..src + k]);
-                    }
-                }
-            });
-        let mut out: Vec<f32> = (0..at.len())
-            .flat_map(|_| bias[..cout].iter().copied())
-            .collect();
-        if !at.is_empty() {
-            // SAFETY: dst is at.len() x cout row-major (rs cout, cs 1); lhs the at.len() x kk
-            // patches (rs kk, cs 1); rhs element (q, co) = weight[co * kk + q] for q < kk,
-            // co < cout, inside the cout x kk weights.
-            unsafe {
-                matmul_on(
-                    (at.len(), cout, kk),
-                    out.as_mut_ptr(),
-                    cout,
-                    true,
-                    (patches.as_ptr(), kk, 1),
-                    (weight.as_ptr(), 1, kk),
-                    true,
-                );
-            }
-        }
-        out
-    }
-}
-
-/// The convolution of a padded input (see [`conv_shifted`]), `cout` output channels.
-fn conv_padded(input: &Padded, weight: &[f32], bias: &[f32], cout: usize) -> Map {
-    let (c, h, w, k) = (input.c, input.h, input.w, input.k);
-    let (wp, cs) = input.strides();
-    let xp = &input.xp;
-    let wide = h * wp;
-    let tasks = wide.div_ceil(SHIFTED_COLUMNS);
-    let mut out = vec![0f32; cout * h * w];
-    let out_ptr = crate::kernels::SendPtr(out.as_mut_ptr());
-    let kk = c * k * k;
-    (0..tasks)
-        .into_par_iter()
-        .for_each_init(Vec::new, |acc: &mut Vec<f32>, t| {
-            let n0 = t * SHIFTED_COLUMNS;
-            let len = SHIFTED_COLUMNS.min(wide - n0);
-            acc.clear();
-            acc.resize(cout * len, 0.0);
-            for tap in 0..k * k {
-                let (ky, kx) = (tap / k, tap % k);
-                // SAFETY: lhs reads weight[co * kk + ci * k * k + tap] for co < cout, ci < c, inside
-                // `weight` (cout x kk); rhs reads xp[ci * cs + ky * wp + kx + n0 + n] for n < len,
-                // at most (c - 1) cs + (k - 1)(wp + 1) + wide - 1 < c cs + wp = xp.len(); dst is
-                // this task's own cout x len buffer.
-                unsafe {
-                    matmul_on(
-                        (cout, len, c),
-                        acc.as_mut_ptr(),
-                        len,
-                        tap > 0,
-                        (weight.as_ptr().add(tap), kk, k * k),
-                        (xp.as_ptr().add(ky * wp + kx + n0), cs, 1),
-                        false,
-                    );
-                }
-            }
-            // Scatter the valid columns of the padded grid (x < w) into the output, plus bias.
-            for (co, &b) in bias.iter().enumerate().take(cout) {
-                let row = &acc[co * len..(co + 1) * len];
-                let mut n = n0;
-                while n < n0 + len {
-                    let (y, xw) = (n / wp, n % wp);
-                    let run = (wp - xw).min(n0 + len - n);
-                    if xw < w {
-                        let valid = (w - xw).min(run);
-                        let src = &row[n - n0..n - n0 + valid];
-                        // SAFETY: output pixels (co, y, xw..xw + valid) belong to this task alone
-                        // (its columns n0..n0 + len of the padded grid), inside `out`.
-                        let dst = unsafe {
-                            std::slice::from_raw_parts_mut(
-                                out_ptr.get().add((co * h + y) * w + xw),
-                                valid,
-                            )
-                        };
-                        for (d, v) in dst.iter_mut().zip(src) {
-                            *d = v + b;
-                        }
-                    }
-                    n += run;
-                }
-            }
-        });
-    Map {
-        c: cout,
-        h,
-        w,
-        data: out,
-    }
-}
-
-fn conv_same(x: &Map, weight: &Tensor, bias: &[f32], cout: usize, k: usize) -> Result<Map> {
-    let (c, h, w) = (x.c, x.h, x.w);
-    let r = k / 2;
-    let kk = c * k * k;
-    // About 32 MB of columns per band.
-    let band = ((8 << 20) / (kk * w).max(1)).clamp(1, h);
-    let mut out = vec![0f32; cout * h * w];
-    let dev = Device::Cpu;
-    for y0 in (0..h).step_by(band) {
-        let rows = band.min(h - y0);
-        let n = rows * w;
-        let mut cols = vec![0f32; kk * n];
-        cols.par_chunks_mut(n).enumerate().for_each(|(row, dst)| {
-            let (ci, ky, kx) = (row / (k * k), (row / k) % k, row % k);
-            let src = &x.data[ci * h * w..(ci + 1) * h * w];
-            for yy in 0..rows {
-                let sy = (y0 + yy + ky) as isize - r as isize;
-                let d = &mut dst[yy * w..(yy + 1) * w];
-                if sy < 0 || sy >= h as isize {
-                    continue;
-                }
-                let s = &src[sy as usize * w..(sy as usize + 1) * w];
-                // d[x] = s[x + kx - r] where in range.
-                let shift = kx as isize - r as isize;
-                let (lo, hi) = (
-                    (-shift).max(0) as usize,
-                    (w as isize - shift).min(w as isize) as usize,
-                );
-                if lo < hi {
-                    d[lo..hi].copy_from_slice(
-                        &s[(lo as isize + shift) as usize..(hi as isize + shift) as usize],
-                    );
-                }
-            }
-        });
-        let cols = Tensor::from_vec(cols, (kk, n), &dev)?;
-        let y: Vec<f32> = weight.matmul(&cols)?.flatten_all()?.to_vec1()?;
-        for (o, b) in bias.iter().enumerate().take(cout) {
-            let dst = &mut out[o * h * w + y0 * w..o * h * w + y0 * w + n];
-            for (d, v) in dst.iter_mut().zip(&y[o * n..(o + 1) * n]) {
-                *d = v + b;
-            }
-        }
-    }
-    Ok(Map {
-        c: cout,
-        h,
-        w,
-        data: out,
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// The banded convolution equals a direct sum, including at the borders.
-    #[test]
-    fn conv_matches_direct_sum() {
-        let (c, h, w, cout, k) = (3, 7, 9, 2, 5);
-        let x = Map {
-            c,
-            h,
-            w,
-            data: (0..c * h * w)
-                .map(|i| ((i * 37 % 11) as f32) - 5.0)
-                .collect(),
-        };
-        let wv: Vec<f32> = (0..cout * c * k * k)
-            .map(|i| ((i * 13 % 7) as f32) * 0.1 - 0.3)
-            .collect();
-        let wt = Tensor::from_vec(wv.clone(), (cout, c * k * k), &Device::Cpu).unwrap();
-        let y = conv_same(&x, &wt, &[0.5, -1.0], cout, k).unwrap();
-        let shifted = conv_shifted(&[&x], None, &wv, &[0.5, -1.0], cout, k);
-        for o in 0..cout {
-            for yy in 0..h {
-                for xx in 0..w {
-                    let mut s = [0.5f32, -1.0][o];
-                    for ci in 0..c {
-                        for ky in 0..k {
-                            for kx in 0..k {
-                                let (sy, sx) =
-                                    (yy as isize + ky as isize - 2, xx as isize + kx as isize - 2);
-                                if sy >= 0 && sy < h as isize && sx >= 0 && sx < w as isize {
-                                    s += wv[((o * c + ci) * k + ky) * k + kx]
-                                        * x.data[(ci * h + sy as usize) * w + sx as usize];
-                                }
-                            }
-                        }
-                    }
-                    let got = y.data[(o * h + yy) * w + xx];
-                    assert!((got - s).abs() < 1e-4, "{o} {yy} {xx}: {got} vs {s}");
-                    let got = shifted.data[(o * h + yy) * w + xx];
-                    assert!(
-                        (got - s).abs() < 1e-4,
-                        "shifted {o} {yy} {xx}: {got} vs {s}"
-                    );
-                }
-            }
-        }
-    }
-
-    /// Across task boundaries (several tasks, rows split between them) the shifted GEMMs equal
-    /// the im2col path.
-    #[test]
-    fn shifted_conv_equals_im2col_conv_across_tasks() {
-        let (c, h, w, cout, k) = (9, 80, 120, 5, 5);
-        assert!(h * (w + 4) > 2 * SHIFTED_COLUMNS);
-        let x = Map {
-            c,
-            h,
-            w,
-            data: (0..c * h * w)
-                .map(|i| ((i * 7919 % 101) as f32) * 0.02 - 1.0)
-                .collect(),
-        };
-        let wv: Vec<f32> = (0..cout * c * k * k)
-            .map(|i| ((i * 31 % 17) as f32) * 0.05 - 0.4)
-            .collect();
-        let bias = [0.1, -0.2, 0.3, 0.0, 1.0];
-        let wt = Tensor::from_vec(wv.clone(), (cout, c * k * k), &Device::Cpu).unwrap();
-        let a = conv_same(&x, &wt, &bias, cout, k).unwrap();
-        let b = conv_shifted(&[&x], None, &wv, &bias, cout, k);
-        let worst = a
-            .data
-            .iter()
-            .zip(&b.data)
-            .map(|(p, q)| (p - q).abs())
-            .fold(0f32, f32::max);
-        assert!(worst < 1e-4, "max difference {worst}");
-    }
-
-    /// Outputs computed only at chosen pixels (the descriptors' path) equal the dense
-    /// convolution there, with two input parts, PReLU, and pixels at the borders.
-    #[test]
-    fn convolution_at_pixels_equals_the_dense_one() {
-        let (h, w, cout, k) = (13, 21, 6, 5);
-        let part = |c: usize, seed: usize| Map {
-            c,
-            h,
-            w,
-            data: (0..c * h * w)
-                .map(|i| (((i + seed) * 7919 % 97) as f32) * 0.03 - 1.2)
-                .collect(),
-        };
-        let (a, b) = (part(5, 1), part(4, 2));
-        let slopes: Vec<f32> = (0..9).map(|i| 0.1 * i as f32 - 0.3).collect();
-        let kk = 9 * k * k;
-        let wv: Vec<f32> = (0..cout * kk)
-            .map(|i| ((i * 31 % 23) as f32) * 0.02 - 0.2)
-            .collect();
-        let bias: Vec<f32> = (0..cout).map(|i| i as f32 * 0.1).collect();
-        let input = Padded::new(&[&a, &b], Some(&slopes), k);
-        let dense = conv_padded(&input, &wv, &bias, cout);
-        let at = [0, w - 1, 5 * w + 7, (h - 1) * w, h * w - 1, 6 * w + 10];
-        let sparse = input.conv_at(&at, &wv, &bias, cout);
-        for (i, &p) in at.iter().enumerate() {
-            for co in 0..cout {
-                let (want, got) = (dense.data[co * h * w + p], sparse[i * cout + co]);
-                assert!(
-                    (want - got).abs() < 1e-4,
-                    "pixel {p} channel {co}: {got} vs {want}"
-                );
-            }
-        }
-        assert!(input.conv_at(&[], &wv, &bias, cout).is_empty());
-    }
 
     #[test]
     fn upsampling_interpolates_half_pixels() {

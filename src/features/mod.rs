@@ -4,6 +4,7 @@
 //! Keypoints are always in the pixel frame of the original file: x right, y down, (0, 0) the
 //! center of the top-left pixel, even when the image was resized before detection.
 
+pub(crate) mod conv;
 pub mod disk;
 pub mod gray;
 pub mod sift;

@@ -41,6 +41,10 @@ impl Matcher for ClusterGnn {
         ClusterGnn::match_features(self, f0, f1)
     }
 
+    fn descriptor_dim(&self) -> Option<usize> {
+        Some(self.config().descriptor_dim)
+    }
+
     fn as_any(&self) -> &dyn std::any::Any {
         self
     }

@@ -70,6 +70,10 @@ impl Matcher for LightGlue {
         LightGlue::match_features(self, f0, f1)
     }
 
+    fn descriptor_dim(&self) -> Option<usize> {
+        Some(self.config.input_dim)
+    }
+
     fn as_any(&self) -> &dyn std::any::Any {
         self
     }

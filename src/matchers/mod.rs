@@ -23,6 +23,11 @@ pub trait Matcher: Send + Sync {
     /// Matches two images' features (mutual: each keypoint at most once).
     fn match_features(&self, f0: &Features, f1: &Features) -> Result<Matches>;
 
+    /// The descriptor size the matcher was trained on (`None`: any size).
+    fn descriptor_dim(&self) -> Option<usize> {
+        None
+    }
+
     /// The concrete matcher, for tools that need one kind (e.g. LightGlue's benchmark).
     fn as_any(&self) -> &dyn std::any::Any;
 }
