@@ -7,6 +7,7 @@ use std::path::Path;
 use candle_core::Tensor;
 
 use crate::error::Result;
+use crate::features::aliked::Aliked;
 use crate::features::disk::Disk;
 use crate::model::lightglue::{LightGlue, LightGlueConfig};
 use crate::weights::{self, PretrainedKind};
@@ -16,7 +17,7 @@ use crate::weights::{self, PretrainedKind};
 pub fn convert(input: &Path, kind: PretrainedKind, out: &Path, half: bool) -> Result<usize> {
     let key = match kind {
         PretrainedKind::Disk => Some("extractor"),
-        PretrainedKind::LightGlueDisk => None,
+        _ => None,
     };
     let tensors = weights::read_pth(input, key)?;
     let map: HashMap<String, Tensor> = tensors.iter().cloned().collect();
@@ -33,7 +34,35 @@ pub fn convert(input: &Path, kind: PretrainedKind, out: &Path, half: bool) -> Re
             Disk::from_tensors(&map)?;
             info.insert("network".into(), "disk".into());
         }
-        PretrainedKind::LightGlueDisk => {
+        kind if kind.aliked_variant().is_some() => {
+            let variant = kind.aliked_variant().expect("an ALIKED kind");
+            // The state dict must be this variant's: a wrong one is named, with the one it is.
+            if let Err(e) = Aliked::from_tensors(variant, &map) {
+                use crate::features::aliked::AlikedVariant as V;
+                let fits = [V::T16, V::N16, V::N32]
+                    .into_iter()
+                    .find(|v| Aliked::from_tensors(*v, &map).is_ok());
+                return Err(crate::error::Error::Weights {
+                    path: input.to_path_buf(),
+                    msg: match fits {
+                        Some(v) => format!(
+                            "these are not {} weights but {}'s (--network {})",
+                            variant.name(),
+                            v.name(),
+                            v.name()
+                        ),
+                        None => format!("these are not {} weights ({e})", variant.name()),
+                    },
+                });
+            }
+            info.insert("network".into(), "aliked".into());
+            info.insert(
+                "config".into(),
+                serde_json::json!({ "variant": variant.name() }),
+            );
+        }
+        _ => {
+            // LightGlue-DISK or LightGlue-ALIKED: the same network on 128-d descriptors.
             let config = LightGlueConfig::disk();
             LightGlue::from_tensors(config.clone(), &map)?;
             info.insert("network".into(), "lightglue".into());

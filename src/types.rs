@@ -12,6 +12,8 @@ pub enum FeatureKind {
     Sift,
     /// DISK (pretrained depth model, 128-d).
     Disk,
+    /// ALIKED (pretrained, 128-d for N16; the variant is the extractor's option).
+    Aliked,
 }
 
 impl FeatureKind {
@@ -20,6 +22,7 @@ impl FeatureKind {
         match self {
             FeatureKind::Sift => "sift",
             FeatureKind::Disk => "disk",
+            FeatureKind::Aliked => "aliked",
         }
     }
 }
@@ -36,8 +39,9 @@ impl std::str::FromStr for FeatureKind {
         match s {
             "sift" => Ok(FeatureKind::Sift),
             "disk" => Ok(FeatureKind::Disk),
+            "aliked" => Ok(FeatureKind::Aliked),
             other => Err(Error::InvalidInput(format!(
-                "unknown features `{other}` (available: sift, disk)"
+                "unknown features `{other}` (available: sift, disk, aliked)"
             ))),
         }
     }

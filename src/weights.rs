@@ -20,10 +20,15 @@ pub fn read_pth(path: &Path, key: Option<&str>) -> Result<Vec<(String, Tensor)>>
         path: path.to_path_buf(),
         msg,
     };
+    let malformed = |e: String| bad(format!("not a readable PyTorch checkpoint ({e})"));
     let tensors = if bytes.starts_with(b"PK") {
-        candle_core::pickle::read_all_with_key(path, key).map_err(|e| bad(e.to_string()))?
+        crate::io::catch_panics(|| candle_core::pickle::read_all_with_key(path, key))
+            .map_err(malformed)?
+            .map_err(|e| bad(e.to_string()))?
     } else {
-        read_legacy(&bytes, key).map_err(bad)?
+        crate::io::catch_panics(|| read_legacy(&bytes, key))
+            .map_err(malformed)?
+            .map_err(bad)?
     };
     if tensors.is_empty() {
         return Err(bad("no tensors found (not a PyTorch state dict?)".into()));
@@ -301,6 +306,21 @@ pub enum PretrainedKind {
     /// LightGlue trained on DISK features (`disk_lightglue.pth`).
     #[cfg_attr(feature = "cli", value(name = "lightglue-disk"))]
     LightGlueDisk,
+    /// LightGlue trained on ALIKED-N16 features (`aliked_lightglue.pth`).
+    #[cfg_attr(feature = "cli", value(name = "lightglue-aliked"))]
+    LightGlueAliked,
+    /// ALIKED's tiny network (`aliked-t16.pth`).
+    #[cfg_attr(feature = "cli", value(name = "aliked-t16"))]
+    AlikedT16,
+    /// ALIKED's normal network (`aliked-n16.pth`).
+    #[cfg_attr(feature = "cli", value(name = "aliked-n16"))]
+    AlikedN16,
+    /// ALIKED-N16 trained with rotations (`aliked-n16rot.pth`).
+    #[cfg_attr(feature = "cli", value(name = "aliked-n16rot"))]
+    AlikedN16Rot,
+    /// ALIKED-N16 with 32 sample positions (`aliked-n32.pth`).
+    #[cfg_attr(feature = "cli", value(name = "aliked-n32"))]
+    AlikedN32,
 }
 
 impl PretrainedKind {
@@ -308,9 +328,37 @@ impl PretrainedKind {
         match s {
             "disk" => Ok(Self::Disk),
             "lightglue-disk" => Ok(Self::LightGlueDisk),
-            _ => Err(Error::InvalidInput(format!(
-                "unknown network `{s}` (available: disk, lightglue-disk)"
-            ))),
+            "lightglue-aliked" => Ok(Self::LightGlueAliked),
+            _ => match crate::features::aliked::AlikedVariant::parse(s) {
+                Ok(v) if s.starts_with("aliked-") => Ok(Self::aliked(v)),
+                _ => Err(Error::InvalidInput(format!(
+                    "unknown network `{s}` (available: disk, lightglue-disk, lightglue-aliked, aliked-t16, \
+                     aliked-n16, aliked-n16rot, aliked-n32)"
+                ))),
+            },
+        }
+    }
+
+    /// The kind of an ALIKED variant's weights.
+    pub fn aliked(v: crate::features::aliked::AlikedVariant) -> Self {
+        use crate::features::aliked::AlikedVariant as V;
+        match v {
+            V::T16 => Self::AlikedT16,
+            V::N16 => Self::AlikedN16,
+            V::N16Rot => Self::AlikedN16Rot,
+            V::N32 => Self::AlikedN32,
+        }
+    }
+
+    /// The ALIKED variant these weights are, if they are ALIKED's.
+    pub fn aliked_variant(self) -> Option<crate::features::aliked::AlikedVariant> {
+        use crate::features::aliked::AlikedVariant as V;
+        match self {
+            Self::AlikedT16 => Some(V::T16),
+            Self::AlikedN16 => Some(V::N16),
+            Self::AlikedN16Rot => Some(V::N16Rot),
+            Self::AlikedN32 => Some(V::N32),
+            Self::Disk | Self::LightGlueDisk | Self::LightGlueAliked => None,
         }
     }
 
@@ -319,6 +367,11 @@ impl PretrainedKind {
         match self {
             Self::Disk => "disk-depth.safetensors",
             Self::LightGlueDisk => "lightglue-disk.safetensors",
+            Self::LightGlueAliked => "lightglue-aliked.safetensors",
+            Self::AlikedT16 => "aliked-t16.safetensors",
+            Self::AlikedN16 => "aliked-n16.safetensors",
+            Self::AlikedN16Rot => "aliked-n16rot.safetensors",
+            Self::AlikedN32 => "aliked-n32.safetensors",
         }
     }
 }

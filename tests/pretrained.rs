@@ -1,4 +1,4 @@
-//! DISK and LightGlue against the original PyTorch implementation (fixtures written by
+//! DISK, ALIKED and LightGlue against the original PyTorch implementation (fixtures written by
 //! `scripts/reference_lightglue.py` on the procedural pairs of `tests/common/images.rs`).
 //!
 //! Needs the converted pretrained weights (`scripts/fetch-weights.sh`, which `.ci/run` runs);
@@ -28,8 +28,12 @@ fn weights(kind: PretrainedKind) -> Option<PathBuf> {
 }
 
 fn fixture(i: usize) -> Value {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join(format!("tests/fixtures/lightglue/pair{i}.json"));
+    fixture_of("lightglue", i)
+}
+
+fn fixture_of(set: &str, i: usize) -> Value {
+    let p =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("tests/fixtures/{set}/pair{i}.json"));
     serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
 }
 
@@ -84,37 +88,77 @@ fn disk_reproduces_pytorch() {
         return;
     };
     let net = Disk::from_file(&w).unwrap();
-    let dir = tempfile_dir("disk");
+    extractor_matches_fixtures("lightglue", "DISK", |rgb, resize| {
+        let opts = DiskOptions {
+            max_keypoints: 1024,
+            resize,
+            ..DiskOptions::default()
+        };
+        net.extract(rgb, &opts).unwrap()
+    });
+}
+
+/// An extractor (`extract(image, resize)`, at most 1024 keypoints) against the fixtures of
+/// `set`: each image as stored, and the first of each pair through the package's resizing
+/// (antialiased shrinking to 512, keypoints mapped back).
+fn extractor_matches_fixtures(
+    set: &str,
+    name: &str,
+    extract: impl Fn(&disk::RgbImage, Option<u32>) -> Features,
+) {
+    let dir = tempfile_dir(&format!("{set}-extract"));
     for (i, (a, b, _)) in images::fixture_pairs().iter().enumerate() {
-        let fx = fixture(i);
+        let fx = fixture_of(set, i);
         for (k, img) in [a, b].into_iter().enumerate() {
             let path = dir.join(format!("pair{i}_{k}.png"));
             images::save_png(img, &path);
             let rgb = disk::load_rgb(&path).unwrap();
-            let opts = DiskOptions {
-                max_keypoints: 1024,
-                resize: None,
-                ..DiskOptions::default()
-            };
-            let ours = net.extract(&rgb, &opts).unwrap();
-            let reference = fixture_features(&fx["images"][k]);
-            compare(&ours, &reference, &format!("pair {i} image {k}"));
+            let what = format!("{name} pair {i} image {k}");
+            compare(
+                &extract(&rgb, None),
+                &fixture_features(&fx["images"][k]),
+                &what,
+            );
             if k == 0 {
-                // The package's resizing: antialiased shrinking, keypoints mapped back.
-                let opts = DiskOptions {
-                    resize: Some(512),
-                    ..opts
-                };
-                let ours = net.extract(&rgb, &opts).unwrap();
-                let reference = fixture_features(&fx["image0_resized_512"]);
                 compare(
-                    &ours,
-                    &reference,
-                    &format!("pair {i} image 0 resized to 512"),
+                    &extract(&rgb, Some(512)),
+                    &fixture_features(&fx["image0_resized_512"]),
+                    &format!("{what} resized to 512"),
                 );
             }
         }
     }
+}
+
+#[test]
+fn aliked_reproduces_pytorch() {
+    use clustergnn::features::aliked::{Aliked, AlikedOptions};
+    let Some(w) = weights(PretrainedKind::AlikedN16) else {
+        return;
+    };
+    let net = Aliked::from_file(&w).unwrap();
+    let dir = tempfile_dir("aliked");
+    // A truncated file and another variant's weights are refused, naming the file.
+    let cut = dir.join("cut.safetensors");
+    let bytes = std::fs::read(&w).unwrap();
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    let e = Aliked::from_file(&cut).unwrap_err().to_string();
+    assert!(e.contains("cut.safetensors"), "{e}");
+    if let Some(t16) = weights(PretrainedKind::AlikedT16) {
+        let (map, _) = clustergnn::weights::load_safetensors(&t16).unwrap();
+        let e = Aliked::from_tensors(clustergnn::features::aliked::AlikedVariant::N16, &map)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("shape"), "{e}");
+    }
+    extractor_matches_fixtures("aliked", "ALIKED", |rgb, resize| {
+        let opts = AlikedOptions {
+            max_keypoints: 1024,
+            resize,
+            ..AlikedOptions::default()
+        };
+        net.extract(rgb, &opts).unwrap()
+    });
 }
 
 /// At least 99 % of the reference keypoints have one of ours within 0.5 px, with descriptors of
@@ -153,12 +197,23 @@ fn compare(ours: &Features, reference: &Features, what: &str) {
 
 #[test]
 fn lightglue_reproduces_pytorch() {
-    let Some(w) = weights(PretrainedKind::LightGlueDisk) else {
+    lightglue_matches_fixtures(PretrainedKind::LightGlueDisk, "lightglue");
+}
+
+#[test]
+fn lightglue_aliked_reproduces_pytorch() {
+    lightglue_matches_fixtures(PretrainedKind::LightGlueAliked, "aliked");
+}
+
+/// At least 99 % of LightGlue's matches on the fixtures' features (f16 descriptors, as the
+/// reference saw them) equal PyTorch's, dense and adaptive.
+fn lightglue_matches_fixtures(kind: PretrainedKind, set: &str) {
+    let Some(w) = weights(kind) else {
         return;
     };
     let net = LightGlue::from_file(&w).unwrap();
     for i in 0..images::fixture_pairs().len() {
-        let fx = fixture(i);
+        let fx = fixture_of(set, i);
         let f0 = fixture_features(&fx["images"][0]);
         let f1 = fixture_features(&fx["images"][1]);
         for (label, config) in [
@@ -172,7 +227,7 @@ fn lightglue_reproduces_pytorch() {
             let common = ours.intersection(&reference).count();
             let share = common as f64 / ours.len().max(reference.len()) as f64;
             eprintln!(
-                "pair {i} {label}: {} ours ({layers} layers), {} reference ({} layers), {share:.4} shared",
+                "{set} pair {i} {label}: {} ours ({layers} layers), {} reference ({} layers), {share:.4} shared",
                 ours.len(),
                 reference.len(),
                 fx[label]["layers"]

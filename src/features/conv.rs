@@ -317,6 +317,41 @@ pub(crate) fn conv_same(
     })
 }
 
+/// `out (m x n) [+]= a (m x k) . b (k x n)`, all row-major and contiguous; parallel over the
+/// current rayon pool when `parallel` and the product is large enough to pay for it.
+pub(crate) fn gemm(
+    out: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    (m, n, k): (usize, usize, usize),
+    accumulate: bool,
+    parallel: bool,
+) {
+    assert!(out.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            out[..m * n].fill(0.0);
+        }
+        return;
+    }
+    // SAFETY: the asserts above: out holds m x n (row stride n), a m x k (rs k, cs 1), b k x n
+    // (rs n, cs 1).
+    unsafe {
+        matmul_on(
+            (m, n, k),
+            out.as_mut_ptr(),
+            n,
+            accumulate,
+            (a.as_ptr(), k, 1),
+            (b.as_ptr(), n, 1),
+            parallel && m * n * k >= 1 << 18,
+        );
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -4,6 +4,7 @@
 //! Keypoints are always in the pixel frame of the original file: x right, y down, (0, 0) the
 //! center of the top-left pixel, even when the image was resized before detection.
 
+pub mod aliked;
 pub(crate) mod conv;
 pub mod disk;
 pub mod gray;
@@ -26,6 +27,8 @@ use crate::types::Features;
 pub const SIFT_VERSION: &str = "2";
 /// See [`SIFT_VERSION`].
 pub const DISK_VERSION: &str = "1";
+/// See [`SIFT_VERSION`]; ALIKED 1 is the port of the package's.
+pub const ALIKED_VERSION: &str = "1";
 
 /// Serde default of the flags that are on unless a record says otherwise.
 pub(crate) fn yes() -> bool {
@@ -53,6 +56,7 @@ pub(crate) fn metadata_of(
 pub enum Extractor {
     Sift(sift::SiftOptions),
     Disk(Arc<disk::Disk>, disk::DiskOptions),
+    Aliked(Arc<aliked::Aliked>, aliked::AlikedOptions),
 }
 
 impl From<sift::SiftOptions> for Extractor {
@@ -67,6 +71,7 @@ impl Extractor {
         match self {
             Extractor::Sift(_) => "sift",
             Extractor::Disk(..) => "disk",
+            Extractor::Aliked(..) => "aliked",
         }
     }
 
@@ -75,6 +80,7 @@ impl Extractor {
         match self {
             Extractor::Sift(_) => SIFT_VERSION,
             Extractor::Disk(..) => DISK_VERSION,
+            Extractor::Aliked(..) => ALIKED_VERSION,
         }
     }
 
@@ -83,6 +89,7 @@ impl Extractor {
         match self {
             Extractor::Sift(o) => o.apply_exif,
             Extractor::Disk(_, o) => o.apply_exif,
+            Extractor::Aliked(_, o) => o.apply_exif,
         }
     }
 
@@ -92,6 +99,12 @@ impl Extractor {
         match self {
             Extractor::Sift(o) => metadata_of(self.name(), self.version(), o),
             Extractor::Disk(_, o) => metadata_of(self.name(), self.version(), o),
+            // The variant is part of what the features are.
+            Extractor::Aliked(net, o) => metadata_of(
+                self.name(),
+                self.version(),
+                &serde_json::json!({ "variant": net.variant, "options": o }),
+            ),
         }
     }
 
@@ -101,6 +114,7 @@ impl Extractor {
         match self {
             Extractor::Sift(o) => sift::extract(img, o),
             Extractor::Disk(net, o) => net.extract(&disk::RgbImage::from_gray(img), o),
+            Extractor::Aliked(net, o) => net.extract(&disk::RgbImage::from_gray(img), o),
         }
     }
 
@@ -109,6 +123,7 @@ impl Extractor {
         match self {
             Extractor::Sift(o) => sift::extract_file(path, o),
             Extractor::Disk(net, o) => net.extract(&disk::load_rgb_with(path, o.apply_exif)?, o),
+            Extractor::Aliked(net, o) => net.extract(&disk::load_rgb_with(path, o.apply_exif)?, o),
         }
     }
 

@@ -17,6 +17,9 @@ pub const LIGHTGLUE_DISK: &str = "lightglue-disk";
 /// (`models/clustergnn-disk.safetensors`, see models/MODEL.md).
 pub const CLUSTERGNN_DISK: &str = "clustergnn-disk";
 
+/// The name of the pretrained LightGlue matcher for ALIKED features.
+pub const LIGHTGLUE_ALIKED: &str = "lightglue-aliked";
+
 /// The options LightGlue takes.
 const TAKES: &[&str] = &["threshold", "dense", "clusters"];
 
@@ -28,6 +31,17 @@ pub const PRETRAINED_DISK: Entry = Entry {
     load: |o| {
         let p = weights::pretrained_path(PretrainedKind::LightGlueDisk)?;
         Ok(Box::new(load_file(LIGHTGLUE_DISK, &p, o)?))
+    },
+};
+
+/// Pretrained dense LightGlue-ALIKED (`scripts/fetch-weights.sh` gets it).
+pub const PRETRAINED_ALIKED: Entry = Entry {
+    name: LIGHTGLUE_ALIKED,
+    about: "pretrained LightGlue for ALIKED-N16 (scripts/fetch-weights.sh gets it)",
+    features: Some(FeatureKind::Aliked),
+    load: |o| {
+        let p = weights::pretrained_path(PretrainedKind::LightGlueAliked)?;
+        Ok(Box::new(load_file(LIGHTGLUE_ALIKED, &p, o)?))
     },
 };
 

@@ -50,6 +50,7 @@ pub static REGISTRY: &[Entry] = &[
     clustergnn::SHIPPED,
     lightglue::SHIPPED_DISK,
     lightglue::PRETRAINED_DISK,
+    lightglue::PRETRAINED_ALIKED,
     nn::ENTRY,
 ];
 

@@ -42,7 +42,7 @@ impl MatchPairsArgs {
             (None, false, Some(w)) => PairSpec::Sequential(w),
             _ => bail!("say which pairs: --pairs FILE, --exhaustive or --sequential W"),
         };
-        let (_, matcher) = self.m.build(self.f.features)?;
+        let (_, matcher) = self.m.build(self.f.kind())?;
         let opts = CollectionOptions {
             images: self.images,
             out: self.out,

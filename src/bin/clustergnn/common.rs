@@ -3,6 +3,7 @@
 use anyhow::{Result, bail};
 use clustergnn::FeatureKind;
 use clustergnn::features::Extractor;
+use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
 use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::features::sift::SiftOptions;
 use clustergnn::matchers::{self, ClusterRequest, Matcher, MatcherOptions};
@@ -119,17 +120,51 @@ impl MatcherArgs {
     }
 }
 
+/// The extractors on the command line (`--features`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum FeatureChoice {
+    /// SIFT (ours, OpenCV 4's algorithm).
+    Sift,
+    /// DISK (pretrained).
+    Disk,
+    /// ALIKED-N16 (pretrained; LightGlue-ALIKED's features).
+    Aliked,
+    /// ALIKED-N16 trained with rotations.
+    #[value(name = "aliked-n16rot")]
+    AlikedN16Rot,
+    /// ALIKED-N16 with 32 sample positions.
+    #[value(name = "aliked-n32")]
+    AlikedN32,
+    /// ALIKED's tiny network (64-d descriptors).
+    #[value(name = "aliked-t16")]
+    AlikedT16,
+}
+
+impl FeatureChoice {
+    /// The kind matchers are trained on, and the ALIKED variant.
+    pub fn kind(self) -> (FeatureKind, Option<AlikedVariant>) {
+        match self {
+            Self::Sift => (FeatureKind::Sift, None),
+            Self::Disk => (FeatureKind::Disk, None),
+            Self::Aliked => (FeatureKind::Aliked, Some(AlikedVariant::N16)),
+            Self::AlikedN16Rot => (FeatureKind::Aliked, Some(AlikedVariant::N16Rot)),
+            Self::AlikedN32 => (FeatureKind::Aliked, Some(AlikedVariant::N32)),
+            Self::AlikedT16 => (FeatureKind::Aliked, Some(AlikedVariant::T16)),
+        }
+    }
+}
+
 #[derive(clap::Args, Clone)]
 pub struct FeatureArgs {
-    /// Feature extractor (DISK is pretrained; scripts/fetch-weights.sh gets it).
-    #[arg(long, value_enum, default_value_t = FeatureKind::Sift)]
-    pub features: FeatureKind,
+    /// Feature extractor (DISK and ALIKED are pretrained; scripts/fetch-weights.sh gets them).
+    #[arg(long, value_enum, default_value_t = FeatureChoice::Sift)]
+    pub features: FeatureChoice,
     /// Keep at most this many keypoints per image, strongest first.
     #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     pub max_keypoints: u32,
     /// Resize images before detection so that the longer side is this: at most this for
-    /// SIFT (default 3200, as COLMAP), exactly this for DISK (default 1024, as the original);
-    /// 0 keeps the stored size.
+    /// SIFT (default 3200, as COLMAP), exactly this for DISK and ALIKED (default 1024, as the
+    /// originals); 0 keeps the stored size.
     #[arg(long, value_parser = clap::value_parser!(u32).range(0..=16384))]
     pub resize: Option<u32>,
     /// RootSIFT descriptors.
@@ -142,34 +177,48 @@ pub struct FeatureArgs {
 }
 
 impl FeatureArgs {
+    /// The kind of features matchers see.
+    pub fn kind(&self) -> FeatureKind {
+        self.features.kind().0
+    }
+
     pub fn extractor(&self) -> Result<Extractor> {
         let max_keypoints = self.max_keypoints as usize;
-        match self.features {
-            FeatureKind::Sift => Ok(Extractor::Sift(SiftOptions {
+        let resize = |default: Option<u32>| match self.resize {
+            Some(0) => None,
+            Some(r) => Some(r),
+            None => default,
+        };
+        if self.root_sift && self.kind() != FeatureKind::Sift {
+            bail!("--root-sift is an option of SIFT, not {}", self.kind());
+        }
+        match self.features.kind() {
+            (FeatureKind::Aliked, variant) => {
+                let net = Aliked::pretrained(variant.unwrap_or(AlikedVariant::N16))?;
+                Ok(Extractor::Aliked(
+                    std::sync::Arc::new(net),
+                    AlikedOptions {
+                        max_keypoints,
+                        resize: resize(AlikedOptions::default().resize),
+                        apply_exif: !self.ignore_exif,
+                        ..AlikedOptions::default()
+                    },
+                ))
+            }
+            (FeatureKind::Sift, _) => Ok(Extractor::Sift(SiftOptions {
                 max_keypoints,
-                resize: match self.resize {
-                    Some(0) => None,
-                    Some(r) => Some(r),
-                    None => SiftOptions::default().resize,
-                },
+                resize: resize(SiftOptions::default().resize),
                 root_sift: self.root_sift,
                 apply_exif: !self.ignore_exif,
                 ..SiftOptions::default()
             })),
-            FeatureKind::Disk => {
-                if self.root_sift {
-                    bail!("--root-sift is an option of SIFT, not DISK");
-                }
+            (FeatureKind::Disk, _) => {
                 let net = Disk::pretrained()?;
                 Ok(Extractor::Disk(
                     std::sync::Arc::new(net),
                     DiskOptions {
                         max_keypoints,
-                        resize: match self.resize {
-                            Some(0) => None,
-                            Some(r) => Some(r),
-                            None => DiskOptions::default().resize,
-                        },
+                        resize: resize(DiskOptions::default().resize),
                         apply_exif: !self.ignore_exif,
                         ..DiskOptions::default()
                     },

@@ -27,7 +27,7 @@ pub struct EvalArgs {
 
 impl EvalArgs {
     pub fn run(self) -> Result<()> {
-        let (name, matcher) = self.m.build(self.f.features)?;
+        let (name, matcher) = self.m.build(self.f.kind())?;
         let opts = EvalOptions {
             pairs_file: self.dataset,
             out: self.out,

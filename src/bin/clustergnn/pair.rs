@@ -33,7 +33,7 @@ impl MatchArgs {
         if let Some(p) = &self.viz {
             check_output_file(p, "--viz")?;
         }
-        let (name, matcher) = self.m.build(self.f.features)?;
+        let (name, matcher) = self.m.build(self.f.kind())?;
         let extractor = self.f.extractor()?;
         let t = Instant::now();
         let f0 = extractor.extract_file(&self.image0)?;

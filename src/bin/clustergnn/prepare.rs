@@ -71,6 +71,9 @@ impl PrepareArgs {
         };
         match self.features {
             FeatureKind::Disk => self.disk(ranges),
+            FeatureKind::Aliked => {
+                bail!("prepare makes SIFT or DISK caches (--features sift|disk)")
+            }
             FeatureKind::Sift => {
                 if self.shard != Shard(0, 1) {
                     bail!("--shard is an option of `prepare --features disk`");
