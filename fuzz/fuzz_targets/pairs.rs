@@ -1,0 +1,7 @@
+#![no_main]
+//! `cargo fuzz run pairs`: see `../entries.rs`.
+
+#[path = "../entries.rs"]
+mod entries;
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| entries::pairs(data));
