@@ -76,15 +76,21 @@ pub enum DevCmd {
         #[arg(long, default_value_t = 1)]
         repeats: usize,
     },
-    /// Time DISK extraction of an image (decoding excluded; the median of `--repeats` after
-    /// one untimed) and print JSON (used by scripts/disk_torch.py).
+    /// Time DISK (or `--network aliked`: ALIKED-N16) extraction of an image at 1024 px
+    /// (decoding excluded; the median of `--repeats` after one untimed) and print JSON (used
+    /// by scripts/disk_torch.py).
     DiskTime {
         image: PathBuf,
         #[arg(long, default_value_t = 2048)]
         max_keypoints: usize,
         #[arg(long, default_value_t = 3)]
         repeats: usize,
+        #[arg(long, default_value = "disk")]
+        network: String,
     },
+    /// Write an image as the RGB extractors see it (decoded by our reader, EXIF applied) to a
+    /// PNG, so that another implementation can be fed exactly our pixels.
+    DecodeRgb { image: PathBuf, out: PathBuf },
     /// Raw SIFT of an image as OpenCV reports it (keypoints x, y, size, angle, response,
     /// octave; 0..255 descriptors) into a JSON file (used by scripts/sift_opencv.py).
     SiftDump {
@@ -109,7 +115,13 @@ impl DevCmd {
                 repeats,
                 m,
             } => {
-                let (name, matcher) = m.build(clustergnn::FeatureKind::Disk)?;
+                // The features' kind, from the file (DISK when it does not say).
+                let (_, meta) = clustergnn::weights::read_safetensors_metadata(&features0)?;
+                let kind = meta
+                    .get("extractor")
+                    .and_then(|e| e.parse().ok())
+                    .unwrap_or(clustergnn::FeatureKind::Disk);
+                let (name, matcher) = m.build(kind)?;
                 let Some(net) = matcher.as_any().downcast_ref::<LightGlue>() else {
                     bail!(
                         "bench-lightglue needs a LightGlue matcher (lightglue-disk, clustergnn-disk)"
@@ -184,14 +196,36 @@ impl DevCmd {
                 image,
                 max_keypoints,
                 repeats,
+                network,
             } => {
-                let net = Disk::pretrained()?;
                 let img = clustergnn::features::disk::load_rgb(&image)?;
-                let opts = DiskOptions {
-                    max_keypoints,
-                    ..DiskOptions::default()
-                };
-                print_median_time(repeats, || Ok(net.extract(&img, &opts)?.len()))?;
+                if network == "aliked" {
+                    use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
+                    let net = Aliked::pretrained(AlikedVariant::N16)?;
+                    let opts = AlikedOptions {
+                        max_keypoints,
+                        ..AlikedOptions::default()
+                    };
+                    print_median_time(repeats, || Ok(net.extract(&img, &opts)?.len()))?;
+                } else {
+                    let net = Disk::pretrained()?;
+                    let opts = DiskOptions {
+                        max_keypoints,
+                        ..DiskOptions::default()
+                    };
+                    print_median_time(repeats, || Ok(net.extract(&img, &opts)?.len()))?;
+                }
+            }
+            DevCmd::DecodeRgb { image, out } => {
+                let img = clustergnn::features::disk::load_rgb(&image)?;
+                let (w, h) = (img.width, img.height);
+                let plane = (w * h) as usize;
+                let px = image::RgbImage::from_fn(w, h, |x, y| {
+                    let i = (y * w + x) as usize;
+                    let c = |k: usize| (img.data[k * plane + i] * 255.0).round() as u8;
+                    image::Rgb([c(0), c(1), c(2)])
+                });
+                px.save(&out)?;
             }
             DevCmd::SiftDump {
                 image,
