@@ -8,6 +8,8 @@
 # (or clustergnn-sift, the shipped model, trained on synthetic warps of these same photos).
 # Installs colmap (Debian package, 3.8) when missing. Prints registered images, 3-D points and
 # mean reprojection error of both reconstructions (from `colmap model_analyzer`).
+# Environment: ESTIMATOR=ransac|lo-ransac (our two-view geometries' estimator, default
+# lo-ransac), SKIP_COLMAP=1 (ours only).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SRC=${1:-../shared/data/train-images}
@@ -23,17 +25,21 @@ export QT_QPA_PLATFORM=offscreen
 # Ours: features + matches, exported with our two-view geometries, then the mapper.
 RATIO=(); [ "$MATCHER" = nn ] && RATIO=(--ratio 0.8)
 $BIN match-pairs --images "$WORK/images" --exhaustive --matcher "$MATCHER" "${RATIO[@]}" --out "$WORK/ours"
-$BIN export-colmap --images "$WORK/images" --matches "$WORK/ours" --database "$WORK/ours.db" --two-view-geometries --overwrite
+$BIN export-colmap --images "$WORK/images" --matches "$WORK/ours" --database "$WORK/ours.db" --two-view-geometries --estimator "${ESTIMATOR:-lo-ransac}" --overwrite
 mkdir -p "$WORK/ours-sparse"
 colmap mapper --database_path "$WORK/ours.db" --image_path "$WORK/images" --output_path "$WORK/ours-sparse" > "$WORK/ours-mapper.log" 2>&1
 
 # COLMAP's own pipeline on the same photos.
+runs=(ours)
+if [ -z "${SKIP_COLMAP:-}" ]; then
+runs+=(colmap)
 colmap feature_extractor --database_path "$WORK/colmap.db" --image_path "$WORK/images" --SiftExtraction.use_gpu 0 > "$WORK/colmap-fe.log" 2>&1
 colmap exhaustive_matcher --database_path "$WORK/colmap.db" --SiftMatching.use_gpu 0 > "$WORK/colmap-em.log" 2>&1
 mkdir -p "$WORK/colmap-sparse"
 colmap mapper --database_path "$WORK/colmap.db" --image_path "$WORK/images" --output_path "$WORK/colmap-sparse" > "$WORK/colmap-mapper.log" 2>&1
+fi
 
-for run in ours colmap; do
+for run in "${runs[@]}"; do
   best=""; bestn=-1
   for m in "$WORK/$run-sparse"/*/; do
     [ -d "$m" ] || continue

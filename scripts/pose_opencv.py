@@ -13,19 +13,7 @@ import sys
 import cv2
 import numpy as np
 
-
-def auc(errors, thresholds):
-    errors = np.sort(np.array(errors))
-    recall = (np.arange(len(errors)) + 1) / len(errors)
-    errors = np.r_[0.0, errors]
-    recall = np.r_[0.0, recall]
-    out = []
-    for t in thresholds:
-        last = np.searchsorted(errors, t)
-        r = np.r_[recall[:last], recall[last - 1]]
-        e = np.r_[errors[:last], t]
-        out.append(np.trapezoid(r, x=e) / t)
-    return out
+from estimators import auc  # noqa: E402 (scripts/ is the script's folder)
 
 
 def angle(a, b):

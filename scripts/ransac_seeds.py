@@ -23,6 +23,7 @@ def main():
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--binary", default="target/release/clustergnn")
+    ap.add_argument("--estimator", default="ransac", help="pose estimator: ransac | lo-ransac")
     a = ap.parse_args()
     for folder in a.folders:
         with tempfile.TemporaryDirectory() as tmp:
@@ -31,14 +32,15 @@ def main():
             runs = []
             for seed in range(a.seeds):
                 subprocess.run([a.binary, "score", "--dataset", a.dataset, "--results", tmp,
-                                "--ransac-seed", str(seed)], check=True, capture_output=True)
+                                "--ransac-seed", str(seed), "--estimator", a.estimator],
+                               check=True, capture_output=True)
                 runs.append(json.loads((Path(tmp) / "summary.json").read_text()))
         thresholds = [t for t, _ in runs[0]["auc"]]
         cells = []
         for k, t in enumerate(thresholds):
             v = [100 * r["auc"][k][1] for r in runs]
             cells.append(f"AUC@{t:g} {statistics.mean(v):.1f} ± {statistics.pstdev(v):.1f}")
-        print(f"{folder}: " + ", ".join(cells) + f" ({a.seeds} seeds)")
+        print(f"{folder}: " + ", ".join(cells) + f" ({a.seeds} seeds, {a.estimator})")
 
 
 if __name__ == "__main__":

@@ -318,6 +318,32 @@ fn score_of_eval_results_reproduces_the_eval_summary() {
         String::from_utf8_lossy(&st.stderr)
     );
     assert_eq!(read(out.join("summary.json")), evaluated);
+    // Both estimators find the procedural pair's homography; the one that is not the default
+    // is named in the label.
+    for (estimator, label) in [("ransac", "nn [ransac]"), ("lo-ransac", "nn")] {
+        let st = bin()
+            .args([
+                "score",
+                "--dataset",
+                pairs.to_str().unwrap(),
+                "--label",
+                "nn",
+            ])
+            .args(["--results", out.to_str().unwrap(), "--estimator", estimator])
+            .output()
+            .unwrap();
+        assert!(
+            st.status.success(),
+            "{}",
+            String::from_utf8_lossy(&st.stderr)
+        );
+        let s = read(out.join("summary.json"));
+        assert_eq!(s["matcher"], label);
+        for p in s["per_pair"].as_array().unwrap() {
+            let e = p["error"].as_f64().unwrap();
+            assert!(e < 3.0, "{estimator}: corner error {e}");
+        }
+    }
     // A result whose matches point past its keypoints is refused.
     let bad = serde_json::json!({"keypoints0": [[0.0, 0.0]], "keypoints1": [[1.0, 1.0]],
         "matches": [[0, 5]], "scores": [1.0]});

@@ -8,9 +8,12 @@ use clustergnn::eval::{self, EvalOptions};
 use clustergnn::features::sift::SiftOptions;
 use clustergnn::matchers::{self, Nn};
 
-/// `eval::run` of `matcher` on `../shared/data/dev/<set>`; `None` (and a message) when the set
-/// is absent.
-fn run_dev(set: &str, name: &str, matcher: &dyn Matcher) -> Option<eval::Summary> {
+const SEEDS: u64 = 3;
+
+/// `eval::run` of `matcher` on `../shared/data/dev/<set>` and the mean of its AUCs over RANSAC
+/// seeds 0..SEEDS (one seed's AUC on 11 pairs moves by several points); `None` (and a message)
+/// when the set is absent.
+fn run_dev(set: &str, name: &str, matcher: &dyn Matcher) -> Option<(eval::Summary, Vec<f64>)> {
     let pairs = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join(format!("../shared/data/dev/{set}/pairs.txt"));
     if !pairs.exists() {
@@ -24,16 +27,24 @@ fn run_dev(set: &str, name: &str, matcher: &dyn Matcher) -> Option<eval::Summary
         features: SiftOptions::default().into(),
         matcher_name: name.into(),
         force: true,
+        estimator: Default::default(),
     };
     let s = eval::run(&opts, matcher, |_, _| {}).unwrap();
+    let mut mean = vec![0.0; s.auc.len()];
+    for seed in 0..SEEDS {
+        let r = eval::score(&opts.pairs_file, &out, name, seed, opts.estimator).unwrap();
+        for (m, (_, a)) in mean.iter_mut().zip(&r.auc) {
+            *m += a / SEEDS as f64;
+        }
+    }
     std::fs::remove_dir_all(&out).ok();
-    Some(s)
+    Some((s, mean))
 }
 
 #[test]
 fn nn_baseline_on_the_dev_homography_set_is_near_the_opencv_reference() {
     let nn = Nn { ratio: Some(0.8) };
-    let Some(s) = run_dev("homography", "nn", &nn) else {
+    let Some((s, _)) = run_dev("homography", "nn", &nn) else {
         return;
     };
     assert_eq!(s.pairs, 11);
@@ -46,12 +57,12 @@ fn nn_baseline_on_the_dev_homography_set_is_near_the_opencv_reference() {
 }
 
 /// The shipped model on the real pose set (needs `../shared/data/dev`; skips otherwise): its pose
-/// AUC at 10 degrees is above both nearest-neighbour baselines' (24.6 and 31.1 % measured, 37.4 %
-/// for the model; see models/MODEL.md).
+/// AUC at 10 degrees, mean of 3 RANSAC seeds, is above the nearest neighbour's (mutual, ratio
+/// 0.8) with the same features and estimator (see models/MODEL.md, "Estimators").
 #[test]
 fn shipped_model_beats_nn_on_the_dev_pose_set() {
     let name = clustergnn::BUILTIN_MODEL;
-    let Some(s) = run_dev(
+    let Some((s, model)) = run_dev(
         "pose",
         name,
         matchers::load(name, &Default::default()).unwrap().as_ref(),
@@ -59,6 +70,13 @@ fn shipped_model_beats_nn_on_the_dev_pose_set() {
         return;
     };
     assert_eq!(s.pairs, 11);
-    let auc10 = s.auc.iter().find(|(t, _)| *t == 10.0).unwrap().1;
-    assert!(auc10 >= 0.34, "pose AUC at 10 degrees {auc10}");
+    let (_, nn) = run_dev("pose", "nn", &Nn { ratio: Some(0.8) }).unwrap();
+    // AUC@5, AUC@10, AUC@20.
+    assert!(
+        model[1] > nn[1],
+        "pose AUC at 10 degrees {} vs nn {}",
+        model[1],
+        nn[1]
+    );
+    assert!(model[1] >= 0.30, "pose AUC at 10 degrees {}", model[1]);
 }

@@ -57,8 +57,10 @@ pub struct ExportOptions<'a> {
     pub database: &'a Path,
     pub features: Extractor,
     pub overwrite: bool,
-    /// Also write two-view geometries: inliers of an 8-point RANSAC (1 px), config UNCALIBRATED.
+    /// Also write two-view geometries: the inliers of a fundamental matrix (1 px Sampson error,
+    /// seed 0) by `estimator`, config UNCALIBRATED.
     pub two_view: bool,
+    pub estimator: geometry::Estimator,
 }
 
 /// What an export wrote.
@@ -203,7 +205,7 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
             };
             let p0: Vec<[f64; 2]> = m.iter().map(|&[a, _]| p(&feats[lo], a)).collect();
             let p1: Vec<[f64; 2]> = m.iter().map(|&[_, b]| p(&feats[hi], b)).collect();
-            if let Some(e) = geometry::ransac_fundamental(&p0, &p1, 1.0, 0) {
+            if let Some(e) = geometry::estimate_fundamental_with(o.estimator, &p0, &p1, 1.0, 0) {
                 let inl: Vec<u8> = m
                     .iter()
                     .zip(&e.inliers)

@@ -84,9 +84,10 @@ pub fn homography_metrics(
     h_true: &Mat3,
     size0: (u32, u32),
     seed: u64,
+    estimator: geometry::Estimator,
 ) -> PairMetrics {
     let (p0, p1) = r.matched_points();
-    let error = match geometry::ransac_homography(&p0, &p1, 3.0, seed) {
+    let error = match geometry::estimate_homography_with(estimator, &p0, &p1, 3.0, seed) {
         Some(e) => geometry::corner_error(&e.model, h_true, size0),
         None => f64::INFINITY,
     };
@@ -113,11 +114,11 @@ pub fn pose_metrics(
     r_true: &Mat3,
     t_true: &[f64; 3],
     seed: u64,
+    estimator: geometry::Estimator,
 ) -> PairMetrics {
     let (p0, p1) = r.matched_points();
-    // 1 px divided by the mean focal length in normalized coordinates is 1 px in pixels for the
-    // pixel-space Sampson error kornia scores with.
-    let error = match geometry::estimate_pose(&p0, &p1, k0, k1, 1.0, seed) {
+    // Both estimators threshold the Sampson error in pixels at 1 px.
+    let error = match geometry::estimate_pose_with(estimator, &p0, &p1, k0, k1, 1.0, seed) {
         Some(e) => geometry::pose_error_deg(&e.model, r_true, t_true),
         None => f64::INFINITY,
     };
@@ -217,6 +218,8 @@ pub struct EvalOptions {
     pub features: Extractor,
     pub matcher_name: String,
     pub force: bool,
+    /// The robust estimator of the poses and homographies.
+    pub estimator: crate::geometry::Estimator,
 }
 
 /// What a results folder was made with (`run.json`): a resumed evaluation must be the same.
@@ -302,7 +305,7 @@ pub fn run(
                 r
             }
         };
-        metrics.push(pair_metrics(pair, &result, RANSAC_SEED)?);
+        metrics.push(pair_metrics(pair, &result, RANSAC_SEED, opts.estimator)?);
         progress(done + 1, pairs.len());
     }
     let summary = summarize(protocol, &opts.matcher_name, metrics);
@@ -316,7 +319,13 @@ pub fn run(
 /// original pixels and matches) for every pair of `pairs_file`, with the same RANSAC and
 /// metrics as [`run`] (RANSAC seeded with `seed`; [`RANSAC_SEED`] is eval's); writes
 /// `summary.json` and `summary.md` there.
-pub fn score(pairs_file: &Path, dir: &Path, label: &str, seed: u64) -> Result<Summary> {
+pub fn score(
+    pairs_file: &Path,
+    dir: &Path,
+    label: &str,
+    seed: u64,
+    estimator: geometry::Estimator,
+) -> Result<Summary> {
     let (protocol, pairs) = read_pairs(pairs_file)?;
     let mut metrics = Vec::with_capacity(pairs.len());
     for pair in &pairs {
@@ -326,7 +335,7 @@ pub fn score(pairs_file: &Path, dir: &Path, label: &str, seed: u64) -> Result<Su
             Error::InvalidInput(format!("{} is not a pair result ({e})", path.display()))
         })?;
         r.validate(&path)?;
-        metrics.push(pair_metrics(pair, &r, seed)?);
+        metrics.push(pair_metrics(pair, &r, seed, estimator)?);
     }
     let summary = summarize(protocol, label, metrics);
     let json = serde_json::to_vec_pretty(&summary).expect("serializes");
@@ -347,14 +356,19 @@ fn match_pair(
     Ok(PairResult::new(&f0, &f1, &m))
 }
 
-fn pair_metrics(pair: &Pair, r: &PairResult, seed: u64) -> Result<PairMetrics> {
+fn pair_metrics(
+    pair: &Pair,
+    r: &PairResult,
+    seed: u64,
+    estimator: geometry::Estimator,
+) -> Result<PairMetrics> {
     Ok(match &pair.truth {
         GroundTruth::Homography(h) => {
             let (w, h0) = image::image_dimensions(&pair.image0).map_err(|e| {
                 Error::InvalidInput(format!("cannot read {} ({e})", pair.image0.display()))
             })?;
-            homography_metrics(r, h, (w, h0), seed)
+            homography_metrics(r, h, (w, h0), seed, estimator)
         }
-        GroundTruth::Pose { k0, k1, r: rt, t } => pose_metrics(r, k0, k1, rt, t, seed),
+        GroundTruth::Pose { k0, k1, r: rt, t } => pose_metrics(r, k0, k1, rt, t, seed, estimator),
     })
 }

@@ -3,6 +3,80 @@
 //! the paper's evaluation. The solvers are `kornia-3d`'s; this module adapts them to row-major
 //! `[[f64; 3]; 3]` matrices and adds what they lack (pose selection, errors, AUC).
 
+mod lo_ransac;
+mod msac;
+
+pub use lo_ransac::{LoRansacOptions, lo_ransac_pose};
+pub use msac::{lo_ransac_fundamental, lo_ransac_homography};
+
+/// Which robust estimator fits a two-view model (pose, homography, fundamental matrix).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
+#[serde(rename_all = "kebab-case")]
+pub enum Estimator {
+    /// Plain RANSAC (kornia-3d's, 2000 samples): 5-point pose by cheirality, 4-point
+    /// homography refit by least squares, 8-point fundamental matrix.
+    Ransac,
+    /// [`lo_ransac_pose`], [`lo_ransac_homography`], [`lo_ransac_fundamental`]: MSAC
+    /// scoring, local optimization (least squares, Levenberg-Marquardt), adaptive stopping.
+    /// The default: better than `ransac` on the dev sets over 20 seeds (models/MODEL.md).
+    #[default]
+    LoRansac,
+}
+
+/// LO-RANSAC's defaults with a threshold and a seed.
+fn lo_options(threshold: f64, seed: u64) -> LoRansacOptions {
+    LoRansacOptions {
+        threshold,
+        seed,
+        ..LoRansacOptions::default()
+    }
+}
+
+/// The relative pose of pixel correspondences by `estimator` (threshold in pixels, seeded).
+pub fn estimate_pose_with(
+    estimator: Estimator,
+    p0: &[[f64; 2]],
+    p1: &[[f64; 2]],
+    k0: &Mat3,
+    k1: &Mat3,
+    threshold: f64,
+    seed: u64,
+) -> Option<Estimate<Pose>> {
+    match estimator {
+        Estimator::Ransac => estimate_pose(p0, p1, k0, k1, threshold, seed),
+        Estimator::LoRansac => lo_ransac_pose(p0, p1, k0, k1, &lo_options(threshold, seed)),
+    }
+}
+
+/// The homography `p1 = H p0` by `estimator` (threshold in pixels on the transfer error, seeded).
+pub fn estimate_homography_with(
+    estimator: Estimator,
+    p0: &[[f64; 2]],
+    p1: &[[f64; 2]],
+    threshold: f64,
+    seed: u64,
+) -> Option<Estimate<Mat3>> {
+    match estimator {
+        Estimator::Ransac => ransac_homography(p0, p1, threshold, seed),
+        Estimator::LoRansac => lo_ransac_homography(p0, p1, &lo_options(threshold, seed)),
+    }
+}
+
+/// The fundamental matrix by `estimator` (threshold in pixels on the Sampson error, seeded).
+pub fn estimate_fundamental_with(
+    estimator: Estimator,
+    p0: &[[f64; 2]],
+    p1: &[[f64; 2]],
+    threshold: f64,
+    seed: u64,
+) -> Option<Estimate<Mat3>> {
+    match estimator {
+        Estimator::Ransac => ransac_fundamental(p0, p1, threshold, seed),
+        Estimator::LoRansac => lo_ransac_fundamental(p0, p1, &lo_options(threshold, seed)),
+    }
+}
+
 use kornia_3d::pose::{self, RansacParams};
 use kornia_algebra::{Mat3F64, Vec2F64};
 

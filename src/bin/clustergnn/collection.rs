@@ -71,9 +71,12 @@ pub struct ExportColmapArgs {
     /// Replace an existing database.
     #[arg(long)]
     overwrite: bool,
-    /// Also write two-view geometries (8-point RANSAC inliers, 1 px).
+    /// Also write two-view geometries (fundamental-matrix inliers at 1 px, by --estimator).
     #[arg(long)]
     two_view_geometries: bool,
+    /// Robust estimator of the two-view geometries.
+    #[arg(long, value_enum, default_value_t = clustergnn::geometry::Estimator::default())]
+    estimator: clustergnn::geometry::Estimator,
     #[command(flatten)]
     f: FeatureArgs,
 }
@@ -87,6 +90,7 @@ impl ExportColmapArgs {
             features: self.f.extractor()?,
             overwrite: self.overwrite,
             two_view: self.two_view_geometries,
+            estimator: self.estimator,
         })?;
         println!(
             "{} images, {} pairs, {} matches, {} verified pairs -> {}",

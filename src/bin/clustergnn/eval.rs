@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clustergnn::eval::{self, EvalOptions};
+use clustergnn::geometry::Estimator;
 
 use crate::common::{FeatureArgs, MatcherArgs, follow, progress_bar};
 
@@ -23,6 +24,9 @@ pub struct EvalArgs {
     /// Recompute pairs that already have a result file.
     #[arg(long)]
     force: bool,
+    /// Robust estimator of the poses and homographies.
+    #[arg(long, value_enum, default_value_t = Estimator::default())]
+    estimator: Estimator,
 }
 
 impl EvalArgs {
@@ -32,8 +36,9 @@ impl EvalArgs {
             pairs_file: self.dataset,
             out: self.out,
             features: self.f.extractor()?,
-            matcher_name: self.m.label(&name),
+            matcher_name: label(self.m.label(&name), self.estimator),
             force: self.force,
+            estimator: self.estimator,
         };
         let bar = progress_bar(0, "pairs");
         let summary = eval::run(&opts, matcher.as_ref(), follow(&bar))?;
@@ -60,11 +65,29 @@ pub struct ScoreArgs {
     /// RANSAC's luck.
     #[arg(long, default_value_t = eval::RANSAC_SEED)]
     ransac_seed: u64,
+    /// Robust estimator of the poses and homographies.
+    #[arg(long, value_enum, default_value_t = Estimator::default())]
+    estimator: Estimator,
+}
+
+/// The summary's name of a method, with the estimator when it is not the default.
+fn label(name: String, estimator: Estimator) -> String {
+    if estimator == Estimator::default() {
+        return name;
+    }
+    let e = clap::ValueEnum::to_possible_value(&estimator).expect("no skipped variants");
+    format!("{name} [{}]", e.get_name())
 }
 
 impl ScoreArgs {
     pub fn run(self) -> Result<()> {
-        let s = eval::score(&self.dataset, &self.results, &self.label, self.ransac_seed)?;
+        let s = eval::score(
+            &self.dataset,
+            &self.results,
+            &label(self.label, self.estimator),
+            self.ransac_seed,
+            self.estimator,
+        )?;
         print!("{}", s.markdown());
         Ok(())
     }

@@ -1,0 +1,497 @@
+//! LO-RANSAC for the relative pose (Chum, Matas and Kittler, DAGM 2003; Lebeda, Matas and Chum,
+//! BMVC 2012), as PoseLib and COLMAP estimate it:
+//!
+//! - minimal samples of 5 correspondences, Nistér's solver (kornia-3d's `essential_5pt`) on
+//!   normalized coordinates;
+//! - MSAC scoring, `sum min(e^2, t^2)`, of the Sampson error `e` measured in pixels (through the
+//!   fundamental matrix `K1^-T E K0^-1`), so the threshold means the same as in plain RANSAC;
+//! - local optimization whenever a sample beats the best sample so far: the pose of the essential
+//!   matrix (the decomposition with most inliers in front of both cameras), then Levenberg-
+//!   Marquardt on the inliers' Sampson errors over R (3 parameters, a rotation vector) and t on
+//!   the unit sphere (2 parameters in its tangent plane), inliers re-selected between rounds;
+//! - adaptive stopping: `log(1 - confidence) / log(1 - w^5)` samples for the best inlier ratio
+//!   `w`, within `[min_iterations, max_iterations]`; every random choice from the seed.
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use super::msac::{draw, samples_needed};
+
+use super::{Estimate, Mat3, Pose, in_front, invert, mat_mul, mat_vec, normalize_points, skew};
+use super::{from_k, pts, transpose, unit};
+
+/// Settings of [`lo_ransac_pose`].
+#[derive(Debug, Clone)]
+pub struct LoRansacOptions {
+    /// Inlier threshold on the Sampson error, in pixels.
+    pub threshold: f64,
+    pub min_iterations: usize,
+    pub max_iterations: usize,
+    /// Probability of having drawn one all-inlier sample, for the adaptive stop.
+    pub confidence: f64,
+    /// The adaptive stop's sample count is multiplied by this (PoseLib's and COLMAP's
+    /// `dyn_num_trials_mult`, 3 in both).
+    pub trials_multiplier: f64,
+    /// Re-selection rounds of each local optimization.
+    pub lo_rounds: usize,
+    pub seed: u64,
+    /// A wall-time limit on the sampling (the best model so far is returned when it passes);
+    /// none by default, since a time limit makes the result depend on the machine.
+    pub max_time: Option<std::time::Duration>,
+    /// Homographies: refine the least-squares fits by Levenberg-Marquardt on the truncated
+    /// transfer error. Off by default: with noise in both images the one-sided transfer error
+    /// is not the likelihood, and LM measured no better than the least squares on synthetic
+    /// scenes (the msac tests) and worse on the dev homography set (AUC@5 px 34.2 against 41.3
+    /// with LightGlue-DISK's matches, 20 seeds).
+    pub homography_lm: bool,
+}
+
+impl Default for LoRansacOptions {
+    fn default() -> Self {
+        Self {
+            threshold: 1.0,
+            min_iterations: 1000,
+            // PoseLib's cap. A hopeless pair (50 matches, no inliers) takes 2.9 s here, mostly
+            // in the 5-point solver; 10,000 (COLMAP's two-view cap) cost 1.8 points of pose
+            // AUC@10 on the dev set with the shipped model's matches (20 seeds).
+            max_iterations: 100_000,
+            confidence: 0.9999,
+            trials_multiplier: 3.0,
+            lo_rounds: 3,
+            seed: 0,
+            max_time: None,
+            homography_lm: false,
+        }
+    }
+}
+
+/// The correspondences in both frames: pixels (homogeneous) for the errors, normalized camera
+/// coordinates for the solver and cheirality.
+struct Problem<'a> {
+    p0: &'a [[f64; 2]],
+    p1: &'a [[f64; 2]],
+    n0: Vec<[f64; 2]>,
+    n1: Vec<[f64; 2]>,
+    k0_inv: Mat3,
+    k1_inv_t: Mat3,
+    t2: f64,
+}
+
+impl Problem<'_> {
+    /// The fundamental matrix of an essential matrix.
+    fn fundamental(&self, e: &Mat3) -> Mat3 {
+        mat_mul(&mat_mul(&self.k1_inv_t, e), &self.k0_inv)
+    }
+
+    /// The signed Sampson error (pixels) of correspondence `i` under `f`.
+    fn sampson(&self, f: &Mat3, i: usize) -> f64 {
+        let x0 = [self.p0[i][0], self.p0[i][1], 1.0];
+        let x1 = [self.p1[i][0], self.p1[i][1], 1.0];
+        let fx0 = mat_vec(f, x0);
+        let ftx1 = mat_vec(&transpose(f), x1);
+        let num = x1[0] * fx0[0] + x1[1] * fx0[1] + fx0[2];
+        let den = fx0[0] * fx0[0] + fx0[1] * fx0[1] + ftx1[0] * ftx1[0] + ftx1[1] * ftx1[1];
+        if den > 0.0 && den.is_finite() {
+            num / den.sqrt()
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// MSAC score (lower is better) and the inlier count of an essential matrix.
+    fn score(&self, e: &Mat3) -> (f64, usize) {
+        self.score_below(e, f64::INFINITY).expect("no bound")
+    }
+
+    /// [`Self::score`], or None as soon as the cost reaches `bound` (a sample that cannot be
+    /// the best stops being scored early: the same decisions, far fewer errors computed).
+    fn score_below(&self, e: &Mat3, bound: f64) -> Option<(f64, usize)> {
+        let f = self.fundamental(e);
+        let mut cost = 0.0;
+        let mut inliers = 0;
+        for i in 0..self.p0.len() {
+            let r = self.sampson(&f, i);
+            let r2 = r * r;
+            if r2 < self.t2 {
+                cost += r2;
+                inliers += 1;
+            } else {
+                cost += self.t2;
+            }
+            if cost >= bound {
+                return None;
+            }
+        }
+        Some((cost, inliers))
+    }
+
+    fn inliers(&self, e: &Mat3) -> Vec<bool> {
+        let f = self.fundamental(e);
+        (0..self.p0.len())
+            .map(|i| self.sampson(&f, i).powi(2) < self.t2)
+            .collect()
+    }
+
+    /// The decomposition of `e` with most of `inliers` in front of both cameras.
+    fn pose_of(&self, e: &Mat3, inliers: &[bool]) -> Option<Pose> {
+        let candidates = kornia_3d::pose::decompose_essential(&super::to_k(e))?;
+        let mut best: Option<(usize, Pose)> = None;
+        for (rk, tk) in candidates.iter() {
+            let pose = Pose {
+                r: from_k(rk),
+                t: unit([tk.x, tk.y, tk.z]),
+            };
+            let count = (0..self.p0.len())
+                .filter(|&i| inliers[i] && in_front(&pose, self.n0[i], self.n1[i]))
+                .count();
+            if best.as_ref().is_none_or(|(c, _)| count > *c) {
+                best = Some((count, pose));
+            }
+        }
+        best.map(|(_, p)| p)
+    }
+
+    /// Levenberg-Marquardt on the truncated Sampson cost `sum min(e^2, t^2)` (MSAC's) over R and
+    /// t (unit): the points under the threshold are re-selected at every step, so inliers that
+    /// the model moves toward join the fit.
+    fn refine(&self, pose: Pose) -> Pose {
+        let n = self.p0.len();
+        let residuals = |p: &Pose| -> Vec<f64> {
+            let f = self.fundamental(&essential(p));
+            (0..n).map(|i| self.sampson(&f, i)).collect()
+        };
+        let cost = |r: &[f64]| {
+            r.iter()
+                .map(|v| {
+                    if v.is_finite() {
+                        (v * v).min(self.t2)
+                    } else {
+                        self.t2
+                    }
+                })
+                .sum::<f64>()
+        };
+        let mut p = pose;
+        let mut r = residuals(&p);
+        let mut c = cost(&r);
+        let mut lambda = 1e-3;
+        for _ in 0..30 {
+            let active: Vec<usize> = (0..n).filter(|&i| r[i] * r[i] < self.t2).collect();
+            if active.len() < 6 {
+                break;
+            }
+            // Numerical Jacobian (central differences) of the active residuals in the 5 local
+            // parameters.
+            let h = 1e-7;
+            let mut jac = vec![[0.0f64; 5]; active.len()];
+            for k in 0..5 {
+                let mut d = [0.0; 5];
+                d[k] = h;
+                let fp = self.fundamental(&essential(&perturb(&p, &d)));
+                d[k] = -h;
+                let fm = self.fundamental(&essential(&perturb(&p, &d)));
+                for (row, &i) in jac.iter_mut().zip(&active) {
+                    row[k] = (self.sampson(&fp, i) - self.sampson(&fm, i)) / (2.0 * h);
+                }
+            }
+            let mut jtj = [[0.0f64; 5]; 5];
+            let mut jtr = [0.0f64; 5];
+            for (row, &i) in jac.iter().zip(&active) {
+                if row.iter().any(|v| !v.is_finite()) {
+                    continue;
+                }
+                for a in 0..5 {
+                    jtr[a] += row[a] * r[i];
+                    for b in 0..5 {
+                        jtj[a][b] += row[a] * row[b];
+                    }
+                }
+            }
+            let mut improved = false;
+            for _ in 0..10 {
+                let mut m = jtj;
+                for (a, row) in m.iter_mut().enumerate() {
+                    row[a] += lambda * jtj[a][a].max(1e-12);
+                }
+                let Some(step) = super::msac::solve(m, jtr.map(|v| -v)) else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                let q = perturb(&p, &step);
+                let rq = residuals(&q);
+                let cq = cost(&rq);
+                if cq.is_finite() && cq < c {
+                    improved = c - cq > 1e-10 * c.max(1e-30);
+                    (p, r, c) = (q, rq, cq);
+                    lambda = (lambda / 10.0).max(1e-12);
+                    break;
+                }
+                lambda *= 10.0;
+            }
+            if !improved {
+                break;
+            }
+        }
+        p
+    }
+}
+
+/// `E = [t]x R`.
+fn essential(p: &Pose) -> Mat3 {
+    mat_mul(&skew(&p.t), &p.r)
+}
+
+/// The pose moved by local parameters: a rotation vector `d[0..3]` applied on the left of R,
+/// and `d[3..5]` along an orthonormal basis of t's tangent plane (t stays a unit vector).
+fn perturb(p: &Pose, d: &[f64; 5]) -> Pose {
+    let r = mat_mul(&rodrigues([d[0], d[1], d[2]]), &p.r);
+    let (b1, b2) = tangent_basis(&p.t);
+    let t = unit([
+        p.t[0] + d[3] * b1[0] + d[4] * b2[0],
+        p.t[1] + d[3] * b1[1] + d[4] * b2[1],
+        p.t[2] + d[3] * b1[2] + d[4] * b2[2],
+    ]);
+    Pose { r, t }
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+fn tangent_basis(t: &[f64; 3]) -> ([f64; 3], [f64; 3]) {
+    // The axis least aligned with t gives a well-conditioned first tangent.
+    let a = if t[0].abs() < 0.6 {
+        [1.0, 0.0, 0.0]
+    } else if t[1].abs() < 0.6 {
+        [0.0, 1.0, 0.0]
+    } else {
+        [0.0, 0.0, 1.0]
+    };
+    let b1 = unit(cross(*t, a));
+    let b2 = unit(cross(*t, b1));
+    (b1, b2)
+}
+
+/// The rotation of rotation vector `w` (Rodrigues' formula).
+pub(crate) fn rodrigues(w: [f64; 3]) -> Mat3 {
+    let th = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt();
+    let k = skew(&w);
+    let k2 = mat_mul(&k, &k);
+    let (a, b) = if th < 1e-12 {
+        (1.0, 0.5)
+    } else {
+        (th.sin() / th, (1.0 - th.cos()) / (th * th))
+    };
+    let mut r = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            r[i][j] = if i == j { 1.0 } else { 0.0 } + a * k[i][j] + b * k2[i][j];
+        }
+    }
+    r
+}
+
+/// The relative pose of pixel correspondences `p0 -> p1` with intrinsics `k0`, `k1` by
+/// LO-RANSAC (see the module). None with fewer than 5 correspondences, non-invertible
+/// intrinsics, or no model with 5 inliers.
+pub fn lo_ransac_pose(
+    p0: &[[f64; 2]],
+    p1: &[[f64; 2]],
+    k0: &Mat3,
+    k1: &Mat3,
+    o: &LoRansacOptions,
+) -> Option<Estimate<Pose>> {
+    let n = p0.len();
+    if n < 5 || p1.len() != n || o.threshold.is_nan() || o.threshold <= 0.0 {
+        return None;
+    }
+    let k0_inv = invert(k0)?;
+    let k1_inv = invert(k1)?;
+    let problem = Problem {
+        p0,
+        p1,
+        n0: normalize_points(p0, k0),
+        n1: normalize_points(p1, k1),
+        k0_inv,
+        k1_inv_t: transpose(&k1_inv),
+        t2: o.threshold * o.threshold,
+    };
+    let v0 = pts(&problem.n0);
+    let v1 = pts(&problem.n1);
+    let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
+    let mut best: Option<(f64, usize, Pose)> = None;
+    let mut best_raw = f64::INFINITY;
+    let mut needed = o.max_iterations;
+    let mut it = 0;
+    let start = std::time::Instant::now();
+    let mut s = Vec::with_capacity(5);
+    while it < needed.clamp(o.min_iterations, o.max_iterations) {
+        if o.max_time.is_some_and(|limit| start.elapsed() > limit) {
+            break;
+        }
+        it += 1;
+        draw(&mut rng, n, 5, &mut s);
+        let a: [kornia_algebra::Vec2F64; 5] = [0, 1, 2, 3, 4].map(|k| v0[s[k]]);
+        let b: [kornia_algebra::Vec2F64; 5] = [0, 1, 2, 3, 4].map(|k| v1[s[k]]);
+        for ek in kornia_3d::pose::essential_5pt(&a, &b) {
+            let e = from_k(&ek);
+            // Local optimization runs on every new best *sample* (compared with the samples'
+            // own scores, not with optimized ones, which a raw sample near the truth could not
+            // beat once a wrong basin was optimized).
+            let Some((cost, count)) = problem.score_below(&e, best_raw) else {
+                continue;
+            };
+            if count < 5 {
+                continue;
+            }
+            best_raw = cost;
+            let mut inliers = problem.inliers(&e);
+            let Some(mut pose) = problem.pose_of(&e, &inliers) else {
+                continue;
+            };
+            let (mut cost, mut count) = (cost, count);
+            for _ in 0..o.lo_rounds {
+                let refined = problem.refine(pose);
+                let (c, m) = problem.score(&essential(&refined));
+                if c >= cost {
+                    break;
+                }
+                (pose, cost, count) = (refined, c, m);
+                inliers = problem.inliers(&essential(&pose));
+                // The decomposition may flip with the new inliers.
+                if let Some(p) = problem.pose_of(&essential(&pose), &inliers) {
+                    pose = p;
+                }
+            }
+            if best.as_ref().is_some_and(|(c, _, _)| cost >= *c) {
+                continue;
+            }
+            best = Some((cost, count, pose));
+            needed = samples_needed(count as f64 / n as f64, 5, o);
+        }
+    }
+    let (_, _, pose) = best?;
+    // A last refinement from the best model.
+    let refined = problem.refine(pose);
+    let pose = if problem.score(&essential(&refined)).0 <= problem.score(&essential(&pose)).0 {
+        refined
+    } else {
+        pose
+    };
+    let inliers = problem.inliers(&essential(&pose));
+    Some(Estimate {
+        model: pose,
+        inliers,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::pose_error_deg;
+    use rand::Rng;
+
+    /// A random scene: points in front of both cameras, projected with `k`, 0.5 px noise, and
+    /// a share of outliers replaced by random pixels.
+    fn scene(seed: u64, n: usize, outliers: f64) -> (Vec<[f64; 2]>, Vec<[f64; 2]>, Mat3, Pose) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let k = [[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]];
+        let r = rodrigues([
+            rng.gen_range(-0.2..0.2),
+            rng.gen_range(-0.3..0.3),
+            rng.gen_range(-0.1..0.1),
+        ]);
+        let t = unit([
+            rng.gen_range(-1.0..1.0),
+            rng.gen_range(-0.3..0.3),
+            rng.gen_range(-0.2..0.2),
+        ]);
+        let project = |x: [f64; 3]| [600.0 * x[0] / x[2] + 320.0, 600.0 * x[1] / x[2] + 240.0];
+        let (mut p0, mut p1) = (Vec::new(), Vec::new());
+        while p0.len() < n {
+            let x = [
+                rng.gen_range(-2.0..2.0),
+                rng.gen_range(-1.5..1.5),
+                rng.gen_range(3.0..8.0),
+            ];
+            let y = mat_vec(&r, x);
+            let y = [y[0] + t[0], y[1] + t[1], y[2] + t[2]];
+            if y[2] < 0.5 {
+                continue;
+            }
+            // Roughly Gaussian (a sum of four uniforms), sigma 0.5 px.
+            let noise = |rng: &mut ChaCha8Rng| {
+                (0..4).map(|_| rng.gen_range(-0.866..0.866)).sum::<f64>() / 2.0
+            };
+            let a = project(x);
+            let b = project(y);
+            p0.push([a[0] + noise(&mut rng), a[1] + noise(&mut rng)]);
+            p1.push([b[0] + noise(&mut rng), b[1] + noise(&mut rng)]);
+        }
+        let bad = (outliers * n as f64) as usize;
+        for q in p1.iter_mut().take(bad) {
+            *q = [rng.gen_range(0.0..640.0), rng.gen_range(0.0..480.0)];
+        }
+        (p0, p1, k, Pose { r, t })
+    }
+
+    #[test]
+    fn recovers_the_pose_under_noise_and_outliers() {
+        for (seed, outliers) in [(1, 0.0), (2, 0.3), (3, 0.6), (4, 0.8)] {
+            let (p0, p1, k, truth) = scene(seed, 300, outliers);
+            let o = LoRansacOptions {
+                seed,
+                ..LoRansacOptions::default()
+            };
+            let est = lo_ransac_pose(&p0, &p1, &k, &k, &o).expect("a model");
+            let err = pose_error_deg(&est.model, &truth.r, &truth.t);
+            assert!(err < 0.5, "{outliers} outliers: {err} degrees");
+            // The outliers are not inliers (a few may fall near their epipolar line).
+            let bad = (outliers * 300.0) as usize;
+            let wrong = est.inliers[..bad].iter().filter(|&&b| b).count();
+            assert!(wrong * 10 <= bad.max(10), "{wrong} of {bad} outliers kept");
+            // The same seed gives the same model.
+            let again = lo_ransac_pose(&p0, &p1, &k, &k, &o).unwrap();
+            assert_eq!(again.model, est.model);
+        }
+    }
+
+    #[test]
+    fn local_optimization_beats_the_minimal_solution() {
+        let (p0, p1, k, truth) = scene(7, 200, 0.2);
+        let plain = crate::geometry::estimate_pose(&p0, &p1, &k, &k, 1.0, 7).unwrap();
+        let lo = lo_ransac_pose(&p0, &p1, &k, &k, &LoRansacOptions::default()).unwrap();
+        let (e_plain, e_lo) = (
+            pose_error_deg(&plain.model, &truth.r, &truth.t),
+            pose_error_deg(&lo.model, &truth.r, &truth.t),
+        );
+        assert!(e_lo <= e_plain + 1e-9, "LO {e_lo} vs plain {e_plain}");
+    }
+
+    #[test]
+    fn degenerate_inputs_give_no_model_not_a_panic() {
+        let k = [[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]];
+        let o = LoRansacOptions::default();
+        let four = vec![[1.0, 2.0]; 4];
+        assert!(lo_ransac_pose(&four, &four, &k, &k, &o).is_none());
+        let same = vec![[100.0, 100.0]; 50];
+        if let Some(e) = lo_ransac_pose(&same, &same, &k, &k, &o) {
+            assert!(e.model.t.iter().all(|v| v.is_finite()));
+        }
+        let line: Vec<[f64; 2]> = (0..50).map(|i| [i as f64 * 5.0, 100.0]).collect();
+        if let Some(e) = lo_ransac_pose(&line, &line, &k, &k, &o) {
+            assert!(e.model.r.iter().flatten().all(|v| v.is_finite()));
+        }
+        let singular = [[0.0; 3]; 3];
+        assert!(lo_ransac_pose(&line, &line, &singular, &k, &o).is_none());
+        let bad = LoRansacOptions {
+            threshold: f64::NAN,
+            ..o
+        };
+        assert!(lo_ransac_pose(&line, &line, &k, &k, &bad).is_none());
+    }
+}

@@ -1,0 +1,581 @@
+//! LO-RANSAC for the models fitted in pixels, the homography and the fundamental matrix, on
+//! one loop ([`lo_msac`]) that the relative pose's ([`super::lo_ransac_pose`]) follows too:
+//!
+//! - minimal samples (4 correspondences for `H`, kornia-3d's `homography_4pt2d`; 8 for `F`,
+//!   its normalized 8-point solver), drawn from the seed;
+//! - MSAC scoring, `sum min(e^2, t^2)`: the transfer error `|H x0 - x1|` of a homography, the
+//!   Sampson error of a fundamental matrix, both in pixels;
+//! - local optimization whenever a sample beats the best sample so far: least squares on the
+//!   inliers under a threshold that shrinks from `3 t` to `t` (Lebeda, Matas and Chum, BMVC
+//!   2012), then, for `H` if asked ([`LoRansacOptions::homography_lm`]), Levenberg-Marquardt
+//!   of its 8 free entries on the truncated cost;
+//! - adaptive stopping from the best inlier ratio, within `[min_iterations, max_iterations]`,
+//!   and an optional wall-time limit.
+
+use std::time::Instant;
+
+use kornia_algebra::Vec2F64;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::{Estimate, LoRansacOptions, Mat3, apply_h, from_k, homography_dlt, pts};
+
+/// A model family for [`lo_msac`].
+pub(super) trait LoModel {
+    type Model: Clone;
+    /// Correspondences in a minimal sample.
+    const SAMPLE: usize;
+    fn len(&self) -> usize;
+    /// The models of a minimal sample (indices into the correspondences).
+    fn minimal(&self, sample: &[usize]) -> Vec<Self::Model>;
+    /// The squared error of correspondence `i` (infinite where undefined).
+    fn error2(&self, m: &Self::Model, i: usize) -> f64;
+    /// A non-minimal fit of the correspondences `inliers` (at least `SAMPLE` of them).
+    fn fit(&self, inliers: &[usize]) -> Option<Self::Model>;
+    /// A refinement of `m` on the truncated cost with threshold `t2` (squared); `m` itself by
+    /// default.
+    fn refine(&self, m: &Self::Model, _t2: f64) -> Self::Model {
+        m.clone()
+    }
+}
+
+/// MSAC cost and inlier count of `m` at squared threshold `t2`.
+fn score<L: LoModel>(l: &L, m: &L::Model, t2: f64) -> (f64, usize) {
+    score_below(l, m, t2, f64::INFINITY).expect("no bound")
+}
+
+/// [`score`], or None as soon as the cost reaches `bound` (the same decisions for the samples
+/// that cannot be the best, far fewer errors computed).
+fn score_below<L: LoModel>(l: &L, m: &L::Model, t2: f64, bound: f64) -> Option<(f64, usize)> {
+    let mut cost = 0.0;
+    let mut inliers = 0;
+    for i in 0..l.len() {
+        let e = l.error2(m, i);
+        if e < t2 {
+            cost += e;
+            inliers += 1;
+        } else {
+            cost += t2;
+        }
+        if cost >= bound {
+            return None;
+        }
+    }
+    Some((cost, inliers))
+}
+
+fn inlier_indices<L: LoModel>(l: &L, m: &L::Model, t2: f64) -> Vec<usize> {
+    (0..l.len()).filter(|&i| l.error2(m, i) < t2).collect()
+}
+
+/// `k` distinct indices below `n` (`n >= k`).
+pub(super) fn draw(rng: &mut ChaCha8Rng, n: usize, k: usize, out: &mut Vec<usize>) {
+    out.clear();
+    while out.len() < k {
+        let c = rng.gen_range(0..n);
+        if !out.contains(&c) {
+            out.push(c);
+        }
+    }
+}
+
+/// Samples needed to have drawn one all-inlier sample of `k` with probability `o.confidence`
+/// when a share `w` of the correspondences are inliers, times `o.trials_multiplier`.
+pub(super) fn samples_needed(w: f64, k: usize, o: &LoRansacOptions) -> usize {
+    let miss = 1.0 - w.powi(k as i32);
+    let max = o.max_iterations;
+    if miss <= 0.0 {
+        0
+    } else if miss >= 1.0 {
+        max
+    } else {
+        let n = o.trials_multiplier * (1.0 - o.confidence).ln() / miss.ln();
+        if n.is_finite() {
+            (n.ceil() as usize).min(max)
+        } else {
+            max
+        }
+    }
+}
+
+/// The local optimization of a model: least squares on its inliers under thresholds shrinking
+/// from `3 t` to `t`, then [`LoModel::refine`]; the best by MSAC cost at `t` (`m` itself if none
+/// is better) with its cost and inlier count.
+fn local_optimization<L: LoModel>(
+    l: &L,
+    m: L::Model,
+    cost: f64,
+    count: usize,
+    t2: f64,
+) -> (L::Model, f64, usize) {
+    let (mut best, mut best_cost, mut best_count) = (m, cost, count);
+    for scale in [9.0, 4.0, 2.25, 1.0] {
+        let inl = inlier_indices(l, &best, t2 * scale);
+        if inl.len() <= L::SAMPLE {
+            continue;
+        }
+        let Some(fit) = l.fit(&inl) else {
+            continue;
+        };
+        let (c, k) = score(l, &fit, t2);
+        if c < best_cost {
+            (best, best_cost, best_count) = (fit, c, k);
+        }
+    }
+    let refined = l.refine(&best, t2);
+    let (c, k) = score(l, &refined, t2);
+    if c < best_cost {
+        (best, best_cost, best_count) = (refined, c, k);
+    }
+    (best, best_cost, best_count)
+}
+
+/// The LO-RANSAC loop (see the module). None with fewer correspondences than a sample or no
+/// model with a sample's worth of inliers.
+pub(super) fn lo_msac<L: LoModel>(l: &L, o: &LoRansacOptions) -> Option<Estimate<L::Model>> {
+    let n = l.len();
+    if n < L::SAMPLE || o.threshold.is_nan() || o.threshold <= 0.0 || o.threshold.is_infinite() {
+        return None;
+    }
+    let t2 = o.threshold * o.threshold;
+    let start = Instant::now();
+    let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
+    let mut sample = Vec::with_capacity(L::SAMPLE);
+    let mut best: Option<(L::Model, f64, usize)> = None;
+    let mut best_raw = f64::INFINITY;
+    let mut needed = o.max_iterations;
+    let mut it = 0;
+    while it < needed.clamp(o.min_iterations, o.max_iterations) {
+        if o.max_time.is_some_and(|limit| start.elapsed() > limit) {
+            break;
+        }
+        it += 1;
+        draw(&mut rng, n, L::SAMPLE, &mut sample);
+        for m in l.minimal(&sample) {
+            // Local optimization on every new best sample, compared with the samples' own
+            // scores (an optimized wrong basin must not hide a better raw sample).
+            let Some((cost, count)) = score_below(l, &m, t2, best_raw) else {
+                continue;
+            };
+            if count < L::SAMPLE {
+                continue;
+            }
+            best_raw = cost;
+            let (m, cost, count) = local_optimization(l, m, cost, count, t2);
+            if best.as_ref().is_some_and(|(_, c, _)| cost >= *c) {
+                continue;
+            }
+            needed = samples_needed(count as f64 / n as f64, L::SAMPLE, o);
+            best = Some((m, cost, count));
+        }
+    }
+    let (m, cost, count) = best?;
+    // A last optimization from the best model.
+    let (m, _, _) = local_optimization(l, m, cost, count, t2);
+    let inliers = (0..n).map(|i| l.error2(&m, i) < t2).collect();
+    Some(Estimate { model: m, inliers })
+}
+
+/// Homographies `x1 = H x0` scored by the transfer error in image 1.
+struct Homography<'a> {
+    p0: &'a [[f64; 2]],
+    p1: &'a [[f64; 2]],
+    /// Levenberg-Marquardt after the least squares ([`LoRansacOptions::homography_lm`]).
+    lm: bool,
+}
+
+impl LoModel for Homography<'_> {
+    type Model = Mat3;
+    const SAMPLE: usize = 4;
+
+    fn len(&self) -> usize {
+        self.p0.len()
+    }
+
+    fn minimal(&self, s: &[usize]) -> Vec<Mat3> {
+        let a = [s[0], s[1], s[2], s[3]].map(|i| self.p0[i]);
+        let b = [s[0], s[1], s[2], s[3]].map(|i| self.p1[i]);
+        if !oriented_consistently(&a, &b) {
+            return Vec::new();
+        }
+        let mut h = [[0.0; 3]; 3];
+        if kornia_3d::pose::homography_4pt2d(&a, &b, &mut h).is_err()
+            || !h.iter().flatten().all(|v| v.is_finite())
+        {
+            return Vec::new();
+        }
+        vec![h]
+    }
+
+    fn error2(&self, h: &Mat3, i: usize) -> f64 {
+        let q = apply_h(h, self.p0[i]);
+        let e = (q[0] - self.p1[i][0]).powi(2) + (q[1] - self.p1[i][1]).powi(2);
+        if e.is_finite() { e } else { f64::INFINITY }
+    }
+
+    fn fit(&self, inl: &[usize]) -> Option<Mat3> {
+        let (a, b): (Vec<[f64; 2]>, Vec<[f64; 2]>) =
+            inl.iter().map(|&i| (self.p0[i], self.p1[i])).unzip();
+        homography_dlt(&a, &b)
+    }
+
+    /// Levenberg-Marquardt on the 8 entries of `H` (h33 fixed at 1) over the correspondences
+    /// under the threshold, re-selected at every step; analytic Jacobian of the transfer error.
+    fn refine(&self, h: &Mat3, t2: f64) -> Mat3 {
+        let mut h = *h;
+        if !self.lm || h[2][2].abs() < 1e-12 {
+            return h;
+        }
+        h = h.map(|r| r.map(|v| v / h[2][2]));
+        let n = self.len();
+        let cost = |h: &Mat3| (0..n).map(|i| self.error2(h, i).min(t2)).sum::<f64>();
+        let mut c = cost(&h);
+        let mut lambda = 1e-3;
+        for _ in 0..20 {
+            let mut jtj = [[0.0f64; 8]; 8];
+            let mut jtr = [0.0f64; 8];
+            let mut active = 0;
+            for i in 0..n {
+                if self.error2(&h, i) >= t2 {
+                    continue;
+                }
+                active += 1;
+                let [x, y] = self.p0[i];
+                let w = h[2][0] * x + h[2][1] * y + 1.0;
+                let u = (h[0][0] * x + h[0][1] * y + h[0][2]) / w;
+                let v = (h[1][0] * x + h[1][1] * y + h[1][2]) / w;
+                let ru = u - self.p1[i][0];
+                let rv = v - self.p1[i][1];
+                let ju = [x / w, y / w, 1.0 / w, 0.0, 0.0, 0.0, -u * x / w, -u * y / w];
+                let jv = [0.0, 0.0, 0.0, x / w, y / w, 1.0 / w, -v * x / w, -v * y / w];
+                for a in 0..8 {
+                    jtr[a] += ju[a] * ru + jv[a] * rv;
+                    for b in 0..8 {
+                        jtj[a][b] += ju[a] * ju[b] + jv[a] * jv[b];
+                    }
+                }
+            }
+            if active < 5 {
+                break;
+            }
+            let mut improved = false;
+            for _ in 0..10 {
+                let mut m = jtj;
+                for (a, row) in m.iter_mut().enumerate() {
+                    row[a] += lambda * jtj[a][a].max(1e-12);
+                }
+                let Some(step) = solve(m, jtr.map(|v| -v)) else {
+                    lambda *= 10.0;
+                    continue;
+                };
+                let mut q = h;
+                for k in 0..8 {
+                    q[k / 3][k % 3] += step[k];
+                }
+                let cq = cost(&q);
+                if cq.is_finite() && cq < c {
+                    improved = c - cq > 1e-10 * c.max(1e-30);
+                    (h, c) = (q, cq);
+                    lambda = (lambda / 10.0).max(1e-12);
+                    break;
+                }
+                lambda *= 10.0;
+            }
+            if !improved {
+                break;
+            }
+        }
+        h
+    }
+}
+
+/// Whether a homography through four correspondences can keep their orientation: the signs of
+/// the triangle areas of each triple agree in both images (else the sample folds the plane).
+fn oriented_consistently(a: &[[f64; 2]; 4], b: &[[f64; 2]; 4]) -> bool {
+    let area = |p: &[[f64; 2]; 4], i: usize, j: usize, k: usize| {
+        (p[j][0] - p[i][0]) * (p[k][1] - p[i][1]) - (p[j][1] - p[i][1]) * (p[k][0] - p[i][0])
+    };
+    let triples = [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)];
+    let signs: Vec<f64> = triples
+        .iter()
+        .map(|&(i, j, k)| area(a, i, j, k) * area(b, i, j, k))
+        .collect();
+    signs.iter().all(|&s| s > 0.0) || signs.iter().all(|&s| s < 0.0)
+}
+
+/// Fundamental matrices scored by the Sampson error in pixels.
+struct Fundamental {
+    p0: Vec<Vec2F64>,
+    p1: Vec<Vec2F64>,
+}
+
+impl LoModel for Fundamental {
+    type Model = Mat3;
+    const SAMPLE: usize = 8;
+
+    fn len(&self) -> usize {
+        self.p0.len()
+    }
+
+    fn minimal(&self, s: &[usize]) -> Vec<Mat3> {
+        self.fit(s).into_iter().collect()
+    }
+
+    fn error2(&self, f: &Mat3, i: usize) -> f64 {
+        let (a, b) = (self.p0[i], self.p1[i]);
+        let x0 = [a.x, a.y, 1.0];
+        let x1 = [b.x, b.y, 1.0];
+        let fx0 = super::mat_vec(f, x0);
+        let ftx1 = super::mat_vec(&super::transpose(f), x1);
+        let num = x1[0] * fx0[0] + x1[1] * fx0[1] + fx0[2];
+        let den = fx0[0] * fx0[0] + fx0[1] * fx0[1] + ftx1[0] * ftx1[0] + ftx1[1] * ftx1[1];
+        let e = num * num / den;
+        if den > 0.0 && e.is_finite() {
+            e
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    fn fit(&self, inl: &[usize]) -> Option<Mat3> {
+        let a: Vec<Vec2F64> = inl.iter().map(|&i| self.p0[i]).collect();
+        let b: Vec<Vec2F64> = inl.iter().map(|&i| self.p1[i]).collect();
+        let f = from_k(&kornia_3d::pose::fundamental_8point(&a, &b).ok()?);
+        f.iter().flatten().all(|v| v.is_finite()).then_some(f)
+    }
+}
+
+/// Homography `p1 = H p0` by LO-RANSAC (see the module; threshold on the transfer error in
+/// pixels), scaled so that h33 = 1. None with fewer than 4 correspondences or no model.
+pub fn lo_ransac_homography(
+    p0: &[[f64; 2]],
+    p1: &[[f64; 2]],
+    o: &LoRansacOptions,
+) -> Option<Estimate<Mat3>> {
+    if p0.len() != p1.len() {
+        return None;
+    }
+    let e = lo_msac(
+        &Homography {
+            p0,
+            p1,
+            lm: o.homography_lm,
+        },
+        o,
+    )?;
+    Some(Estimate {
+        model: super::normalize_h(e.model)?,
+        inliers: e.inliers,
+    })
+}
+
+/// Fundamental matrix `x1^T F x0 = 0` by LO-RANSAC (see the module; threshold on the Sampson
+/// error in pixels). None with fewer than 8 correspondences or no model.
+pub fn lo_ransac_fundamental(
+    p0: &[[f64; 2]],
+    p1: &[[f64; 2]],
+    o: &LoRansacOptions,
+) -> Option<Estimate<Mat3>> {
+    if p0.len() != p1.len() {
+        return None;
+    }
+    lo_msac(
+        &Fundamental {
+            p0: pts(p0),
+            p1: pts(p1),
+        },
+        o,
+    )
+}
+
+/// Solves the `N x N` system `m x = b` by Gaussian elimination with partial pivoting.
+pub(super) fn solve<const N: usize>(mut m: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; N]> {
+    for c in 0..N {
+        let p = (c..N).max_by(|&i, &j| m[i][c].abs().total_cmp(&m[j][c].abs()))?;
+        if m[p][c].abs() < 1e-300 || !m[p][c].is_finite() {
+            return None;
+        }
+        m.swap(c, p);
+        b.swap(c, p);
+        for r in c + 1..N {
+            let f = m[r][c] / m[c][c];
+            let pivot = m[c];
+            for (x, p) in m[r][c..].iter_mut().zip(&pivot[c..]) {
+                *x -= f * p;
+            }
+            b[r] -= f * b[c];
+        }
+    }
+    let mut x = [0.0; N];
+    for c in (0..N).rev() {
+        let s: f64 = (c + 1..N).map(|k| m[c][k] * x[k]).sum();
+        x[c] = (b[c] - s) / m[c][c];
+    }
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{corner_error, ransac_homography};
+
+    /// Correspondences of a random homography on a 640 x 480 image: 0.5 px noise, a share of
+    /// outliers replaced by random pixels.
+    fn planar(seed: u64, n: usize, outliers: f64) -> (Vec<[f64; 2]>, Vec<[f64; 2]>, Mat3) {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let h = [
+            [
+                1.0 + rng.gen_range(-0.2..0.2),
+                rng.gen_range(-0.2..0.2),
+                rng.gen_range(-40.0..40.0),
+            ],
+            [
+                rng.gen_range(-0.2..0.2),
+                1.0 + rng.gen_range(-0.2..0.2),
+                rng.gen_range(-40.0..40.0),
+            ],
+            [rng.gen_range(-3e-4..3e-4), rng.gen_range(-3e-4..3e-4), 1.0],
+        ];
+        let noise =
+            |rng: &mut ChaCha8Rng| (0..4).map(|_| rng.gen_range(-0.866..0.866)).sum::<f64>() / 2.0;
+        let (mut p0, mut p1) = (Vec::new(), Vec::new());
+        for _ in 0..n {
+            let x = [rng.gen_range(0.0..640.0), rng.gen_range(0.0..480.0)];
+            let y = apply_h(&h, x);
+            p0.push([x[0] + noise(&mut rng), x[1] + noise(&mut rng)]);
+            p1.push([y[0] + noise(&mut rng), y[1] + noise(&mut rng)]);
+        }
+        for q in p1.iter_mut().take((outliers * n as f64) as usize) {
+            *q = [rng.gen_range(0.0..640.0), rng.gen_range(0.0..480.0)];
+        }
+        (p0, p1, h)
+    }
+
+    #[test]
+    fn homography_within_a_pixel_under_outliers() {
+        for (seed, outliers) in [(1, 0.0), (2, 0.3), (3, 0.6), (4, 0.8)] {
+            let (p0, p1, truth) = planar(seed, 300, outliers);
+            let o = LoRansacOptions {
+                threshold: 3.0,
+                seed,
+                ..LoRansacOptions::default()
+            };
+            let est = lo_ransac_homography(&p0, &p1, &o).expect("a model");
+            let err = corner_error(&est.model, &truth, (640, 480));
+            assert!(err < 1.0, "{outliers} outliers: {err} px");
+            let bad = (outliers * 300.0) as usize;
+            let wrong = est.inliers[..bad].iter().filter(|&&b| b).count();
+            assert!(wrong * 20 <= bad.max(20), "{wrong} of {bad} outliers kept");
+            let again = lo_ransac_homography(&p0, &p1, &o).unwrap();
+            assert_eq!(again.model, est.model, "same seed, same model");
+        }
+    }
+
+    #[test]
+    fn refinement_lowers_the_minimal_solutions_error() {
+        // Over several scenes, the local optimization beats the best minimal sample's model and
+        // the plain RANSAC (least-squares refit) in corner error on average, with LM on the
+        // transfer error or without. (LM is not better than the least squares here: with noise
+        // in both images the one-sided transfer error is not the likelihood; 2.39 vs 2.37 px
+        // summed over these scenes.)
+        let (mut plain, mut lsq, mut lm, mut minimal) = (0.0, 0.0, 0.0, 0.0);
+        for seed in 10..20 {
+            let (p0, p1, truth) = planar(seed, 200, 0.3);
+            let o = LoRansacOptions {
+                threshold: 3.0,
+                seed,
+                ..LoRansacOptions::default()
+            };
+            let l = Homography {
+                p0: &p0,
+                p1: &p1,
+                lm: false,
+            };
+            // The best minimal model of the same number of samples, without LO.
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut s = Vec::new();
+            let mut best = (f64::INFINITY, [[0.0; 3]; 3]);
+            for _ in 0..1000 {
+                draw(&mut rng, p0.len(), 4, &mut s);
+                for m in l.minimal(&s) {
+                    let (c, _) = score(&l, &m, 9.0);
+                    if c < best.0 {
+                        best = (c, m);
+                    }
+                }
+            }
+            minimal += corner_error(&best.1, &truth, (640, 480));
+            let p = ransac_homography(&p0, &p1, 3.0, seed).unwrap();
+            plain += corner_error(&p.model, &truth, (640, 480));
+            let e = lo_ransac_homography(&p0, &p1, &o).unwrap();
+            lsq += corner_error(&e.model, &truth, (640, 480));
+            let with_lm = LoRansacOptions {
+                homography_lm: true,
+                ..o
+            };
+            let e = lo_ransac_homography(&p0, &p1, &with_lm).unwrap();
+            lm += corner_error(&e.model, &truth, (640, 480));
+        }
+        assert!(lsq < minimal, "LO {lsq} vs minimal {minimal}");
+        assert!(lsq <= plain * 1.05, "LO {lsq} vs plain RANSAC {plain}");
+        assert!(lm < minimal, "LM {lm} vs minimal {minimal}");
+        assert!(lm <= lsq * 1.1, "LM {lm} vs least squares {lsq}");
+    }
+
+    #[test]
+    fn fundamental_keeps_the_inliers() {
+        // Points of a 3-D scene seen by two cameras: the inliers' Sampson errors stay small.
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let k = [[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]];
+        let r = crate::geometry::lo_ransac::rodrigues([0.05, -0.2, 0.03]);
+        let t = [0.8, 0.1, 0.05];
+        let (mut p0, mut p1) = (Vec::new(), Vec::new());
+        for _ in 0..300 {
+            let x = [
+                rng.gen_range(-2.0..2.0),
+                rng.gen_range(-1.5..1.5),
+                rng.gen_range(3.0..8.0),
+            ];
+            let y = crate::geometry::mat_vec(&r, x);
+            let y = [y[0] + t[0], y[1] + t[1], y[2] + t[2]];
+            let mut pr = |v: [f64; 3]| {
+                [
+                    k[0][0] * v[0] / v[2] + k[0][2] + rng.gen_range(-0.3..0.3),
+                    k[1][1] * v[1] / v[2] + k[1][2] + rng.gen_range(-0.3..0.3),
+                ]
+            };
+            p0.push(pr(x));
+            p1.push(pr(y));
+        }
+        for q in p1.iter_mut().take(120) {
+            *q = [rng.gen_range(0.0..640.0), rng.gen_range(0.0..480.0)];
+        }
+        let est = lo_ransac_fundamental(&p0, &p1, &LoRansacOptions::default()).unwrap();
+        let kept = est.inliers[120..].iter().filter(|&&b| b).count();
+        let wrong = est.inliers[..120].iter().filter(|&&b| b).count();
+        assert!(kept >= 170, "{kept} of 180 inliers");
+        assert!(wrong <= 12, "{wrong} of 120 outliers");
+    }
+
+    #[test]
+    fn degenerate_inputs_give_no_model_not_a_panic() {
+        let o = LoRansacOptions::default();
+        let three = vec![[1.0, 2.0]; 3];
+        assert!(lo_ransac_homography(&three, &three, &o).is_none());
+        let same = vec![[100.0, 100.0]; 50];
+        assert!(lo_ransac_homography(&same, &same, &o).is_none());
+        let line: Vec<[f64; 2]> = (0..50).map(|i| [i as f64 * 5.0, 100.0]).collect();
+        if let Some(e) = lo_ransac_homography(&line, &line, &o) {
+            assert!(e.model.iter().flatten().all(|v| v.is_finite()));
+        }
+        if let Some(e) = lo_ransac_fundamental(&line, &line, &o) {
+            assert!(e.model.iter().flatten().all(|v| v.is_finite()));
+        }
+        assert!(lo_ransac_fundamental(&same[..7], &same[..7], &o).is_none());
+        let nan = LoRansacOptions {
+            threshold: f64::NAN,
+            ..o
+        };
+        assert!(lo_ransac_homography(&line, &line, &nan).is_none());
+    }
+}
