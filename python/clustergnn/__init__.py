@@ -1,0 +1,127 @@
+"""clustergnn: learned sparse feature matching in Rust, from Python.
+
+    import clustergnn
+    f0 = clustergnn.extract("a.jpg", features="sift", max_keypoints=2048)
+    f1 = clustergnn.extract("b.jpg")
+    m = clustergnn.Matcher("clustergnn-sift")
+    out = m(f0, f1)  # matches (S, 2), scores (S,), matches0 (N,) with -1
+    H, inliers = clustergnn.geometry.find_homography(
+        f0["keypoints"][out["matches"][:, 0]], f1["keypoints"][out["matches"][:, 1]])
+
+Features are dicts of numpy arrays as LightGlue's: ``keypoints`` (N, 2) float32 pixels (x right,
+y down, (0, 0) the centre of the top-left pixel), ``scores`` (N,), ``descriptors`` (N, D),
+``image_size`` (W, H). The GIL is released while the library works; its errors are Python
+exceptions (``ValueError`` for bad input, ``OSError`` for files).
+"""
+from pathlib import Path
+
+import numpy as np
+
+from . import _clustergnn, geometry  # noqa: F401
+from ._clustergnn import default_matcher, matcher_names
+
+__all__ = ["extract", "Matcher", "geometry", "matcher_names", "default_matcher", "FEATURES"]
+
+FEATURES = ("sift", "disk", "aliked", "aliked-n16rot", "aliked-n32", "aliked-t16")
+
+
+def _gray(image):
+    """An (H, W) float32 array of 0..255 values from a uint8 or float (H, W) / (H, W, 3) array
+    (float arrays in [0, 1] are scaled, as kornia's images)."""
+    a = np.asarray(image)
+    if a.dtype == np.bool_ or not (np.issubdtype(a.dtype, np.integer)
+                                   or np.issubdtype(a.dtype, np.floating)):
+        raise ValueError(f"image must be a uint8 or float array, got dtype {a.dtype}")
+    if a.ndim == 3 and a.shape[2] in (3, 4):
+        a = a[..., :3].astype(np.float64) @ np.array([0.299, 0.587, 0.114])
+    elif a.ndim != 2:
+        raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {a.shape}")
+    if np.issubdtype(a.dtype, np.floating):
+        if not np.isfinite(a).all():
+            raise ValueError("image holds NaN or infinite values")
+        if np.asarray(image).dtype.kind == "f" and a.size and a.max() <= 1.0:
+            a = a * 255.0
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def extract(image, features="sift", max_keypoints=2048, resize=None, root_sift=False,
+            ignore_exif=False):
+    """Keypoints, scores and descriptors of one image.
+
+    ``image``: a path (str or Path; decoded by the library, EXIF orientation applied unless
+    ``ignore_exif``) or an (H, W) / (H, W, 3) uint8 or float array. ``features``: one of
+    ``FEATURES`` (DISK and ALIKED need ``scripts/fetch-weights.sh``). ``resize``: the longer
+    side before detection (default: 3200 at most for SIFT, 1024 for DISK and ALIKED; 0 keeps
+    the size). Returns a dict of numpy arrays (see the module).
+    """
+    if isinstance(image, (str, Path)):
+        if not Path(image).is_file():
+            raise FileNotFoundError(f"image {image} does not exist or is not a file")
+        return _clustergnn.extract_file(str(image), features, int(max_keypoints), resize,
+                                        bool(root_sift), bool(ignore_exif))
+    return _clustergnn.extract_gray(_gray(image), features, int(max_keypoints), resize,
+                                    bool(root_sift))
+
+
+def _features(f, what):
+    if not isinstance(f, dict):
+        raise ValueError(f"{what}: features must be a dict (keypoints, scores, descriptors, "
+                         f"image_size), got {type(f).__name__}")
+    missing = [k for k in ("keypoints", "descriptors") if k not in f]
+    if missing:
+        raise ValueError(f"{what}: features lack {', '.join(missing)}")
+    out = []
+    for key in ("keypoints", "descriptors"):
+        a = np.asarray(f[key])
+        if a.dtype.kind not in "fiu":
+            raise ValueError(f"{what}: {key} must be numeric, got dtype {a.dtype}")
+        if a.ndim != 2:
+            raise ValueError(f"{what}: {key} must be 2-D, got shape {a.shape}")
+        a = np.ascontiguousarray(a, dtype=np.float32)
+        if not np.isfinite(a).all():
+            raise ValueError(f"{what}: {key} holds NaN or infinite values")
+        out.append(a)
+    kp, desc = out
+    n = len(kp)
+    scores = np.asarray(f.get("scores", np.ones(n)), dtype=np.float32).reshape(-1)
+    size = f.get("image_size")
+    if size is None:
+        size = (int(np.ceil(kp[:, 0].max() + 1)) if n else 1,
+                int(np.ceil(kp[:, 1].max() + 1)) if n else 1)
+    size = np.asarray(size).reshape(-1)
+    if size.shape != (2,) or (size <= 0).any():
+        raise ValueError(f"{what}: image_size must be (W, H), positive, got {size}")
+    return kp, scores, desc, (int(size[0]), int(size[1]))
+
+
+class Matcher:
+    """A matcher: ``Matcher("clustergnn-sift" | "clustergnn-disk" | "lightglue-disk" |
+    "lightglue-aliked" | "nn" | path, ratio=None, threshold=None, dense=False)``; calling it on
+    two feature dicts returns ``matches`` (S, 2) int64, ``scores`` (S,) float32 and
+    ``matches0`` (N,) int64 with -1 for unmatched keypoints of image 0."""
+
+    def __init__(self, name="clustergnn-sift", ratio=None, threshold=None, dense=False):
+        self._m = _clustergnn.RawMatcher(str(name), ratio, threshold, bool(dense))
+
+    @property
+    def name(self):
+        return self._m.name
+
+    @property
+    def descriptor_dim(self):
+        return self._m.descriptor_dim
+
+    def __call__(self, feats0, feats1):
+        a = _features(feats0, "image 0")
+        b = _features(feats1, "image 1")
+        m0, s0 = self._m.match_arrays(*a, *b)
+        i = np.nonzero(m0 >= 0)[0]
+        return {
+            "matches": np.stack([i, m0[i]], axis=1).astype(np.int64).reshape(-1, 2),
+            "scores": s0[i],
+            "matches0": m0,
+            "matching_scores0": s0,
+        }
+
+    def __repr__(self):
+        return f"Matcher({self.name!r})"

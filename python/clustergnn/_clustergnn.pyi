@@ -1,0 +1,37 @@
+"""Type stubs of the extension module (python/src/lib.rs)."""
+from typing import Optional
+
+import numpy as np
+import numpy.typing as npt
+
+def extract_gray(image: npt.NDArray[np.float32], features: str = "sift", max_keypoints: int = 2048,
+                 resize: Optional[int] = None, root_sift: bool = False) -> dict[str, np.ndarray]: ...
+def extract_file(path: str, features: str = "sift", max_keypoints: int = 2048,
+                 resize: Optional[int] = None, root_sift: bool = False,
+                 ignore_exif: bool = False) -> dict[str, np.ndarray]: ...
+def find_homography(p0: npt.NDArray[np.float64], p1: npt.NDArray[np.float64],
+                    threshold: float = 3.0, seed: int = 0, estimator: str = "lo-ransac"
+                    ) -> Optional[tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]]: ...
+def find_fundamental(p0: npt.NDArray[np.float64], p1: npt.NDArray[np.float64],
+                     threshold: float = 1.0, seed: int = 0, estimator: str = "lo-ransac"
+                     ) -> Optional[tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]]: ...
+def find_pose(p0: npt.NDArray[np.float64], p1: npt.NDArray[np.float64],
+              k0: npt.NDArray[np.float64], k1: npt.NDArray[np.float64], threshold: float = 1.0,
+              seed: int = 0, estimator: str = "lo-ransac"
+              ) -> Optional[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64],
+                                  npt.NDArray[np.bool_]]]: ...
+def matcher_names() -> list[tuple[str, Optional[str]]]: ...
+def default_matcher(features: str) -> str: ...
+
+class RawMatcher:
+    def __init__(self, name: str, ratio: Optional[float] = None,
+                 threshold: Optional[float] = None, dense: bool = False) -> None: ...
+    @property
+    def name(self) -> str: ...
+    @property
+    def descriptor_dim(self) -> Optional[int]: ...
+    def match_arrays(self, kp0: npt.NDArray[np.float32], sc0: npt.NDArray[np.float32],
+                     desc0: npt.NDArray[np.float32], size0: tuple[int, int],
+                     kp1: npt.NDArray[np.float32], sc1: npt.NDArray[np.float32],
+                     desc1: npt.NDArray[np.float32], size1: tuple[int, int]
+                     ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]: ...

@@ -1,0 +1,484 @@
+//! Python bindings of `clustergnn` (the `clustergnn._clustergnn` extension module): feature
+//! extraction, matching and two-view geometry on numpy arrays. The Python package
+//! (`python/clustergnn/__init__.py`) wraps these in the API users know from LightGlue and
+//! kornia; everything here is thin conversion plus validation, the work is the Rust library's.
+//!
+//! Every entry point releases the GIL while the library works, and every library error becomes
+//! a Python exception: `ValueError` for bad input, `OSError` for files, `RuntimeError` else.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
+use clustergnn::geometry::{self, Estimator};
+use clustergnn::{
+    Disk, DiskOptions, Error, Extractor, FeatureKind, Features, GrayImage, Matcher, MatcherOptions,
+    SiftOptions, matchers,
+};
+use numpy::{
+    IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
+    PyUntypedArrayMethods,
+};
+use pyo3::exceptions::{PyOSError, PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+fn to_py(e: Error) -> PyErr {
+    match e {
+        Error::InvalidInput(m) => PyValueError::new_err(m),
+        e @ (Error::Config(_) | Error::Weights { .. }) => PyValueError::new_err(e.to_string()),
+        e @ Error::Io { .. } => PyOSError::new_err(e.to_string()),
+        other => PyRuntimeError::new_err(other.to_string()),
+    }
+}
+
+fn bad(m: impl Into<String>) -> PyErr {
+    PyValueError::new_err(m.into())
+}
+
+/// The extractor of a features name (`sift`, `disk`, `aliked`, `aliked-n16rot`, `aliked-n32`,
+/// `aliked-t16`), as the CLI's `--features`.
+fn extractor(
+    features: &str,
+    max_keypoints: usize,
+    resize: Option<u32>,
+    root_sift: bool,
+) -> PyResult<Extractor> {
+    if max_keypoints == 0 {
+        return Err(bad("max_keypoints must be at least 1"));
+    }
+    let resize_or = |default: Option<u32>| match resize {
+        Some(0) => None,
+        Some(r) => Some(r),
+        None => default,
+    };
+    if root_sift && features != "sift" {
+        return Err(bad(format!(
+            "root_sift is an option of SIFT, not {features}"
+        )));
+    }
+    let aliked = |v: AlikedVariant| -> PyResult<Extractor> {
+        let net = Aliked::pretrained(v).map_err(to_py)?;
+        Ok(Extractor::Aliked(
+            Arc::new(net),
+            AlikedOptions {
+                max_keypoints,
+                resize: resize_or(AlikedOptions::default().resize),
+                ..AlikedOptions::default()
+            },
+        ))
+    };
+    match features {
+        "sift" => Ok(Extractor::Sift(SiftOptions {
+            max_keypoints,
+            resize: resize_or(SiftOptions::default().resize),
+            root_sift,
+            ..SiftOptions::default()
+        })),
+        "disk" => Ok(Extractor::Disk(
+            Arc::new(Disk::pretrained().map_err(to_py)?),
+            DiskOptions {
+                max_keypoints,
+                resize: resize_or(DiskOptions::default().resize),
+                ..DiskOptions::default()
+            },
+        )),
+        "aliked" | "aliked-n16" => aliked(AlikedVariant::N16),
+        "aliked-n16rot" => aliked(AlikedVariant::N16Rot),
+        "aliked-n32" => aliked(AlikedVariant::N32),
+        "aliked-t16" => aliked(AlikedVariant::T16),
+        other => Err(bad(format!(
+            "unknown features `{other}` (available: sift, disk, aliked, aliked-n16rot, \
+             aliked-n32, aliked-t16)"
+        ))),
+    }
+}
+
+/// Features as a dict of numpy arrays: keypoints (N, 2) f32, scores (N,) f32, descriptors
+/// (N, D) f32, image_size (2,) i64 as (W, H).
+fn features_to_dict<'py>(py: Python<'py>, f: Features) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    let n = f.len();
+    let kp: Vec<f32> = f.keypoints.iter().flatten().copied().collect();
+    d.set_item("keypoints", kp.into_pyarray(py).reshape([n, 2])?)?;
+    d.set_item("scores", f.scores.into_pyarray(py))?;
+    let dim = f.descriptor_dim;
+    d.set_item(
+        "descriptors",
+        f.descriptors.into_pyarray(py).reshape([n, dim])?,
+    )?;
+    d.set_item(
+        "image_size",
+        vec![f.image_size.0 as i64, f.image_size.1 as i64].into_pyarray(py),
+    )?;
+    Ok(d)
+}
+
+/// Extracts features from a grayscale image given as an (H, W) float32 array of 0..255
+/// values (the Python side converts paths, uint8 and colour images).
+#[pyfunction]
+#[pyo3(signature = (image, features="sift", max_keypoints=2048, resize=None, root_sift=false))]
+fn extract_gray<'py>(
+    py: Python<'py>,
+    image: PyReadonlyArray2<'py, f32>,
+    features: &str,
+    max_keypoints: usize,
+    resize: Option<u32>,
+    root_sift: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let ex = extractor(features, max_keypoints, resize, root_sift)?;
+    let shape = image.shape();
+    let (h, w) = (shape[0], shape[1]);
+    if h == 0 || w == 0 {
+        return Err(bad(format!("the image is empty ({h} x {w})")));
+    }
+    let data: Vec<f32> = image.as_array().iter().copied().collect();
+    if data.iter().any(|v| !v.is_finite()) {
+        return Err(bad("the image holds NaN or infinite values"));
+    }
+    let img = GrayImage {
+        width: u32::try_from(w).map_err(|_| bad("the image is too wide"))?,
+        height: u32::try_from(h).map_err(|_| bad("the image is too tall"))?,
+        data,
+    };
+    let f = py.allow_threads(|| ex.extract(&img)).map_err(to_py)?;
+    features_to_dict(py, f)
+}
+
+/// Extracts features from an image file (EXIF orientation applied unless `ignore_exif`).
+#[pyfunction]
+#[pyo3(signature = (path, features="sift", max_keypoints=2048, resize=None, root_sift=false, ignore_exif=false))]
+fn extract_file<'py>(
+    py: Python<'py>,
+    path: PathBuf,
+    features: &str,
+    max_keypoints: usize,
+    resize: Option<u32>,
+    root_sift: bool,
+    ignore_exif: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let mut ex = extractor(features, max_keypoints, resize, root_sift)?;
+    match &mut ex {
+        Extractor::Sift(o) => o.apply_exif = !ignore_exif,
+        Extractor::Disk(_, o) => o.apply_exif = !ignore_exif,
+        Extractor::Aliked(_, o) => o.apply_exif = !ignore_exif,
+    }
+    let f = py.allow_threads(|| ex.extract_file(&path)).map_err(to_py)?;
+    features_to_dict(py, f)
+}
+
+/// Features from numpy arrays, validated as the library validates its files.
+fn features_from(
+    keypoints: PyReadonlyArray2<'_, f32>,
+    scores: PyReadonlyArray1<'_, f32>,
+    descriptors: PyReadonlyArray2<'_, f32>,
+    image_size: (u32, u32),
+    what: &str,
+) -> PyResult<Features> {
+    let ks = keypoints.shape();
+    if ks[1] != 2 {
+        return Err(bad(format!(
+            "{what}: keypoints must be (N, 2), got ({}, {})",
+            ks[0], ks[1]
+        )));
+    }
+    let n = ks[0];
+    let ds = descriptors.shape();
+    if ds[0] != n {
+        return Err(bad(format!(
+            "{what}: {} descriptors for {n} keypoints (descriptors are (N, D))",
+            ds[0]
+        )));
+    }
+    if scores.len() != n {
+        return Err(bad(format!(
+            "{what}: {} scores for {n} keypoints",
+            scores.len()
+        )));
+    }
+    let kp = keypoints.as_array();
+    let f = Features {
+        keypoints: (0..n).map(|i| [kp[[i, 0]], kp[[i, 1]]]).collect(),
+        scores: scores.as_array().iter().copied().collect(),
+        descriptors: descriptors.as_array().iter().copied().collect(),
+        descriptor_dim: ds[1],
+        image_size,
+    };
+    f.validate(what).map_err(to_py)?;
+    Ok(f)
+}
+
+/// `matches0` (N,) with -1 for unmatched, `scores0` (N,).
+type MatchOut<'py> = (Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<f32>>);
+
+/// A matcher by name (`clustergnn-sift`, `clustergnn-disk`, `lightglue-disk`,
+/// `lightglue-aliked`, `nn`) or weights file.
+#[pyclass(module = "clustergnn._clustergnn", frozen)]
+struct RawMatcher {
+    inner: Box<dyn Matcher>,
+    name: String,
+}
+
+#[pymethods]
+impl RawMatcher {
+    #[new]
+    #[pyo3(signature = (name, ratio=None, threshold=None, dense=false))]
+    fn new(
+        py: Python<'_>,
+        name: &str,
+        ratio: Option<f32>,
+        threshold: Option<f32>,
+        dense: bool,
+    ) -> PyResult<Self> {
+        let o = MatcherOptions {
+            ratio,
+            threshold,
+            dense,
+            clusters: None,
+        };
+        let inner = py
+            .allow_threads(|| matchers::load(name, &o))
+            .map_err(to_py)?;
+        Ok(Self {
+            inner,
+            name: name.to_string(),
+        })
+    }
+
+    #[getter]
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The descriptor size the matcher expects (None: any).
+    #[getter]
+    fn descriptor_dim(&self) -> Option<usize> {
+        self.inner.descriptor_dim()
+    }
+
+    /// Matches two images' features; returns (matches0 (N,) i64 with -1, scores0 (N,) f32).
+    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (kp0, sc0, desc0, size0, kp1, sc1, desc1, size1))]
+    fn match_arrays<'py>(
+        &self,
+        py: Python<'py>,
+        kp0: PyReadonlyArray2<'py, f32>,
+        sc0: PyReadonlyArray1<'py, f32>,
+        desc0: PyReadonlyArray2<'py, f32>,
+        size0: (u32, u32),
+        kp1: PyReadonlyArray2<'py, f32>,
+        sc1: PyReadonlyArray1<'py, f32>,
+        desc1: PyReadonlyArray2<'py, f32>,
+        size1: (u32, u32),
+    ) -> PyResult<MatchOut<'py>> {
+        let f0 = features_from(kp0, sc0, desc0, size0, "image 0")?;
+        let f1 = features_from(kp1, sc1, desc1, size1, "image 1")?;
+        for (f, what) in [(&f0, "image 0"), (&f1, "image 1")] {
+            if let Some(d) = self.inner.descriptor_dim()
+                && f.descriptor_dim != d
+                && !f.is_empty()
+            {
+                return Err(bad(format!(
+                    "{what}: {}-d descriptors, but `{}` takes {d}-d ones",
+                    f.descriptor_dim, self.name
+                )));
+            }
+        }
+        let m = py
+            .allow_threads(|| self.inner.match_features(&f0, &f1))
+            .map_err(to_py)?;
+        let m0: Vec<i64> = m
+            .matches0
+            .iter()
+            .map(|j| j.map_or(-1, |j| j as i64))
+            .collect();
+        Ok((m0.into_pyarray(py), m.scores0.into_pyarray(py)))
+    }
+}
+
+fn points(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Vec<[f64; 2]>> {
+    let s = a.shape();
+    if s[1] != 2 {
+        return Err(bad(format!(
+            "{what} must be (N, 2), got ({}, {})",
+            s[0], s[1]
+        )));
+    }
+    let v = a.as_array();
+    let p: Vec<[f64; 2]> = (0..s[0]).map(|i| [v[[i, 0]], v[[i, 1]]]).collect();
+    if p.iter().flatten().any(|x| !x.is_finite()) {
+        return Err(bad(format!("{what} holds NaN or infinite values")));
+    }
+    Ok(p)
+}
+
+fn mat3(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<geometry::Mat3> {
+    let s = a.shape();
+    if s != [3, 3] {
+        return Err(bad(format!("{what} must be 3 x 3, got {s:?}")));
+    }
+    let v = a.as_array();
+    let m = [0, 1, 2].map(|i| [0, 1, 2].map(|j| v[[i, j]]));
+    if m.iter().flatten().any(|x| !x.is_finite()) {
+        return Err(bad(format!("{what} holds NaN or infinite values")));
+    }
+    Ok(m)
+}
+
+fn estimator(name: &str) -> PyResult<Estimator> {
+    match name {
+        "lo-ransac" => Ok(Estimator::LoRansac),
+        "ransac" => Ok(Estimator::Ransac),
+        other => Err(bad(format!(
+            "unknown estimator `{other}` (available: lo-ransac, ransac)"
+        ))),
+    }
+}
+
+fn check_pair(p0: &[[f64; 2]], p1: &[[f64; 2]], threshold: f64) -> PyResult<()> {
+    if p0.len() != p1.len() {
+        return Err(bad(format!(
+            "{} points in image 0 but {} in image 1",
+            p0.len(),
+            p1.len()
+        )));
+    }
+    if !(threshold.is_finite() && threshold > 0.0) {
+        return Err(bad(format!("threshold must be positive, got {threshold}")));
+    }
+    Ok(())
+}
+
+type Model<'py> = Option<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<bool>>)>;
+
+type Fit =
+    fn(Estimator, &[[f64; 2]], &[[f64; 2]], f64, u64) -> Option<geometry::Estimate<geometry::Mat3>>;
+
+/// A 3 x 3 model of pixel correspondences by `fit`: the arrays checked, the GIL released.
+fn fit_model<'py>(
+    py: Python<'py>,
+    p0: PyReadonlyArray2<'py, f64>,
+    p1: PyReadonlyArray2<'py, f64>,
+    threshold: f64,
+    seed: u64,
+    estimator: &str,
+    fit: Fit,
+) -> PyResult<Model<'py>> {
+    let (a, b) = (points(&p0, "p0")?, points(&p1, "p1")?);
+    check_pair(&a, &b, threshold)?;
+    let e = self::estimator(estimator)?;
+    let Some(r) = py.allow_threads(|| fit(e, &a, &b, threshold, seed)) else {
+        return Ok(None);
+    };
+    let flat: Vec<f64> = r.model.iter().flatten().copied().collect();
+    let h = flat.into_pyarray(py).reshape([3, 3])?;
+    Ok(Some((h, r.inliers.into_pyarray(py))))
+}
+
+/// Homography `p1 ~ H p0` from (N, 2) pixel arrays; (H, inlier mask) or None.
+#[pyfunction]
+#[pyo3(signature = (p0, p1, threshold=3.0, seed=0, estimator="lo-ransac"))]
+fn find_homography<'py>(
+    py: Python<'py>,
+    p0: PyReadonlyArray2<'py, f64>,
+    p1: PyReadonlyArray2<'py, f64>,
+    threshold: f64,
+    seed: u64,
+    estimator: &str,
+) -> PyResult<Model<'py>> {
+    let fit: Fit = geometry::estimate_homography_with;
+    fit_model(py, p0, p1, threshold, seed, estimator, fit)
+}
+
+/// Fundamental matrix `x1^T F x0 = 0` from (N, 2) pixel arrays; (F, inlier mask) or None.
+#[pyfunction]
+#[pyo3(signature = (p0, p1, threshold=1.0, seed=0, estimator="lo-ransac"))]
+fn find_fundamental<'py>(
+    py: Python<'py>,
+    p0: PyReadonlyArray2<'py, f64>,
+    p1: PyReadonlyArray2<'py, f64>,
+    threshold: f64,
+    seed: u64,
+    estimator: &str,
+) -> PyResult<Model<'py>> {
+    let fit: Fit = geometry::estimate_fundamental_with;
+    fit_model(py, p0, p1, threshold, seed, estimator, fit)
+}
+
+type PoseOut<'py> = Option<(
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<bool>>,
+)>;
+
+/// Relative pose `X1 = R X0 + t` (|t| = 1) from (N, 2) pixel arrays and intrinsics;
+/// (R, t, inlier mask) or None.
+#[pyfunction]
+#[pyo3(signature = (p0, p1, k0, k1, threshold=1.0, seed=0, estimator="lo-ransac"))]
+#[allow(clippy::too_many_arguments)]
+fn find_pose<'py>(
+    py: Python<'py>,
+    p0: PyReadonlyArray2<'py, f64>,
+    p1: PyReadonlyArray2<'py, f64>,
+    k0: PyReadonlyArray2<'py, f64>,
+    k1: PyReadonlyArray2<'py, f64>,
+    threshold: f64,
+    seed: u64,
+    estimator: &str,
+) -> PyResult<PoseOut<'py>> {
+    let (a, b) = (points(&p0, "p0")?, points(&p1, "p1")?);
+    check_pair(&a, &b, threshold)?;
+    let (ka, kb) = (mat3(&k0, "K0")?, mat3(&k1, "K1")?);
+    for (k, what) in [(&ka, "K0"), (&kb, "K1")] {
+        if !(k[0][0] > 0.0 && k[1][1] > 0.0) || geometry::invert(k).is_none() {
+            return Err(bad(format!(
+                "{what} is not an intrinsics matrix (positive focal lengths, invertible)"
+            )));
+        }
+    }
+    let e = self::estimator(estimator)?;
+    let r = py.allow_threads(|| geometry::estimate_pose_with(e, &a, &b, &ka, &kb, threshold, seed));
+    let Some(r) = r else {
+        return Ok(None);
+    };
+    let flat: Vec<f64> = r.model.r.iter().flatten().copied().collect();
+    Ok(Some((
+        flat.into_pyarray(py).reshape([3, 3])?,
+        r.model.t.to_vec().into_pyarray(py),
+        r.inliers.into_pyarray(py),
+    )))
+}
+
+/// The names of the known matchers and the features each was trained on.
+#[pyfunction]
+fn matcher_names() -> Vec<(String, Option<String>)> {
+    matchers::REGISTRY
+        .iter()
+        .map(|e| (e.name.to_string(), e.features.map(|f| f.name().to_string())))
+        .collect()
+}
+
+/// The default matcher of a features kind (`sift`, `disk`, `aliked`).
+#[pyfunction]
+fn default_matcher(features: &str) -> PyResult<String> {
+    let kind: FeatureKind = features
+        .split('-')
+        .next()
+        .unwrap_or(features)
+        .parse()
+        .map_err(to_py)?;
+    Ok(matchers::default_for(kind).name.to_string())
+}
+
+#[pymodule]
+fn _clustergnn(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(extract_gray, m)?)?;
+    m.add_function(wrap_pyfunction!(extract_file, m)?)?;
+    m.add_function(wrap_pyfunction!(find_homography, m)?)?;
+    m.add_function(wrap_pyfunction!(find_fundamental, m)?)?;
+    m.add_function(wrap_pyfunction!(find_pose, m)?)?;
+    m.add_function(wrap_pyfunction!(matcher_names, m)?)?;
+    m.add_function(wrap_pyfunction!(default_matcher, m)?)?;
+    m.add_class::<RawMatcher>()?;
+    Ok(())
+}
