@@ -25,23 +25,24 @@ __all__ = ["extract", "Matcher", "geometry", "matcher_names", "default_matcher",
 FEATURES = ("sift", "disk", "aliked", "aliked-n16rot", "aliked-n32", "aliked-t16")
 
 
-def _gray(image):
-    """An (H, W) float32 array of 0..255 values from a uint8 or float (H, W) / (H, W, 3) array
-    (float arrays in [0, 1] are scaled, as kornia's images)."""
+def _pixels(image):
+    """An (H, W) or (H, W, 3) float32 array of 0..255 values from a uint8 or float array (float
+    arrays in [0, 1] are scaled, as kornia's images; a 4th channel, alpha, is dropped)."""
     a = np.asarray(image)
     if a.dtype == np.bool_ or not (np.issubdtype(a.dtype, np.integer)
                                    or np.issubdtype(a.dtype, np.floating)):
         raise ValueError(f"image must be a uint8 or float array, got dtype {a.dtype}")
-    if a.ndim == 3 and a.shape[2] in (3, 4):
-        a = a[..., :3].astype(np.float64) @ np.array([0.299, 0.587, 0.114])
-    elif a.ndim != 2:
+    if a.ndim == 3 and a.shape[2] == 4:
+        a = a[..., :3]
+    if not (a.ndim == 2 or (a.ndim == 3 and a.shape[2] == 3)):
         raise ValueError(f"image must be (H, W) or (H, W, 3), got shape {a.shape}")
-    if np.issubdtype(a.dtype, np.floating):
+    a = a.astype(np.float32)
+    if np.issubdtype(np.asarray(image).dtype, np.floating):
         if not np.isfinite(a).all():
             raise ValueError("image holds NaN or infinite values")
-        if np.asarray(image).dtype.kind == "f" and a.size and a.max() <= 1.0:
+        if a.size and a.max() <= 1.0:
             a = a * 255.0
-    return np.ascontiguousarray(a, dtype=np.float32)
+    return np.ascontiguousarray(a)
 
 
 def extract(image, features="sift", max_keypoints=2048, resize=None, root_sift=False,
@@ -50,7 +51,8 @@ def extract(image, features="sift", max_keypoints=2048, resize=None, root_sift=F
 
     ``image``: a path (str or Path; decoded by the library, EXIF orientation applied unless
     ``ignore_exif``) or an (H, W) / (H, W, 3) uint8 or float array. ``features``: one of
-    ``FEATURES`` (DISK and ALIKED need ``scripts/fetch-weights.sh``). ``resize``: the longer
+    ``FEATURES`` (DISK and ALIKED need ``scripts/fetch-weights.sh``; they see an array's
+    colours, SIFT its gray by OpenCV's weights). ``resize``: the longer
     side before detection (default: 3200 at most for SIFT, 1024 for DISK and ALIKED; 0 keeps
     the size). Returns a dict of numpy arrays (see the module).
     """
@@ -59,8 +61,8 @@ def extract(image, features="sift", max_keypoints=2048, resize=None, root_sift=F
             raise FileNotFoundError(f"image {image} does not exist or is not a file")
         return _clustergnn.extract_file(str(image), features, int(max_keypoints), resize,
                                         bool(root_sift), bool(ignore_exif))
-    return _clustergnn.extract_gray(_gray(image), features, int(max_keypoints), resize,
-                                    bool(root_sift))
+    return _clustergnn.extract_array(_pixels(image), features, int(max_keypoints), resize,
+                                     bool(root_sift))
 
 
 def _features(f, what):

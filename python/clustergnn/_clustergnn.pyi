@@ -4,7 +4,7 @@ from typing import Optional
 import numpy as np
 import numpy.typing as npt
 
-def extract_gray(image: npt.NDArray[np.float32], features: str = "sift", max_keypoints: int = 2048,
+def extract_array(image: npt.NDArray[np.float32], features: str = "sift", max_keypoints: int = 2048,
                  resize: Optional[int] = None, root_sift: bool = False) -> dict[str, np.ndarray]: ...
 def extract_file(path: str, features: str = "sift", max_keypoints: int = 2048,
                  resize: Optional[int] = None, root_sift: bool = False,

@@ -7,13 +7,11 @@
 //! a Python exception: `ValueError` for bad input, `OSError` for files, `RuntimeError` else.
 
 use std::path::PathBuf;
-use std::sync::Arc;
 
-use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
+use clustergnn::features::ExtractorSettings;
 use clustergnn::geometry::{self, Estimator};
 use clustergnn::{
-    Disk, DiskOptions, Error, Extractor, FeatureKind, Features, GrayImage, Matcher, MatcherOptions,
-    SiftOptions, matchers,
+    Error, Extractor, FeatureKind, Features, GrayImage, Matcher, MatcherOptions, RgbImage, matchers,
 };
 use numpy::{
     IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
@@ -36,62 +34,22 @@ fn bad(m: impl Into<String>) -> PyErr {
     PyValueError::new_err(m.into())
 }
 
-/// The extractor of a features name (`sift`, `disk`, `aliked`, `aliked-n16rot`, `aliked-n32`,
-/// `aliked-t16`), as the CLI's `--features`.
+/// The library's extractor of a features name (`sift`, `disk`, `aliked`, `aliked-n16rot`,
+/// `aliked-n32`, `aliked-t16`), as the CLI's `--features`.
 fn extractor(
     features: &str,
     max_keypoints: usize,
     resize: Option<u32>,
     root_sift: bool,
+    apply_exif: bool,
 ) -> PyResult<Extractor> {
-    if max_keypoints == 0 {
-        return Err(bad("max_keypoints must be at least 1"));
-    }
-    let resize_or = |default: Option<u32>| match resize {
-        Some(0) => None,
-        Some(r) => Some(r),
-        None => default,
+    let s = ExtractorSettings {
+        max_keypoints,
+        resize,
+        root_sift,
+        apply_exif,
     };
-    if root_sift && features != "sift" {
-        return Err(bad(format!(
-            "root_sift is an option of SIFT, not {features}"
-        )));
-    }
-    let aliked = |v: AlikedVariant| -> PyResult<Extractor> {
-        let net = Aliked::pretrained(v).map_err(to_py)?;
-        Ok(Extractor::Aliked(
-            Arc::new(net),
-            AlikedOptions {
-                max_keypoints,
-                resize: resize_or(AlikedOptions::default().resize),
-                ..AlikedOptions::default()
-            },
-        ))
-    };
-    match features {
-        "sift" => Ok(Extractor::Sift(SiftOptions {
-            max_keypoints,
-            resize: resize_or(SiftOptions::default().resize),
-            root_sift,
-            ..SiftOptions::default()
-        })),
-        "disk" => Ok(Extractor::Disk(
-            Arc::new(Disk::pretrained().map_err(to_py)?),
-            DiskOptions {
-                max_keypoints,
-                resize: resize_or(DiskOptions::default().resize),
-                ..DiskOptions::default()
-            },
-        )),
-        "aliked" | "aliked-n16" => aliked(AlikedVariant::N16),
-        "aliked-n16rot" => aliked(AlikedVariant::N16Rot),
-        "aliked-n32" => aliked(AlikedVariant::N32),
-        "aliked-t16" => aliked(AlikedVariant::T16),
-        other => Err(bad(format!(
-            "unknown features `{other}` (available: sift, disk, aliked, aliked-n16rot, \
-             aliked-n32, aliked-t16)"
-        ))),
-    }
+    Extractor::named(features, &s).map_err(to_py)
 }
 
 /// Features as a dict of numpy arrays: keypoints (N, 2) f32, scores (N,) f32, descriptors
@@ -114,35 +72,64 @@ fn features_to_dict<'py>(py: Python<'py>, f: Features) -> PyResult<Bound<'py, Py
     Ok(d)
 }
 
-/// Extracts features from a grayscale image given as an (H, W) float32 array of 0..255
-/// values (the Python side converts paths, uint8 and colour images).
+/// Extracts features from an image in memory: (H, W) gray or (H, W, 3) RGB, float32 values
+/// in 0..255 (the Python side converts uint8 and [0, 1] floats). DISK and ALIKED see the
+/// colours, SIFT the gray.
 #[pyfunction]
 #[pyo3(signature = (image, features="sift", max_keypoints=2048, resize=None, root_sift=false))]
-fn extract_gray<'py>(
+fn extract_array<'py>(
     py: Python<'py>,
-    image: PyReadonlyArray2<'py, f32>,
+    image: numpy::PyReadonlyArrayDyn<'py, f32>,
     features: &str,
     max_keypoints: usize,
     resize: Option<u32>,
     root_sift: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let ex = extractor(features, max_keypoints, resize, root_sift)?;
-    let shape = image.shape();
-    let (h, w) = (shape[0], shape[1]);
+    let ex = extractor(features, max_keypoints, resize, root_sift, true)?;
+    let shape = image.shape().to_vec();
+    let (h, w, rgb) = match shape[..] {
+        [h, w] => (h, w, false),
+        [h, w, 3] => (h, w, true),
+        _ => {
+            return Err(bad(format!(
+                "the image must be (H, W) or (H, W, 3), got {shape:?}"
+            )));
+        }
+    };
     if h == 0 || w == 0 {
         return Err(bad(format!("the image is empty ({h} x {w})")));
     }
-    let data: Vec<f32> = image.as_array().iter().copied().collect();
-    if data.iter().any(|v| !v.is_finite()) {
+    let a = image.as_array();
+    if a.iter().any(|v| !v.is_finite()) {
         return Err(bad("the image holds NaN or infinite values"));
     }
-    let img = GrayImage {
-        width: u32::try_from(w).map_err(|_| bad("the image is too wide"))?,
-        height: u32::try_from(h).map_err(|_| bad("the image is too tall"))?,
-        data,
+    let width = u32::try_from(w).map_err(|_| bad("the image is too wide"))?;
+    let height = u32::try_from(h).map_err(|_| bad("the image is too tall"))?;
+    let f = if rgb {
+        // Channel-major, 0..1, as the library's RGB images.
+        let mut data = Vec::with_capacity(3 * h * w);
+        for c in 0..3 {
+            data.extend(
+                a.index_axis(numpy::ndarray::Axis(2), c)
+                    .iter()
+                    .map(|v| v / 255.0),
+            );
+        }
+        let img = RgbImage {
+            width,
+            height,
+            data,
+        };
+        py.allow_threads(|| ex.extract_rgb(&img))
+    } else {
+        let img = GrayImage {
+            width,
+            height,
+            data: a.iter().copied().collect(),
+        };
+        py.allow_threads(|| ex.extract(&img))
     };
-    let f = py.allow_threads(|| ex.extract(&img)).map_err(to_py)?;
-    features_to_dict(py, f)
+    features_to_dict(py, f.map_err(to_py)?)
 }
 
 /// Extracts features from an image file (EXIF orientation applied unless `ignore_exif`).
@@ -157,12 +144,7 @@ fn extract_file<'py>(
     root_sift: bool,
     ignore_exif: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let mut ex = extractor(features, max_keypoints, resize, root_sift)?;
-    match &mut ex {
-        Extractor::Sift(o) => o.apply_exif = !ignore_exif,
-        Extractor::Disk(_, o) => o.apply_exif = !ignore_exif,
-        Extractor::Aliked(_, o) => o.apply_exif = !ignore_exif,
-    }
+    let ex = extractor(features, max_keypoints, resize, root_sift, !ignore_exif)?;
     let f = py.allow_threads(|| ex.extract_file(&path)).map_err(to_py)?;
     features_to_dict(py, f)
 }
@@ -472,7 +454,7 @@ fn default_matcher(features: &str) -> PyResult<String> {
 
 #[pymodule]
 fn _clustergnn(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_function(wrap_pyfunction!(extract_gray, m)?)?;
+    m.add_function(wrap_pyfunction!(extract_array, m)?)?;
     m.add_function(wrap_pyfunction!(extract_file, m)?)?;
     m.add_function(wrap_pyfunction!(find_homography, m)?)?;
     m.add_function(wrap_pyfunction!(find_fundamental, m)?)?;

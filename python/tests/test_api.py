@@ -25,18 +25,20 @@ def texture(w=240, h=180, shift=0.0):
 
 
 def write_png(path, a):
-    """A grayscale PNG written with zlib only (no imaging package needed)."""
+    """A grayscale (H, W) or RGB (H, W, 3) uint8 PNG written with zlib only (no imaging
+    package needed)."""
     import struct
     import zlib
 
-    h, w = a.shape
+    h, w = a.shape[:2]
+    colour = 2 if a.ndim == 3 else 0
     raw = b"".join(b"\0" + a[r].tobytes() for r in range(h))
 
     def chunk(kind, data):
         c = struct.pack(">I", len(data)) + kind + data
         return c + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
-    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0))
+    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0))
            + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
     Path(path).write_bytes(png)
 
@@ -65,6 +67,27 @@ def test_a_path_and_its_pixels_give_the_same_features(tmp_path):
     b = clustergnn.extract(texture(), max_keypoints=200)
     np.testing.assert_array_equal(a["keypoints"], b["keypoints"])
     np.testing.assert_array_equal(a["descriptors"], b["descriptors"])
+
+
+def test_colour_arrays_give_the_features_of_the_colour_file(tmp_path):
+    # Three different channels: DISK sees the colours (as from the file), SIFT the gray.
+    rgb = np.stack([texture(), texture(shift=3.0), texture(shift=-5.0)], axis=2)
+    p = tmp_path / "c.png"
+    write_png(p, rgb)
+    try:
+        a = clustergnn.extract(p, features="disk", max_keypoints=200)
+    except (ValueError, OSError, RuntimeError) as e:
+        pytest.skip(f"DISK weights absent (scripts/fetch-weights.sh): {e}")
+    b = clustergnn.extract(rgb, features="disk", max_keypoints=200)
+    np.testing.assert_array_equal(a["keypoints"], b["keypoints"])
+    gray = clustergnn.extract(rgb.mean(axis=2).astype(np.uint8), features="disk",
+                              max_keypoints=200)
+    assert not np.array_equal(gray["keypoints"], b["keypoints"])
+    # SIFT on the colour array: the gray of OpenCV's weights.
+    w = np.array([4899, 9617, 1868]) / 16384
+    s0 = clustergnn.extract(rgb, max_keypoints=200)
+    s1 = clustergnn.extract((rgb @ w).astype(np.float32), max_keypoints=200)
+    np.testing.assert_allclose(s0["keypoints"], s1["keypoints"], atol=1e-3)
 
 
 def test_matching_a_shifted_image_recovers_the_shift():
@@ -162,7 +185,7 @@ def test_bad_arguments_raise_clear_errors(tmp_path):
         clustergnn.extract(np.zeros((4, 4, 4, 4), np.uint8))
     with pytest.raises(ValueError, match="NaN"):
         clustergnn.extract(np.full((40, 40), np.nan, np.float32))
-    with pytest.raises(ValueError, match="max_keypoints"):
+    with pytest.raises(ValueError, match="keypoint"):
         clustergnn.extract(texture(), max_keypoints=0)
     with pytest.raises(OSError, match="missing.png"):
         clustergnn.extract(tmp_path / "missing.png")

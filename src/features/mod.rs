@@ -65,7 +65,98 @@ impl From<sift::SiftOptions> for Extractor {
     }
 }
 
+/// The settings every extractor takes, for [`Extractor::named`].
+#[derive(Debug, Clone)]
+pub struct ExtractorSettings {
+    /// Keep at most this many keypoints, strongest first (at least 1).
+    pub max_keypoints: usize,
+    /// The longer side before detection: None the extractor's default (at most 3200 px for
+    /// SIFT, 1024 px for DISK and ALIKED), `Some(0)` as stored.
+    pub resize: Option<u32>,
+    /// RootSIFT descriptors (SIFT only).
+    pub root_sift: bool,
+    pub apply_exif: bool,
+}
+
+impl Default for ExtractorSettings {
+    fn default() -> Self {
+        Self {
+            max_keypoints: 2048,
+            resize: None,
+            root_sift: false,
+            apply_exif: true,
+        }
+    }
+}
+
+/// The names [`Extractor::named`] knows, as the CLI's `--features` takes them.
+pub const EXTRACTOR_NAMES: &[&str] = &[
+    "sift",
+    "disk",
+    "aliked",
+    "aliked-n16rot",
+    "aliked-n32",
+    "aliked-t16",
+];
+
 impl Extractor {
+    /// The extractor of a name of [`EXTRACTOR_NAMES`] (`aliked` is ALIKED-N16; DISK and ALIKED
+    /// load their pretrained weights) with `s`.
+    pub fn named(name: &str, s: &ExtractorSettings) -> Result<Extractor> {
+        if s.max_keypoints == 0 {
+            return Err(Error::InvalidInput(
+                "at least 1 keypoint must be kept".into(),
+            ));
+        }
+        if s.root_sift && name != "sift" {
+            return Err(Error::InvalidInput(format!(
+                "RootSIFT is an option of SIFT, not {name}"
+            )));
+        }
+        let resize = |default: Option<u32>| match s.resize {
+            Some(0) => None,
+            Some(r) => Some(r),
+            None => default,
+        };
+        let aliked = |v: aliked::AlikedVariant| -> Result<Extractor> {
+            Ok(Extractor::Aliked(
+                Arc::new(aliked::Aliked::pretrained(v)?),
+                aliked::AlikedOptions {
+                    max_keypoints: s.max_keypoints,
+                    resize: resize(aliked::AlikedOptions::default().resize),
+                    apply_exif: s.apply_exif,
+                    ..aliked::AlikedOptions::default()
+                },
+            ))
+        };
+        match name {
+            "sift" => Ok(Extractor::Sift(sift::SiftOptions {
+                max_keypoints: s.max_keypoints,
+                resize: resize(sift::SiftOptions::default().resize),
+                root_sift: s.root_sift,
+                apply_exif: s.apply_exif,
+                ..sift::SiftOptions::default()
+            })),
+            "disk" => Ok(Extractor::Disk(
+                Arc::new(disk::Disk::pretrained()?),
+                disk::DiskOptions {
+                    max_keypoints: s.max_keypoints,
+                    resize: resize(disk::DiskOptions::default().resize),
+                    apply_exif: s.apply_exif,
+                    ..disk::DiskOptions::default()
+                },
+            )),
+            "aliked" | "aliked-n16" => aliked(aliked::AlikedVariant::N16),
+            "aliked-n16rot" => aliked(aliked::AlikedVariant::N16Rot),
+            "aliked-n32" => aliked(aliked::AlikedVariant::N32),
+            "aliked-t16" => aliked(aliked::AlikedVariant::T16),
+            other => Err(Error::InvalidInput(format!(
+                "unknown features `{other}` (available: {})",
+                EXTRACTOR_NAMES.join(", ")
+            ))),
+        }
+    }
+
     /// `sift` or `disk`.
     pub fn name(&self) -> &'static str {
         match self {
@@ -115,6 +206,38 @@ impl Extractor {
             Extractor::Sift(o) => sift::extract(img, o),
             Extractor::Disk(net, o) => net.extract(&disk::RgbImage::from_gray(img), o),
             Extractor::Aliked(net, o) => net.extract(&disk::RgbImage::from_gray(img), o),
+        }
+    }
+
+    /// Features of a colour image in memory (DISK and ALIKED see its colours; SIFT its gray,
+    /// OpenCV's weights `(4899 R + 9617 G + 1868 B) / 2^14`); keypoints in its pixel frame.
+    pub fn extract_rgb(&self, img: &disk::RgbImage) -> Result<Features> {
+        match self {
+            Extractor::Sift(o) => {
+                let plane = (img.width * img.height) as usize;
+                if img.data.len() != 3 * plane {
+                    return Err(Error::InvalidInput(format!(
+                        "an RGB image of {} x {} needs {} values, got {}",
+                        img.width,
+                        img.height,
+                        3 * plane,
+                        img.data.len()
+                    )));
+                }
+                let (r, rest) = img.data.split_at(plane);
+                let (g, b) = rest.split_at(plane);
+                let data = (0..plane)
+                    .map(|i| (4899.0 * r[i] + 9617.0 * g[i] + 1868.0 * b[i]) * (255.0 / 16384.0))
+                    .collect();
+                let gray = GrayImage {
+                    width: img.width,
+                    height: img.height,
+                    data,
+                };
+                sift::extract(&gray, o)
+            }
+            Extractor::Disk(net, o) => net.extract(img, o),
+            Extractor::Aliked(net, o) => net.extract(img, o),
         }
     }
 

@@ -15,7 +15,7 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::msac::{draw, samples_needed};
+use super::msac::{draw, samples_needed, truncated_cost};
 
 use super::{Estimate, Mat3, Pose, in_front, invert, mat_mul, mat_vec, normalize_points, skew};
 use super::{from_k, pts, transpose, unit};
@@ -107,22 +107,9 @@ impl Problem<'_> {
     /// the best stops being scored early: the same decisions, far fewer errors computed).
     fn score_below(&self, e: &Mat3, bound: f64) -> Option<(f64, usize)> {
         let f = self.fundamental(e);
-        let mut cost = 0.0;
-        let mut inliers = 0;
-        for i in 0..self.p0.len() {
-            let r = self.sampson(&f, i);
-            let r2 = r * r;
-            if r2 < self.t2 {
-                cost += r2;
-                inliers += 1;
-            } else {
-                cost += self.t2;
-            }
-            if cost >= bound {
-                return None;
-            }
-        }
-        Some((cost, inliers))
+        truncated_cost(self.p0.len(), self.t2, bound, |i| {
+            self.sampson(&f, i).powi(2)
+        })
     }
 
     fn inliers(&self, e: &Mat3) -> Vec<bool> {

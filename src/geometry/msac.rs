@@ -47,10 +47,21 @@ fn score<L: LoModel>(l: &L, m: &L::Model, t2: f64) -> (f64, usize) {
 /// [`score`], or None as soon as the cost reaches `bound` (the same decisions for the samples
 /// that cannot be the best, far fewer errors computed).
 fn score_below<L: LoModel>(l: &L, m: &L::Model, t2: f64, bound: f64) -> Option<(f64, usize)> {
+    truncated_cost(l.len(), t2, bound, |i| l.error2(m, i))
+}
+
+/// MSAC's `sum min(e_i^2, t2)` over `n` squared errors and the count under `t2`, or None once
+/// the sum reaches `bound`; a NaN error counts as an outlier.
+pub(super) fn truncated_cost(
+    n: usize,
+    t2: f64,
+    bound: f64,
+    error2: impl Fn(usize) -> f64,
+) -> Option<(f64, usize)> {
     let mut cost = 0.0;
     let mut inliers = 0;
-    for i in 0..l.len() {
-        let e = l.error2(m, i);
+    for i in 0..n {
+        let e = error2(i);
         if e < t2 {
             cost += e;
             inliers += 1;

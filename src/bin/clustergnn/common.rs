@@ -2,10 +2,8 @@
 
 use anyhow::{Result, bail};
 use clustergnn::FeatureKind;
-use clustergnn::features::Extractor;
-use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
-use clustergnn::features::disk::{Disk, DiskOptions};
-use clustergnn::features::sift::SiftOptions;
+use clustergnn::features::aliked::AlikedVariant;
+use clustergnn::features::{Extractor, ExtractorSettings};
 use clustergnn::matchers::{self, ClusterRequest, Matcher, MatcherOptions};
 use clustergnn::model::lightglue::{CenterSource, ClusterBlocks};
 
@@ -183,48 +181,16 @@ impl FeatureArgs {
     }
 
     pub fn extractor(&self) -> Result<Extractor> {
-        let max_keypoints = self.max_keypoints as usize;
-        let resize = |default: Option<u32>| match self.resize {
-            Some(0) => None,
-            Some(r) => Some(r),
-            None => default,
-        };
-        if self.root_sift && self.kind() != FeatureKind::Sift {
-            bail!("--root-sift is an option of SIFT, not {}", self.kind());
-        }
-        match self.features.kind() {
-            (FeatureKind::Aliked, variant) => {
-                let net = Aliked::pretrained(variant.unwrap_or(AlikedVariant::N16))?;
-                Ok(Extractor::Aliked(
-                    std::sync::Arc::new(net),
-                    AlikedOptions {
-                        max_keypoints,
-                        resize: resize(AlikedOptions::default().resize),
-                        apply_exif: !self.ignore_exif,
-                        ..AlikedOptions::default()
-                    },
-                ))
-            }
-            (FeatureKind::Sift, _) => Ok(Extractor::Sift(SiftOptions {
-                max_keypoints,
-                resize: resize(SiftOptions::default().resize),
+        let name = clap::ValueEnum::to_possible_value(&self.features).expect("no skipped variants");
+        Ok(Extractor::named(
+            name.get_name(),
+            &ExtractorSettings {
+                max_keypoints: self.max_keypoints as usize,
+                resize: self.resize,
                 root_sift: self.root_sift,
                 apply_exif: !self.ignore_exif,
-                ..SiftOptions::default()
-            })),
-            (FeatureKind::Disk, _) => {
-                let net = Disk::pretrained()?;
-                Ok(Extractor::Disk(
-                    std::sync::Arc::new(net),
-                    DiskOptions {
-                        max_keypoints,
-                        resize: resize(DiskOptions::default().resize),
-                        apply_exif: !self.ignore_exif,
-                        ..DiskOptions::default()
-                    },
-                ))
-            }
-        }
+            },
+        )?)
     }
 }
 
