@@ -1,8 +1,8 @@
-//! Training `clustergnn-disk`: a cluster-attention student of LightGlue-DISK, taught by the
-//! dense pretrained network and by ground truth.
+//! Training `clustergnn-disk` and `clustergnn-aliked`: a cluster-attention student of
+//! LightGlue-DISK (or -ALIKED), taught by the dense pretrained network and by ground truth.
 //!
-//! Data (`prepare --features disk`): synthetic homography pairs of the training photos with
-//! DISK features, labelled by the paper's 3 px / 5 px rule, plus real pairs of photos of one
+//! Data (`prepare --features disk|aliked`): synthetic homography pairs of the training photos
+//! with DISK (ALIKED) features, labelled by the paper's 3 px / 5 px rule, plus real pairs of photos of one
 //! scene without ground truth. For every pair the teacher (dense LightGlue) runs once and its
 //! final assignment is cached sparsely ([`TeacherTargets`]).
 //!
@@ -30,7 +30,8 @@ use super::trainer::{batch_indices, read_log};
 use crate::data::labels::{self, Labels};
 use crate::data::synthetic::{self, HomographyRanges};
 use crate::error::{Error, Result};
-use crate::features::disk::{Disk, DiskOptions, RgbImage, load_rgb};
+use crate::features::Extractor;
+use crate::features::disk::{RgbImage, load_rgb_with};
 use crate::geometry::Mat3;
 use crate::model::cluster::{clustering_loss, ema_update, kmeans_init};
 use crate::model::lightglue::{Block, LightGlue, LightGlueConfig, TeacherTargets};
@@ -55,13 +56,12 @@ pub struct DistillPair {
 // Data
 // ---------------------------------------------------------------------------------------------
 
-/// Settings of `prepare --features disk`.
+/// Settings of `prepare --features disk|aliked`.
 pub struct DistillPrepare {
     pub images: PathBuf,
     pub out: PathBuf,
     pub pairs_per_image: usize,
     pub size: (u32, u32),
-    pub disk: DiskOptions,
     pub ranges: HomographyRanges,
     pub seed: u64,
     /// Every `val_every`-th photo (by name order) is held out for validation.
@@ -90,6 +90,16 @@ pub fn consecutive_pairs(names: &[String], scenes: &[&str]) -> Vec<(String, Stri
         .collect()
 }
 
+/// The features of a distillation cache: `synthetic` runs on the crops of the synthetic pairs,
+/// `real` on the photos of the real pairs (DISK / ALIKED; the two may differ in size only).
+pub struct DistillFeatures<'a> {
+    pub synthetic: &'a Extractor,
+    pub real: &'a Extractor,
+}
+
+/// The [`super::cache::PREPARE_RECORD`] key that names a distillation cache's extractor.
+pub const RECORD_EXTRACTOR: &str = "extractor";
+
 /// Makes the cache: `train/<i>.safetensors` and `val/<i>.safetensors` per photo (synthetic
 /// pairs) and `real/<k>.safetensors` per real pair. Existing shards are kept (resume); a
 /// shard is written under a temporary name and renamed, so a killed run leaves none half
@@ -97,7 +107,7 @@ pub fn consecutive_pairs(names: &[String], scenes: &[&str]) -> Vec<(String, Stri
 /// ([`super::cache::PREPARE_RECORD`]). Returns (written, skipped).
 pub fn prepare(
     o: &DistillPrepare,
-    disk: &Disk,
+    features: DistillFeatures,
     teacher: &LightGlue,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(usize, usize)> {
@@ -108,8 +118,31 @@ pub fn prepare(
             o.images.display()
         )));
     }
+    let (synth, real_x) = (features.synthetic, features.real);
+    if synth.name() != real_x.name() || synth.name() == "sift" {
+        return Err(Error::InvalidInput(format!(
+            "a distillation cache takes DISK or ALIKED features, one kind for both its synthetic \
+             and real pairs (got {} and {})",
+            synth.name(),
+            real_x.name()
+        )));
+    }
+    // The synthetic extractor's metadata under its keys (a DISK cache's record is as before);
+    // the real pairs' settings only where they differ.
     let mut record: std::collections::BTreeMap<String, String> =
-        o.disk.metadata().into_iter().collect();
+        synth.metadata().into_iter().collect();
+    if real_x.metadata() != synth.metadata() {
+        record.insert(
+            "real_options".to_string(),
+            serde_json::to_string(
+                &real_x
+                    .metadata()
+                    .into_iter()
+                    .collect::<std::collections::BTreeMap<_, _>>(),
+            )
+            .expect("serializes"),
+        );
+    }
     let real: Vec<String> = o
         .real_pairs
         .iter()
@@ -163,8 +196,8 @@ pub fn prepare(
                     &o.ranges,
                     pair_seed(o.seed, i, k),
                 );
-                let f0 = disk.extract(&RgbImage::from_gray(&p.view0), &o.disk)?;
-                let f1 = disk.extract(&RgbImage::from_gray(&p.view1), &o.disk)?;
+                let f0 = synth.extract_rgb(&RgbImage::from_gray(&p.view0))?;
+                let f1 = synth.extract_rgb(&RgbImage::from_gray(&p.view1))?;
                 teach(f0, f1, Some(p.h))
             })
             .collect::<Result<Vec<_>>>()?;
@@ -182,13 +215,31 @@ pub fn prepare(
             progress(names.len() + k + 1, total);
             continue;
         }
-        let f0 = disk.extract(&load_rgb(&o.images.join(a))?, &o.disk)?;
-        let f1 = disk.extract(&load_rgb(&o.images.join(b))?, &o.disk)?;
+        let load = |n: &str| load_rgb_with(&o.images.join(n), real_x.apply_exif());
+        let f0 = real_x.extract_rgb(&load(a)?)?;
+        let f1 = real_x.extract_rgb(&load(b)?)?;
         write_shard(&path, &[teach(f0, f1, None)?], &format!("{a} {b}"))?;
         written += 1;
         progress(names.len() + k + 1, total);
     }
     Ok((written, skipped))
+}
+
+/// The extractor (`disk`, `aliked`) a distillation cache was prepared with, from its
+/// [`super::cache::PREPARE_RECORD`]: it decides the teacher and the student's features.
+pub fn cache_extractor(cache: &Path) -> Result<String> {
+    let path = cache.join(super::cache::PREPARE_RECORD);
+    let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+    let record: std::collections::BTreeMap<String, String> = serde_json::from_slice(&bytes)
+        .map_err(|e| Error::InvalidInput(format!("{} is corrupt ({e})", path.display())))?;
+    match record.get(RECORD_EXTRACTOR).map(String::as_str) {
+        Some(x @ ("disk" | "aliked")) => Ok(x.to_string()),
+        other => Err(Error::InvalidInput(format!(
+            "{} names no DISK or ALIKED extractor ({other:?}): not a cache of `prepare \
+             --features disk|aliked`",
+            path.display()
+        ))),
+    }
 }
 
 /// Writes pairs as one safetensors shard (atomically).
@@ -244,7 +295,7 @@ pub fn load_split(cache: &Path, split: &str) -> Result<Vec<DistillPair>> {
         let bad = |m: String| Error::InvalidInput(format!("cache shard {}: {m}", f.display()));
         if meta.get("kind").map(String::as_str) != Some("distill") {
             return Err(bad(
-                "not a DISK distillation shard (made by `prepare --features disk`)".into(),
+                "not a distillation shard (made by `prepare --features disk|aliked`)".into(),
             ));
         }
         let n: usize = meta

@@ -1,13 +1,13 @@
-//! `prepare`: the training cache of synthetic homography pairs (SIFT) or of DISK pairs with the
-//! dense LightGlue teacher's targets (for `distill`).
+//! `prepare`: the training cache of synthetic homography pairs (SIFT) or of DISK / ALIKED pairs
+//! with the dense LightGlue teacher's targets (for `distill`).
 
 use std::path::PathBuf;
 
 use anyhow::{Result, bail};
 use clustergnn::FeatureKind;
 use clustergnn::data::synthetic::HomographyRanges;
-use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::features::sift::SiftOptions;
+use clustergnn::features::{Extractor, ExtractorSettings};
 use clustergnn::model::lightglue::LightGlue;
 use clustergnn::train::{cache, distill};
 use clustergnn::weights::{PretrainedKind, pretrained_path};
@@ -45,15 +45,17 @@ pub struct PrepareArgs {
     max_rotation: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// `sift`, or `disk`: DISK features (pretrained, at the crop size) with the targets of
-    /// the dense pretrained LightGlue teacher, for `clustergnn distill`.
+    /// `sift`, or `disk` / `aliked`: DISK / ALIKED-N16 features (pretrained, at the crop size;
+    /// the real pairs' photos at the extractor's default 1024 px for ALIKED, as stored for
+    /// DISK) with the targets of the dense pretrained LightGlue teacher, for `clustergnn
+    /// distill`.
     #[arg(long, value_enum, default_value_t = FeatureKind::Sift)]
     features: FeatureKind,
-    /// DISK: real pairs (teacher targets only) of consecutive photos (name order) whose
+    /// DISK / ALIKED: real pairs (teacher targets only) of consecutive photos (name order) whose
     /// name prefix before `__` starts with one of these, comma-separated; `none` for none.
     #[arg(long, default_value = DEFAULT_REAL_SCENES)]
     real_scenes: String,
-    /// DISK: this job's share, I/N (0-based): photos and real pairs whose index is I modulo
+    /// DISK / ALIKED: this job's share, I/N (0-based): photos and real pairs whose index is I modulo
     /// N, so that N jobs fill one cache together.
     #[arg(long, default_value = "0/1")]
     shard: Shard,
@@ -70,13 +72,11 @@ impl PrepareArgs {
             ..HomographyRanges::default()
         };
         match self.features {
-            FeatureKind::Disk => self.disk(ranges),
-            FeatureKind::Aliked => {
-                bail!("prepare makes SIFT or DISK caches (--features sift|disk)")
-            }
+            FeatureKind::Disk => self.distill(ranges, "disk", PretrainedKind::LightGlueDisk),
+            FeatureKind::Aliked => self.distill(ranges, "aliked", PretrainedKind::LightGlueAliked),
             FeatureKind::Sift => {
                 if self.shard != Shard(0, 1) {
-                    bail!("--shard is an option of `prepare --features disk`");
+                    bail!("--shard is an option of `prepare --features disk|aliked`");
                 }
                 let opts = cache::PrepareOptions {
                     images: self.images,
@@ -100,9 +100,26 @@ impl PrepareArgs {
         }
     }
 
-    fn disk(self, ranges: HomographyRanges) -> Result<()> {
-        let disk = Disk::pretrained()?;
-        let teacher = LightGlue::from_file(&pretrained_path(PretrainedKind::LightGlueDisk)?)?;
+    fn distill(self, ranges: HomographyRanges, name: &str, teacher: PretrainedKind) -> Result<()> {
+        let at = |resize: Option<u32>| {
+            Extractor::named(
+                name,
+                &ExtractorSettings {
+                    max_keypoints: self.max_keypoints as usize,
+                    resize,
+                    ..ExtractorSettings::default()
+                },
+            )
+        };
+        // The crops as they are; the real photos as the recipe of clustergnn-disk had them
+        // (DISK: as stored) or at ALIKED's default size (its cost grows with the pixels).
+        let synthetic = at(Some(0))?;
+        let real = if name == "disk" {
+            at(Some(0))?
+        } else {
+            at(None)?
+        };
+        let teacher = LightGlue::from_file(&pretrained_path(teacher)?)?;
         let names = clustergnn::io::list_images(&self.images)?;
         let scenes: Vec<&str> = if self.real_scenes == "none" {
             vec![]
@@ -117,11 +134,6 @@ impl PrepareArgs {
             out: self.out.clone(),
             pairs_per_image: self.pairs_per_image as usize,
             size: (self.size.0, self.size.1),
-            disk: DiskOptions {
-                max_keypoints: self.max_keypoints as usize,
-                resize: None,
-                ..DiskOptions::default()
-            },
             ranges,
             seed: self.seed,
             val_every: VAL_EVERY,
@@ -129,7 +141,15 @@ impl PrepareArgs {
             shard: (self.shard.0, self.shard.1),
         };
         let bar = progress_bar(0, "photos and real pairs");
-        let (written, skipped) = distill::prepare(&opts, &disk, &teacher, follow(&bar))?;
+        let (written, skipped) = distill::prepare(
+            &opts,
+            distill::DistillFeatures {
+                synthetic: &synthetic,
+                real: &real,
+            },
+            &teacher,
+            follow(&bar),
+        )?;
         bar.finish_and_clear();
         println!("{written} shards prepared, {skipped} already done");
         Ok(())

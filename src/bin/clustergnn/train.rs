@@ -127,8 +127,9 @@ impl TrainArgs {
     }
 }
 
-/// Distil dense pretrained LightGlue-DISK into a student with cluster attention (the
-/// clustergnn-disk recipe) on a cache of `prepare --features disk` (resumable).
+/// Distil dense pretrained LightGlue-DISK (or -ALIKED, after the cache's features) into a
+/// student with cluster attention (the clustergnn-disk recipe) on a cache of `prepare
+/// --features disk|aliked` (resumable).
 #[derive(clap::Args)]
 pub struct DistillArgs {
     #[command(flatten)]
@@ -150,9 +151,13 @@ pub struct DistillArgs {
 
 impl DistillArgs {
     pub fn run(self) -> Result<()> {
+        let kind = match distill::cache_extractor(&self.s.cache)?.as_str() {
+            "aliked" => PretrainedKind::LightGlueAliked,
+            _ => PretrainedKind::LightGlueDisk,
+        };
         let teacher_path = match &self.init {
             Some(p) => p.clone(),
-            None => pretrained_path(PretrainedKind::LightGlueDisk)?,
+            None => pretrained_path(kind)?,
         };
         let (teacher, _) = clustergnn::weights::load_safetensors(&teacher_path)?;
         if self.cluster_counts.is_empty() || self.cluster_counts.contains(&0) {
