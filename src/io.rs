@@ -47,10 +47,33 @@ pub(crate) fn catch_panics<T>(f: impl FnOnce() -> T) -> std::result::Result<T, S
     })
 }
 
+/// This machine's name as temporary file names carry it (letters, digits, `-` and `.` only),
+/// so that a folder shared by several machines (a cluster's network file system) never has
+/// one machine remove another's live temporary file.
+fn host_tag() -> &'static str {
+    static HOST: std::sync::OnceLock<String> = std::sync::OnceLock::new();
+    HOST.get_or_init(|| {
+        let raw = std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .or_else(|_| std::fs::read_to_string("/etc/hostname"))
+            .or_else(|_| std::env::var("HOSTNAME").map_err(std::io::Error::other))
+            .unwrap_or_default();
+        let tag: String = raw
+            .trim()
+            .chars()
+            .filter(|c| c.is_ascii_alphanumeric() || *c == '-' || *c == '.')
+            .take(64)
+            .collect();
+        if tag.is_empty() { "host".into() } else { tag }
+    })
+}
+
 /// Writes `bytes` to `path` atomically: a temporary file in the same folder is written, synced
 /// and renamed over `path`, so a reader never sees a half-written file and an interrupted write
-/// leaves the old file intact.
+/// leaves the old file intact. The temporary name, `.<name>.tmp<pid>-<n>@<host>`, is unique
+/// to this write (threads of one process, and processes of several machines, may write the same
+/// file at once: each renames a whole file).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
@@ -59,12 +82,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         .file_name()
         .ok_or_else(|| Error::InvalidInput(format!("{} is not a file path", path.display())))?;
     let tmp = dir.join(format!(
-        ".{}.tmp{}",
+        ".{}.tmp{}-{}@{}",
         file_name.to_string_lossy(),
-        std::process::id()
+        std::process::id(),
+        SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+        host_tag()
     ));
     let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
+        let mut f = std::fs::File::create_new(&tmp)?;
         f.write_all(bytes)?;
         f.sync_all()?;
         std::fs::rename(&tmp, path)
@@ -77,9 +102,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// Removes the temporary files that [`write_atomic`] left in `dir` when its process was killed
-/// (`.<name>.tmp<pid>` whose process is gone; on Linux, where `/proc` says which processes
-/// live). A live process's temporary file is left alone, so sharded jobs that share a folder do
-/// not disturb each other. Returns how many were removed.
+/// (`.<name>.tmp<pid>...` of this machine whose process is gone; on Linux, where `/proc` says
+/// which processes live). A live process's temporary file is left alone, so sharded jobs that
+/// share a folder do not disturb each other, and so is every other machine's (its processes
+/// cannot be seen from here). Returns how many were removed.
 pub fn remove_stale_temps(dir: &Path) -> usize {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return 0;
@@ -90,14 +116,20 @@ pub fn remove_stale_temps(dir: &Path) -> usize {
     let mut removed = 0;
     for e in entries.filter_map(|e| e.ok()) {
         let name = e.file_name().to_string_lossy().to_string();
-        let Some(pid) = name
+        let Some(tag) = name
             .strip_prefix('.')
             .and_then(|n| n.rsplit_once(".tmp"))
-            .and_then(|(_, pid)| pid.parse::<u32>().ok())
+            .map(|(_, tag)| tag)
         else {
             continue;
         };
-        if pid != std::process::id()
+        // `<pid>-<n>@<host>`, or the older `<pid>` (this machine's).
+        let (proc, host) = tag.split_once('@').unwrap_or((tag, host_tag()));
+        let Some(pid) = proc.split('-').next().and_then(|p| p.parse::<u32>().ok()) else {
+            continue;
+        };
+        if host == host_tag()
+            && pid != std::process::id()
             && !Path::new(&format!("/proc/{pid}")).exists()
             && std::fs::remove_file(e.path()).is_ok()
         {
@@ -147,15 +179,41 @@ mod tests {
         assert_eq!(std::fs::read(&p).unwrap(), b"two");
         assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1);
         // A dead process's temporary file is removed, a live one's (ours) is kept.
+        // Another machine's is kept too: its processes cannot be seen from here.
         std::fs::write(dir.join(".x.json.tmp4000000000"), b"partial").unwrap();
-        let mine = dir.join(format!(".y.json.tmp{}", std::process::id()));
+        let dead_here = format!(".z.json.tmp4000000001-3@{}", host_tag());
+        std::fs::write(dir.join(&dead_here), b"partial").unwrap();
+        let elsewhere = dir.join(".w.json.tmp4000000002-0@another-machine");
+        std::fs::write(&elsewhere, b"partial").unwrap();
+        let mine = dir.join(format!(
+            ".y.json.tmp{}-0@{}",
+            std::process::id(),
+            host_tag()
+        ));
         std::fs::write(&mine, b"partial").unwrap();
         if Path::new("/proc/self").exists() {
-            assert_eq!(remove_stale_temps(&dir), 1);
-            assert!(mine.exists());
+            assert_eq!(remove_stale_temps(&dir), 2);
+            assert!(mine.exists() && elsewhere.exists());
+            assert!(!dir.join(&dead_here).exists());
         }
         std::fs::remove_file(&mine).unwrap();
+        std::fs::remove_file(&elsewhere).unwrap();
         assert!(write_atomic(&dir.join("missing/x.txt"), b"x").is_err());
+        // Threads writing one file at once: each renames a whole file of its own.
+        let q = dir.join("shared.bin");
+        std::thread::scope(|s| {
+            for t in 0..8u8 {
+                let q = &q;
+                s.spawn(move || {
+                    for _ in 0..20 {
+                        write_atomic(q, &vec![t; 100_000]).unwrap();
+                    }
+                });
+            }
+        });
+        let got = std::fs::read(&q).unwrap();
+        assert!(got.len() == 100_000 && got.iter().all(|&b| b == got[0]));
+        std::fs::remove_file(&q).unwrap();
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
