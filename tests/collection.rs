@@ -184,3 +184,106 @@ fn a_pairs_file_naming_a_missing_image_is_an_error_with_its_line() {
     ]);
     assert!(!ok && e.contains("shard"), "{e}");
 }
+
+#[test]
+fn retrieval_pairs_images_of_one_scene_and_describes_only_new_images() {
+    let dir = std::env::temp_dir().join(format!("cgnn-coll-retr-{}", std::process::id()));
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    // Two scenes of two views each: overlapping crops of one texture (a warp would leave
+    // black borders that all warped views share). Names interleaved: name order is no hint.
+    let crop = |img: &clustergnn::GrayImage, x0: u32, y0: u32| clustergnn::GrayImage {
+        width: 320,
+        height: 240,
+        data: (0..240 * 320)
+            .map(|i| img.data[((y0 + i / 320) * img.width + x0 + i % 320) as usize])
+            .collect(),
+    };
+    let scenes = [texture(420, 300, 9), texture(420, 300, 31)];
+    for (img, names) in scenes
+        .iter()
+        .zip([["a0.png", "b1.png"], ["a1.png", "b0.png"]])
+    {
+        save_png(&crop(img, 0, 0), &images.join(names[0]));
+        save_png(&crop(img, 50, 30), &images.join(names[1]));
+    }
+    let vocab = dir.join("vocab.safetensors");
+    let (ok, o, e) = run(&[
+        "vocabulary",
+        "--images",
+        s(&images),
+        "--clusters",
+        "8",
+        "--out",
+        s(&vocab),
+    ]);
+    assert!(
+        ok && o.contains("8 clusters of 128 sift descriptors"),
+        "{o}{e}"
+    );
+    // An existing vocabulary is kept unless --overwrite.
+    let (ok, _, e) = run(&["vocabulary", "--images", s(&images), "--out", s(&vocab)]);
+    assert!(!ok && e.contains("--overwrite"), "{e}");
+
+    let out = dir.join("out");
+    let retrieve = || {
+        run(&[
+            "match-pairs",
+            "--images",
+            s(&images),
+            "--retrieval",
+            "1",
+            "--vocabulary",
+            s(&vocab),
+            "--out",
+            s(&out),
+        ])
+    };
+    let (ok, o, e) = retrieve();
+    assert!(ok, "{e}");
+    assert!(o.contains("4 images described, 0 reused, 2 pairs"), "{o}");
+    let pairs = std::fs::read_to_string(out.join("pairs-retrieval.txt")).unwrap();
+    assert_eq!(pairs, "a0.png b1.png\na1.png b0.png\n");
+    assert_eq!(std::fs::read_dir(out.join("matches")).unwrap().count(), 2);
+
+    // A fifth image (a third view of scene 0): only it is described, the old pairs stay done.
+    save_png(&crop(&scenes[0], 100, 60), &images.join("c.png"));
+    let (ok, o, e) = retrieve();
+    assert!(ok, "{e}");
+    assert!(o.contains("1 images described, 4 reused"), "{o}");
+    let pairs = std::fs::read_to_string(out.join("pairs-retrieval.txt")).unwrap();
+    assert!(
+        pairs
+            .lines()
+            .any(|l| l == "a0.png c.png" || l == "b1.png c.png"),
+        "{pairs}"
+    );
+    assert!(o.contains("already done"), "{o}");
+
+    // The shipped SIFT vocabulary needs no file; features of another space are refused.
+    let (ok, o, e) = run(&[
+        "match-pairs",
+        "--images",
+        s(&images),
+        "--retrieval",
+        "2",
+        "--out",
+        s(&dir.join("out2")),
+    ]);
+    assert!(ok, "{e}");
+    assert!(o.contains("5 images described"), "{o}");
+    let (ok, _, e) = run(&[
+        "match-pairs",
+        "--images",
+        s(&images),
+        "--retrieval",
+        "2",
+        "--root-sift",
+        "--vocabulary",
+        s(&vocab),
+        "--out",
+        s(&dir.join("out3")),
+    ]);
+    assert!(!ok && e.contains("sift-root"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

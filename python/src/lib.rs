@@ -8,6 +8,7 @@
 
 use std::path::PathBuf;
 
+use clustergnn::collection::{self, PairSpec};
 use clustergnn::features::ExtractorSettings;
 use clustergnn::geometry::{self, Estimator};
 use clustergnn::{
@@ -431,6 +432,122 @@ fn find_pose<'py>(
     )))
 }
 
+/// A collection's settings from the Python arguments. `pairs`: `exhaustive`, `sequential:W`,
+/// `retrieval:K` or the path of a `NAME0 NAME1` file.
+fn collection(
+    images: PathBuf,
+    out: PathBuf,
+    pairs: &str,
+    features: Extractor,
+    shard: (usize, usize),
+    vocabulary: Option<PathBuf>,
+) -> PyResult<collection::CollectionOptions> {
+    let number = |s: &str, what: &str| -> PyResult<usize> {
+        s.parse::<usize>()
+            .ok()
+            .filter(|&n| n > 0)
+            .ok_or_else(|| bad(format!("pairs `{what}:{s}`: need a positive count")))
+    };
+    let spec = match pairs.split_once(':') {
+        _ if pairs == "exhaustive" => PairSpec::Exhaustive,
+        Some(("sequential", w)) => PairSpec::Sequential(number(w, "sequential")?),
+        Some(("retrieval", k)) => PairSpec::Retrieval {
+            k: number(k, "retrieval")?,
+            vocabulary,
+        },
+        _ => PairSpec::File(PathBuf::from(pairs)),
+    };
+    Ok(collection::CollectionOptions {
+        images,
+        out,
+        pairs: spec,
+        features,
+        shard,
+    })
+}
+
+/// The pairs of a collection as (name0, name1), by the rules of `match_collection` (retrieval
+/// extracts every image's features into `out/features/` and writes `out/pairs-retrieval.txt`).
+#[pyfunction]
+#[pyo3(signature = (images, out, pairs="exhaustive", features="sift", max_keypoints=2048, resize=None, root_sift=false, ignore_exif=false, vocabulary=None))]
+#[allow(clippy::too_many_arguments)]
+fn collection_pairs(
+    py: Python<'_>,
+    images: PathBuf,
+    out: PathBuf,
+    pairs: &str,
+    features: &str,
+    max_keypoints: usize,
+    resize: Option<u32>,
+    root_sift: bool,
+    ignore_exif: bool,
+    vocabulary: Option<PathBuf>,
+) -> PyResult<Vec<(String, String)>> {
+    let ex = extractor(features, max_keypoints, resize, root_sift, !ignore_exif)?;
+    let o = self::collection(images, out, pairs, ex, (0, 1), vocabulary)?;
+    let r = py
+        .allow_threads(|| collection::resolve_pairs(&o, |_, _| {}))
+        .map_err(to_py)?;
+    Ok(r.pairs
+        .iter()
+        .map(|&(i, j)| (r.names[i].clone(), r.names[j].clone()))
+        .collect())
+}
+
+/// Extracts the features of `names` (files in `images`) into `out/features/`, where
+/// `match_collection` finds them; returns how many were extracted now (the others were there).
+#[pyfunction]
+#[pyo3(signature = (images, out, names, features="sift", max_keypoints=2048, resize=None, root_sift=false, ignore_exif=false))]
+#[allow(clippy::too_many_arguments)]
+fn extract_collection(
+    py: Python<'_>,
+    images: PathBuf,
+    out: PathBuf,
+    names: Vec<String>,
+    features: &str,
+    max_keypoints: usize,
+    resize: Option<u32>,
+    root_sift: bool,
+    ignore_exif: bool,
+) -> PyResult<usize> {
+    let ex = extractor(features, max_keypoints, resize, root_sift, !ignore_exif)?;
+    let o = self::collection(images, out, "exhaustive", ex, (0, 1), None)?;
+    py.allow_threads(|| collection::extract_collection(&o, &names, |_, _| {}))
+        .map_err(to_py)
+}
+
+/// `match-pairs`: matches this shard's share (I, N) of the collection's pairs that have no
+/// result in `out/matches/` yet (one JSON file per pair, written atomically); returns
+/// (matched now, skipped as done).
+#[pyfunction]
+#[pyo3(signature = (images, out, matcher, pairs="exhaustive", features="sift", shard=(0, 1), max_keypoints=2048, resize=None, root_sift=false, ignore_exif=false, vocabulary=None))]
+#[allow(clippy::too_many_arguments)]
+fn match_collection(
+    py: Python<'_>,
+    images: PathBuf,
+    out: PathBuf,
+    matcher: &RawMatcher,
+    pairs: &str,
+    features: &str,
+    shard: (usize, usize),
+    max_keypoints: usize,
+    resize: Option<u32>,
+    root_sift: bool,
+    ignore_exif: bool,
+    vocabulary: Option<PathBuf>,
+) -> PyResult<(usize, usize)> {
+    let ex = extractor(features, max_keypoints, resize, root_sift, !ignore_exif)?;
+    let o = self::collection(images, out, pairs, ex, shard, vocabulary)?;
+    py.allow_threads(|| collection::match_collection(&o, matcher.inner.as_ref(), |_, _| {}))
+        .map_err(to_py)
+}
+
+/// The image files of a folder (by extension), sorted, as names relative to it.
+#[pyfunction]
+fn list_images(images: PathBuf) -> PyResult<Vec<String>> {
+    collection::list_images(&images).map_err(to_py)
+}
+
 /// The names of the known matchers and the features each was trained on.
 #[pyfunction]
 fn matcher_names() -> Vec<(String, Option<String>)> {
@@ -461,6 +578,10 @@ fn _clustergnn(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(find_pose, m)?)?;
     m.add_function(wrap_pyfunction!(matcher_names, m)?)?;
     m.add_function(wrap_pyfunction!(default_matcher, m)?)?;
+    m.add_function(wrap_pyfunction!(collection_pairs, m)?)?;
+    m.add_function(wrap_pyfunction!(list_images, m)?)?;
+    m.add_function(wrap_pyfunction!(extract_collection, m)?)?;
+    m.add_function(wrap_pyfunction!(match_collection, m)?)?;
     m.add_class::<RawMatcher>()?;
     Ok(())
 }

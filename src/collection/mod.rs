@@ -3,6 +3,7 @@
 
 #[cfg(feature = "colmap")]
 pub mod colmap;
+pub mod retrieval;
 
 use std::path::{Path, PathBuf};
 
@@ -23,12 +24,22 @@ pub enum PairSpec {
     Exhaustive,
     /// Each image with the next `w` images in name order (video).
     Sequential(usize),
+    /// Each image with its `k` nearest by global descriptor ([`retrieval`]), over the shipped
+    /// vocabulary of the features or the one in `vocabulary`; needs the features, so
+    /// [`resolve_pairs`] makes these.
+    Retrieval {
+        k: usize,
+        vocabulary: Option<PathBuf>,
+    },
 }
 
 /// The pairs of `spec` over `names`, as index pairs (i < j not required for files).
 pub fn make_pairs(spec: &PairSpec, names: &[String], images: &Path) -> Result<Vec<(usize, usize)>> {
     let n = names.len();
     match spec {
+        PairSpec::Retrieval { .. } => Err(Error::InvalidInput(
+            "retrieval pairs need the images' features: use collection::resolve_pairs".into(),
+        )),
         PairSpec::Exhaustive => Ok((0..n)
             .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
             .collect()),
@@ -174,26 +185,136 @@ pub struct CollectionOptions {
     pub shard: (usize, usize),
 }
 
+/// The file of a `match-pairs` folder where retrieval writes the pairs it chose.
+pub const RETRIEVAL_PAIRS: &str = "pairs-retrieval.txt";
+
+/// The images of the collection (name order) and the pairs of its spec, as indices into them.
+/// Retrieval ([`PairSpec::Retrieval`]) extracts the features of every image into
+/// `out/features/` (matching reuses them), keeps the global descriptors in
+/// `out/`[`retrieval::STORE_FILE`] (a rerun on a grown collection describes only the new
+/// images) and writes the pairs it chose to `out/`[`RETRIEVAL_PAIRS`]; `progress(done, total)`
+/// after each image described.
+pub fn resolve_pairs(
+    opts: &CollectionOptions,
+    progress: impl FnMut(usize, usize),
+) -> Result<ResolvedPairs> {
+    let names = list_images(&opts.images)?;
+    let PairSpec::Retrieval { k, vocabulary } = &opts.pairs else {
+        let pairs = make_pairs(&opts.pairs, &names, &opts.images)?;
+        return Ok(ResolvedPairs {
+            names,
+            pairs,
+            described: 0,
+            reused: 0,
+        });
+    };
+    let vocabulary = match vocabulary {
+        Some(p) => retrieval::Vocabulary::from_file(p)?,
+        None => retrieval::Vocabulary::shipped(&opts.features)?,
+    };
+    vocabulary.check(&opts.features)?;
+    std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
+    check_features_record(&opts.out, &opts.features, true)?;
+    let r = retrieval::collection_pairs(
+        &retrieval::RetrievalOptions {
+            images: &opts.images,
+            names: &names,
+            features: &opts.features,
+            vocabulary: &vocabulary,
+            feature_cache: &opts.out.join("features"),
+            store: opts.out.join(retrieval::STORE_FILE),
+            k: *k,
+        },
+        progress,
+    )?;
+    retrieval::write_pairs(&opts.out.join(RETRIEVAL_PAIRS), &names, &r.pairs)?;
+    Ok(ResolvedPairs {
+        names,
+        pairs: r.pairs,
+        described: r.described,
+        reused: r.reused,
+    })
+}
+
+/// What [`resolve_pairs`] found.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResolvedPairs {
+    /// The collection's images, in name order.
+    pub names: Vec<String>,
+    /// Pairs as indices into `names`.
+    pub pairs: Vec<(usize, usize)>,
+    /// Retrieval only: images whose global descriptor was computed now, and reused.
+    pub described: usize,
+    pub reused: usize,
+}
+
 /// Matches every pair of the spec that belongs to this shard and has no result yet: features
 /// once per image in `out/features/`, matches in `out/matches/`. Returns (matched now, skipped as
 /// done). `progress(done, total)` is called after each pair.
 pub fn match_collection(
     opts: &CollectionOptions,
     matcher: &dyn Matcher,
-    mut progress: impl FnMut(usize, usize),
+    progress: impl FnMut(usize, usize),
 ) -> Result<(usize, usize)> {
-    let (shard, shards) = opts.shard;
+    check_shard(opts.shard)?;
+    let r = resolve_pairs(opts, |_, _| {})?;
+    match_resolved(opts, &r.names, &r.pairs, matcher, progress)
+}
+
+fn check_shard((shard, shards): (usize, usize)) -> Result<()> {
     if shards == 0 || shard >= shards {
         return Err(Error::InvalidInput(format!(
             "shard {shard}/{shards}: need 0 <= I < N"
         )));
     }
-    let names = list_images(&opts.images)?;
-    let pairs: Vec<(usize, usize)> = make_pairs(&opts.pairs, &names, &opts.images)?
-        .into_iter()
+    Ok(())
+}
+
+/// Extracts the features of the images `names` (of `opts.images`) into `out/features/`, where
+/// matching finds them: an image whose features are there already is not extracted again.
+/// Returns how many were extracted now. Lets a distributed run extract each image once
+/// before its matching shards start.
+pub fn extract_collection(
+    opts: &CollectionOptions,
+    names: &[String],
+    mut progress: impl FnMut(usize, usize),
+) -> Result<usize> {
+    std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
+    check_features_record(&opts.out, &opts.features, true)?;
+    let fdir = opts.out.join("features");
+    let mut computed = 0;
+    for (k, name) in names.iter().enumerate() {
+        let (_, now) = opts
+            .features
+            .extract_file_cached_status(&opts.images.join(name), Some(&fdir))?;
+        computed += usize::from(now);
+        progress(k + 1, names.len());
+    }
+    Ok(computed)
+}
+
+/// [`match_collection`] on pairs already resolved ([`resolve_pairs`]): this shard's share of
+/// `pairs` (index modulo N) that has no result yet.
+pub fn match_resolved(
+    opts: &CollectionOptions,
+    names: &[String],
+    pairs: &[(usize, usize)],
+    matcher: &dyn Matcher,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<(usize, usize)> {
+    check_shard(opts.shard)?;
+    let (shard, shards) = opts.shard;
+    if let Some(&(i, j)) = pairs.iter().find(|&&(i, j)| i.max(j) >= names.len()) {
+        return Err(Error::InvalidInput(format!(
+            "pair ({i}, {j}) beyond the {} images",
+            names.len()
+        )));
+    }
+    let pairs: Vec<(usize, usize)> = pairs
+        .iter()
         .enumerate()
         .filter(|(k, _)| k % shards == shard)
-        .map(|(_, p)| p)
+        .map(|(_, &p)| p)
         .collect();
     let mdir = opts.out.join("matches");
     std::fs::create_dir_all(&mdir).map_err(|e| Error::io(&mdir, e))?;

@@ -256,12 +256,22 @@ impl Extractor {
     /// also records the image's content hash and the extractor's version, so an image replaced
     /// under the same name, or features of an older extractor, are extracted again.
     pub fn extract_file_cached(&self, path: &Path, cache: Option<&Path>) -> Result<Features> {
+        self.extract_file_cached_status(path, cache).map(|(f, _)| f)
+    }
+
+    /// [`Extractor::extract_file_cached`], saying whether the features were computed now
+    /// (true) or read from the cache (false).
+    pub fn extract_file_cached_status(
+        &self,
+        path: &Path,
+        cache: Option<&Path>,
+    ) -> Result<(Features, bool)> {
         let Some(dir) = cache else {
-            return self.extract_file(path);
+            return Ok((self.extract_file(path)?, true));
         };
         if !path.is_file() {
             // Missing, a folder or a FIFO (which a read would block on): the decoder says which.
-            return self.extract_file(path);
+            return Ok((self.extract_file(path)?, true));
         }
         let mut meta = self.metadata();
         let content = std::fs::read(path).map_err(|e| Error::io(path, e))?;
@@ -288,7 +298,7 @@ impl Extractor {
         if let Ok((f, m)) = load_features(&file)
             && same(&m)
         {
-            return Ok(f);
+            return Ok((f, false));
         }
         let f = self.extract_file(path)?;
         meta.insert(
@@ -297,7 +307,7 @@ impl Extractor {
         );
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         save_features(&file, &f, &meta)?;
-        Ok(f)
+        Ok((f, true))
     }
 }
 

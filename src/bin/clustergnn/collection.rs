@@ -14,11 +14,21 @@ pub struct MatchPairsArgs {
     #[arg(long)]
     images: PathBuf,
     /// File of `NAME0 NAME1` lines.
-    #[arg(long, conflicts_with_all = ["exhaustive", "sequential"])]
+    #[arg(long, conflicts_with_all = ["exhaustive", "sequential", "retrieval"])]
     pairs: Option<PathBuf>,
     /// Every pair of images.
-    #[arg(long)]
+    #[arg(long, conflicts_with_all = ["sequential", "retrieval"])]
     exhaustive: bool,
+    /// Each image with its K most similar images by global descriptor (VLAD over the shipped
+    /// vocabulary of the features, or --vocabulary); the pairs are written to
+    /// OUT/pairs-retrieval.txt and the global descriptors kept in OUT/retrieval.safetensors,
+    /// so a rerun on a grown collection describes only the new images.
+    #[arg(long, value_name = "K", conflicts_with = "sequential",
+          value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    retrieval: Option<u32>,
+    /// A vocabulary of `clustergnn vocabulary` for --retrieval.
+    #[arg(long, requires = "retrieval")]
+    vocabulary: Option<PathBuf>,
     /// Each image with the next W images in name order.
     #[arg(long, value_name = "W")]
     sequential: Option<usize>,
@@ -36,11 +46,17 @@ pub struct MatchPairsArgs {
 
 impl MatchPairsArgs {
     pub fn run(self) -> Result<()> {
-        let spec = match (self.pairs, self.exhaustive, self.sequential) {
-            (Some(p), _, _) => PairSpec::File(p),
-            (None, true, _) => PairSpec::Exhaustive,
-            (None, false, Some(w)) => PairSpec::Sequential(w),
-            _ => bail!("say which pairs: --pairs FILE, --exhaustive or --sequential W"),
+        let spec = match (self.pairs, self.exhaustive, self.sequential, self.retrieval) {
+            (Some(p), ..) => PairSpec::File(p),
+            (None, true, ..) => PairSpec::Exhaustive,
+            (None, false, Some(w), _) => PairSpec::Sequential(w),
+            (None, false, None, Some(k)) => PairSpec::Retrieval {
+                k: k as usize,
+                vocabulary: self.vocabulary,
+            },
+            _ => bail!(
+                "say which pairs: --pairs FILE, --exhaustive, --sequential W or --retrieval K"
+            ),
         };
         let (_, matcher) = self.m.build(self.f.kind())?;
         let opts = CollectionOptions {
@@ -50,8 +66,22 @@ impl MatchPairsArgs {
             features: self.f.extractor()?,
             shard: (self.shard.0, self.shard.1),
         };
+        let retrieval = matches!(opts.pairs, PairSpec::Retrieval { .. });
+        let bar = progress_bar(0, "images described");
+        let r = collection::resolve_pairs(&opts, follow(&bar))?;
+        bar.finish_and_clear();
+        if retrieval {
+            println!(
+                "retrieval: {} images described, {} reused, {} pairs -> {}",
+                r.described,
+                r.reused,
+                r.pairs.len(),
+                opts.out.join(collection::RETRIEVAL_PAIRS).display()
+            );
+        }
         let bar = progress_bar(0, "pairs");
-        let (done, skipped) = collection::match_collection(&opts, matcher.as_ref(), follow(&bar))?;
+        let (done, skipped) =
+            collection::match_resolved(&opts, &r.names, &r.pairs, matcher.as_ref(), follow(&bar))?;
         bar.finish_and_clear();
         println!("{done} pairs matched, {skipped} already done");
         Ok(())

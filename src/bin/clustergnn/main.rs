@@ -9,6 +9,7 @@ mod eval;
 mod pair;
 mod prepare;
 mod train;
+mod vocabulary;
 
 use std::process::ExitCode;
 
@@ -39,6 +40,7 @@ enum Cmd {
     Distill(train::DistillArgs),
     Convert(convert::ConvertArgs),
     Bench(bench::BenchArgs),
+    Vocabulary(vocabulary::VocabularyArgs),
     /// Developers' commands: benchmark children of the scripts, center fitting.
     #[command(subcommand, hide = true)]
     Dev(dev::DevCmd),
@@ -57,6 +59,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Distill(a) => a.run(),
         Cmd::Convert(a) => a.run(),
         Cmd::Bench(a) => a.run(),
+        Cmd::Vocabulary(a) => a.run(),
         Cmd::Dev(c) => c.run(),
     }
 }
