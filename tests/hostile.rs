@@ -405,3 +405,52 @@ fn truncated_jpegs_are_refused_not_half_decoded() {
     assert!(e.to_string().contains("truncated JPEG"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn retrieval_vocabularies_and_stores_that_are_not_what_they_claim_are_refused() {
+    let dir = workdir("retrieval");
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    pair_file(&images);
+    std::fs::remove_file(images.join("pairs.txt")).unwrap();
+    let run = |vocab: &Path, out: &str| {
+        let mut c = bin();
+        c.args(["match-pairs", "--images", s(&images), "--retrieval", "1"])
+            .args(["--vocabulary", s(vocab), "--out", s(&dir.join(out))]);
+        c
+    };
+    // Not a safetensors file; a truncated vocabulary; weights of a network, not a vocabulary.
+    let garbage = dir.join("garbage.safetensors");
+    std::fs::write(&garbage, b"\x10\0\0\0\0\0\0\0{\"a\": 1}").unwrap();
+    refused(&mut run(&garbage, "o1"), "garbage.safetensors");
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/vlad-sift.safetensors");
+    let bytes = std::fs::read(&shipped).unwrap();
+    let cut = dir.join("cut.safetensors");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
+    refused(&mut run(&cut, "o2"), "cut.safetensors");
+    let other = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/clustergnn-disk.safetensors");
+    refused(&mut run(&other, "o3"), "not a retrieval vocabulary");
+    // A damaged global-descriptor store is an error that says how to recover, not replaced.
+    let out = dir.join("o4");
+    std::fs::create_dir_all(&out).unwrap();
+    std::fs::write(out.join("retrieval.safetensors"), b"damaged").unwrap();
+    refused(&mut run(&shipped, "o4"), "delete it");
+    // Retrieval with one image: no pairs, no error.
+    let one = dir.join("one");
+    std::fs::create_dir_all(&one).unwrap();
+    std::fs::copy(images.join("a.png"), one.join("a.png")).unwrap();
+    let o = bin()
+        .args([
+            "match-pairs",
+            "--images",
+            s(&one),
+            "--retrieval",
+            "3",
+            "--out",
+        ])
+        .arg(dir.join("o5"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("0 pairs"));
+}

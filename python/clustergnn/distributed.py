@@ -37,11 +37,22 @@ def _matcher(name, ratio, threshold, dense):
     return _clustergnn.RawMatcher(name, ratio=ratio, threshold=threshold, dense=dense)
 
 
+@functools.lru_cache(maxsize=1)
+def _worker_setup():
+    # Once per worker process: the allocator settings of the CLI. Dask's nanny starts workers
+    # with MALLOC_TRIM_THRESHOLD_=65536, under which the library's many short-lived tensor
+    # buffers are mapped and unmapped again and again (scripts/bench_dask.py: a 1-worker
+    # cluster ran at 0.68x of one process before this).
+    return _clustergnn.tune_allocator()
+
+
 def _extract_task(images, out, names, features):
+    _worker_setup()
     return _clustergnn.extract_collection(images, out, list(names), **features)
 
 
 def _match_task(images, out, pairs, shard, shards, matcher, features, vocabulary):
+    _worker_setup()
     m = _matcher(*matcher)
     done, skipped = _clustergnn.match_collection(
         images, out, m, pairs=pairs, shard=(shard, shards), vocabulary=vocabulary, **features)

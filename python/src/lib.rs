@@ -542,6 +542,16 @@ fn match_collection(
         .map_err(to_py)
 }
 
+/// Tunes this process's allocator for the library's tensor work (glibc: no trimming, heap
+/// allocations up to 32 MB; `clustergnn::alloc::tune_allocator`, which the CLI applies at
+/// start). Worth it in processes that do nothing else, such as Dask workers (whose nanny sets
+/// `MALLOC_TRIM_THRESHOLD_=65536`); freed memory then stays in the process. Returns whether
+/// the settings were applied.
+#[pyfunction]
+fn tune_allocator() -> bool {
+    clustergnn::alloc::tune_allocator()
+}
+
 /// The image files of a folder (by extension), sorted, as names relative to it.
 #[pyfunction]
 fn list_images(images: PathBuf) -> PyResult<Vec<String>> {
@@ -580,6 +590,7 @@ fn _clustergnn(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(default_matcher, m)?)?;
     m.add_function(wrap_pyfunction!(collection_pairs, m)?)?;
     m.add_function(wrap_pyfunction!(list_images, m)?)?;
+    m.add_function(wrap_pyfunction!(tune_allocator, m)?)?;
     m.add_function(wrap_pyfunction!(extract_collection, m)?)?;
     m.add_function(wrap_pyfunction!(match_collection, m)?)?;
     m.add_class::<RawMatcher>()?;

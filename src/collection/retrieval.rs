@@ -10,9 +10,11 @@
 //!   burst of similar descriptors, a repeated texture, cannot dominate), the concatenation
 //!   L2-normalized. `clusters x dim` values (64 x 128 = 8192 for SIFT or DISK).
 //! - Search: exact, the similarity matrix in blocks of queries ([`top_k`]): `n^2 x 8192`
-//!   multiply-adds, about 13 minutes for 10^5 images on 2 cores. Beyond that the field
-//!   reduces the dimension (PCA-whitening to 256-4096 values) and searches approximately
-//!   (an inverted file with product quantization, as faiss does); not built here.
+//!   multiply-adds; measured on 2 cores (`examples/retrieval_timing.rs`) 6.5 s for 10^4
+//!   images, so about 11 minutes for 10^5 (and 6.6 GB: the descriptors and candle's copy).
+//!   Beyond that the field reduces the dimension (PCA-whitening to 256-4096 values) and
+//!   searches approximately (an inverted file with product quantization, as faiss does); not
+//!   built here.
 //! - A collection's global descriptors are kept in a [`GlobalStore`] file next to its
 //!   features, keyed by image name and content: adding images computes only theirs.
 
@@ -355,13 +357,14 @@ impl GlobalStore {
         if !path.exists() {
             return Ok(GlobalStore::default());
         }
-        let (map, meta) = crate::weights::read_safetensors(path, "global descriptor store")?;
         let bad = |m: &str| {
             Error::InvalidInput(format!(
                 "global descriptor store {}: {m} (delete it to describe every image again)",
                 path.display()
             ))
         };
+        let (map, meta) = crate::weights::read_safetensors(path, "global descriptor store")
+            .map_err(|e| bad(&format!("unreadable ({e})")))?;
         if meta.get("key") != Some(&store_key(vocabulary, features)) {
             tracing::info!(
                 "{} was made with another vocabulary or other features: describing again",
