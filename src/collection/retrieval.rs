@@ -43,6 +43,27 @@ pub fn descriptor_space(x: &Extractor) -> String {
     }
 }
 
+/// The descriptor spaces with a shipped vocabulary (`models/vlad-<space>.safetensors`).
+pub fn shipped_spaces() -> Vec<String> {
+    let own = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    let mut out: Vec<String> = [crate::weights::models_dir(), own]
+        .iter()
+        .filter_map(|d| std::fs::read_dir(d).ok())
+        .flatten()
+        .filter_map(|e| {
+            let n = e.ok()?.file_name().to_string_lossy().to_string();
+            Some(
+                n.strip_prefix("vlad-")?
+                    .strip_suffix(".safetensors")?
+                    .to_string(),
+            )
+        })
+        .collect();
+    out.sort();
+    out.dedup();
+    out
+}
+
 /// How a vocabulary was made; stored in its file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct VocabularyConfig {
@@ -222,7 +243,8 @@ impl Vocabulary {
             Ok(p) => Vocabulary::from_file(&p),
             Err(_) => Err(Error::InvalidInput(format!(
                 "no shipped retrieval vocabulary for {space} features (models/{file}); shipped: \
-                 sift, disk, aliked-n16; fit one with `clustergnn vocabulary`"
+                 {}; fit one with `clustergnn vocabulary` and give it as --vocabulary",
+                shipped_spaces().join(", ")
             ))),
         }
     }

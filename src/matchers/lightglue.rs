@@ -1,5 +1,5 @@
-//! LightGlue (Lindenberger et al., ICCV 2023) as a matcher: the pretrained DISK network and the
-//! shipped cluster-attention student `clustergnn-disk`. The network itself is
+//! LightGlue (Lindenberger et al., ICCV 2023) as a matcher: the pretrained DISK and ALIKED
+//! networks and the shipped cluster-attention students `clustergnn-disk` and `clustergnn-aliked`. The network itself is
 //! [`crate::model::lightglue`]; this file applies the user's options to it.
 
 use std::path::Path;
@@ -16,6 +16,10 @@ pub const LIGHTGLUE_DISK: &str = "lightglue-disk";
 /// The name of the shipped cluster-attention LightGlue for DISK features
 /// (`models/clustergnn-disk.safetensors`, see models/MODEL.md).
 pub const CLUSTERGNN_DISK: &str = "clustergnn-disk";
+
+/// The name of the shipped cluster-attention LightGlue for ALIKED-N16 features
+/// (`models/clustergnn-aliked.safetensors`, see models/MODEL.md).
+pub const CLUSTERGNN_ALIKED: &str = "clustergnn-aliked";
 
 /// The name of the pretrained LightGlue matcher for ALIKED features.
 pub const LIGHTGLUE_ALIKED: &str = "lightglue-aliked";
@@ -53,6 +57,17 @@ pub const SHIPPED_DISK: Entry = Entry {
     load: |o| {
         let p = weights::shipped_path("clustergnn-disk.safetensors")?;
         Ok(Box::new(load_file(CLUSTERGNN_DISK, &p, o)?))
+    },
+};
+
+/// The shipped LightGlue-ALIKED with trained cluster attention (distilled as clustergnn-disk).
+pub const SHIPPED_ALIKED: Entry = Entry {
+    name: CLUSTERGNN_ALIKED,
+    about: "the shipped cluster-attention LightGlue for ALIKED-N16 (models/MODEL.md)",
+    features: Some(FeatureKind::Aliked),
+    load: |o| {
+        let p = weights::shipped_path("clustergnn-aliked.safetensors")?;
+        Ok(Box::new(load_file(CLUSTERGNN_ALIKED, &p, o)?))
     },
 };
 
