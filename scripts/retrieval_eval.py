@@ -87,6 +87,9 @@ def main():
     ap.add_argument("--max-keypoints", type=int, default=2048)
     ap.add_argument("--skip-colmap", action="store_true")
     ap.add_argument("--vocabulary", type=Path, help="a vocabulary file instead of the shipped")
+    ap.add_argument("--retrieval-out", type=Path,
+                    help="the folder retrieval extracts its features into (default: EXH; "
+                         "another one when --features differ from the exhaustive run's)")
     ap.add_argument("--vocabulary-images", type=Path,
                     help="the photos the vocabulary was fitted on: recall is also given over "
                          "the verified pairs of the other photos")
@@ -107,7 +110,8 @@ def main():
     print(f"{n} images, {n * (n - 1) // 2} pairs, {len(truth)} verified (>= 15 inliers)")
 
     # Global descriptors from the cached features: the first call describes every image.
-    store = a.exhaustive / "retrieval.safetensors"
+    rdir = a.retrieval_out or a.exhaustive
+    store = rdir / "retrieval.safetensors"
     if store.exists():
         store.unlink()
     rows = []
@@ -115,10 +119,10 @@ def main():
     for k in [int(x) for x in a.ks.split(",")]:
         t = time.time()
         pairs = _clustergnn.collection_pairs(
-            str(a.images), str(a.exhaustive), f"retrieval:{k}",
+            str(a.images), str(rdir), f"retrieval:{k}",
             vocabulary=None if a.vocabulary is None else str(a.vocabulary), **fopts)
         times.append(time.time() - t)
-        shutil.copy(a.exhaustive / "pairs-retrieval.txt", a.out / f"pairs-retrieval-{k}.txt")
+        shutil.copy(rdir / "pairs-retrieval.txt", a.out / f"pairs-retrieval-{k}.txt")
         chosen = {tuple(sorted(p)) for p in pairs}
         found = len(truth & chosen)
         rows.append((k, len(chosen), found, found / max(len(truth), 1),
