@@ -477,6 +477,10 @@ impl GlobalStore {
     }
 }
 
+/// The largest collection the exact search takes: 10^5 images of 8,192 values are 3.3 GB of
+/// descriptors (and as much again for the search's copy), about 11 minutes on 2 cores.
+pub const MAX_EXACT_IMAGES: usize = 100_000;
+
 /// The file in a collection's output folder that keeps its global descriptors.
 pub const STORE_FILE: &str = "retrieval.safetensors";
 
@@ -515,6 +519,14 @@ pub fn collection_pairs(
         return Err(Error::InvalidInput(
             "retrieval needs at least 1 neighbour per image".into(),
         ));
+    }
+    if o.names.len() > MAX_EXACT_IMAGES {
+        return Err(Error::InvalidInput(format!(
+            "{} images: the exact retrieval search takes up to {MAX_EXACT_IMAGES} (memory and \
+             time grow with the square); split the collection, or give pairs from an \
+             approximate index (faiss) with --pairs",
+            o.names.len()
+        )));
     }
     let mut store = GlobalStore::load(&o.store, o.vocabulary, o.features)?;
     let dim = o.vocabulary.global_dim();
