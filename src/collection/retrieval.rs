@@ -522,8 +522,8 @@ pub fn collection_pairs(
     }
     if o.names.len() > MAX_EXACT_IMAGES {
         return Err(Error::InvalidInput(format!(
-            "{} images: the exact retrieval search takes up to {MAX_EXACT_IMAGES} (memory and \
-             time grow with the square); split the collection, or give pairs from an \
+            "{} images: the exact retrieval search takes up to {MAX_EXACT_IMAGES} (its time grows \
+             with the square of the count); split the collection, or give pairs from an \
              approximate index (faiss) with --pairs",
             o.names.len()
         )));
