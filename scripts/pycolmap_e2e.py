@@ -7,6 +7,7 @@ points, mean track length, mean reprojection error, and the wall time of each st
 
     pip install ./python pycolmap==4.2.0 && scripts/fetch-weights.sh
     python3 scripts/pycolmap_e2e.py [--images ../shared/data/train-images] [--work /tmp/pycolmap-e2e]
+        [--runs sift,disk,pycolmap] [--max-keypoints 2048]
 """
 import argparse
 import os
@@ -51,6 +52,7 @@ def main():
     ap.add_argument("--prefix", default="openmvg-sceaux__")
     ap.add_argument("--work", default="/tmp/pycolmap-e2e")
     ap.add_argument("--runs", default="sift,disk,pycolmap")
+    ap.add_argument("--max-keypoints", type=int, default=2048, help="ours (pycolmap: 8192)")
     a = ap.parse_args()
     work = Path(a.work)
     if work.exists():
@@ -69,8 +71,9 @@ def main():
             matcher = {"sift": "clustergnn-sift", "disk": "lightglue-disk"}[run]
             t = {}
             rec = clustergnn.colmap.reconstruct(images, work / run, features=run,
-                                                matcher=matcher, timings=t)
-            label = f"ours {run.upper()} + {matcher}"
+                                                matcher=matcher, timings=t,
+                                                max_keypoints=a.max_keypoints)
+            label = f"ours {run.upper()} {a.max_keypoints} + {matcher}"
         rows.append((label, stats(rec), t))
     print("| pipeline | registered | points | mean track | reproj. error px | extract s | "
           "match s | database s | mapping s |")
