@@ -400,15 +400,57 @@ fn fitted_centers_are_stored_with_the_weights() {
 /// pairs (known homographies) it finds at least 95 % of dense LightGlue's correct matches.
 #[test]
 fn clustergnn_disk_keeps_dense_lightglues_correct_matches() {
-    use clustergnn::matchers::{self, CLUSTERGNN_DISK};
-    use clustergnn::model::lightglue::CenterSource;
     let (Some(dw), Some(lw)) = (
         weights(PretrainedKind::Disk),
         weights(PretrainedKind::LightGlueDisk),
     ) else {
         return;
     };
-    let shipped = clustergnn::weights::shipped_path("clustergnn-disk.safetensors").unwrap();
+    let disk = Disk::from_file(&dw).unwrap();
+    let opts = DiskOptions {
+        max_keypoints: 1024,
+        resize: None,
+        ..DiskOptions::default()
+    };
+    student_keeps_dense_correct_matches(clustergnn::matchers::CLUSTERGNN_DISK, &lw, |img| {
+        disk.extract(&disk::RgbImage::from_gray(img), &opts)
+            .unwrap()
+    });
+}
+
+/// The same for the shipped `clustergnn-aliked` (models/clustergnn-aliked.safetensors) against
+/// dense LightGlue-ALIKED, on ALIKED-N16 features.
+#[test]
+fn clustergnn_aliked_keeps_dense_lightglues_correct_matches() {
+    use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
+    let (Some(aw), Some(lw)) = (
+        weights(PretrainedKind::aliked(AlikedVariant::N16)),
+        weights(PretrainedKind::LightGlueAliked),
+    ) else {
+        return;
+    };
+    let net = Aliked::from_file(&aw).unwrap();
+    let opts = AlikedOptions {
+        max_keypoints: 1024,
+        resize: None,
+        ..AlikedOptions::default()
+    };
+    student_keeps_dense_correct_matches(clustergnn::matchers::CLUSTERGNN_ALIKED, &lw, |img| {
+        net.extract(&disk::RgbImage::from_gray(img), &opts).unwrap()
+    });
+}
+
+/// A shipped cluster-attention student (`name`): its stored centers are the ones its network
+/// clusters with, a trainable student rebuilt from the file gives the same matches, and it
+/// keeps at least 95 % of the dense teacher's (`teacher` weights) correct matches on the
+/// procedural pairs.
+fn student_keeps_dense_correct_matches(
+    name: &str,
+    teacher: &Path,
+    extract: impl Fn(&clustergnn::GrayImage) -> clustergnn::Features,
+) {
+    use clustergnn::model::lightglue::CenterSource;
+    let shipped = clustergnn::weights::shipped_path(&format!("{name}.safetensors")).unwrap();
     let student = LightGlue::from_file(&shipped).unwrap();
     let c = student.config.cluster.clone().expect("cluster options");
     assert_eq!(c.centers, CenterSource::Fitted);
@@ -447,25 +489,17 @@ fn clustergnn_disk_keeps_dense_lightglues_correct_matches() {
         }
     }
     let rebuilt = rebuilt.to_lightglue().unwrap();
-    let dense = LightGlue::from_file(&lw)
-        .unwrap()
-        .with_options(LightGlueConfig::disk().dense())
-        .unwrap();
-    let named = matchers::load(CLUSTERGNN_DISK, &Default::default()).unwrap();
+    let dense = LightGlue::from_file(teacher).unwrap();
+    let dense_config = dense.config.clone().dense();
+    let dense = dense.with_options(dense_config).unwrap();
+    let named = clustergnn::matchers::load(name, &Default::default()).unwrap();
     let named = named
         .as_any()
         .downcast_ref::<LightGlue>()
-        .expect("clustergnn-disk is a LightGlue matcher");
-    let disk = Disk::from_file(&dw).unwrap();
-    let opts = DiskOptions {
-        max_keypoints: 1024,
-        resize: None,
-        ..DiskOptions::default()
-    };
+        .expect("a LightGlue matcher");
     let (mut dense_good, mut kept) = (0usize, 0usize);
     for (a, b, h) in images::fixture_pairs() {
-        let f0 = disk.extract(&disk::RgbImage::from_gray(&a), &opts).unwrap();
-        let f1 = disk.extract(&disk::RgbImage::from_gray(&b), &opts).unwrap();
+        let (f0, f1) = (extract(&a), extract(&b));
         let correct = |m: &clustergnn::Matches| -> HashSet<(usize, usize)> {
             m.pairs()
                 .into_iter()
@@ -483,7 +517,7 @@ fn clustergnn_disk_keeps_dense_lightglues_correct_matches() {
         assert_eq!(rebuilt.match_features(&f0, &f1).unwrap(), shipped);
         let s = correct(&shipped);
         eprintln!(
-            "dense {} correct, clustergnn-disk {} ({} shared)",
+            "dense {} correct, {name} {} ({} shared)",
             d.len(),
             s.len(),
             d.intersection(&s).count()
@@ -497,6 +531,6 @@ fn clustergnn_disk_keeps_dense_lightglues_correct_matches() {
     );
     assert!(
         kept as f64 >= 0.95 * dense_good as f64,
-        "clustergnn-disk: {kept} correct matches against dense LightGlue's {dense_good}"
+        "{name}: {kept} correct matches against dense LightGlue's {dense_good}"
     );
 }

@@ -11,7 +11,7 @@ pub mod nn;
 use std::path::Path;
 
 pub use clustergnn::{BUILTIN_MODEL, ClusterGnn};
-pub use lightglue::{CLUSTERGNN_DISK, LIGHTGLUE_DISK};
+pub use lightglue::{CLUSTERGNN_ALIKED, CLUSTERGNN_DISK, LIGHTGLUE_ALIKED, LIGHTGLUE_DISK};
 pub use nn::Nn;
 
 use crate::error::{Error, Result};
@@ -51,6 +51,7 @@ pub static REGISTRY: &[Entry] = &[
     lightglue::SHIPPED_DISK,
     lightglue::PRETRAINED_DISK,
     lightglue::PRETRAINED_ALIKED,
+    lightglue::SHIPPED_ALIKED,
     nn::ENTRY,
 ];
 

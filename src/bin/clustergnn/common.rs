@@ -21,7 +21,9 @@ pub struct MatcherArgs {
     /// `clustergnn-sift` (the shipped model, for SIFT; the default with `--features sift`),
     /// `clustergnn-disk` (the shipped cluster-attention LightGlue, for DISK; the default with
     /// `--features disk`), `lightglue-disk` (pretrained dense LightGlue, for `--features disk`;
-    /// scripts/fetch-weights.sh gets it), `nn` (mutual nearest neighbour) or a weights file.
+    /// scripts/fetch-weights.sh gets it), `lightglue-aliked` (the default with `--features
+    /// aliked`), `clustergnn-aliked` (the shipped cluster-attention LightGlue for ALIKED),
+    /// `nn` (mutual nearest neighbour) or a weights file.
     #[arg(long, visible_alias = "model")]
     pub matcher: Option<String>,
     /// Lowe's ratio test for `nn` (e.g. 0.8), in (0, 1].
