@@ -388,18 +388,27 @@ pub fn models_dir() -> std::path::PathBuf {
 /// that `CLUSTERGNN_MODELS` can hold it beside the fetched weights), then in the crate's own
 /// `models/`.
 pub fn shipped_path(file: &str) -> Result<std::path::PathBuf> {
-    let own = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("models")
-        .join(file);
-    [models_dir().join(file), own.clone()]
+    shipped_dirs()
         .into_iter()
+        .map(|d| d.join(file))
         .find(|p| p.exists())
         .ok_or_else(|| {
             Error::InvalidInput(format!(
                 "the shipped model {} is missing (it is part of the repository)",
-                own.display()
+                Path::new(env!("CARGO_MANIFEST_DIR"))
+                    .join("models")
+                    .join(file)
+                    .display()
             ))
         })
+}
+
+/// Where [`shipped_path`] looks, in order: [`models_dir`], then the crate's own `models/`.
+pub fn shipped_dirs() -> [std::path::PathBuf; 2] {
+    [
+        models_dir(),
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("models"),
+    ]
 }
 
 /// The converted weights of `kind`, or an error that says how to get them.

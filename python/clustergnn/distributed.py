@@ -115,15 +115,16 @@ def match_pairs(client, images, pairs, out, features="sift", matcher=None, shard
         wait(futures)
         return sum(client.gather(futures))
 
-    extracted = 0
     if pairs.startswith("retrieval:"):
-        extracted += extract(_clustergnn.list_images(images))
-        # The features are there now: retrieval only reads them (and writes the pair list).
-        _clustergnn.collection_pairs(images, out, pairs, vocabulary=vocab, **fopts)
+        # Every image first (retrieval describes them all), then the pairs from their features.
+        extracted = extract(_clustergnn.list_images(images))
+        resolved = _clustergnn.collection_pairs(images, out, pairs, vocabulary=vocab, **fopts)
         pairs = str(out_dir / "pairs-retrieval.txt")
-    resolved = _clustergnn.collection_pairs(images, out, pairs, **fopts)
-    names = sorted({n for p in resolved for n in p})
-    extracted += extract(names)
+        names = sorted({n for p in resolved for n in p})
+    else:
+        resolved = _clustergnn.collection_pairs(images, out, pairs, **fopts)
+        names = sorted({n for p in resolved for n in p})
+        extracted = extract(names)
     if shards is None:
         threads = sum(client.nthreads().values()) or 1
         shards = max(1, min(len(resolved), 4 * threads))

@@ -45,8 +45,7 @@ pub fn descriptor_space(x: &Extractor) -> String {
 
 /// The descriptor spaces with a shipped vocabulary (`models/vlad-<space>.safetensors`).
 pub fn shipped_spaces() -> Vec<String> {
-    let own = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
-    let mut out: Vec<String> = [crate::weights::models_dir(), own]
+    let mut out: Vec<String> = crate::weights::shipped_dirs()
         .iter()
         .filter_map(|d| std::fs::read_dir(d).ok())
         .flatten()
