@@ -106,8 +106,8 @@ def main():
         cases.append((f"extract {k}", ["extract", str(p), "--out", str(tmp / "f.safetensors")]))
     # Option values.
     bad_numbers = ["nan", "NaN", "inf", "-1", "abc", "", "1e400", "-0.5", "99999999999999999999"]
-    for opt in ["--threshold", "--ratio", "--max-keypoints", "--resize", "--cluster-from", "--key-clusters", "--kmeans-iterations"]:
-        for v in bad_numbers + (["2", "1.5"] if opt in ("--threshold", "--ratio") else ["0"] if opt in ("--max-keypoints", "--key-clusters", "--kmeans-iterations") else []):
+    for opt in ["--threshold", "--ratio", "--max-keypoints", "--resize", "--contrast-threshold", "--cluster-from", "--key-clusters", "--kmeans-iterations"]:
+        for v in bad_numbers + (["2", "1.5"] if opt in ("--threshold", "--ratio", "--contrast-threshold") else ["0"] if opt in ("--max-keypoints", "--key-clusters", "--kmeans-iterations") else []):
             extra = ["--matcher", "nn"] if opt == "--ratio" else []
             if opt in ("--cluster-from", "--key-clusters", "--kmeans-iterations"):
                 extra = ["--features", "disk", "--matcher", "lightglue-disk", "--clusters", "kmeans"]

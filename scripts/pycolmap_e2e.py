@@ -1,13 +1,14 @@
 #!/usr/bin/env python3
 """End to end with pycolmap 4.2 (PyPI) on the 11 openmvg-sceaux photos: our pipelines through
-`clustergnn.colmap.reconstruct` (SIFT + clustergnn-sift, DISK + LightGlue-DISK; COLMAP's
+`clustergnn.colmap.reconstruct` (SIFT + clustergnn-sift, DISK + LightGlue-DISK, ALIKED + LightGlue-ALIKED; COLMAP's
 geometric verification and incremental mapping) against pycolmap's own (`extract_features` +
 `match_exhaustive` + `incremental_mapping`, CPU). Prints one table: registered images, 3-D
 points, mean track length, mean reprojection error, and the wall time of each stage.
 
     pip install ./python pycolmap==4.2.0 && scripts/fetch-weights.sh
     python3 scripts/pycolmap_e2e.py [--images ../shared/data/train-images] [--work /tmp/pycolmap-e2e]
-        [--runs sift,disk,pycolmap] [--max-keypoints 2048]
+        [--runs sift,disk,aliked,pycolmap] [--max-keypoints 2048]
+        [--contrast-threshold 0.02]
 """
 import argparse
 import os
@@ -53,6 +54,8 @@ def main():
     ap.add_argument("--work", default="/tmp/pycolmap-e2e")
     ap.add_argument("--runs", default="sift,disk,pycolmap")
     ap.add_argument("--max-keypoints", type=int, default=2048, help="ours (pycolmap: 8192)")
+    ap.add_argument("--contrast-threshold", type=float, default=None,
+                    help="our SIFT's (default OpenCV's 0.04; 0.02 is COLMAP's peak threshold)")
     a = ap.parse_args()
     work = Path(a.work)
     if work.exists():
@@ -68,12 +71,17 @@ def main():
             rec, t = theirs(images, work / run)
             label = "pycolmap SIFT + exhaustive"
         else:
-            matcher = {"sift": "clustergnn-sift", "disk": "lightglue-disk"}[run]
+            matcher = {"sift": "clustergnn-sift", "disk": "lightglue-disk",
+                       "aliked": "lightglue-aliked"}[run]
             t = {}
             rec = clustergnn.colmap.reconstruct(images, work / run, features=run,
                                                 matcher=matcher, timings=t,
-                                                max_keypoints=a.max_keypoints)
+                                                max_keypoints=a.max_keypoints,
+                                                contrast_threshold=(a.contrast_threshold
+                                                                    if run == "sift" else None))
             label = f"ours {run.upper()} {a.max_keypoints} + {matcher}"
+            if run == "sift" and a.contrast_threshold is not None:
+                label += f" (contrast {a.contrast_threshold})"
         rows.append((label, stats(rec), t))
     print("| pipeline | registered | points | mean track | reproj. error px | extract s | "
           "match s | database s | mapping s |")

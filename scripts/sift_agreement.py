@@ -10,7 +10,7 @@ within 2 degrees (among ours within 0.5 px). Printed per image and pooled: the f
 the fraction of found ones with descriptor cosine above 0.99, the keypoint counts. With
 `--fixture DIR`, OpenCV's keypoints and descriptors of each image are written to
 DIR/<stem>.opencv.json (what tests/sift.rs compares with), with the keypoint counts OpenCV
-returns for nfeatures 100 and 300 (its cut keeps ties):
+returns for nfeatures 100 and 300 (its cut keeps ties) and for contrastThreshold 0.02 and 0.08:
 
     cargo run --release --example fixture_images -- /tmp/fixture-images
     python3 scripts/sift_agreement.py /tmp/fixture-images/pair0_1.png --fixture tests/fixtures/sift
@@ -27,11 +27,11 @@ import cv2
 import numpy as np
 
 
-def opencv_sift(path, n):
+def opencv_sift(path, n, contrast=0.04):
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if img is None:
         sys.exit(f"cannot read {path}")
-    kp, desc = cv2.SIFT_create(nfeatures=n).detectAndCompute(img, None)
+    kp, desc = cv2.SIFT_create(nfeatures=n, contrastThreshold=contrast).detectAndCompute(img, None)
     k = np.array([[p.pt[0], p.pt[1], p.size, p.angle, p.response, p.octave] for p in kp], np.float64)
     return k.reshape(-1, 6), (desc if desc is not None else np.zeros((0, 128), np.float32))
 
@@ -106,10 +106,12 @@ def main():
             Path(a.fixture).mkdir(parents=True, exist_ok=True)
             out = Path(a.fixture) / (Path(p).stem + ".opencv.json")
             cut = {n: len(opencv_sift(p, n)[0]) for n in (100, 300)}
+            contrast = {c: len(opencv_sift(p, 0, float(c))[0]) for c in ("0.02", "0.08")}
             out.write_text(json.dumps({"opencv": cv2.__version__, "max_keypoints": a.max_keypoints,
                                        "keypoints": [[round(float(v), 5) for v in k[:5]] + [int(k[5])] for k in ko],
                                        "descriptors": base64.b64encode(do.astype(np.uint8).tobytes()).decode(),
-                                       "counts_at_nfeatures": cut}))
+                                       "counts_at_nfeatures": cut,
+                                       "counts_at_contrast_threshold": contrast}))
     print(json.dumps({"pooled": True, "opencv": tot["opencv"], "ours": tot["ours"],
                       "count_ratio": tot["ours"] / max(tot["opencv"], 1),
                       "found": tot["found"] / max(tot["opencv"], 1),

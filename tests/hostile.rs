@@ -69,6 +69,12 @@ fn options_out_of_range_are_refused_before_any_work() {
         &mut m(&["--matcher", "nn", "--threshold", "0.2"]),
         "not an option of `nn`",
     );
+    refused(&mut m(&["--contrast-threshold", "NaN"]), "(0, 1]");
+    refused(&mut m(&["--contrast-threshold", "0"]), "(0, 1]");
+    refused(
+        &mut m(&["--features", "disk", "--contrast-threshold", "0.02"]),
+        "option of SIFT",
+    );
     // clap's own range checks: exit 2 is clap's usage error, also with a message.
     let out = m(&["--max-keypoints", "0"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));

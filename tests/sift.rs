@@ -215,3 +215,84 @@ fn bad_parameters_and_images_are_errors() {
             .is_empty()
     );
 }
+
+#[test]
+fn the_contrast_threshold_counts_as_opencv_s() {
+    let j: Value = serde_json::from_slice(
+        &std::fs::read(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tests/fixtures/sift/pair0_1.opencv.json"
+        ))
+        .unwrap(),
+    )
+    .unwrap();
+    let img = image();
+    let mut counts = vec![];
+    for (t, c) in j["counts_at_contrast_threshold"].as_object().unwrap() {
+        let t: f64 = t.parse().unwrap();
+        let opencv = c.as_u64().unwrap() as f64;
+        let p = SiftParams {
+            contrast_threshold: t,
+            ..Default::default()
+        };
+        let ours = sift::detect_and_compute(&img, &p).unwrap().keypoints.len();
+        assert!(
+            (ours as f64 - opencv).abs() <= 0.02 * opencv,
+            "threshold {t}: {ours} keypoints, OpenCV {opencv}"
+        );
+        // The extractor's option reaches the detector.
+        let opts = sift::SiftOptions {
+            max_keypoints: 0,
+            contrast_threshold: t,
+            ..Default::default()
+        };
+        assert_eq!(sift::extract(&img, &opts).unwrap().len(), ours);
+        counts.push((t, ours));
+    }
+    counts.sort_by(|a, b| a.0.total_cmp(&b.0));
+    assert_eq!(counts.len(), 2);
+    let default = sift::detect_and_compute(&img, &SiftParams::default())
+        .unwrap()
+        .keypoints
+        .len();
+    assert!(
+        counts[0].1 > default && default > counts[1].1,
+        "{counts:?} vs {default}"
+    );
+}
+
+#[test]
+fn only_a_non_default_contrast_threshold_is_recorded() {
+    use clustergnn::features::{Extractor, ExtractorSettings};
+    let default = sift::SiftOptions::default().metadata();
+    assert!(!default["options"].contains("contrast"), "{default:?}");
+    let low = sift::SiftOptions {
+        contrast_threshold: 0.02,
+        ..Default::default()
+    };
+    let m = low.metadata();
+    let back: sift::SiftOptions = serde_json::from_str(&m["options"]).unwrap();
+    assert_eq!(back, low);
+    // A record written before the option existed reads as the default.
+    let old: sift::SiftOptions = serde_json::from_str(&default["options"]).unwrap();
+    assert_eq!(old.contrast_threshold, sift::DEFAULT_CONTRAST_THRESHOLD);
+    let named = |name: &str, t: f64| {
+        Extractor::named(
+            name,
+            &ExtractorSettings {
+                contrast_threshold: Some(t),
+                ..Default::default()
+            },
+        )
+    };
+    match named("sift", 0.02).unwrap() {
+        Extractor::Sift(o) => assert_eq!(o.contrast_threshold, 0.02),
+        other => panic!("{other:?}"),
+    }
+    for t in [0.0, -0.01, 1.5, f64::NAN, f64::INFINITY] {
+        let e = named("sift", t).unwrap_err().to_string();
+        assert!(e.contains("contrast threshold"), "{t}: {e}");
+    }
+    let e = named("disk", 0.02).unwrap_err().to_string();
+    assert!(e.contains("option of SIFT"), "{e}");
+}

@@ -46,7 +46,7 @@ def _pixels(image):
 
 
 def extract(image, features="sift", max_keypoints=2048, resize=None, root_sift=False,
-            ignore_exif=False):
+            ignore_exif=False, contrast_threshold=None):
     """Keypoints, scores and descriptors of one image.
 
     ``image``: a path (str or Path; decoded by the library, EXIF orientation applied unless
@@ -54,15 +54,18 @@ def extract(image, features="sift", max_keypoints=2048, resize=None, root_sift=F
     ``FEATURES`` (DISK and ALIKED need ``scripts/fetch-weights.sh``; they see an array's
     colours, SIFT its gray by OpenCV's weights). ``resize``: the longer
     side before detection (default: 3200 at most for SIFT, 1024 for DISK and ALIKED; 0 keeps
-    the size). Returns a dict of numpy arrays (see the module).
+    the size). ``contrast_threshold`` (SIFT only): OpenCV's, default 0.04; 0.02 is COLMAP's
+    and finds about twice the keypoints. Returns a dict of numpy arrays (see the module).
     """
+    ct = None if contrast_threshold is None else float(contrast_threshold)
     if isinstance(image, (str, Path)):
         if not Path(image).is_file():
             raise FileNotFoundError(f"image {image} does not exist or is not a file")
         return _clustergnn.extract_file(str(image), features, int(max_keypoints), resize,
-                                        bool(root_sift), bool(ignore_exif))
+                                        bool(root_sift), contrast_threshold=ct,
+                                        ignore_exif=bool(ignore_exif))
     return _clustergnn.extract_array(_pixels(image), features, int(max_keypoints), resize,
-                                     bool(root_sift))
+                                     bool(root_sift), contrast_threshold=ct)
 
 
 def _features(f, what):

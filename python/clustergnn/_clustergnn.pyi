@@ -5,9 +5,11 @@ import numpy as np
 import numpy.typing as npt
 
 def extract_array(image: npt.NDArray[np.float32], features: str = "sift", max_keypoints: int = 2048,
-                 resize: Optional[int] = None, root_sift: bool = False) -> dict[str, np.ndarray]: ...
+                 resize: Optional[int] = None, root_sift: bool = False,
+                 contrast_threshold: Optional[float] = None) -> dict[str, np.ndarray]: ...
 def extract_file(path: str, features: str = "sift", max_keypoints: int = 2048,
                  resize: Optional[int] = None, root_sift: bool = False,
+                 contrast_threshold: Optional[float] = None,
                  ignore_exif: bool = False) -> dict[str, np.ndarray]: ...
 def find_homography(p0: npt.NDArray[np.float64], p1: npt.NDArray[np.float64],
                     threshold: float = 3.0, seed: int = 0, estimator: str = "lo-ransac"
@@ -26,15 +28,18 @@ def list_images(images: str) -> list[str]: ...
 def tune_allocator() -> bool: ...
 def collection_pairs(images: str, out: str, pairs: str = "exhaustive", features: str = "sift",
                      max_keypoints: int = 2048, resize: Optional[int] = None,
-                     root_sift: bool = False, ignore_exif: bool = False,
+                     root_sift: bool = False,
+                     contrast_threshold: Optional[float] = None, ignore_exif: bool = False,
                      vocabulary: Optional[str] = None) -> list[tuple[str, str]]: ...
 def extract_collection(images: str, out: str, names: list[str], features: str = "sift",
                        max_keypoints: int = 2048, resize: Optional[int] = None,
-                       root_sift: bool = False, ignore_exif: bool = False) -> int: ...
+                       root_sift: bool = False,
+                       contrast_threshold: Optional[float] = None, ignore_exif: bool = False) -> int: ...
 def match_collection(images: str, out: str, matcher: "RawMatcher", pairs: str = "exhaustive",
                      features: str = "sift", shard: tuple[int, int] = (0, 1),
                      max_keypoints: int = 2048, resize: Optional[int] = None,
-                     root_sift: bool = False, ignore_exif: bool = False,
+                     root_sift: bool = False,
+                     contrast_threshold: Optional[float] = None, ignore_exif: bool = False,
                      vocabulary: Optional[str] = None) -> tuple[int, int]: ...
 
 class RawMatcher:

@@ -46,12 +46,14 @@ def _pairs(names, pairs):
 
 
 def reconstruct(images_dir, out_dir, pairs="exhaustive", features="sift", matcher=None,
-                max_keypoints=2048, verify=True, timings=None, **matcher_options):
+                max_keypoints=2048, verify=True, timings=None, contrast_threshold=None,
+                **matcher_options):
     """Extracts ``features`` from every image of ``images_dir``, matches ``pairs``
     (``"exhaustive"`` or an hloc-style pairs file of names) with ``matcher`` (default: the
     features' default matcher), builds ``out_dir/database.db`` and maps into ``out_dir/sparse``.
     Returns the largest ``pycolmap.Reconstruction`` (None if none). ``timings``, a dict, gets
-    the seconds of each stage. Refuses an ``out_dir`` that already holds a database."""
+    the seconds of each stage. ``contrast_threshold``: SIFT's (see ``extract``). Refuses an
+    ``out_dir`` that already holds a database."""
     pycolmap = _pycolmap()
     images_dir, out_dir = Path(images_dir), Path(out_dir)
     names = sorted(p.name for p in images_dir.iterdir()
@@ -66,7 +68,8 @@ def reconstruct(images_dir, out_dir, pairs="exhaustive", features="sift", matche
     t = timings if timings is not None else {}
 
     start = time.perf_counter()
-    feats = {n: extract(images_dir / n, features=features, max_keypoints=max_keypoints)
+    feats = {n: extract(images_dir / n, features=features, max_keypoints=max_keypoints,
+                        contrast_threshold=contrast_threshold)
              for n in names}
     t["extract"] = time.perf_counter() - start
 

@@ -76,7 +76,7 @@ def _write_pairs_file(out, pairs):
 
 def match_pairs(client, images, pairs, out, features="sift", matcher=None, shards=None,
                 max_keypoints=2048, resize=None, root_sift=False, ignore_exif=False,
-                vocabulary=None, ratio=None, threshold=None, dense=False, images_per_task=8,
+                contrast_threshold=None, vocabulary=None, ratio=None, threshold=None, dense=False, images_per_task=8,
                 retries=2):
     """Match the pairs of a collection on the workers of ``client`` (see the module).
 
@@ -100,7 +100,8 @@ def match_pairs(client, images, pairs, out, features="sift", matcher=None, shard
     if matcher is None:
         matcher = _clustergnn.default_matcher(features)
     fopts = dict(features=features, max_keypoints=max_keypoints, resize=resize,
-                 root_sift=root_sift, ignore_exif=ignore_exif)
+                 root_sift=root_sift, ignore_exif=ignore_exif,
+                 contrast_threshold=contrast_threshold)
     # Load the matcher here once, so that a bad name or file fails before any task runs.
     _matcher(matcher, ratio, threshold, dense)
     if not isinstance(pairs, (str, os.PathLike)):

@@ -42,6 +42,7 @@ fn extractor(
     max_keypoints: usize,
     resize: Option<u32>,
     root_sift: bool,
+    contrast_threshold: Option<f64>,
     apply_exif: bool,
 ) -> PyResult<Extractor> {
     let s = ExtractorSettings {
@@ -49,6 +50,7 @@ fn extractor(
         resize,
         root_sift,
         apply_exif,
+        contrast_threshold,
     };
     Extractor::named(features, &s).map_err(to_py)
 }
@@ -77,7 +79,7 @@ fn features_to_dict<'py>(py: Python<'py>, f: Features) -> PyResult<Bound<'py, Py
 /// in 0..255 (the Python side converts uint8 and [0, 1] floats). DISK and ALIKED see the
 /// colours, SIFT the gray.
 #[pyfunction]
-#[pyo3(signature = (image, features="sift", max_keypoints=2048, resize=None, root_sift=false))]
+#[pyo3(signature = (image, features="sift", max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None))]
 fn extract_array<'py>(
     py: Python<'py>,
     image: numpy::PyReadonlyArrayDyn<'py, f32>,
@@ -85,8 +87,16 @@ fn extract_array<'py>(
     max_keypoints: usize,
     resize: Option<u32>,
     root_sift: bool,
+    contrast_threshold: Option<f64>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let ex = extractor(features, max_keypoints, resize, root_sift, true)?;
+    let ex = extractor(
+        features,
+        max_keypoints,
+        resize,
+        root_sift,
+        contrast_threshold,
+        true,
+    )?;
     let shape = image.shape().to_vec();
     let (h, w, rgb) = match shape[..] {
         [h, w] => (h, w, false),
@@ -135,7 +145,8 @@ fn extract_array<'py>(
 
 /// Extracts features from an image file (EXIF orientation applied unless `ignore_exif`).
 #[pyfunction]
-#[pyo3(signature = (path, features="sift", max_keypoints=2048, resize=None, root_sift=false, ignore_exif=false))]
+#[pyo3(signature = (path, features="sift", max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
+#[allow(clippy::too_many_arguments)]
 fn extract_file<'py>(
     py: Python<'py>,
     path: PathBuf,
@@ -143,9 +154,17 @@ fn extract_file<'py>(
     max_keypoints: usize,
     resize: Option<u32>,
     root_sift: bool,
+    contrast_threshold: Option<f64>,
     ignore_exif: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let ex = extractor(features, max_keypoints, resize, root_sift, !ignore_exif)?;
+    let ex = extractor(
+        features,
+        max_keypoints,
+        resize,
+        root_sift,
+        contrast_threshold,
+        !ignore_exif,
+    )?;
     let f = py.allow_threads(|| ex.extract_file(&path)).map_err(to_py)?;
     features_to_dict(py, f)
 }
@@ -469,7 +488,7 @@ fn collection(
 /// The pairs of a collection as (name0, name1), by the rules of `match_collection` (retrieval
 /// extracts every image's features into `out/features/` and writes `out/pairs-retrieval.txt`).
 #[pyfunction]
-#[pyo3(signature = (images, out, pairs="exhaustive", features="sift", max_keypoints=2048, resize=None, root_sift=false, ignore_exif=false, vocabulary=None))]
+#[pyo3(signature = (images, out, pairs="exhaustive", features="sift", max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None))]
 #[allow(clippy::too_many_arguments)]
 fn collection_pairs(
     py: Python<'_>,
@@ -480,10 +499,18 @@ fn collection_pairs(
     max_keypoints: usize,
     resize: Option<u32>,
     root_sift: bool,
+    contrast_threshold: Option<f64>,
     ignore_exif: bool,
     vocabulary: Option<PathBuf>,
 ) -> PyResult<Vec<(String, String)>> {
-    let ex = extractor(features, max_keypoints, resize, root_sift, !ignore_exif)?;
+    let ex = extractor(
+        features,
+        max_keypoints,
+        resize,
+        root_sift,
+        contrast_threshold,
+        !ignore_exif,
+    )?;
     let o = self::collection(images, out, pairs, ex, (0, 1), vocabulary)?;
     let r = py
         .allow_threads(|| collection::resolve_pairs(&o, |_, _| {}))
@@ -497,7 +524,7 @@ fn collection_pairs(
 /// Extracts the features of `names` (files in `images`) into `out/features/`, where
 /// `match_collection` finds them; returns how many were extracted now (the others were there).
 #[pyfunction]
-#[pyo3(signature = (images, out, names, features="sift", max_keypoints=2048, resize=None, root_sift=false, ignore_exif=false))]
+#[pyo3(signature = (images, out, names, features="sift", max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
 #[allow(clippy::too_many_arguments)]
 fn extract_collection(
     py: Python<'_>,
@@ -508,9 +535,17 @@ fn extract_collection(
     max_keypoints: usize,
     resize: Option<u32>,
     root_sift: bool,
+    contrast_threshold: Option<f64>,
     ignore_exif: bool,
 ) -> PyResult<usize> {
-    let ex = extractor(features, max_keypoints, resize, root_sift, !ignore_exif)?;
+    let ex = extractor(
+        features,
+        max_keypoints,
+        resize,
+        root_sift,
+        contrast_threshold,
+        !ignore_exif,
+    )?;
     let o = self::collection(images, out, "exhaustive", ex, (0, 1), None)?;
     py.allow_threads(|| collection::extract_collection(&o, &names, |_, _| {}))
         .map_err(to_py)
@@ -520,7 +555,7 @@ fn extract_collection(
 /// result in `out/matches/` yet (one JSON file per pair, written atomically); returns
 /// (matched now, skipped as done).
 #[pyfunction]
-#[pyo3(signature = (images, out, matcher, pairs="exhaustive", features="sift", shard=(0, 1), max_keypoints=2048, resize=None, root_sift=false, ignore_exif=false, vocabulary=None))]
+#[pyo3(signature = (images, out, matcher, pairs="exhaustive", features="sift", shard=(0, 1), max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None))]
 #[allow(clippy::too_many_arguments)]
 fn match_collection(
     py: Python<'_>,
@@ -533,10 +568,18 @@ fn match_collection(
     max_keypoints: usize,
     resize: Option<u32>,
     root_sift: bool,
+    contrast_threshold: Option<f64>,
     ignore_exif: bool,
     vocabulary: Option<PathBuf>,
 ) -> PyResult<(usize, usize)> {
-    let ex = extractor(features, max_keypoints, resize, root_sift, !ignore_exif)?;
+    let ex = extractor(
+        features,
+        max_keypoints,
+        resize,
+        root_sift,
+        contrast_threshold,
+        !ignore_exif,
+    )?;
     let o = self::collection(images, out, pairs, ex, shard, vocabulary)?;
     py.allow_threads(|| collection::match_collection(&o, matcher.inner.as_ref(), |_, _| {}))
         .map_err(to_py)

@@ -178,6 +178,24 @@ def test_malformed_features_raise_value_error(bad, message):
         m(bad, good)
 
 
+def test_the_sift_contrast_threshold_reaches_the_detector(tmp_path):
+    # Faint seeded noise on the texture: low-contrast extrema for the threshold to keep.
+    noise = np.random.default_rng(0).normal(0, 4, (300, 400))
+    img = np.clip(texture(400, 300) + noise, 0, 255).astype(np.uint8)
+    counts = {t: len(clustergnn.extract(img, max_keypoints=100000, contrast_threshold=t)
+                     ["keypoints"]) for t in (0.01, None, 0.08)}
+    assert counts[0.01] > counts[None] > counts[0.08], counts
+    p = tmp_path / "a.png"
+    write_png(p, img)
+    f = clustergnn.extract(p, max_keypoints=100000, contrast_threshold=0.01)
+    assert len(f["keypoints"]) == counts[0.01]
+    for bad in (0.0, -1.0, 2.0, float("nan")):
+        with pytest.raises(ValueError, match="contrast threshold"):
+            clustergnn.extract(img, contrast_threshold=bad)
+    with pytest.raises(ValueError, match="option of SIFT"):
+        clustergnn.extract(img, features="disk", contrast_threshold=0.02)
+
+
 def test_bad_arguments_raise_clear_errors(tmp_path):
     with pytest.raises(ValueError, match="unknown features"):
         clustergnn.extract(texture(), features="orb")

@@ -76,6 +76,9 @@ pub struct ExtractorSettings {
     /// RootSIFT descriptors (SIFT only).
     pub root_sift: bool,
     pub apply_exif: bool,
+    /// SIFT's contrast threshold, in (0, 1] (None: OpenCV's 0.04; SIFT only; see
+    /// [`sift::SiftOptions::contrast_threshold`]).
+    pub contrast_threshold: Option<f64>,
 }
 
 impl Default for ExtractorSettings {
@@ -85,6 +88,7 @@ impl Default for ExtractorSettings {
             resize: None,
             root_sift: false,
             apply_exif: true,
+            contrast_threshold: None,
         }
     }
 }
@@ -113,6 +117,19 @@ impl Extractor {
                 "RootSIFT is an option of SIFT, not {name}"
             )));
         }
+        if let Some(t) = s.contrast_threshold {
+            if name != "sift" {
+                return Err(Error::InvalidInput(format!(
+                    "the contrast threshold is an option of SIFT, not {name}"
+                )));
+            }
+            if !(t > 0.0 && t <= 1.0) {
+                return Err(Error::InvalidInput(format!(
+                    "SIFT's contrast threshold must be in (0, 1] (OpenCV's default 0.04, \
+                     COLMAP's 0.02), not {t}"
+                )));
+            }
+        }
         let resize = |default: Option<u32>| match s.resize {
             Some(0) => None,
             Some(r) => Some(r),
@@ -135,6 +152,9 @@ impl Extractor {
                 resize: resize(sift::SiftOptions::default().resize),
                 root_sift: s.root_sift,
                 apply_exif: s.apply_exif,
+                contrast_threshold: s
+                    .contrast_threshold
+                    .unwrap_or(sift::DEFAULT_CONTRAST_THRESHOLD),
                 ..sift::SiftOptions::default()
             })),
             "disk" => Ok(Extractor::Disk(

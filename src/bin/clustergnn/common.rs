@@ -170,6 +170,10 @@ pub struct FeatureArgs {
     /// RootSIFT descriptors.
     #[arg(long)]
     pub root_sift: bool,
+    /// SIFT's contrast threshold (OpenCV's, default 0.04); 0.02 is COLMAP's and finds about
+    /// twice the keypoints. The shipped clustergnn-sift was trained at 0.04.
+    #[arg(long)]
+    pub contrast_threshold: Option<f64>,
     /// Take the pixels as stored, ignoring the images' EXIF orientation (applied by default,
     /// as OpenCV, COLMAP and photo viewers do).
     #[arg(long)]
@@ -191,6 +195,7 @@ impl FeatureArgs {
                 resize: self.resize,
                 root_sift: self.root_sift,
                 apply_exif: !self.ignore_exif,
+                contrast_threshold: self.contrast_threshold,
             },
         )?)
     }

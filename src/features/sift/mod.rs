@@ -202,10 +202,31 @@ pub struct SiftOptions {
     /// takes the pixels as stored. Records written before this field existed applied it.
     #[serde(default = "crate::features::yes")]
     pub apply_exif: bool,
+    /// OpenCV's `contrastThreshold`: extrema whose DoG value (image in 0..1) is below this
+    /// divided by the layers per octave are dropped. The default, 0.04, is OpenCV's; 0.02 is
+    /// COLMAP's (its `peak_threshold` 0.02 / 3) and finds about twice the keypoints. Only a
+    /// value other than the default is written to records, so records written before this
+    /// field existed (and default ones) read the same.
+    #[serde(
+        default = "default_contrast_threshold",
+        skip_serializing_if = "is_default_contrast_threshold"
+    )]
+    pub contrast_threshold: f64,
 }
 
 fn kornia() -> SiftImpl {
     SiftImpl::Kornia
+}
+
+/// OpenCV's default [`SiftOptions::contrast_threshold`].
+pub const DEFAULT_CONTRAST_THRESHOLD: f64 = 0.04;
+
+fn default_contrast_threshold() -> f64 {
+    DEFAULT_CONTRAST_THRESHOLD
+}
+
+fn is_default_contrast_threshold(t: &f64) -> bool {
+    *t == DEFAULT_CONTRAST_THRESHOLD
 }
 
 /// The default longest side of SIFT's working image ([`SiftOptions::resize`]).
@@ -220,6 +241,7 @@ impl Default for SiftOptions {
             double_first_octave: true,
             implementation: SiftImpl::Native,
             apply_exif: true,
+            contrast_threshold: DEFAULT_CONTRAST_THRESHOLD,
         }
     }
 }
@@ -257,6 +279,7 @@ pub fn extract(img: &GrayImage, opts: &SiftOptions) -> Result<Features> {
             &SiftParams {
                 n_features: opts.max_keypoints,
                 double_first_octave: opts.double_first_octave,
+                contrast_threshold: opts.contrast_threshold,
                 ..SiftParams::default()
             },
         )?,
