@@ -318,9 +318,13 @@ fn score_of_eval_results_reproduces_the_eval_summary() {
         String::from_utf8_lossy(&st.stderr)
     );
     assert_eq!(read(out.join("summary.json")), evaluated);
-    // Both estimators find the procedural pair's homography; the one that is not the default
+    // Every estimator finds the procedural pair's homography; one that is not the default
     // is named in the label.
-    for (estimator, label) in [("ransac", "nn [ransac]"), ("lo-ransac", "nn")] {
+    for (estimator, label) in [
+        ("ransac", "nn [ransac]"),
+        ("lo-ransac", "nn"),
+        ("prosac", "nn [prosac]"),
+    ] {
         let st = bin()
             .args([
                 "score",

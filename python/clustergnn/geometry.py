@@ -1,4 +1,6 @@
-"""Two-view geometry on numpy arrays, by the library's LO-RANSAC (default) or plain RANSAC.
+"""Two-view geometry on numpy arrays, by the library's LO-RANSAC (default), LO-RANSAC with PROSAC
+sampling (``estimator="prosac"``: give the points most confident first, e.g. ordered by the
+matcher's ``scores``, descending) or plain RANSAC (``"ransac"``).
 
 Points are (N, 2) pixel arrays of matched keypoints; every function returns None when no model
 has enough support (fewer than a minimal sample, degenerate input), never NaN.

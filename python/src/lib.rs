@@ -331,8 +331,9 @@ fn estimator(name: &str) -> PyResult<Estimator> {
     match name {
         "lo-ransac" => Ok(Estimator::LoRansac),
         "ransac" => Ok(Estimator::Ransac),
+        "prosac" => Ok(Estimator::Prosac),
         other => Err(bad(format!(
-            "unknown estimator `{other}` (available: lo-ransac, ransac)"
+            "unknown estimator `{other}` (available: lo-ransac, prosac, ransac)"
         ))),
     }
 }

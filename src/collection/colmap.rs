@@ -176,11 +176,16 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
         let (i, j) = (find(&pm.image0)?, find(&pm.image1)?);
         pm.validate(feats[i].len(), feats[j].len(), &file)?;
         let (id0, id1) = (i as i64 + 1, j as i64 + 1);
-        // Oriented so that the first column is the smaller image id.
-        let m: Vec<[u32; 2]> = pm
-            .matches
+        // Oriented so that the first column is the smaller image id; most confident first
+        // for PROSAC.
+        let mut order: Vec<usize> = (0..pm.matches.len()).collect();
+        if o.estimator == geometry::Estimator::Prosac {
+            order.sort_by(|&a, &b| pm.scores[b].total_cmp(&pm.scores[a]));
+        }
+        let m: Vec<[u32; 2]> = order
             .iter()
-            .map(|&[a, b]| {
+            .map(|&k| pm.matches[k])
+            .map(|[a, b]| {
                 if id0 < id1 {
                     [a as u32, b as u32]
                 } else {

@@ -59,11 +59,20 @@ impl PairResult {
         Ok(())
     }
 
-    fn matched_points(&self) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
+    /// The matched keypoints, in the file's order or, for PROSAC, most confident first (ties
+    /// in the file's order).
+    fn matched_points(&self, estimator: geometry::Estimator) -> (Vec<[f64; 2]>, Vec<[f64; 2]>) {
         let p = |k: [f32; 2]| [k[0] as f64, k[1] as f64];
-        self.matches
+        let mut order: Vec<usize> = (0..self.matches.len()).collect();
+        if estimator == geometry::Estimator::Prosac {
+            order.sort_by(|&a, &b| self.scores[b].total_cmp(&self.scores[a]));
+        }
+        order
             .iter()
-            .map(|&[i, j]| (p(self.keypoints0[i]), p(self.keypoints1[j])))
+            .map(|&m| {
+                let [i, j] = self.matches[m];
+                (p(self.keypoints0[i]), p(self.keypoints1[j]))
+            })
             .unzip()
     }
 }
@@ -86,7 +95,7 @@ pub fn homography_metrics(
     seed: u64,
     estimator: geometry::Estimator,
 ) -> PairMetrics {
-    let (p0, p1) = r.matched_points();
+    let (p0, p1) = r.matched_points(estimator);
     let error = match geometry::estimate_homography_with(estimator, &p0, &p1, 3.0, seed) {
         Some(e) => geometry::corner_error(&e.model, h_true, size0),
         None => f64::INFINITY,
@@ -116,7 +125,7 @@ pub fn pose_metrics(
     seed: u64,
     estimator: geometry::Estimator,
 ) -> PairMetrics {
-    let (p0, p1) = r.matched_points();
+    let (p0, p1) = r.matched_points(estimator);
     // Both estimators threshold the Sampson error in pixels at 1 px.
     let error = match geometry::estimate_pose_with(estimator, &p0, &p1, k0, k1, 1.0, seed) {
         Some(e) => geometry::pose_error_deg(&e.model, r_true, t_true),

@@ -15,7 +15,7 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::msac::{draw, samples_needed, truncated_cost};
+use super::msac::{Sampler, samples_needed, truncated_cost};
 
 use super::{Estimate, Mat3, Pose, in_front, invert, mat_mul, mat_vec, normalize_points, skew};
 use super::{from_k, pts, transpose, unit};
@@ -44,6 +44,19 @@ pub struct LoRansacOptions {
     /// scenes (the msac tests) and worse on the dev homography set (AUC@5 px 34.2 against 41.3
     /// with LightGlue-DISK's matches, 20 seeds).
     pub homography_lm: bool,
+    /// Homographies: after the sampling, Levenberg-Marquardt of `H` on the final inliers'
+    /// transfer errors with a Cauchy loss of scale 1 px, in conditioned coordinates (PoseLib's
+    /// `refine_homography` after its RANSAC). Off by default: on the dev homography set (20
+    /// seeds) it raised AUC@1 px (nn's matches 11.4 -> 14.0, the shipped model's 12.0 -> 13.5,
+    /// LightGlue-DISK's 8.2 -> 9.7) but lowered LightGlue-DISK's AUC@3/5 px (33.1 -> 26.6,
+    /// 41.3 -> 37.2): on two of its pairs the transfer-error optimum is farther from the true
+    /// homography than the least squares (corner error 1.06 -> 4.37 and 0.84 -> 1.22 px, at
+    /// any Cauchy scale from 0.5 to 100 px).
+    pub homography_refine: bool,
+    /// The correspondences come most confident first: draw the samples by PROSAC (Chum and
+    /// Matas, CVPR 2005), from the most confident ones first, growing to all of them by
+    /// about `max_iterations` samples (uniform from there).
+    pub prosac: bool,
 }
 
 impl Default for LoRansacOptions {
@@ -61,6 +74,8 @@ impl Default for LoRansacOptions {
             seed: 0,
             max_time: None,
             homography_lm: false,
+            homography_refine: false,
+            prosac: false,
         }
     }
 }
@@ -316,12 +331,13 @@ pub fn lo_ransac_pose(
     let mut it = 0;
     let start = std::time::Instant::now();
     let mut s = Vec::with_capacity(5);
+    let mut sampler = Sampler::new(n, 5, o);
     while it < needed.clamp(o.min_iterations, o.max_iterations) {
         if o.max_time.is_some_and(|limit| start.elapsed() > limit) {
             break;
         }
         it += 1;
-        draw(&mut rng, n, 5, &mut s);
+        sampler.draw(&mut rng, &mut s);
         let a: [kornia_algebra::Vec2F64; 5] = [0, 1, 2, 3, 4].map(|k| v0[s[k]]);
         let b: [kornia_algebra::Vec2F64; 5] = [0, 1, 2, 3, 4].map(|k| v1[s[k]]);
         for ek in kornia_3d::pose::essential_5pt(&a, &b) {

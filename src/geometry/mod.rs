@@ -22,13 +22,18 @@ pub enum Estimator {
     /// The default: better than `ransac` on the dev sets over 20 seeds (models/MODEL.md).
     #[default]
     LoRansac,
+    /// `lo-ransac` drawing its samples by PROSAC ([`LoRansacOptions::prosac`]): the
+    /// correspondences must come most confident first (`eval` and `score` order the matches
+    /// by their scores for it).
+    Prosac,
 }
 
 /// LO-RANSAC's defaults with a threshold and a seed.
-fn lo_options(threshold: f64, seed: u64) -> LoRansacOptions {
+fn lo_options(threshold: f64, seed: u64, estimator: Estimator) -> LoRansacOptions {
     LoRansacOptions {
         threshold,
         seed,
+        prosac: estimator == Estimator::Prosac,
         ..LoRansacOptions::default()
     }
 }
@@ -45,7 +50,9 @@ pub fn estimate_pose_with(
 ) -> Option<Estimate<Pose>> {
     match estimator {
         Estimator::Ransac => estimate_pose(p0, p1, k0, k1, threshold, seed),
-        Estimator::LoRansac => lo_ransac_pose(p0, p1, k0, k1, &lo_options(threshold, seed)),
+        Estimator::LoRansac | Estimator::Prosac => {
+            lo_ransac_pose(p0, p1, k0, k1, &lo_options(threshold, seed, estimator))
+        }
     }
 }
 
@@ -59,7 +66,9 @@ pub fn estimate_homography_with(
 ) -> Option<Estimate<Mat3>> {
     match estimator {
         Estimator::Ransac => ransac_homography(p0, p1, threshold, seed),
-        Estimator::LoRansac => lo_ransac_homography(p0, p1, &lo_options(threshold, seed)),
+        Estimator::LoRansac | Estimator::Prosac => {
+            lo_ransac_homography(p0, p1, &lo_options(threshold, seed, estimator))
+        }
     }
 }
 
@@ -73,7 +82,9 @@ pub fn estimate_fundamental_with(
 ) -> Option<Estimate<Mat3>> {
     match estimator {
         Estimator::Ransac => ransac_fundamental(p0, p1, threshold, seed),
-        Estimator::LoRansac => lo_ransac_fundamental(p0, p1, &lo_options(threshold, seed)),
+        Estimator::LoRansac | Estimator::Prosac => {
+            lo_ransac_fundamental(p0, p1, &lo_options(threshold, seed, estimator))
+        }
     }
 }
 

@@ -37,6 +37,10 @@ pub(super) trait LoModel {
     fn refine(&self, m: &Self::Model, _t2: f64) -> Self::Model {
         m.clone()
     }
+    /// A last refinement of the final model on its inliers; `m` itself by default.
+    fn polish(&self, m: &Self::Model, _inliers: &[usize]) -> Self::Model {
+        m.clone()
+    }
 }
 
 /// MSAC cost and inlier count of `m` at squared threshold `t2`.
@@ -86,6 +90,68 @@ pub(super) fn draw(rng: &mut ChaCha8Rng, n: usize, k: usize, out: &mut Vec<usize
         let c = rng.gen_range(0..n);
         if !out.contains(&c) {
             out.push(c);
+        }
+    }
+}
+
+/// The minimal samples of a LO-RANSAC loop: uniform, or PROSAC's (Chum and Matas, CVPR 2005)
+/// when the correspondences come most confident first ([`LoRansacOptions::prosac`]).
+pub(super) struct Sampler {
+    n: usize,
+    k: usize,
+    prosac: Option<Prosac>,
+}
+
+/// PROSAC's schedule: samples are drawn from the `size` most confident correspondences, always
+/// holding the `size`-th one while the schedule `t'_n` (the expected number of uniform samples
+/// of the top `size` among `t_max` uniform samples of all) is ahead of the iteration; `size`
+/// grows until it reaches every correspondence, where sampling is uniform.
+struct Prosac {
+    size: usize,
+    iteration: usize,
+    /// `T_n`: the expected count, among `t_max` samples of all, of samples within the top
+    /// `size`.
+    t_n: f64,
+    /// `T'_n`, its integer schedule.
+    t_prime: usize,
+}
+
+impl Sampler {
+    pub(super) fn new(n: usize, k: usize, o: &LoRansacOptions) -> Self {
+        let prosac = (o.prosac && n > k).then(|| {
+            // T_k = t_max * C(k, k) / C(n, k).
+            let t_max = o.max_iterations.max(1) as f64;
+            let t_n = (0..k).fold(t_max, |t, i| t * (k - i) as f64 / (n - i) as f64);
+            Prosac {
+                size: k,
+                iteration: 0,
+                t_n,
+                t_prime: 1,
+            }
+        });
+        Self { n, k, prosac }
+    }
+
+    /// The next sample of `k` distinct indices into `out`.
+    pub(super) fn draw(&mut self, rng: &mut ChaCha8Rng, out: &mut Vec<usize>) {
+        let (n, k) = (self.n, self.k);
+        let Some(p) = self.prosac.as_mut() else {
+            return draw(rng, n, k, out);
+        };
+        p.iteration += 1;
+        while p.iteration > p.t_prime && p.size < n {
+            let next = p.t_n * (p.size + 1) as f64 / (p.size + 1 - k) as f64;
+            p.t_prime += (next - p.t_n).ceil().max(0.0) as usize;
+            p.t_n = next;
+            p.size += 1;
+        }
+        if p.iteration > p.t_prime {
+            // Past the schedule with every correspondence in: uniform.
+            draw(rng, p.size, k, out);
+        } else {
+            // The newest correspondence with k - 1 from the more confident ones.
+            draw(rng, p.size - 1, k - 1, out);
+            out.push(p.size - 1);
         }
     }
 }
@@ -152,6 +218,7 @@ pub(super) fn lo_msac<L: LoModel>(l: &L, o: &LoRansacOptions) -> Option<Estimate
     let start = Instant::now();
     let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
     let mut sample = Vec::with_capacity(L::SAMPLE);
+    let mut sampler = Sampler::new(n, L::SAMPLE, o);
     let mut best: Option<(L::Model, f64, usize)> = None;
     let mut best_raw = f64::INFINITY;
     let mut needed = o.max_iterations;
@@ -161,7 +228,7 @@ pub(super) fn lo_msac<L: LoModel>(l: &L, o: &LoRansacOptions) -> Option<Estimate
             break;
         }
         it += 1;
-        draw(&mut rng, n, L::SAMPLE, &mut sample);
+        sampler.draw(&mut rng, &mut sample);
         for m in l.minimal(&sample) {
             // Local optimization on every new best sample, compared with the samples' own
             // scores (an optimized wrong basin must not hide a better raw sample).
@@ -183,6 +250,7 @@ pub(super) fn lo_msac<L: LoModel>(l: &L, o: &LoRansacOptions) -> Option<Estimate
     let (m, cost, count) = best?;
     // A last optimization from the best model.
     let (m, _, _) = local_optimization(l, m, cost, count, t2);
+    let m = l.polish(&m, &inlier_indices(l, &m, t2));
     let inliers = (0..n).map(|i| l.error2(&m, i) < t2).collect();
     Some(Estimate { model: m, inliers })
 }
@@ -193,6 +261,8 @@ struct Homography<'a> {
     p1: &'a [[f64; 2]],
     /// Levenberg-Marquardt after the least squares ([`LoRansacOptions::homography_lm`]).
     lm: bool,
+    /// The final Cauchy refinement ([`LoRansacOptions::homography_refine`]).
+    polish: bool,
 }
 
 impl LoModel for Homography<'_> {
@@ -230,74 +300,182 @@ impl LoModel for Homography<'_> {
         homography_dlt(&a, &b)
     }
 
-    /// Levenberg-Marquardt on the 8 entries of `H` (h33 fixed at 1) over the correspondences
-    /// under the threshold, re-selected at every step; analytic Jacobian of the transfer error.
+    /// Levenberg-Marquardt on the truncated transfer error over every correspondence (those
+    /// under the threshold re-selected at every step), if asked.
     fn refine(&self, h: &Mat3, t2: f64) -> Mat3 {
-        let mut h = *h;
-        if !self.lm || h[2][2].abs() < 1e-12 {
-            return h;
+        if !self.lm {
+            return *h;
         }
-        h = h.map(|r| r.map(|v| v / h[2][2]));
-        let n = self.len();
-        let cost = |h: &Mat3| (0..n).map(|i| self.error2(h, i).min(t2)).sum::<f64>();
-        let mut c = cost(&h);
-        let mut lambda = 1e-3;
-        for _ in 0..20 {
-            let mut jtj = [[0.0f64; 8]; 8];
-            let mut jtr = [0.0f64; 8];
-            let mut active = 0;
-            for i in 0..n {
-                if self.error2(&h, i) >= t2 {
-                    continue;
-                }
-                active += 1;
-                let [x, y] = self.p0[i];
-                let w = h[2][0] * x + h[2][1] * y + 1.0;
-                let u = (h[0][0] * x + h[0][1] * y + h[0][2]) / w;
-                let v = (h[1][0] * x + h[1][1] * y + h[1][2]) / w;
-                let ru = u - self.p1[i][0];
-                let rv = v - self.p1[i][1];
-                let ju = [x / w, y / w, 1.0 / w, 0.0, 0.0, 0.0, -u * x / w, -u * y / w];
-                let jv = [0.0, 0.0, 0.0, x / w, y / w, 1.0 / w, -v * x / w, -v * y / w];
-                for a in 0..8 {
-                    jtr[a] += ju[a] * ru + jv[a] * rv;
-                    for b in 0..8 {
-                        jtj[a][b] += ju[a] * ju[b] + jv[a] * jv[b];
-                    }
-                }
-            }
-            if active < 5 {
-                break;
-            }
-            let mut improved = false;
-            for _ in 0..10 {
-                let mut m = jtj;
-                for (a, row) in m.iter_mut().enumerate() {
-                    row[a] += lambda * jtj[a][a].max(1e-12);
-                }
-                let Some(step) = solve(m, jtr.map(|v| -v)) else {
-                    lambda *= 10.0;
-                    continue;
-                };
-                let mut q = h;
-                for k in 0..8 {
-                    q[k / 3][k % 3] += step[k];
-                }
-                let cq = cost(&q);
-                if cq.is_finite() && cq < c {
-                    improved = c - cq > 1e-10 * c.max(1e-30);
-                    (h, c) = (q, cq);
-                    lambda = (lambda / 10.0).max(1e-12);
-                    break;
-                }
-                lambda *= 10.0;
-            }
-            if !improved {
-                break;
-            }
-        }
-        h
+        let all: Vec<usize> = (0..self.len()).collect();
+        lm_homography(self.p0, self.p1, &all, h, HLoss::Truncated(t2), 20)
     }
+
+    /// PoseLib's last step: Levenberg-Marquardt on the final inliers with a Cauchy loss of
+    /// scale 1 px ([`LoRansacOptions::homography_refine`]).
+    fn polish(&self, h: &Mat3, inliers: &[usize]) -> Mat3 {
+        if !self.polish || inliers.len() < 5 {
+            return *h;
+        }
+        lm_homography(self.p0, self.p1, inliers, h, HLoss::Cauchy(1.0), 100)
+    }
+}
+
+/// The robust loss of [`lm_homography`], on squared errors (its scale squared, in pixels).
+#[derive(Clone, Copy, Debug)]
+enum HLoss {
+    /// `min(e^2, t^2)`: only the correspondences under `t` pull.
+    Truncated(f64),
+    /// `c^2 log(1 + e^2 / c^2)`.
+    Cauchy(f64),
+}
+
+impl HLoss {
+    fn scaled(self, f: f64) -> Self {
+        match self {
+            HLoss::Truncated(t2) => HLoss::Truncated(t2 * f),
+            HLoss::Cauchy(c2) => HLoss::Cauchy(c2 * f),
+        }
+    }
+    fn cost(self, e2: f64) -> f64 {
+        match self {
+            HLoss::Truncated(t2) => e2.min(t2),
+            HLoss::Cauchy(c2) => c2 * (e2 / c2).ln_1p(),
+        }
+    }
+    /// The weight of a squared error in the normal equations (the loss's derivative).
+    fn weight(self, e2: f64) -> f64 {
+        match self {
+            HLoss::Truncated(t2) => f64::from(u8::from(e2 < t2)),
+            HLoss::Cauchy(c2) => 1.0 / (1.0 + e2 / c2),
+        }
+    }
+}
+
+/// Moves points to zero mean and mean distance sqrt(2) from it: the transform.
+fn conditioning(p: &[[f64; 2]], idx: &[usize]) -> Option<Mat3> {
+    let n = idx.len() as f64;
+    let (cx, cy) = idx
+        .iter()
+        .fold((0.0, 0.0), |(x, y), &i| (x + p[i][0], y + p[i][1]));
+    let (cx, cy) = (cx / n, cy / n);
+    let d = idx
+        .iter()
+        .map(|&i| (p[i][0] - cx).hypot(p[i][1] - cy))
+        .sum::<f64>()
+        / n;
+    if !(d > 1e-12 && d.is_finite()) {
+        return None;
+    }
+    let s = std::f64::consts::SQRT_2 / d;
+    Some([[s, 0.0, -s * cx], [0.0, s, -s * cy], [0.0, 0.0, 1.0]])
+}
+
+/// Levenberg-Marquardt of `H` over the correspondences `idx`, minimizing the sum of `loss` of
+/// the transfer errors `|H x0 - x1|^2` (analytic Jacobian; 8 parameters, `h33` fixed at 1), in
+/// coordinates conditioned as Hartley's (the loss scaled with them); `h` back if it cannot
+/// start or nothing lowers the cost.
+fn lm_homography(
+    p0: &[[f64; 2]],
+    p1: &[[f64; 2]],
+    idx: &[usize],
+    h: &Mat3,
+    loss: HLoss,
+    iterations: usize,
+) -> Mat3 {
+    let (Some(t0), Some(t1)) = (conditioning(p0, idx), conditioning(p1, idx)) else {
+        return *h;
+    };
+    let (Some(t0_inv), Some(t1_inv)) = (super::invert(&t0), super::invert(&t1)) else {
+        return *h;
+    };
+    let q0: Vec<[f64; 2]> = idx.iter().map(|&i| apply_h(&t0, p0[i])).collect();
+    let q1: Vec<[f64; 2]> = idx.iter().map(|&i| apply_h(&t1, p1[i])).collect();
+    let loss = loss.scaled(t1[0][0] * t1[0][0]);
+    let mut g = super::mat_mul(&t1, &super::mat_mul(h, &t0_inv));
+    if g[2][2].abs() < 1e-12 || !g.iter().flatten().all(|v| v.is_finite()) {
+        return *h;
+    }
+    g = g.map(|r| r.map(|v| v / g[2][2]));
+    let residual = |g: &Mat3, k: usize| {
+        let q = apply_h(g, q0[k]);
+        [q[0] - q1[k][0], q[1] - q1[k][1]]
+    };
+    let cost = |g: &Mat3| {
+        (0..q0.len())
+            .map(|k| {
+                let [ru, rv] = residual(g, k);
+                let e2 = ru * ru + rv * rv;
+                if e2.is_finite() {
+                    loss.cost(e2)
+                } else {
+                    f64::INFINITY
+                }
+            })
+            .sum::<f64>()
+    };
+    let mut c = cost(&g);
+    if !c.is_finite() {
+        return *h;
+    }
+    let start = c;
+    let mut lambda = 1e-3;
+    for _ in 0..iterations {
+        let mut jtj = [[0.0f64; 8]; 8];
+        let mut jtr = [0.0f64; 8];
+        let mut active = 0;
+        for (k, &[x, y]) in q0.iter().enumerate() {
+            let [ru, rv] = residual(&g, k);
+            let wt = loss.weight(ru * ru + rv * rv);
+            if wt <= 0.0 {
+                continue;
+            }
+            active += 1;
+            let w = g[2][0] * x + g[2][1] * y + 1.0;
+            let u = ru + q1[k][0];
+            let v = rv + q1[k][1];
+            let ju = [x / w, y / w, 1.0 / w, 0.0, 0.0, 0.0, -u * x / w, -u * y / w];
+            let jv = [0.0, 0.0, 0.0, x / w, y / w, 1.0 / w, -v * x / w, -v * y / w];
+            for a in 0..8 {
+                jtr[a] += wt * (ju[a] * ru + jv[a] * rv);
+                for b in 0..8 {
+                    jtj[a][b] += wt * (ju[a] * ju[b] + jv[a] * jv[b]);
+                }
+            }
+        }
+        if active < 5 {
+            break;
+        }
+        let mut improved = false;
+        for _ in 0..10 {
+            let mut m = jtj;
+            for (a, row) in m.iter_mut().enumerate() {
+                row[a] += lambda * jtj[a][a].max(1e-12);
+            }
+            let Some(step) = solve(m, jtr.map(|v| -v)) else {
+                lambda *= 10.0;
+                continue;
+            };
+            let mut q = g;
+            for k in 0..8 {
+                q[k / 3][k % 3] += step[k];
+            }
+            let cq = cost(&q);
+            if cq.is_finite() && cq < c {
+                improved = c - cq > 1e-10 * c.max(1e-30);
+                (g, c) = (q, cq);
+                lambda = (lambda / 10.0).max(1e-12);
+                break;
+            }
+            lambda *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    if c >= start {
+        return *h;
+    }
+    super::mat_mul(&t1_inv, &super::mat_mul(&g, &t0))
 }
 
 /// Whether a homography through four correspondences can keep their orientation: the signs of
@@ -371,6 +549,7 @@ pub fn lo_ransac_homography(
             p0,
             p1,
             lm: o.homography_lm,
+            polish: o.homography_refine,
         },
         o,
     )?;
@@ -483,13 +662,107 @@ mod tests {
     }
 
     #[test]
+    fn prosac_starts_from_the_most_confident_and_grows_to_all() {
+        let o = LoRansacOptions {
+            prosac: true,
+            max_iterations: 2000,
+            ..LoRansacOptions::default()
+        };
+        let n = 300;
+        let mut sampler = Sampler::new(n, 4, &o);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut s = Vec::new();
+        sampler.draw(&mut rng, &mut s);
+        let mut first = s.clone();
+        first.sort();
+        assert_eq!(first, vec![0, 1, 2, 3], "the first sample is the top 4");
+        let mut reach = 4;
+        let mut reached_all = None;
+        for it in 2..=2 * o.max_iterations {
+            sampler.draw(&mut rng, &mut s);
+            let mut d = s.clone();
+            d.sort();
+            d.dedup();
+            assert_eq!(d.len(), 4, "distinct: {s:?}");
+            let top = *d.last().unwrap() + 1;
+            // The subset grows by at most one correspondence a sample, never shrinks below
+            // what the schedule reached by much (uniform draws within it).
+            assert!(top <= reach + 1 || top <= sampler.prosac.as_ref().unwrap().size);
+            reach = reach.max(top);
+            if it <= 40 {
+                assert!(top <= it + 3, "sample {it} reaches {top}");
+            }
+            if reached_all.is_none() && sampler.prosac.as_ref().unwrap().size == n {
+                reached_all = Some(it);
+            }
+        }
+        let all = reached_all.expect("every correspondence is drawn from in the end");
+        // T'_N is at most T_N plus one per correspondence (the schedule's ceilings).
+        assert!(all <= o.max_iterations + n, "all {n} in by sample {all}");
+        assert_eq!(reach, n);
+        // The same seed draws the same samples; without PROSAC the draws are uniform.
+        let seq = |prosac: bool| {
+            let o = LoRansacOptions {
+                prosac,
+                ..o.clone()
+            };
+            let mut sampler = Sampler::new(n, 4, &o);
+            let mut rng = ChaCha8Rng::seed_from_u64(9);
+            (0..50)
+                .map(|_| {
+                    let mut s = Vec::new();
+                    sampler.draw(&mut rng, &mut s);
+                    s
+                })
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(seq(true), seq(true));
+        let uniform_max = seq(false).iter().flatten().copied().max().unwrap();
+        assert!(uniform_max > 200, "{uniform_max}");
+        assert!(seq(true).iter().flatten().all(|&i| i < 60));
+    }
+
+    #[test]
+    fn prosac_finds_a_model_that_uniform_sampling_misses_in_few_samples() {
+        // 85 % outliers, the inliers most confident: 40 samples find the homography by PROSAC,
+        // where uniform samples (a 5e-4 chance each of four inliers) do not.
+        let (mut p0, mut p1, truth) = planar(21, 400, 0.85);
+        p0.reverse();
+        p1.reverse();
+        let o = LoRansacOptions {
+            threshold: 3.0,
+            min_iterations: 40,
+            max_iterations: 40,
+            seed: 2,
+            ..LoRansacOptions::default()
+        };
+        let prosac = lo_ransac_homography(
+            &p0,
+            &p1,
+            &LoRansacOptions {
+                prosac: true,
+                ..o.clone()
+            },
+        )
+        .expect("a model");
+        let err = corner_error(&prosac.model, &truth, (640, 480));
+        assert!(err < 1.0, "PROSAC {err} px");
+        let uniform = lo_ransac_homography(&p0, &p1, &o).map_or(f64::INFINITY, |e| {
+            corner_error(&e.model, &truth, (640, 480))
+        });
+        assert!(uniform > 5.0, "uniform {uniform} px");
+    }
+
+    #[test]
     fn refinement_lowers_the_minimal_solutions_error() {
         // Over several scenes, the local optimization beats the best minimal sample's model and
         // the plain RANSAC (least-squares refit) in corner error on average, with LM on the
-        // transfer error or without. (LM is not better than the least squares here: with noise
+        // transfer error or without, or with the final Cauchy refinement. (LM is not better than
+        // the least squares here: with noise
         // in both images the one-sided transfer error is not the likelihood; 2.39 vs 2.37 px
         // summed over these scenes.)
         let (mut plain, mut lsq, mut lm, mut minimal) = (0.0, 0.0, 0.0, 0.0);
+        let mut polished = 0.0;
         for seed in 10..20 {
             let (p0, p1, truth) = planar(seed, 200, 0.3);
             let o = LoRansacOptions {
@@ -501,6 +774,7 @@ mod tests {
                 p0: &p0,
                 p1: &p1,
                 lm: false,
+                polish: false,
             };
             // The best minimal model of the same number of samples, without LO.
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -526,11 +800,48 @@ mod tests {
             };
             let e = lo_ransac_homography(&p0, &p1, &with_lm).unwrap();
             lm += corner_error(&e.model, &truth, (640, 480));
+            let with_refine = LoRansacOptions {
+                homography_refine: true,
+                ..o
+            };
+            let e = lo_ransac_homography(&p0, &p1, &with_refine).unwrap();
+            polished += corner_error(&e.model, &truth, (640, 480));
         }
+        assert!(polished < minimal, "Cauchy {polished} vs minimal {minimal}");
+        // PoseLib's final Cauchy refinement measures worse than the least squares here too
+        // (2.79 vs 2.37 px summed), as on the dev set; bounded so that a regression shows.
+        assert!(
+            polished <= lsq * 1.25,
+            "Cauchy {polished} vs least squares {lsq}"
+        );
         assert!(lsq < minimal, "LO {lsq} vs minimal {minimal}");
         assert!(lsq <= plain * 1.05, "LO {lsq} vs plain RANSAC {plain}");
         assert!(lm < minimal, "LM {lm} vs minimal {minimal}");
         assert!(lm <= lsq * 1.1, "LM {lm} vs least squares {lsq}");
+    }
+
+    #[test]
+    fn levenberg_marquardt_reaches_an_exact_homography_from_a_wrong_start() {
+        // Noise-free correspondences: from a perturbed start both losses end on the truth (a
+        // wrong Jacobian or conditioning would stop short or move away).
+        let (p0, _, truth) = planar(3, 100, 0.0);
+        let p1: Vec<[f64; 2]> = p0.iter().map(|&p| apply_h(&truth, p)).collect();
+        let mut start = truth.map(|r| r.map(|v| v / truth[2][2]));
+        start[0][2] += 4.0;
+        start[1][0] += 0.01;
+        start[2][1] += 1e-5;
+        let before = corner_error(&start, &truth, (640, 480));
+        assert!(before > 3.0, "{before}");
+        let idx: Vec<usize> = (0..p0.len()).collect();
+        for loss in [HLoss::Cauchy(1.0), HLoss::Truncated(1e4)] {
+            let h = lm_homography(&p0, &p1, &idx, &start, loss, 100);
+            let after = corner_error(&h, &truth, (640, 480));
+            assert!(after < 1e-6, "{loss:?}: {after} px (from {before})");
+        }
+        // Too few or coincident points: the start comes back, never NaN.
+        let same = vec![[5.0, 5.0]; 10];
+        let h = lm_homography(&same, &same, &idx[..10], &start, HLoss::Cauchy(1.0), 100);
+        assert_eq!(h, start);
     }
 
     #[test]
