@@ -18,7 +18,7 @@ use rand_chacha::ChaCha8Rng;
 use super::msac::{Sampler, samples_needed, truncated_cost};
 
 use super::{Estimate, Mat3, Pose, in_front, invert, mat_mul, mat_vec, normalize_points, skew};
-use super::{from_k, pts, transpose, unit};
+use super::{from_k, transpose, unit};
 
 /// Settings of [`lo_ransac_pose`].
 #[derive(Debug, Clone)]
@@ -322,8 +322,6 @@ pub fn lo_ransac_pose(
         k1_inv_t: transpose(&k1_inv),
         t2: o.threshold * o.threshold,
     };
-    let v0 = pts(&problem.n0);
-    let v1 = pts(&problem.n1);
     let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
     let mut best: Option<(f64, usize, Pose)> = None;
     let mut best_raw = f64::INFINITY;
@@ -338,10 +336,9 @@ pub fn lo_ransac_pose(
         }
         it += 1;
         sampler.draw(&mut rng, &mut s);
-        let a: [kornia_algebra::Vec2F64; 5] = [0, 1, 2, 3, 4].map(|k| v0[s[k]]);
-        let b: [kornia_algebra::Vec2F64; 5] = [0, 1, 2, 3, 4].map(|k| v1[s[k]]);
-        for ek in kornia_3d::pose::essential_5pt(&a, &b) {
-            let e = from_k(&ek);
+        let a: [[f64; 2]; 5] = [0, 1, 2, 3, 4].map(|k| problem.n0[s[k]]);
+        let b: [[f64; 2]; 5] = [0, 1, 2, 3, 4].map(|k| problem.n1[s[k]]);
+        for e in super::five_point::essential_5pt(&a, &b) {
             // Local optimization runs on every new best *sample* (compared with the samples'
             // own scores, not with optimized ones, which a raw sample near the truth could not
             // beat once a wrong basin was optimized).

@@ -3,6 +3,7 @@
 //! the paper's evaluation. The solvers are `kornia-3d`'s; this module adapts them to row-major
 //! `[[f64; 3]; 3]` matrices and adds what they lack (pose selection, errors, AUC).
 
+pub mod five_point;
 mod lo_ransac;
 mod msac;
 
