@@ -206,7 +206,7 @@ def main():
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--estimators", default="opencv,poselib,pycolmap")
-    ap.add_argument("--ours", action="store_true", help="also clustergnn score ransac, lo-ransac")
+    ap.add_argument("--ours", action="store_true", help="also clustergnn score ransac, lo-ransac, prosac")
     ap.add_argument("--binary", default="target/release/clustergnn")
     a = ap.parse_args()
     pose, pairs = read_pairs(a.dataset)
@@ -219,7 +219,7 @@ def main():
         results = [json.load(open(f"{folder}/{i}.json")) for i in range(len(pairs))]
         rows = []
         if a.ours:
-            for est in ["ransac", "lo-ransac"]:
+            for est in ["ransac", "lo-ransac", "prosac"]:
                 runs = [run_ours(a.dataset, folder, est, s, a.binary) for s in range(a.seeds)]
                 rows.append((f"ours {est}", np.mean([r[0] for r in runs], axis=0),
                              np.mean([r[1] for r in runs])))

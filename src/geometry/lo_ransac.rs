@@ -1,8 +1,8 @@
 //! LO-RANSAC for the relative pose (Chum, Matas and Kittler, DAGM 2003; Lebeda, Matas and Chum,
 //! BMVC 2012), as PoseLib and COLMAP estimate it:
 //!
-//! - minimal samples of 5 correspondences, Nistér's solver (kornia-3d's `essential_5pt`) on
-//!   normalized coordinates;
+//! - minimal samples of 5 correspondences, Nistér's solver ([`super::five_point`]) on
+//!   normalized coordinates, drawn uniformly or by PROSAC ([`LoRansacOptions::prosac`]);
 //! - MSAC scoring, `sum min(e^2, t^2)`, of the Sampson error `e` measured in pixels (through the
 //!   fundamental matrix `K1^-T E K0^-1`), so the threshold means the same as in plain RANSAC;
 //! - local optimization whenever a sample beats the best sample so far: the pose of the essential
@@ -15,7 +15,7 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::msac::{Sampler, samples_needed, truncated_cost};
+use super::msac::{HLoss, Sampler, samples_needed, truncated_cost};
 
 use super::{Estimate, Mat3, Pose, in_front, invert, mat_mul, mat_vec, normalize_points, skew};
 use super::{from_k, transpose, unit};
@@ -45,18 +45,23 @@ pub struct LoRansacOptions {
     /// with LightGlue-DISK's matches, 20 seeds).
     pub homography_lm: bool,
     /// Homographies: after the sampling, Levenberg-Marquardt of `H` on the final inliers'
-    /// transfer errors with a Cauchy loss of scale 1 px, in conditioned coordinates (PoseLib's
-    /// `refine_homography` after its RANSAC). Off by default: on the dev homography set (20
-    /// seeds) it raised AUC@1 px (nn's matches 11.4 -> 14.0, the shipped model's 12.0 -> 13.5,
-    /// LightGlue-DISK's 8.2 -> 9.7) but lowered LightGlue-DISK's AUC@3/5 px (33.1 -> 26.6,
-    /// 41.3 -> 37.2): on two of its pairs the transfer-error optimum is farther from the true
-    /// homography than the least squares (corner error 1.06 -> 4.37 and 0.84 -> 1.22 px, at
-    /// any Cauchy scale from 0.5 to 100 px).
+    /// Sampson errors (noise in both images) with a Cauchy loss of scale 1 px, in conditioned
+    /// coordinates (PoseLib's `refine_homography` after its RANSAC, on the Sampson error
+    /// instead of its one-sided transfer error). On by default: on the dev homography set (20
+    /// seeds) AUC@1/3/5 px went from 8.2 / 33.1 / 41.3 to 10.6 / 35.1 / 42.9 with
+    /// LightGlue-DISK's matches, 11.4 / 25.6 / 29.9 to 13.6 / 26.7 / 30.6 with nn's. On the
+    /// one-sided transfer error (as PoseLib) it measured worse: AUC@3/5 px 26.6 / 37.2 with
+    /// LightGlue-DISK's, two pairs' corner errors 1.06 -> 4.37 and 0.84 -> 1.22 px.
     pub homography_refine: bool,
     /// The correspondences come most confident first: draw the samples by PROSAC (Chum and
     /// Matas, CVPR 2005), from the most confident ones first, growing to all of them by
     /// about `max_iterations` samples (uniform from there).
     pub prosac: bool,
+    /// Relative pose: after the sampling, Levenberg-Marquardt of R and t on the final inliers'
+    /// Sampson errors with a Cauchy loss of scale 1 px (PoseLib's `refine_relpose`). Off by
+    /// default: on the dev pose set (20 seeds) it moved no AUC by more than 0.1 (nn's,
+    /// the shipped model's and LightGlue-DISK's matches), at the cost of one more LM.
+    pub pose_refine: bool,
 }
 
 impl Default for LoRansacOptions {
@@ -64,9 +69,9 @@ impl Default for LoRansacOptions {
         Self {
             threshold: 1.0,
             min_iterations: 1000,
-            // PoseLib's cap. A hopeless pair (50 matches, no inliers) takes 2.9 s here, mostly
-            // in the 5-point solver; 10,000 (COLMAP's two-view cap) cost 1.8 points of pose
-            // AUC@10 on the dev set with the shipped model's matches (20 seeds).
+            // PoseLib's cap. A hopeless pair (50 random matches) takes about 0.8 s here (2.9 s
+            // on kornia-3d's 5-point solver); 10,000 (COLMAP's two-view cap) cost 1.8 points of
+            // pose AUC@10 on the dev set with the shipped model's matches (20 seeds).
             max_iterations: 100_000,
             confidence: 0.9999,
             trials_multiplier: 3.0,
@@ -74,8 +79,9 @@ impl Default for LoRansacOptions {
             seed: 0,
             max_time: None,
             homography_lm: false,
-            homography_refine: false,
+            homography_refine: true,
             prosac: false,
+            pose_refine: false,
         }
     }
 }
@@ -157,18 +163,24 @@ impl Problem<'_> {
     /// t (unit): the points under the threshold are re-selected at every step, so inliers that
     /// the model moves toward join the fit.
     fn refine(&self, pose: Pose) -> Pose {
-        let n = self.p0.len();
+        let all: Vec<usize> = (0..self.p0.len()).collect();
+        self.refine_with(pose, &all, HLoss::Truncated(self.t2))
+    }
+
+    /// Levenberg-Marquardt of R and t over the correspondences `idx` on the sum of `loss` of
+    /// their squared Sampson errors (those with weight re-selected at every step).
+    fn refine_with(&self, pose: Pose, idx: &[usize], loss: HLoss) -> Pose {
         let residuals = |p: &Pose| -> Vec<f64> {
             let f = self.fundamental(&essential(p));
-            (0..n).map(|i| self.sampson(&f, i)).collect()
+            idx.iter().map(|&i| self.sampson(&f, i)).collect()
         };
         let cost = |r: &[f64]| {
             r.iter()
                 .map(|v| {
                     if v.is_finite() {
-                        (v * v).min(self.t2)
+                        loss.cost(v * v)
                     } else {
-                        self.t2
+                        loss.cost(f64::MAX)
                     }
                 })
                 .sum::<f64>()
@@ -178,7 +190,11 @@ impl Problem<'_> {
         let mut c = cost(&r);
         let mut lambda = 1e-3;
         for _ in 0..30 {
-            let active: Vec<usize> = (0..n).filter(|&i| r[i] * r[i] < self.t2).collect();
+            // (position in idx, weight)
+            let active: Vec<(usize, f64)> = (0..idx.len())
+                .map(|k| (k, loss.weight(r[k] * r[k])))
+                .filter(|&(_, w)| w > 0.0)
+                .collect();
             if active.len() < 6 {
                 break;
             }
@@ -192,20 +208,21 @@ impl Problem<'_> {
                 let fp = self.fundamental(&essential(&perturb(&p, &d)));
                 d[k] = -h;
                 let fm = self.fundamental(&essential(&perturb(&p, &d)));
-                for (row, &i) in jac.iter_mut().zip(&active) {
+                for (row, &(j, _)) in jac.iter_mut().zip(&active) {
+                    let i = idx[j];
                     row[k] = (self.sampson(&fp, i) - self.sampson(&fm, i)) / (2.0 * h);
                 }
             }
             let mut jtj = [[0.0f64; 5]; 5];
             let mut jtr = [0.0f64; 5];
-            for (row, &i) in jac.iter().zip(&active) {
+            for (row, &(j, w)) in jac.iter().zip(&active) {
                 if row.iter().any(|v| !v.is_finite()) {
                     continue;
                 }
                 for a in 0..5 {
-                    jtr[a] += row[a] * r[i];
+                    jtr[a] += w * row[a] * r[j];
                     for b in 0..5 {
-                        jtj[a][b] += row[a] * row[b];
+                        jtj[a][b] += w * row[a] * row[b];
                     }
                 }
             }
@@ -382,6 +399,14 @@ pub fn lo_ransac_pose(
     } else {
         pose
     };
+    // PoseLib's last step: the inliers' Sampson errors under a Cauchy loss of scale 1 px.
+    let pose = if o.pose_refine {
+        let inl = problem.inliers(&essential(&pose));
+        let idx: Vec<usize> = (0..inl.len()).filter(|&i| inl[i]).collect();
+        problem.refine_with(pose, &idx, HLoss::Cauchy(1.0))
+    } else {
+        pose
+    };
     let inliers = problem.inliers(&essential(&pose));
     Some(Estimate {
         model: pose,
@@ -450,6 +475,14 @@ mod tests {
             let est = lo_ransac_pose(&p0, &p1, &k, &k, &o).expect("a model");
             let err = pose_error_deg(&est.model, &truth.r, &truth.t);
             assert!(err < 0.5, "{outliers} outliers: {err} degrees");
+            // With the final Cauchy refinement too.
+            let refined = LoRansacOptions {
+                pose_refine: true,
+                ..o.clone()
+            };
+            let r = lo_ransac_pose(&p0, &p1, &k, &k, &refined).expect("a model");
+            let err = pose_error_deg(&r.model, &truth.r, &truth.t);
+            assert!(err < 0.5, "{outliers} outliers, refined: {err} degrees");
             // The outliers are not inliers (a few may fall near their epipolar line).
             let bad = (outliers * 300.0) as usize;
             let wrong = est.inliers[..bad].iter().filter(|&&b| b).count();

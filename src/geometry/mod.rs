@@ -1,7 +1,9 @@
 //! Two-view geometry: homography (normalized DLT, seeded RANSAC with refit on the inliers),
 //! essential matrix (5-point RANSAC) with pose recovery by cheirality, and the error measures of
-//! the paper's evaluation. The solvers are `kornia-3d`'s; this module adapts them to row-major
-//! `[[f64; 3]; 3]` matrices and adds what they lack (pose selection, errors, AUC).
+//! the paper's evaluation. Plain RANSAC's solvers are `kornia-3d`'s; this module adapts them to
+//! row-major `[[f64; 3]; 3]` matrices and adds what they lack (pose selection, errors, AUC).
+//! The default LO-RANSAC ([`lo_ransac_pose`], [`lo_ransac_homography`],
+//! [`lo_ransac_fundamental`]) has its own 5-point solver ([`five_point`]).
 
 pub mod five_point;
 mod lo_ransac;

@@ -261,7 +261,7 @@ struct Homography<'a> {
     p1: &'a [[f64; 2]],
     /// Levenberg-Marquardt after the least squares ([`LoRansacOptions::homography_lm`]).
     lm: bool,
-    /// The final Cauchy refinement ([`LoRansacOptions::homography_refine`]).
+    /// The final Sampson refinement ([`LoRansacOptions::homography_refine`]).
     polish: bool,
 }
 
@@ -307,22 +307,24 @@ impl LoModel for Homography<'_> {
             return *h;
         }
         let all: Vec<usize> = (0..self.len()).collect();
-        lm_homography(self.p0, self.p1, &all, h, HLoss::Truncated(t2), 20)
+        let (e, loss) = (HError::Transfer, HLoss::Truncated(t2));
+        lm_homography(self.p0, self.p1, &all, h, e, loss, 20)
     }
 
-    /// PoseLib's last step: Levenberg-Marquardt on the final inliers with a Cauchy loss of
-    /// scale 1 px ([`LoRansacOptions::homography_refine`]).
+    /// The last step: Levenberg-Marquardt on the final inliers' Sampson errors with a Cauchy
+    /// loss of scale 1 px ([`LoRansacOptions::homography_refine`]).
     fn polish(&self, h: &Mat3, inliers: &[usize]) -> Mat3 {
         if !self.polish || inliers.len() < 5 {
             return *h;
         }
-        lm_homography(self.p0, self.p1, inliers, h, HLoss::Cauchy(1.0), 100)
+        let (e, loss) = (HError::Sampson, HLoss::Cauchy(1.0));
+        lm_homography(self.p0, self.p1, inliers, h, e, loss, 100)
     }
 }
 
 /// The robust loss of [`lm_homography`], on squared errors (its scale squared, in pixels).
 #[derive(Clone, Copy, Debug)]
-enum HLoss {
+pub(super) enum HLoss {
     /// `min(e^2, t^2)`: only the correspondences under `t` pull.
     Truncated(f64),
     /// `c^2 log(1 + e^2 / c^2)`.
@@ -336,14 +338,14 @@ impl HLoss {
             HLoss::Cauchy(c2) => HLoss::Cauchy(c2 * f),
         }
     }
-    fn cost(self, e2: f64) -> f64 {
+    pub(super) fn cost(self, e2: f64) -> f64 {
         match self {
             HLoss::Truncated(t2) => e2.min(t2),
             HLoss::Cauchy(c2) => c2 * (e2 / c2).ln_1p(),
         }
     }
     /// The weight of a squared error in the normal equations (the loss's derivative).
-    fn weight(self, e2: f64) -> f64 {
+    pub(super) fn weight(self, e2: f64) -> f64 {
         match self {
             HLoss::Truncated(t2) => f64::from(u8::from(e2 < t2)),
             HLoss::Cauchy(c2) => 1.0 / (1.0 + e2 / c2),
@@ -370,35 +372,106 @@ fn conditioning(p: &[[f64; 2]], idx: &[usize]) -> Option<Mat3> {
     Some([[s, 0.0, -s * cx], [0.0, s, -s * cy], [0.0, 0.0, 1.0]])
 }
 
+/// The Sampson error of `x1 ~ H x0` (Hartley and Zisserman's first-order geometric error,
+/// with noise in both images) as a whitened 2-vector whose squared norm is the error.
+fn sampson_residual(h: &Mat3, x0: [f64; 2], x1: [f64; 2]) -> [f64; 2] {
+    let [u, v] = x0;
+    let [u1, v1] = x1;
+    let a = h[0][0] * u + h[0][1] * v + h[0][2];
+    let b = h[1][0] * u + h[1][1] * v + h[1][2];
+    let c = h[2][0] * u + h[2][1] * v + h[2][2];
+    // Two rows of x1 x (H x0), and their Jacobian in (u, v, u1, v1).
+    let r = [v1 * c - b, a - u1 * c];
+    let j0 = [v1 * h[2][0] - h[1][0], v1 * h[2][1] - h[1][1], 0.0, c];
+    let j1 = [h[0][0] - u1 * h[2][0], h[0][1] - u1 * h[2][1], -c, 0.0];
+    let s00: f64 = j0.iter().map(|x| x * x).sum();
+    let s01: f64 = j0.iter().zip(&j1).map(|(x, y)| x * y).sum();
+    let s11: f64 = j1.iter().map(|x| x * x).sum();
+    // r^T (J J^T)^-1 r = |L^-1 r|^2 with J J^T = L L^T.
+    let l00 = s00.sqrt();
+    let l10 = s01 / l00;
+    let l11 = (s11 - l10 * l10).max(0.0).sqrt();
+    let w0 = r[0] / l00;
+    [w0, (r[1] - l10 * w0) / l11]
+}
+
+/// The error [`lm_homography`] minimizes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum HError {
+    /// `|H x0 - x1|`, in image 1 (analytic Jacobian).
+    Transfer,
+    /// [`sampson_residual`] (numeric Jacobian).
+    Sampson,
+}
+
+/// The transfer residual `H x0 - x1` and its Jacobian in the 8 entries of `H` (`h33` = 1).
+fn transfer_with_jacobian(g: &Mat3, x0: [f64; 2], x1: [f64; 2]) -> ([f64; 2], [[f64; 8]; 2]) {
+    let [x, y] = x0;
+    let w = g[2][0] * x + g[2][1] * y + 1.0;
+    let u = (g[0][0] * x + g[0][1] * y + g[0][2]) / w;
+    let v = (g[1][0] * x + g[1][1] * y + g[1][2]) / w;
+    let ju = [x / w, y / w, 1.0 / w, 0.0, 0.0, 0.0, -u * x / w, -u * y / w];
+    let jv = [0.0, 0.0, 0.0, x / w, y / w, 1.0 / w, -v * x / w, -v * y / w];
+    ([u - x1[0], v - x1[1]], [ju, jv])
+}
+
 /// Levenberg-Marquardt of `H` over the correspondences `idx`, minimizing the sum of `loss` of
-/// the transfer errors `|H x0 - x1|^2` (analytic Jacobian; 8 parameters, `h33` fixed at 1), in
-/// coordinates conditioned as Hartley's (the loss scaled with them); `h` back if it cannot
-/// start or nothing lowers the cost.
+/// `error` (8 parameters, `h33` fixed at 1), in coordinates moved to each image's centroid and
+/// scaled alike (mean distance sqrt(2)), the loss scaled with them; `h` back if it cannot start
+/// or nothing lowers the cost.
 fn lm_homography(
     p0: &[[f64; 2]],
     p1: &[[f64; 2]],
     idx: &[usize],
     h: &Mat3,
+    error: HError,
     loss: HLoss,
     iterations: usize,
 ) -> Mat3 {
-    let (Some(t0), Some(t1)) = (conditioning(p0, idx), conditioning(p1, idx)) else {
+    let (Some(c0), Some(c1)) = (conditioning(p0, idx), conditioning(p1, idx)) else {
         return *h;
     };
+    // One scale for both images, so that a two-image error keeps one unit.
+    let s = 0.5 * (c0[0][0] + c1[0][0]);
+    let frame = |c: &Mat3| {
+        let k = s / c[0][0];
+        [
+            [s, 0.0, c[0][2] * k],
+            [0.0, s, c[1][2] * k],
+            [0.0, 0.0, 1.0],
+        ]
+    };
+    let (t0, t1) = (frame(&c0), frame(&c1));
     let (Some(t0_inv), Some(t1_inv)) = (super::invert(&t0), super::invert(&t1)) else {
         return *h;
     };
     let q0: Vec<[f64; 2]> = idx.iter().map(|&i| apply_h(&t0, p0[i])).collect();
     let q1: Vec<[f64; 2]> = idx.iter().map(|&i| apply_h(&t1, p1[i])).collect();
-    let loss = loss.scaled(t1[0][0] * t1[0][0]);
+    let loss = loss.scaled(s * s);
     let mut g = super::mat_mul(&t1, &super::mat_mul(h, &t0_inv));
     if g[2][2].abs() < 1e-12 || !g.iter().flatten().all(|v| v.is_finite()) {
         return *h;
     }
     g = g.map(|r| r.map(|v| v / g[2][2]));
-    let residual = |g: &Mat3, k: usize| {
-        let q = apply_h(g, q0[k]);
-        [q[0] - q1[k][0], q[1] - q1[k][1]]
+    let residual = |g: &Mat3, k: usize| match error {
+        HError::Transfer => transfer_with_jacobian(g, q0[k], q1[k]).0,
+        HError::Sampson => sampson_residual(g, q0[k], q1[k]),
+    };
+    let with_jacobian = |g: &Mat3, k: usize| match error {
+        HError::Transfer => transfer_with_jacobian(g, q0[k], q1[k]),
+        HError::Sampson => {
+            let r = sampson_residual(g, q0[k], q1[k]);
+            let mut jac = [[0.0; 8]; 2];
+            for a in 0..8 {
+                let mut q = *g;
+                let step = 1e-7 * q[a / 3][a % 3].abs().max(1e-3);
+                q[a / 3][a % 3] += step;
+                let rq = sampson_residual(&q, q0[k], q1[k]);
+                jac[0][a] = (rq[0] - r[0]) / step;
+                jac[1][a] = (rq[1] - r[1]) / step;
+            }
+            (r, jac)
+        }
     };
     let cost = |g: &Mat3| {
         (0..q0.len())
@@ -423,18 +496,13 @@ fn lm_homography(
         let mut jtj = [[0.0f64; 8]; 8];
         let mut jtr = [0.0f64; 8];
         let mut active = 0;
-        for (k, &[x, y]) in q0.iter().enumerate() {
-            let [ru, rv] = residual(&g, k);
+        for k in 0..q0.len() {
+            let ([ru, rv], [ju, jv]) = with_jacobian(&g, k);
             let wt = loss.weight(ru * ru + rv * rv);
-            if wt <= 0.0 {
+            if !(wt > 0.0 && ju.iter().chain(&jv).all(|v| v.is_finite())) {
                 continue;
             }
             active += 1;
-            let w = g[2][0] * x + g[2][1] * y + 1.0;
-            let u = ru + q1[k][0];
-            let v = rv + q1[k][1];
-            let ju = [x / w, y / w, 1.0 / w, 0.0, 0.0, 0.0, -u * x / w, -u * y / w];
-            let jv = [0.0, 0.0, 0.0, x / w, y / w, 1.0 / w, -v * x / w, -v * y / w];
             for a in 0..8 {
                 jtr[a] += wt * (ju[a] * ru + jv[a] * rv);
                 for b in 0..8 {
@@ -612,6 +680,17 @@ mod tests {
     /// Correspondences of a random homography on a 640 x 480 image: 0.5 px noise, a share of
     /// outliers replaced by random pixels.
     fn planar(seed: u64, n: usize, outliers: f64) -> (Vec<[f64; 2]>, Vec<[f64; 2]>, Mat3) {
+        planar_with(seed, n, outliers, false)
+    }
+
+    /// [`planar`], with heavy-tailed noise if `heavy`: a fifth of the points 4x noisier (as
+    /// keypoints detected at coarser scales), about 1 px instead of 0.5.
+    fn planar_with(
+        seed: u64,
+        n: usize,
+        outliers: f64,
+        heavy: bool,
+    ) -> (Vec<[f64; 2]>, Vec<[f64; 2]>, Mat3) {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let h = [
             [
@@ -629,11 +708,12 @@ mod tests {
         let noise =
             |rng: &mut ChaCha8Rng| (0..4).map(|_| rng.gen_range(-0.866..0.866)).sum::<f64>() / 2.0;
         let (mut p0, mut p1) = (Vec::new(), Vec::new());
-        for _ in 0..n {
+        for k in 0..n {
             let x = [rng.gen_range(0.0..640.0), rng.gen_range(0.0..480.0)];
             let y = apply_h(&h, x);
-            p0.push([x[0] + noise(&mut rng), x[1] + noise(&mut rng)]);
-            p1.push([y[0] + noise(&mut rng), y[1] + noise(&mut rng)]);
+            let f = if heavy && k % 5 == 0 { 4.0 } else { 1.0 };
+            p0.push([x[0] + f * noise(&mut rng), x[1] + f * noise(&mut rng)]);
+            p1.push([y[0] + f * noise(&mut rng), y[1] + f * noise(&mut rng)]);
         }
         for q in p1.iter_mut().take((outliers * n as f64) as usize) {
             *q = [rng.gen_range(0.0..640.0), rng.gen_range(0.0..480.0)];
@@ -757,10 +837,9 @@ mod tests {
     fn refinement_lowers_the_minimal_solutions_error() {
         // Over several scenes, the local optimization beats the best minimal sample's model and
         // the plain RANSAC (least-squares refit) in corner error on average, with LM on the
-        // transfer error or without, or with the final Cauchy refinement. (LM is not better than
-        // the least squares here: with noise
-        // in both images the one-sided transfer error is not the likelihood; 2.39 vs 2.37 px
-        // summed over these scenes.)
+        // transfer error or without; the final Sampson refinement (the default) beats the
+        // least squares. (LM on the transfer error is not better than the least squares: with
+        // noise in both images the one-sided transfer error is not the likelihood.)
         let (mut plain, mut lsq, mut lm, mut minimal) = (0.0, 0.0, 0.0, 0.0);
         let mut polished = 0.0;
         for seed in 10..20 {
@@ -768,6 +847,7 @@ mod tests {
             let o = LoRansacOptions {
                 threshold: 3.0,
                 seed,
+                homography_refine: false,
                 ..LoRansacOptions::default()
             };
             let l = Homography {
@@ -807,17 +887,44 @@ mod tests {
             let e = lo_ransac_homography(&p0, &p1, &with_refine).unwrap();
             polished += corner_error(&e.model, &truth, (640, 480));
         }
-        assert!(polished < minimal, "Cauchy {polished} vs minimal {minimal}");
-        // PoseLib's final Cauchy refinement measures worse than the least squares here too
-        // (2.79 vs 2.37 px summed), as on the dev set; bounded so that a regression shows.
         assert!(
-            polished <= lsq * 1.25,
-            "Cauchy {polished} vs least squares {lsq}"
+            polished < minimal,
+            "Sampson {polished} vs minimal {minimal}"
         );
+        // With Gaussian noise the least squares are about as good (1 px Cauchy loss gives
+        // away efficiency: 2.56 against 2.37 px summed); bounded so that a regression shows.
+        assert!(
+            polished <= lsq * 1.15,
+            "Sampson {polished} vs least squares {lsq}"
+        );
+
         assert!(lsq < minimal, "LO {lsq} vs minimal {minimal}");
         assert!(lsq <= plain * 1.05, "LO {lsq} vs plain RANSAC {plain}");
         assert!(lm < minimal, "LM {lm} vs minimal {minimal}");
         assert!(lm <= lsq * 1.1, "LM {lm} vs least squares {lsq}");
+        // With heavy-tailed noise, as real keypoints have, the refinement wins.
+        let (mut heavy_lsq, mut heavy_sampson) = (0.0, 0.0);
+        for seed in 30..50 {
+            let (p0, p1, truth) = planar_with(seed, 200, 0.3, true);
+            let o = LoRansacOptions {
+                threshold: 3.0,
+                seed,
+                ..LoRansacOptions::default()
+            };
+            let plain = LoRansacOptions {
+                homography_refine: false,
+                ..o.clone()
+            };
+            let e = lo_ransac_homography(&p0, &p1, &plain).unwrap();
+            heavy_lsq += corner_error(&e.model, &truth, (640, 480));
+            let e = lo_ransac_homography(&p0, &p1, &o).unwrap();
+            heavy_sampson += corner_error(&e.model, &truth, (640, 480));
+        }
+        // (7.26 against 7.90 px summed over these 20 scenes.)
+        assert!(
+            heavy_sampson < heavy_lsq,
+            "heavy tails: Sampson {heavy_sampson} vs least squares {heavy_lsq}"
+        );
     }
 
     #[test]
@@ -833,14 +940,29 @@ mod tests {
         let before = corner_error(&start, &truth, (640, 480));
         assert!(before > 3.0, "{before}");
         let idx: Vec<usize> = (0..p0.len()).collect();
-        for loss in [HLoss::Cauchy(1.0), HLoss::Truncated(1e4)] {
-            let h = lm_homography(&p0, &p1, &idx, &start, loss, 100);
+        for (error, loss) in [
+            (HError::Sampson, HLoss::Cauchy(1.0)),
+            (HError::Transfer, HLoss::Cauchy(1.0)),
+            (HError::Transfer, HLoss::Truncated(1e4)),
+        ] {
+            let h = lm_homography(&p0, &p1, &idx, &start, error, loss, 100);
             let after = corner_error(&h, &truth, (640, 480));
-            assert!(after < 1e-6, "{loss:?}: {after} px (from {before})");
+            assert!(
+                after < 1e-6,
+                "{error:?} {loss:?}: {after} px (from {before})"
+            );
         }
         // Too few or coincident points: the start comes back, never NaN.
         let same = vec![[5.0, 5.0]; 10];
-        let h = lm_homography(&same, &same, &idx[..10], &start, HLoss::Cauchy(1.0), 100);
+        let h = lm_homography(
+            &same,
+            &same,
+            &idx[..10],
+            &start,
+            HError::Sampson,
+            HLoss::Cauchy(1.0),
+            100,
+        );
         assert_eq!(h, start);
     }
 
