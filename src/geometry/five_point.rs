@@ -75,58 +75,56 @@ const fn add(a: (u8, u8, u8), b: (u8, u8, u8)) -> (u8, u8, u8) {
     (a.0 + b.0, a.1 + b.1, a.2 + b.2)
 }
 
-/// `QL[i][j]`: the quadratic monomial of `LIN[i] * LIN[j]`.
-const QL: [[usize; 4]; 4] = {
-    let mut t = [[0; 4]; 4];
+/// `t[i][j]`: the monomial of `into` that is `a[i] * b[j]`.
+const fn products<const A: usize, const B: usize>(
+    a: &[(u8, u8, u8); A],
+    b: &[(u8, u8, u8); B],
+    into: &[(u8, u8, u8)],
+) -> [[usize; B]; A] {
+    let mut t = [[0; B]; A];
     let mut i = 0;
-    while i < 4 {
+    while i < A {
         let mut j = 0;
-        while j < 4 {
-            t[i][j] = position(&QUAD, add(LIN[i], LIN[j]));
+        while j < B {
+            t[i][j] = position(into, add(a[i], b[j]));
             j += 1;
         }
         i += 1;
     }
     t
-};
+}
+
+/// `QL[i][j]`: the quadratic monomial of `LIN[i] * LIN[j]`.
+const QL: [[usize; 4]; 4] = products(&LIN, &LIN, &QUAD);
 
 /// `CQ[i][j]`: the cubic monomial of `QUAD[i] * LIN[j]`.
-const CQ: [[usize; 4]; 10] = {
-    let mut t = [[0; 4]; 10];
-    let mut i = 0;
-    while i < 10 {
-        let mut j = 0;
-        while j < 4 {
-            t[i][j] = position(&CUBIC, add(QUAD[i], LIN[j]));
-            j += 1;
-        }
-        i += 1;
-    }
-    t
-};
+const CQ: [[usize; 4]; 10] = products(&QUAD, &LIN, &CUBIC);
 
 type Lin = [f64; 4];
 type Quad = [f64; 10];
 type Cubic = [f64; 20];
 
-fn mul_ll(a: &Lin, b: &Lin) -> Quad {
-    let mut o = [0.0; 10];
-    for i in 0..4 {
-        for j in 0..4 {
-            o[QL[i][j]] += a[i] * b[j];
+/// The product of two polynomials whose monomials multiply by `table` ([`products`]).
+fn mul<const A: usize, const B: usize, const C: usize>(
+    a: &[f64; A],
+    b: &[f64; B],
+    table: &[[usize; B]; A],
+) -> [f64; C] {
+    let mut o = [0.0; C];
+    for i in 0..A {
+        for j in 0..B {
+            o[table[i][j]] += a[i] * b[j];
         }
     }
     o
 }
 
+fn mul_ll(a: &Lin, b: &Lin) -> Quad {
+    mul(a, b, &QL)
+}
+
 fn mul_ql(q: &Quad, l: &Lin) -> Cubic {
-    let mut o = [0.0; 20];
-    for i in 0..10 {
-        for j in 0..4 {
-            o[CQ[i][j]] += q[i] * l[j];
-        }
-    }
-    o
+    mul(q, l, &CQ)
 }
 
 /// The null space of the 5 x 9 constraint matrix `a` (rows), as four 9-vectors: the last four
