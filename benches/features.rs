@@ -1,5 +1,6 @@
 //! Feature extraction per image size and thread count: SIFT on a procedural texture, and DISK
-//! at 1024 px when its weights are fetched (`scripts/fetch-weights.sh`).
+//! at 1024 px when its weights are fetched (`scripts/fetch-weights.sh`); JPEG decoding, ours
+//! (libjpeg-turbo's pixels) against the `image` crate's, alternating in one run.
 //! `cargo bench --bench features`
 //!
 //! OpenCV's and PyTorch's times on the same sizes: `scripts/sift_opencv.py`,
@@ -58,5 +59,32 @@ fn features(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, features);
+/// Decoding a 4:2:0 JPEG of the texture (in color) at a ScanNet frame's and a 8 Mpx photo's size.
+fn jpeg(c: &mut Criterion) {
+    let mut g = c.benchmark_group("jpeg");
+    g.sample_size(10);
+    let dir = std::env::temp_dir().join(format!("clustergnn-bench-jpeg-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for (w, h) in [(1296u32, 968u32), (3264, 2448)] {
+        let t = texture(w, h);
+        let rgb = image::RgbImage::from_fn(w, h, |x, y| {
+            let v = t.data[(y * w + x) as usize] as u8;
+            image::Rgb([v, v.wrapping_mul(3), 255 - v])
+        });
+        let path = dir.join(format!("{w}x{h}.jpg"));
+        rgb.save(&path).unwrap();
+        for name in ["ours", "image-crate"] {
+            g.bench_with_input(BenchmarkId::new(name, format!("{w}x{h}")), &path, |b, p| {
+                b.iter(|| match name {
+                    "ours" => clustergnn::features::decode(p, false).unwrap(),
+                    _ => image::open(p).unwrap(),
+                })
+            });
+        }
+    }
+    g.finish();
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+criterion_group!(benches, features, jpeg);
 criterion_main!(benches);

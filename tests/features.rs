@@ -122,3 +122,69 @@ fn feature_files_round_trip_and_bad_images_are_errors() {
     assert!(features::load_features(&dir.join("bad.features")).is_err());
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The fixtures of `scripts/jpeg_fixtures.py`: JPEGs written by OpenCV in every sampling layout
+/// (4:2:0, 4:2:2, 4:4:0, 4:4:4, 4:1:1, gray), with restart markers, optimized Huffman tables,
+/// qualities 5 and 100, sizes down to 1 x 1, a file whose components are named R, G, B (no
+/// color transform), and what OpenCV's `imread` (libjpeg-turbo 3.0.3)
+/// decodes from each. Ours gives exactly those pixels, in color and in grayscale; a progressive
+/// file (not decoded by ours) still reads, through the image crate, close to them.
+#[test]
+fn jpegs_decode_to_opencv_s_pixels_exactly() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/jpeg");
+    let names = [
+        "420",
+        "422",
+        "440",
+        "444",
+        "411",
+        "420-restart",
+        "420-optimized",
+        "420-q100",
+        "420-q5",
+        "420-large",
+        "422-4x3",
+        "420-3x2",
+        "420-1x1",
+        "gray",
+        "444-rgb",
+        "420-progressive",
+    ];
+    for name in names {
+        let path = dir.join(format!("{name}.jpg"));
+        let rgb = features::disk::load_rgb_with(&path, false).unwrap();
+        let want = image::open(dir.join(format!("{name}.rgb.png")))
+            .unwrap()
+            .to_rgb8();
+        assert_eq!((rgb.width, rgb.height), want.dimensions(), "{name}");
+        let plane = (rgb.width * rgb.height) as usize;
+        let (mut differ, mut worst) = (0, 0i32);
+        for (i, p) in want.pixels().enumerate() {
+            for c in 0..3 {
+                let ours = (rgb.data[c * plane + i] * 255.0).round() as i32;
+                let d = (ours - p.0[c] as i32).abs();
+                differ += (d > 0) as usize;
+                worst = worst.max(d);
+            }
+        }
+        let gray = features::load_gray_with(&path, false).unwrap();
+        let want_gray = image::open(dir.join(format!("{name}.gray.png")))
+            .unwrap()
+            .to_luma8();
+        assert_eq!((gray.width, gray.height), want_gray.dimensions(), "{name}");
+        let gray_differ = want_gray
+            .pixels()
+            .zip(&gray.data)
+            .filter(|(p, v)| p.0[0] as f32 != **v)
+            .count();
+        if name == "420-progressive" {
+            assert!(worst <= 8, "{name}: off by up to {worst}");
+        } else {
+            assert_eq!(
+                (differ, gray_differ),
+                (0, 0),
+                "{name}: {differ} RGB values (worst by {worst}) and {gray_differ} gray values differ from OpenCV's"
+            );
+        }
+    }
+}

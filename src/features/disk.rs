@@ -99,7 +99,8 @@ impl RgbImage {
     }
 }
 
-/// Reads an image file as RGB (0..1), with errors a user can act on.
+/// Reads an image file as RGB (0..1), with errors a user can act on: the pixels of OpenCV's
+/// `imread` for JPEGs (libjpeg-turbo's, [`super::jpeg`]), which the original networks were run on.
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
     load_rgb_with(path, true)
 }

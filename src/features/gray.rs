@@ -1,6 +1,7 @@
 //! Grayscale decoding as OpenCV's `imread(path, IMREAD_GRAYSCALE)` does it, so that SIFT sees
 //! the same pixels as `cv2.SIFT` on the same file:
-//! - JPEG: the decoder's luma channel (libjpeg's grayscale output), no color round trip;
+//! - JPEG: libjpeg's grayscale output (the luma channel, no color round trip), exactly as
+//!   libjpeg-turbo gives it for sequential files ([`super::jpeg`]), zune-jpeg's luma otherwise;
 //! - PNG: libpng's `png_set_rgb_to_gray(0.299, 0.587)`: 15-bit weights 9797, 19234, 3737,
 //!   truncated, and when the file declares a gamma (gAMA, sRGB, or an sRGB ICC profile) the
 //!   sum taken in linear light through libpng's 8-bit gamma tables;

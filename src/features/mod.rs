@@ -8,6 +8,7 @@ pub mod aliked;
 pub(crate) mod conv;
 pub mod disk;
 pub mod gray;
+pub mod jpeg;
 pub mod sift;
 
 use std::collections::HashMap;
@@ -23,12 +24,14 @@ use crate::types::Features;
 /// The version of each extractor's output, recorded in every feature file and match folder:
 /// bumped whenever a change moves keypoints or descriptors, so that cached features and matches
 /// made by an older extractor are recomputed or refused, never mixed with new ones. SIFT 1 was
-/// kornia's, 2 is ours (OpenCV 4's); DISK 1 the port of the original.
-pub const SIFT_VERSION: &str = "2";
+/// kornia's, 2 is ours (OpenCV 4's), 3 reads JPEGs with libjpeg-turbo's pixels ([`jpeg`]);
+/// DISK 1 the port of the original, 2 with libjpeg-turbo's pixels.
+pub const SIFT_VERSION: &str = "3";
 /// See [`SIFT_VERSION`].
-pub const DISK_VERSION: &str = "1";
-/// See [`SIFT_VERSION`]; ALIKED 1 is the port of the package's.
-pub const ALIKED_VERSION: &str = "1";
+pub const DISK_VERSION: &str = "2";
+/// See [`SIFT_VERSION`]; ALIKED 1 is the port of the package's, 2 reads JPEGs with
+/// libjpeg-turbo's pixels.
+pub const ALIKED_VERSION: &str = "2";
 
 /// Serde default of the flags that are on unless a record says otherwise.
 pub(crate) fn yes() -> bool {
@@ -383,9 +386,55 @@ pub(crate) fn check_work_size(w: u32, h: u32, what: &str) -> Result<()> {
 /// With `apply_exif`, the EXIF orientation is applied, as OpenCV's `imread`, COLMAP and photo
 /// viewers do (keypoints are then in the frame the photo is meant to be seen in); without it,
 /// the pixels are taken as stored.
-pub(crate) fn decode(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> {
-    check_image_file(path)?;
+/// JPEGs are decoded by [`jpeg`], which gives libjpeg-turbo's (OpenCV's) pixels, when it can
+/// (sequential 8-bit files); others by the `image` crate.
+pub fn decode(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> {
+    if let Some(bytes) = check_image_file(path)?
+        && let Some(img) = jpeg_image(&bytes, jpeg::Output::Native, apply_exif)
+    {
+        return Ok(img);
+    }
     decode_checked(path, apply_exif)
+}
+
+/// A JPEG decoded as libjpeg-turbo decodes it ([`jpeg`]), with its EXIF orientation applied if
+/// `apply_exif`; None when that decoder refuses the file (the caller decodes it another way).
+fn jpeg_image(bytes: &[u8], output: jpeg::Output, apply_exif: bool) -> Option<image::DynamicImage> {
+    let d = match crate::io::catch_panics(|| jpeg::decode(bytes, output, MAX_IMAGE_PIXELS)) {
+        Ok(Ok(d)) => d,
+        Ok(Err(why)) => {
+            tracing::debug!("JPEG decoded by the image crate: {why}");
+            return None;
+        }
+        Err(panic) => {
+            tracing::warn!("JPEG decoder failed ({panic}); decoding with the image crate");
+            return None;
+        }
+    };
+    let img = match d.channels {
+        1 => {
+            image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(d.width, d.height, d.data)?)
+        }
+        _ => image::DynamicImage::ImageRgb8(image::RgbImage::from_raw(d.width, d.height, d.data)?),
+    };
+    Some(with_jpeg_orientation(img, bytes, apply_exif))
+}
+
+/// `img` turned by the EXIF orientation of the JPEG `bytes` if `apply_exif`.
+fn with_jpeg_orientation(
+    mut img: image::DynamicImage,
+    bytes: &[u8],
+    apply_exif: bool,
+) -> image::DynamicImage {
+    if apply_exif
+        && let Ok(reader) =
+            image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format()
+        && let Ok(mut decoder) = reader.into_decoder()
+        && let Ok(o) = image::ImageDecoder::orientation(&mut decoder)
+    {
+        img.apply_orientation(o);
+    }
+    img
 }
 
 /// Refuses what [`decode`] refuses before decoding: a missing or irregular file, a truncated
@@ -463,7 +512,8 @@ fn decode_checked(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> 
 
 /// Reads an image file as grayscale (values 0..255), with errors a user can act on, as OpenCV's
 /// `imread(path, IMREAD_GRAYSCALE)` reads it (see [`gray`]): SIFT then sees the pixels that
-/// `cv2.SIFT` sees on the same file, up to the JPEG decoders' rounding. The EXIF orientation
+/// `cv2.SIFT` sees on the same file (for JPEGs exactly, through [`jpeg`], unless progressive
+/// or otherwise not sequential 8-bit). The EXIF orientation
 /// is applied (as `imread` does); [`load_gray_with`] can ignore it.
 pub fn load_gray(path: &Path) -> Result<GrayImage> {
     load_gray_with(path, true)
@@ -490,21 +540,18 @@ pub fn load_gray_with(path: &Path, apply_exif: bool) -> Result<GrayImage> {
     })
 }
 
-/// A JPEG's luma channel, with its EXIF orientation applied if `apply_exif`; None when the luma
-/// decoder fails (the caller then decodes it the usual way, with the usual errors).
+/// A JPEG's luma channel (libjpeg's grayscale output, [`jpeg`]; zune-jpeg's luma for the files
+/// that decoder refuses), with its EXIF orientation applied if `apply_exif`; None when neither
+/// decodes it (the caller then decodes it the usual way, with the usual errors).
 fn jpeg_gray(bytes: &[u8], apply_exif: bool) -> Option<GrayImage> {
-    let (w, h, luma) = gray::jpeg_luma(bytes)?;
-    let mut img = image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(w, h, luma)?);
-    let mut decoder = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .ok()?
-        .into_decoder()
-        .ok()?;
-    if let Ok(o) = image::ImageDecoder::orientation(&mut decoder)
-        && apply_exif
-    {
-        img.apply_orientation(o);
-    }
+    let img = match jpeg_image(bytes, jpeg::Output::Gray, apply_exif) {
+        Some(img) => img,
+        None => {
+            let (w, h, luma) = gray::jpeg_luma(bytes)?;
+            let img = image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(w, h, luma)?);
+            with_jpeg_orientation(img, bytes, apply_exif)
+        }
+    };
     if img.width() == 0 || img.height() == 0 {
         return None;
     }

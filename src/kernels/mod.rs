@@ -38,6 +38,8 @@ macro_rules! dispatched {
     };
 }
 
+pub(crate) use dispatched;
+
 pub mod attention;
 pub mod lse;
 

@@ -90,7 +90,13 @@ pub enum DevCmd {
     },
     /// Write an image as the RGB extractors see it (decoded by our reader, EXIF applied) to a
     /// PNG, so that another implementation can be fed exactly our pixels.
-    DecodeRgb { image: PathBuf, out: PathBuf },
+    DecodeRgb {
+        image: PathBuf,
+        out: PathBuf,
+        /// The grayscale image SIFT sees instead (8-bit PNG).
+        #[arg(long)]
+        gray: bool,
+    },
     /// Raw SIFT of an image as OpenCV reports it (keypoints x, y, size, angle, response,
     /// octave; 0..255 descriptors) into a JSON file (used by scripts/sift_opencv.py).
     SiftDump {
@@ -216,7 +222,22 @@ impl DevCmd {
                     print_median_time(repeats, || Ok(net.extract(&img, &opts)?.len()))?;
                 }
             }
-            DevCmd::DecodeRgb { image, out } => {
+            DevCmd::DecodeRgb {
+                image,
+                out,
+                gray: true,
+            } => {
+                let g = clustergnn::features::load_gray(&image)?;
+                let px = image::GrayImage::from_fn(g.width, g.height, |x, y| {
+                    image::Luma([g.data[(y * g.width + x) as usize] as u8])
+                });
+                px.save(&out)?;
+            }
+            DevCmd::DecodeRgb {
+                image,
+                out,
+                gray: false,
+            } => {
                 let img = clustergnn::features::disk::load_rgb(&image)?;
                 let (w, h) = (img.width, img.height);
                 let plane = (w * h) as usize;
