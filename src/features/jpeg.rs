@@ -274,36 +274,38 @@ fn u16_at(b: &[u8], i: usize) -> Result<usize, Refusal> {
 pub fn decode(bytes: &[u8], output: Output, max_pixels: u64) -> Result<Decoded, Refusal> {
     let frame = parse(bytes, max_pixels)?;
     let gray = output == Output::Gray || frame.comps.len() == 1;
-    let needed = if gray { 1 } else { frame.comps.len() };
-    let mut planes = Vec::with_capacity(needed);
-    for c in &frame.comps[..needed] {
-        let quant = c.quant.ok_or("a component has no scan")?;
-        let samples = inverse_dct(&c.coefs, &quant, c.bw, c.bh);
-        planes.push(upsample(&frame, c, &samples)?);
-    }
+    let rgb = frame.comps.len() == 3 && frame.rgb;
+    // Gray from a YCbCr file is its luma; from an RGB file it needs all three planes.
+    let needed = if gray && !rgb { 1 } else { frame.comps.len() };
+    let planes = frame.comps[..needed]
+        .iter()
+        .map(|c| {
+            let quant = c.quant.ok_or("a component has no scan")?;
+            Ok(upsample(
+                &frame,
+                c,
+                &inverse_dct(&c.coefs, &quant, c.bw, c.bh),
+            ))
+        })
+        .collect::<Result<Vec<_>, Refusal>>()?;
     let (w, h) = (frame.width, frame.height);
     let data = if gray {
-        if frame.comps.len() == 3 && frame.rgb {
+        if rgb {
             // libjpeg's rgb_gray_convert (an RGB file asked for gray).
-            let mut rest = Vec::with_capacity(2);
-            for c in &frame.comps[1..] {
-                let quant = c.quant.ok_or("a component has no scan")?;
-                rest.push(upsample(
-                    &frame,
-                    c,
-                    &inverse_dct(&c.coefs, &quant, c.bw, c.bh),
-                )?);
-            }
             (0..w * h)
                 .map(|i| {
-                    let (r, g, b) = (planes[0][i] as i32, rest[0][i] as i32, rest[1][i] as i32);
+                    let (r, g, b) = (
+                        planes[0][i] as i32,
+                        planes[1][i] as i32,
+                        planes[2][i] as i32,
+                    );
                     ((19595 * r + 38470 * g + 7471 * b + 32768) >> 16) as u8
                 })
                 .collect()
         } else {
-            planes.swap_remove(0)
+            planes.into_iter().next().expect("the luma plane")
         }
-    } else if frame.rgb {
+    } else if rgb {
         let mut d = vec![0u8; w * h * 3];
         for (o, ((&r, &g), &b)) in d
             .chunks_exact_mut(3)
@@ -807,7 +809,7 @@ fn inverse_dct / inverse_dct_portable(coefs: &[i16], quant: &[u16; 64], bw: usiz
 
 /// A component brought to the image's size as libjpeg-turbo's jdsample.c does with fancy
 /// upsampling on: `width * height` samples.
-fn upsample(f: &Frame, c: &Component, s: &[u8]) -> Result<Vec<u8>, Refusal> {
+fn upsample(f: &Frame, c: &Component, s: &[u8]) -> Vec<u8> {
     let (w, h, stride) = (f.width, f.height, c.bw * 8);
     let (hx, vy) = (f.hmax / c.h, f.vmax / c.v);
     let (dw, dh) = (c.dw, c.dh);
@@ -856,7 +858,7 @@ fn upsample(f: &Frame, c: &Component, s: &[u8]) -> Result<Vec<u8>, Refusal> {
             }
         }
     }
-    Ok(out)
+    out
 }
 
 /// h2v1_fancy_upsample: each output pixel 3/4 its sample and 1/4 the nearer neighbour.
