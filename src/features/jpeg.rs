@@ -1,9 +1,9 @@
 //! Baseline JPEG decoding that gives libjpeg-turbo's pixels exactly: the pixels of OpenCV's
 //! `imread` (OpenCV bundles libjpeg-turbo and keeps its defaults), which is how the original
 //! pipelines we compare against (LightGlue, ALIKED, DISK, `cv2.SIFT`) read their images. Other
-//! decoders round differently (the `image` crate's zune-jpeg and `jpeg-decoder` change 4-8 % of
-//! the values of a camera photo by up to 4 levels), and a learned detector's keypoints move with
-//! them. What has to match libjpeg-turbo, and does here:
+//! decoders round differently (through the `image` crate, zune-jpeg changes 2.6-21.6 % of the
+//! RGB values of the dev set's camera JPEGs by up to 5 levels), and a learned detector's
+//! keypoints move with them. What has to match libjpeg-turbo, and does here:
 //! - the accurate integer inverse DCT (`jidctint.c`, `JDCT_ISLOW`, the default): Loeffler,
 //!   Ligtenberg and Moschytz's factorization with 13-bit constants, two passes with 2 extra bits
 //!   between them, its output range limiting;
