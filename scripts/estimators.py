@@ -15,7 +15,9 @@ time per pair of each, with the metrics of `clustergnn score`:
 
 Our own estimators are scored by `scripts/ransac_seeds.py --estimator ransac|lo-ransac` on the
 same folders; `--ours` adds them to this table (through `clustergnn score`, whose time is the
-whole command's over the pairs).
+whole command's over the pairs). In-process, through the Python package (`pip install
+./python`), they are `--estimators clustergnn:lo-ransac,clustergnn:prosac,clustergnn:ransac`
+(time per call, as for the others).
 """
 import argparse
 import json
@@ -164,8 +166,30 @@ def h_pycolmap(p0, p1, seed):
     return None if r is None else r["H"]
 
 
+# --- ours through the Python package: "clustergnn:ESTIMATOR" ---
+
+def pose_ours(estimator):
+    def fit(p0, p1, k0, k1, seed):
+        import clustergnn
+        out = clustergnn.geometry.find_essential(p0, p1, k0, k1, threshold=1.0, seed=seed,
+                                                 estimator=estimator)
+        return None if out is None else (out[1], out[2])
+    return fit
+
+
+def h_ours(estimator):
+    def fit(p0, p1, seed):
+        import clustergnn
+        out = clustergnn.geometry.find_homography(p0, p1, threshold=3.0, seed=seed, estimator=estimator)
+        return None if out is None else out[0]
+    return fit
+
+
 POSE = {"opencv": pose_opencv, "poselib": pose_poselib, "pycolmap": pose_pycolmap}
 HOMOGRAPHY = {"opencv": h_opencv, "poselib": h_poselib, "pycolmap": h_pycolmap}
+for _name in ["lo-ransac", "prosac", "ransac"]:
+    POSE[f"clustergnn:{_name}"] = pose_ours(_name)
+    HOMOGRAPHY[f"clustergnn:{_name}"] = h_ours(_name)
 
 
 def run_external(pose, pairs, results, name, seed):

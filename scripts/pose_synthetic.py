@@ -15,6 +15,11 @@ image are the true matches, with Gaussian noise of 0.5-1.5 px in both images; a 
 of the matches (100-1200 in all) are outliers, random pixel pairs. The match scores are random
 (they carry no information). The images are not needed (`clustergnn score` reads only the
 pairs file and the results).
+
+`--hard` makes the problems of the dev set's worst pairs: 30-300 matches, 30-75 % outliers,
+0.5-2 px noise, and in half of the pairs a dominant plane (a random plane 2-10 m in front of
+the first camera) holding 60-90 % of the true matches (indoor scenes, facades), where the
+5-point solutions of a plane's samples are ambiguous.
 """
 import argparse
 import json
@@ -31,29 +36,42 @@ def rotation(axis, angle):
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
-def pair(rng):
+def pair(rng, hard=False):
     f = rng.uniform(900, 1400)
     K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
     while True:
         R = rotation(rng.normal(size=3), np.radians(rng.uniform(3, 30)))
         t = rng.normal(size=3)
         t *= rng.uniform(0.05, 1.0) / np.linalg.norm(t)
-        n = int(rng.integers(100, 1201))
-        outlier_share = rng.uniform(0.2, 0.6)
+        if hard:
+            n = int(rng.integers(30, 301))
+            outlier_share = rng.uniform(0.3, 0.75)
+        else:
+            n = int(rng.integers(100, 1201))
+            outlier_share = rng.uniform(0.2, 0.6)
         n_in = max(int(round(n * (1 - outlier_share))), 8)
         # Points in front of camera 0, seen inside its image.
         m = 8 * n_in
         px = np.c_[rng.uniform(0, W, m), rng.uniform(0, H, m), np.ones(m)]
-        X0 = (np.linalg.inv(K) @ px.T).T * rng.uniform(1, 20, m)[:, None]
+        rays = (np.linalg.inv(K) @ px.T).T
+        depth = rng.uniform(1, 20, m)
+        if hard and rng.uniform() < 0.5:
+            # A plane n.X = d (normal within 60 degrees of the optical axis) holds a share of
+            # the points: their depth is where their ray meets it.
+            normal = np.array([0, 0, 1.0]) + rng.uniform(-1, 1, 3) * [1.7, 1.7, 0]
+            normal /= np.linalg.norm(normal)
+            on_plane = rng.uniform(size=m) < rng.uniform(0.6, 0.9)
+            depth = np.where(on_plane, rng.uniform(2, 10) / (rays @ normal), depth)
+        X0 = rays * depth[:, None]
         X1 = X0 @ R.T + t
-        ok = X1[:, 2] > 0.5
+        ok = (X0[:, 2] > 0.5) & (X0[:, 2] < 100) & (X1[:, 2] > 0.5)
         p1 = (K @ X1.T).T
         p1 = p1[:, :2] / p1[:, 2:]
         ok &= (p1[:, 0] >= 0) & (p1[:, 0] < W) & (p1[:, 1] >= 0) & (p1[:, 1] < H)
         if ok.sum() >= n_in:
             break
     idx = np.flatnonzero(ok)[:n_in]
-    sigma = rng.uniform(0.5, 1.5)
+    sigma = rng.uniform(0.5, 2.0) if hard else rng.uniform(0.5, 1.5)
     k0 = px[idx, :2] + rng.normal(0, sigma, (n_in, 2))
     k1 = p1[idx] + rng.normal(0, sigma, (n_in, 2))
     n_out = n - n_in
@@ -78,6 +96,7 @@ def main():
     ap.add_argument("out")
     ap.add_argument("--pairs", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--hard", action="store_true", help="fewer matches, more outliers and noise, planes")
     a = ap.parse_args()
     out = Path(a.out)
     res = out / "results"
@@ -85,7 +104,7 @@ def main():
     rng = np.random.default_rng(a.seed)
     lines = []
     for i in range(a.pairs):
-        K, T, rec, _ = pair(rng)
+        K, T, rec, _ = pair(rng, a.hard)
         k = " ".join(f"{v:.10g}" for v in K.ravel())
         lines.append(f"s{i}_0.png s{i}_1.png 0 0 {k} {k} " + " ".join(f"{v:.12g}" for v in T.ravel()))
         (res / f"{i}.json").write_text(json.dumps(rec))

@@ -1,23 +1,30 @@
 //! LO-RANSAC for the relative pose (Chum, Matas and Kittler, DAGM 2003; Lebeda, Matas and Chum,
-//! BMVC 2012), as PoseLib and COLMAP estimate it:
+//! BMVC 2012), as PoseLib estimates it:
 //!
 //! - minimal samples of 5 correspondences, Nistér's solver ([`super::five_point`]) on
-//!   normalized coordinates, drawn uniformly or by PROSAC ([`LoRansacOptions::prosac`]);
-//! - MSAC scoring, `sum min(e^2, t^2)`, of the Sampson error `e` measured in pixels (through the
-//!   fundamental matrix `K1^-T E K0^-1`), so the threshold means the same as in plain RANSAC;
-//! - local optimization whenever a sample beats the best sample so far: the pose of the essential
-//!   matrix (the decomposition with most inliers in front of both cameras), then Levenberg-
-//!   Marquardt on the inliers' Sampson errors over R (3 parameters, a rotation vector) and t on
-//!   the unit sphere (2 parameters in its tangent plane), inliers re-selected between rounds;
-//! - adaptive stopping: `log(1 - confidence) / log(1 - w^5)` samples for the best inlier ratio
-//!   `w`, within `[min_iterations, max_iterations]`; every random choice from the seed.
+//!   normalized coordinates, drawn uniformly or by PROSAC ([`LoRansacOptions::prosac`]); each
+//!   essential matrix gives the poses of its decomposition that put the sample's first point in
+//!   front of both cameras;
+//! - MSAC scoring of each pose, `sum min(e^2, t^2)`, of the Sampson error `e` measured in pixels
+//!   (through the fundamental matrix `K1^-T E K0^-1`, so the threshold means the same as in plain
+//!   RANSAC), where a correspondence under the threshold counts as an inlier only if it
+//!   triangulates in front of both cameras (PoseLib's `compute_sampson_msac_score` of a pose);
+//! - local optimization whenever a minimal model has more inliers or a lower cost than every
+//!   minimal model before it: Levenberg-Marquardt (25 iterations) over R (3 parameters, a
+//!   rotation vector) and t on the unit sphere (2 parameters in its tangent plane) on the
+//!   truncated Sampson cost of the correspondences within `sqrt(5) t` of the model (in front of
+//!   both cameras), kept when its MSAC cost is the lowest so far; once more on the best model at
+//!   the end;
+//! - adaptive stopping: `log(1 - confidence) / log(1 - w^5)` samples (times
+//!   [`LoRansacOptions::trials_multiplier`]) for the best model's inlier ratio `w`, within
+//!   `[min_iterations, max_iterations]`; every random choice from the seed.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::msac::{HLoss, Sampler, samples_needed, truncated_cost};
+use super::msac::{HLoss, Sampler, samples_needed};
 
-use super::{Estimate, Mat3, Pose, in_front, invert, mat_mul, mat_vec, normalize_points, skew};
+use super::{Estimate, Mat3, Pose, in_front, invert, mat_mul, normalize_points, skew};
 use super::{from_k, transpose, unit};
 
 /// Settings of [`lo_ransac_pose`].
@@ -32,8 +39,8 @@ pub struct LoRansacOptions {
     /// The adaptive stop's sample count is multiplied by this (PoseLib's and COLMAP's
     /// `dyn_num_trials_mult`, 3 in both).
     pub trials_multiplier: f64,
-    /// Re-selection rounds of each local optimization.
-    pub lo_rounds: usize,
+    /// Levenberg-Marquardt iterations of each local optimization (PoseLib's 25).
+    pub lo_iterations: usize,
     pub seed: u64,
     /// A wall-time limit on the sampling (the best model so far is returned when it passes);
     /// none by default, since a time limit makes the result depend on the machine.
@@ -75,7 +82,7 @@ impl Default for LoRansacOptions {
             max_iterations: 100_000,
             confidence: 0.9999,
             trials_multiplier: 3.0,
-            lo_rounds: 3,
+            lo_iterations: 25,
             seed: 0,
             max_time: None,
             homography_lm: false,
@@ -105,13 +112,9 @@ impl Problem<'_> {
     }
 
     /// The signed Sampson error (pixels) of correspondence `i` under `f`.
+    #[inline]
     fn sampson(&self, f: &Mat3, i: usize) -> f64 {
-        let x0 = [self.p0[i][0], self.p0[i][1], 1.0];
-        let x1 = [self.p1[i][0], self.p1[i][1], 1.0];
-        let fx0 = mat_vec(f, x0);
-        let ftx1 = mat_vec(&transpose(f), x1);
-        let num = x1[0] * fx0[0] + x1[1] * fx0[1] + fx0[2];
-        let den = fx0[0] * fx0[0] + fx0[1] * fx0[1] + ftx1[0] * ftx1[0] + ftx1[1] * ftx1[1];
+        let (num, den) = self.sampson_parts(f, i);
         if den > 0.0 && den.is_finite() {
             num / den.sqrt()
         } else {
@@ -119,57 +122,116 @@ impl Problem<'_> {
         }
     }
 
-    /// MSAC score (lower is better) and the inlier count of an essential matrix.
-    fn score(&self, e: &Mat3) -> (f64, usize) {
-        self.score_below(e, f64::INFINITY).expect("no bound")
+    /// The squared Sampson error, infinite where it is undefined.
+    #[inline]
+    fn sampson2(&self, f: &Mat3, i: usize) -> f64 {
+        let (num, den) = self.sampson_parts(f, i);
+        if den > 0.0 && den.is_finite() {
+            num * num / den
+        } else {
+            f64::INFINITY
+        }
     }
 
-    /// [`Self::score`], or None as soon as the cost reaches `bound` (a sample that cannot be
-    /// the best stops being scored early: the same decisions, far fewer errors computed).
-    fn score_below(&self, e: &Mat3, bound: f64) -> Option<(f64, usize)> {
-        let f = self.fundamental(e);
-        truncated_cost(self.p0.len(), self.t2, bound, |i| {
-            self.sampson(&f, i).powi(2)
-        })
+    /// The epipolar constraint `x1^T F x0` of correspondence `i` and the squared norm of its
+    /// gradient (written out: the scoring is most of the sampling's time).
+    #[inline]
+    fn sampson_parts(&self, f: &Mat3, i: usize) -> (f64, f64) {
+        let ([x0, y0], [x1, y1]) = (self.p0[i], self.p1[i]);
+        let fx0 = [
+            f[0][0] * x0 + f[0][1] * y0 + f[0][2],
+            f[1][0] * x0 + f[1][1] * y0 + f[1][2],
+            f[2][0] * x0 + f[2][1] * y0 + f[2][2],
+        ];
+        let ftx1 = [
+            f[0][0] * x1 + f[1][0] * y1 + f[2][0],
+            f[0][1] * x1 + f[1][1] * y1 + f[2][1],
+        ];
+        let num = x1 * fx0[0] + y1 * fx0[1] + fx0[2];
+        let den = fx0[0] * fx0[0] + fx0[1] * fx0[1] + ftx1[0] * ftx1[0] + ftx1[1] * ftx1[1];
+        (num, den)
     }
 
-    fn inliers(&self, e: &Mat3) -> Vec<bool> {
-        let f = self.fundamental(e);
+    /// Whether correspondence `i` triangulates in front of both cameras of `pose`.
+    fn in_front(&self, pose: &Pose, i: usize) -> bool {
+        in_front(pose, self.n0[i], self.n1[i])
+    }
+
+    /// MSAC cost `sum min(e^2, t^2)` and inlier count of a pose, where a correspondence under
+    /// the threshold behind either camera counts as an outlier. None as soon as the pose can
+    /// beat neither `cost` nor `count` (the cost has reached it and the correspondences left
+    /// cannot pass the count): the same decisions, far fewer errors computed.
+    fn score_against(&self, pose: &Pose, cost: f64, count: usize) -> Option<(f64, usize)> {
+        let f = self.fundamental(&essential(pose));
+        let n = self.p0.len();
+        let (mut c, mut m) = (0.0, 0);
+        for i in 0..n {
+            let e2 = self.sampson2(&f, i);
+            if e2 < self.t2 && self.in_front(pose, i) {
+                c += e2;
+                m += 1;
+            } else {
+                c += self.t2;
+            }
+            if c >= cost && m + (n - 1 - i) <= count {
+                return None;
+            }
+        }
+        Some((c, m))
+    }
+
+    /// [`Self::score_against`] with nothing to beat.
+    fn score(&self, pose: &Pose) -> (f64, usize) {
+        self.score_against(pose, f64::INFINITY, 0)
+            .expect("no bound")
+    }
+
+    /// The correspondences under squared error `t2` in front of both cameras.
+    fn inliers_within(&self, pose: &Pose, t2: f64) -> Vec<usize> {
+        let f = self.fundamental(&essential(pose));
         (0..self.p0.len())
-            .map(|i| self.sampson(&f, i).powi(2) < self.t2)
+            .filter(|&i| self.sampson2(&f, i) < t2 && self.in_front(pose, i))
             .collect()
     }
 
-    /// The decomposition of `e` with most of `inliers` in front of both cameras.
-    fn pose_of(&self, e: &Mat3, inliers: &[bool]) -> Option<Pose> {
-        let candidates = kornia_3d::pose::decompose_essential(&super::to_k(e))?;
-        let mut best: Option<(usize, Pose)> = None;
-        for (rk, tk) in candidates.iter() {
-            let pose = Pose {
-                r: from_k(rk),
-                t: unit([tk.x, tk.y, tk.z]),
-            };
-            let count = (0..self.p0.len())
-                .filter(|&i| inliers[i] && in_front(&pose, self.n0[i], self.n1[i]))
-                .count();
-            if best.as_ref().is_none_or(|(c, _)| count > *c) {
-                best = Some((count, pose));
-            }
-        }
-        best.map(|(_, p)| p)
+    /// The poses of essential matrix `e` (of its four decompositions) that put the first
+    /// correspondence of `sample` in front of both cameras.
+    fn poses_of(&self, e: &Mat3, sample: &[usize]) -> Vec<Pose> {
+        let candidates = match decompose(e) {
+            Some(c) => c.to_vec(),
+            // Not an essential matrix to rounding: the SVD's nearest one.
+            None => match kornia_3d::pose::decompose_essential(&super::to_k(e)) {
+                Some(c) => c
+                    .iter()
+                    .map(|(rk, tk)| Pose {
+                        r: from_k(rk),
+                        t: unit([tk.x, tk.y, tk.z]),
+                    })
+                    .collect(),
+                None => Vec::new(),
+            },
+        };
+        candidates
+            .into_iter()
+            .filter(|p| self.in_front(p, sample[0]))
+            .collect()
     }
 
-    /// Levenberg-Marquardt on the truncated Sampson cost `sum min(e^2, t^2)` (MSAC's) over R and
-    /// t (unit): the points under the threshold are re-selected at every step, so inliers that
-    /// the model moves toward join the fit.
-    fn refine(&self, pose: Pose) -> Pose {
-        let all: Vec<usize> = (0..self.p0.len()).collect();
-        self.refine_with(pose, &all, HLoss::Truncated(self.t2))
+    /// The local optimization (PoseLib's `refine_model`): Levenberg-Marquardt on the truncated
+    /// Sampson cost over the correspondences within `sqrt(5) t` of `pose` in front of both
+    /// cameras; `pose` itself with 5 of them or fewer.
+    fn optimize(&self, pose: Pose, iterations: usize) -> Pose {
+        let idx = self.inliers_within(&pose, 5.0 * self.t2);
+        if idx.len() <= 5 {
+            return pose;
+        }
+        self.refine_with(pose, &idx, HLoss::Truncated(self.t2), iterations)
     }
 
     /// Levenberg-Marquardt of R and t over the correspondences `idx` on the sum of `loss` of
-    /// their squared Sampson errors (those with weight re-selected at every step).
-    fn refine_with(&self, pose: Pose, idx: &[usize], loss: HLoss) -> Pose {
+    /// their squared Sampson errors (those with weight re-selected at every step), at most
+    /// `iterations` accepted steps.
+    fn refine_with(&self, pose: Pose, idx: &[usize], loss: HLoss, iterations: usize) -> Pose {
         let residuals = |p: &Pose| -> Vec<f64> {
             let f = self.fundamental(&essential(p));
             idx.iter().map(|&i| self.sampson(&f, i)).collect()
@@ -189,7 +251,7 @@ impl Problem<'_> {
         let mut r = residuals(&p);
         let mut c = cost(&r);
         let mut lambda = 1e-3;
-        for _ in 0..30 {
+        for _ in 0..iterations {
             // (position in idx, weight)
             let active: Vec<(usize, f64)> = (0..idx.len())
                 .map(|k| (k, loss.weight(r[k] * r[k])))
@@ -258,6 +320,62 @@ impl Problem<'_> {
 /// `E = [t]x R`.
 fn essential(p: &Pose) -> Mat3 {
     mat_mul(&skew(&p.t), &p.r)
+}
+
+/// The four poses `(R, t)` with `[t]x R = E` up to scale, without an SVD: `t` spans the left
+/// null space of `E` (the largest cross product of two of its columns), and with `E` scaled to
+/// `[t]x R` (Frobenius norm sqrt(2)), `R = cof(E) - [t]x E` (since `cof([t]x R) = t t^T R` and
+/// `-[t]x [t]x = I - t t^T`); `-E` gives the twisted pair's rotation `cof(E) + [t]x E`; each
+/// rotation goes with `t` and `-t`. None when `E` is not an essential matrix to 1e-9 (the
+/// rotations would not be orthonormal).
+fn decompose(e: &Mat3) -> Option<[Pose; 4]> {
+    let norm = e.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
+    if !(norm.is_finite() && norm > 0.0) {
+        return None;
+    }
+    let e = e.map(|row| row.map(|v| v * std::f64::consts::SQRT_2 / norm));
+    let col = |j: usize| [e[0][j], e[1][j], e[2][j]];
+    let t = [(0, 1), (0, 2), (1, 2)]
+        .map(|(a, b)| cross(col(a), col(b)))
+        .into_iter()
+        .max_by(|a, b| {
+            let n = |v: &[f64; 3]| v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+            n(a).total_cmp(&n(b))
+        })?;
+    let t = unit(t);
+    if t.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    let cof = [0, 1, 2].map(|i| {
+        let (r1, r2) = (e[(i + 1) % 3], e[(i + 2) % 3]);
+        cross(r1, r2)
+    });
+    let tx_e = mat_mul(&skew(&t), &e);
+    let mut r1 = [[0.0; 3]; 3];
+    let mut r2 = [[0.0; 3]; 3];
+    for i in 0..3 {
+        for j in 0..3 {
+            r1[i][j] = cof[i][j] - tx_e[i][j];
+            r2[i][j] = cof[i][j] + tx_e[i][j];
+        }
+    }
+    for r in [&r1, &r2] {
+        let rtr = mat_mul(&transpose(r), r);
+        for (i, row) in rtr.iter().enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                if (v - f64::from(u8::from(i == j))).abs() > 1e-9 {
+                    return None;
+                }
+            }
+        }
+    }
+    let minus = t.map(|v| -v);
+    Some([
+        Pose { r: r1, t },
+        Pose { r: r1, t: minus },
+        Pose { r: r2, t },
+        Pose { r: r2, t: minus },
+    ])
 }
 
 /// The pose moved by local parameters: a rotation vector `d[0..3]` applied on the left of R,
@@ -340,13 +458,18 @@ pub fn lo_ransac_pose(
         t2: o.threshold * o.threshold,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
+    // The best model (cost, inlier count, pose), and the best cost and count of the minimal
+    // models, which decide when to optimize.
     let mut best: Option<(f64, usize, Pose)> = None;
-    let mut best_raw = f64::INFINITY;
+    let (mut minimal_cost, mut minimal_count) = (f64::INFINITY, 0);
     let mut needed = o.max_iterations;
     let mut it = 0;
     let start = std::time::Instant::now();
     let mut s = Vec::with_capacity(5);
     let mut sampler = Sampler::new(n, 5, o);
+    let beats = |best: &Option<(f64, usize, Pose)>, cost: f64| {
+        best.as_ref().is_none_or(|(c, _, _)| cost < *c)
+    };
     while it < needed.clamp(o.min_iterations, o.max_iterations) {
         if o.max_time.is_some_and(|limit| start.elapsed() > limit) {
             break;
@@ -355,59 +478,54 @@ pub fn lo_ransac_pose(
         sampler.draw(&mut rng, &mut s);
         let a: [[f64; 2]; 5] = [0, 1, 2, 3, 4].map(|k| problem.n0[s[k]]);
         let b: [[f64; 2]; 5] = [0, 1, 2, 3, 4].map(|k| problem.n1[s[k]]);
+        // The sample's last model with more inliers or a lower cost than the minimal models
+        // before it.
+        let mut chosen = None;
         for e in super::five_point::essential_5pt(&a, &b) {
-            // Local optimization runs on every new best *sample* (compared with the samples'
-            // own scores, not with optimized ones, which a raw sample near the truth could not
-            // beat once a wrong basin was optimized).
-            let Some((cost, count)) = problem.score_below(&e, best_raw) else {
-                continue;
-            };
-            if count < 5 {
-                continue;
-            }
-            best_raw = cost;
-            let mut inliers = problem.inliers(&e);
-            let Some(mut pose) = problem.pose_of(&e, &inliers) else {
-                continue;
-            };
-            let (mut cost, mut count) = (cost, count);
-            for _ in 0..o.lo_rounds {
-                let refined = problem.refine(pose);
-                let (c, m) = problem.score(&essential(&refined));
-                if c >= cost {
-                    break;
+            for pose in problem.poses_of(&e, &s) {
+                let Some((cost, count)) = problem.score_against(&pose, minimal_cost, minimal_count)
+                else {
+                    continue;
+                };
+                minimal_cost = minimal_cost.min(cost);
+                minimal_count = minimal_count.max(count);
+                if count >= 5 && beats(&best, cost) {
+                    best = Some((cost, count, pose));
                 }
-                (pose, cost, count) = (refined, c, m);
-                inliers = problem.inliers(&essential(&pose));
-                // The decomposition may flip with the new inliers.
-                if let Some(p) = problem.pose_of(&essential(&pose), &inliers) {
-                    pose = p;
-                }
+                chosen = Some(pose);
             }
-            if best.as_ref().is_some_and(|(c, _, _)| cost >= *c) {
-                continue;
-            }
-            best = Some((cost, count, pose));
-            needed = samples_needed(count as f64 / n as f64, 5, o);
+        }
+        let Some(pose) = chosen else {
+            continue;
+        };
+        let refined = problem.optimize(pose, o.lo_iterations);
+        let (cost, count) = problem.score(&refined);
+        if count >= 5 && beats(&best, cost) {
+            best = Some((cost, count, refined));
+        }
+        if let Some((_, count, _)) = &best {
+            needed = samples_needed(*count as f64 / n as f64, 5, o);
         }
     }
-    let (_, _, pose) = best?;
-    // A last refinement from the best model.
-    let refined = problem.refine(pose);
-    let pose = if problem.score(&essential(&refined)).0 <= problem.score(&essential(&pose)).0 {
+    let (cost, _, pose) = best?;
+    // A last local optimization from the best model.
+    let refined = problem.optimize(pose, o.lo_iterations);
+    let pose = if problem.score(&refined).0 < cost {
         refined
     } else {
         pose
     };
     // PoseLib's last step: the inliers' Sampson errors under a Cauchy loss of scale 1 px.
     let pose = if o.pose_refine {
-        let inl = problem.inliers(&essential(&pose));
-        let idx: Vec<usize> = (0..inl.len()).filter(|&i| inl[i]).collect();
-        problem.refine_with(pose, &idx, HLoss::Cauchy(1.0))
+        let idx = problem.inliers_within(&pose, problem.t2);
+        problem.refine_with(pose, &idx, HLoss::Cauchy(1.0), 100)
     } else {
         pose
     };
-    let inliers = problem.inliers(&essential(&pose));
+    let mut inliers = vec![false; n];
+    for i in problem.inliers_within(&pose, problem.t2) {
+        inliers[i] = true;
+    }
     Some(Estimate {
         model: pose,
         inliers,
@@ -417,7 +535,7 @@ pub fn lo_ransac_pose(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::pose_error_deg;
+    use crate::geometry::{mat_vec, pose_error_deg};
     use rand::Rng;
 
     /// A random scene: points in front of both cameras, projected with `k`, 0.5 px noise, and
@@ -503,6 +621,93 @@ mod tests {
             pose_error_deg(&lo.model, &truth.r, &truth.t),
         );
         assert!(e_lo <= e_plain + 1e-9, "LO {e_lo} vs plain {e_plain}");
+    }
+
+    #[test]
+    fn points_behind_a_camera_are_not_inliers() {
+        // The true pose and its twisted pair (t's sign flipped, R turned by 180 degrees about
+        // the baseline) share one essential matrix, hence every Sampson error; only
+        // cheirality tells them apart.
+        let (p0, p1, k, truth) = scene(11, 100, 0.0);
+        let k_inv = invert(&k).unwrap();
+        let problem = Problem {
+            p0: &p0,
+            p1: &p1,
+            n0: normalize_points(&p0, &k),
+            n1: normalize_points(&p1, &k),
+            k0_inv: k_inv,
+            k1_inv_t: transpose(&k_inv),
+            t2: 1.0,
+        };
+        let t = truth.t;
+        let half_turn = rodrigues(t.map(|v| v * std::f64::consts::PI));
+        let twisted = Pose {
+            r: mat_mul(&half_turn, &truth.r),
+            t: t.map(|v| -v),
+        };
+        let (e, f) = (essential(&truth), essential(&twisted));
+        let scale = e[0][0] / f[0][0];
+        for (a, b) in e.iter().flatten().zip(f.iter().flatten()) {
+            assert!(
+                (a - scale * b).abs() < 1e-9,
+                "not the same essential matrix"
+            );
+        }
+        let (cost, count) = problem.score(&truth);
+        assert!(count >= 95, "{count} of 100 inliers for the true pose");
+        let (twisted_cost, twisted_count) = problem.score(&twisted);
+        assert_eq!(
+            twisted_count, 0,
+            "points behind a camera counted as inliers"
+        );
+        assert!(twisted_cost > cost);
+        // The decompositions kept for a sample put its first point in front.
+        let poses = problem.poses_of(&e, &[0, 1, 2, 3, 4]);
+        assert!(!poses.is_empty());
+        assert!(poses.iter().all(|p| problem.in_front(p, 0)));
+        assert!(
+            poses
+                .iter()
+                .any(|p| pose_error_deg(p, &truth.r, &truth.t) < 1e-6)
+        );
+    }
+
+    #[test]
+    fn decomposition_without_an_svd_gives_kornia_s_four_poses() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..200 {
+            let r = rodrigues([0, 1, 2].map(|_| rng.gen_range(-3.0..3.0)));
+            let t = unit([0, 1, 2].map(|_| rng.gen_range(-1.0..1.0)));
+            let scale = rng.gen_range(-5.0..5.0);
+            let e = essential(&Pose { r, t }).map(|row| row.map(|v| v * scale));
+            let ours = decompose(&e).expect("an essential matrix");
+            let theirs = kornia_3d::pose::decompose_essential(&crate::geometry::to_k(&e)).unwrap();
+            let close = |a: &Pose, b: &Pose| {
+                let d = |x: &[[f64; 3]; 3], y: &[[f64; 3]; 3]| {
+                    x.iter()
+                        .flatten()
+                        .zip(y.iter().flatten())
+                        .map(|(p, q)| (p - q).abs())
+                        .fold(0.0, f64::max)
+                };
+                d(&a.r, &b.r) < 1e-8 && a.t.iter().zip(&b.t).all(|(p, q)| (p - q).abs() < 1e-8)
+            };
+            for (rk, tk) in theirs.iter() {
+                let k = Pose {
+                    r: from_k(rk),
+                    t: unit([tk.x, tk.y, tk.z]),
+                };
+                assert!(
+                    ours.iter().any(|p| close(p, &k)),
+                    "kornia's {k:?} not among {ours:?}"
+                );
+            }
+            assert!(ours.iter().any(|p| close(p, &Pose { r, t })));
+        }
+        // Not an essential matrix: refused, not four wrong rotations.
+        assert!(decompose(&[[1.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 0.0, 3.0]]).is_none());
+        assert!(decompose(&[[0.0; 3]; 3]).is_none());
+        assert!(decompose(&[[f64::NAN; 3]; 3]).is_none());
     }
 
     #[test]

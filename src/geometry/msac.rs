@@ -1,5 +1,6 @@
 //! LO-RANSAC for the models fitted in pixels, the homography and the fundamental matrix, on
-//! one loop ([`lo_msac`]) that the relative pose's ([`super::lo_ransac_pose`]) follows too:
+//! one loop ([`lo_msac`]; the relative pose's, [`super::lo_ransac_pose`], is PoseLib's, which
+//! scores poses with cheirality):
 //!
 //! - minimal samples (4 correspondences for `H`, kornia-3d's `homography_4pt2d`; 8 for `F`,
 //!   its normalized 8-point solver), drawn from the seed;
