@@ -67,7 +67,9 @@ pub struct LoRansacOptions {
     /// Relative pose: after the sampling, Levenberg-Marquardt of R and t on the final inliers'
     /// Sampson errors with a Cauchy loss of scale 1 px (PoseLib's `refine_relpose`). Off by
     /// default: on the dev pose set (20 seeds) it moved no AUC by more than 0.1 (nn's,
-    /// the shipped model's and LightGlue-DISK's matches), at the cost of one more LM.
+    /// the shipped model's and LightGlue-DISK's matches), nor on 300 hard synthetic pairs
+    /// (`scripts/pose_synthetic.py --hard`, 3 seeds: 51.8 / 65.4 / 77.0 against 51.7 / 65.5 /
+    /// 77.1), at the cost of one more LM.
     pub pose_refine: bool,
 }
 
