@@ -160,10 +160,11 @@ impl Problem<'_> {
     }
 
     /// MSAC cost `sum min(e^2, t^2)` and inlier count of a pose, where a correspondence under
-    /// the threshold behind either camera counts as an outlier. None as soon as the pose can
-    /// beat neither `cost` nor `count` (the cost has reached it and the correspondences left
-    /// cannot pass the count): the same decisions, far fewer errors computed.
-    fn score_against(&self, pose: &Pose, cost: f64, count: usize) -> Option<(f64, usize)> {
+    /// the threshold behind either camera counts as an outlier. With a `bound` (a cost and a
+    /// count), None as soon as the pose can beat neither (its cost has reached the bound's and
+    /// the correspondences left cannot pass the count): the same decisions, far fewer errors
+    /// computed.
+    fn score_against(&self, pose: &Pose, bound: Option<(f64, usize)>) -> Option<(f64, usize)> {
         let f = self.fundamental(&essential(pose));
         let n = self.p0.len();
         let (mut c, mut m) = (0.0, 0);
@@ -175,7 +176,7 @@ impl Problem<'_> {
             } else {
                 c += self.t2;
             }
-            if c >= cost && m + (n - 1 - i) <= count {
+            if bound.is_some_and(|(cost, count)| c >= cost && m + (n - 1 - i) <= count) {
                 return None;
             }
         }
@@ -184,8 +185,7 @@ impl Problem<'_> {
 
     /// [`Self::score_against`] with nothing to beat.
     fn score(&self, pose: &Pose) -> (f64, usize) {
-        self.score_against(pose, f64::INFINITY, 0)
-            .expect("no bound")
+        self.score_against(pose, None).unwrap_or((f64::INFINITY, 0))
     }
 
     /// The correspondences under squared error `t2` in front of both cameras.
@@ -436,7 +436,7 @@ pub(crate) fn rodrigues(w: [f64; 3]) -> Mat3 {
 
 /// The relative pose of pixel correspondences `p0 -> p1` with intrinsics `k0`, `k1` by
 /// LO-RANSAC (see the module). None with fewer than 5 correspondences, non-invertible
-/// intrinsics, or no model with 5 inliers.
+/// intrinsics, a threshold that is not positive and finite, or no model with 5 inliers.
 pub fn lo_ransac_pose(
     p0: &[[f64; 2]],
     p1: &[[f64; 2]],
@@ -445,7 +445,7 @@ pub fn lo_ransac_pose(
     o: &LoRansacOptions,
 ) -> Option<Estimate<Pose>> {
     let n = p0.len();
-    if n < 5 || p1.len() != n || o.threshold.is_nan() || o.threshold <= 0.0 {
+    if n < 5 || p1.len() != n || !(o.threshold.is_finite() && o.threshold > 0.0) {
         return None;
     }
     let k0_inv = invert(k0)?;
@@ -485,7 +485,8 @@ pub fn lo_ransac_pose(
         let mut chosen = None;
         for e in super::five_point::essential_5pt(&a, &b) {
             for pose in problem.poses_of(&e, &s) {
-                let Some((cost, count)) = problem.score_against(&pose, minimal_cost, minimal_count)
+                let Some((cost, count)) =
+                    problem.score_against(&pose, Some((minimal_cost, minimal_count)))
                 else {
                     continue;
                 };
@@ -728,10 +729,21 @@ mod tests {
         }
         let singular = [[0.0; 3]; 3];
         assert!(lo_ransac_pose(&line, &line, &singular, &k, &o).is_none());
-        let bad = LoRansacOptions {
-            threshold: f64::NAN,
+        for threshold in [f64::NAN, f64::INFINITY, 0.0, -1.0] {
+            let bad = LoRansacOptions {
+                threshold,
+                ..o.clone()
+            };
+            assert!(lo_ransac_pose(&line, &line, &k, &k, &bad).is_none());
+        }
+        // A threshold so large that the costs overflow: a model or none, never a panic.
+        let (p0, p1, k, _) = scene(3, 40, 0.5);
+        let huge = LoRansacOptions {
+            threshold: 1e300,
             ..o
         };
-        assert!(lo_ransac_pose(&line, &line, &k, &k, &bad).is_none());
+        if let Some(e) = lo_ransac_pose(&p0, &p1, &k, &k, &huge) {
+            assert!(e.model.r.iter().flatten().all(|v| v.is_finite()));
+        }
     }
 }
