@@ -22,7 +22,7 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::msac::{HLoss, Sampler, samples_needed};
+use super::msac::{HLoss, Sampler, samples_needed, truncated_cost};
 
 use super::{Estimate, Mat3, Pose, in_front, invert, mat_mul, normalize_points, skew};
 use super::{from_k, transpose, unit};
@@ -166,21 +166,14 @@ impl Problem<'_> {
     /// computed.
     fn score_against(&self, pose: &Pose, bound: Option<(f64, usize)>) -> Option<(f64, usize)> {
         let f = self.fundamental(&essential(pose));
-        let n = self.p0.len();
-        let (mut c, mut m) = (0.0, 0);
-        for i in 0..n {
+        truncated_cost(self.p0.len(), self.t2, bound, |i| {
             let e2 = self.sampson2(&f, i);
-            if e2 < self.t2 && self.in_front(pose, i) {
-                c += e2;
-                m += 1;
+            if e2 < self.t2 && !self.in_front(pose, i) {
+                f64::INFINITY
             } else {
-                c += self.t2;
+                e2
             }
-            if bound.is_some_and(|(cost, count)| c >= cost && m + (n - 1 - i) <= count) {
-                return None;
-            }
-        }
-        Some((c, m))
+        })
     }
 
     /// [`Self::score_against`] with nothing to beat.

@@ -46,21 +46,23 @@ pub(super) trait LoModel {
 
 /// MSAC cost and inlier count of `m` at squared threshold `t2`.
 fn score<L: LoModel>(l: &L, m: &L::Model, t2: f64) -> (f64, usize) {
-    score_below(l, m, t2, f64::INFINITY).expect("no bound")
+    truncated_cost(l.len(), t2, None, |i| l.error2(m, i)).unwrap_or((f64::INFINITY, 0))
 }
 
 /// [`score`], or None as soon as the cost reaches `bound` (the same decisions for the samples
 /// that cannot be the best, far fewer errors computed).
 fn score_below<L: LoModel>(l: &L, m: &L::Model, t2: f64, bound: f64) -> Option<(f64, usize)> {
-    truncated_cost(l.len(), t2, bound, |i| l.error2(m, i))
+    truncated_cost(l.len(), t2, Some((bound, usize::MAX)), |i| l.error2(m, i))
 }
 
-/// MSAC's `sum min(e_i^2, t2)` over `n` squared errors and the count under `t2`, or None once
-/// the sum reaches `bound`; a NaN error counts as an outlier.
+/// MSAC's `sum min(e_i^2, t2)` over `n` squared errors and the count under `t2`; a NaN error
+/// counts as an outlier. With a `bound` `(cost, count)`, None as soon as the model can beat
+/// neither: its sum has reached `cost` and the errors left cannot lift its count above `count`
+/// (`usize::MAX`: a bound on the cost alone). Without one it is always Some.
 pub(super) fn truncated_cost(
     n: usize,
     t2: f64,
-    bound: f64,
+    bound: Option<(f64, usize)>,
     error2: impl Fn(usize) -> f64,
 ) -> Option<(f64, usize)> {
     let mut cost = 0.0;
@@ -73,7 +75,7 @@ pub(super) fn truncated_cost(
         } else {
             cost += t2;
         }
-        if cost >= bound {
+        if bound.is_some_and(|(c, k)| cost >= c && inliers + (n - 1 - i) <= k) {
             return None;
         }
     }
