@@ -192,24 +192,22 @@ impl Problem<'_> {
     /// The poses of essential matrix `e` (of its four decompositions) that put the first
     /// correspondence of `sample` in front of both cameras.
     fn poses_of(&self, e: &Mat3, sample: &[usize]) -> Vec<Pose> {
-        let candidates = match decompose(e) {
-            Some(c) => c.to_vec(),
+        let in_front = |p: &Pose| self.in_front(p, sample[0]);
+        match decompose(e) {
+            Some(c) => c.into_iter().filter(in_front).collect(),
             // Not an essential matrix to rounding: the SVD's nearest one.
-            None => match kornia_3d::pose::decompose_essential(&super::to_k(e)) {
-                Some(c) => c
-                    .iter()
-                    .map(|(rk, tk)| Pose {
-                        r: from_k(rk),
-                        t: unit([tk.x, tk.y, tk.z]),
-                    })
-                    .collect(),
-                None => Vec::new(),
-            },
-        };
-        candidates
-            .into_iter()
-            .filter(|p| self.in_front(p, sample[0]))
-            .collect()
+            None => kornia_3d::pose::decompose_essential(&super::to_k(e))
+                .map(|c| {
+                    c.iter()
+                        .map(|(rk, tk)| Pose {
+                            r: from_k(rk),
+                            t: unit([tk.x, tk.y, tk.z]),
+                        })
+                        .filter(in_front)
+                        .collect()
+                })
+                .unwrap_or_default(),
+        }
     }
 
     /// The local optimization (PoseLib's `refine_model`): Levenberg-Marquardt on the truncated
