@@ -65,8 +65,12 @@ def read_pairs(path):
     return pose, pairs
 
 
-def matched(result):
+def matched(result, by_confidence=False):
+    """The matched keypoints; most confident first with `by_confidence` (PROSAC draws its
+    samples in that order, as `clustergnn score` orders them for it)."""
     m = np.array(result["matches"], dtype=np.int64).reshape(-1, 2)
+    if by_confidence:
+        m = m[np.argsort(-np.asarray(result["scores"], dtype=float), kind="stable")]
     p0 = np.array(result["keypoints0"], dtype=float).reshape(-1, 2)[m[:, 0]]
     p1 = np.array(result["keypoints1"], dtype=float).reshape(-1, 2)[m[:, 1]]
     return p0, p1
@@ -195,7 +199,7 @@ for _name in ["lo-ransac", "prosac", "ransac"]:
 def run_external(pose, pairs, results, name, seed):
     errs, spent = [], 0.0
     for pair, r in zip(pairs, results):
-        p0, p1 = matched(r)
+        p0, p1 = matched(r, by_confidence=name.endswith(":prosac"))
         start = time.perf_counter()
         if pose:
             out = POSE[name](p0, p1, pair["k0"], pair["k1"], seed) if len(p0) >= 5 else None

@@ -24,6 +24,8 @@ def main():
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--binary", default="target/release/clustergnn")
     ap.add_argument("--estimator", default="ransac", help="pose estimator: ransac | lo-ransac")
+    ap.add_argument("--also-first", type=int, default=0,
+                    help="also print the means over the first N seeds (the same runs)")
     a = ap.parse_args()
     for folder in a.folders:
         with tempfile.TemporaryDirectory() as tmp:
@@ -36,11 +38,12 @@ def main():
                                check=True, capture_output=True)
                 runs.append(json.loads((Path(tmp) / "summary.json").read_text()))
         thresholds = [t for t, _ in runs[0]["auc"]]
-        cells = []
-        for k, t in enumerate(thresholds):
-            v = [100 * r["auc"][k][1] for r in runs]
-            cells.append(f"AUC@{t:g} {statistics.mean(v):.1f} ± {statistics.pstdev(v):.1f}")
-        print(f"{folder}: " + ", ".join(cells) + f" ({a.seeds} seeds, {a.estimator})")
+        for part in ([runs[:a.also_first]] if 0 < a.also_first < len(runs) else []) + [runs]:
+            cells = []
+            for k, t in enumerate(thresholds):
+                v = [100 * r["auc"][k][1] for r in part]
+                cells.append(f"AUC@{t:g} {statistics.mean(v):.1f} ± {statistics.pstdev(v):.1f}")
+            print(f"{folder}: " + ", ".join(cells) + f" ({len(part)} seeds, {a.estimator})")
 
 
 if __name__ == "__main__":

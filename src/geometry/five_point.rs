@@ -4,14 +4,16 @@
 //! 1. `E = x X + y Y + z Z + W` over the null space of the 5 x 9 epipolar constraints
 //!    `x1^T E x0 = 0` (Householder QR of their transpose);
 //! 2. the ten cubic constraints `det E = 0` and `2 E E^T E - tr(E E^T) E = 0` as a 10 x 20
-//!    matrix over the monomials of degree at most 3 in `x, y, z` (Nistér's order), reduced by
-//!    Gauss-Jordan on its first ten columns;
+//!    matrix over the monomials of degree at most 3 in `x, y, z` (Nistér's order), reduced on
+//!    its first ten columns (Gaussian elimination, then back-substitution of the six rows step
+//!    3 uses);
 //! 3. three pairs of its rows, each pair differing by a factor `z` in the leading monomial,
 //!    give `B(z) [x, y, 1]^T = 0` with `B` a 3 x 3 matrix of polynomials in `z`, and
 //!    `det B(z)` is of degree 10;
-//! 4. its real roots by Sturm sequences and bisection, then `x, y` from `B(z)`'s null vector.
+//! 4. its real roots by Sturm sequences and bisection, each polished by Newton's method kept
+//!    inside its bracket, then `x, y` from `B(z)`'s null vector.
 //!
-//! Up to 10 solutions, each scaled to unit Frobenius norm.
+//! Up to 10 solutions, each scaled to unit Frobenius norm, with no allocation.
 
 // Index loops read as the matrix algebra they are.
 #![allow(clippy::needless_range_loop)]
@@ -175,109 +177,218 @@ fn null_space(a: &[[f64; 9]; 5]) -> Option<[[f64; 9]; 4]> {
     Some(out)
 }
 
-/// Polynomials in `z` with ascending coefficients.
-fn poly_mul(a: &[f64], b: &[f64]) -> Vec<f64> {
-    let mut o = vec![0.0; a.len() + b.len() - 1];
-    for (i, x) in a.iter().enumerate() {
-        for (j, y) in b.iter().enumerate() {
-            o[i + j] += x * y;
-        }
-    }
-    o
+/// A polynomial in `z` of degree at most 10: ascending coefficients, the first `len` in use
+/// (the rest zero).
+#[derive(Clone, Copy)]
+struct Poly {
+    c: [f64; 11],
+    len: usize,
 }
 
-fn poly_sub(a: &[f64], b: &[f64]) -> Vec<f64> {
-    let n = a.len().max(b.len());
-    (0..n)
-        .map(|i| a.get(i).copied().unwrap_or(0.0) - b.get(i).copied().unwrap_or(0.0))
-        .collect()
+impl Poly {
+    fn new(c: &[f64]) -> Self {
+        let mut p = Poly {
+            c: [0.0; 11],
+            len: c.len(),
+        };
+        p.c[..c.len()].copy_from_slice(c);
+        p
+    }
+
+    fn coeffs(&self) -> &[f64] {
+        &self.c[..self.len]
+    }
+
+    /// The product (degrees summing to at most 10).
+    fn mul(&self, o: &Poly) -> Poly {
+        let mut p = Poly {
+            c: [0.0; 11],
+            len: self.len + o.len - 1,
+        };
+        for (i, x) in self.coeffs().iter().enumerate() {
+            for (j, y) in o.coeffs().iter().enumerate() {
+                p.c[i + j] += x * y;
+            }
+        }
+        p
+    }
+
+    fn sub(&self, o: &Poly) -> Poly {
+        let mut p = Poly {
+            c: [0.0; 11],
+            len: self.len.max(o.len),
+        };
+        for k in 0..p.len {
+            p.c[k] = self.c[k] - o.c[k];
+        }
+        p
+    }
+
+    fn add(&self, o: &Poly) -> Poly {
+        let mut p = Poly {
+            c: [0.0; 11],
+            len: self.len.max(o.len),
+        };
+        for k in 0..p.len {
+            p.c[k] = self.c[k] + o.c[k];
+        }
+        p
+    }
+
+    fn eval(&self, z: f64) -> f64 {
+        horner(self.coeffs(), z)
+    }
+
+    /// Drops leading coefficients that are negligible against `scale`.
+    fn trim(mut self, scale: f64) -> Poly {
+        while self.len > 1 && self.c[self.len - 1].abs() <= 1e-14 * scale {
+            self.len -= 1;
+            self.c[self.len] = 0.0;
+        }
+        self
+    }
+
+    /// The remainder of the division by `b` (whose leading coefficient is nonzero).
+    fn rem(mut self, b: &Poly) -> Poly {
+        let db = b.len - 1;
+        while self.len > db {
+            let lead = self.c[self.len - 1] / b.c[db];
+            let shift = self.len - 1 - db;
+            for (i, bi) in b.coeffs().iter().enumerate() {
+                self.c[shift + i] -= lead * bi;
+            }
+            self.len -= 1;
+            self.c[self.len] = 0.0;
+        }
+        self
+    }
 }
 
 fn horner(p: &[f64], z: f64) -> f64 {
     p.iter().rev().fold(0.0, |acc, c| acc * z + c)
 }
 
-/// The remainder of `a` divided by `b` (ascending coefficients, `b`'s leading one nonzero).
-fn poly_rem(a: &[f64], b: &[f64]) -> Vec<f64> {
-    let mut r = a.to_vec();
-    let db = b.len() - 1;
-    while r.len() > db {
-        let lead = *r.last().expect("nonempty") / b[db];
-        let shift = r.len() - 1 - db;
-        for (i, bi) in b.iter().enumerate() {
-            r[shift + i] -= lead * bi;
-        }
-        r.pop();
-    }
-    r
+/// A Sturm sequence `p, p', -rem(p, p'), ...`, its coefficients stored by degree so that one
+/// Horner pass evaluates all of its polynomials at once.
+struct Sturm {
+    /// `by_degree[k][s]`: the coefficient of `z^k` in the `s`-th polynomial (zero past the end).
+    by_degree: [[f64; 12]; 11],
 }
 
-/// Drops leading coefficients that are negligible against the polynomial's largest.
-fn trim(mut p: Vec<f64>, scale: f64) -> Vec<f64> {
-    while p.len() > 1 && p.last().is_some_and(|c| c.abs() <= 1e-14 * scale) {
-        p.pop();
-    }
-    p
-}
-
-/// The distinct real roots of `p` (ascending coefficients) by Sturm sequences and bisection.
-fn real_roots(p: &[f64]) -> Vec<f64> {
-    let scale = p.iter().fold(0.0f64, |m, c| m.max(c.abs()));
-    if !(scale.is_finite() && scale > 0.0) {
-        return Vec::new();
-    }
-    let p = trim(p.iter().map(|c| c / scale).collect(), 1.0);
-    if p.len() < 2 {
-        return Vec::new();
-    }
-    let lead = *p.last().expect("nonempty");
-    let p: Vec<f64> = p.iter().map(|c| c / lead).collect();
-    // The Sturm sequence p, p', -rem(...), ...
-    let dp: Vec<f64> = (1..p.len()).map(|i| i as f64 * p[i]).collect();
-    let mut seq = vec![p.clone(), dp];
-    while seq.last().is_some_and(|s| s.len() > 1) {
-        let n = seq.len();
-        let r = poly_rem(&seq[n - 2], &seq[n - 1]);
-        let s = r.iter().fold(0.0f64, |m, c| m.max(c.abs()));
-        let r = trim(r.iter().map(|c| -c).collect(), 1.0);
-        if s <= 1e-14 || (r.len() == 1 && r[0].abs() <= 1e-14) {
-            break;
+impl Sturm {
+    fn new(p: &Poly) -> Self {
+        let mut seq = [Poly::new(&[]); 11];
+        seq[0] = *p;
+        seq[1] = Poly {
+            c: std::array::from_fn(|i| {
+                if i + 1 < p.len {
+                    (i + 1) as f64 * p.c[i + 1]
+                } else {
+                    0.0
+                }
+            }),
+            len: p.len - 1,
+        };
+        let mut n = 2;
+        while n < 11 && seq[n - 1].len > 1 {
+            let r = seq[n - 2].rem(&seq[n - 1]);
+            let s = r.coeffs().iter().fold(0.0f64, |m, c| m.max(c.abs()));
+            let mut neg = r;
+            for c in neg.c.iter_mut() {
+                *c = -*c;
+            }
+            let r = neg.trim(1.0);
+            if s <= 1e-14 || (r.len == 1 && r.c[0].abs() <= 1e-14) {
+                break;
+            }
+            seq[n] = r;
+            n += 1;
         }
-        seq.push(r);
+        let mut by_degree = [[0.0; 12]; 11];
+        for (s, q) in seq[..n].iter().enumerate() {
+            for k in 0..q.len {
+                by_degree[k][s] = q.c[k];
+            }
+        }
+        Sturm { by_degree }
     }
-    let changes = |z: f64| {
+
+    /// The number of sign changes along the sequence at `z` (zeros skipped).
+    fn changes(&self, z: f64) -> usize {
+        let mut v = [0.0f64; 12];
+        for row in self.by_degree.iter().rev() {
+            for (x, c) in v.iter_mut().zip(row) {
+                *x = *x * z + c;
+            }
+        }
         let mut count = 0usize;
         let mut last = 0.0f64;
-        for s in &seq {
-            let v = horner(s, z);
-            if v != 0.0 {
-                if last != 0.0 && (v > 0.0) != (last > 0.0) {
+        for &x in &v {
+            if x != 0.0 {
+                if last != 0.0 && (x > 0.0) != (last > 0.0) {
                     count += 1;
                 }
-                last = v;
+                last = x;
             }
         }
         count
-    };
+    }
+}
+
+/// The distinct real roots of `p` by Sturm sequences and bisection, into `roots`; how many.
+fn real_roots(p: &Poly, roots: &mut [f64; 10]) -> usize {
+    let scale = p.coeffs().iter().fold(0.0f64, |m, c| m.max(c.abs()));
+    if !(scale.is_finite() && scale > 0.0) {
+        return 0;
+    }
+    let mut q = *p;
+    for c in q.c[..q.len].iter_mut() {
+        *c /= scale;
+    }
+    let mut q = q.trim(1.0);
+    if q.len < 2 {
+        return 0;
+    }
+    let lead = q.c[q.len - 1];
+    for c in q.c[..q.len].iter_mut() {
+        *c /= lead;
+    }
+    let sturm = Sturm::new(&q);
     // Cauchy's bound on the roots of a monic polynomial.
-    let bound = 1.0 + p[..p.len() - 1].iter().fold(0.0f64, |m, c| m.max(c.abs()));
-    let mut roots = Vec::new();
-    let mut stack = vec![(-bound, bound, changes(-bound), changes(bound), 0)];
-    while let Some((lo, hi, clo, chi, depth)) = stack.pop() {
+    let bound = 1.0 + q.c[..q.len - 1].iter().fold(0.0f64, |m, c| m.max(c.abs()));
+    let mut found = 0;
+    // Intervals still holding more than one root: at most one per level of bisection that
+    // has split, so 64 entries are never exceeded at depth <= 60.
+    let mut stack = [(0.0f64, 0.0f64, 0usize, 0usize, 0u32); 64];
+    stack[0] = (
+        -bound,
+        bound,
+        sturm.changes(-bound),
+        sturm.changes(bound),
+        0,
+    );
+    let mut top = 1;
+    while top > 0 {
+        top -= 1;
+        let (lo, hi, clo, chi, depth) = stack[top];
         let count = clo.saturating_sub(chi);
         if count == 0 {
             continue;
         }
         if count == 1 || depth > 60 {
-            roots.push(bisect(&p, lo, hi));
+            if found < roots.len() {
+                roots[found] = bisect(q.coeffs(), lo, hi);
+                found += 1;
+            }
             continue;
         }
         let mid = 0.5 * (lo + hi);
-        let cm = changes(mid);
-        stack.push((lo, mid, clo, cm, depth + 1));
-        stack.push((mid, hi, cm, chi, depth + 1));
+        let cm = sturm.changes(mid);
+        stack[top] = (lo, mid, clo, cm, depth + 1);
+        stack[top + 1] = (mid, hi, cm, chi, depth + 1);
+        top += 2;
     }
-    roots
+    found
 }
 
 /// The root of `p` in `(lo, hi]` where it is the only one: Newton's method kept inside the
@@ -294,12 +405,20 @@ fn bisect(p: &[f64], mut lo: f64, mut hi: f64) -> f64 {
         return 0.5 * (lo + hi);
     }
     let rising = fhi > 0.0;
+    // p and p' by Estrin's scheme (a quarter of Horner's chain of dependent operations).
+    let mut c = [0.0; 11];
+    c[..p.len()].copy_from_slice(p);
+    let dc: [f64; 10] = std::array::from_fn(|k| (k + 1) as f64 * c[k + 1]);
     let eval = |z: f64| {
-        let (mut f, mut df) = (0.0, 0.0);
-        for c in p.iter().rev() {
-            df = df * z + f;
-            f = f * z + c;
-        }
+        let z2 = z * z;
+        let z4 = z2 * z2;
+        let z8 = z4 * z4;
+        let f = (((c[0] + c[1] * z) + (c[2] + c[3] * z) * z2)
+            + ((c[4] + c[5] * z) + (c[6] + c[7] * z) * z2) * z4)
+            + ((c[8] + c[9] * z) + c[10] * z2) * z8;
+        let df = (((dc[0] + dc[1] * z) + (dc[2] + dc[3] * z) * z2)
+            + ((dc[4] + dc[5] * z) + (dc[6] + dc[7] * z) * z2) * z4)
+            + (dc[8] + dc[9] * z) * z8;
         (f, df)
     };
     let mut z = 0.5 * (lo + hi);
@@ -323,6 +442,11 @@ fn bisect(p: &[f64], mut lo: f64, mut hi: f64) -> f64 {
             dx_old = dx;
             dx = z - newton;
             z = newton;
+            // Newton's step converges quadratically: after one this small, `z` is the root
+            // to rounding.
+            if dx.abs() <= 1e-10 * z.abs().max(1.0) {
+                break;
+            }
         }
         if dx.abs() <= 1e-15 * z.abs().max(1.0) || hi - lo <= 1e-15 * hi.abs().max(1.0) {
             break;
@@ -334,7 +458,7 @@ fn bisect(p: &[f64], mut lo: f64, mut hi: f64) -> f64 {
 
 /// The essential matrices `E` with `x1^T E x0 = 0` for five correspondences of normalized
 /// (calibrated) image points `x0[i] -> x1[i]`; empty for degenerate input.
-pub fn essential_5pt(x0: &[[f64; 2]; 5], x1: &[[f64; 2]; 5]) -> Vec<Mat3> {
+pub fn essential_5pt(x0: &[[f64; 2]; 5], x1: &[[f64; 2]; 5]) -> Essentials {
     let mut a = [[0.0; 9]; 5];
     for (row, (p, q)) in a.iter_mut().zip(x0.iter().zip(x1)) {
         let (p, q) = ([p[0], p[1], 1.0], [q[0], q[1], 1.0]);
@@ -345,10 +469,10 @@ pub fn essential_5pt(x0: &[[f64; 2]; 5], x1: &[[f64; 2]; 5]) -> Vec<Mat3> {
         }
     }
     if !a.iter().flatten().all(|v| v.is_finite()) {
-        return Vec::new();
+        return Essentials::NONE;
     }
     let Some(basis) = null_space(&a) else {
-        return Vec::new();
+        return Essentials::NONE;
     };
     // E's entries as linear polynomials [x, y, z, 1] over the basis X, Y, Z, W.
     let e: [[Lin; 3]; 3] = std::array::from_fn(|i| {
@@ -367,9 +491,10 @@ pub fn essential_5pt(x0: &[[f64; 2]; 5], x1: &[[f64; 2]; 5]) -> Vec<Mat3> {
     for k in 0..20 {
         m[0][k] = d0[k] - d1[k] + d2[k];
     }
-    // 2 E E^T E - tr(E E^T) E.
-    let eet: [[Quad; 3]; 3] = std::array::from_fn(|i| {
-        std::array::from_fn(|k| {
+    // 2 E E^T E - tr(E E^T) E = (2 E E^T - tr(E E^T) I) E, E E^T symmetric.
+    let mut eet = [[[0.0; 10]; 3]; 3];
+    for i in 0..3 {
+        for k in i..3 {
             let mut s = [0.0; 10];
             for j in 0..3 {
                 let p = mul_ll(&e[i][j], &e[k][j]);
@@ -377,79 +502,90 @@ pub fn essential_5pt(x0: &[[f64; 2]; 5], x1: &[[f64; 2]; 5]) -> Vec<Mat3> {
                     *a += b;
                 }
             }
-            s
-        })
-    });
+            eet[i][k] = s;
+            eet[k][i] = s;
+        }
+    }
     let trace: Quad = std::array::from_fn(|k| eet[0][0][k] + eet[1][1][k] + eet[2][2][k]);
+    for (i, row) in eet.iter_mut().enumerate() {
+        for (k, q) in row.iter_mut().enumerate() {
+            for (a, t) in q.iter_mut().zip(&trace) {
+                *a = 2.0 * *a - if i == k { *t } else { 0.0 };
+            }
+        }
+    }
     for i in 0..3 {
         for l in 0..3 {
             let row = &mut m[1 + 3 * i + l];
             for k in 0..3 {
                 let p = mul_ql(&eet[i][k], &e[k][l]);
                 for (a, b) in row.iter_mut().zip(p) {
-                    *a += 2.0 * b;
+                    *a += b;
                 }
-            }
-            let t = mul_ql(&trace, &e[i][l]);
-            for (a, b) in row.iter_mut().zip(t) {
-                *a -= b;
             }
         }
     }
-    // Gauss-Jordan on the first ten columns (partial pivoting).
+    // Gaussian elimination on the first ten columns (partial pivoting; `order[c]` is the row
+    // of pivot `c`), each pivot row scaled to a leading 1.
+    let mut order: [usize; 10] = std::array::from_fn(|r| r);
     for c in 0..10 {
         let p = (c..10)
-            .max_by(|&i, &j| m[i][c].abs().total_cmp(&m[j][c].abs()))
+            .max_by(|&i, &j| m[order[i]][c].abs().total_cmp(&m[order[j]][c].abs()))
             .expect("rows");
-        if !(m[p][c].is_finite() && m[p][c].abs() > 1e-300) {
-            return Vec::new();
+        if !(m[order[p]][c].is_finite() && m[order[p]][c].abs() > 1e-300) {
+            return Essentials::NONE;
         }
-        m.swap(c, p);
-        let inv = 1.0 / m[c][c];
-        for v in m[c][c..].iter_mut() {
+        order.swap(c, p);
+        let pivot_row = order[c];
+        let inv = 1.0 / m[pivot_row][c];
+        for v in m[pivot_row][c..].iter_mut() {
             *v *= inv;
         }
-        let pivot = m[c];
-        for (r, row) in m.iter_mut().enumerate() {
-            if r == c || row[c] == 0.0 {
+        let pivot = m[pivot_row];
+        for &r in &order[c + 1..] {
+            let f = m[r][c];
+            if f == 0.0 {
                 continue;
             }
-            let f = row[c];
-            for (x, p) in row[c..].iter_mut().zip(&pivot[c..]) {
+            for (x, p) in m[r][c..].iter_mut().zip(&pivot[c..]) {
+                *x -= f * p;
+            }
+        }
+    }
+    // Back-substitution of the rows used below (pivots 4 to 9): with the pivot rows after
+    // them reduced (a 1 at their pivot, zeros elsewhere among the first ten columns), only
+    // the last ten columns change.
+    for c in (4..9).rev() {
+        for d in c + 1..10 {
+            let f = m[order[c]][d];
+            let below = m[order[d]];
+            for (x, p) in m[order[c]][10..].iter_mut().zip(&below[10..]) {
                 *x -= f * p;
             }
         }
     }
     // Rows (4, 5), (6, 7), (8, 9) lead with x^2 z, x^2; y^2 z, y^2; x y z, x y: each first
     // row minus z times the second leaves x, y linearly, polynomials in z as coefficients.
-    let b: [[Vec<f64>; 3]; 3] = std::array::from_fn(|k| {
-        let (r, s) = (&m[4 + 2 * k], &m[5 + 2 * k]);
+    let b: [[Poly; 3]; 3] = std::array::from_fn(|k| {
+        let (r, s) = (&m[order[4 + 2 * k]], &m[order[5 + 2 * k]]);
         [
-            vec![r[12], r[11] - s[12], r[10] - s[11], -s[10]],
-            vec![r[15], r[14] - s[15], r[13] - s[14], -s[13]],
-            vec![r[19], r[18] - s[19], r[17] - s[18], r[16] - s[17], -s[16]],
+            Poly::new(&[r[12], r[11] - s[12], r[10] - s[11], -s[10]]),
+            Poly::new(&[r[15], r[14] - s[15], r[13] - s[14], -s[13]]),
+            Poly::new(&[r[19], r[18] - s[19], r[17] - s[18], r[16] - s[17], -s[16]]),
         ]
     });
     let cof = |r0: usize, c0: usize, r1: usize, c1: usize| {
-        poly_sub(
-            &poly_mul(&b[r0][c0], &b[r1][c1]),
-            &poly_mul(&b[r0][c1], &b[r1][c0]),
-        )
+        b[r0][c0].mul(&b[r1][c1]).sub(&b[r0][c1].mul(&b[r1][c0]))
     };
-    let det = poly_sub(
-        &poly_sub(
-            &poly_mul(&b[0][0], &cof(1, 1, 2, 2)),
-            &poly_mul(&b[0][1], &cof(1, 0, 2, 2)),
-        ),
-        &poly_mul(&b[0][2], &cof(1, 0, 2, 1))
-            .iter()
-            .map(|v| -v)
-            .collect::<Vec<_>>(),
-    );
-    let mut out = Vec::new();
-    for z in real_roots(&det) {
-        let rows: [[f64; 3]; 3] =
-            std::array::from_fn(|k| std::array::from_fn(|c| horner(&b[k][c], z)));
+    let det = b[0][0]
+        .mul(&cof(1, 1, 2, 2))
+        .sub(&b[0][1].mul(&cof(1, 0, 2, 2)))
+        .add(&b[0][2].mul(&cof(1, 0, 2, 1)));
+    let mut out = Essentials::NONE;
+    let mut roots = [0.0; 10];
+    let found = real_roots(&det, &mut roots);
+    for &z in &roots[..found] {
+        let rows: [[f64; 3]; 3] = std::array::from_fn(|k| std::array::from_fn(|c| b[k][c].eval(z)));
         // B(z)'s null vector: the largest cross product of two of its rows.
         let cross = |a: &[f64; 3], b: &[f64; 3]| {
             [
@@ -482,10 +618,33 @@ pub fn essential_5pt(x0: &[[f64; 2]; 5], x1: &[[f64; 2]; 5]) -> Vec<Mat3> {
         }
         let norm = em.iter().flatten().map(|v| v * v).sum::<f64>().sqrt();
         if norm > 0.0 && norm.is_finite() {
-            out.push(em.map(|r| r.map(|v| v / norm)));
+            out.e[out.n] = em.map(|r| r.map(|v| v / norm));
+            out.n += 1;
         }
     }
     out
+}
+
+/// Up to ten essential matrices, without an allocation: a slice through `Deref`.
+#[derive(Clone, Copy)]
+pub struct Essentials {
+    e: [Mat3; 10],
+    n: usize,
+}
+
+impl Essentials {
+    const NONE: Essentials = Essentials {
+        e: [[[0.0; 3]; 3]; 10],
+        n: 0,
+    };
+}
+
+impl std::ops::Deref for Essentials {
+    type Target = [Mat3];
+
+    fn deref(&self) -> &[Mat3] {
+        &self.e[..self.n]
+    }
 }
 
 #[cfg(test)]
@@ -566,7 +725,7 @@ mod tests {
                 .fold(f64::INFINITY, f64::min);
             worst = worst.max(best);
             // Every solution is an essential matrix through the five points.
-            for s in &sols {
+            for s in sols.iter() {
                 for k in 0..5 {
                     let p = [x0[k][0], x0[k][1], 1.0];
                     let q = [x1[k][0], x1[k][1], 1.0];
@@ -612,6 +771,57 @@ mod tests {
     }
 
     #[test]
+    fn the_root_finder_finds_every_real_root_of_known_polynomials() {
+        // Degree 10: k real roots (some 1e-3 apart) times complex pairs, scaled and with
+        // a leading coefficient far from 1.
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for case in 0..500 {
+            let pairs = rng.gen_range(0..=5);
+            let k = 10 - 2 * pairs;
+            let mut real: Vec<f64> = (0..k).map(|_| rng.gen_range(-20.0..20.0)).collect();
+            if k >= 2 && case % 3 == 0 {
+                real[1] = real[0] + 1e-3;
+            }
+            let mut p =
+                Poly::new(&[rng.gen_range(0.5..1e4) * if case % 2 == 0 { 1.0 } else { -1.0 }]);
+            for &r in &real {
+                p = p.mul(&Poly::new(&[-r, 1.0]));
+            }
+            for _ in 0..pairs {
+                let (a, b) = (rng.gen_range(-3.0..3.0), rng.gen_range(0.01f64..3.0));
+                p = p.mul(&Poly::new(&[a * a + b * b, -2.0 * a, 1.0]));
+            }
+            let mut roots = [0.0; 10];
+            let n = real_roots(&p, &mut roots);
+            let mut found = roots[..n].to_vec();
+            found.sort_by(f64::total_cmp);
+            real.sort_by(f64::total_cmp);
+            assert_eq!(
+                found.len(),
+                real.len(),
+                "{case}: {found:?} against {real:?}"
+            );
+            // To within a few hundred roundings of each root's condition number (the relative
+            // change of the root for relative changes of the coefficients): the close pairs
+            // are ill-conditioned, the coefficients' rounding alone moves them.
+            for (f, r) in found.iter().zip(&real) {
+                let size: f64 = p
+                    .coeffs()
+                    .iter()
+                    .rev()
+                    .fold(0.0, |a, c| a * r.abs() + c.abs());
+                let slope: f64 = (1..p.len).rev().fold(0.0, |a, i| a * r + i as f64 * p.c[i]);
+                let cond = size / (slope.abs() * r.abs().max(1.0));
+                let e = (f - r).abs() / r.abs().max(1.0);
+                assert!(
+                    e <= 500.0 * f64::EPSILON * cond,
+                    "{case}: {f} against {r} ({e:e})"
+                );
+            }
+        }
+    }
+
+    #[test]
     fn degenerate_input_gives_no_solution_not_a_panic() {
         let same = [[0.1, 0.2]; 5];
         assert!(essential_5pt(&same, &same).is_empty());
@@ -621,7 +831,7 @@ mod tests {
         assert!(essential_5pt(&zeros, &zeros).is_empty());
         // Points on a line in both images: any output is finite.
         let line: [[f64; 2]; 5] = std::array::from_fn(|k| [k as f64 * 0.1, k as f64 * 0.2]);
-        for s in essential_5pt(&line, &line) {
+        for s in essential_5pt(&line, &line).iter() {
             assert!(s.iter().flatten().all(|v| v.is_finite()));
         }
     }

@@ -191,23 +191,24 @@ impl Problem<'_> {
 
     /// The poses of essential matrix `e` (of its four decompositions) that put the first
     /// correspondence of `sample` in front of both cameras.
-    fn poses_of(&self, e: &Mat3, sample: &[usize]) -> Vec<Pose> {
-        let in_front = |p: &Pose| self.in_front(p, sample[0]);
-        match decompose(e) {
-            Some(c) => c.into_iter().filter(in_front).collect(),
+    fn poses_of(&self, e: &Mat3, sample: &[usize]) -> impl Iterator<Item = Pose> + '_ {
+        let four = decompose(e).map(|c| c.map(Some)).unwrap_or_else(|| {
             // Not an essential matrix to rounding: the SVD's nearest one.
-            None => kornia_3d::pose::decompose_essential(&super::to_k(e))
+            kornia_3d::pose::decompose_essential(&super::to_k(e))
                 .map(|c| {
-                    c.iter()
-                        .map(|(rk, tk)| Pose {
-                            r: from_k(rk),
+                    c.map(|(rk, tk)| {
+                        Some(Pose {
+                            r: from_k(&rk),
                             t: unit([tk.x, tk.y, tk.z]),
                         })
-                        .filter(in_front)
-                        .collect()
+                    })
                 })
-                .unwrap_or_default(),
-        }
+                .unwrap_or([None; 4])
+        });
+        let first = sample[0];
+        four.into_iter()
+            .flatten()
+            .filter(move |p| self.in_front(p, first))
     }
 
     /// The local optimization (PoseLib's `refine_model`): Levenberg-Marquardt on the truncated
@@ -474,8 +475,8 @@ pub fn lo_ransac_pose(
         // The sample's last model with more inliers or a lower cost than the minimal models
         // before it.
         let mut chosen = None;
-        for e in super::five_point::essential_5pt(&a, &b) {
-            for pose in problem.poses_of(&e, &s) {
+        for e in super::five_point::essential_5pt(&a, &b).iter() {
+            for pose in problem.poses_of(e, &s) {
                 let Some((cost, count)) =
                     problem.score_against(&pose, Some((minimal_cost, minimal_count)))
                 else {
@@ -656,7 +657,7 @@ mod tests {
         );
         assert!(twisted_cost > cost);
         // The decompositions kept for a sample put its first point in front.
-        let poses = problem.poses_of(&e, &[0, 1, 2, 3, 4]);
+        let poses: Vec<Pose> = problem.poses_of(&e, &[0, 1, 2, 3, 4]).collect();
         assert!(!poses.is_empty());
         assert!(poses.iter().all(|p| problem.in_front(p, 0)));
         assert!(

@@ -351,8 +351,10 @@ pub fn in_front(pose: &Pose, x0: [f64; 2], x1: [f64; 2]) -> bool {
     if det.abs() < 1e-12 {
         return false;
     }
-    let d0 = (ac * bb - ab * bc) / det;
-    let d1 = (aa * bc - ab * ac) / det;
+    // The depths are these over `det`, which is positive (Cauchy-Schwarz): their signs
+    // without the divisions.
+    let d0 = (ac * bb - ab * bc) * det.signum();
+    let d1 = (aa * bc - ab * ac) * det.signum();
     d0 > 0.0 && d1 > 0.0
 }
 
