@@ -213,26 +213,20 @@ impl Poly {
         p
     }
 
-    fn sub(&self, o: &Poly) -> Poly {
-        let mut p = Poly {
-            c: [0.0; 11],
+    /// `op` of the two, coefficient by coefficient.
+    fn zip(&self, o: &Poly, op: impl Fn(f64, f64) -> f64) -> Poly {
+        Poly {
+            c: std::array::from_fn(|k| op(self.c[k], o.c[k])),
             len: self.len.max(o.len),
-        };
-        for k in 0..p.len {
-            p.c[k] = self.c[k] - o.c[k];
         }
-        p
+    }
+
+    fn sub(&self, o: &Poly) -> Poly {
+        self.zip(o, |a, b| a - b)
     }
 
     fn add(&self, o: &Poly) -> Poly {
-        let mut p = Poly {
-            c: [0.0; 11],
-            len: self.len.max(o.len),
-        };
-        for k in 0..p.len {
-            p.c[k] = self.c[k] + o.c[k];
-        }
-        p
+        self.zip(o, |a, b| a + b)
     }
 
     fn eval(&self, z: f64) -> f64 {
