@@ -23,7 +23,7 @@ def main():
     ap.add_argument("--dataset", required=True)
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--binary", default="target/release/clustergnn")
-    ap.add_argument("--estimator", default="ransac", help="pose estimator: ransac | lo-ransac")
+    ap.add_argument("--estimator", default="ransac", help="ransac | lo-ransac | prosac (pose and homography)")
     ap.add_argument("--also-first", type=int, default=0,
                     help="also print the means over the first N seeds (the same runs)")
     a = ap.parse_args()

@@ -22,7 +22,7 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::msac::{HLoss, Sampler, samples_needed, truncated_cost};
+use super::msac::{HLoss, Sampler, damped_step, samples_needed, truncated_cost};
 
 use super::{Estimate, Mat3, Pose, in_front, invert, mat_mul, normalize_points, skew};
 use super::{from_k, transpose, unit};
@@ -282,27 +282,16 @@ impl Problem<'_> {
                     }
                 }
             }
-            let mut improved = false;
-            for _ in 0..10 {
-                let mut m = jtj;
-                for (a, row) in m.iter_mut().enumerate() {
-                    row[a] += lambda * jtj[a][a].max(1e-12);
-                }
-                let Some(step) = super::msac::solve(m, jtr.map(|v| -v)) else {
-                    lambda *= 10.0;
-                    continue;
-                };
-                let q = perturb(&p, &step);
+            let Some(((q, rq), cq)) = damped_step(&jtj, &jtr, &mut lambda, c, |step| {
+                let q = perturb(&p, step);
                 let rq = residuals(&q);
                 let cq = cost(&rq);
-                if cq.is_finite() && cq < c {
-                    improved = c - cq > 1e-10 * c.max(1e-30);
-                    (p, r, c) = (q, rq, cq);
-                    lambda = (lambda / 10.0).max(1e-12);
-                    break;
-                }
-                lambda *= 10.0;
-            }
+                ((q, rq), cq)
+            }) else {
+                break;
+            };
+            let improved = c - cq > 1e-10 * c.max(1e-30);
+            (p, r, c) = (q, rq, cq);
             if !improved {
                 break;
             }

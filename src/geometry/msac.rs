@@ -516,29 +516,18 @@ fn lm_homography(
         if active < 5 {
             break;
         }
-        let mut improved = false;
-        for _ in 0..10 {
-            let mut m = jtj;
-            for (a, row) in m.iter_mut().enumerate() {
-                row[a] += lambda * jtj[a][a].max(1e-12);
-            }
-            let Some(step) = solve(m, jtr.map(|v| -v)) else {
-                lambda *= 10.0;
-                continue;
-            };
+        let Some((q, cq)) = damped_step(&jtj, &jtr, &mut lambda, c, |step| {
             let mut q = g;
             for k in 0..8 {
                 q[k / 3][k % 3] += step[k];
             }
             let cq = cost(&q);
-            if cq.is_finite() && cq < c {
-                improved = c - cq > 1e-10 * c.max(1e-30);
-                (g, c) = (q, cq);
-                lambda = (lambda / 10.0).max(1e-12);
-                break;
-            }
-            lambda *= 10.0;
-        }
+            (q, cq)
+        }) else {
+            break;
+        };
+        let improved = c - cq > 1e-10 * c.max(1e-30);
+        (g, c) = (q, cq);
         if !improved {
             break;
         }
@@ -647,6 +636,36 @@ pub fn lo_ransac_fundamental(
         },
         o,
     )
+}
+
+/// Levenberg-Marquardt's damping (Marquardt's, of the diagonal): the step `x` of
+/// `(J^T W J + lambda diag(J^T W J)) x = -J^T W r`, `lambda` raised tenfold until the model
+/// `candidate` makes of it has a finite cost below `c` (at most 10 tries), then lowered tenfold
+/// (not under 1e-12). That model and its cost; None when no try lowered the cost.
+pub(super) fn damped_step<const N: usize, T>(
+    jtj: &[[f64; N]; N],
+    jtr: &[f64; N],
+    lambda: &mut f64,
+    c: f64,
+    mut candidate: impl FnMut(&[f64; N]) -> (T, f64),
+) -> Option<(T, f64)> {
+    for _ in 0..10 {
+        let mut m = *jtj;
+        for (a, row) in m.iter_mut().enumerate() {
+            row[a] += *lambda * jtj[a][a].max(1e-12);
+        }
+        let Some(step) = solve(m, jtr.map(|v| -v)) else {
+            *lambda *= 10.0;
+            continue;
+        };
+        let (q, cq) = candidate(&step);
+        if cq.is_finite() && cq < c {
+            *lambda = (*lambda / 10.0).max(1e-12);
+            return Some((q, cq));
+        }
+        *lambda *= 10.0;
+    }
+    None
 }
 
 /// Solves the `N x N` system `m x = b` by Gaussian elimination with partial pivoting.
