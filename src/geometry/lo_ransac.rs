@@ -3,8 +3,9 @@
 //!
 //! - minimal samples of 5 correspondences, Nistér's solver ([`super::five_point`]) on
 //!   normalized coordinates, drawn uniformly or by PROSAC ([`LoRansacOptions::prosac`]); each
-//!   essential matrix gives the poses of its decomposition that put the sample's first point in
-//!   front of both cameras;
+//!   essential matrix gives the one of its four decompositions that puts the most of the
+//!   sample's points in front of both cameras, if at least 4 of the 5
+//!   ([`LoRansacOptions::sample_in_front`]; PoseLib 2 asks all five);
 //! - MSAC scoring of each pose, `sum min(e^2, t^2)`, of the Sampson error `e` measured in pixels
 //!   (through the fundamental matrix `K1^-T E K0^-1`, so the threshold means the same as in plain
 //!   RANSAC), where a correspondence under the threshold counts as an inlier only if it
@@ -71,6 +72,17 @@ pub struct LoRansacOptions {
     /// (`scripts/pose_synthetic.py --hard`, 3 seeds: 51.8 / 65.4 / 77.0 against 51.7 / 65.5 /
     /// 77.1), at the cost of one more LM.
     pub pose_refine: bool,
+    /// Relative pose: how many of a minimal sample's 5 correspondences the decomposition of
+    /// each of its essential matrices (the one that puts the most of them in front of both
+    /// cameras) must triangulate in front of both cameras to be scored; clamped to 1..=5.
+    /// PoseLib 2's `relpose_5pt` asks 5, which rejects an all-inlier sample when noise puts a
+    /// low-parallax point behind. 4 by default: as accurate as choosing the decomposition by
+    /// the sample's first point alone (the rule before 2026-12-18) on the dev pose set (100
+    /// seeds: nn's matches 29.9 / 33.7 / 38.4 against 29.9 / 33.7 / 38.5, where 5 gave 29.1 /
+    /// 33.4 / 38.4; LightGlue-DISK's and the shipped model's unchanged) and on 300 hard
+    /// synthetic pairs (3 seeds, 51.7 / 65.4 / 77.1 against 51.7 / 65.5 / 77.1), and faster:
+    /// fewer poses are scored.
+    pub sample_in_front: usize,
 }
 
 impl Default for LoRansacOptions {
@@ -91,6 +103,7 @@ impl Default for LoRansacOptions {
             homography_refine: true,
             prosac: false,
             pose_refine: false,
+            sample_in_front: 4,
         }
     }
 }
@@ -105,6 +118,8 @@ struct Problem<'a> {
     k0_inv: Mat3,
     k1_inv_t: Mat3,
     t2: f64,
+    /// [`LoRansacOptions::sample_in_front`], in 1..=5.
+    sample_in_front: usize,
 }
 
 impl Problem<'_> {
@@ -189,9 +204,10 @@ impl Problem<'_> {
             .collect()
     }
 
-    /// The poses of essential matrix `e` (of its four decompositions) that put the first
-    /// correspondence of `sample` in front of both cameras.
-    fn poses_of(&self, e: &Mat3, sample: &[usize]) -> impl Iterator<Item = Pose> + '_ {
+    /// The decomposition of essential matrix `e` that puts the most correspondences of
+    /// `sample` in front of both cameras (the first of equals), if it puts at least
+    /// `sample_in_front` of them there.
+    fn pose_of(&self, e: &Mat3, sample: &[usize]) -> Option<Pose> {
         let four = decompose(e).map(|c| c.map(Some)).unwrap_or_else(|| {
             // Not an essential matrix to rounding: the SVD's nearest one.
             kornia_3d::pose::decompose_essential(&super::to_k(e))
@@ -205,10 +221,16 @@ impl Problem<'_> {
                 })
                 .unwrap_or([None; 4])
         });
-        let first = sample[0];
-        four.into_iter()
-            .flatten()
-            .filter(move |p| self.in_front(p, first))
+        let mut best: Option<(usize, Pose)> = None;
+        for pose in four.into_iter().flatten() {
+            let count = sample.iter().filter(|&&i| self.in_front(&pose, i)).count();
+            if best.is_none_or(|(c, _)| count > c) {
+                best = Some((count, pose));
+            }
+        }
+        let need = self.sample_in_front.min(sample.len());
+        best.filter(|&(count, _)| count >= need)
+            .map(|(_, pose)| pose)
     }
 
     /// The local optimization (PoseLib's `refine_model`): Levenberg-Marquardt on the truncated
@@ -439,6 +461,7 @@ pub fn lo_ransac_pose(
         k0_inv,
         k1_inv_t: transpose(&k1_inv),
         t2: o.threshold * o.threshold,
+        sample_in_front: o.sample_in_front.clamp(1, 5),
     };
     let mut rng = ChaCha8Rng::seed_from_u64(o.seed);
     // The best model (cost, inlier count, pose), and the best cost and count of the minimal
@@ -465,19 +488,20 @@ pub fn lo_ransac_pose(
         // before it.
         let mut chosen = None;
         for e in super::five_point::essential_5pt(&a, &b).iter() {
-            for pose in problem.poses_of(e, &s) {
-                let Some((cost, count)) =
-                    problem.score_against(&pose, Some((minimal_cost, minimal_count)))
-                else {
-                    continue;
-                };
-                minimal_cost = minimal_cost.min(cost);
-                minimal_count = minimal_count.max(count);
-                if count >= 5 && beats(&best, cost) {
-                    best = Some((cost, count, pose));
-                }
-                chosen = Some(pose);
+            let Some(pose) = problem.pose_of(e, &s) else {
+                continue;
+            };
+            let Some((cost, count)) =
+                problem.score_against(&pose, Some((minimal_cost, minimal_count)))
+            else {
+                continue;
+            };
+            minimal_cost = minimal_cost.min(cost);
+            minimal_count = minimal_count.max(count);
+            if count >= 5 && beats(&best, cost) {
+                best = Some((cost, count, pose));
             }
+            chosen = Some(pose);
         }
         let Some(pose) = chosen else {
             continue;
@@ -613,16 +637,7 @@ mod tests {
         // the baseline) share one essential matrix, hence every Sampson error; only
         // cheirality tells them apart.
         let (p0, p1, k, truth) = scene(11, 100, 0.0);
-        let k_inv = invert(&k).unwrap();
-        let problem = Problem {
-            p0: &p0,
-            p1: &p1,
-            n0: normalize_points(&p0, &k),
-            n1: normalize_points(&p1, &k),
-            k0_inv: k_inv,
-            k1_inv_t: transpose(&k_inv),
-            t2: 1.0,
-        };
+        let problem = problem_of(&p0, &p1, &k, 4);
         let t = truth.t;
         let half_turn = rodrigues(t.map(|v| v * std::f64::consts::PI));
         let twisted = Pose {
@@ -645,15 +660,85 @@ mod tests {
             "points behind a camera counted as inliers"
         );
         assert!(twisted_cost > cost);
-        // The decompositions kept for a sample put its first point in front.
-        let poses: Vec<Pose> = problem.poses_of(&e, &[0, 1, 2, 3, 4]).collect();
-        assert!(!poses.is_empty());
-        assert!(poses.iter().all(|p| problem.in_front(p, 0)));
-        assert!(
-            poses
-                .iter()
-                .any(|p| pose_error_deg(p, &truth.r, &truth.t) < 1e-6)
-        );
+        // The decomposition kept for a sample puts its points in front.
+        let pose = problem.pose_of(&e, &[0, 1, 2, 3, 4]).expect("a pose");
+        assert!((0..5).all(|i| problem.in_front(&pose, i)));
+        assert!(pose_error_deg(&pose, &truth.r, &truth.t) < 1e-6);
+    }
+
+    /// The problem of correspondences `p0 -> p1` under intrinsics `k` (both cameras), a 1 px
+    /// threshold.
+    fn problem_of<'a>(
+        p0: &'a [[f64; 2]],
+        p1: &'a [[f64; 2]],
+        k: &Mat3,
+        sample_in_front: usize,
+    ) -> Problem<'a> {
+        let k_inv = invert(k).unwrap();
+        Problem {
+            p0,
+            p1,
+            n0: normalize_points(p0, k),
+            n1: normalize_points(p1, k),
+            k0_inv: k_inv,
+            k1_inv_t: transpose(&k_inv),
+            t2: 1.0,
+            sample_in_front,
+        }
+    }
+
+    #[test]
+    fn a_sample_point_behind_the_cameras_does_not_decide_the_decomposition() {
+        // Four points in front of both cameras and one behind both, exactly on their epipolar
+        // lines (as noise can put a far point): the decomposition that puts the fifth in
+        // front is the true pose with t reversed, which puts the other four behind.
+        let (_, _, k, truth) = scene(11, 5, 0.0);
+        let project = |x: [f64; 3]| {
+            let y = mat_vec(&truth.r, x);
+            let y = [y[0] + truth.t[0], y[1] + truth.t[1], y[2] + truth.t[2]];
+            let px = |v: [f64; 3]| [600.0 * v[0] / v[2] + 320.0, 600.0 * v[1] / v[2] + 240.0];
+            (
+                px(x),
+                px(y),
+                x[2] > 0.0 && y[2] > 0.0,
+                x[2] < 0.0 && y[2] < 0.0,
+            )
+        };
+        let points = [
+            [0.3, -0.2, -6.0],
+            [-1.0, 0.5, 4.0],
+            [1.2, 0.8, 5.0],
+            [0.4, -1.1, 6.5],
+            [-0.6, -0.4, 3.5],
+        ];
+        let (mut p0, mut p1) = (Vec::new(), Vec::new());
+        for (i, x) in points.into_iter().enumerate() {
+            let (a, b, front, behind) = project(x);
+            assert!(if i == 0 { behind } else { front }, "point {i}");
+            p0.push(a);
+            p1.push(b);
+        }
+        let e = essential(&truth);
+        let sample = [0, 1, 2, 3, 4];
+        // The rule before: the decomposition that puts the sample's first point in front.
+        let plain = problem_of(&p0, &p1, &k, 1);
+        let four = decompose(&e).expect("an essential matrix");
+        let first_in_front: Vec<&Pose> = four.iter().filter(|p| plain.in_front(p, 0)).collect();
+        assert_eq!(first_in_front.len(), 1);
+        let wrong = first_in_front[0];
+        let dot: f64 = (0..3).map(|i| wrong.t[i] * truth.t[i]).sum();
+        assert!(dot < -0.999, "t not reversed: {dot}");
+        assert!((1..5).all(|i| !plain.in_front(wrong, i)));
+        for need in [1, 4] {
+            let pose = problem_of(&p0, &p1, &k, need).pose_of(&e, &sample);
+            let pose = pose.unwrap_or_else(|| panic!("no pose with {need} in front"));
+            assert!(
+                pose_error_deg(&pose, &truth.r, &truth.t) < 1e-6,
+                "{need} in front"
+            );
+        }
+        // PoseLib's rule, all five: none.
+        assert!(problem_of(&p0, &p1, &k, 5).pose_of(&e, &sample).is_none());
     }
 
     #[test]
