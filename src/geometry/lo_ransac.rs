@@ -689,9 +689,10 @@ mod tests {
 
     #[test]
     fn a_sample_point_behind_the_cameras_does_not_decide_the_decomposition() {
-        // Four points in front of both cameras and one behind both, exactly on their epipolar
-        // lines (as noise can put a far point): the decomposition that puts the fifth in
-        // front is the true pose with t reversed, which puts the other four behind.
+        // Four points in front of both cameras and one, the sample's first, behind both,
+        // exactly on their epipolar lines (as noise can put a far point): the decomposition
+        // that puts that one in front is the true pose with t reversed, which puts the other
+        // four behind.
         let (_, _, k, truth) = scene(11, 5, 0.0);
         let project = |x: [f64; 3]| {
             let y = mat_vec(&truth.r, x);
