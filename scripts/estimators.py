@@ -17,7 +17,9 @@ Our own estimators are scored by `scripts/ransac_seeds.py --estimator ransac|lo-
 same folders; `--ours` adds them to this table (through `clustergnn score`, whose time is the
 whole command's over the pairs). In-process, through the Python package (`pip install
 ./python`), they are `--estimators clustergnn:lo-ransac,clustergnn:prosac,clustergnn:ransac`
-(time per call, as for the others).
+(time per call, as for the others). `--stderr` prints each mean with its standard error over
+the seeds: whether a difference between two estimators on these matches is more than their
+sampling.
 """
 import argparse
 import json
@@ -236,6 +238,8 @@ def main():
     ap.add_argument("--estimators", default="opencv,poselib,pycolmap")
     ap.add_argument("--ours", action="store_true", help="also clustergnn score ransac, lo-ransac, prosac")
     ap.add_argument("--binary", default="target/release/clustergnn")
+    ap.add_argument("--stderr", action="store_true",
+                    help="each mean with its standard error over the seeds (mean +- s / sqrt(seeds))")
     a = ap.parse_args()
     pose, pairs = read_pairs(a.dataset)
     thresholds = [5, 10, 20] if pose else [1, 3, 5, 10]
@@ -249,7 +253,7 @@ def main():
         if a.ours:
             for est in ["ransac", "lo-ransac", "prosac"]:
                 runs = [run_ours(a.dataset, folder, est, s, a.binary) for s in range(a.seeds)]
-                rows.append((f"ours {est}", np.mean([r[0] for r in runs], axis=0),
+                rows.append((f"ours {est}", np.array([r[0] for r in runs]),
                              np.mean([r[1] for r in runs])))
         for name in a.estimators.split(","):
             aucs, times = [], []
@@ -257,9 +261,15 @@ def main():
                 errs, t = run_external(pose, pairs, results, name, s)
                 aucs.append([100 * v for v in auc(errs, thresholds)])
                 times.append(t)
-            rows.append((name, np.mean(aucs, axis=0), np.mean(times)))
-        for name, v, t in rows:
-            print(f"| {Path(folder).name} | {name} | " + " | ".join(f"{x:.1f}" for x in v)
+            rows.append((name, np.array(aucs), np.mean(times)))
+        for name, per_seed, t in rows:
+            mean = per_seed.mean(axis=0)
+            if a.stderr and len(per_seed) > 1:
+                se = per_seed.std(axis=0, ddof=1) / np.sqrt(len(per_seed))
+                cells = [f"{m:.1f} ± {e:.2f}" for m, e in zip(mean, se)]
+            else:
+                cells = [f"{m:.1f}" for m in mean]
+            print(f"| {Path(folder).name} | {name} | " + " | ".join(cells)
                   + f" | {1000 * t:.1f} |")
 
 
