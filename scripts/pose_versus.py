@@ -11,9 +11,13 @@ For each pair and seed: both estimates' MSAC cost under our objective (`sum min(
 Sampson error in pixels at a 1 px threshold, a correspondence under it counting only if it
 triangulates in front of both cameras; PoseLib's pose is its final one, after its Cauchy
 refinement, which need not lower this cost) and their pose errors. Prints the AUC of both
-(the mean over seeds, as `scripts/estimators.py`), the difference with its standard error from a bootstrap over pairs (resampled
-with their seeds), the share of runs where each ends on the lower cost, and how often the
-lower cost is the lower error.
+(the mean over seeds, as `scripts/estimators.py`), the difference with its standard error from
+a bootstrap over pairs (resampled with their seeds), the share of runs where each ends on the
+lower cost, how often the lower cost is the lower error, and, for one pair, the mean costs and the errors of each
+estimator's lowest-cost runs. `--pairs 6` looks at one pair of the file (0-based line numbers):
+
+    python3 scripts/pose_versus.py ../shared/data/dev/pose/pairs.txt runs/jpeg/pose-nn \
+        --seeds 60 --pairs 6
 """
 import argparse
 import json
@@ -54,22 +58,23 @@ def main():
     ap.add_argument("results")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--boot", type=int, default=300, help="bootstrap resamplings")
+    ap.add_argument("--pairs", help="only these pairs, comma-separated 0-based indices")
     a = ap.parse_args()
-    import clustergnn
 
     pose, pairs = E.read_pairs(a.dataset)
     if not pose:
         sys.exit("a pose pairs file is needed")
+    chosen = range(len(pairs)) if a.pairs is None else [int(v) for v in a.pairs.split(",")]
+    ours_fit, poselib_fit = E.POSE["clustergnn:lo-ransac"], E.POSE["poselib"]
     runs = []  # pair, seed, cost ours, cost PoseLib, error ours, error PoseLib
-    for i, p in enumerate(pairs):
+    for i in chosen:
+        p = pairs[i]
         p0, p1 = E.matched(json.load(open(Path(a.results) / f"{i}.json")))
         for s in range(a.seeds):
             ours = poselib = None
             if len(p0) >= 5:
-                o = clustergnn.geometry.find_essential(p0, p1, p["k0"], p["k1"], threshold=1.0,
-                                                       seed=s)
-                ours = None if o is None else (o[1], o[2])
-                poselib = E.pose_poselib(p0, p1, p["k0"], p["k1"], s)
+                ours = ours_fit(p0, p1, p["k0"], p["k1"], s)
+                poselib = poselib_fit(p0, p1, p["k0"], p["k1"], s)
             row = [i, s]
             for est in (ours, poselib):
                 row.append(np.inf if est is None else msac_cost(p0, p1, p["k0"], p["k1"], *est))
@@ -92,16 +97,27 @@ def main():
         for _ in range(a.boot):
             b = np.concatenate([by_pair[k] for k in rng.integers(0, len(by_pair), len(by_pair))])
             boot.append(mean_auc(b, 4, th) - mean_auc(b, 5, th))
+        se = f"{np.std(boot):.2f}" if len(by_pair) > 1 else "n/a with one pair"
         print(f"AUC@{th}: ours {ours:.1f}, PoseLib {pl:.1f}, difference {ours - pl:+.2f} "
-              f"(bootstrap standard error {np.std(boot):.2f})")
+              f"(bootstrap standard error {se})")
     both = np.isfinite(r[:, 2]) & np.isfinite(r[:, 3])
     d = r[both, 2] - r[both, 3]
     lower, higher = d < -1e-9, d > 1e-9
     print(f"lower cost: ours {lower.mean():.3f}, PoseLib {higher.mean():.3f} of {both.sum()} runs;"
           f" mean cost difference {d.mean():+.4f}")
     e = r[both]
-    print(f"the lower cost is the lower error: ours {np.mean(e[lower, 4] < e[lower, 5]):.2f},"
-          f" PoseLib {np.mean(e[higher, 5] < e[higher, 4]):.2f}")
+    def share(m):
+        return f"{m.mean():.2f}" if m.size else "n/a (no such run)"
+
+    print(f"the lower cost is the lower error: ours {share(e[lower, 4] < e[lower, 5])},"
+          f" PoseLib {share(e[higher, 5] < e[higher, 4])}")
+    if len(by_pair) > 1:
+        return  # costs compare within a pair only
+    print(f"mean cost: ours {e[:, 2].mean():.2f}, PoseLib {e[:, 3].mean():.2f}")
+    for name, cost, err in (("ours", 2, 4), ("PoseLib", 3, 5)):
+        low = e[np.argsort(e[:, cost])[:10]]
+        print(f"{name}'s 10 lowest-cost runs: errors (degrees) "
+              + " ".join(f"{v:.1f}" for v in low[:, err]))
 
 
 if __name__ == "__main__":
