@@ -27,6 +27,7 @@ pub(crate) mod kernels;
 pub mod alloc;
 pub mod bench;
 pub mod collection;
+pub mod colmap_model;
 pub mod convert;
 pub mod data;
 pub mod error;
@@ -34,6 +35,7 @@ pub mod eval;
 pub mod features;
 pub mod geometry;
 pub mod io;
+pub mod localize;
 pub mod matchers;
 pub mod model;
 #[cfg(feature = "plot")]

@@ -5,10 +5,18 @@
 //! The default LO-RANSAC ([`lo_ransac_pose`], [`lo_ransac_homography`],
 //! [`lo_ransac_fundamental`]) has its own 5-point solver ([`five_point`]).
 
+mod absolute;
+pub mod camera;
 pub mod five_point;
 mod lo_ransac;
 mod msac;
+pub mod p3p;
 
+pub use absolute::{
+    AbsolutePose, AbsolutePoseOptions, absolute_pose, camera_center, quaternion_to_rotation,
+    rotation_to_quaternion,
+};
+pub use camera::{Camera, CameraModel};
 pub use lo_ransac::{LoRansacOptions, lo_ransac_pose};
 pub use msac::{lo_ransac_fundamental, lo_ransac_homography};
 

@@ -6,6 +6,7 @@ mod common;
 mod convert;
 mod dev;
 mod eval;
+mod localize;
 mod pair;
 mod prepare;
 mod train;
@@ -32,6 +33,7 @@ enum Cmd {
     Match(pair::MatchArgs),
     MatchPairs(collection::MatchPairsArgs),
     ExportColmap(collection::ExportColmapArgs),
+    Localize(localize::LocalizeArgs),
     Extract(pair::ExtractArgs),
     Eval(eval::EvalArgs),
     Score(eval::ScoreArgs),
@@ -51,6 +53,7 @@ fn run(cli: Cli) -> Result<()> {
         Cmd::Match(a) => a.run(),
         Cmd::MatchPairs(a) => a.run(),
         Cmd::ExportColmap(a) => a.run(),
+        Cmd::Localize(a) => a.run(),
         Cmd::Extract(a) => a.run(),
         Cmd::Eval(a) => a.run(),
         Cmd::Score(a) => a.run(),
