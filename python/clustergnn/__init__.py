@@ -20,7 +20,8 @@ import numpy as np
 from . import _clustergnn, geometry  # noqa: F401
 from ._clustergnn import default_matcher, matcher_names
 
-__all__ = ["extract", "Matcher", "geometry", "matcher_names", "default_matcher", "FEATURES"]
+__all__ = ["extract", "Matcher", "geometry", "localize", "matcher_names", "default_matcher",
+           "FEATURES"]
 
 FEATURES = ("sift", "disk", "aliked", "aliked-n16rot", "aliked-n32", "aliked-t16")
 
@@ -130,3 +131,31 @@ class Matcher:
 
     def __repr__(self):
         return f"Matcher({self.name!r})"
+
+
+def localize(model, images, queries, out, matcher=None, features="sift", retrieval=20, pairs=None,
+             query_cameras=None, covisibility_clustering=False, threshold=12.0, seed=0,
+             work=None, shard=(0, 1), max_keypoints=2048, resize=None, contrast_threshold=None,
+             ignore_exif=False, vocabulary=None):
+    """Localizes query photos against a COLMAP sparse model, as ``clustergnn localize``: for
+    each query, its ``retrieval`` nearest reference images by global descriptor (or hloc's
+    ``pairs`` file), matches with each, 2D-3D through the model's points, then the absolute
+    pose (``geometry.absolute_pose``). ``model``: the sparse model's folder, built from the
+    same features (e.g. ``clustergnn.colmap.reconstruct``); ``images``: its images' folder;
+    ``queries``: a folder of images or a list file (a path per line, optionally with
+    ``MODEL W H PARAMS...``); ``query_cameras``: hloc's ``queries_with_intrinsics.txt``.
+    Writes hloc's results (``name qw qx qy qz tx ty tz``, world to camera) to ``out`` and a
+    JSON line per query to ``out + ".log.jsonl"`` (retrieved images, 2D-3D count, inliers,
+    times, or why a query was not localized); resumable, ``shard=(I, N)``. Returns a dict of
+    counts."""
+    m = Matcher(matcher or default_matcher(features))
+    ct = None if contrast_threshold is None else float(contrast_threshold)
+    loc, failed, processed, skipped = _clustergnn.localize(
+        str(model), str(images), str(queries), str(out), m._m, features=features,
+        retrieval=int(retrieval), pairs=None if pairs is None else str(pairs),
+        query_cameras=None if query_cameras is None else str(query_cameras),
+        covisibility_clustering=bool(covisibility_clustering), threshold=float(threshold),
+        seed=int(seed), work=None if work is None else str(work), shard=tuple(shard),
+        max_keypoints=int(max_keypoints), resize=resize, contrast_threshold=ct,
+        ignore_exif=bool(ignore_exif), vocabulary=None if vocabulary is None else str(vocabulary))
+    return {"localized": loc, "failed": failed, "processed": processed, "skipped": skipped}

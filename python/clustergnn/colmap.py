@@ -16,7 +16,7 @@ import numpy as np
 
 from . import Matcher, default_matcher, extract
 
-__all__ = ["reconstruct", "IMAGE_SUFFIXES"]
+__all__ = ["reconstruct", "convert_model", "IMAGE_SUFFIXES"]
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 
@@ -109,3 +109,12 @@ def reconstruct(images_dir, out_dir, pairs="exhaustive", features="sift", matche
     if not recs:
         return None
     return max(recs.values(), key=lambda r: r.num_reg_images())
+
+
+def convert_model(src, dst, format="bin"):
+    """Reads the COLMAP sparse model in ``src`` with clustergnn's reader (binary or text,
+    checked: every image's camera, every 2-D point's 3-D point, every track element exist) and
+    writes it into ``dst`` as ``format`` (``"bin"`` or ``"txt"``); returns (cameras, images,
+    points3D) counts. Needs no pycolmap."""
+    from . import _clustergnn
+    return _clustergnn.convert_model(str(src), str(dst), str(format))

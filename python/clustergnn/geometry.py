@@ -3,13 +3,14 @@ sampling (``estimator="prosac"``: give the points most confident first, e.g. ord
 matcher's ``scores``, descending) or plain RANSAC (``"ransac"``).
 
 Points are (N, 2) pixel arrays of matched keypoints; every function returns None when no model
-has enough support (fewer than a minimal sample, degenerate input), never NaN.
+has enough support (fewer than a minimal sample, degenerate input), never NaN. The absolute pose
+(``absolute_pose``) takes 2D-3D correspondences and a COLMAP camera.
 """
 import numpy as np
 
 from . import _clustergnn
 
-__all__ = ["find_homography", "find_fundamental", "find_essential"]
+__all__ = ["find_homography", "find_fundamental", "find_essential", "absolute_pose"]
 
 
 def _pts(p, what):
@@ -54,3 +55,53 @@ def find_essential(p0, p1, K0, K1, threshold=1.0, seed=0, estimator="lo-ransac")
     R, t, inliers = r
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
     return tx @ R, R, t, inliers
+
+
+def absolute_pose(points2D, points3D, camera, threshold=12.0, seed=0, refine=True,
+                  min_iterations=1000, max_iterations=100000):
+    """The pose ``x_cam = R X + t`` (world to camera) of a camera from pixels ``points2D``
+    (N, 2), in COLMAP's convention (the top-left pixel's centre at (0.5, 0.5); add 0.5 to our
+    keypoints), and their world points ``points3D`` (N, 3), by LO-RANSAC over Lambda Twist P3P
+    (PoseLib's loop; ``threshold`` on the reprojection error in pixels, hloc's 12 by default).
+
+    ``camera``: a dict ``{"model": "SIMPLE_PINHOLE" | "PINHOLE" | "SIMPLE_RADIAL" | "RADIAL" |
+    "OPENCV", "width": W, "height": H, "params": [...]}`` in COLMAP's parameter order (a
+    ``pycolmap.Camera`` works too). Returns ``{"R", "t", "qvec" (w, x, y, z), "inliers" (N,)
+    bool, "num_inliers", "iterations", "mean_error"}`` or None when there is no pose (fewer
+    than 4 correspondences, no consensus)."""
+    p2 = _pts(points2D, "points2D")
+    p3 = np.asarray(points3D)
+    if p3.dtype.kind not in "fiu" or p3.ndim != 2 or p3.shape[1] != 3:
+        raise ValueError(f"points3D must be a numeric (N, 3) array, got {p3.dtype} {p3.shape}")
+    p3 = np.ascontiguousarray(p3, dtype=np.float64)
+    if isinstance(camera, dict):
+        try:
+            model, w, h, params = camera["model"], camera["width"], camera["height"], camera["params"]
+        except KeyError as e:
+            raise ValueError(f"camera lacks {e.args[0]!r} (model, width, height, params)") from None
+    else:  # pycolmap.Camera
+        model, w, h, params = camera.model.name, camera.width, camera.height, camera.params
+    params = [float(v) for v in np.asarray(params, dtype=np.float64).reshape(-1)]
+    r = _clustergnn.absolute_pose(p2, p3, str(model), int(w), int(h), params, float(threshold),
+                                  int(seed), bool(refine), int(min_iterations),
+                                  int(max_iterations))
+    if r is None:
+        return None
+    R, t, inliers, info = r
+    # The quaternion (w, x, y, z) of R, w >= 0 (COLMAP's and hloc's order).
+    tr = np.trace(R)
+    q = np.empty(4)
+    if tr > 0:
+        s4 = np.sqrt(tr + 1.0) * 2
+        q[:] = [0.25 * s4, (R[2, 1] - R[1, 2]) / s4, (R[0, 2] - R[2, 0]) / s4,
+                (R[1, 0] - R[0, 1]) / s4]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s4 = np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k]) * 2
+        q[0] = (R[k, j] - R[j, k]) / s4
+        q[1 + i] = 0.25 * s4
+        q[1 + j] = (R[j, i] + R[i, j]) / s4
+        q[1 + k] = (R[k, i] + R[i, k]) / s4
+    q = q / np.linalg.norm(q) * (1 if q[0] >= 0 else -1)
+    return {"R": R, "t": t, "qvec": q, "inliers": inliers, **info}

@@ -452,6 +452,179 @@ fn find_pose<'py>(
     )))
 }
 
+type AbsoluteOut<'py> = Option<(
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<bool>>,
+    Bound<'py, PyDict>,
+)>;
+
+/// The absolute pose `x_cam = R X + t` of pixels (N, 2) (COLMAP's convention: the top-left
+/// pixel's centre at (0.5, 0.5)) and world points (N, 3) seen by a COLMAP camera (`model`,
+/// `width`, `height`, `params`): (R, t, inlier mask, info) or None.
+#[pyfunction]
+#[pyo3(signature = (points2d, points3d, model, width, height, params, threshold=12.0, seed=0, refine=true, min_iterations=1000, max_iterations=100000))]
+#[allow(clippy::too_many_arguments)]
+fn absolute_pose<'py>(
+    py: Python<'py>,
+    points2d: PyReadonlyArray2<'py, f64>,
+    points3d: PyReadonlyArray2<'py, f64>,
+    model: &str,
+    width: u64,
+    height: u64,
+    params: Vec<f64>,
+    threshold: f64,
+    seed: u64,
+    refine: bool,
+    min_iterations: usize,
+    max_iterations: usize,
+) -> PyResult<AbsoluteOut<'py>> {
+    let p2 = points(&points2d, "points2D")?;
+    let s = points3d.shape();
+    if s[1] != 3 {
+        return Err(bad(format!(
+            "points3D must be (N, 3), got ({}, {})",
+            s[0], s[1]
+        )));
+    }
+    let v = points3d.as_array();
+    let p3: Vec<[f64; 3]> = (0..s[0])
+        .map(|i| [v[[i, 0]], v[[i, 1]], v[[i, 2]]])
+        .collect();
+    if p3.iter().flatten().any(|x| !x.is_finite()) {
+        return Err(bad("points3D holds NaN or infinite values"));
+    }
+    let model = geometry::CameraModel::from_name(model).map_err(to_py)?;
+    let camera = geometry::Camera::new(model, width, height, params).map_err(to_py)?;
+    if min_iterations > max_iterations {
+        return Err(bad(format!(
+            "min_iterations {min_iterations} is above max_iterations {max_iterations}"
+        )));
+    }
+    let o = geometry::AbsolutePoseOptions {
+        threshold,
+        seed,
+        refine,
+        min_iterations,
+        max_iterations,
+        ..Default::default()
+    };
+    let r = py
+        .allow_threads(|| geometry::absolute_pose(&p2, &p3, &camera, &o))
+        .map_err(to_py)?;
+    let Some(r) = r else {
+        return Ok(None);
+    };
+    let info = PyDict::new(py);
+    info.set_item("num_inliers", r.num_inliers)?;
+    info.set_item("iterations", r.iterations)?;
+    info.set_item("mean_error", r.mean_error)?;
+    let flat: Vec<f64> = r.pose.r.iter().flatten().copied().collect();
+    Ok(Some((
+        flat.into_pyarray(py).reshape([3, 3])?,
+        r.pose.t.to_vec().into_pyarray(py),
+        r.inliers.into_pyarray(py),
+        info,
+    )))
+}
+
+/// Reads the COLMAP model in `src` (binary or text, checked) and writes it into `dst` as
+/// `format` (`"bin"` or `"txt"`); returns (cameras, images, points3D) counts.
+#[pyfunction]
+fn convert_model(src: PathBuf, dst: PathBuf, format: &str) -> PyResult<(usize, usize, usize)> {
+    use clustergnn::colmap_model::{self, ModelFormat};
+    let f = match format {
+        "bin" => ModelFormat::Binary,
+        "txt" => ModelFormat::Text,
+        other => {
+            return Err(bad(format!(
+                "format must be \"bin\" or \"txt\", not {other:?}"
+            )));
+        }
+    };
+    let rec = colmap_model::read_model(&src).map_err(to_py)?;
+    colmap_model::write_model(&rec, &dst, f).map_err(to_py)?;
+    Ok((rec.cameras.len(), rec.images.len(), rec.points3d.len()))
+}
+
+/// `localize`: the queries (a folder of images or a list file) localized against the COLMAP
+/// model in `model`, whose images are in `images`; writes hloc's results to `out` and the log
+/// beside it. `pairs`: hloc's pairs file instead of retrieval of `retrieval` images. Returns
+/// (localized, not localized, processed now, skipped as done).
+#[pyfunction]
+#[pyo3(signature = (model, images, queries, out, matcher, features="sift", retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None))]
+#[allow(clippy::too_many_arguments)]
+fn localize(
+    py: Python<'_>,
+    model: PathBuf,
+    images: PathBuf,
+    queries: PathBuf,
+    out: PathBuf,
+    matcher: &RawMatcher,
+    features: &str,
+    retrieval: usize,
+    pairs: Option<PathBuf>,
+    query_cameras: Option<PathBuf>,
+    covisibility_clustering: bool,
+    threshold: f64,
+    seed: u64,
+    work: Option<PathBuf>,
+    shard: (usize, usize),
+    max_keypoints: usize,
+    resize: Option<u32>,
+    root_sift: bool,
+    contrast_threshold: Option<f64>,
+    ignore_exif: bool,
+    vocabulary: Option<PathBuf>,
+) -> PyResult<(usize, usize, usize, usize)> {
+    use clustergnn::localize::{self as loc, LocalizeOptions, ReferenceSpec};
+    let ex = extractor(
+        features,
+        max_keypoints,
+        resize,
+        root_sift,
+        contrast_threshold,
+        !ignore_exif,
+    )?;
+    if !(threshold.is_finite() && threshold > 0.0) {
+        return Err(bad(format!("threshold must be positive, got {threshold}")));
+    }
+    let qs = loc::read_queries(&queries, query_cameras.as_deref()).map_err(to_py)?;
+    let references = match pairs {
+        Some(p) => ReferenceSpec::Pairs(p),
+        None => ReferenceSpec::Retrieval {
+            k: retrieval,
+            vocabulary,
+        },
+    };
+    let work = work.unwrap_or_else(|| {
+        let mut s = out.as_os_str().to_owned();
+        s.push(".work");
+        PathBuf::from(s)
+    });
+    let o = LocalizeOptions {
+        model,
+        images,
+        queries: qs,
+        features: ex,
+        matcher_label: matcher.name.clone(),
+        references,
+        pose: geometry::AbsolutePoseOptions {
+            threshold,
+            seed,
+            ..Default::default()
+        },
+        covisibility: covisibility_clustering,
+        out,
+        work,
+        shard,
+    };
+    let s = py
+        .allow_threads(|| loc::localize(&o, matcher.inner.as_ref(), |_, _| {}))
+        .map_err(to_py)?;
+    Ok((s.localized, s.failed, s.processed, s.skipped))
+}
+
 /// A collection's settings from the Python arguments. `pairs`: `exhaustive`, `sequential:W`,
 /// `retrieval:K` or the path of a `NAME0 NAME1` file.
 fn collection(
@@ -630,6 +803,9 @@ fn _clustergnn(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(find_homography, m)?)?;
     m.add_function(wrap_pyfunction!(find_fundamental, m)?)?;
     m.add_function(wrap_pyfunction!(find_pose, m)?)?;
+    m.add_function(wrap_pyfunction!(absolute_pose, m)?)?;
+    m.add_function(wrap_pyfunction!(convert_model, m)?)?;
+    m.add_function(wrap_pyfunction!(localize, m)?)?;
     m.add_function(wrap_pyfunction!(matcher_names, m)?)?;
     m.add_function(wrap_pyfunction!(default_matcher, m)?)?;
     m.add_function(wrap_pyfunction!(collection_pairs, m)?)?;

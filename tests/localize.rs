@@ -1,0 +1,375 @@
+//! Visual localization end to end on a procedural scene: a textured plane rendered from known
+//! cameras, a reference model built from the references' SIFT keypoints (each lifted to the
+//! plane), then `localize` of two held-out views, whose poses must come back within tolerance.
+//! Also: resuming, redoing a changed query, refusing an output over an input, "not localized"
+//! lines instead of made-up poses.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use clustergnn::colmap_model::{self, Image, ModelFormat, Point2D, Point3D, Reconstruction};
+use clustergnn::features::{Extractor, ExtractorSettings};
+use clustergnn::geometry::{
+    AbsolutePoseOptions, Camera, CameraModel, Pose, camera_center, mat_vec, quaternion_to_rotation,
+    rotation_error_deg, rotation_to_quaternion, transpose,
+};
+use clustergnn::localize::{self, LocalizeOptions, Query, ReferenceSpec};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const W: u32 = 400;
+const H: u32 = 300;
+const F: f64 = 320.0;
+
+/// Gaussian blobs on the plane z = 0 (positions, radius, amplitude), over a smooth ramp.
+fn blobs() -> Vec<(f64, f64, f64, f64)> {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    (0..900)
+        .map(|_| {
+            (
+                rng.gen_range(-3.0..3.0),
+                rng.gen_range(-3.0..3.0),
+                rng.gen_range(0.02..0.12),
+                rng.gen_range(-110.0..110.0),
+            )
+        })
+        .collect()
+}
+
+fn texture(b: &[(f64, f64, f64, f64)], x: f64, y: f64) -> f64 {
+    let mut v = 128.0 + 20.0 * (1.3 * x).sin() * (0.9 * y).cos();
+    for &(bx, by, r, a) in b {
+        let d2 = (x - bx).powi(2) + (y - by).powi(2);
+        if d2 < 9.0 * r * r {
+            v += a * (-d2 / (2.0 * r * r)).exp();
+        }
+    }
+    v.clamp(0.0, 255.0)
+}
+
+/// A camera at `centre` looking at `target` on the plane (world to camera).
+fn look_at(centre: [f64; 3], target: [f64; 3]) -> Pose {
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let unit = |a: [f64; 3]| {
+        let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+        [a[0] / n, a[1] / n, a[2] / n]
+    };
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let z = unit(sub(target, centre));
+    let x = unit(cross(z, [0.0, 1.0, 0.0]));
+    let y = cross(z, x);
+    let r = [x, y, z];
+    let rc = mat_vec(&r, centre);
+    Pose {
+        r,
+        t: [-rc[0], -rc[1], -rc[2]],
+    }
+}
+
+fn camera() -> Camera {
+    Camera::new(
+        CameraModel::SIMPLE_PINHOLE,
+        u64::from(W),
+        u64::from(H),
+        vec![F, f64::from(W) / 2.0, f64::from(H) / 2.0],
+    )
+    .unwrap()
+}
+
+/// The plane point seen at COLMAP pixel `q` by `pose` (None if the ray misses it).
+fn on_plane(pose: &Pose, q: [f64; 2]) -> Option<[f64; 3]> {
+    let cam = camera();
+    let n = cam.undistort(q)?;
+    let rt = transpose(&pose.r);
+    let c = camera_center(pose);
+    let d = mat_vec(&rt, [n[0], n[1], 1.0]);
+    let s = -c[2] / d[2];
+    (s > 0.0).then(|| [c[0] + s * d[0], c[1] + s * d[1], 0.0])
+}
+
+/// Renders the plane from `pose` (2 x 2 samples a pixel) into a PNG.
+fn render(pose: &Pose, b: &[(f64, f64, f64, f64)], path: &Path) {
+    let mut img = image::GrayImage::new(W, H);
+    for v in 0..H {
+        for u in 0..W {
+            let mut acc = 0.0;
+            for (du, dv) in [(0.25, 0.25), (0.75, 0.25), (0.25, 0.75), (0.75, 0.75)] {
+                let q = [f64::from(u) + du, f64::from(v) + dv];
+                acc += on_plane(pose, q).map_or(0.0, |p| texture(b, p[0], p[1]));
+            }
+            img.put_pixel(u, v, image::Luma([(acc / 4.0).round() as u8]));
+        }
+    }
+    img.save(path).unwrap();
+}
+
+struct Scene {
+    dir: PathBuf,
+    refs: Vec<(String, Pose)>,
+    queries: Vec<(String, Pose)>,
+}
+
+fn extractor() -> Extractor {
+    Extractor::named(
+        "sift",
+        &ExtractorSettings {
+            max_keypoints: 1500,
+            ..Default::default()
+        },
+    )
+    .unwrap()
+}
+
+/// Renders the views and writes the reference model (every reference keypoint on the plane a
+/// 3-D point of its own).
+fn build(name: &str) -> Scene {
+    let dir = std::env::temp_dir().join(format!("cgnn-localize-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    for d in ["images", "queries", "model"] {
+        std::fs::create_dir_all(dir.join(d)).unwrap();
+    }
+    let b = blobs();
+    let mut refs = Vec::new();
+    for k in 0..6 {
+        let a = k as f64 * 1.05;
+        let centre = [1.6 * a.cos(), 1.6 * a.sin(), -4.0];
+        refs.push((format!("ref{k}.png"), look_at(centre, [0.0, 0.0, 0.0])));
+    }
+    let queries = vec![
+        (
+            "q0.png".to_string(),
+            look_at([0.9, -0.6, -3.6], [0.2, 0.1, 0.0]),
+        ),
+        (
+            "q1.png".to_string(),
+            look_at([-1.0, 1.1, -4.3], [-0.1, 0.2, 0.0]),
+        ),
+    ];
+    for (n, p) in &refs {
+        render(p, &b, &dir.join("images").join(n));
+    }
+    for (n, p) in &queries {
+        render(p, &b, &dir.join("queries").join(n));
+    }
+    let x = extractor();
+    let mut rec = Reconstruction::default();
+    rec.cameras.insert(1, camera());
+    let mut next = 1u64;
+    for (id, (n, pose)) in refs.iter().enumerate() {
+        let f = x.extract_file(&dir.join("images").join(n)).unwrap();
+        let id = id as u32 + 1;
+        let mut points2d = Vec::new();
+        for (k, kp) in f.keypoints.iter().enumerate() {
+            let q = [f64::from(kp[0]) + 0.5, f64::from(kp[1]) + 0.5];
+            let pid = on_plane(pose, q).map(|xyz| {
+                rec.points3d.insert(
+                    next,
+                    Point3D {
+                        xyz,
+                        rgb: [128; 3],
+                        error: 0.0,
+                        track: vec![(id, k as u32)],
+                    },
+                );
+                next += 1;
+                next - 1
+            });
+            points2d.push(Point2D {
+                xy: q,
+                point3d_id: pid,
+            });
+        }
+        rec.images.insert(
+            id,
+            Image {
+                qvec: rotation_to_quaternion(&pose.r),
+                tvec: pose.t,
+                camera_id: 1,
+                name: n.clone(),
+                points2d,
+            },
+        );
+    }
+    colmap_model::write_model(&rec, &dir.join("model"), ModelFormat::Binary).unwrap();
+    Scene { dir, refs, queries }
+}
+
+fn options(s: &Scene, references: ReferenceSpec, cameras: bool) -> LocalizeOptions {
+    LocalizeOptions {
+        model: s.dir.join("model"),
+        images: s.dir.join("images"),
+        queries: s
+            .queries
+            .iter()
+            .map(|(n, _)| Query {
+                name: n.clone(),
+                path: s.dir.join("queries").join(n),
+                camera: cameras.then(camera),
+            })
+            .collect(),
+        features: extractor(),
+        matcher_label: "nn".into(),
+        references,
+        pose: AbsolutePoseOptions::default(),
+        covisibility: false,
+        out: s.dir.join("results.txt"),
+        work: s.dir.join("work"),
+        shard: (0, 1),
+    }
+}
+
+/// name -> pose of a results file.
+fn results(path: &Path) -> BTreeMap<String, Pose> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let t: Vec<&str> = l.split_whitespace().collect();
+            assert_eq!(t.len(), 8, "{l}");
+            let v: Vec<f64> = t[1..].iter().map(|s| s.parse().unwrap()).collect();
+            let r = quaternion_to_rotation([v[0], v[1], v[2], v[3]]);
+            (
+                t[0].to_string(),
+                Pose {
+                    r,
+                    t: [v[4], v[5], v[6]],
+                },
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn localizes_held_out_views_of_a_procedural_scene() {
+    let s = build("e2e");
+    let matcher = clustergnn::matchers::load("nn", &Default::default()).unwrap();
+    let o = options(
+        &s,
+        ReferenceSpec::Retrieval {
+            k: 3,
+            vocabulary: None,
+        },
+        true,
+    );
+    let summary = localize::localize(&o, matcher.as_ref(), |_, _| {}).unwrap();
+    assert_eq!(
+        (summary.processed, summary.localized, summary.failed),
+        (2, 2, 0)
+    );
+    let got = results(&o.out);
+    for (n, truth) in &s.queries {
+        let p = &got[n];
+        let (c, ct) = (camera_center(p), camera_center(truth));
+        let d = ((c[0] - ct[0]).powi(2) + (c[1] - ct[1]).powi(2) + (c[2] - ct[2]).powi(2)).sqrt();
+        let rot = rotation_error_deg(&p.r, &truth.r);
+        assert!(rot < 0.5 && d < 0.03, "{n}: {rot} deg, {d} units off");
+    }
+    // The log names the retrieved images and the stage times.
+    let log = std::fs::read_to_string(localize::log_path(&o.out)).unwrap();
+    assert_eq!(log.lines().count(), 2);
+    let first: serde_json::Value = serde_json::from_str(log.lines().next().unwrap()).unwrap();
+    assert_eq!(first["retrieved"].as_array().unwrap().len(), 3);
+    assert_eq!(first["intrinsics"], "given");
+    assert!(first["inliers"].as_u64().unwrap() >= 20);
+    // A rerun does nothing and writes the same bytes.
+    let before = std::fs::read(&o.out).unwrap();
+    let again = localize::localize(&o, matcher.as_ref(), |_, _| {}).unwrap();
+    assert_eq!((again.processed, again.skipped), (0, 2));
+    assert_eq!(std::fs::read(&o.out).unwrap(), before);
+    // A query whose content changed is redone (here: replaced by a reference view, so that its
+    // pose becomes that reference's).
+    std::fs::copy(s.dir.join("images/ref2.png"), s.dir.join("queries/q1.png")).unwrap();
+    let redo = localize::localize(&o, matcher.as_ref(), |_, _| {}).unwrap();
+    assert_eq!((redo.processed, redo.skipped), (1, 1));
+    let p = &results(&o.out)["q1.png"];
+    assert!(rotation_error_deg(&p.r, &s.refs[2].1.r) < 0.5);
+    // Without given intrinsics: hloc's guess, recorded as such (the pose is still found,
+    // with the wrong focal length).
+    let mut o2 = options(
+        &s,
+        ReferenceSpec::Retrieval {
+            k: 3,
+            vocabulary: None,
+        },
+        false,
+    );
+    o2.out = s.dir.join("guess.txt");
+    localize::localize(&o2, matcher.as_ref(), |_, _| {}).unwrap();
+    let log = std::fs::read_to_string(localize::log_path(&o2.out)).unwrap();
+    assert!(log.contains("\"intrinsics\":\"guess\""), "{log}");
+    std::fs::remove_dir_all(&s.dir).ok();
+}
+
+#[test]
+fn bad_inputs_get_errors_or_not_localized_lines() {
+    let s = build("bad");
+    let matcher = clustergnn::matchers::load("nn", &Default::default()).unwrap();
+    // An output over an input is refused, and the input is intact.
+    let mut o = options(
+        &s,
+        ReferenceSpec::Retrieval {
+            k: 2,
+            vocabulary: None,
+        },
+        true,
+    );
+    o.out = s.dir.join("queries/q0.png");
+    let before = std::fs::read(&o.out).unwrap();
+    let e = localize::localize(&o, matcher.as_ref(), |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("is an input"), "{e}");
+    assert_eq!(std::fs::read(&o.out).unwrap(), before);
+    // A pairs file with no pair for q1: q1 is not localized (no line), q0 is.
+    let pairs = s.dir.join("pairs.txt");
+    std::fs::write(&pairs, "q0.png ref0.png\nq0.png ref1.png\n").unwrap();
+    let o = options(&s, ReferenceSpec::Pairs(pairs.clone()), true);
+    let r = localize::localize(&o, matcher.as_ref(), |_, _| {}).unwrap();
+    assert_eq!((r.localized, r.failed), (1, 1));
+    let got = results(&o.out);
+    assert!(got.contains_key("q0.png") && !got.contains_key("q1.png"));
+    let log = std::fs::read_to_string(localize::log_path(&o.out)).unwrap();
+    assert!(log.contains("no reference image retrieved"), "{log}");
+    // A pair naming an image the model lacks.
+    std::fs::write(&pairs, "q0.png nothere.png\n").unwrap();
+    let e = localize::localize(&o, matcher.as_ref(), |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("nothere.png") && e.contains("not an image of the model"),
+        "{e}"
+    );
+    // Features that are not the model's 2-D points (other settings than the model's).
+    std::fs::write(&pairs, "q0.png ref0.png\n").unwrap();
+    let mut o = options(&s, ReferenceSpec::Pairs(pairs.clone()), true);
+    o.features = Extractor::named(
+        "sift",
+        &ExtractorSettings {
+            max_keypoints: 50,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    o.work = s.dir.join("work50");
+    let e = localize::localize(&o, matcher.as_ref(), |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("not the model's") && e.contains("ref0.png"),
+        "{e}"
+    );
+    // A model folder missing a file.
+    std::fs::remove_file(s.dir.join("model/images.bin")).unwrap();
+    let o = options(&s, ReferenceSpec::Pairs(pairs), true);
+    let e = localize::localize(&o, matcher.as_ref(), |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("images.bin"), "{e}");
+    std::fs::remove_dir_all(&s.dir).ok();
+}
