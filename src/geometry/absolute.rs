@@ -15,8 +15,11 @@
 //! - adaptive stopping from the best inlier ratio (`log(1 - confidence) / log(1 - w^3)` times a
 //!   multiplier), within `[min_iterations, max_iterations]`;
 //! - a final refinement ([`AbsolutePoseOptions::refine`]): LM of R, t on the inliers'
-//!   reprojection errors under a Cauchy loss of scale 1 px (PoseLib's `bundle_adjust` after its
-//!   RANSAC).
+//!   reprojection errors, least squares (those that leave the threshold dropping out). A
+//!   Cauchy loss of scale 1 px measured worse: on 1,500 synthetic problems (0-80 % outliers,
+//!   0.5-2 px noise, `scripts/absolute_pose_versus.py --problems 100`) it put 65.9 % of the
+//!   poses within (0.005 units, 0.05 deg), least squares 73.3 %, PoseLib 2.0.5 72.8 %
+//!   (docs/localization.md).
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -40,7 +43,8 @@ pub struct AbsolutePoseOptions {
     pub trials_multiplier: f64,
     /// Levenberg-Marquardt iterations of each local optimization (PoseLib's 25).
     pub lo_iterations: usize,
-    /// The final Cauchy refinement on the inliers (on by default, as PoseLib and COLMAP).
+    /// The final least-squares refinement on the inliers (on by default, as PoseLib and
+    /// COLMAP refine).
     pub refine: bool,
     /// The correspondences come most confident first: PROSAC sampling.
     pub prosac: bool,
@@ -354,11 +358,9 @@ pub fn absolute_pose(
     };
     if o.refine {
         let idx = problem.inliers_within(&pose, problem.t2);
-        let polished = problem.refine_with(pose, &idx, HLoss::Cauchy(1.0), 100);
-        // Kept unless it loses inliers it was refined on.
-        if problem.inliers_within(&polished, problem.t2).len() >= idx.len() {
-            pose = polished;
-        }
+        // Kept as PoseLib keeps it, whatever the count of inliers at the threshold (an outlier
+        // near the threshold may cross it either way).
+        pose = problem.refine_with(pose, &idx, HLoss::Truncated(problem.t2), 100);
     }
     let inlier_idx = problem.inliers_within(&pose, problem.t2);
     if inlier_idx.len() < 4 {
