@@ -16,7 +16,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use crate::geometry::{Camera, CameraModel, Mat3, Pose, quaternion_to_rotation};
-use crate::{Error, Result};
+use crate::error::{Error, Result};
 
 /// A 2-D point of an image and its 3-D point, if it has one.
 #[derive(Debug, Clone, Copy, PartialEq)]

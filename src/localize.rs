@@ -41,7 +41,7 @@ use crate::geometry::{
 use crate::io::{FNV_OFFSET, fnv1a};
 use crate::matchers::Matcher;
 use crate::types::Features;
-use crate::{Error, Result};
+use crate::error::{Error, Result};
 
 /// A query image: its name in the results, its file, and its camera if known.
 #[derive(Debug, Clone)]

@@ -28,7 +28,7 @@ use super::camera::Camera;
 use super::lo_ransac::rodrigues;
 use super::msac::{HLoss, Sampler, damped_step, samples_needed, truncated_cost};
 use super::{LoRansacOptions, Mat3, Pose, mat_mul, mat_vec};
-use crate::{Error, Result};
+use crate::error::{Error, Result};
 
 /// Settings of [`absolute_pose`].
 #[derive(Debug, Clone)]

@@ -16,7 +16,7 @@
 //! Undistortion inverts the distortion by Newton's method, as COLMAP's `IterativeUndistortion`
 //! (at most 100 steps, stopping below 1e-10 in normalized coordinates).
 
-use crate::{Error, Result};
+use crate::error::{Error, Result};
 
 /// COLMAP's camera models: id, name, parameter count, in COLMAP's order.
 const MODELS: [(u32, &str, usize); 12] = [
