@@ -15,8 +15,8 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use crate::geometry::{Camera, CameraModel, Mat3, Pose, quaternion_to_rotation};
 use crate::error::{Error, Result};
+use crate::geometry::{Camera, CameraModel, Mat3, Pose, quaternion_to_rotation};
 
 /// A 2-D point of an image and its 3-D point, if it has one.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -88,6 +88,20 @@ const INVALID: u64 = u64::MAX;
 
 fn bad(path: &Path, msg: impl std::fmt::Display) -> Error {
     Error::InvalidInput(format!("COLMAP model file {}: {msg}", path.display()))
+}
+
+/// Inserts a record under a new id; an error naming `what` where the id is there already.
+fn insert_new<K: Ord + std::fmt::Display + Copy, V>(
+    out: &mut BTreeMap<K, V>,
+    id: K,
+    value: V,
+    path: &Path,
+    what: &str,
+) -> Result<()> {
+    if out.insert(id, value).is_some() {
+        return Err(bad(path, format!("{what} {id} appears twice")));
+    }
+    Ok(())
 }
 
 impl Reconstruction {
@@ -315,9 +329,7 @@ fn read_cameras_bin(path: &Path, bytes: &[u8]) -> Result<BTreeMap<u32, Camera>> 
             height,
             params,
         };
-        if out.insert(id, camera).is_some() {
-            return Err(bad(path, format!("holds camera {id} twice")));
-        }
+        insert_new(&mut out, id, camera, path, "camera")?;
     }
     r.end()?;
     Ok(out)
@@ -358,9 +370,7 @@ fn read_images_bin(path: &Path, bytes: &[u8]) -> Result<BTreeMap<u32, Image>> {
             name,
             points2d,
         };
-        if out.insert(id, image).is_some() {
-            return Err(bad(path, format!("holds image {id} twice")));
-        }
+        insert_new(&mut out, id, image, path, "image")?;
     }
     r.end()?;
     Ok(out)
@@ -379,20 +389,13 @@ fn read_points_bin(path: &Path, bytes: &[u8]) -> Result<BTreeMap<u64, Point3D>> 
         let track = (0..k)
             .map(|_| Ok((r.u32()?, r.u32()?)))
             .collect::<Result<Vec<_>>>()?;
-        if out
-            .insert(
-                id,
-                Point3D {
-                    xyz,
-                    rgb,
-                    error,
-                    track,
-                },
-            )
-            .is_some()
-        {
-            return Err(bad(path, format!("holds 3-D point {id} twice")));
-        }
+        let point = Point3D {
+            xyz,
+            rgb,
+            error,
+            track,
+        };
+        insert_new(&mut out, id, point, path, "3-D point")?;
     }
     r.end()?;
     Ok(out)
@@ -505,9 +508,7 @@ fn read_cameras_txt(path: &Path, text: &str) -> Result<BTreeMap<u32, Camera>> {
             height,
             params,
         };
-        if out.insert(id, camera).is_some() {
-            return Err(bad(path, format!("line {ln}: camera {id} again")));
-        }
+        insert_new(&mut out, id, camera, path, &format!("line {ln}: camera"))?;
     }
     Ok(out)
 }
@@ -571,9 +572,7 @@ fn read_images_txt(path: &Path, text: &str) -> Result<BTreeMap<u32, Image>> {
             name,
             points2d,
         };
-        if out.insert(id, image).is_some() {
-            return Err(bad(path, format!("line {ln}: image {id} again")));
-        }
+        insert_new(&mut out, id, image, path, &format!("line {ln}: image"))?;
     }
     Ok(out)
 }
@@ -610,20 +609,13 @@ fn read_points_txt(path: &Path, text: &str) -> Result<BTreeMap<u64, Point3D>> {
                 ))
             })
             .collect::<Result<Vec<_>>>()?;
-        if out
-            .insert(
-                id,
-                Point3D {
-                    xyz,
-                    rgb,
-                    error,
-                    track,
-                },
-            )
-            .is_some()
-        {
-            return Err(bad(path, format!("line {ln}: 3-D point {id} again")));
-        }
+        let point = Point3D {
+            xyz,
+            rgb,
+            error,
+            track,
+        };
+        insert_new(&mut out, id, point, path, &format!("line {ln}: 3-D point"))?;
     }
     Ok(out)
 }
@@ -884,6 +876,11 @@ pub(crate) mod tests {
             e.contains("cameras.txt") && e.contains("line 4") && e.contains("5x0"),
             "{e}"
         );
+        // An id given twice.
+        let dup = cameras_txt(&rec).lines().nth(3).unwrap().to_string();
+        std::fs::write(t.join("cameras.txt"), cameras_txt(&rec) + &dup).unwrap();
+        let e = read_model(&t).unwrap_err().to_string();
+        assert!(e.contains("line 6: camera 1 appears twice"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }

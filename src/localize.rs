@@ -34,6 +34,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::collection::retrieval::{GlobalStore, Vocabulary};
 use crate::colmap_model::{self, Reconstruction};
+use crate::error::{Error, Result};
 use crate::features::Extractor;
 use crate::geometry::{
     AbsolutePoseOptions, Camera, CameraModel, absolute_pose, rotation_to_quaternion,
@@ -41,7 +42,6 @@ use crate::geometry::{
 use crate::io::{FNV_OFFSET, fnv1a};
 use crate::matchers::Matcher;
 use crate::types::Features;
-use crate::error::{Error, Result};
 
 /// A query image: its name in the results, its file, and its camera if known.
 #[derive(Debug, Clone)]
@@ -137,6 +137,13 @@ pub struct LocalizeSummary {
     /// Queries of the list that have no record yet (other shards' work).
     pub pending: usize,
     pub log: PathBuf,
+}
+
+/// The default work folder of a results file: `results.txt` -> `results.txt.work/`.
+pub fn default_work(out: &Path) -> PathBuf {
+    let mut s = out.as_os_str().to_owned();
+    s.push(".work");
+    PathBuf::from(s)
 }
 
 /// The log file beside a results file: `results.txt` -> `results.txt.log.jsonl`.
@@ -746,19 +753,19 @@ pub fn localize(
         o.covisibility
     );
     let feature_meta: BTreeMap<String, String> = o.features.metadata().into_iter().collect();
+    let pairs_hash = match &o.references {
+        ReferenceSpec::Pairs(p) => file_hash(p)?,
+        ReferenceSpec::Retrieval {
+            vocabulary: Some(v),
+            ..
+        } => file_hash(v)?,
+        _ => String::new(),
+    };
     let key_of = |q: &Query| -> Result<String> {
         let camera = q
             .camera
             .as_ref()
             .map(|c| format!("{} {} {} {:?}", c.model, c.width, c.height, c.params));
-        let pairs_hash = match &o.references {
-            ReferenceSpec::Pairs(p) => file_hash(p)?,
-            ReferenceSpec::Retrieval {
-                vocabulary: Some(v),
-                ..
-            } => file_hash(v)?,
-            _ => String::new(),
-        };
         let text = format!(
             "query {} | camera {camera:?} | features {} | matcher {} | model {model_hash} | \
              references {pairs_hash} | options {options} | images {}",
@@ -786,6 +793,7 @@ pub fn localize(
         .map(|(_, q)| q)
         .collect();
     let mut todo = Vec::new();
+    let mut keys = HashMap::new();
     let mut skipped = 0;
     for q in &mine {
         if !q.path.is_file() {
@@ -795,6 +803,7 @@ pub fn localize(
             )));
         }
         let key = key_of(q)?;
+        keys.insert(q.name.clone(), key.clone());
         let done = std::fs::read(record_file(&o.work, &q.name))
             .ok()
             .and_then(|b| serde_json::from_slice::<QueryRecord>(&b).ok())
@@ -856,7 +865,12 @@ pub fn localize(
             .ok()
             .and_then(|b| serde_json::from_slice::<QueryRecord>(&b).ok())
             .filter(|r| {
-                r.name == q.name && q.path.is_file() && key_of(q).is_ok_and(|k| k == r.key)
+                // This shard's keys are known; another shard's query is keyed now.
+                let key = match keys.get(&q.name) {
+                    Some(k) => Some(k.clone()),
+                    None => q.path.is_file().then(|| key_of(q).ok()).flatten(),
+                };
+                r.name == q.name && key.is_some_and(|k| k == r.key)
             });
         let Some(r) = r else {
             pending += 1;

@@ -88,20 +88,5 @@ def absolute_pose(points2D, points3D, camera, threshold=12.0, seed=0, refine=Tru
     if r is None:
         return None
     R, t, inliers, info = r
-    # The quaternion (w, x, y, z) of R, w >= 0 (COLMAP's and hloc's order).
-    tr = np.trace(R)
-    q = np.empty(4)
-    if tr > 0:
-        s4 = np.sqrt(tr + 1.0) * 2
-        q[:] = [0.25 * s4, (R[2, 1] - R[1, 2]) / s4, (R[0, 2] - R[2, 0]) / s4,
-                (R[1, 0] - R[0, 1]) / s4]
-    else:
-        i = int(np.argmax(np.diag(R)))
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s4 = np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k]) * 2
-        q[0] = (R[k, j] - R[j, k]) / s4
-        q[1 + i] = 0.25 * s4
-        q[1 + j] = (R[j, i] + R[i, j]) / s4
-        q[1 + k] = (R[k, i] + R[i, k]) / s4
-    q = q / np.linalg.norm(q) * (1 if q[0] >= 0 else -1)
-    return {"R": R, "t": t, "qvec": q, "inliers": inliers, **info}
+    info["qvec"] = np.asarray(info["qvec"])
+    return {"R": R, "t": t, "inliers": inliers, **info}

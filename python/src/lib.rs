@@ -299,15 +299,22 @@ impl RawMatcher {
 }
 
 fn points(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Vec<[f64; 2]>> {
+    rows(a, what)
+}
+
+/// The rows of an (N, C) array of finite values.
+fn rows<const C: usize>(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Vec<[f64; C]>> {
     let s = a.shape();
-    if s[1] != 2 {
+    if s[1] != C {
         return Err(bad(format!(
-            "{what} must be (N, 2), got ({}, {})",
+            "{what} must be (N, {C}), got ({}, {})",
             s[0], s[1]
         )));
     }
     let v = a.as_array();
-    let p: Vec<[f64; 2]> = (0..s[0]).map(|i| [v[[i, 0]], v[[i, 1]]]).collect();
+    let p: Vec<[f64; C]> = (0..s[0])
+        .map(|i| std::array::from_fn(|j| v[[i, j]]))
+        .collect();
     if p.iter().flatten().any(|x| !x.is_finite()) {
         return Err(bad(format!("{what} holds NaN or infinite values")));
     }
@@ -480,20 +487,7 @@ fn absolute_pose<'py>(
     max_iterations: usize,
 ) -> PyResult<AbsoluteOut<'py>> {
     let p2 = points(&points2d, "points2D")?;
-    let s = points3d.shape();
-    if s[1] != 3 {
-        return Err(bad(format!(
-            "points3D must be (N, 3), got ({}, {})",
-            s[0], s[1]
-        )));
-    }
-    let v = points3d.as_array();
-    let p3: Vec<[f64; 3]> = (0..s[0])
-        .map(|i| [v[[i, 0]], v[[i, 1]], v[[i, 2]]])
-        .collect();
-    if p3.iter().flatten().any(|x| !x.is_finite()) {
-        return Err(bad("points3D holds NaN or infinite values"));
-    }
+    let p3 = rows::<3>(&points3d, "points3D")?;
     let model = geometry::CameraModel::from_name(model).map_err(to_py)?;
     let camera = geometry::Camera::new(model, width, height, params).map_err(to_py)?;
     if min_iterations > max_iterations {
@@ -519,6 +513,7 @@ fn absolute_pose<'py>(
     info.set_item("num_inliers", r.num_inliers)?;
     info.set_item("iterations", r.iterations)?;
     info.set_item("mean_error", r.mean_error)?;
+    info.set_item("qvec", geometry::rotation_to_quaternion(&r.pose.r).to_vec())?;
     let flat: Vec<f64> = r.pose.r.iter().flatten().copied().collect();
     Ok(Some((
         flat.into_pyarray(py).reshape([3, 3])?,
@@ -597,11 +592,7 @@ fn localize(
             vocabulary,
         },
     };
-    let work = work.unwrap_or_else(|| {
-        let mut s = out.as_os_str().to_owned();
-        s.push(".work");
-        PathBuf::from(s)
-    });
+    let work = work.unwrap_or_else(|| loc::default_work(&out));
     let o = LocalizeOptions {
         model,
         images,

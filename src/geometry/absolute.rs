@@ -326,9 +326,8 @@ pub fn absolute_pose(
             else {
                 continue;
             };
-            if cost < minimal_cost || count > minimal_count {
-                chosen = Some(pose);
-            }
+            // A Some beat the minimal models before it (see score_against's bound).
+            chosen = Some(pose);
             minimal_cost = minimal_cost.min(cost);
             minimal_count = minimal_count.max(count);
             if count >= 4 && beats(&best, cost) {

@@ -143,11 +143,6 @@ impl Camera {
         Ok(())
     }
 
-    /// A SIMPLE_PINHOLE camera.
-    pub fn simple_pinhole(width: u64, height: u64, f: f64, cx: f64, cy: f64) -> Result<Self> {
-        Self::new(CameraModel::SIMPLE_PINHOLE, width, height, vec![f, cx, cy])
-    }
-
     /// The focal lengths `(fx, fy)` in pixels (both the one focal length of the SIMPLE_ and
     /// RADIAL models). Meaningful for the perspective models only.
     pub fn focals(&self) -> (f64, f64) {

@@ -396,7 +396,7 @@ fn perturb(p: &Pose, d: &[f64; 5]) -> Pose {
     Pose { r, t }
 }
 
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+pub(super) fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [
         a[1] * b[2] - a[2] * b[1],
         a[2] * b[0] - a[0] * b[2],

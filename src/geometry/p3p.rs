@@ -21,6 +21,7 @@
 //!
 //! At most four poses, each with positive depths.
 
+use super::lo_ransac::cross;
 use super::{Mat3, Pose, mat_mul, mat_vec};
 
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -33,14 +34,6 @@ fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
 
 fn scale(a: [f64; 3], s: f64) -> [f64; 3] {
     [a[0] * s, a[1] * s, a[2] * s]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
 }
 
 /// `v^T M w` of a symmetric form.

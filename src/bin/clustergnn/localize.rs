@@ -81,11 +81,9 @@ impl LocalizeArgs {
                 vocabulary: self.vocabulary,
             },
         };
-        let work = self.work.unwrap_or_else(|| {
-            let mut s = self.out.as_os_str().to_owned();
-            s.push(".work");
-            PathBuf::from(s)
-        });
+        let work = self
+            .work
+            .unwrap_or_else(|| localize::default_work(&self.out));
         let o = LocalizeOptions {
             model: self.model,
             images: self.images,
