@@ -675,6 +675,12 @@ pub fn localize(
     if o.queries.is_empty() {
         return Err(Error::InvalidInput("no queries to localize".into()));
     }
+    if !(o.pose.threshold.is_finite() && o.pose.threshold > 0.0) {
+        return Err(Error::InvalidInput(format!(
+            "the reprojection threshold must be a positive number of pixels, not {}",
+            o.pose.threshold
+        )));
+    }
     let rec = colmap_model::read_model(&o.model)?;
     if rec.images.is_empty() {
         return Err(Error::InvalidInput(format!(

@@ -135,6 +135,35 @@ fn user_errors_are_messages_with_exit_code_1() {
         1,
         "line 1",
     );
+    // localize: a model folder that is not one, a bad threshold.
+    let q = dir.to_str().unwrap();
+    let res = dir.join("loc.txt");
+    let res = res.to_str().unwrap();
+    let loc = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = [
+            "localize",
+            "--model",
+            q,
+            "--images",
+            q,
+            "--queries",
+            q,
+            "--out",
+            res,
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let args = loc(&[]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    fails_with(&args, 1, "not a COLMAP sparse model");
+    let args = loc(&["--threshold-px=-3"]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    fails_with(&args, 1, "positive number of pixels");
+    assert!(!std::path::Path::new(res).exists());
     std::fs::write(&pairs, "a.png missing.png 1 0 0 0 1 0 0 0 1\n").unwrap();
     fails_with(
         &[

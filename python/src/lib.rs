@@ -581,9 +581,6 @@ fn localize(
         contrast_threshold,
         !ignore_exif,
     )?;
-    if !(threshold.is_finite() && threshold > 0.0) {
-        return Err(bad(format!("threshold must be positive, got {threshold}")));
-    }
     let qs = loc::read_queries(&queries, query_cameras.as_deref()).map_err(to_py)?;
     let references = match pairs {
         Some(p) => ReferenceSpec::Pairs(p),

@@ -66,12 +66,6 @@ pub struct LocalizeArgs {
 impl LocalizeArgs {
     pub fn run(self) -> Result<()> {
         check_output_file(&self.out, "--out")?;
-        if !(self.threshold_px.is_finite() && self.threshold_px > 0.0) {
-            anyhow::bail!(
-                "--threshold-px {} must be a positive number of pixels",
-                self.threshold_px
-            );
-        }
         let queries = localize::read_queries(&self.queries, self.query_cameras.as_deref())?;
         let (name, matcher) = self.m.build(self.f.kind())?;
         let references = match self.pairs {
