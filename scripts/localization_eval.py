@@ -92,6 +92,13 @@ def main():
             if ref is None or full is None:
                 print(f"{scene} {pipe}: a reconstruction failed")
                 continue
+            # A ground truth with a camera of non-positive focal length is a broken (mirrored)
+            # reconstruction: the scene is skipped, and said so.
+            broken = [c for c in full.cameras.values() if min(c.params[:1]) <= 0]
+            if broken:
+                print(f"{scene} {pipe}: the full reconstruction has a camera of focal length "
+                      f"{broken[0].params[0]:.1f}; no ground truth")
+                continue
             model = w / "ref-model"
             model.mkdir()
             ref.write_binary(str(model))

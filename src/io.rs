@@ -107,6 +107,24 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 /// share a folder do not disturb each other, and so is every other machine's (its processes
 /// cannot be seen from here). Returns how many were removed.
 pub fn remove_stale_temps(dir: &Path) -> usize {
+    remove_stale(dir, "")
+}
+
+/// [`remove_stale_temps`] for the temporary files of one file only (`.<name>.tmp...` beside
+/// it), for outputs that sit in a folder of the user's, where other files are not ours.
+pub fn remove_stale_temps_of(file: &Path) -> usize {
+    let dir = match file.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    match file.file_name() {
+        Some(n) => remove_stale(dir, &format!(".{}.tmp", n.to_string_lossy())),
+        None => 0,
+    }
+}
+
+/// The stale temporary files of `dir` whose names start with `prefix`.
+fn remove_stale(dir: &Path, prefix: &str) -> usize {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return 0;
     };
@@ -116,6 +134,9 @@ pub fn remove_stale_temps(dir: &Path) -> usize {
     let mut removed = 0;
     for e in entries.filter_map(|e| e.ok()) {
         let name = e.file_name().to_string_lossy().to_string();
+        if !name.starts_with(prefix) {
+            continue;
+        }
         let Some(tag) = name
             .strip_prefix('.')
             .and_then(|n| n.rsplit_once(".tmp"))

@@ -730,6 +730,9 @@ pub fn localize(
     for d in [qdir.clone(), o.work.join("features"), o.work.clone()] {
         crate::io::remove_stale_temps(&d);
     }
+    for f in [&o.out, &log] {
+        crate::io::remove_stale_temps_of(f);
+    }
     let mut ids: Vec<u32> = rec.images.keys().copied().collect();
     ids.sort_by(|a, b| rec.images[a].name.cmp(&rec.images[b].name));
     let by_name = ids

@@ -373,3 +373,86 @@ fn bad_inputs_get_errors_or_not_localized_lines() {
     assert!(e.contains("images.bin"), "{e}");
     std::fs::remove_dir_all(&s.dir).ok();
 }
+
+/// Every file under `dir` (recursively) whose name marks a temporary file of ours.
+fn temporaries(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p
+                .file_name()
+                .is_some_and(|n| n.to_string_lossy().contains(".tmp"))
+            {
+                out.push(p);
+            }
+        }
+    }
+    out
+}
+
+/// `clustergnn localize` killed (SIGKILL) at several moments, then run to the end: no
+/// temporary file is left, and the results are byte-identical to an uninterrupted run's.
+#[test]
+fn a_killed_localize_resumes_to_the_same_results() {
+    let s = build("kill");
+    // Eight queries: the two views under four names each, with their camera in the list.
+    let cam = camera();
+    let mut list = String::new();
+    for k in 0..4 {
+        for (n, _) in &s.queries {
+            let name = format!("{k}-{n}");
+            std::fs::copy(
+                s.dir.join("queries").join(n),
+                s.dir.join("queries").join(&name),
+            )
+            .unwrap();
+            list += &format!(
+                "queries/{name} SIMPLE_PINHOLE {} {} {} {} {}\n",
+                cam.width, cam.height, cam.params[0], cam.params[1], cam.params[2]
+            );
+        }
+    }
+    std::fs::write(s.dir.join("queries.txt"), list).unwrap();
+    let run = |out: &str| {
+        let d = &s.dir;
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_clustergnn"));
+        c.args([
+            "localize",
+            "--matcher",
+            "nn",
+            "--features",
+            "sift",
+            "--max-keypoints",
+            "1500",
+        ])
+        .args(["--retrieval", "3", "--model"])
+        .arg(d.join("model"))
+        .arg("--images")
+        .arg(d.join("images"))
+        .arg("--queries")
+        .arg(d.join("queries.txt"))
+        .arg("--out")
+        .arg(d.join(out))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null());
+        c
+    };
+    let status = run("clean.txt").status().unwrap();
+    assert!(status.success());
+    for wait_ms in [150, 400, 800, 1500, 2500] {
+        let mut child = run("killed.txt").spawn().unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(wait_ms));
+        let _ = child.kill();
+        let _ = child.wait();
+    }
+    assert!(run("killed.txt").status().unwrap().success());
+    assert_eq!(temporaries(&s.dir), Vec::<PathBuf>::new());
+    let clean = std::fs::read(s.dir.join("clean.txt")).unwrap();
+    assert_eq!(clean.iter().filter(|&&b| b == b'\n').count(), 8);
+    assert_eq!(std::fs::read(s.dir.join("killed.txt")).unwrap(), clean);
+    std::fs::remove_dir_all(&s.dir).ok();
+}
