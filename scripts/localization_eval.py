@@ -117,6 +117,10 @@ def main():
                     if p.has_point3D():
                         depths.append((T * ref.points3D[p.point3D_id].xyz)[2])
             metre = 10.0 / np.median(depths)
+            # How well the similarity fits the shared centres (a mirrored or broken model
+            # fits badly, and its "ground truth" means nothing).
+            fit = np.linalg.norm((s * src @ Ra.T + ta) - dst, axis=1)
+            align = float(np.sqrt((fit ** 2).mean()) * metre)
             # The query list: a path per line with the camera of the full reconstruction.
             lines = []
             for n in queries:
@@ -153,7 +157,8 @@ def main():
                 rec = next(r for r in log if r["name"].endswith(n))
                 rows.append((pipe, scene, n, dp, da, rec["times_ms"]))
             print(f"{scene} {pipe}: {len(ref.images)}/{len(refs)} references, "
-                  f"{len(full.images)}/{len(names)} in the full model, {len(shared)} shared, "
+                  f"{len(full.images)}/{len(names)} in the full model, {len(shared)} shared "
+                  f"(alignment RMS {align:.3f} m), "
                   f"{summary}, models built in {build:.0f} s")
     print("\n| pipeline | queries | " + " | ".join(f"({d} m, {a} deg)" for d, a in LEVELS)
           + " | median m / deg | ms retrieval / matching / pose |")
