@@ -82,6 +82,26 @@ pub struct LocalizeOptions {
     /// Features, global descriptors and per-query records.
     pub work: PathBuf,
     pub shard: (usize, usize),
+    /// Also write each query's 2D-3D correspondences (those of the pose's covisibility
+    /// cluster, or all) to `work/correspondences/NAME.json`, as hloc's `results_logs.pkl`
+    /// keeps them: to compare estimators, or to look at a failure.
+    pub save_correspondences: bool,
+}
+
+/// A query's 2D-3D correspondences, as [`LocalizeOptions::save_correspondences`] writes them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SavedCorrespondences {
+    pub name: String,
+    /// The key of the query's record: the file belongs to that record only.
+    pub key: String,
+    pub camera_model: String,
+    pub width: u64,
+    pub height: u64,
+    pub camera_params: Vec<f64>,
+    /// Pixels in COLMAP's convention (the centre of the top-left pixel at (0.5, 0.5)).
+    pub points2d: Vec<[f64; 2]>,
+    pub points3d: Vec<[f64; 3]>,
+    pub point3d_ids: Vec<u64>,
 }
 
 /// Where a query's intrinsics came from.
@@ -549,7 +569,7 @@ fn localize_one(
     matcher: &dyn Matcher,
     q: &Query,
     key: String,
-) -> Result<QueryRecord> {
+) -> Result<(QueryRecord, SavedCorrespondences)> {
     let mut times = StageTimes::default();
     let t = Instant::now();
     let f = refs
@@ -558,6 +578,17 @@ fn localize_one(
         .extract_file_cached(&q.path, Some(&refs.o.work.join("features")))?;
     times.features = t.elapsed().as_secs_f64() * 1e3;
     let (camera, intrinsics) = query_camera(q, &f);
+    let mut saved = SavedCorrespondences {
+        name: q.name.clone(),
+        key: key.clone(),
+        camera_model: camera.model.name().to_string(),
+        width: camera.width,
+        height: camera.height,
+        camera_params: camera.params.clone(),
+        points2d: Vec::new(),
+        points3d: Vec::new(),
+        point3d_ids: Vec::new(),
+    };
     let mut record = QueryRecord {
         name: q.name.clone(),
         key,
@@ -583,7 +614,7 @@ fn localize_one(
         .collect();
     if retrieved.is_empty() {
         record.reason = Some("no reference image retrieved (or paired) for it".into());
-        return Ok(record);
+        return Ok((record, saved));
     }
     let t = Instant::now();
     let mut lifted: Lifted = Vec::new();
@@ -609,7 +640,7 @@ fn localize_one(
     let mut total = 0;
     for group in &groups {
         let mut seen = BTreeSet::new();
-        let (mut p2, mut p3) = (Vec::new(), Vec::new());
+        let (mut p2, mut p3, mut pids) = (Vec::new(), Vec::new(), Vec::new());
         for (id, pairs) in &lifted {
             if !group.contains(id) {
                 continue;
@@ -619,11 +650,23 @@ fn localize_one(
                     let k = f.keypoints[i];
                     p2.push([f64::from(k[0]) + 0.5, f64::from(k[1]) + 0.5]);
                     p3.push(refs.rec.points3d[&pid].xyz);
+                    pids.push(pid);
                 }
             }
         }
+        let est = absolute_pose(&p2, &p3, &camera, &refs.o.pose)?;
+        // The saved correspondences: the pose's group, else the largest.
+        let keep = match (&est, &best) {
+            (Some(e), Some(b)) => e.num_inliers > b.0.num_inliers,
+            (Some(_), None) => true,
+            (None, None) => p2.len() > total,
+            (None, Some(_)) => false,
+        };
         total = total.max(p2.len());
-        if let Some(est) = absolute_pose(&p2, &p3, &camera, &refs.o.pose)?
+        if keep {
+            (saved.points2d, saved.points3d, saved.point3d_ids) = (p2.clone(), p3, pids);
+        }
+        if let Some(est) = est
             && best
                 .as_ref()
                 .is_none_or(|b| est.num_inliers > b.0.num_inliers)
@@ -650,12 +693,18 @@ fn localize_one(
             record.cluster_size = refs.o.covisibility.then_some(size);
         }
     }
-    Ok(record)
+    Ok((record, saved))
 }
 
 /// The file of a query's record in `work/queries/`.
 fn record_file(work: &Path, name: &str) -> PathBuf {
     work.join("queries")
+        .join(format!("{}.json", name.replace(['/', '\\'], "%")))
+}
+
+/// The file of a query's saved correspondences in `work/correspondences/`.
+pub fn correspondences_file(work: &Path, name: &str) -> PathBuf {
+    work.join("correspondences")
         .join(format!("{}.json", name.replace(['/', '\\'], "%")))
 }
 
@@ -727,7 +776,11 @@ pub fn localize(
     let qdir = o.work.join("queries");
     std::fs::create_dir_all(&qdir).map_err(|e| Error::io(&qdir, e))?;
     crate::collection::check_features_record(&o.work, &o.features, true)?;
-    for d in [qdir.clone(), o.work.join("features"), o.work.clone()] {
+    let cdir = o.work.join("correspondences");
+    if o.save_correspondences {
+        std::fs::create_dir_all(&cdir).map_err(|e| Error::io(&cdir, e))?;
+    }
+    for d in [qdir.clone(), cdir, o.work.join("features"), o.work.clone()] {
         crate::io::remove_stale_temps(&d);
     }
     for f in [&o.out, &log] {
@@ -816,7 +869,12 @@ pub fn localize(
         let done = std::fs::read(record_file(&o.work, &q.name))
             .ok()
             .and_then(|b| serde_json::from_slice::<QueryRecord>(&b).ok())
-            .is_some_and(|r| r.key == key && r.name == q.name);
+            .is_some_and(|r| r.key == key && r.name == q.name)
+            && (!o.save_correspondences
+                || std::fs::read(correspondences_file(&o.work, &q.name))
+                    .ok()
+                    .and_then(|b| serde_json::from_slice::<SavedCorrespondences>(&b).ok())
+                    .is_some_and(|c| c.key == key && c.name == q.name));
         if done {
             skipped += 1;
         } else {
@@ -859,7 +917,12 @@ pub fn localize(
     }
     let total = todo.len();
     for (k, (q, key)) in todo.into_iter().enumerate() {
-        let r = localize_one(&refs, matcher, q, key)?;
+        let (r, saved) = localize_one(&refs, matcher, q, key)?;
+        if o.save_correspondences {
+            let bytes =
+                serde_json::to_vec(&saved).map_err(|e| Error::InvalidInput(e.to_string()))?;
+            crate::io::write_atomic(&correspondences_file(&o.work, &q.name), &bytes)?;
+        }
         let bytes =
             serde_json::to_vec_pretty(&r).map_err(|e| Error::InvalidInput(e.to_string()))?;
         crate::io::write_atomic(&record_file(&o.work, &q.name), &bytes)?;

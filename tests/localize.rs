@@ -221,6 +221,7 @@ fn options(s: &Scene, references: ReferenceSpec, cameras: bool) -> LocalizeOptio
         out: s.dir.join("results.txt"),
         work: s.dir.join("work"),
         shard: (0, 1),
+        save_correspondences: false,
     }
 }
 
@@ -282,6 +283,51 @@ fn localizes_held_out_views_of_a_procedural_scene() {
     let again = localize::localize(&o, matcher.as_ref(), |_, _| {}).unwrap();
     assert_eq!((again.processed, again.skipped), (0, 2));
     assert_eq!(std::fs::read(&o.out).unwrap(), before);
+    // Asked for the correspondences, a rerun redoes the queries that have none saved; the saved
+    // 2D-3D give the logged pose again, and then a rerun is done.
+    let mut o = o;
+    o.save_correspondences = true;
+    let saving = localize::localize(&o, matcher.as_ref(), |_, _| {}).unwrap();
+    assert_eq!((saving.processed, saving.skipped), (2, 0));
+    assert_eq!(std::fs::read(&o.out).unwrap(), before);
+    let rec = colmap_model::read_model(&o.model).unwrap();
+    let logged: Vec<serde_json::Value> = std::fs::read_to_string(localize::log_path(&o.out))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    for (n, _) in &s.queries {
+        let file = localize::correspondences_file(&o.work, n);
+        let c: localize::SavedCorrespondences =
+            serde_json::from_slice(&std::fs::read(&file).unwrap()).unwrap();
+        let r = logged.iter().find(|r| r["name"] == n.as_str()).unwrap();
+        assert_eq!(
+            c.points2d.len() as u64,
+            r["correspondences"].as_u64().unwrap()
+        );
+        assert_eq!(c.points3d.len(), c.point3d_ids.len());
+        for (x, id) in c.points3d.iter().zip(&c.point3d_ids) {
+            assert_eq!(&rec.points3d[id].xyz, x);
+        }
+        let cam = Camera {
+            model: clustergnn::geometry::CameraModel::from_name(&c.camera_model).unwrap(),
+            width: c.width,
+            height: c.height,
+            params: c.camera_params.clone(),
+        };
+        let est = clustergnn::geometry::absolute_pose(
+            &c.points2d,
+            &c.points3d,
+            &cam,
+            &AbsolutePoseOptions::default(),
+        )
+        .unwrap()
+        .unwrap();
+        assert_eq!(est.num_inliers as u64, r["inliers"].as_u64().unwrap());
+        assert!(rotation_error_deg(&est.pose.r, &results(&o.out)[n].r) < 1e-9);
+    }
+    let again = localize::localize(&o, matcher.as_ref(), |_, _| {}).unwrap();
+    assert_eq!((again.processed, again.skipped), (0, 2));
     // A query whose content changed is redone (here: replaced by a reference view, so that its
     // pose becomes that reference's).
     std::fs::copy(s.dir.join("images/ref2.png"), s.dir.join("queries/q1.png")).unwrap();

@@ -136,7 +136,7 @@ class Matcher:
 def localize(model, images, queries, out, matcher=None, features="sift", retrieval=20, pairs=None,
              query_cameras=None, covisibility_clustering=False, threshold=12.0, seed=0,
              work=None, shard=(0, 1), max_keypoints=2048, resize=None, contrast_threshold=None,
-             ignore_exif=False, vocabulary=None):
+             ignore_exif=False, vocabulary=None, save_correspondences=False):
     """Localizes query photos against a COLMAP sparse model, as ``clustergnn localize``: for
     each query, its ``retrieval`` nearest reference images by global descriptor (or hloc's
     ``pairs`` file), matches with each, 2D-3D through the model's points, then the absolute
@@ -146,8 +146,10 @@ def localize(model, images, queries, out, matcher=None, features="sift", retriev
     ``MODEL W H PARAMS...``); ``query_cameras``: hloc's ``queries_with_intrinsics.txt``.
     Writes hloc's results (``name qw qx qy qz tx ty tz``, world to camera) to ``out`` and a
     JSON line per query to ``out + ".log.jsonl"`` (retrieved images, 2D-3D count, inliers,
-    times, or why a query was not localized); resumable, ``shard=(I, N)``. Returns a dict of
-    counts."""
+    times, or why a query was not localized); resumable, ``shard=(I, N)``.
+    ``save_correspondences``: also write each query's 2D-3D correspondences (pixels in COLMAP's
+    convention, 3-D points and their ids, the camera) to ``work/correspondences/NAME.json``.
+    Returns a dict of counts."""
     m = Matcher(matcher or default_matcher(features))
     ct = None if contrast_threshold is None else float(contrast_threshold)
     loc, failed, processed, skipped = _clustergnn.localize(
@@ -157,5 +159,6 @@ def localize(model, images, queries, out, matcher=None, features="sift", retriev
         covisibility_clustering=bool(covisibility_clustering), threshold=float(threshold),
         seed=int(seed), work=None if work is None else str(work), shard=tuple(shard),
         max_keypoints=int(max_keypoints), resize=resize, contrast_threshold=ct,
-        ignore_exif=bool(ignore_exif), vocabulary=None if vocabulary is None else str(vocabulary))
+        ignore_exif=bool(ignore_exif), vocabulary=None if vocabulary is None else str(vocabulary),
+        save_correspondences=bool(save_correspondences))
     return {"localized": loc, "failed": failed, "processed": processed, "skipped": skipped}

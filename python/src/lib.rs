@@ -547,7 +547,7 @@ fn convert_model(src: PathBuf, dst: PathBuf, format: &str) -> PyResult<(usize, u
 /// beside it. `pairs`: hloc's pairs file instead of retrieval of `retrieval` images. Returns
 /// (localized, not localized, processed now, skipped as done).
 #[pyfunction]
-#[pyo3(signature = (model, images, queries, out, matcher, features="sift", retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None))]
+#[pyo3(signature = (model, images, queries, out, matcher, features="sift", retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None, save_correspondences=false))]
 #[allow(clippy::too_many_arguments)]
 fn localize(
     py: Python<'_>,
@@ -571,6 +571,7 @@ fn localize(
     contrast_threshold: Option<f64>,
     ignore_exif: bool,
     vocabulary: Option<PathBuf>,
+    save_correspondences: bool,
 ) -> PyResult<(usize, usize, usize, usize)> {
     use clustergnn::localize::{self as loc, LocalizeOptions, ReferenceSpec};
     let ex = extractor(
@@ -606,6 +607,7 @@ fn localize(
         out,
         work,
         shard,
+        save_correspondences,
     };
     let s = py
         .allow_threads(|| loc::localize(&o, matcher.inner.as_ref(), |_, _| {}))

@@ -61,6 +61,9 @@ pub struct LocalizeArgs {
     /// Reference features, global descriptors and per-query records (default: OUT.work/).
     #[arg(long)]
     work: Option<PathBuf>,
+    /// Also write each query's 2D-3D correspondences to WORK/correspondences/NAME.json.
+    #[arg(long)]
+    save_correspondences: bool,
 }
 
 impl LocalizeArgs {
@@ -94,6 +97,7 @@ impl LocalizeArgs {
             out: self.out,
             work,
             shard: (self.shard.0, self.shard.1),
+            save_correspondences: self.save_correspondences,
         };
         let bar = progress_bar(0, "queries");
         let s = localize::localize(&o, matcher.as_ref(), follow(&bar))?;
