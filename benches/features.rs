@@ -6,9 +6,10 @@
 //! OpenCV's and PyTorch's times on the same sizes: `scripts/sift_opencv.py`,
 //! `scripts/disk_torch.py` (alternating with ours in one run).
 
-use clustergnn::features::GrayImage;
-use clustergnn::features::disk::{Disk, DiskOptions, RgbImage};
+use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::features::sift::{self, SiftOptions};
+use clustergnn::image::GrayImage;
+use clustergnn::image::RgbImage;
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 
 /// Smooth gradients with sharp-edged blobs, values 0..255 (deterministic).
@@ -76,7 +77,7 @@ fn jpeg(c: &mut Criterion) {
         for name in ["ours", "image-crate"] {
             g.bench_with_input(BenchmarkId::new(name, format!("{w}x{h}")), &path, |b, p| {
                 b.iter(|| match name {
-                    "ours" => clustergnn::features::decode(p, false).unwrap(),
+                    "ours" => clustergnn::image::decode(p, false).unwrap(),
                     _ => image::open(p).unwrap(),
                 })
             });

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """JPEG fixtures for tests/features.rs: small files written by OpenCV's encoder in every layout
-the Rust decoder (src/features/jpeg.rs) claims to decode exactly, and what OpenCV's `imread`
+the Rust decoder (src/image/jpeg.rs) claims to decode exactly, and what OpenCV's `imread`
 (libjpeg-turbo) decodes from each, in color (RGB) and in grayscale, as PNG.
 
     python3 scripts/jpeg_fixtures.py tests/fixtures/jpeg

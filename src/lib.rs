@@ -34,6 +34,7 @@ pub mod error;
 pub mod eval;
 pub mod features;
 pub mod geometry;
+pub mod image;
 pub mod io;
 pub mod localize;
 pub mod matchers;
@@ -50,10 +51,11 @@ pub mod weights;
 // geometry. Everything else stays reachable through its module (model internals for research,
 // eval/train/collection for the CLI's jobs), but these names are the ones the docs promise.
 pub use error::{Error, Result};
-pub use features::disk::{Disk, DiskOptions, RgbImage, load_rgb, load_rgb_with};
+pub use features::disk::{Disk, DiskOptions};
 pub use features::sift::SiftOptions;
-pub use features::{Extractor, GrayImage, load_features, load_gray, load_gray_with, save_features};
+pub use features::{Extractor, load_features, save_features};
 pub use geometry::{Estimate, Mat3, Pose, estimate_pose, ransac_homography};
+pub use image::{GrayImage, RgbImage, load_gray, load_gray_with, load_rgb, load_rgb_with};
 pub use matchers::{BUILTIN_MODEL, ClusterGnn, Matcher, MatcherOptions};
 pub use model::{HeadKind, ModelConfig};
 pub use types::{FeatureKind, Features, Matches};

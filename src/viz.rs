@@ -7,7 +7,7 @@ use std::path::Path;
 use plotters::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::features::GrayImage;
+use crate::image::GrayImage;
 use crate::types::{Features, Matches};
 
 fn err(e: impl std::fmt::Display) -> Error {

@@ -152,7 +152,7 @@ fn jpegs_decode_to_opencv_s_pixels_exactly() {
     ];
     for name in names {
         let path = dir.join(format!("{name}.jpg"));
-        let rgb = features::disk::load_rgb_with(&path, false).unwrap();
+        let rgb = clustergnn::image::load_rgb_with(&path, false).unwrap();
         let want = image::open(dir.join(format!("{name}.rgb.png")))
             .unwrap()
             .to_rgb8();
@@ -167,7 +167,7 @@ fn jpegs_decode_to_opencv_s_pixels_exactly() {
                 worst = worst.max(d);
             }
         }
-        let gray = features::load_gray_with(&path, false).unwrap();
+        let gray = clustergnn::image::load_gray_with(&path, false).unwrap();
         let want_gray = image::open(dir.join(format!("{name}.gray.png")))
             .unwrap()
             .to_luma8();

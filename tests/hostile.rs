@@ -315,14 +315,14 @@ fn exif_orientation_is_applied_as_opencv_does() {
     let dir = workdir("exif");
     let p = dir.join("rotated.jpg");
     std::fs::write(&p, jpeg_with_orientation(120, 80, 6)).unwrap();
-    let g = clustergnn::features::load_gray(&p).unwrap();
+    let g = clustergnn::image::load_gray(&p).unwrap();
     assert_eq!(
         (g.width, g.height),
         (80, 120),
         "orientation 6 turns the image by 90 degrees"
     );
     // Ignored on request (the library's flag, and the CLI's, which records it).
-    let g = clustergnn::features::load_gray_with(&p, false).unwrap();
+    let g = clustergnn::image::load_gray_with(&p, false).unwrap();
     assert_eq!((g.width, g.height), (120, 80));
     let rgb = clustergnn::load_rgb_with(&p, false).unwrap();
     assert_eq!((rgb.width, rgb.height), (120, 80));
@@ -341,7 +341,7 @@ fn exif_orientation_is_applied_as_opencv_does() {
         );
     }
     std::fs::write(&p, jpeg_with_orientation(120, 80, 1)).unwrap();
-    let g = clustergnn::features::load_gray(&p).unwrap();
+    let g = clustergnn::image::load_gray(&p).unwrap();
     assert_eq!((g.width, g.height), (120, 80));
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -401,13 +401,13 @@ fn truncated_jpegs_are_refused_not_half_decoded() {
     let (a, cut) = (dir.join("a.jpg"), dir.join("cut.jpg"));
     std::fs::write(&a, &full).unwrap();
     std::fs::write(&cut, &full[..full.len() * 2 / 3]).unwrap();
-    assert!(clustergnn::features::load_gray(&a).is_ok());
+    assert!(clustergnn::image::load_gray(&a).is_ok());
     refused(
         bin().args(["match", s(&a), s(&cut), "--out", s(&dir.join("m.json"))]),
         "truncated JPEG",
     );
     // The RGB path (DISK's) refuses it too.
-    let e = clustergnn::features::disk::load_rgb(&cut).unwrap_err();
+    let e = clustergnn::image::load_rgb(&cut).unwrap_err();
     assert!(e.to_string().contains("truncated JPEG"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }

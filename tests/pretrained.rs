@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use base64::Engine;
 use clustergnn::Features;
-use clustergnn::features::disk::{self, Disk, DiskOptions};
+use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::model::lightglue::{LightGlue, LightGlueConfig};
 use clustergnn::weights::{PretrainedKind, pretrained_path};
 use common::images;
@@ -104,7 +104,7 @@ fn disk_reproduces_pytorch() {
 fn extractor_matches_fixtures(
     set: &str,
     name: &str,
-    extract: impl Fn(&disk::RgbImage, Option<u32>) -> Features,
+    extract: impl Fn(&clustergnn::image::RgbImage, Option<u32>) -> Features,
 ) {
     let dir = tempfile_dir(&format!("{set}-extract"));
     for (i, (a, b, _)) in images::fixture_pairs().iter().enumerate() {
@@ -112,7 +112,7 @@ fn extractor_matches_fixtures(
         for (k, img) in [a, b].into_iter().enumerate() {
             let path = dir.join(format!("pair{i}_{k}.png"));
             images::save_png(img, &path);
-            let rgb = disk::load_rgb(&path).unwrap();
+            let rgb = clustergnn::image::load_rgb(&path).unwrap();
             let what = format!("{name} pair {i} image {k}");
             compare(
                 &extract(&rgb, None),
@@ -413,7 +413,7 @@ fn clustergnn_disk_keeps_dense_lightglues_correct_matches() {
         ..DiskOptions::default()
     };
     student_keeps_dense_correct_matches(clustergnn::matchers::CLUSTERGNN_DISK, &lw, |img| {
-        disk.extract(&disk::RgbImage::from_gray(img), &opts)
+        disk.extract(&clustergnn::image::RgbImage::from_gray(img), &opts)
             .unwrap()
     });
 }
@@ -436,7 +436,8 @@ fn clustergnn_aliked_keeps_dense_lightglues_correct_matches() {
         ..AlikedOptions::default()
     };
     student_keeps_dense_correct_matches(clustergnn::matchers::CLUSTERGNN_ALIKED, &lw, |img| {
-        net.extract(&disk::RgbImage::from_gray(img), &opts).unwrap()
+        net.extract(&clustergnn::image::RgbImage::from_gray(img), &opts)
+            .unwrap()
     });
 }
 

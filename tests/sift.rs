@@ -5,8 +5,8 @@
 mod common;
 
 use base64::Engine;
-use clustergnn::features::load_gray;
 use clustergnn::features::sift::{self, DESCR_LEN, SiftParams};
+use clustergnn::image::load_gray;
 use common::images;
 use serde_json::Value;
 

@@ -5,8 +5,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-use crate::features::GrayImage;
 use crate::geometry::{self, Mat3, apply_h, invert, mat_mul};
+use crate::image::GrayImage;
 
 /// Ranges of the random homography.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -31,8 +31,8 @@ use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 
 use super::conv::{Map, SHIFTED_MIN_CIN, avg_pool, conv_same, conv_shifted, gemm};
-use super::disk::RgbImage;
 use crate::error::{Error, Result};
+use crate::image::RgbImage;
 use crate::types::Features;
 use crate::weights;
 

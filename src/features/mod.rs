@@ -1,5 +1,5 @@
-//! Image features: SIFT and DISK from an image file ([`Extractor`]), image loading, and the
-//! feature file format.
+//! Image features: SIFT, DISK and ALIKED from an image file ([`Extractor`]), and the feature
+//! file format. Images themselves (decoding, resizing) are [`crate::image`]'s.
 //!
 //! Keypoints are always in the pixel frame of the original file: x right, y down, (0, 0) the
 //! center of the top-left pixel, even when the image was resized before detection.
@@ -7,8 +7,6 @@
 pub mod aliked;
 pub(crate) mod conv;
 pub mod disk;
-pub mod gray;
-pub mod jpeg;
 pub mod sift;
 
 use std::collections::HashMap;
@@ -19,6 +17,7 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Tensor};
 
 use crate::error::{Error, Result};
+use crate::image::{GrayImage, RgbImage, load_rgb_with};
 use crate::types::Features;
 
 /// The version of each extractor's output, recorded in every feature file and match folder:
@@ -227,14 +226,14 @@ impl Extractor {
     pub fn extract(&self, img: &GrayImage) -> Result<Features> {
         match self {
             Extractor::Sift(o) => sift::extract(img, o),
-            Extractor::Disk(net, o) => net.extract(&disk::RgbImage::from_gray(img), o),
-            Extractor::Aliked(net, o) => net.extract(&disk::RgbImage::from_gray(img), o),
+            Extractor::Disk(net, o) => net.extract(&RgbImage::from_gray(img), o),
+            Extractor::Aliked(net, o) => net.extract(&RgbImage::from_gray(img), o),
         }
     }
 
     /// Features of a colour image in memory (DISK and ALIKED see its colours; SIFT its gray,
     /// OpenCV's weights `(4899 R + 9617 G + 1868 B) / 2^14`); keypoints in its pixel frame.
-    pub fn extract_rgb(&self, img: &disk::RgbImage) -> Result<Features> {
+    pub fn extract_rgb(&self, img: &RgbImage) -> Result<Features> {
         match self {
             Extractor::Sift(o) => {
                 let plane = (img.width * img.height) as usize;
@@ -268,8 +267,8 @@ impl Extractor {
     pub fn extract_file(&self, path: &Path) -> Result<Features> {
         match self {
             Extractor::Sift(o) => sift::extract_file(path, o),
-            Extractor::Disk(net, o) => net.extract(&disk::load_rgb_with(path, o.apply_exif)?, o),
-            Extractor::Aliked(net, o) => net.extract(&disk::load_rgb_with(path, o.apply_exif)?, o),
+            Extractor::Disk(net, o) => net.extract(&load_rgb_with(path, o.apply_exif)?, o),
+            Extractor::Aliked(net, o) => net.extract(&load_rgb_with(path, o.apply_exif)?, o),
         }
     }
 
@@ -334,33 +333,6 @@ impl Extractor {
     }
 }
 
-/// Reflect-101 border index (`2 1 | 0 1 2 .. n-1 | n-2`, the edge not repeated; OpenCV's
-/// default border, PyTorch's "reflect"), for any distance outside.
-pub(crate) fn reflect101(i: isize, n: usize) -> usize {
-    let n = n as isize;
-    if n == 1 {
-        return 0;
-    }
-    let period = 2 * (n - 1);
-    let mut i = i.rem_euclid(period);
-    if i >= n {
-        i = period - i;
-    }
-    i as usize
-}
-
-/// A grayscale image with values in 0..255, row-major.
-#[derive(Debug, Clone)]
-pub struct GrayImage {
-    pub width: u32,
-    pub height: u32,
-    pub data: Vec<f32>,
-}
-
-/// The largest image decoded, in pixels (a 40 Mpx RGB image takes 120 MB decoded); larger
-/// ones are refused from their header, before any pixel is read.
-pub const MAX_IMAGE_PIXELS: u64 = 40_000_000;
-
 /// The largest image a detector works on, in pixels: SIFT's scale space and DISK's U-Net take
 /// about 250 bytes per pixel, so 16 Mpx is about 4 GB. Larger images need `--resize`.
 pub const MAX_WORK_PIXELS: u64 = 16_000_000;
@@ -378,224 +350,6 @@ pub(crate) fn check_work_size(w: u32, h: u32, what: &str) -> Result<()> {
         )));
     }
     Ok(())
-}
-
-/// Decodes an image file, with errors a user can act on: a missing file, something that is not
-/// a regular file (a FIFO would block for ever), an image above [`MAX_IMAGE_PIXELS`], a
-/// truncated or corrupt file (decoder errors are errors, never a partial image).
-/// With `apply_exif`, the EXIF orientation is applied, as OpenCV's `imread`, COLMAP and photo
-/// viewers do (keypoints are then in the frame the photo is meant to be seen in); without it,
-/// the pixels are taken as stored.
-/// JPEGs are decoded by [`jpeg`], which gives libjpeg-turbo's (OpenCV's) pixels, when it can
-/// (sequential 8-bit files); others by the `image` crate.
-pub fn decode(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> {
-    if let Some(bytes) = check_image_file(path)?
-        && let Some(img) = jpeg_image(&bytes, jpeg::Output::Native, apply_exif)
-    {
-        return Ok(img);
-    }
-    decode_checked(path, apply_exif)
-}
-
-/// A JPEG decoded as libjpeg-turbo decodes it ([`jpeg`]), with its EXIF orientation applied if
-/// `apply_exif`; None when that decoder refuses the file (the caller decodes it another way).
-fn jpeg_image(bytes: &[u8], output: jpeg::Output, apply_exif: bool) -> Option<image::DynamicImage> {
-    let d = match crate::io::catch_panics(|| jpeg::decode(bytes, output, MAX_IMAGE_PIXELS)) {
-        Ok(Ok(d)) => d,
-        Ok(Err(why)) => {
-            tracing::debug!("JPEG decoded by the image crate: {why}");
-            return None;
-        }
-        Err(panic) => {
-            tracing::warn!("JPEG decoder failed ({panic}); decoding with the image crate");
-            return None;
-        }
-    };
-    let img = match d.channels {
-        1 => {
-            image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(d.width, d.height, d.data)?)
-        }
-        _ => image::DynamicImage::ImageRgb8(image::RgbImage::from_raw(d.width, d.height, d.data)?),
-    };
-    Some(with_jpeg_orientation(img, bytes, apply_exif))
-}
-
-/// `img` turned by the EXIF orientation of the JPEG `bytes` if `apply_exif`.
-fn with_jpeg_orientation(
-    mut img: image::DynamicImage,
-    bytes: &[u8],
-    apply_exif: bool,
-) -> image::DynamicImage {
-    if apply_exif
-        && let Ok(reader) =
-            image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format()
-        && let Ok(mut decoder) = reader.into_decoder()
-        && let Ok(o) = image::ImageDecoder::orientation(&mut decoder)
-    {
-        img.apply_orientation(o);
-    }
-    img
-}
-
-/// Refuses what [`decode`] refuses before decoding: a missing or irregular file, a truncated
-/// JPEG, a header above [`MAX_IMAGE_PIXELS`].
-/// Returns the file's bytes when it is a JPEG (read whole for the truncation check).
-fn check_image_file(path: &Path) -> Result<Option<Vec<u8>>> {
-    let meta = std::fs::metadata(path)
-        .map_err(|_| Error::InvalidInput(format!("image {} does not exist", path.display())))?;
-    if !meta.is_file() {
-        return Err(Error::InvalidInput(format!(
-            "image {} is not a regular file",
-            path.display()
-        )));
-    }
-    // A JPEG cut short decodes "successfully" with the rest of the image gray: refuse it.
-    let mut head = [0u8; 2];
-    let is_jpeg = std::fs::File::open(path)
-        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
-        .is_ok()
-        && head == [0xff, 0xd8];
-    let jpeg = match is_jpeg {
-        true => Some(std::fs::read(path).map_err(|e| Error::io(path, e))?),
-        false => None,
-    };
-    if jpeg.as_deref().is_some_and(gray::jpeg_truncated) {
-        return Err(Error::InvalidInput(format!(
-            "image {} is a truncated JPEG (no end-of-image marker after its last scan); \
-             copy or export it again",
-            path.display()
-        )));
-    }
-    if let Ok((w, h)) = reader(path)?.into_dimensions()
-        && w as u64 * h as u64 > MAX_IMAGE_PIXELS
-    {
-        return Err(Error::InvalidInput(format!(
-            "image {} is {w} x {h} ({:.0} Mpx), above the {} Mpx this tool decodes; downscale it first",
-            path.display(),
-            w as f64 * h as f64 / 1e6,
-            MAX_IMAGE_PIXELS / 1_000_000
-        )));
-    }
-    Ok(jpeg)
-}
-
-fn reader(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::File>>> {
-    image::ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))
-}
-
-fn decode_checked(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> {
-    let cannot = |e: image::ImageError| {
-        Error::InvalidInput(format!(
-            "cannot decode image {} ({e}); supported formats include PNG, JPEG, PPM, TIFF, BMP, WebP",
-            path.display()
-        ))
-    };
-    let mut decoder = reader(path)?.into_decoder().map_err(cannot)?;
-    let orientation = image::ImageDecoder::orientation(&mut decoder).ok();
-    let mut img = image::DynamicImage::from_decoder(decoder).map_err(cannot)?;
-    if let Some(o) = orientation
-        && apply_exif
-    {
-        img.apply_orientation(o);
-    }
-    if img.width() == 0 || img.height() == 0 {
-        return Err(Error::InvalidInput(format!(
-            "image {} is empty",
-            path.display()
-        )));
-    }
-    Ok(img)
-}
-
-/// Reads an image file as grayscale (values 0..255), with errors a user can act on, as OpenCV's
-/// `imread(path, IMREAD_GRAYSCALE)` reads it (see [`gray`]): SIFT then sees the pixels that
-/// `cv2.SIFT` sees on the same file (for JPEGs exactly, through [`jpeg`], unless progressive
-/// or otherwise not sequential 8-bit). The EXIF orientation
-/// is applied (as `imread` does); [`load_gray_with`] can ignore it.
-pub fn load_gray(path: &Path) -> Result<GrayImage> {
-    load_gray_with(path, true)
-}
-
-/// [`load_gray`], applying the EXIF orientation only with `apply_exif` (false: the pixels as
-/// stored, as `cv2.IMREAD_IGNORE_ORIENTATION` reads them).
-pub fn load_gray_with(path: &Path, apply_exif: bool) -> Result<GrayImage> {
-    if let Some(bytes) = check_image_file(path)?
-        && let Some(g) = jpeg_gray(&bytes, apply_exif)
-    {
-        return Ok(g);
-    }
-    let img = decode_checked(path, apply_exif)?;
-    let conversion = if img.color().has_color() {
-        gray::Conversion::for_file(&std::fs::read(path).map_err(|e| Error::io(path, e))?)
-    } else {
-        gray::Conversion::Cv
-    };
-    Ok(GrayImage {
-        width: img.width(),
-        height: img.height(),
-        data: conversion.apply(&img),
-    })
-}
-
-/// A JPEG's luma channel (libjpeg's grayscale output, [`jpeg`]; zune-jpeg's luma for the files
-/// that decoder refuses), with its EXIF orientation applied if `apply_exif`; None when neither
-/// decodes it (the caller then decodes it the usual way, with the usual errors).
-fn jpeg_gray(bytes: &[u8], apply_exif: bool) -> Option<GrayImage> {
-    let img = match jpeg_image(bytes, jpeg::Output::Gray, apply_exif) {
-        Some(img) => img,
-        None => {
-            let (w, h, luma) = gray::jpeg_luma(bytes)?;
-            let img = image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(w, h, luma)?);
-            with_jpeg_orientation(img, bytes, apply_exif)
-        }
-    };
-    if img.width() == 0 || img.height() == 0 {
-        return None;
-    }
-    Some(GrayImage {
-        width: img.width(),
-        height: img.height(),
-        data: img
-            .to_luma8()
-            .into_raw()
-            .into_iter()
-            .map(f32::from)
-            .collect(),
-    })
-}
-
-impl GrayImage {
-    /// Resized so that the longer side is at most `long_side` (never enlarged), with the scale
-    /// factors (original / resized) for x and y.
-    pub fn resized_to(&self, long_side: u32) -> (GrayImage, f64, f64) {
-        let long = self.width.max(self.height);
-        if long <= long_side || long_side == 0 {
-            return (self.clone(), 1.0, 1.0);
-        }
-        let s = long_side as f64 / long as f64;
-        let w = ((self.width as f64 * s).round() as u32).max(1);
-        let h = ((self.height as f64 * s).round() as u32).max(1);
-        // The image crate clamps f32 pixels to 0..1 when resizing.
-        let buf = image::ImageBuffer::<image::Luma<f32>, Vec<f32>>::from_raw(
-            self.width,
-            self.height,
-            self.data.iter().map(|v| v / 255.0).collect(),
-        )
-        .expect("buffer matches the size");
-        let r = image::imageops::resize(&buf, w, h, image::imageops::FilterType::Triangle);
-        (
-            GrayImage {
-                width: w,
-                height: h,
-                data: r.into_raw().into_iter().map(|v| v * 255.0).collect(),
-            },
-            self.width as f64 / w as f64,
-            self.height as f64 / h as f64,
-        )
-    }
 }
 
 /// Writes features as safetensors: `keypoints` (n, 2), `scores` (n), `descriptors` (n, dim),

@@ -9,10 +9,7 @@ use rayon::prelude::*;
 
 use crate::data::synthetic::{self, HomographyRanges};
 use crate::error::{Error, Result};
-use crate::features::{
-    self,
-    sift::{self, SiftOptions},
-};
+use crate::features::sift::{self, SiftOptions};
 use crate::geometry::Mat3;
 use crate::types::Features;
 
@@ -164,7 +161,7 @@ pub fn prepare(
             progress(i + 1, names.len());
             continue;
         }
-        let photo = features::load_gray(&o.images.join(name))?;
+        let photo = crate::image::load_gray(&o.images.join(name))?;
         // Pairs of one photo in parallel; each has its own seed, so the order of work does not
         // change the result.
         let pairs = (0..o.pairs_per_image)

@@ -9,7 +9,8 @@ use candle_core::Tensor;
 
 use crate::data::synthetic::{HomographyRanges, make_pair};
 use crate::error::{Error, Result};
-use crate::features::disk::{Disk, DiskOptions, RgbImage};
+use crate::features::disk::{Disk, DiskOptions};
+use crate::image::RgbImage;
 use crate::model::lightglue::{Block, ClusterOptions, LightGlue, fit_centers};
 
 /// Settings of a center fit.
@@ -46,7 +47,7 @@ pub fn fit_lightglue_centers(
     let d = net.config.dim;
     for k in 0..n {
         let name = &names[k * names.len() / n];
-        let photo = crate::features::load_gray(&images.join(name))?;
+        let photo = crate::image::load_gray(&images.join(name))?;
         let pair = make_pair(
             &photo,
             640,

@@ -31,8 +31,8 @@ use crate::data::labels::{self, Labels};
 use crate::data::synthetic::{self, HomographyRanges};
 use crate::error::{Error, Result};
 use crate::features::Extractor;
-use crate::features::disk::{RgbImage, load_rgb_with};
 use crate::geometry::Mat3;
+use crate::image::{RgbImage, load_rgb_with};
 use crate::model::cluster::{clustering_loss, ema_update, kmeans_init};
 use crate::model::lightglue::{Block, LightGlue, LightGlueConfig, TeacherTargets};
 use crate::types::Features;
@@ -185,7 +185,7 @@ pub fn prepare(
             progress(i + 1, total);
             continue;
         }
-        let photo = crate::features::load_gray(&o.images.join(name))?;
+        let photo = crate::image::load_gray(&o.images.join(name))?;
         let pairs = (0..o.pairs_per_image)
             .into_par_iter()
             .map(|k| {

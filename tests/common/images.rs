@@ -1,7 +1,7 @@
 //! Procedural test images: a textured pattern, and its warp by a known homography.
 
-use clustergnn::features::GrayImage;
 use clustergnn::geometry::{Mat3, apply_h, invert};
+use clustergnn::image::GrayImage;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

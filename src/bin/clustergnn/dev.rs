@@ -191,7 +191,7 @@ impl DevCmd {
                 max_keypoints,
                 repeats,
             } => {
-                let img = clustergnn::features::load_gray(&image)?;
+                let img = clustergnn::image::load_gray(&image)?;
                 let opts = SiftOptions {
                     max_keypoints,
                     ..SiftOptions::default()
@@ -204,7 +204,7 @@ impl DevCmd {
                 repeats,
                 network,
             } => {
-                let img = clustergnn::features::disk::load_rgb(&image)?;
+                let img = clustergnn::image::load_rgb(&image)?;
                 if network == "aliked" {
                     use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
                     let net = Aliked::pretrained(AlikedVariant::N16)?;
@@ -227,7 +227,7 @@ impl DevCmd {
                 out,
                 gray: true,
             } => {
-                let g = clustergnn::features::load_gray(&image)?;
+                let g = clustergnn::image::load_gray(&image)?;
                 let px = image::GrayImage::from_fn(g.width, g.height, |x, y| {
                     image::Luma([g.data[(y * g.width + x) as usize] as u8])
                 });
@@ -238,7 +238,7 @@ impl DevCmd {
                 out,
                 gray: false,
             } => {
-                let img = clustergnn::features::disk::load_rgb(&image)?;
+                let img = clustergnn::image::load_rgb(&image)?;
                 let (w, h) = (img.width, img.height);
                 let plane = (w * h) as usize;
                 let px = image::RgbImage::from_fn(w, h, |x, y| {
@@ -253,7 +253,7 @@ impl DevCmd {
                 max_keypoints,
                 out,
             } => {
-                let img = clustergnn::features::load_gray(&image)?;
+                let img = clustergnn::image::load_gray(&image)?;
                 let raw = sift::detect_and_compute(
                     &img,
                     &sift::SiftParams {

@@ -56,8 +56,8 @@ impl MatchArgs {
         }
         if let Some(p) = &self.viz {
             let exif = extractor.apply_exif();
-            let img0 = clustergnn::features::load_gray_with(&self.image0, exif)?;
-            let img1 = clustergnn::features::load_gray_with(&self.image1, exif)?;
+            let img0 = clustergnn::image::load_gray_with(&self.image0, exif)?;
+            let img1 = clustergnn::image::load_gray_with(&self.image1, exif)?;
             clustergnn::viz::draw_matches(&img0, &img1, &f0, &f1, &matches, p)?;
         }
         Ok(())

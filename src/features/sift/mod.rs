@@ -19,8 +19,8 @@ use std::path::Path;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::{GrayImage, load_gray_with};
 use crate::error::{Error, Result};
+use crate::image::{GrayImage, load_gray_with};
 use crate::types::Features;
 pub use descriptor::DESCR_LEN;
 pub use detect::SiftKeypoint;

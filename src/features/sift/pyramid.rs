@@ -9,7 +9,7 @@
 
 use rayon::prelude::*;
 
-use crate::features::reflect101;
+use crate::image::resize::reflect101;
 
 /// One f32 image plane, row-major.
 #[derive(Debug, Clone)]

@@ -1,0 +1,219 @@
+//! Decoding image files, with errors a user can act on.
+
+use std::path::Path;
+
+use super::{GrayImage, MAX_IMAGE_PIXELS, RgbImage, gray, jpeg};
+use crate::error::{Error, Result};
+
+/// Decodes an image file, with errors a user can act on: a missing file, something that is not
+/// a regular file (a FIFO would block for ever), an image above [`MAX_IMAGE_PIXELS`], a
+/// truncated or corrupt file (decoder errors are errors, never a partial image).
+/// With `apply_exif`, the EXIF orientation is applied, as OpenCV's `imread`, COLMAP and photo
+/// viewers do (keypoints are then in the frame the photo is meant to be seen in); without it,
+/// the pixels are taken as stored.
+/// JPEGs are decoded by [`jpeg`], which gives libjpeg-turbo's (OpenCV's) pixels, when it can
+/// (sequential 8-bit files); others by the `image` crate.
+pub fn decode(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> {
+    if let Some(bytes) = check_image_file(path)?
+        && let Some(img) = jpeg_image(&bytes, jpeg::Output::Native, apply_exif)
+    {
+        return Ok(img);
+    }
+    decode_checked(path, apply_exif)
+}
+
+/// A JPEG decoded as libjpeg-turbo decodes it ([`jpeg`]), with its EXIF orientation applied if
+/// `apply_exif`; None when that decoder refuses the file (the caller decodes it another way).
+fn jpeg_image(bytes: &[u8], output: jpeg::Output, apply_exif: bool) -> Option<image::DynamicImage> {
+    let d = match crate::io::catch_panics(|| jpeg::decode(bytes, output, MAX_IMAGE_PIXELS)) {
+        Ok(Ok(d)) => d,
+        Ok(Err(why)) => {
+            tracing::debug!("JPEG decoded by the image crate: {why}");
+            return None;
+        }
+        Err(panic) => {
+            tracing::warn!("JPEG decoder failed ({panic}); decoding with the image crate");
+            return None;
+        }
+    };
+    let img = match d.channels {
+        1 => {
+            image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(d.width, d.height, d.data)?)
+        }
+        _ => image::DynamicImage::ImageRgb8(image::RgbImage::from_raw(d.width, d.height, d.data)?),
+    };
+    Some(with_jpeg_orientation(img, bytes, apply_exif))
+}
+
+/// `img` turned by the EXIF orientation of the JPEG `bytes` if `apply_exif`.
+fn with_jpeg_orientation(
+    mut img: image::DynamicImage,
+    bytes: &[u8],
+    apply_exif: bool,
+) -> image::DynamicImage {
+    if apply_exif
+        && let Ok(reader) =
+            image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format()
+        && let Ok(mut decoder) = reader.into_decoder()
+        && let Ok(o) = image::ImageDecoder::orientation(&mut decoder)
+    {
+        img.apply_orientation(o);
+    }
+    img
+}
+
+/// Refuses what [`decode`] refuses before decoding: a missing or irregular file, a truncated
+/// JPEG, a header above [`MAX_IMAGE_PIXELS`].
+/// Returns the file's bytes when it is a JPEG (read whole for the truncation check).
+fn check_image_file(path: &Path) -> Result<Option<Vec<u8>>> {
+    let meta = std::fs::metadata(path)
+        .map_err(|_| Error::InvalidInput(format!("image {} does not exist", path.display())))?;
+    if !meta.is_file() {
+        return Err(Error::InvalidInput(format!(
+            "image {} is not a regular file",
+            path.display()
+        )));
+    }
+    // A JPEG cut short decodes "successfully" with the rest of the image gray: refuse it.
+    let mut head = [0u8; 2];
+    let is_jpeg = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
+        .is_ok()
+        && head == [0xff, 0xd8];
+    let jpeg = match is_jpeg {
+        true => Some(std::fs::read(path).map_err(|e| Error::io(path, e))?),
+        false => None,
+    };
+    if jpeg.as_deref().is_some_and(gray::jpeg_truncated) {
+        return Err(Error::InvalidInput(format!(
+            "image {} is a truncated JPEG (no end-of-image marker after its last scan); \
+             copy or export it again",
+            path.display()
+        )));
+    }
+    if let Ok((w, h)) = reader(path)?.into_dimensions()
+        && w as u64 * h as u64 > MAX_IMAGE_PIXELS
+    {
+        return Err(Error::InvalidInput(format!(
+            "image {} is {w} x {h} ({:.0} Mpx), above the {} Mpx this tool decodes; downscale it first",
+            path.display(),
+            w as f64 * h as f64 / 1e6,
+            MAX_IMAGE_PIXELS / 1_000_000
+        )));
+    }
+    Ok(jpeg)
+}
+
+fn reader(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::File>>> {
+    image::ImageReader::open(path)
+        .map_err(|e| Error::io(path, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(path, e))
+}
+
+fn decode_checked(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> {
+    let cannot = |e: image::ImageError| {
+        Error::InvalidInput(format!(
+            "cannot decode image {} ({e}); supported formats include PNG, JPEG, PPM, TIFF, BMP, WebP",
+            path.display()
+        ))
+    };
+    let mut decoder = reader(path)?.into_decoder().map_err(cannot)?;
+    let orientation = image::ImageDecoder::orientation(&mut decoder).ok();
+    let mut img = image::DynamicImage::from_decoder(decoder).map_err(cannot)?;
+    if let Some(o) = orientation
+        && apply_exif
+    {
+        img.apply_orientation(o);
+    }
+    if img.width() == 0 || img.height() == 0 {
+        return Err(Error::InvalidInput(format!(
+            "image {} is empty",
+            path.display()
+        )));
+    }
+    Ok(img)
+}
+
+/// Reads an image file as grayscale (values 0..255), with errors a user can act on, as OpenCV's
+/// `imread(path, IMREAD_GRAYSCALE)` reads it (see [`gray`]): SIFT then sees the pixels that
+/// `cv2.SIFT` sees on the same file (for JPEGs exactly, through [`jpeg`], unless progressive
+/// or otherwise not sequential 8-bit). The EXIF orientation
+/// is applied (as `imread` does); [`load_gray_with`] can ignore it.
+pub fn load_gray(path: &Path) -> Result<GrayImage> {
+    load_gray_with(path, true)
+}
+
+/// [`load_gray`], applying the EXIF orientation only with `apply_exif` (false: the pixels as
+/// stored, as `cv2.IMREAD_IGNORE_ORIENTATION` reads them).
+pub fn load_gray_with(path: &Path, apply_exif: bool) -> Result<GrayImage> {
+    if let Some(bytes) = check_image_file(path)?
+        && let Some(g) = jpeg_gray(&bytes, apply_exif)
+    {
+        return Ok(g);
+    }
+    let img = decode_checked(path, apply_exif)?;
+    let conversion = if img.color().has_color() {
+        gray::Conversion::for_file(&std::fs::read(path).map_err(|e| Error::io(path, e))?)
+    } else {
+        gray::Conversion::Cv
+    };
+    Ok(GrayImage {
+        width: img.width(),
+        height: img.height(),
+        data: conversion.apply(&img),
+    })
+}
+
+/// A JPEG's luma channel (libjpeg's grayscale output, [`jpeg`]; zune-jpeg's luma for the files
+/// that decoder refuses), with its EXIF orientation applied if `apply_exif`; None when neither
+/// decodes it (the caller then decodes it the usual way, with the usual errors).
+fn jpeg_gray(bytes: &[u8], apply_exif: bool) -> Option<GrayImage> {
+    let img = match jpeg_image(bytes, jpeg::Output::Gray, apply_exif) {
+        Some(img) => img,
+        None => {
+            let (w, h, luma) = gray::jpeg_luma(bytes)?;
+            let img = image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(w, h, luma)?);
+            with_jpeg_orientation(img, bytes, apply_exif)
+        }
+    };
+    if img.width() == 0 || img.height() == 0 {
+        return None;
+    }
+    Some(GrayImage {
+        width: img.width(),
+        height: img.height(),
+        data: img
+            .to_luma8()
+            .into_raw()
+            .into_iter()
+            .map(f32::from)
+            .collect(),
+    })
+}
+
+/// Reads an image file as RGB (0..1), with errors a user can act on: the pixels of OpenCV's
+/// `imread` for JPEGs (libjpeg-turbo's, [`super::jpeg`]), which the original networks were run on.
+pub fn load_rgb(path: &Path) -> Result<RgbImage> {
+    load_rgb_with(path, true)
+}
+
+/// [`load_rgb`], applying the EXIF orientation only with `apply_exif` (false: the pixels as
+/// stored).
+pub fn load_rgb_with(path: &Path, apply_exif: bool) -> Result<RgbImage> {
+    let img = super::decode(path, apply_exif)?.to_rgb32f();
+    let (width, height) = img.dimensions();
+    let raw = img.into_raw();
+    let plane = (width * height) as usize;
+    let mut data = vec![0f32; plane * 3];
+    for (p, px) in raw.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            data[c * plane + p] = px[c];
+        }
+    }
+    Ok(RgbImage {
+        width,
+        height,
+        data,
+    })
+}
