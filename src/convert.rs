@@ -7,10 +7,11 @@ use std::path::Path;
 use candle_core::Tensor;
 
 use crate::error::Result;
-use crate::features::aliked::Aliked;
+use crate::features::aliked::{Aliked, AlikedVariant};
 use crate::features::disk::Disk;
 use crate::model::lightglue::{LightGlue, LightGlueConfig};
-use crate::weights::{self, PretrainedKind};
+use crate::pretrained::PretrainedKind;
+use crate::weights;
 
 /// Converts a PyTorch checkpoint to safetensors with its configuration in the metadata, after
 /// checking that the network builds from it. Returns the number of tensors.
@@ -34,11 +35,11 @@ pub fn convert(input: &Path, kind: PretrainedKind, out: &Path, half: bool) -> Re
             Disk::from_tensors(&map)?;
             info.insert("network".into(), "disk".into());
         }
-        kind if kind.aliked_variant().is_some() => {
-            let variant = kind.aliked_variant().expect("an ALIKED kind");
+        kind if AlikedVariant::of_weights(kind).is_some() => {
+            let variant = AlikedVariant::of_weights(kind).expect("an ALIKED kind");
             // The state dict must be this variant's: a wrong one is named, with the one it is.
             if let Err(e) = Aliked::from_tensors(variant, &map) {
-                use crate::features::aliked::AlikedVariant as V;
+                use AlikedVariant as V;
                 let fits = [V::T16, V::N16, V::N32]
                     .into_iter()
                     .find(|v| Aliked::from_tensors(*v, &map).is_ok());

@@ -41,6 +41,7 @@ pub mod matchers;
 pub mod model;
 #[cfg(feature = "plot")]
 pub mod plot;
+pub mod pretrained;
 pub mod train;
 pub mod types;
 #[cfg(feature = "plot")]

@@ -13,7 +13,7 @@ use base64::Engine;
 use clustergnn::Features;
 use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::model::lightglue::{LightGlue, LightGlueConfig};
-use clustergnn::weights::{PretrainedKind, pretrained_path};
+use clustergnn::pretrained::{PretrainedKind, pretrained_path};
 use common::images;
 use serde_json::Value;
 
@@ -424,7 +424,7 @@ fn clustergnn_disk_keeps_dense_lightglues_correct_matches() {
 fn clustergnn_aliked_keeps_dense_lightglues_correct_matches() {
     use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
     let (Some(aw), Some(lw)) = (
-        weights(PretrainedKind::aliked(AlikedVariant::N16)),
+        weights(AlikedVariant::N16.weights_kind()),
         weights(PretrainedKind::LightGlueAliked),
     ) else {
         return;
@@ -451,7 +451,7 @@ fn student_keeps_dense_correct_matches(
     extract: impl Fn(&clustergnn::GrayImage) -> clustergnn::Features,
 ) {
     use clustergnn::model::lightglue::CenterSource;
-    let shipped = clustergnn::weights::shipped_path(&format!("{name}.safetensors")).unwrap();
+    let shipped = clustergnn::pretrained::shipped_path(&format!("{name}.safetensors")).unwrap();
     let student = LightGlue::from_file(&shipped).unwrap();
     let c = student.config.cluster.clone().expect("cluster options");
     assert_eq!(c.centers, CenterSource::Fitted);

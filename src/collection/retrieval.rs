@@ -45,7 +45,7 @@ pub fn descriptor_space(x: &Extractor) -> String {
 
 /// The descriptor spaces with a shipped vocabulary (`models/vlad-<space>.safetensors`).
 pub fn shipped_spaces() -> Vec<String> {
-    let mut out: Vec<String> = crate::weights::shipped_dirs()
+    let mut out: Vec<String> = crate::pretrained::shipped_dirs()
         .iter()
         .filter_map(|d| std::fs::read_dir(d).ok())
         .flatten()
@@ -238,7 +238,7 @@ impl Vocabulary {
     pub fn shipped(x: &Extractor) -> Result<Vocabulary> {
         let space = descriptor_space(x);
         let file = format!("vlad-{space}.safetensors");
-        match crate::weights::shipped_path(&file) {
+        match crate::pretrained::shipped_path(&file) {
             Ok(p) => Vocabulary::from_file(&p),
             Err(_) => Err(Error::InvalidInput(format!(
                 "no shipped retrieval vocabulary for {space} features (models/{file}); shipped: \

@@ -33,6 +33,7 @@ use rayon::prelude::*;
 use super::conv::{Map, SHIFTED_MIN_CIN, avg_pool, conv_same, conv_shifted, gemm};
 use crate::error::{Error, Result};
 use crate::image::RgbImage;
+use crate::pretrained::{self, PretrainedKind};
 use crate::types::Features;
 use crate::weights;
 
@@ -68,6 +69,29 @@ impl AlikedVariant {
             Self::N16 => "aliked-n16",
             Self::N16Rot => "aliked-n16rot",
             Self::N32 => "aliked-n32",
+        }
+    }
+
+    /// The catalogue's kind of this variant's converted weights.
+    pub fn weights_kind(self) -> PretrainedKind {
+        match self {
+            Self::T16 => PretrainedKind::AlikedT16,
+            Self::N16 => PretrainedKind::AlikedN16,
+            Self::N16Rot => PretrainedKind::AlikedN16Rot,
+            Self::N32 => PretrainedKind::AlikedN32,
+        }
+    }
+
+    /// The variant whose weights `kind` is, if it is an ALIKED network's.
+    pub fn of_weights(kind: PretrainedKind) -> Option<Self> {
+        match kind {
+            PretrainedKind::AlikedT16 => Some(Self::T16),
+            PretrainedKind::AlikedN16 => Some(Self::N16),
+            PretrainedKind::AlikedN16Rot => Some(Self::N16Rot),
+            PretrainedKind::AlikedN32 => Some(Self::N32),
+            PretrainedKind::Disk
+            | PretrainedKind::LightGlueDisk
+            | PretrainedKind::LightGlueAliked => None,
         }
     }
 
@@ -506,9 +530,7 @@ impl Aliked {
 
     /// The converted weights of `variant` from the models folder.
     pub fn pretrained(variant: AlikedVariant) -> Result<Self> {
-        Self::from_file(&weights::pretrained_path(weights::PretrainedKind::aliked(
-            variant,
-        ))?)
+        Self::from_file(&pretrained::pretrained_path(variant.weights_kind())?)
     }
 
     /// Builds the network from a state dict named as the package's (`block1.conv1.weight`,
@@ -1037,6 +1059,28 @@ fn dkd_refine(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn each_variant_has_its_own_weights_and_names_them() {
+        for v in [
+            AlikedVariant::T16,
+            AlikedVariant::N16,
+            AlikedVariant::N16Rot,
+            AlikedVariant::N32,
+        ] {
+            let k = v.weights_kind();
+            assert_eq!(AlikedVariant::of_weights(k), Some(v));
+            assert_eq!(k.name(), v.name());
+            assert_eq!(AlikedVariant::parse(k.name()).unwrap(), v);
+        }
+        for k in [
+            PretrainedKind::Disk,
+            PretrainedKind::LightGlueDisk,
+            PretrainedKind::LightGlueAliked,
+        ] {
+            assert_eq!(AlikedVariant::of_weights(k), None);
+        }
+    }
 
     #[test]
     fn nms_keeps_isolated_maxima_and_regrows_suppressed_ones() {

@@ -25,6 +25,7 @@ use super::conv::{
 use crate::error::{Error, Result};
 use crate::image::RgbImage;
 use crate::image::resize::bilinear;
+use crate::pretrained::{self, PretrainedKind};
 use crate::types::Features;
 use crate::weights;
 
@@ -101,9 +102,9 @@ impl Disk {
         Self::from_tensors(&map)
     }
 
-    /// The converted weights from the models folder (see [`weights::pretrained_path`]).
+    /// The converted weights from the models folder (see [`pretrained::pretrained_path`]).
     pub fn pretrained() -> Result<Self> {
-        Self::from_file(&weights::pretrained_path(weights::PretrainedKind::Disk)?)
+        Self::from_file(&pretrained::pretrained_path(PretrainedKind::Disk)?)
     }
 
     /// Builds the U-Net from a state dict named as kornia's (`unet.path_down.<i>.1.3.weight`).

@@ -7,8 +7,8 @@ use std::path::Path;
 use super::{Entry, Matcher, MatcherOptions};
 use crate::error::Result;
 use crate::model::lightglue::{ClusterOptions, LightGlue};
+use crate::pretrained::{self, PretrainedKind};
 use crate::types::{FeatureKind, Features, Matches};
-use crate::weights::{self, PretrainedKind};
 
 /// The name of the pretrained LightGlue matcher for DISK features.
 pub const LIGHTGLUE_DISK: &str = "lightglue-disk";
@@ -33,7 +33,7 @@ pub const PRETRAINED_DISK: Entry = Entry {
     about: "pretrained LightGlue for DISK (scripts/fetch-weights.sh gets it)",
     features: Some(FeatureKind::Disk),
     load: |o| {
-        let p = weights::pretrained_path(PretrainedKind::LightGlueDisk)?;
+        let p = pretrained::pretrained_path(PretrainedKind::LightGlueDisk)?;
         Ok(Box::new(load_file(LIGHTGLUE_DISK, &p, o)?))
     },
 };
@@ -44,7 +44,7 @@ pub const PRETRAINED_ALIKED: Entry = Entry {
     about: "pretrained LightGlue for ALIKED-N16 (scripts/fetch-weights.sh gets it)",
     features: Some(FeatureKind::Aliked),
     load: |o| {
-        let p = weights::pretrained_path(PretrainedKind::LightGlueAliked)?;
+        let p = pretrained::pretrained_path(PretrainedKind::LightGlueAliked)?;
         Ok(Box::new(load_file(LIGHTGLUE_ALIKED, &p, o)?))
     },
 };
@@ -55,7 +55,7 @@ pub const SHIPPED_DISK: Entry = Entry {
     about: "the shipped cluster-attention LightGlue for DISK (models/MODEL.md)",
     features: Some(FeatureKind::Disk),
     load: |o| {
-        let p = weights::shipped_path("clustergnn-disk.safetensors")?;
+        let p = pretrained::shipped_path("clustergnn-disk.safetensors")?;
         Ok(Box::new(load_file(CLUSTERGNN_DISK, &p, o)?))
     },
 };
@@ -66,7 +66,7 @@ pub const SHIPPED_ALIKED: Entry = Entry {
     about: "the shipped cluster-attention LightGlue for ALIKED-N16 (models/MODEL.md)",
     features: Some(FeatureKind::Aliked),
     load: |o| {
-        let p = weights::shipped_path("clustergnn-aliked.safetensors")?;
+        let p = pretrained::shipped_path("clustergnn-aliked.safetensors")?;
         Ok(Box::new(load_file(CLUSTERGNN_ALIKED, &p, o)?))
     },
 };

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Result;
-use clustergnn::weights::{PretrainedKind, models_dir};
+use clustergnn::pretrained::{PretrainedKind, models_dir};
 
 /// Convert a pretrained PyTorch checkpoint (DISK or LightGlue) to safetensors with its
 /// configuration (scripts/fetch-weights.sh runs it).

@@ -10,8 +10,8 @@ use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::features::sift::{self, SiftOptions};
 use clustergnn::model::AttentionKind;
 use clustergnn::model::lightglue::{CenterSource, ClusterOptions, LightGlue};
+use clustergnn::pretrained::{PretrainedKind, pretrained_path};
 use clustergnn::train::centers;
-use clustergnn::weights::{PretrainedKind, pretrained_path};
 
 use crate::common::{MatcherArgs, follow, progress_bar};
 

@@ -9,8 +9,8 @@ use clustergnn::data::synthetic::HomographyRanges;
 use clustergnn::features::sift::SiftOptions;
 use clustergnn::features::{Extractor, ExtractorSettings};
 use clustergnn::model::lightglue::LightGlue;
+use clustergnn::pretrained::{PretrainedKind, pretrained_path};
 use clustergnn::train::{cache, distill};
-use clustergnn::weights::{PretrainedKind, pretrained_path};
 
 use crate::common::{Shard, Size, follow, progress_bar};
 

@@ -6,9 +6,9 @@ use std::path::PathBuf;
 
 use anyhow::{Result, bail};
 use clustergnn::model::lightglue::{CenterSource, ClusterOptions, LightGlueConfig};
+use clustergnn::pretrained::{PretrainedKind, pretrained_path};
 use clustergnn::train::distill::{self, DistillConfig};
 use clustergnn::train::{cache, trainer};
-use clustergnn::weights::{PretrainedKind, pretrained_path};
 
 use crate::common::progress_bar;
 
