@@ -14,8 +14,8 @@ use serde::{Deserialize, Serialize};
 use crate::error::Result;
 use crate::matchers::ClusterGnn;
 use crate::model::cluster;
+use crate::model::{HeadKind, ModelConfig};
 use crate::types::Features;
-use crate::{HeadKind, ModelConfig};
 
 /// One measured case.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -1,6 +1,9 @@
 //! The plain values every layer shares: one image's [`Features`], a pair's [`Matches`], and the
-//! [`FeatureKind`] a matcher was trained on. Nothing here depends on another module but the
+//! [`FeatureKind`] a matcher was trained on, and the features as tensors ([`FeatureTensors`]).
+//! Nothing here depends on another module but the
 //! error type.
+
+use candle_core::Tensor;
 
 use crate::error::{Error, Result};
 
@@ -132,6 +135,46 @@ impl Features {
             ));
         }
         Ok(())
+    }
+}
+
+/// One image's features as tensors on the model's device.
+#[derive(Debug, Clone)]
+pub struct FeatureTensors {
+    /// (n, 2) pixel coordinates.
+    pub keypoints: Tensor,
+    /// (n,) detector scores.
+    pub scores: Tensor,
+    /// (n, descriptor_dim).
+    pub descriptors: Tensor,
+    /// (width, height) in pixels.
+    pub image_size: (u32, u32),
+}
+
+impl FeatureTensors {
+    pub fn len(&self) -> usize {
+        self.keypoints.dim(0).unwrap_or(0)
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+impl Features {
+    /// The features as tensors on `dev`.
+    pub fn to_tensors(&self, dev: &candle_core::Device) -> Result<FeatureTensors> {
+        let n = self.len();
+        let flat: Vec<f32> = self.keypoints.iter().flatten().copied().collect();
+        Ok(FeatureTensors {
+            keypoints: candle_core::Tensor::from_vec(flat, (n, 2), dev)?,
+            scores: candle_core::Tensor::from_slice(&self.scores, n, dev)?,
+            descriptors: candle_core::Tensor::from_slice(
+                &self.descriptors,
+                (n, self.descriptor_dim),
+                dev,
+            )?,
+            image_size: self.image_size,
+        })
     }
 }
 

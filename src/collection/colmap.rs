@@ -204,7 +204,7 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
         s.pairs += 1;
         s.matches += m.len();
         if o.two_view {
-            let p = |f: &crate::Features, k: u32| {
+            let p = |f: &crate::types::Features, k: u32| {
                 let q = f.keypoints[k as usize];
                 [q[0] as f64, q[1] as f64]
             };

@@ -6,7 +6,7 @@ use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 
 use crate::error::Result;
-use crate::model::dense::matmul_on;
+use crate::kernels::gemm::matmul_on;
 
 /// A feature map: channels x height x width.
 #[derive(Debug, Clone)]

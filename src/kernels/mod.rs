@@ -1,6 +1,7 @@
 //! The CPU kernels under the networks: run-time SIMD dispatch, a vectorized exponential, the
 //! fused attention ([`attention`]) and the log-sum-exp / Sinkhorn reductions of the matching
-//! heads ([`lse`]). Plain slices in and out; the candle ops that wrap them live in `model`.
+//! heads ([`lse`]), and the matrix products of the dense layers and convolutions ([`gemm`]). Plain
+//! slices in and out; the candle ops that wrap them live in `model`.
 
 /// `fn name / portable(args) -> ret { body }` defines `portable`, the body as an
 /// `#[inline(always)]` function, and `name`, which runs copies of it compiled for AVX-512 or
@@ -41,6 +42,7 @@ macro_rules! dispatched {
 pub(crate) use dispatched;
 
 pub mod attention;
+pub(crate) mod gemm;
 pub mod lse;
 
 pub use attention::{Segment, Shape};

@@ -10,28 +10,7 @@ use super::config::{HeadKind, ModelConfig};
 use super::encoder::KeypointEncoder;
 use super::ops::lean;
 use super::{dense, head};
-
-/// One image's features as tensors on the model's device.
-#[derive(Debug, Clone)]
-pub struct FeatureTensors {
-    /// (n, 2) pixel coordinates.
-    pub keypoints: Tensor,
-    /// (n,) detector scores.
-    pub scores: Tensor,
-    /// (n, descriptor_dim).
-    pub descriptors: Tensor,
-    /// (width, height) in pixels.
-    pub image_size: (u32, u32),
-}
-
-impl FeatureTensors {
-    pub fn len(&self) -> usize {
-        self.keypoints.dim(0).unwrap_or(0)
-    }
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-}
+use crate::types::FeatureTensors;
 
 /// What a forward pass returns.
 #[derive(Debug, Clone)]
