@@ -32,7 +32,6 @@ use std::path::Path;
 
 use candle_core::{Device, Module, Tensor};
 use candle_nn::{LayerNorm, Linear};
-use serde::{Deserialize, Serialize};
 
 use super::cluster::{Grouping, KmeansInit, nearest, nearest_top, spherical_kmeans};
 use crate::error::{Error, Result};
@@ -41,170 +40,11 @@ use crate::kernels::lse;
 use crate::types::{Features, Matches};
 use crate::weights;
 
-/// Where cluster centers come from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum CenterSource {
-    /// Spherical k-means on the pair's own query and key vectors, seeded deterministically.
-    Kmeans { iterations: usize },
-    /// Centers fitted on training photos, stored in the weights (`centers.<layer>.self|cross`).
-    Fitted,
-}
+mod config;
+mod teacher;
 
-/// Cluster-restricted attention from `from_layer` on.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ClusterOptions {
-    pub from_layer: usize,
-    /// Clusters of each layer from `from_layer` on (the last entry repeats).
-    pub clusters: Vec<usize>,
-    pub centers: CenterSource,
-    /// Each key joins this many clusters (its best centers), so that a query near a cluster
-    /// border still meets it; 1 is a partition.
-    #[serde(default = "one")]
-    pub key_clusters: usize,
-    /// Which attention blocks run inside clusters (the others stay complete).
-    #[serde(default)]
-    pub blocks: ClusterBlocks,
-}
-
-/// The attention blocks that cluster attention replaces.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
-pub enum ClusterBlocks {
-    #[default]
-    Both,
-    SelfOnly,
-    CrossOnly,
-}
-
-fn one() -> usize {
-    1
-}
-
-impl ClusterOptions {
-    /// The paper's growing counts 16, 32, 64, 128 spread over layers `from_layer..layers` (four
-    /// near-equal stages, earlier stages longer).
-    pub fn paper(from_layer: usize, layers: usize, centers: CenterSource) -> Self {
-        Self::stages(from_layer, layers, &[16, 32, 64, 128], centers)
-    }
-
-    /// Stage counts `counts` spread over layers `from_layer..layers` as in [`Self::paper`].
-    pub fn stages(
-        from_layer: usize,
-        layers: usize,
-        counts: &[usize],
-        centers: CenterSource,
-    ) -> Self {
-        let rest = layers.saturating_sub(from_layer);
-        let ns = counts.len().max(1);
-        let clusters = (0..counts.len())
-            .flat_map(|s| std::iter::repeat_n(counts[s], rest / ns + usize::from(s < rest % ns)))
-            .collect();
-        Self {
-            from_layer,
-            clusters,
-            centers,
-            key_clusters: 1,
-            blocks: ClusterBlocks::Both,
-        }
-    }
-
-    pub fn clusters_at(&self, layer: usize) -> Option<usize> {
-        let i = layer.checked_sub(self.from_layer)?;
-        self.clusters.get(i).or(self.clusters.last()).copied()
-    }
-}
-
-/// The network's shape and its inference options.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct LightGlueConfig {
-    pub input_dim: usize,
-    pub dim: usize,
-    pub heads: usize,
-    pub layers: usize,
-    /// Minimum match probability.
-    pub filter_threshold: f32,
-    /// Early stop when this share of tokens is confident; negative disables.
-    pub depth_confidence: f32,
-    /// Prune tokens with matchability below `1 - width_confidence`; negative disables.
-    pub width_confidence: f32,
-    pub cluster: Option<ClusterOptions>,
-}
-
-impl LightGlueConfig {
-    /// LightGlue for DISK descriptors, with the original's defaults.
-    pub fn disk() -> Self {
-        Self {
-            input_dim: 128,
-            dim: 256,
-            heads: 4,
-            layers: 9,
-            filter_threshold: 0.1,
-            depth_confidence: 0.95,
-            width_confidence: 0.99,
-            cluster: None,
-        }
-    }
-
-    /// Every layer, every token (no early stop, no pruning).
-    pub fn dense(mut self) -> Self {
-        self.depth_confidence = -1.0;
-        self.width_confidence = -1.0;
-        self
-    }
-
-    /// Checks every field before anything is allocated: sizes in range (a configuration read
-    /// from a file may say anything), thresholds finite, cluster options consistent.
-    pub fn validate(&self) -> Result<()> {
-        let bad = |m: String| Err(Error::InvalidInput(format!("LightGlue config: {m}")));
-        let (d, h) = (self.dim, self.heads);
-        if !(1..=64).contains(&h) || !(2..=4096).contains(&d) || d % h != 0 || (d / h) % 2 != 0 {
-            return bad(format!(
-                "dim {d} and heads {h}: need 1..=64 heads and a dim up to 4096 that is a multiple of 2 x heads"
-            ));
-        }
-        if !(1..=4096).contains(&self.input_dim) || !(1..=64).contains(&self.layers) {
-            return bad(format!(
-                "input_dim {} (1..=4096) or layers {} (1..=64) out of range",
-                self.input_dim, self.layers
-            ));
-        }
-        if !(0.0..1.0).contains(&self.filter_threshold)
-            || !self.depth_confidence.is_finite()
-            || !self.width_confidence.is_finite()
-        {
-            return bad(format!(
-                "filter_threshold {} must be in [0, 1), the confidences finite",
-                self.filter_threshold
-            ));
-        }
-        if let Some(c) = &self.cluster {
-            if c.clusters.is_empty() || c.clusters.iter().any(|&k| !(1..=65536).contains(&k)) {
-                return bad(format!(
-                    "cluster counts {:?}: need at least one, each in 1..=65536",
-                    c.clusters
-                ));
-            }
-            if !(1..=8).contains(&c.key_clusters) || c.from_layer > self.layers {
-                return bad(format!(
-                    "key_clusters {} (1..=8) or from_layer {} (at most {} layers) out of range",
-                    c.key_clusters, c.from_layer, self.layers
-                ));
-            }
-            if let CenterSource::Kmeans { iterations } = c.centers
-                && !(1..=1000).contains(&iterations)
-            {
-                return bad(format!("k-means iterations {iterations}: need 1..=1000"));
-            }
-        }
-        Ok(())
-    }
-
-    fn confidence_threshold(&self, layer: usize) -> f32 {
-        (0.8 + 0.1 * (-4.0 * layer as f32 / self.layers as f32).exp()).clamp(0.0, 1.0)
-    }
-}
+pub use config::{CenterSource, ClusterBlocks, ClusterOptions, LightGlueConfig};
+pub use teacher::{TeacherTargets, fit_centers};
 
 /// `x -> x W^T + b` followed by LayerNorm, GELU and a second linear layer: the blocks' FFN.
 #[derive(Debug, Clone)]
@@ -283,16 +123,6 @@ struct Side {
 enum States {
     Done(Side, Side, usize),
     Empty(usize),
-}
-
-/// A teacher's output on one pair: the entries of its final log-assignment whose probability
-/// passed a floor, `(i, j, p_ij)`, and its matchability logits of both images (`sigmoid(z)` is
-/// the probability that a keypoint has a match).
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct TeacherTargets {
-    pub entries: Vec<(u32, u32, f32)>,
-    pub z0: Vec<f32>,
-    pub z1: Vec<f32>,
 }
 
 impl LightGlue {
@@ -461,45 +291,6 @@ impl LightGlue {
         Ok((out, ran))
     }
 
-    /// The dense network's (every layer, every token, complete attention) final assignment of
-    /// a pair: what a student is distilled towards. Entries of the (n x m) log-assignment whose
-    /// probability is at least `min_probability` are kept, with the matchability logits.
-    pub fn teacher_targets(
-        &self,
-        f0: &Features,
-        f1: &Features,
-        min_probability: f32,
-    ) -> Result<TeacherTargets> {
-        let mut dense = self.config.clone().dense();
-        dense.cluster = None;
-        let net = self.clone().with_options(dense)?;
-        let (n, m) = (f0.len(), f1.len());
-        let (s0, s1, last) = match net.run_states(f0, f1, &mut |_, _, _| {})? {
-            States::Done(s0, s1, last) => (s0, s1, last),
-            States::Empty(_) => {
-                return Ok(TeacherTargets {
-                    entries: vec![],
-                    z0: vec![0.0; n],
-                    z1: vec![0.0; m],
-                });
-            }
-        };
-        let a = &net.layers[last].assignment;
-        let (la, z0, z1) = a.log_assignment(&s0.x, &s1.x)?;
-        let floor = min_probability.max(f32::MIN_POSITIVE).ln();
-        let mut entries = Vec::new();
-        for i in 0..n {
-            let li = log_sigmoid(z0[i]);
-            for j in 0..m {
-                let l = la[i * m + j] + li + log_sigmoid(z1[j]);
-                if l >= floor {
-                    entries.push((i as u32, j as u32, l.exp()));
-                }
-            }
-        }
-        Ok(TeacherTargets { entries, z0, z1 })
-    }
-
     /// Runs the layers (with early stop and pruning as configured) and returns the tokens
     /// after the last layer that ran.
     fn run_states(
@@ -649,39 +440,6 @@ impl Side {
 pub enum Block {
     SelfAttention,
     CrossAttention,
-}
-
-/// Fits cluster centers for `options` from the vectors `run_with` collected: spherical
-/// k-means (`iterations`) on each layer's self-attention queries and cross-attention vectors.
-/// Returns the tensors to store with the weights (`centers.<layer>.self|cross`).
-pub fn fit_centers(
-    options: &ClusterOptions,
-    layers: usize,
-    dim: usize,
-    vectors: &HashMap<(usize, Block), Vec<f32>>,
-    iterations: usize,
-) -> Result<Vec<(String, Tensor)>> {
-    let mut out = Vec::new();
-    for layer in options.from_layer..layers {
-        let k = options
-            .clusters_at(layer)
-            .ok_or_else(|| Error::InvalidInput("cluster options list no counts".into()))?;
-        for (block, name) in [
-            (Block::SelfAttention, "self"),
-            (Block::CrossAttention, "cross"),
-        ] {
-            let v = vectors.get(&(layer, block)).ok_or_else(|| {
-                Error::InvalidInput(format!("no vectors collected for layer {layer}"))
-            })?;
-            let c = kmeans_centers(&[v], dim, k, iterations)?;
-            let rows = c.len() / dim;
-            out.push((
-                format!("centers.{layer}.{name}"),
-                Tensor::from_vec(c, (rows, dim), &Device::Cpu)?,
-            ));
-        }
-    }
-    Ok(out)
 }
 
 /// How one layer's attention is restricted.

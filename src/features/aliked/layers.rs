@@ -1,0 +1,348 @@
+//! ALIKED's layers on the convolution blocks of `features::conv`: convolutions with their
+//! weights, batch norms, SELU, the deformable 3 x 3 convolution and the residual blocks.
+
+use std::collections::HashMap;
+
+use candle_core::{Device, Tensor};
+use rayon::prelude::*;
+
+use crate::error::Result;
+use crate::features::conv::{Map, SHIFTED_MIN_CIN, conv_same, conv_shifted, gemm};
+use crate::weights;
+
+/// A convolution's weights, `cout x (cin k k)` row-major, and its bias (zeros when it has none).
+#[derive(Debug, Clone)]
+pub(super) struct Conv {
+    pub(super) weight: Vec<f32>,
+    /// The same weights as a tensor, for the banded im2col path of inputs of few channels.
+    pub(super) tensor: Tensor,
+    pub(super) bias: Vec<f32>,
+    pub(super) cin: usize,
+    pub(super) cout: usize,
+    pub(super) k: usize,
+}
+
+impl Conv {
+    pub(super) fn load(
+        map: &HashMap<String, Tensor>,
+        name: &str,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        bias: bool,
+    ) -> Result<Self> {
+        let w = weights::get(map, &format!("{name}.weight"), &[cout, cin, k, k])?;
+        let weight: Vec<f32> = w.flatten_all()?.to_vec1()?;
+        let bias = if bias {
+            weights::get(map, &format!("{name}.bias"), &[cout])?.to_vec1()?
+        } else {
+            vec![0.0; cout]
+        };
+        Ok(Self {
+            tensor: Tensor::from_slice(&weight, (cout, cin * k * k), &Device::Cpu)?,
+            weight,
+            bias,
+            cin,
+            cout,
+            k,
+        })
+    }
+
+    /// The "same" convolution (zero padding `k / 2`, stride 1) plus bias.
+    pub(super) fn forward(&self, x: &Map) -> Result<Map> {
+        debug_assert_eq!(x.c, self.cin);
+        if self.k == 1 {
+            let n = x.h * x.w;
+            let mut data: Vec<f32> = self
+                .bias
+                .iter()
+                .flat_map(|&b| std::iter::repeat_n(b, n))
+                .collect();
+            gemm(
+                &mut data,
+                &self.weight,
+                &x.data,
+                (self.cout, n, self.cin),
+                true,
+                true,
+            );
+            return Ok(Map {
+                c: self.cout,
+                h: x.h,
+                w: x.w,
+                data,
+            });
+        }
+        if self.cin >= SHIFTED_MIN_CIN {
+            return Ok(conv_shifted(
+                &[x],
+                None,
+                &self.weight,
+                &self.bias,
+                self.cout,
+                self.k,
+            ));
+        }
+        conv_same(x, &self.tensor, &self.bias, self.cout, self.k)
+    }
+}
+
+/// Batch norm with running statistics, as `scale x + shift` per channel.
+#[derive(Debug, Clone)]
+pub(super) struct Norm {
+    pub(super) scale: Vec<f32>,
+    pub(super) shift: Vec<f32>,
+}
+
+impl Norm {
+    pub(super) fn load(map: &HashMap<String, Tensor>, name: &str, c: usize) -> Result<Self> {
+        let get = |p: &str| -> Result<Vec<f32>> {
+            Ok(weights::get(map, &format!("{name}.{p}"), &[c])?.to_vec1()?)
+        };
+        let (w, b, mean, var) = (
+            get("weight")?,
+            get("bias")?,
+            get("running_mean")?,
+            get("running_var")?,
+        );
+        let scale: Vec<f32> = w
+            .iter()
+            .zip(&var)
+            .map(|(w, v)| w / (v + 1e-5).sqrt())
+            .collect();
+        let shift = b
+            .iter()
+            .zip(&mean)
+            .zip(&scale)
+            .map(|((b, m), s)| b - m * s)
+            .collect();
+        Ok(Self { scale, shift })
+    }
+
+    /// Normalizes `x` in place, then SELU when `gate`.
+    pub(super) fn apply(&self, x: &mut Map, gate: bool) {
+        let plane = x.h * x.w;
+        x.data
+            .par_chunks_mut(plane.max(1))
+            .enumerate()
+            .for_each(|(c, ch)| {
+                let (s, t) = (self.scale[c], self.shift[c]);
+                for v in ch.iter_mut() {
+                    let y = *v * s + t;
+                    *v = if gate { selu(y) } else { y };
+                }
+            });
+    }
+}
+
+/// SELU, PyTorch's constants.
+#[inline]
+pub(super) fn selu(x: f32) -> f32 {
+    const ALPHA: f32 = 1.673_263_2;
+    const SCALE: f32 = 1.050_701;
+    if x > 0.0 {
+        SCALE * x
+    } else {
+        SCALE * ALPHA * x.exp_m1()
+    }
+}
+
+pub(super) fn selu_map(x: &mut Map) {
+    x.data.par_iter_mut().for_each(|v| *v = selu(*v));
+}
+
+/// A 3x3 deformable convolution (torchvision's `deform_conv2d`, one offset group, no mask, no
+/// bias, stride 1, padding 1): the offsets (dy, dx per tap) come from a plain 3x3 convolution of
+/// the input; each tap samples the input bilinearly at its shifted position (zero outside), and
+/// the samples are multiplied by the weights as one GEMM.
+#[derive(Debug, Clone)]
+pub(super) struct Deformable {
+    pub(super) offset: Conv,
+    pub(super) weight: Vec<f32>,
+    pub(super) cin: usize,
+    pub(super) cout: usize,
+}
+
+impl Deformable {
+    pub(super) fn forward(&self, x: &Map) -> Result<Map> {
+        let (h, w) = (x.h, x.w);
+        let n = h * w;
+        let mut off = self.offset.forward(x)?;
+        let max_offset = h.max(w) as f32 / 4.0;
+        off.data
+            .par_iter_mut()
+            .for_each(|v| *v = v.clamp(-max_offset, max_offset));
+        // Columns (cin 9) x (h w): row c * 9 + tap, tap = ky * 3 + kx, as the weights.
+        let mut cols = vec![0f32; self.cin * 9 * n];
+        let rows: Vec<&mut [f32]> = cols.chunks_mut(n).collect();
+        rows.into_par_iter().enumerate().for_each(|(row, dst)| {
+            let (c, tap) = (row / 9, row % 9);
+            let (ky, kx) = (tap / 3, tap % 3);
+            let plane = &x.data[c * n..(c + 1) * n];
+            let (dy, dx) = (
+                &off.data[2 * tap * n..(2 * tap + 1) * n],
+                &off.data[(2 * tap + 1) * n..(2 * tap + 2) * n],
+            );
+            for y in 0..h {
+                for xx in 0..w {
+                    let p = y * w + xx;
+                    let sy = (y + ky) as f32 - 1.0 + dy[p];
+                    let sx = (xx + kx) as f32 - 1.0 + dx[p];
+                    dst[p] = sample_deform(plane, h, w, sy, sx);
+                }
+            }
+        });
+        let mut data = vec![0f32; self.cout * n];
+        gemm(
+            &mut data,
+            &self.weight,
+            &cols,
+            (self.cout, n, self.cin * 9),
+            false,
+            true,
+        );
+        Ok(Map {
+            c: self.cout,
+            h,
+            w,
+            data,
+        })
+    }
+}
+
+/// torchvision's `bilinear_interpolate` of deformable convolution: zero when the point is a
+/// pixel or more outside, corners outside the map count as zero.
+#[inline]
+pub(super) fn sample_deform(plane: &[f32], h: usize, w: usize, y: f32, x: f32) -> f32 {
+    if y <= -1.0 || y >= h as f32 || x <= -1.0 || x >= w as f32 {
+        return 0.0;
+    }
+    let (y0, x0) = (y.floor(), x.floor());
+    let (ly, lx) = (y - y0, x - x0);
+    let (hy, hx) = (1.0 - ly, 1.0 - lx);
+    let (y0, x0) = (y0 as isize, x0 as isize);
+    let at = |yy: isize, xx: isize| -> f32 {
+        if yy >= 0 && xx >= 0 && (yy as usize) < h && (xx as usize) < w {
+            plane[yy as usize * w + xx as usize]
+        } else {
+            0.0
+        }
+    };
+    hy * hx * at(y0, x0)
+        + hy * lx * at(y0, x0 + 1)
+        + ly * hx * at(y0 + 1, x0)
+        + ly * lx * at(y0 + 1, x0 + 1)
+}
+
+/// PyTorch's `grid_sample(mode="bilinear", padding_mode="zeros", align_corners=True)` of one
+/// plane at pixel coordinates (ix, iy), in its order of operations.
+#[inline]
+pub(super) fn grid_sample(plane: &[f32], h: usize, w: usize, ix: f32, iy: f32) -> f32 {
+    let (x0, y0) = (ix.floor(), iy.floor());
+    let (x1, y1) = (x0 + 1.0, y0 + 1.0);
+    let nw = (x1 - ix) * (y1 - iy);
+    let ne = (ix - x0) * (y1 - iy);
+    let sw = (x1 - ix) * (iy - y0);
+    let se = (ix - x0) * (iy - y0);
+    let at = |yy: f32, xx: f32| -> f32 {
+        if yy >= 0.0 && xx >= 0.0 && yy < h as f32 && xx < w as f32 {
+            plane[yy as usize * w + xx as usize]
+        } else {
+            0.0
+        }
+    };
+    at(y0, x0) * nw + at(y0, x1) * ne + at(y1, x0) * sw + at(y1, x1) * se
+}
+
+/// A 3x3 convolution of a residual block: plain or deformable.
+#[derive(Debug, Clone)]
+pub(super) enum Conv3 {
+    Plain(Conv),
+    Deformable(Deformable),
+}
+
+impl Conv3 {
+    pub(super) fn load(
+        map: &HashMap<String, Tensor>,
+        name: &str,
+        cin: usize,
+        cout: usize,
+        deformable: bool,
+    ) -> Result<Self> {
+        if !deformable {
+            return Ok(Self::Plain(Conv::load(map, name, cin, cout, 3, false)?));
+        }
+        let regular = Conv::load(map, &format!("{name}.regular_conv"), cin, cout, 3, false)?;
+        Ok(Self::Deformable(Deformable {
+            offset: Conv::load(map, &format!("{name}.offset_conv"), cin, 18, 3, true)?,
+            weight: regular.weight,
+            cin,
+            cout,
+        }))
+    }
+
+    pub(super) fn forward(&self, x: &Map) -> Result<Map> {
+        match self {
+            Self::Plain(c) => c.forward(x),
+            Self::Deformable(d) => d.forward(x),
+        }
+    }
+}
+
+/// `conv -> BN -> SELU -> conv -> BN`, plus the 1x1-convolved input (the residual block), then
+/// SELU; without the residual (the first block) the second BN is followed by SELU directly.
+#[derive(Debug, Clone)]
+pub(super) struct Block {
+    pub(super) conv1: Conv3,
+    pub(super) bn1: Norm,
+    pub(super) conv2: Conv3,
+    pub(super) bn2: Norm,
+    pub(super) downsample: Option<Conv>,
+}
+
+impl Block {
+    pub(super) fn load(
+        map: &HashMap<String, Tensor>,
+        name: &str,
+        cin: usize,
+        cout: usize,
+        residual: bool,
+        deformable: bool,
+    ) -> Result<Self> {
+        Ok(Self {
+            conv1: Conv3::load(map, &format!("{name}.conv1"), cin, cout, deformable)?,
+            bn1: Norm::load(map, &format!("{name}.bn1"), cout)?,
+            conv2: Conv3::load(map, &format!("{name}.conv2"), cout, cout, deformable)?,
+            bn2: Norm::load(map, &format!("{name}.bn2"), cout)?,
+            downsample: match residual {
+                true => Some(Conv::load(
+                    map,
+                    &format!("{name}.downsample"),
+                    cin,
+                    cout,
+                    1,
+                    true,
+                )?),
+                false => None,
+            },
+        })
+    }
+
+    pub(super) fn forward(&self, x: &Map) -> Result<Map> {
+        let mut y = self.conv1.forward(x)?;
+        self.bn1.apply(&mut y, true);
+        let mut y = self.conv2.forward(&y)?;
+        match &self.downsample {
+            None => self.bn2.apply(&mut y, true),
+            Some(d) => {
+                self.bn2.apply(&mut y, false);
+                let identity = d.forward(x)?;
+                y.data
+                    .par_iter_mut()
+                    .zip(&identity.data)
+                    .for_each(|(v, i)| *v = selu(*v + i));
+            }
+        }
+        Ok(y)
+    }
+}
