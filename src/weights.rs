@@ -255,10 +255,55 @@ pub fn read_safetensors_metadata(path: &Path) -> Result<(usize, HashMap<String, 
     Ok((n as usize, meta))
 }
 
-/// Reads a safetensors weights file: tensors in f32 and the metadata.
-pub fn load_safetensors(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+/// A weights file's content: its tensors in f32 (every value finite) and its metadata, with the
+/// file's name for errors. Networks are built from this, never from a path.
+#[derive(Debug, Clone)]
+pub struct Weights {
+    pub tensors: HashMap<String, Tensor>,
+    pub metadata: HashMap<String, String>,
+    /// The file (or what the bytes came from), as errors name it.
+    pub label: std::path::PathBuf,
+}
+
+impl Weights {
+    /// Weights from the bytes of a safetensors file (the built-in model); `label` names them.
+    pub fn from_bytes(bytes: &[u8], label: &Path) -> Result<Self> {
+        let (map, metadata) = read_safetensors_bytes(bytes, label, "weights")?;
+        Ok(Self {
+            tensors: finite_f32(map, label)?,
+            metadata,
+            label: label.to_path_buf(),
+        })
+    }
+
+    /// The `network` and `config` of converted weights' metadata ([`pretrained_info`]).
+    pub fn network(&self) -> Result<(String, Option<serde_json::Value>)> {
+        pretrained_info(&self.metadata, &self.label)
+    }
+
+    /// An error about these weights.
+    pub fn error(&self, msg: impl Into<String>) -> Error {
+        Error::Weights {
+            path: self.label.clone(),
+            msg: msg.into(),
+        }
+    }
+}
+
+/// Opens a safetensors weights file: the one place where weights files are read.
+pub fn open(path: &Path) -> Result<Weights> {
     let (map, metadata) = read_safetensors(path, "weights")?;
-    Ok((finite_f32(map, path)?, metadata))
+    Ok(Weights {
+        tensors: finite_f32(map, path)?,
+        metadata,
+        label: path.to_path_buf(),
+    })
+}
+
+/// [`open`], as the tensors and the metadata.
+pub fn load_safetensors(path: &Path) -> Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+    let w = open(path)?;
+    Ok((w.tensors, w.metadata))
 }
 
 /// A tensor of a loaded weight map, checked for shape, with a message naming what is missing.

@@ -211,7 +211,7 @@ fn lightglue_matches_fixtures(kind: PretrainedKind, set: &str) {
     let Some(w) = weights(kind) else {
         return;
     };
-    let net = LightGlue::from_file(&w).unwrap();
+    let net = LightGlue::from_weights(&clustergnn::weights::open(&w).unwrap()).unwrap();
     for i in 0..images::fixture_pairs().len() {
         let fx = fixture_of(set, i);
         let f0 = fixture_features(&fx["images"][0]);
@@ -254,7 +254,7 @@ fn one_cluster_lightglue_is_dense_lightglue() {
     let Some(w) = weights(PretrainedKind::LightGlueDisk) else {
         return;
     };
-    let net = LightGlue::from_file(&w).unwrap();
+    let net = LightGlue::from_weights(&clustergnn::weights::open(&w).unwrap()).unwrap();
     let fx = fixture(0);
     let f0 = fixture_features(&fx["images"][0]);
     let f1 = fixture_features(&fx["images"][1]);
@@ -452,7 +452,7 @@ fn student_keeps_dense_correct_matches(
 ) {
     use clustergnn::model::lightglue::CenterSource;
     let shipped = clustergnn::pretrained::shipped_path(&format!("{name}.safetensors")).unwrap();
-    let student = LightGlue::from_file(&shipped).unwrap();
+    let student = LightGlue::from_weights(&clustergnn::weights::open(&shipped).unwrap()).unwrap();
     let c = student.config.cluster.clone().expect("cluster options");
     assert_eq!(c.centers, CenterSource::Fitted);
     assert_eq!(c.from_layer, 3);
@@ -490,7 +490,7 @@ fn student_keeps_dense_correct_matches(
         }
     }
     let rebuilt = rebuilt.to_lightglue().unwrap();
-    let dense = LightGlue::from_file(teacher).unwrap();
+    let dense = LightGlue::from_weights(&clustergnn::weights::open(teacher).unwrap()).unwrap();
     let dense_config = dense.config.clone().dense();
     let dense = dense.with_options(dense_config).unwrap();
     let named = clustergnn::matchers::load(name, &Default::default()).unwrap();

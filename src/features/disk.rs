@@ -91,15 +91,19 @@ pub struct Disk {
 impl Disk {
     /// Loads converted weights (`clustergnn convert --network disk`).
     pub fn from_file(path: &Path) -> Result<Self> {
-        let (map, meta) = weights::load_safetensors(path)?;
-        let (network, _) = weights::pretrained_info(&meta, path)?;
+        Self::from_weights(&weights::open(path)?)
+    }
+
+    /// Builds the network from converted weights read by [`weights::open`].
+    pub fn from_weights(w: &weights::Weights) -> Result<Self> {
+        let (network, _) = w.network()?;
         if network != "disk" {
             return Err(Error::InvalidInput(format!(
                 "weights {}: these are {network} weights, not DISK's",
-                path.display()
+                w.label.display()
             )));
         }
-        Self::from_tensors(&map)
+        Self::from_tensors(&w.tensors)
     }
 
     /// The converted weights from the models folder (see [`pretrained::pretrained_path`]).

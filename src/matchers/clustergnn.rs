@@ -90,16 +90,19 @@ impl ClusterGnn {
 
     /// Loads a weights file written by [`ClusterGnn::save`] (the configuration is in the file).
     pub fn from_file(path: impl AsRef<Path>) -> Result<Self> {
-        let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-        Self::from_bytes(&bytes, path)
+        Self::from_weights(&crate::weights::open(path.as_ref())?)
     }
 
     /// Loads weights from bytes in memory; `label` names them in errors.
     pub fn from_bytes(bytes: &[u8], label: impl AsRef<Path>) -> Result<Self> {
-        let label = label.as_ref();
+        Self::from_weights(&crate::weights::Weights::from_bytes(bytes, label.as_ref())?)
+    }
+
+    /// Builds the matcher from weights read by [`crate::weights::open`].
+    pub fn from_weights(w: &crate::weights::Weights) -> Result<Self> {
+        let label = &w.label;
         let dev = Device::Cpu;
-        let (config, tensors) = crate::model::params::load_safetensors_bytes(bytes, label, &dev)?;
+        let (config, tensors) = crate::model::params::config_and_tensors(w, &dev)?;
         let (net, params) =
             Params::from_tensors(tensors, false, &dev, |vb| MatcherNet::new(&config, vb)).map_err(
                 |e| Error::Weights {

@@ -75,7 +75,17 @@ pub const SHIPPED_ALIKED: Entry = Entry {
 /// refused in the name of the matcher `name`).
 pub fn load_file(name: &str, path: &Path, o: &MatcherOptions) -> Result<LightGlue> {
     o.refuse(name, TAKES)?;
-    let net = LightGlue::from_file(path)?;
+    load_weights(name, &crate::weights::open(path)?, o)
+}
+
+/// [`load_file`] of weights already read.
+pub fn load_weights(
+    name: &str,
+    w: &crate::weights::Weights,
+    o: &MatcherOptions,
+) -> Result<LightGlue> {
+    o.refuse(name, TAKES)?;
+    let net = LightGlue::from_weights(w)?;
     let mut c = net.config.clone();
     if let Some(t) = o.threshold {
         c.filter_threshold = t;

@@ -209,14 +209,13 @@ pub fn load(name: &str, options: &MatcherOptions) -> Result<Box<dyn Matcher>> {
     }
     let p = Path::new(name);
     if p.exists() {
-        let (_, meta) = crate::weights::read_safetensors_metadata(p)?;
-        let is_lightglue = crate::weights::pretrained_info(&meta, p)
-            .is_ok_and(|(network, _)| network == "lightglue");
-        if is_lightglue {
-            return Ok(Box::new(lightglue::load_file(name, p, options)?));
+        // Opened once; its metadata says which network it is.
+        let w = crate::weights::open(p)?;
+        if w.network().is_ok_and(|(network, _)| network == "lightglue") {
+            return Ok(Box::new(lightglue::load_weights(name, &w, options)?));
         }
         return Ok(Box::new(
-            ClusterGnn::from_file(p)?.with_options(name, options)?,
+            ClusterGnn::from_weights(&w)?.with_options(name, options)?,
         ));
     }
     Err(Error::InvalidInput(format!(

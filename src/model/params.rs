@@ -302,33 +302,20 @@ pub fn save_safetensors(
     crate::weights::save_safetensors(path, tensors, metadata, dtype == DType::F16)
 }
 
-/// Reads a weights file: its configuration (from the metadata) and its tensors as F32.
-pub fn load_safetensors(
-    path: &Path,
+/// A matcher network's configuration (from the weights' metadata) and its tensors on `dev`.
+pub fn config_and_tensors(
+    w: &crate::weights::Weights,
     dev: &Device,
 ) -> Result<(ModelConfig, HashMap<String, Tensor>)> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    load_safetensors_bytes(&bytes, path, dev)
-}
-
-/// As [`load_safetensors`], from bytes in memory (`path` only names the source in errors).
-pub fn load_safetensors_bytes(
-    bytes: &[u8],
-    path: &Path,
-    dev: &Device,
-) -> Result<(ModelConfig, HashMap<String, Tensor>)> {
-    let werr = |msg: String| Error::Weights {
-        path: path.to_path_buf(),
-        msg,
-    };
-    let (map, meta) = crate::weights::read_safetensors_bytes(bytes, path, "weights")?;
-    let json = meta
+    let json = w
+        .metadata
         .get(CONFIG_KEY)
-        .ok_or_else(|| werr(format!("no `{CONFIG_KEY}` entry in the metadata")))?;
-    let config = ModelConfig::from_json(json).map_err(|e| werr(e.to_string()))?;
-    let tensors = crate::weights::finite_f32(map, path)?
-        .into_iter()
-        .map(|(n, t)| Ok((n, t.to_device(dev)?)))
+        .ok_or_else(|| w.error(format!("no `{CONFIG_KEY}` entry in the metadata")))?;
+    let config = ModelConfig::from_json(json).map_err(|e| w.error(e.to_string()))?;
+    let tensors = w
+        .tensors
+        .iter()
+        .map(|(n, t)| Ok((n.clone(), t.to_device(dev)?)))
         .collect::<candle_core::Result<HashMap<_, _>>>()?;
     Ok((config, tensors))
 }

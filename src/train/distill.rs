@@ -855,7 +855,7 @@ impl DistillTrainer {
     }
 
     /// Writes the student as LightGlue weights with fitted centers (f16 with `half`), loadable
-    /// by [`LightGlue::from_file`].
+    /// by [`LightGlue::from_weights`].
     pub fn save_model(&self, path: &Path, half: bool, provenance: &str) -> Result<()> {
         let mut config = self.student.config.clone();
         if let Some(c) = &mut config.cluster {
@@ -1404,7 +1404,9 @@ mod tests {
         assert_eq!(strip(&la), strip(&lb));
         assert_eq!(la.lines().count(), 6);
         // The saved model runs as LightGlue with fitted centers.
-        let net = LightGlue::from_file(&a.join("model.safetensors")).unwrap();
+        let net =
+            LightGlue::from_weights(&crate::weights::open(&a.join("model.safetensors")).unwrap())
+                .unwrap();
         assert_eq!(
             net.config.cluster.as_ref().unwrap().centers,
             CenterSource::Fitted

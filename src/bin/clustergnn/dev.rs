@@ -153,7 +153,7 @@ impl DevCmd {
                 out,
             } => {
                 let lg_path = pretrained_path(PretrainedKind::LightGlueDisk)?;
-                let net = LightGlue::from_file(&lg_path)?;
+                let net = LightGlue::from_weights(&clustergnn::weights::open(&lg_path)?)?;
                 let disk = Disk::pretrained()?;
                 let fit = centers::CenterFit {
                     photos,

@@ -119,7 +119,8 @@ impl PrepareArgs {
         } else {
             at(None)?
         };
-        let teacher = LightGlue::from_file(&pretrained_path(teacher)?)?;
+        let teacher =
+            LightGlue::from_weights(&clustergnn::weights::open(&pretrained_path(teacher)?)?)?;
         let names = clustergnn::io::list_images(&self.images)?;
         let scenes: Vec<&str> = if self.real_scenes == "none" {
             vec![]

@@ -176,12 +176,13 @@ pub struct Aliked {
 impl Aliked {
     /// Loads converted weights (`clustergnn convert --network aliked-n16`, ...).
     pub fn from_file(path: &Path) -> Result<Self> {
-        let (map, meta) = weights::load_safetensors(path)?;
-        let (network, config) = weights::pretrained_info(&meta, path)?;
-        let bad = |m: String| Error::Weights {
-            path: path.to_path_buf(),
-            msg: m,
-        };
+        Self::from_weights(&weights::open(path)?)
+    }
+
+    /// Builds the network from converted weights read by [`weights::open`].
+    pub fn from_weights(w: &weights::Weights) -> Result<Self> {
+        let (network, config) = w.network()?;
+        let bad = |m: String| w.error(m);
         if network != "aliked" {
             return Err(bad(format!("these are {network} weights, not ALIKED's")));
         }
@@ -191,7 +192,7 @@ impl Aliked {
             .and_then(|v| v.as_str())
             .ok_or_else(|| bad("no ALIKED variant in the metadata".into()))
             .and_then(|v| AlikedVariant::parse(v).map_err(|e| bad(e.to_string())))?;
-        Self::from_tensors(variant, &map).map_err(|e| match e {
+        Self::from_tensors(variant, &w.tensors).map_err(|e| match e {
             Error::Weights { .. } => e,
             other => bad(format!("not {} weights ({other})", variant.name())),
         })

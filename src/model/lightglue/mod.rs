@@ -28,7 +28,6 @@
 //! on training photos (`fit_centers`) and stored with the weights.
 
 use std::collections::HashMap;
-use std::path::Path;
 
 use candle_core::{Device, Module, Tensor};
 use candle_nn::{LayerNorm, Linear};
@@ -127,13 +126,9 @@ enum States {
 
 impl LightGlue {
     /// Loads converted weights (`clustergnn convert`); the configuration is in the metadata.
-    pub fn from_file(path: &Path) -> Result<Self> {
-        let (map, meta) = weights::load_safetensors(path)?;
-        let bad = |msg: String| Error::Weights {
-            path: path.to_path_buf(),
-            msg,
-        };
-        let (network, config) = weights::pretrained_info(&meta, path)?;
+    pub fn from_weights(w: &weights::Weights) -> Result<Self> {
+        let bad = |msg: String| w.error(msg);
+        let (network, config) = w.network()?;
         if network != "lightglue" {
             return Err(bad(format!("these are {network} weights, not LightGlue's")));
         }
@@ -142,7 +137,7 @@ impl LightGlue {
             .and_then(|c| {
                 serde_json::from_value(c).map_err(|e| bad(format!("bad config ({e})")))
             })?;
-        Self::from_tensors(config, &map)
+        Self::from_tensors(config, &w.tensors)
     }
 
     /// Builds the network from a state dict named as the original's
