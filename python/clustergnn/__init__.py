@@ -18,12 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from . import _clustergnn, geometry  # noqa: F401
-from ._clustergnn import default_matcher, matcher_names
+from ._clustergnn import DEFAULT_MAX_KEYPOINTS, default_matcher, extractor_names, matcher_names
 
 __all__ = ["extract", "Matcher", "geometry", "localize", "matcher_names", "default_matcher",
-           "FEATURES"]
+           "extractor_names", "FEATURES", "DEFAULT_MAX_KEYPOINTS"]
 
-FEATURES = ("sift", "disk", "aliked", "aliked-n16rot", "aliked-n32", "aliked-t16")
+# The extractors' names, from the library's registry.
+FEATURES = tuple(extractor_names())
 
 
 def _pixels(image):
@@ -46,7 +47,7 @@ def _pixels(image):
     return np.ascontiguousarray(a)
 
 
-def extract(image, features="sift", max_keypoints=2048, resize=None, root_sift=False,
+def extract(image, features="sift", max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=False,
             ignore_exif=False, contrast_threshold=None):
     """Keypoints, scores and descriptors of one image.
 
@@ -135,7 +136,7 @@ class Matcher:
 
 def localize(model, images, queries, out, matcher=None, features="sift", retrieval=20, pairs=None,
              query_cameras=None, covisibility_clustering=False, threshold=12.0, seed=0,
-             work=None, shard=(0, 1), max_keypoints=2048, resize=None, contrast_threshold=None,
+             work=None, shard=(0, 1), max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None, contrast_threshold=None,
              ignore_exif=False, vocabulary=None, save_correspondences=False):
     """Localizes query photos against a COLMAP sparse model, as ``clustergnn localize``: for
     each query, its ``retrieval`` nearest reference images by global descriptor (or hloc's

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import Matcher, default_matcher, extract
+from . import DEFAULT_MAX_KEYPOINTS, Matcher, default_matcher, extract
 
 __all__ = ["reconstruct", "convert_model", "IMAGE_SUFFIXES"]
 
@@ -46,7 +46,7 @@ def _pairs(names, pairs):
 
 
 def reconstruct(images_dir, out_dir, pairs="exhaustive", features="sift", matcher=None,
-                max_keypoints=2048, verify=True, timings=None, contrast_threshold=None,
+                max_keypoints=DEFAULT_MAX_KEYPOINTS, verify=True, timings=None, contrast_threshold=None,
                 **matcher_options):
     """Extracts ``features`` from every image of ``images_dir``, matches ``pairs``
     (``"exhaustive"`` or an hloc-style pairs file of names) with ``matcher`` (default: the

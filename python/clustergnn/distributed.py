@@ -75,7 +75,7 @@ def _write_pairs_file(out, pairs):
 
 
 def match_pairs(client, images, pairs, out, features="sift", matcher=None, shards=None,
-                max_keypoints=2048, resize=None, root_sift=False, ignore_exif=False,
+                max_keypoints=_clustergnn.DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=False, ignore_exif=False,
                 contrast_threshold=None, vocabulary=None, ratio=None, threshold=None, dense=False, images_per_task=8,
                 retries=2):
     """Match the pairs of a collection on the workers of ``client`` (see the module).

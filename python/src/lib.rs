@@ -12,7 +12,7 @@ use clustergnn::collection::{self, PairSpec};
 use clustergnn::features::ExtractorSettings;
 use clustergnn::geometry::{self, Estimator};
 use clustergnn::{
-    Error, Extractor, FeatureKind, Features, GrayImage, Matcher, MatcherOptions, RgbImage, matchers,
+    Error, Extractor, Features, GrayImage, Matcher, MatcherOptions, RgbImage, matchers,
 };
 use numpy::{
     IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
@@ -79,7 +79,7 @@ fn features_to_dict<'py>(py: Python<'py>, f: Features) -> PyResult<Bound<'py, Py
 /// in 0..255 (the Python side converts uint8 and [0, 1] floats). DISK and ALIKED see the
 /// colours, SIFT the gray.
 #[pyfunction]
-#[pyo3(signature = (image, features="sift", max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None))]
+#[pyo3(signature = (image, features="sift", max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None))]
 fn extract_array<'py>(
     py: Python<'py>,
     image: numpy::PyReadonlyArrayDyn<'py, f32>,
@@ -145,7 +145,7 @@ fn extract_array<'py>(
 
 /// Extracts features from an image file (EXIF orientation applied unless `ignore_exif`).
 #[pyfunction]
-#[pyo3(signature = (path, features="sift", max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
+#[pyo3(signature = (path, features="sift", max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
 #[allow(clippy::too_many_arguments)]
 fn extract_file<'py>(
     py: Python<'py>,
@@ -547,7 +547,7 @@ fn convert_model(src: PathBuf, dst: PathBuf, format: &str) -> PyResult<(usize, u
 /// beside it. `pairs`: hloc's pairs file instead of retrieval of `retrieval` images. Returns
 /// (localized, not localized, processed now, skipped as done).
 #[pyfunction]
-#[pyo3(signature = (model, images, queries, out, matcher, features="sift", retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None, save_correspondences=false))]
+#[pyo3(signature = (model, images, queries, out, matcher, features="sift", retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None, save_correspondences=false))]
 #[allow(clippy::too_many_arguments)]
 fn localize(
     py: Python<'_>,
@@ -652,7 +652,7 @@ fn collection(
 /// The pairs of a collection as (name0, name1), by the rules of `match_collection` (retrieval
 /// extracts every image's features into `out/features/` and writes `out/pairs-retrieval.txt`).
 #[pyfunction]
-#[pyo3(signature = (images, out, pairs="exhaustive", features="sift", max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None))]
+#[pyo3(signature = (images, out, pairs="exhaustive", features="sift", max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None))]
 #[allow(clippy::too_many_arguments)]
 fn collection_pairs(
     py: Python<'_>,
@@ -688,7 +688,7 @@ fn collection_pairs(
 /// Extracts the features of `names` (files in `images`) into `out/features/`, where
 /// `match_collection` finds them; returns how many were extracted now (the others were there).
 #[pyfunction]
-#[pyo3(signature = (images, out, names, features="sift", max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
+#[pyo3(signature = (images, out, names, features="sift", max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
 #[allow(clippy::too_many_arguments)]
 fn extract_collection(
     py: Python<'_>,
@@ -719,7 +719,7 @@ fn extract_collection(
 /// result in `out/matches/` yet (one JSON file per pair, written atomically); returns
 /// (matched now, skipped as done).
 #[pyfunction]
-#[pyo3(signature = (images, out, matcher, pairs="exhaustive", features="sift", shard=(0, 1), max_keypoints=2048, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None))]
+#[pyo3(signature = (images, out, matcher, pairs="exhaustive", features="sift", shard=(0, 1), max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None))]
 #[allow(clippy::too_many_arguments)]
 fn match_collection(
     py: Python<'_>,
@@ -774,16 +774,22 @@ fn matcher_names() -> Vec<(String, Option<String>)> {
         .collect()
 }
 
-/// The default matcher of a features kind (`sift`, `disk`, `aliked`).
+/// The default matcher of an extractor (`sift`, `disk`, `aliked`, `aliked-n32`, ...).
 #[pyfunction]
 fn default_matcher(features: &str) -> PyResult<String> {
-    let kind: FeatureKind = features
-        .split('-')
-        .next()
-        .unwrap_or(features)
-        .parse()
-        .map_err(to_py)?;
-    Ok(matchers::default_for(kind).name.to_string())
+    Ok(matchers::default_for_extractor(features)
+        .map_err(to_py)?
+        .name
+        .to_string())
+}
+
+/// The extractors' names, in the registry's order.
+#[pyfunction]
+fn extractor_names() -> Vec<String> {
+    clustergnn::features::registry::names()
+        .into_iter()
+        .map(str::to_string)
+        .collect()
 }
 
 #[pymodule]
@@ -798,6 +804,11 @@ fn _clustergnn(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(localize, m)?)?;
     m.add_function(wrap_pyfunction!(matcher_names, m)?)?;
     m.add_function(wrap_pyfunction!(default_matcher, m)?)?;
+    m.add_function(wrap_pyfunction!(extractor_names, m)?)?;
+    m.add(
+        "DEFAULT_MAX_KEYPOINTS",
+        clustergnn::features::DEFAULT_MAX_KEYPOINTS,
+    )?;
     m.add_function(wrap_pyfunction!(collection_pairs, m)?)?;
     m.add_function(wrap_pyfunction!(list_images, m)?)?;
     m.add_function(wrap_pyfunction!(tune_allocator, m)?)?;

@@ -40,6 +40,7 @@ pub fn descriptor_space(x: &Extractor) -> String {
         Extractor::Sift(_) => "sift".to_string(),
         Extractor::Disk(..) => "disk".to_string(),
         Extractor::Aliked(net, _) => net.variant.name().to_string(),
+        Extractor::Custom(x) => x.name().to_string(),
     }
 }
 

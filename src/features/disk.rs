@@ -56,7 +56,7 @@ impl DiskOptions {
 impl Default for DiskOptions {
     fn default() -> Self {
         Self {
-            max_keypoints: 2048,
+            max_keypoints: super::DEFAULT_MAX_KEYPOINTS,
             resize: Some(1024),
             window: 5,
             score_threshold: 0.0,

@@ -7,6 +7,7 @@
 pub mod aliked;
 pub(crate) mod conv;
 pub mod disk;
+pub mod registry;
 pub mod sift;
 
 use std::collections::HashMap;
@@ -18,7 +19,13 @@ use candle_core::{DType, Device, Tensor};
 
 use crate::error::{Error, Result};
 use crate::image::{GrayImage, RgbImage, load_rgb_with};
-use crate::types::Features;
+use crate::types::{FeatureKind, Features};
+
+pub use registry::{ExtractFeatures, ExtractorEntry};
+
+/// The keypoints kept per image unless a caller says otherwise, strongest first (CLI, Python and
+/// library alike).
+pub const DEFAULT_MAX_KEYPOINTS: usize = 2048;
 
 /// The version of each extractor's output, recorded in every feature file and match folder:
 /// bumped whenever a change moves keypoints or descriptors, so that cached features and matches
@@ -59,6 +66,8 @@ pub enum Extractor {
     Sift(sift::SiftOptions),
     Disk(Arc<disk::Disk>, disk::DiskOptions),
     Aliked(Arc<aliked::Aliked>, aliked::AlikedOptions),
+    /// An extractor from outside the library ([`registry::register`]).
+    Custom(Arc<dyn ExtractFeatures>),
 }
 
 impl From<sift::SiftOptions> for Extractor {
@@ -86,7 +95,7 @@ pub struct ExtractorSettings {
 impl Default for ExtractorSettings {
     fn default() -> Self {
         Self {
-            max_keypoints: 2048,
+            max_keypoints: DEFAULT_MAX_KEYPOINTS,
             resize: None,
             root_sift: false,
             apply_exif: true,
@@ -95,32 +104,40 @@ impl Default for ExtractorSettings {
     }
 }
 
-/// The names [`Extractor::named`] knows, as the CLI's `--features` takes them.
-pub const EXTRACTOR_NAMES: &[&str] = &[
-    "sift",
-    "disk",
-    "aliked",
-    "aliked-n16rot",
-    "aliked-n32",
-    "aliked-t16",
-];
+impl ExtractorSettings {
+    /// The working size: `resize` if given (`Some(0)`: as stored), else the extractor's
+    /// `default`.
+    pub fn resize_or(&self, default: Option<u32>) -> Option<u32> {
+        match self.resize {
+            Some(0) => None,
+            Some(r) => Some(r),
+            None => default,
+        }
+    }
+}
 
 impl Extractor {
-    /// The extractor of a name of [`EXTRACTOR_NAMES`] (`aliked` is ALIKED-N16; DISK and ALIKED
-    /// load their pretrained weights) with `s`.
+    /// The extractor of a registry name ([`registry::entries`]; `aliked` is ALIKED-N16; DISK
+    /// and ALIKED load their pretrained weights) with `s`.
     pub fn named(name: &str, s: &ExtractorSettings) -> Result<Extractor> {
+        let Some(entry) = registry::entry(name) else {
+            return Err(Error::InvalidInput(format!(
+                "unknown features `{name}` (available: {})",
+                registry::names().join(", ")
+            )));
+        };
         if s.max_keypoints == 0 {
             return Err(Error::InvalidInput(
                 "at least 1 keypoint must be kept".into(),
             ));
         }
-        if s.root_sift && name != "sift" {
+        if s.root_sift && !entry.takes.contains(&"root_sift") {
             return Err(Error::InvalidInput(format!(
                 "RootSIFT is an option of SIFT, not {name}"
             )));
         }
         if let Some(t) = s.contrast_threshold {
-            if name != "sift" {
+            if !entry.takes.contains(&"contrast_threshold") {
                 return Err(Error::InvalidInput(format!(
                     "the contrast threshold is an option of SIFT, not {name}"
                 )));
@@ -132,59 +149,28 @@ impl Extractor {
                 )));
             }
         }
-        let resize = |default: Option<u32>| match s.resize {
-            Some(0) => None,
-            Some(r) => Some(r),
-            None => default,
-        };
-        let aliked = |v: aliked::AlikedVariant| -> Result<Extractor> {
-            Ok(Extractor::Aliked(
-                Arc::new(aliked::Aliked::pretrained(v)?),
-                aliked::AlikedOptions {
-                    max_keypoints: s.max_keypoints,
-                    resize: resize(aliked::AlikedOptions::default().resize),
-                    apply_exif: s.apply_exif,
-                    ..aliked::AlikedOptions::default()
-                },
-            ))
-        };
-        match name {
-            "sift" => Ok(Extractor::Sift(sift::SiftOptions {
-                max_keypoints: s.max_keypoints,
-                resize: resize(sift::SiftOptions::default().resize),
-                root_sift: s.root_sift,
-                apply_exif: s.apply_exif,
-                contrast_threshold: s
-                    .contrast_threshold
-                    .unwrap_or(sift::DEFAULT_CONTRAST_THRESHOLD),
-                ..sift::SiftOptions::default()
-            })),
-            "disk" => Ok(Extractor::Disk(
-                Arc::new(disk::Disk::pretrained()?),
-                disk::DiskOptions {
-                    max_keypoints: s.max_keypoints,
-                    resize: resize(disk::DiskOptions::default().resize),
-                    apply_exif: s.apply_exif,
-                    ..disk::DiskOptions::default()
-                },
-            )),
-            "aliked" | "aliked-n16" => aliked(aliked::AlikedVariant::N16),
-            "aliked-n16rot" => aliked(aliked::AlikedVariant::N16Rot),
-            "aliked-n32" => aliked(aliked::AlikedVariant::N32),
-            "aliked-t16" => aliked(aliked::AlikedVariant::T16),
-            other => Err(Error::InvalidInput(format!(
-                "unknown features `{other}` (available: {})",
-                EXTRACTOR_NAMES.join(", ")
-            ))),
+        (entry.build)(s)
+    }
+
+    /// The features matchers are trained on that this extractor gives (None: an extractor of
+    /// the program's own that names none).
+    pub fn kind(&self) -> Option<FeatureKind> {
+        match self {
+            Extractor::Sift(_) => Some(FeatureKind::Sift),
+            Extractor::Disk(..) => Some(FeatureKind::Disk),
+            Extractor::Aliked(..) => Some(FeatureKind::Aliked),
+            Extractor::Custom(x) => x.kind(),
         }
     }
 
-    /// `sift` or `disk`.
+    /// `sift`, `disk`, `aliked` (every ALIKED variant: the variant is in [`Self::metadata`]),
+    /// or a registered extractor's name.
     pub fn name(&self) -> &'static str {
         match self {
             Extractor::Sift(_) => "sift",
             Extractor::Disk(..) => "disk",
             Extractor::Aliked(..) => "aliked",
+            Extractor::Custom(x) => x.name(),
         }
     }
 
@@ -194,6 +180,7 @@ impl Extractor {
             Extractor::Sift(_) => SIFT_VERSION,
             Extractor::Disk(..) => DISK_VERSION,
             Extractor::Aliked(..) => ALIKED_VERSION,
+            Extractor::Custom(x) => x.version(),
         }
     }
 
@@ -203,6 +190,7 @@ impl Extractor {
             Extractor::Sift(o) => o.apply_exif,
             Extractor::Disk(_, o) => o.apply_exif,
             Extractor::Aliked(_, o) => o.apply_exif,
+            Extractor::Custom(x) => x.apply_exif(),
         }
     }
 
@@ -218,6 +206,7 @@ impl Extractor {
                 self.version(),
                 &serde_json::json!({ "variant": net.variant, "options": o }),
             ),
+            Extractor::Custom(x) => metadata_of(self.name(), self.version(), &x.options()),
         }
     }
 
@@ -228,6 +217,7 @@ impl Extractor {
             Extractor::Sift(o) => sift::extract(img, o),
             Extractor::Disk(net, o) => net.extract(&RgbImage::from_gray(img), o),
             Extractor::Aliked(net, o) => net.extract(&RgbImage::from_gray(img), o),
+            Extractor::Custom(x) => x.extract(img),
         }
     }
 
@@ -235,31 +225,10 @@ impl Extractor {
     /// OpenCV's weights `(4899 R + 9617 G + 1868 B) / 2^14`); keypoints in its pixel frame.
     pub fn extract_rgb(&self, img: &RgbImage) -> Result<Features> {
         match self {
-            Extractor::Sift(o) => {
-                let plane = (img.width * img.height) as usize;
-                if img.data.len() != 3 * plane {
-                    return Err(Error::InvalidInput(format!(
-                        "an RGB image of {} x {} needs {} values, got {}",
-                        img.width,
-                        img.height,
-                        3 * plane,
-                        img.data.len()
-                    )));
-                }
-                let (r, rest) = img.data.split_at(plane);
-                let (g, b) = rest.split_at(plane);
-                let data = (0..plane)
-                    .map(|i| (4899.0 * r[i] + 9617.0 * g[i] + 1868.0 * b[i]) * (255.0 / 16384.0))
-                    .collect();
-                let gray = GrayImage {
-                    width: img.width,
-                    height: img.height,
-                    data,
-                };
-                sift::extract(&gray, o)
-            }
+            Extractor::Sift(o) => sift::extract(&gray_of(img)?, o),
             Extractor::Disk(net, o) => net.extract(img, o),
             Extractor::Aliked(net, o) => net.extract(img, o),
+            Extractor::Custom(x) => x.extract_rgb(img),
         }
     }
 
@@ -269,6 +238,7 @@ impl Extractor {
             Extractor::Sift(o) => sift::extract_file(path, o),
             Extractor::Disk(net, o) => net.extract(&load_rgb_with(path, o.apply_exif)?, o),
             Extractor::Aliked(net, o) => net.extract(&load_rgb_with(path, o.apply_exif)?, o),
+            Extractor::Custom(x) => x.extract(&crate::image::load_gray_with(path, x.apply_exif())?),
         }
     }
 
@@ -336,6 +306,31 @@ impl Extractor {
 /// The largest image a detector works on, in pixels: SIFT's scale space and DISK's U-Net take
 /// about 250 bytes per pixel, so 16 Mpx is about 4 GB. Larger images need `--resize`.
 pub const MAX_WORK_PIXELS: u64 = 16_000_000;
+
+/// The gray image (0..255) of an RGB one (0..1), by OpenCV's weights
+/// `(4899 R + 9617 G + 1868 B) / 2^14`.
+pub(crate) fn gray_of(img: &RgbImage) -> Result<GrayImage> {
+    let plane = (img.width * img.height) as usize;
+    if img.data.len() != 3 * plane {
+        return Err(Error::InvalidInput(format!(
+            "an RGB image of {} x {} needs {} values, got {}",
+            img.width,
+            img.height,
+            3 * plane,
+            img.data.len()
+        )));
+    }
+    let (r, rest) = img.data.split_at(plane);
+    let (g, b) = rest.split_at(plane);
+    let data = (0..plane)
+        .map(|i| (4899.0 * r[i] + 9617.0 * g[i] + 1868.0 * b[i]) * (255.0 / 16384.0))
+        .collect();
+    Ok(GrayImage {
+        width: img.width,
+        height: img.height,
+        data,
+    })
+}
 
 /// Refuses a detector's working image of `w x h` above [`MAX_WORK_PIXELS`].
 pub(crate) fn check_work_size(w: u32, h: u32, what: &str) -> Result<()> {

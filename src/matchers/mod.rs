@@ -228,6 +228,25 @@ pub fn load(name: &str, options: &MatcherOptions) -> Result<Box<dyn Matcher>> {
     )))
 }
 
+/// The default matcher of the extractor registered as `extractor` (`sift`, `aliked-n32`, ...):
+/// the default of its features' kind, or a matcher that takes any features (`nn`) when no
+/// matcher was trained on them.
+pub fn default_for_extractor(extractor: &str) -> Result<&'static Entry> {
+    let e = crate::features::registry::entry(extractor).ok_or_else(|| {
+        Error::InvalidInput(format!(
+            "unknown features `{extractor}` (available: {})",
+            crate::features::registry::names().join(", ")
+        ))
+    })?;
+    Ok(match e.kind {
+        Some(kind) => default_for(kind),
+        None => REGISTRY
+            .iter()
+            .find(|e| e.features.is_none())
+            .expect("the registry has a matcher for any features"),
+    })
+}
+
 /// The matcher for `features`: `name` if given (refused if it was trained on other features),
 /// else the features' default.
 pub fn load_for(

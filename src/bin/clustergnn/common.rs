@@ -2,7 +2,6 @@
 
 use anyhow::{Result, bail};
 use clustergnn::FeatureKind;
-use clustergnn::features::aliked::AlikedVariant;
 use clustergnn::features::{Extractor, ExtractorSettings};
 use clustergnn::matchers::{self, ClusterRequest, Matcher, MatcherOptions};
 use clustergnn::model::lightglue::{CenterSource, ClusterBlocks};
@@ -120,47 +119,22 @@ impl MatcherArgs {
     }
 }
 
-/// The extractors on the command line (`--features`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum FeatureChoice {
-    /// SIFT (ours, OpenCV 4's algorithm).
-    Sift,
-    /// DISK (pretrained).
-    Disk,
-    /// ALIKED-N16 (pretrained; LightGlue-ALIKED's features).
-    Aliked,
-    /// ALIKED-N16 trained with rotations.
-    #[value(name = "aliked-n16rot")]
-    AlikedN16Rot,
-    /// ALIKED-N16 with 32 sample positions.
-    #[value(name = "aliked-n32")]
-    AlikedN32,
-    /// ALIKED's tiny network (64-d descriptors).
-    #[value(name = "aliked-t16")]
-    AlikedT16,
-}
-
-impl FeatureChoice {
-    /// The kind matchers are trained on, and the ALIKED variant.
-    pub fn kind(self) -> (FeatureKind, Option<AlikedVariant>) {
-        match self {
-            Self::Sift => (FeatureKind::Sift, None),
-            Self::Disk => (FeatureKind::Disk, None),
-            Self::Aliked => (FeatureKind::Aliked, Some(AlikedVariant::N16)),
-            Self::AlikedN16Rot => (FeatureKind::Aliked, Some(AlikedVariant::N16Rot)),
-            Self::AlikedN32 => (FeatureKind::Aliked, Some(AlikedVariant::N32)),
-            Self::AlikedT16 => (FeatureKind::Aliked, Some(AlikedVariant::T16)),
-        }
-    }
+/// `--features`: the extractor registry's names, each with its line of help.
+fn feature_names() -> clap::builder::PossibleValuesParser {
+    clap::builder::PossibleValuesParser::new(
+        clustergnn::features::registry::BUILTIN
+            .iter()
+            .map(|e| clap::builder::PossibleValue::new(e.name).help(e.about)),
+    )
 }
 
 #[derive(clap::Args, Clone)]
 pub struct FeatureArgs {
     /// Feature extractor (DISK and ALIKED are pretrained; scripts/fetch-weights.sh gets them).
-    #[arg(long, value_enum, default_value_t = FeatureChoice::Sift)]
-    pub features: FeatureChoice,
+    #[arg(long, default_value = "sift", value_parser = feature_names())]
+    pub features: String,
     /// Keep at most this many keypoints per image, strongest first.
-    #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
+    #[arg(long, default_value_t = clustergnn::features::DEFAULT_MAX_KEYPOINTS as u32, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
     pub max_keypoints: u32,
     /// Resize images before detection so that the longer side is this: at most this for
     /// SIFT (default 3200, as COLMAP), exactly this for DISK and ALIKED (default 1024, as the
@@ -183,13 +157,14 @@ pub struct FeatureArgs {
 impl FeatureArgs {
     /// The kind of features matchers see.
     pub fn kind(&self) -> FeatureKind {
-        self.features.kind().0
+        clustergnn::features::registry::entry(&self.features)
+            .and_then(|e| e.kind)
+            .expect("--features takes the built-in extractors, each of a kind")
     }
 
     pub fn extractor(&self) -> Result<Extractor> {
-        let name = clap::ValueEnum::to_possible_value(&self.features).expect("no skipped variants");
         Ok(Extractor::named(
-            name.get_name(),
+            &self.features,
             &ExtractorSettings {
                 max_keypoints: self.max_keypoints as usize,
                 resize: self.resize,

@@ -133,7 +133,7 @@ pub struct AlikedOptions {
 impl Default for AlikedOptions {
     fn default() -> Self {
         Self {
-            max_keypoints: 2048,
+            max_keypoints: super::DEFAULT_MAX_KEYPOINTS,
             resize: Some(1024),
             detection_threshold: 0.2,
             nms_radius: 2,

@@ -235,7 +235,7 @@ pub const DEFAULT_RESIZE: u32 = 3200;
 impl Default for SiftOptions {
     fn default() -> Self {
         Self {
-            max_keypoints: 2048,
+            max_keypoints: super::DEFAULT_MAX_KEYPOINTS,
             resize: Some(DEFAULT_RESIZE),
             root_sift: false,
             double_first_octave: true,
