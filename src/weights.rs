@@ -154,6 +154,33 @@ fn tensor_infos(obj: Object) -> std::result::Result<Vec<candle_core::pickle::Ten
     Ok(infos)
 }
 
+/// `safetensors::serialize` with its header's keys in sorted order (the metadata is a
+/// `HashMap`, which the crate writes in a random order): the same tensors and metadata give the
+/// same bytes, run after run, so that outputs can be diffed and caches keyed on their content.
+pub fn serialize<'a, V: safetensors::View + 'a>(
+    tensors: impl IntoIterator<Item = (&'a str, V)>,
+    metadata: HashMap<String, String>,
+) -> std::result::Result<Vec<u8>, safetensors::SafeTensorError> {
+    let bytes = safetensors::serialize(tensors, Some(metadata))?;
+    Ok(sorted_header(&bytes).unwrap_or(bytes))
+}
+
+/// `bytes` (a safetensors file) with its JSON header rewritten with sorted keys (serde_json's
+/// maps are ordered), padded with spaces to 8 bytes as the format asks; None if it does not parse.
+fn sorted_header(bytes: &[u8]) -> Option<Vec<u8>> {
+    let n = u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?) as usize;
+    let header: serde_json::Value = serde_json::from_slice(bytes.get(8..8 + n)?).ok()?;
+    let mut text = serde_json::to_vec(&header).ok()?;
+    while text.len() % 8 != 0 {
+        text.push(b' ');
+    }
+    let mut out = Vec::with_capacity(bytes.len() + 8);
+    out.extend((text.len() as u64).to_le_bytes());
+    out.extend(text);
+    out.extend(&bytes[8 + n..]);
+    Some(out)
+}
+
 /// Writes `tensors` as a safetensors file (f32, or f16 with `half`) with `metadata`, atomically.
 pub fn save_safetensors(
     path: &Path,
@@ -166,10 +193,11 @@ pub fn save_safetensors(
         .iter()
         .map(|(n, t)| Ok((n.clone(), t.to_dtype(dtype)?.contiguous()?)))
         .collect::<Result<Vec<_>>>()?;
-    let bytes = safetensors::serialize(conv.iter().map(|(n, t)| (n.as_str(), t)), Some(metadata))
-        .map_err(|e| Error::Weights {
-        path: path.to_path_buf(),
-        msg: format!("cannot serialize the tensors ({e})"),
+    let bytes = serialize(conv.iter().map(|(n, t)| (n.as_str(), t)), metadata).map_err(|e| {
+        Error::Weights {
+            path: path.to_path_buf(),
+            msg: format!("cannot serialize the tensors ({e})"),
+        }
     })?;
     crate::io::write_atomic(path, &bytes)
 }
@@ -346,6 +374,34 @@ pub fn pretrained_info(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn serialized_bytes_do_not_depend_on_the_metadata_map_order() {
+        let t = Tensor::arange(0f32, 6.0, &Device::Cpu).unwrap();
+        let u = Tensor::arange(0f32, 3.0, &Device::Cpu).unwrap();
+        let keys: Vec<String> = (0..24).map(|i| format!("key{i:02}")).collect();
+        // Two maps of the same entries, filled in opposite orders (and each with its own
+        // random hasher): the files must still be the same bytes.
+        let a: HashMap<String, String> = keys.iter().map(|k| (k.clone(), k.repeat(2))).collect();
+        let b: HashMap<String, String> = keys
+            .iter()
+            .rev()
+            .map(|k| (k.clone(), k.repeat(2)))
+            .collect();
+        let bytes_a = serialize([("t", &t), ("u", &u)], a.clone()).unwrap();
+        let bytes_b = serialize([("u", &u), ("t", &t)], b).unwrap();
+        assert_eq!(bytes_a, bytes_b);
+        let n = u64::from_le_bytes(bytes_a[..8].try_into().unwrap()) as usize;
+        assert_eq!(n % 8, 0, "the header is padded to 8 bytes");
+        // And the file is still a safetensors file with the same content.
+        let (map, meta) = read_safetensors_bytes(&bytes_a, Path::new("x"), "weights").unwrap();
+        assert_eq!(meta, a);
+        assert_eq!(
+            map["t"].to_vec1::<f32>().unwrap(),
+            vec![0., 1., 2., 3., 4., 5.]
+        );
+        assert_eq!(map["u"].to_vec1::<f32>().unwrap(), vec![0., 1., 2.]);
+    }
 
     #[test]
     fn weights_with_nan_or_infinity_are_refused_by_name() {

@@ -359,9 +359,8 @@ pub fn save_features(path: &Path, f: &Features, metadata: &HashMap<String, Strin
         ("descriptors", t.descriptors),
         ("image_size", size),
     ];
-    let bytes =
-        safetensors::serialize(tensors.iter().map(|(n, t)| (*n, t)), Some(metadata.clone()))
-            .map_err(|e| Error::InvalidInput(format!("cannot serialize features: {e}")))?;
+    let bytes = crate::weights::serialize(tensors.iter().map(|(n, t)| (*n, t)), metadata.clone())
+        .map_err(|e| Error::InvalidInput(format!("cannot serialize features: {e}")))?;
     crate::io::write_atomic(path, &bytes)
 }
 

@@ -203,7 +203,7 @@ fn write_shard(path: &Path, pairs: &[CachedPair], source: &str) -> Result<()> {
         ("source".to_string(), source.to_string()),
     ]
     .into();
-    let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), Some(meta))
+    let bytes = crate::weights::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), meta)
         .map_err(|e| Error::InvalidInput(format!("cannot serialize a shard: {e}")))?;
     crate::io::write_atomic(path, &bytes)
 }

@@ -276,7 +276,7 @@ pub fn write_shard(path: &Path, pairs: &[DistillPair], source: &str) -> Result<(
         ("kind".to_string(), "distill".to_string()),
     ]
     .into();
-    let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), Some(meta))
+    let bytes = crate::weights::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), meta)
         .map_err(|e| Error::InvalidInput(format!("cannot serialize a shard: {e}")))?;
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
@@ -831,7 +831,7 @@ impl DistillTrainer {
         ]
         .into();
         let bytes =
-            safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), Some(meta))
+            crate::weights::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), meta)
                 .map_err(|e| Error::InvalidInput(format!("cannot serialize a checkpoint: {e}")))?;
         crate::io::write_atomic(path, &bytes)
     }

@@ -332,7 +332,7 @@ impl Trainer {
         ]
         .into();
         let bytes =
-            safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), Some(meta))
+            crate::weights::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), meta)
                 .map_err(|e| Error::InvalidInput(format!("cannot serialize a checkpoint: {e}")))?;
         crate::io::write_atomic(path, &bytes)
     }
