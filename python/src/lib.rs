@@ -335,14 +335,7 @@ fn mat3(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<geometry::Mat3> {
 }
 
 fn estimator(name: &str) -> PyResult<Estimator> {
-    match name {
-        "lo-ransac" => Ok(Estimator::LoRansac),
-        "ransac" => Ok(Estimator::Ransac),
-        "prosac" => Ok(Estimator::Prosac),
-        other => Err(bad(format!(
-            "unknown estimator `{other}` (available: lo-ransac, prosac, ransac)"
-        ))),
-    }
+    name.parse().map_err(to_py)
 }
 
 fn check_pair(p0: &[[f64; 2]], p1: &[[f64; 2]], threshold: f64) -> PyResult<()> {
@@ -625,21 +618,16 @@ fn collection(
     shard: (usize, usize),
     vocabulary: Option<PathBuf>,
 ) -> PyResult<collection::CollectionOptions> {
-    let number = |s: &str, what: &str| -> PyResult<usize> {
-        s.parse::<usize>()
-            .ok()
-            .filter(|&n| n > 0)
-            .ok_or_else(|| bad(format!("pairs `{what}:{s}`: need a positive count")))
-    };
-    let spec = match pairs.split_once(':') {
-        _ if pairs == "exhaustive" => PairSpec::Exhaustive,
-        Some(("sequential", w)) => PairSpec::Sequential(number(w, "sequential")?),
-        Some(("retrieval", k)) => PairSpec::Retrieval {
-            k: number(k, "retrieval")?,
-            vocabulary,
-        },
-        _ => PairSpec::File(PathBuf::from(pairs)),
-    };
+    let mut spec: PairSpec = pairs.parse().map_err(to_py)?;
+    match &mut spec {
+        PairSpec::Retrieval { vocabulary: v, .. } => *v = vocabulary,
+        _ if vocabulary.is_some() => {
+            return Err(bad(format!(
+                "a vocabulary is for retrieval pairs (retrieval:K), not `{pairs}`"
+            )));
+        }
+        _ => {}
+    }
     Ok(collection::CollectionOptions {
         images,
         out,

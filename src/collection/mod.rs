@@ -33,6 +33,34 @@ pub enum PairSpec {
     },
 }
 
+/// The one grammar of pair specs, for the CLI's `--pairs` and Python's `pairs=` alike:
+/// `exhaustive`, `sequential:W`, `retrieval:K` (W, K positive; the vocabulary is set apart),
+/// anything else the path of a `NAME0 NAME1` file.
+impl std::str::FromStr for PairSpec {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        let count = |what: &str, n: &str| -> Result<usize> {
+            n.parse::<usize>().ok().filter(|&n| n > 0).ok_or_else(|| {
+                Error::InvalidInput(format!("pairs `{what}:{n}`: need a positive count"))
+            })
+        };
+        Ok(match s.split_once(':') {
+            _ if s == "exhaustive" => PairSpec::Exhaustive,
+            Some(("sequential", w)) => PairSpec::Sequential(count("sequential", w)?),
+            Some(("retrieval", k)) => PairSpec::Retrieval {
+                k: count("retrieval", k)?,
+                vocabulary: None,
+            },
+            _ if s.is_empty() => {
+                return Err(Error::InvalidInput(
+                    "pairs: give exhaustive, sequential:W, retrieval:K or a pairs file".into(),
+                ));
+            }
+            _ => PairSpec::File(PathBuf::from(s)),
+        })
+    }
+}
+
 /// The pairs of `spec` over `names`, as index pairs (i < j not required for files).
 pub fn make_pairs(spec: &PairSpec, names: &[String], images: &Path) -> Result<Vec<(usize, usize)>> {
     let n = names.len();
@@ -354,6 +382,39 @@ pub fn match_resolved(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pair_specs_parse_by_one_grammar() {
+        assert_eq!(
+            "exhaustive".parse::<PairSpec>().unwrap(),
+            PairSpec::Exhaustive
+        );
+        assert_eq!(
+            "sequential:4".parse::<PairSpec>().unwrap(),
+            PairSpec::Sequential(4)
+        );
+        assert_eq!(
+            "retrieval:20".parse::<PairSpec>().unwrap(),
+            PairSpec::Retrieval {
+                k: 20,
+                vocabulary: None
+            }
+        );
+        assert_eq!(
+            "pairs.txt".parse::<PairSpec>().unwrap(),
+            PairSpec::File(PathBuf::from("pairs.txt"))
+        );
+        for bad in [
+            "sequential:0",
+            "sequential:x",
+            "retrieval:",
+            "retrieval:-3",
+            "",
+        ] {
+            let e = bad.parse::<PairSpec>().unwrap_err().to_string();
+            assert!(e.contains("pairs"), "{bad}: {e}");
+        }
+    }
 
     #[test]
     fn match_records_are_checked_against_their_features() {

@@ -39,6 +39,47 @@ pub enum Estimator {
     Prosac,
 }
 
+impl Estimator {
+    /// Every estimator, by its name.
+    pub const ALL: [(Self, &'static str); 3] = [
+        (Self::LoRansac, "lo-ransac"),
+        (Self::Prosac, "prosac"),
+        (Self::Ransac, "ransac"),
+    ];
+
+    /// The name the CLI's `--estimator` and Python's `estimator=` take.
+    pub fn name(self) -> &'static str {
+        Self::ALL
+            .iter()
+            .find(|(e, _)| *e == self)
+            .map(|(_, n)| *n)
+            .expect("every estimator has a name")
+    }
+}
+
+impl std::fmt::Display for Estimator {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// The one grammar of estimator names, for the CLI and Python alike.
+impl std::str::FromStr for Estimator {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> crate::error::Result<Self> {
+        Self::ALL
+            .iter()
+            .find(|(_, n)| *n == s)
+            .map(|(e, _)| *e)
+            .ok_or_else(|| {
+                crate::error::Error::InvalidInput(format!(
+                    "unknown estimator `{s}` (available: {})",
+                    Self::ALL.map(|(_, n)| n).join(", ")
+                ))
+            })
+    }
+}
+
 /// LO-RANSAC's defaults with a threshold and a seed.
 fn lo_options(threshold: f64, seed: u64, estimator: Estimator) -> LoRansacOptions {
     LoRansacOptions {
@@ -441,6 +482,20 @@ pub fn auc(errors: &[f64], thresholds: &[f64]) -> Vec<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn estimator_names_round_trip_and_match_serde() {
+        for (e, name) in Estimator::ALL {
+            assert_eq!(name.parse::<Estimator>().unwrap(), e);
+            assert_eq!(e.to_string(), name);
+            assert_eq!(serde_json::to_string(&e).unwrap(), format!("\"{name}\""));
+        }
+        let err = "magsac".parse::<Estimator>().unwrap_err().to_string();
+        assert!(
+            err.contains("unknown estimator `magsac`") && err.contains("lo-ransac"),
+            "{err}"
+        );
+    }
 
     #[test]
     fn auc_matches_hand_computation() {

@@ -13,9 +13,10 @@ pub struct MatchPairsArgs {
     /// Folder of images.
     #[arg(long)]
     images: PathBuf,
-    /// File of `NAME0 NAME1` lines.
-    #[arg(long, conflicts_with_all = ["exhaustive", "sequential", "retrieval"])]
-    pairs: Option<PathBuf>,
+    /// The pairs, in the grammar Python's `pairs=` takes too: a file of `NAME0 NAME1` lines,
+    /// `exhaustive`, `sequential:W` or `retrieval:K` (the flags below are shorthands).
+    #[arg(long, value_name = "FILE|SPEC", conflicts_with_all = ["exhaustive", "sequential", "retrieval"])]
+    pairs: Option<PairSpec>,
     /// Every pair of images.
     #[arg(long, conflicts_with_all = ["sequential", "retrieval"])]
     exhaustive: bool,
@@ -26,8 +27,8 @@ pub struct MatchPairsArgs {
     #[arg(long, value_name = "K", conflicts_with = "sequential",
           value_parser = clap::value_parser!(u32).range(1..=10_000))]
     retrieval: Option<u32>,
-    /// A vocabulary of `clustergnn vocabulary` for --retrieval.
-    #[arg(long, requires = "retrieval")]
+    /// A vocabulary of `clustergnn vocabulary` for retrieval pairs.
+    #[arg(long)]
     vocabulary: Option<PathBuf>,
     /// Each image with the next W images in name order.
     #[arg(long, value_name = "W")]
@@ -46,18 +47,23 @@ pub struct MatchPairsArgs {
 
 impl MatchPairsArgs {
     pub fn run(self) -> Result<()> {
-        let spec = match (self.pairs, self.exhaustive, self.sequential, self.retrieval) {
-            (Some(p), ..) => PairSpec::File(p),
-            (None, true, ..) => PairSpec::Exhaustive,
-            (None, false, Some(w), _) => PairSpec::Sequential(w),
-            (None, false, None, Some(k)) => PairSpec::Retrieval {
-                k: k as usize,
-                vocabulary: self.vocabulary,
-            },
-            _ => bail!(
-                "say which pairs: --pairs FILE, --exhaustive, --sequential W or --retrieval K"
-            ),
-        };
+        let mut spec: PairSpec =
+            match (self.pairs, self.exhaustive, self.sequential, self.retrieval) {
+                (Some(p), ..) => p,
+                (None, true, ..) => PairSpec::Exhaustive,
+                (None, false, Some(w), _) => format!("sequential:{w}").parse()?,
+                (None, false, None, Some(k)) => format!("retrieval:{k}").parse()?,
+                _ => bail!(
+                    "say which pairs: --pairs FILE, --exhaustive, --sequential W or --retrieval K"
+                ),
+            };
+        match &mut spec {
+            PairSpec::Retrieval { vocabulary, .. } => *vocabulary = self.vocabulary,
+            _ if self.vocabulary.is_some() => {
+                bail!("--vocabulary is for retrieval pairs (--retrieval K)")
+            }
+            _ => {}
+        }
         let (_, matcher) = self.m.build(self.f.kind())?;
         let opts = CollectionOptions {
             images: self.images,
