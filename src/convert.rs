@@ -47,7 +47,7 @@ pub fn convert(input: &Path, kind: PretrainedKind, out: &Path, half: bool) -> Re
                     path: input.to_path_buf(),
                     msg: match fits {
                         Some(v) => format!(
-                            "these are not {} weights but {}'s (--network {})",
+                            "these are not {} weights but {}'s (option `network`: {})",
                             variant.name(),
                             v.name(),
                             v.name()

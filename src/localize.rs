@@ -687,14 +687,14 @@ pub fn localize(
     for out in [&o.out, &log] {
         if let Some(i) = inputs.iter().find(|i| same(out, i)) {
             return Err(Error::InvalidInput(format!(
-                "output {} is an input ({}); choose another --out",
+                "output {} is an input ({}); choose another output file",
                 out.display(),
                 i.display()
             )));
         }
         if out.is_dir() {
             return Err(Error::InvalidInput(format!(
-                "output {} is a folder; --out names the results file",
+                "output {} is a folder; option `out` names the results file",
                 out.display()
             )));
         }

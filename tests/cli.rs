@@ -280,7 +280,7 @@ fn pretrained_networks_that_are_missing_say_how_to_fetch_them() {
         .output()
         .unwrap();
     assert_eq!(out.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--features disk"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("`--features` (`disk`)"));
     let out = bin()
         .args(["match", a.to_str().unwrap(), b.to_str().unwrap()])
         .args(["--matcher", "nn", "--dense"])

@@ -67,7 +67,7 @@ fn options_out_of_range_are_refused_before_any_work() {
     refused(&mut m(&["--matcher", "nn", "--ratio", "NaN"]), "(0, 1]");
     refused(
         &mut m(&["--matcher", "nn", "--threshold", "0.2"]),
-        "not an option of `nn`",
+        "`--threshold` is not one that `nn` takes",
     );
     refused(&mut m(&["--contrast-threshold", "NaN"]), "(0, 1]");
     refused(&mut m(&["--contrast-threshold", "0"]), "(0, 1]");

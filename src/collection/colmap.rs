@@ -76,7 +76,7 @@ pub struct ExportSummary {
 pub fn export(o: &ExportOptions) -> Result<ExportSummary> {
     if o.database.exists() && !o.overwrite {
         return Err(Error::InvalidInput(format!(
-            "{} exists; pass --overwrite to replace it",
+            "{} exists; set option `overwrite` to replace it",
             o.database.display()
         )));
     }

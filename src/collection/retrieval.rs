@@ -243,7 +243,7 @@ impl Vocabulary {
             Ok(p) => Vocabulary::from_file(&p),
             Err(_) => Err(Error::InvalidInput(format!(
                 "no shipped retrieval vocabulary for {space} features (models/{file}); shipped: \
-                 {}; fit one with `clustergnn vocabulary` and give it as --vocabulary",
+                 {}; fit one with `clustergnn vocabulary` and give it as option `vocabulary`",
                 shipped_spaces().join(", ")
             ))),
         }
@@ -524,7 +524,7 @@ pub fn collection_pairs(
         return Err(Error::InvalidInput(format!(
             "{} images: the exact retrieval search takes up to {MAX_EXACT_IMAGES} (its time grows \
              with the square of the count); split the collection, or give pairs from an \
-             approximate index (faiss) with --pairs",
+             approximate index (faiss) as option `pairs`",
             o.names.len()
         )));
     }

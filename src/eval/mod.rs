@@ -52,7 +52,7 @@ impl PairResult {
             .all(|k| k[0].is_finite() && k[1].is_finite());
         if bad || self.scores.len() != self.matches.len() || !finite {
             return Err(Error::InvalidInput(format!(
-                "{}: matches or scores do not fit the keypoints (rerun with --force)",
+                "{}: matches or scores do not fit the keypoints (rerun with option `force`)",
                 path.display()
             )));
         }
@@ -275,7 +275,7 @@ pub fn run(
             .and_then(|b| serde_json::from_slice(&b).ok());
         if old.as_ref() != Some(&manifest) {
             return Err(Error::InvalidInput(format!(
-                "{} holds results made {} (this run: matcher `{}`, features {}); use another --out, or --force to recompute them",
+                "{} holds results made {} (this run: matcher `{}`, features {}); use another output folder, or option `force` to recompute them",
                 opts.out.display(),
                 match &old {
                     Some(o) => format!("with matcher `{}` and other settings or pairs", o.matcher),
@@ -300,7 +300,7 @@ pub fn run(
             (false, Ok(bytes)) => {
                 let r = serde_json::from_slice::<PairResult>(&bytes).map_err(|e| {
                     Error::InvalidInput(format!(
-                        "{} is corrupt ({e}); rerun with --force",
+                        "{} is corrupt ({e}); rerun with option `force`",
                         path.display()
                     ))
                 })?;

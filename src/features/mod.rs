@@ -338,7 +338,7 @@ pub(crate) fn check_work_size(w: u32, h: u32, what: &str) -> Result<()> {
     if px > MAX_WORK_PIXELS {
         return Err(Error::InvalidInput(format!(
             "{what} on a {w} x {h} image ({:.1} Mpx) needs about {:.0} GB; the limit is {} Mpx: \
-             pass --resize (e.g. --resize 4096) to work on a smaller copy",
+             set option `resize` (e.g. 4096) to work on a smaller copy",
             px as f64 / 1e6,
             px as f64 * 250.0 / 1e9,
             MAX_WORK_PIXELS / 1_000_000

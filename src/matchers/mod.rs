@@ -122,26 +122,26 @@ impl MatcherOptions {
             } else {
                 takes
                     .iter()
-                    .map(|t| format!("--{t}"))
+                    .map(|t| format!("`{t}`"))
                     .collect::<Vec<_>>()
                     .join(", ")
             };
             return Err(Error::InvalidInput(format!(
-                "--{o} is not an option of `{matcher}` (it takes {takes})"
+                "option `{o}` is not one that `{matcher}` takes (its options: {takes})"
             )));
         }
         if let Some(r) = self.ratio
             && !(r > 0.0 && r <= 1.0)
         {
             return Err(Error::InvalidInput(format!(
-                "--ratio {r}: the ratio test needs a ratio in (0, 1]"
+                "option `ratio` {r}: the ratio test needs a ratio in (0, 1]"
             )));
         }
         if let Some(t) = self.threshold
             && !(0.0..1.0).contains(&t)
         {
             return Err(Error::InvalidInput(format!(
-                "--threshold {t}: a match confidence threshold is in [0, 1)"
+                "option `threshold` {t}: a match confidence threshold is in [0, 1)"
             )));
         }
         if let Some(c) = &self.clusters {
@@ -179,7 +179,7 @@ pub fn check_match_size(n: usize, m: usize, bytes_per_cell: u64, matcher: &str) 
     if need > MAX_MATCH_BYTES {
         return Err(Error::InvalidInput(format!(
             "`{matcher}` on {n} x {m} keypoints needs about {:.1} GB for its score matrices \
-             (limit {} GB): keep fewer keypoints (--max-keypoints)",
+             (limit {} GB): keep fewer keypoints (option `max_keypoints`)",
             need as f64 / 1e9,
             MAX_MATCH_BYTES >> 30
         )));
@@ -260,7 +260,7 @@ pub fn load_for(
         && want != features
     {
         return Err(Error::InvalidInput(format!(
-            "`{name}` was trained on {want} features; add --features {want}"
+            "`{name}` was trained on {want} features; choose them with option `features` (`{want}`)"
         )));
     }
     Ok((name.to_string(), load(name, options)?))
@@ -290,7 +290,10 @@ mod tests {
             ..Default::default()
         };
         let e = load("nn", &o).err().unwrap().to_string();
-        assert!(e.contains("--threshold is not an option of `nn`"), "{e}");
+        assert!(
+            e.contains("option `threshold` is not one that `nn` takes"),
+            "{e}"
+        );
         let o = MatcherOptions {
             ratio: Some(f32::NAN),
             ..Default::default()
@@ -305,7 +308,7 @@ mod tests {
             .err()
             .unwrap()
             .to_string();
-        assert!(e.contains("--features sift"), "{e}");
+        assert!(e.contains("option `features` (`sift`)"), "{e}");
         let e = load("no-such-matcher", &Default::default())
             .err()
             .unwrap()
@@ -329,7 +332,7 @@ mod tests {
             .unwrap()
             .to_string();
         assert!(
-            e.contains("--max-keypoints") && e.contains("14.4 GB"),
+            e.contains("option `max_keypoints`") && e.contains("14.4 GB"),
             "{e}"
         );
         assert!(check_match_size(8192, 8192, 12, "x").is_ok());

@@ -107,7 +107,7 @@ pub(crate) fn check_prepare_record(out: &Path, record: &BTreeMap<String, String>
             if !differ.is_empty() {
                 return Err(Error::InvalidInput(format!(
                     "{} was prepared from other settings or photos (differing: {}); prepare into \
-                     a new --out folder, or delete this one",
+                     a new output folder (option `out`), or delete this one",
                     out.display(),
                     differ.join(", ")
                 )));
@@ -119,7 +119,7 @@ pub(crate) fn check_prepare_record(out: &Path, record: &BTreeMap<String, String>
             if occupied {
                 return Err(Error::InvalidInput(format!(
                     "{} is not empty and has no {PREPARE_RECORD}: not a cache this version can \
-                     resume; prepare into a new --out folder",
+                     resume; prepare into a new output folder (option `out`)",
                     out.display()
                 )));
             }

@@ -758,7 +758,7 @@ impl DistillTrainer {
         let value = mean.to_scalar::<f32>()? as f64;
         if !value.is_finite() {
             return Err(Error::InvalidInput(format!(
-                "the loss is not finite at step {} (lower --lr)",
+                "the loss is not finite at step {} (lower option `lr`)",
                 self.adam.step
             )));
         }
@@ -936,7 +936,7 @@ pub fn train(
     let mut t = if resume {
         if !ckpt.exists() {
             return Err(Error::InvalidInput(format!(
-                "--resume: {} has no checkpoint",
+                "option `resume`: {} has no checkpoint",
                 run.display()
             )));
         }
@@ -946,7 +946,7 @@ pub fn train(
     } else {
         if ckpt.exists() || log.exists() {
             return Err(Error::InvalidInput(format!(
-                "{} already holds a run; add --resume to continue it, or choose another --out",
+                "{} already holds a run; set option `resume` to continue it, or choose another output folder",
                 run.display()
             )));
         }

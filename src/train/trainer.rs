@@ -405,13 +405,13 @@ pub fn train(
     let log = run.join("log.csv");
     if resume && !ckpt.exists() {
         return Err(Error::InvalidInput(format!(
-            "--resume: {} has no checkpoint",
+            "option `resume`: {} has no checkpoint",
             run.display()
         )));
     }
     if !resume && (ckpt.exists() || log.exists()) {
         return Err(Error::InvalidInput(format!(
-            "{} already holds a run; add --resume to continue it, or choose another --out",
+            "{} already holds a run; set option `resume` to continue it, or choose another output folder",
             run.display()
         )));
     }

@@ -76,6 +76,35 @@ fn exit_code(e: &anyhow::Error) -> u8 {
     }
 }
 
+/// The library names its options as Python does (option `max_keypoints`); the CLI's user reads
+/// them as the flags that set them (`--max-keypoints`).
+fn as_flags(message: &str) -> String {
+    let mut out = String::with_capacity(message.len());
+    let mut rest = message;
+    while let Some(at) = rest.find("option `") {
+        let name_at = at + "option `".len();
+        match rest[name_at..].find('`') {
+            Some(len)
+                if rest[name_at..name_at + len]
+                    .bytes()
+                    .all(|b| b.is_ascii_lowercase() || b == b'_') =>
+            {
+                out.push_str(&rest[..at]);
+                out.push_str("`--");
+                out.push_str(&rest[name_at..name_at + len].replace('_', "-"));
+                out.push('`');
+                rest = &rest[name_at + len + 1..];
+            }
+            _ => {
+                out.push_str(&rest[..name_at]);
+                rest = &rest[name_at..];
+            }
+        }
+    }
+    out.push_str(rest);
+    out
+}
+
 fn main() -> ExitCode {
     clustergnn::alloc::tune_allocator();
     // SAFETY: the first statements of `main`: no other thread exists yet.
@@ -90,8 +119,31 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", as_flags(&format!("{e:#}")));
             ExitCode::from(exit_code(&e))
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::as_flags;
+
+    #[test]
+    fn library_options_read_as_flags() {
+        assert_eq!(
+            as_flags("too large; keep fewer keypoints (option `max_keypoints`)"),
+            "too large; keep fewer keypoints (`--max-keypoints`)"
+        );
+        assert_eq!(
+            as_flags("option `threshold` 2: out of range; set option `resume`"),
+            "`--threshold` 2: out of range; set `--resume`"
+        );
+        // Anything else in backquotes stays as it is.
+        assert_eq!(
+            as_flags("matcher `nn`; option `Not A Name`"),
+            "matcher `nn`; option `Not A Name`"
+        );
+        assert_eq!(as_flags("option `unclosed"), "option `unclosed");
     }
 }
