@@ -7,8 +7,7 @@
 //! interrupted and resumed run computes the same steps as an uninterrupted one.
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
 use rand::SeedableRng;
@@ -382,6 +381,33 @@ impl Trainer {
     }
 }
 
+impl super::run::Run for Trainer {
+    type Pair = CachedPair;
+    const LOG_HEADER: &'static str = "step,loss,lr,val_precision,val_recall,step_seconds";
+    fn done(&self) -> usize {
+        self.adam.step
+    }
+    fn budget(&mut self) -> &mut usize {
+        &mut self.config.steps
+    }
+    fn schedule(&self) -> (usize, u64, usize, f64) {
+        let c = &self.config;
+        (c.batch, c.seed, c.val_every, c.checkpoint_seconds)
+    }
+    fn lr_at(&self, step: usize) -> f64 {
+        Trainer::lr_at(self, step)
+    }
+    fn step(&mut self, pairs: &[CachedPair], idx: &[usize]) -> Result<(f64, String)> {
+        Ok((Trainer::step(self, pairs, idx)?, String::new()))
+    }
+    fn validate(&self, pairs: &[CachedPair]) -> Result<(f64, f64)> {
+        Trainer::validate(self, pairs)
+    }
+    fn save_checkpoint(&self, path: &Path) -> Result<()> {
+        Trainer::save_checkpoint(self, path)
+    }
+}
+
 /// Runs (or resumes) training until `config.steps`: checkpoints to `run/checkpoint.safetensors`
 /// every `checkpoint_seconds` and at the end, appends to `run/log.csv` (one row per step with
 /// its wall time; drawn in
@@ -395,67 +421,17 @@ pub fn train(
     resume: bool,
     mut progress: impl FnMut(usize, usize, f64),
 ) -> Result<Trainer> {
-    if train_pairs.is_empty() {
-        return Err(Error::InvalidInput(
-            "the training cache holds no pairs".into(),
-        ));
-    }
-    std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
-    let ckpt: PathBuf = run.join("checkpoint.safetensors");
-    let log = run.join("log.csv");
-    if resume && !ckpt.exists() {
-        return Err(Error::InvalidInput(format!(
-            "option `resume`: {} has no checkpoint",
-            run.display()
-        )));
-    }
-    if !resume && (ckpt.exists() || log.exists()) {
-        return Err(Error::InvalidInput(format!(
-            "{} already holds a run; set option `resume` to continue it, or choose another output folder",
-            run.display()
-        )));
-    }
-    let mut t = if resume {
-        // The run continues with its own settings; only the step budget may be extended.
-        let mut t = Trainer::load_checkpoint(&ckpt)?;
-        t.config.steps = config.steps;
-        t
-    } else {
-        Trainer::new(config)?
-    };
-    let mut rows = read_log(&log, t.adam.step);
-    let mut last_ckpt = Instant::now();
-    while t.adam.step < t.config.steps {
-        let step = t.adam.step;
-        let idx = batch_indices(train_pairs.len(), t.config.batch, t.config.seed, step);
-        let lr = t.lr_at(step);
-        let started = Instant::now();
-        let l = t.step(train_pairs, &idx)?;
-        let secs = started.elapsed().as_secs_f64();
-        let (mut p, mut r) = (String::new(), String::new());
-        if t.config.val_every > 0 && (step + 1) % t.config.val_every == 0 && !val_pairs.is_empty() {
-            let v = t.validate(val_pairs)?;
-            (p, r) = (format!("{:.4}", v.0), format!("{:.4}", v.1));
-        }
-        rows.push(format!("{},{l:.6},{lr:.3e},{p},{r},{secs:.3}", step + 1));
-        progress(t.adam.step, t.config.steps, l);
-        if last_ckpt.elapsed().as_secs_f64() >= t.config.checkpoint_seconds
-            || t.adam.step == t.config.steps
-        {
-            // The log first, then the checkpoint: a kill between them leaves the log ahead,
-            // and a resume drops its extra rows and computes them again (the steps are
-            // deterministic); the other order would lose rows for good.
-            let csv = format!(
-                "step,loss,lr,val_precision,val_recall,step_seconds\n{}\n",
-                rows.join("\n")
-            );
-            crate::io::write_atomic(&log, csv.as_bytes())?;
-            t.save_checkpoint(&ckpt)?;
-            #[cfg(feature = "plot")]
-            crate::plot::plot_training(&csv, &run.join("curves.png"))?;
-            last_ckpt = Instant::now();
-        }
-    }
+    let steps = config.steps;
+    let t = super::run::run(
+        run,
+        resume,
+        steps,
+        train_pairs,
+        val_pairs,
+        || Trainer::new(config),
+        Trainer::load_checkpoint,
+        &mut progress,
+    )?;
     t.matcher()?.save(run.join("model.safetensors"), false)?;
     Ok(t)
 }

@@ -18,14 +18,12 @@
 
 use std::collections::HashMap;
 use std::path::Path;
-use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use super::adam::Adam;
 use super::student::{Student, dense_vectors};
-use super::trainer::{batch_indices, read_log};
 use crate::data::labels::{self};
 use crate::error::{Error, Result};
 use crate::model::cluster::{ema_update, kmeans_init};
@@ -385,6 +383,38 @@ pub fn teacher_matches(t: &TeacherTargets, threshold: f32) -> Vec<(usize, usize)
         .collect()
 }
 
+impl super::run::Run for DistillTrainer {
+    type Pair = DistillPair;
+    const LOG_HEADER: &'static str =
+        "step,loss,lr,val_agreement,val_precision,step_seconds,gt,distill,confidence,clustering";
+    fn done(&self) -> usize {
+        self.adam.step
+    }
+    fn budget(&mut self) -> &mut usize {
+        &mut self.config.steps
+    }
+    fn schedule(&self) -> (usize, u64, usize, f64) {
+        let c = &self.config;
+        (c.batch, c.seed, c.val_every, c.checkpoint_seconds)
+    }
+    fn lr_at(&self, step: usize) -> f64 {
+        DistillTrainer::lr_at(self, step)
+    }
+    fn step(&mut self, pairs: &[DistillPair], idx: &[usize]) -> Result<(f64, String)> {
+        let (l, p) = DistillTrainer::step(self, pairs, idx)?;
+        Ok((
+            l,
+            format!(",{:.5},{:.5},{:.5},{:.5}", p[0], p[1], p[2], p[3]),
+        ))
+    }
+    fn validate(&self, pairs: &[DistillPair]) -> Result<(f64, f64)> {
+        DistillTrainer::validate(self, pairs)
+    }
+    fn save_checkpoint(&self, path: &Path) -> Result<()> {
+        DistillTrainer::save_checkpoint(self, path)
+    }
+}
+
 /// Runs (or resumes) a distillation run until `config.steps`, as [`super::trainer::train`]:
 /// `run/checkpoint.safetensors` at least every `checkpoint_seconds` and at the end,
 /// `run/log.csv` (step, loss, lr, teacher agreement and precision on `val`, seconds, and the
@@ -398,73 +428,17 @@ pub fn train(
     resume: bool,
     mut progress: impl FnMut(usize, usize, f64),
 ) -> Result<DistillTrainer> {
-    if train_pairs.is_empty() {
-        return Err(Error::InvalidInput(
-            "the training cache holds no pairs".into(),
-        ));
-    }
-    std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
-    let ckpt = run.join("checkpoint.safetensors");
-    let log = run.join("log.csv");
-    let mut t = if resume {
-        if !ckpt.exists() {
-            return Err(Error::InvalidInput(format!(
-                "option `resume`: {} has no checkpoint",
-                run.display()
-            )));
-        }
-        let mut t = DistillTrainer::load_checkpoint(&ckpt)?;
-        t.config.steps = config.steps;
-        t
-    } else {
-        if ckpt.exists() || log.exists() {
-            return Err(Error::InvalidInput(format!(
-                "{} already holds a run; set option `resume` to continue it, or choose another output folder",
-                run.display()
-            )));
-        }
-        DistillTrainer::new(config, teacher)?
-    };
-    let mut rows = read_log(&log, t.adam.step);
-    let mut last_ckpt = Instant::now();
-    while t.adam.step < t.config.steps {
-        let step = t.adam.step;
-        let idx = batch_indices(train_pairs.len(), t.config.batch, t.config.seed, step);
-        let lr = t.lr_at(step);
-        let started = Instant::now();
-        let (l, parts) = t.step(train_pairs, &idx)?;
-        let secs = started.elapsed().as_secs_f64();
-        let (mut a, mut p) = (String::new(), String::new());
-        if t.config.val_every > 0 && (step + 1) % t.config.val_every == 0 && !val_pairs.is_empty() {
-            let v = t.validate(val_pairs)?;
-            (a, p) = (format!("{:.4}", v.0), format!("{:.4}", v.1));
-        }
-        rows.push(format!(
-            "{},{l:.6},{lr:.3e},{a},{p},{secs:.3},{:.5},{:.5},{:.5},{:.5}",
-            step + 1,
-            parts[0],
-            parts[1],
-            parts[2],
-            parts[3]
-        ));
-        progress(t.adam.step, t.config.steps, l);
-        if last_ckpt.elapsed().as_secs_f64() >= t.config.checkpoint_seconds
-            || t.adam.step == t.config.steps
-        {
-            // The log first, then the checkpoint: a kill between the two leaves a log ahead of
-            // the checkpoint, whose extra rows a resume drops and computes again (the steps
-            // are deterministic); the other order would lose rows for good.
-            let csv = format!(
-                "step,loss,lr,val_agreement,val_precision,step_seconds,gt,distill,confidence,clustering\n{}\n",
-                rows.join("\n")
-            );
-            crate::io::write_atomic(&log, csv.as_bytes())?;
-            t.save_checkpoint(&ckpt)?;
-            #[cfg(feature = "plot")]
-            crate::plot::plot_training(&csv, &run.join("curves.png"))?;
-            last_ckpt = Instant::now();
-        }
-    }
+    let steps = config.steps;
+    let t = super::run::run(
+        run,
+        resume,
+        steps,
+        train_pairs,
+        val_pairs,
+        || DistillTrainer::new(config, teacher),
+        DistillTrainer::load_checkpoint,
+        &mut progress,
+    )?;
     t.save_model(&run.join("model.safetensors"), true, "clustergnn distill")?;
     Ok(t)
 }

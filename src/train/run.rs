@@ -1,0 +1,108 @@
+//! The loop every training run shares (`train` and `distill`): refuse to start over a run or to
+//! resume nothing, resume from the checkpoint with the log cut back to it, then step, log,
+//! validate, and write the log, the checkpoint and the curves at least every
+//! `checkpoint_seconds` and at the end.
+
+use std::path::Path;
+use std::time::Instant;
+
+use crate::error::{Error, Result};
+
+/// What the loop needs of a trainer.
+pub(crate) trait Run: Sized {
+    type Pair;
+    /// The log's header: `step,loss,lr,` then the two validation columns, `step_seconds`, then
+    /// the columns of [`Run::step`]'s extra values.
+    const LOG_HEADER: &'static str;
+    /// Steps done so far.
+    fn done(&self) -> usize;
+    /// The step budget; a resumed run may be given a larger one.
+    fn budget(&mut self) -> &mut usize;
+    /// (batch, seed, val_every, checkpoint_seconds) of the run's configuration.
+    fn schedule(&self) -> (usize, u64, usize, f64);
+    fn lr_at(&self, step: usize) -> f64;
+    /// One optimizer step on the pairs `idx`: the loss, and the row's extra columns (each
+    /// with its leading comma).
+    fn step(&mut self, pairs: &[Self::Pair], idx: &[usize]) -> Result<(f64, String)>;
+    /// The two validation figures of the log.
+    fn validate(&self, pairs: &[Self::Pair]) -> Result<(f64, f64)>;
+    fn save_checkpoint(&self, path: &Path) -> Result<()>;
+}
+
+/// Runs (or, with `resume`, continues) a run in the folder `run` until `steps`: `fresh` makes a
+/// new trainer, `load` restores one from `run/checkpoint.safetensors`. Writes `run/log.csv`
+/// and `run/curves.png`; `progress(step, total, loss)` after each step. The caller saves the
+/// model.
+pub(crate) fn run<T: Run>(
+    run: &Path,
+    resume: bool,
+    steps: usize,
+    train_pairs: &[T::Pair],
+    val_pairs: &[T::Pair],
+    fresh: impl FnOnce() -> Result<T>,
+    load: impl FnOnce(&Path) -> Result<T>,
+    mut progress: impl FnMut(usize, usize, f64),
+) -> Result<T> {
+    if train_pairs.is_empty() {
+        return Err(Error::InvalidInput(
+            "the training cache holds no pairs".into(),
+        ));
+    }
+    std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
+    let ckpt = run.join("checkpoint.safetensors");
+    let log = run.join("log.csv");
+    if resume && !ckpt.exists() {
+        return Err(Error::InvalidInput(format!(
+            "option `resume`: {} has no checkpoint",
+            run.display()
+        )));
+    }
+    if !resume && (ckpt.exists() || log.exists()) {
+        return Err(Error::InvalidInput(format!(
+            "{} already holds a run; set option `resume` to continue it, or choose another output folder",
+            run.display()
+        )));
+    }
+    let mut t = if resume {
+        // The run continues with its own settings; only the step budget may be extended.
+        let mut t = load(&ckpt)?;
+        *t.budget() = steps;
+        t
+    } else {
+        fresh()?
+    };
+    let (batch, seed, val_every, checkpoint_seconds) = t.schedule();
+    let mut rows = super::trainer::read_log(&log, t.done());
+    let mut last_ckpt = Instant::now();
+    while t.done() < *t.budget() {
+        let step = t.done();
+        let idx = super::trainer::batch_indices(train_pairs.len(), batch, seed, step);
+        let lr = t.lr_at(step);
+        let started = Instant::now();
+        let (l, extra) = t.step(train_pairs, &idx)?;
+        let secs = started.elapsed().as_secs_f64();
+        let (mut a, mut b) = (String::new(), String::new());
+        if val_every > 0 && (step + 1) % val_every == 0 && !val_pairs.is_empty() {
+            let v = t.validate(val_pairs)?;
+            (a, b) = (format!("{:.4}", v.0), format!("{:.4}", v.1));
+        }
+        rows.push(format!(
+            "{},{l:.6},{lr:.3e},{a},{b},{secs:.3}{extra}",
+            step + 1
+        ));
+        let total = *t.budget();
+        progress(t.done(), total, l);
+        if last_ckpt.elapsed().as_secs_f64() >= checkpoint_seconds || t.done() == total {
+            // The log first, then the checkpoint: a kill between them leaves the log ahead,
+            // and a resume drops its extra rows and computes them again (the steps are
+            // deterministic); the other order would lose rows for good.
+            let csv = format!("{}\n{}\n", T::LOG_HEADER, rows.join("\n"));
+            crate::io::write_atomic(&log, csv.as_bytes())?;
+            t.save_checkpoint(&ckpt)?;
+            #[cfg(feature = "plot")]
+            crate::plot::plot_training(&csv, &run.join("curves.png"))?;
+            last_ckpt = Instant::now();
+        }
+    }
+    Ok(t)
+}
