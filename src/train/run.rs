@@ -6,6 +6,10 @@
 use std::path::Path;
 use std::time::Instant;
 
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
 use crate::error::{Error, Result};
 
 /// What the loop needs of a trainer.
@@ -72,11 +76,11 @@ pub(crate) fn run<T: Run>(
         fresh()?
     };
     let (batch, seed, val_every, checkpoint_seconds) = t.schedule();
-    let mut rows = super::trainer::read_log(&log, t.done());
+    let mut rows = read_log(&log, t.done());
     let mut last_ckpt = Instant::now();
     while t.done() < *t.budget() {
         let step = t.done();
-        let idx = super::trainer::batch_indices(train_pairs.len(), batch, seed, step);
+        let idx = batch_indices(train_pairs.len(), batch, seed, step);
         let lr = t.lr_at(step);
         let started = Instant::now();
         let (l, extra) = t.step(train_pairs, &idx)?;
@@ -105,4 +109,39 @@ pub(crate) fn run<T: Run>(
         }
     }
     Ok(t)
+}
+
+/// The pairs of step `step`: positions in a seeded permutation of the data, epoch by epoch.
+pub fn batch_indices(n: usize, batch: usize, seed: u64, step: usize) -> Vec<usize> {
+    let mut out = Vec::with_capacity(batch);
+    let mut cache: Option<(usize, Vec<usize>)> = None;
+    for b in 0..batch {
+        let g = step * batch + b;
+        let (epoch, pos) = (g / n, g % n);
+        if cache.as_ref().is_none_or(|(e, _)| *e != epoch) {
+            let mut p: Vec<usize> = (0..n).collect();
+            p.shuffle(&mut ChaCha8Rng::seed_from_u64(
+                seed ^ (epoch as u64).wrapping_mul(0x9e3779b97f4a7c15),
+            ));
+            cache = Some((epoch, p));
+        }
+        out.push(cache.as_ref().expect("set").1[pos]);
+    }
+    out
+}
+
+/// Rows of an existing log up to `step` (those after the checkpoint are dropped on resume).
+pub(crate) fn read_log(path: &Path, step: usize) -> Vec<String> {
+    std::fs::read_to_string(path)
+        .unwrap_or_default()
+        .lines()
+        .skip(1)
+        .filter(|l| {
+            l.split(',')
+                .next()
+                .and_then(|s| s.parse::<usize>().ok())
+                .is_some_and(|s| s <= step)
+        })
+        .map(str::to_string)
+        .collect()
 }

@@ -10,9 +10,8 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
-use rand::SeedableRng;
-use rand::seq::SliceRandom;
-use rand_chacha::ChaCha8Rng;
+
+pub use super::run::batch_indices;
 use serde::{Deserialize, Serialize};
 
 use super::adam::Adam;
@@ -74,25 +73,6 @@ pub struct LogRow {
     pub lr: f64,
     pub val_precision: Option<f64>,
     pub val_recall: Option<f64>,
-}
-
-/// The pairs of step `step`: positions in a seeded permutation of the data, epoch by epoch.
-pub fn batch_indices(n: usize, batch: usize, seed: u64, step: usize) -> Vec<usize> {
-    let mut out = Vec::with_capacity(batch);
-    let mut cache: Option<(usize, Vec<usize>)> = None;
-    for b in 0..batch {
-        let g = step * batch + b;
-        let (epoch, pos) = (g / n, g % n);
-        if cache.as_ref().is_none_or(|(e, _)| *e != epoch) {
-            let mut p: Vec<usize> = (0..n).collect();
-            p.shuffle(&mut ChaCha8Rng::seed_from_u64(
-                seed ^ (epoch as u64).wrapping_mul(0x9e3779b97f4a7c15),
-            ));
-            cache = Some((epoch, p));
-        }
-        out.push(cache.as_ref().expect("set").1[pos]);
-    }
-    out
 }
 
 /// Cosine similarity of input descriptors times this is the initial matching score.
@@ -434,20 +414,4 @@ pub fn train(
     )?;
     t.matcher()?.save(run.join("model.safetensors"), false)?;
     Ok(t)
-}
-
-/// Rows of an existing log up to `step` (those after the checkpoint are dropped on resume).
-pub(crate) fn read_log(path: &Path, step: usize) -> Vec<String> {
-    std::fs::read_to_string(path)
-        .unwrap_or_default()
-        .lines()
-        .skip(1)
-        .filter(|l| {
-            l.split(',')
-                .next()
-                .and_then(|s| s.parse::<usize>().ok())
-                .is_some_and(|s| s <= step)
-        })
-        .map(str::to_string)
-        .collect()
 }
