@@ -30,7 +30,7 @@ pub const DEFAULT_MAX_KEYPOINTS: usize = 2048;
 /// The version of each extractor's output, recorded in every feature file and match folder:
 /// bumped whenever a change moves keypoints or descriptors, so that cached features and matches
 /// made by an older extractor are recomputed or refused, never mixed with new ones. SIFT 1 was
-/// kornia's, 2 is ours (OpenCV 4's), 3 reads JPEGs with libjpeg-turbo's pixels ([`jpeg`]);
+/// kornia's, 2 is ours (OpenCV 4's), 3 reads JPEGs with libjpeg-turbo's pixels ([`crate::image::jpeg`]);
 /// DISK 1 the port of the original, 2 with libjpeg-turbo's pixels.
 pub const SIFT_VERSION: &str = "3";
 /// See [`SIFT_VERSION`].

@@ -33,8 +33,9 @@ pub(crate) trait Run: Sized {
     fn save_checkpoint(&self, path: &Path) -> Result<()>;
 }
 
-/// Runs (or, with `resume`, continues) a run in the folder `run` until `steps`: `fresh` makes a
-/// new trainer, `load` restores one from `run/checkpoint.safetensors`. Writes `run/log.csv`
+/// Runs (or, with `resume`, continues) a run in the folder `run` until `steps`: `start(None)`
+/// makes a new trainer, `start(Some(checkpoint))` restores one from
+/// `run/checkpoint.safetensors`. Writes `run/log.csv`
 /// and `run/curves.png`; `progress(step, total, loss)` after each step. The caller saves the
 /// model.
 pub(crate) fn run<T: Run>(
@@ -43,8 +44,7 @@ pub(crate) fn run<T: Run>(
     steps: usize,
     train_pairs: &[T::Pair],
     val_pairs: &[T::Pair],
-    fresh: impl FnOnce() -> Result<T>,
-    load: impl FnOnce(&Path) -> Result<T>,
+    start: impl FnOnce(Option<&Path>) -> Result<T>,
     mut progress: impl FnMut(usize, usize, f64),
 ) -> Result<T> {
     if train_pairs.is_empty() {
@@ -69,11 +69,11 @@ pub(crate) fn run<T: Run>(
     }
     let mut t = if resume {
         // The run continues with its own settings; only the step budget may be extended.
-        let mut t = load(&ckpt)?;
+        let mut t = start(Some(&ckpt))?;
         *t.budget() = steps;
         t
     } else {
-        fresh()?
+        start(None)?
     };
     let (batch, seed, val_every, checkpoint_seconds) = t.schedule();
     let mut rows = read_log(&log, t.done());

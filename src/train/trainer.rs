@@ -408,8 +408,10 @@ pub fn train(
         steps,
         train_pairs,
         val_pairs,
-        || Trainer::new(config),
-        Trainer::load_checkpoint,
+        |checkpoint| match checkpoint {
+            Some(c) => Trainer::load_checkpoint(c),
+            None => Trainer::new(config),
+        },
         &mut progress,
     )?;
     t.matcher()?.save(run.join("model.safetensors"), false)?;

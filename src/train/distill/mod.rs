@@ -326,7 +326,7 @@ impl DistillTrainer {
     }
 
     /// Writes the student as LightGlue weights with fitted centers (f16 with `half`), loadable
-    /// by [`LightGlue::from_weights`].
+    /// by [`crate::model::lightglue::LightGlue::from_weights`].
     pub fn save_model(&self, path: &Path, half: bool, provenance: &str) -> Result<()> {
         let mut config = self.student.config.clone();
         if let Some(c) = &mut config.cluster {
@@ -435,8 +435,10 @@ pub fn train(
         steps,
         train_pairs,
         val_pairs,
-        || DistillTrainer::new(config, teacher),
-        DistillTrainer::load_checkpoint,
+        |checkpoint| match checkpoint {
+            Some(c) => DistillTrainer::load_checkpoint(c),
+            None => DistillTrainer::new(config, teacher),
+        },
         &mut progress,
     )?;
     t.save_model(&run.join("model.safetensors"), true, "clustergnn distill")?;
