@@ -3,14 +3,21 @@
 //! validate, and write the log, the checkpoint and the curves at least every
 //! `checkpoint_seconds` and at the end.
 
+use std::collections::HashMap;
 use std::path::Path;
 use std::time::Instant;
+
+use candle_core::Tensor;
 
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
+use super::adam::Adam;
 use crate::error::{Error, Result};
+
+/// Checkpoint metadata key of the steps done.
+const META_STEP: &str = "step";
 
 /// What the loop needs of a trainer.
 pub(crate) trait Run: Sized {
@@ -144,4 +151,60 @@ pub(crate) fn read_log(path: &Path, step: usize) -> Vec<String> {
         })
         .map(str::to_string)
         .collect()
+}
+
+/// Writes a checkpoint atomically: `tensors` with Adam's state, the step, the run's
+/// configuration as JSON under `config_key`, and `extra` metadata.
+pub(crate) fn save_checkpoint(
+    path: &Path,
+    mut tensors: Vec<(String, Tensor)>,
+    adam: &Adam,
+    config_key: &str,
+    config: &impl serde::Serialize,
+    extra: impl IntoIterator<Item = (String, String)>,
+) -> Result<()> {
+    tensors.extend(adam.state_tensors());
+    let mut meta: HashMap<String, String> = extra.into_iter().collect();
+    meta.insert(META_STEP.to_string(), adam.step.to_string());
+    meta.insert(
+        config_key.to_string(),
+        serde_json::to_string(config).expect("serializes"),
+    );
+    let bytes = crate::weights::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), meta)
+        .map_err(|e| Error::InvalidInput(format!("cannot serialize a checkpoint: {e}")))?;
+    crate::io::write_atomic(path, &bytes)
+}
+
+/// What [`load_checkpoint`] reads back.
+pub(crate) struct Checkpoint<C> {
+    pub tensors: HashMap<String, Tensor>,
+    pub metadata: HashMap<String, String>,
+    pub config: C,
+    pub step: usize,
+}
+
+/// A checkpoint written by [`save_checkpoint`], with its configuration under `config_key`
+/// (`missing` says what a file without it is not).
+pub(crate) fn load_checkpoint<C: serde::de::DeserializeOwned>(
+    path: &Path,
+    config_key: &str,
+    missing: &str,
+) -> Result<Checkpoint<C>> {
+    let (map, meta) = crate::weights::read_safetensors(path, "checkpoint")?;
+    let bad = |m: String| Error::InvalidInput(format!("checkpoint {}: {m}", path.display()));
+    let config: C = serde_json::from_str(
+        meta.get(config_key)
+            .ok_or_else(|| bad(missing.to_string()))?,
+    )
+    .map_err(|e| bad(e.to_string()))?;
+    let step: usize = meta
+        .get(META_STEP)
+        .and_then(|s| s.parse().ok())
+        .ok_or_else(|| bad("no step".into()))?;
+    Ok(Checkpoint {
+        tensors: map,
+        metadata: meta,
+        config,
+        step,
+    })
 }

@@ -144,7 +144,6 @@ pub struct Trainer {
     centers_ready: bool,
 }
 
-const META_STEP: &str = "step";
 const META_TRAIN: &str = "train_config";
 
 impl Trainer {
@@ -295,53 +294,35 @@ impl Trainer {
 
     /// Writes weights, centers, Adam's state and the step, atomically.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
-        let mut tensors: Vec<(String, Tensor)> = self.params.tensors();
-        tensors.extend(self.adam.state_tensors());
-        let meta: HashMap<String, String> = [
-            (
-                crate::model::params::CONFIG_KEY.to_string(),
-                self.config.model.to_json(),
-            ),
-            (META_STEP.to_string(), self.adam.step.to_string()),
-            (
-                META_TRAIN.to_string(),
-                serde_json::to_string(&self.config).expect("serializes"),
-            ),
-            ("centers_ready".to_string(), self.centers_ready.to_string()),
-        ]
-        .into();
-        let bytes =
-            crate::weights::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), meta)
-                .map_err(|e| Error::InvalidInput(format!("cannot serialize a checkpoint: {e}")))?;
-        crate::io::write_atomic(path, &bytes)
+        super::run::save_checkpoint(
+            path,
+            self.params.tensors(),
+            &self.adam,
+            META_TRAIN,
+            &self.config,
+            [
+                (
+                    crate::model::params::CONFIG_KEY.to_string(),
+                    self.config.model.to_json(),
+                ),
+                ("centers_ready".to_string(), self.centers_ready.to_string()),
+            ],
+        )
     }
 
     /// Restores a checkpoint written by [`Trainer::save_checkpoint`].
     pub fn load_checkpoint(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let c = super::run::load_checkpoint::<TrainConfig>(path, META_TRAIN, "no training config")?;
+        let (map, meta) = (c.tensors, c.metadata);
         let bad = |m: String| Error::InvalidInput(format!("checkpoint {}: {m}", path.display()));
-        let (_, meta) =
-            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(e.to_string()))?;
-        let meta = meta.metadata().clone().unwrap_or_default();
-        let config: TrainConfig = serde_json::from_str(
-            meta.get(META_TRAIN)
-                .ok_or_else(|| bad("no training config".into()))?,
-        )
-        .map_err(|e| bad(e.to_string()))?;
-        let step: usize = meta
-            .get(META_STEP)
-            .and_then(|s| s.parse().ok())
-            .ok_or_else(|| bad("no step".into()))?;
-        let map = candle_core::safetensors::load_buffer(&bytes, &Device::Cpu)
-            .map_err(|e| bad(e.to_string()))?;
-        let mut t = Self::new(config)?;
+        let mut t = Self::new(c.config)?;
         for (name, var) in t.params.vars() {
             var.set(
                 map.get(&name)
                     .ok_or_else(|| bad(format!("no tensor {name}")))?,
             )?;
         }
-        t.adam.load_state(&map, step).map_err(bad)?;
+        t.adam.load_state(&map, c.step).map_err(bad)?;
         t.centers_ready = meta.get("centers_ready").is_some_and(|v| v == "true");
         Ok(t)
     }

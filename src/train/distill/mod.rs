@@ -136,7 +136,6 @@ pub struct DistillTrainer {
     pub adam: Adam,
 }
 
-const META_STEP: &str = "step";
 const META_TRAIN: &str = "distill_config";
 
 impl DistillTrainer {
@@ -291,37 +290,26 @@ impl DistillTrainer {
 
     /// Writes the student, its centers, Adam's state and the step, atomically.
     pub fn save_checkpoint(&self, path: &Path) -> Result<()> {
-        let mut tensors = self.student.tensors()?;
-        tensors.extend(self.adam.state_tensors());
-        let meta: HashMap<String, String> = [
-            (META_STEP.to_string(), self.adam.step.to_string()),
-            (
-                META_TRAIN.to_string(),
-                serde_json::to_string(&self.config).expect("serializes"),
-            ),
-        ]
-        .into();
-        let bytes =
-            crate::weights::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), meta)
-                .map_err(|e| Error::InvalidInput(format!("cannot serialize a checkpoint: {e}")))?;
-        crate::io::write_atomic(path, &bytes)
+        super::run::save_checkpoint(
+            path,
+            self.student.tensors()?,
+            &self.adam,
+            META_TRAIN,
+            &self.config,
+            [],
+        )
     }
 
     /// Restores a checkpoint written by [`DistillTrainer::save_checkpoint`].
     pub fn load_checkpoint(path: &Path) -> Result<Self> {
-        let (map, meta) = crate::weights::read_safetensors(path, "checkpoint")?;
+        let c = super::run::load_checkpoint::<DistillConfig>(
+            path,
+            META_TRAIN,
+            "no distillation config (not a clustergnn-disk run)",
+        )?;
         let bad = |m: String| Error::InvalidInput(format!("checkpoint {}: {m}", path.display()));
-        let config: DistillConfig = serde_json::from_str(
-            meta.get(META_TRAIN)
-                .ok_or_else(|| bad("no distillation config (not a clustergnn-disk run)".into()))?,
-        )
-        .map_err(|e| bad(e.to_string()))?;
-        let step: usize = meta
-            .get(META_STEP)
-            .and_then(|s| s.parse().ok())
-            .ok_or_else(|| bad("no step".into()))?;
-        let mut t = Self::new(config, &map)?;
-        t.adam.load_state(&map, step).map_err(bad)?;
+        let mut t = Self::new(c.config, &c.tensors)?;
+        t.adam.load_state(&c.tensors, c.step).map_err(bad)?;
         Ok(t)
     }
 
