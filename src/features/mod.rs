@@ -120,12 +120,7 @@ impl Extractor {
     /// The extractor of a registry name ([`registry::entries`]; `aliked` is ALIKED-N16; DISK
     /// and ALIKED load their pretrained weights) with `s`.
     pub fn named(name: &str, s: &ExtractorSettings) -> Result<Extractor> {
-        let Some(entry) = registry::entry(name) else {
-            return Err(Error::InvalidInput(format!(
-                "unknown features `{name}` (available: {})",
-                registry::names().join(", ")
-            )));
-        };
+        let entry = registry::entry(name)?;
         if s.max_keypoints == 0 {
             return Err(Error::InvalidInput(
                 "at least 1 keypoint must be kept".into(),

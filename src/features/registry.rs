@@ -168,13 +168,21 @@ pub fn entries() -> Vec<&'static ExtractorEntry> {
     BUILTIN.iter().chain(r.iter().copied()).collect()
 }
 
-/// The extractor called `name` (or an alias of it).
-pub fn entry(name: &str) -> Option<&'static ExtractorEntry> {
-    let name = ALIASES
+/// The extractor called `name` (or an alias of it); an unknown name is refused with the list.
+pub fn entry(name: &str) -> Result<&'static ExtractorEntry> {
+    let known = ALIASES
         .iter()
         .find(|(a, _)| *a == name)
         .map_or(name, |(_, n)| n);
-    entries().into_iter().find(|e| e.name == name)
+    entries()
+        .into_iter()
+        .find(|e| e.name == known)
+        .ok_or_else(|| {
+            Error::InvalidInput(format!(
+                "unknown features `{name}` (available: {})",
+                names().join(", ")
+            ))
+        })
 }
 
 /// The names of [`entries`], for messages.

@@ -232,12 +232,7 @@ pub fn load(name: &str, options: &MatcherOptions) -> Result<Box<dyn Matcher>> {
 /// the default of its features' kind, or a matcher that takes any features (`nn`) when no
 /// matcher was trained on them.
 pub fn default_for_extractor(extractor: &str) -> Result<&'static Entry> {
-    let e = crate::features::registry::entry(extractor).ok_or_else(|| {
-        Error::InvalidInput(format!(
-            "unknown features `{extractor}` (available: {})",
-            crate::features::registry::names().join(", ")
-        ))
-    })?;
+    let e = crate::features::registry::entry(extractor)?;
     Ok(match e.kind {
         Some(kind) => default_for(kind),
         None => REGISTRY

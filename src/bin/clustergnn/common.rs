@@ -158,6 +158,7 @@ impl FeatureArgs {
     /// The kind of features matchers see.
     pub fn kind(&self) -> FeatureKind {
         clustergnn::features::registry::entry(&self.features)
+            .ok()
             .and_then(|e| e.kind)
             .expect("--features takes the built-in extractors, each of a kind")
     }
