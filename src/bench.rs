@@ -37,34 +37,22 @@ pub struct BenchRow {
     pub threads: usize,
 }
 
-/// What to measure in one child process.
-#[derive(Debug, Clone)]
-#[cfg_attr(feature = "cli", derive(clap::Args))]
+/// What to measure in one child process (`bench` hands it to `clustergnn dev bench-one` as
+/// JSON).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct BenchCase {
-    #[cfg_attr(feature = "cli", arg(long))]
     pub preset: String,
-    #[cfg_attr(feature = "cli", arg(long))]
     pub keypoints: usize,
-    #[cfg_attr(feature = "cli", arg(long))]
     pub head: Option<HeadKind>,
-    #[cfg_attr(feature = "cli", arg(long))]
     pub query_chunks: Option<usize>,
-    #[cfg_attr(feature = "cli", arg(long))]
     pub attention: Option<crate::model::AttentionKind>,
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 5))]
+    /// Timed repeats (at most).
     pub repeats: usize,
     /// Stop repeating once this much time was spent in timed runs (at least one run is made).
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 60.0))]
     pub max_seconds: f64,
-    #[cfg_attr(feature = "cli", arg(long, default_value_t = 0))]
     pub seed: u64,
     /// Fit the cluster centers to the inputs by k-means before timing (see
     /// [`ClusterGnn::fit_cluster_centers`]); without it, random centers give degenerate clusters.
-    /// On the command line: on unless `--random-centers`.
-    #[cfg_attr(
-        feature = "cli",
-        arg(long = "random-centers", action = clap::ArgAction::SetFalse)
-    )]
     pub fit_centers: bool,
 }
 

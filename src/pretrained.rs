@@ -5,69 +5,90 @@
 use std::path::Path;
 
 use crate::error::{Error, Result};
+use crate::types::Choice;
 
 /// The pretrained networks `convert` knows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum PretrainedKind {
     /// DISK's U-Net (`disk-depth-save.pth`, weights under `extractor`).
     Disk,
     /// LightGlue trained on DISK features (`disk_lightglue.pth`).
-    #[cfg_attr(feature = "cli", value(name = "lightglue-disk"))]
     LightGlueDisk,
     /// LightGlue trained on ALIKED-N16 features (`aliked_lightglue.pth`).
-    #[cfg_attr(feature = "cli", value(name = "lightglue-aliked"))]
     LightGlueAliked,
     /// ALIKED's tiny network (`aliked-t16.pth`).
-    #[cfg_attr(feature = "cli", value(name = "aliked-t16"))]
     AlikedT16,
     /// ALIKED's normal network (`aliked-n16.pth`).
-    #[cfg_attr(feature = "cli", value(name = "aliked-n16"))]
     AlikedN16,
     /// ALIKED-N16 trained with rotations (`aliked-n16rot.pth`).
-    #[cfg_attr(feature = "cli", value(name = "aliked-n16rot"))]
     AlikedN16Rot,
     /// ALIKED-N16 with 32 sample positions (`aliked-n32.pth`).
-    #[cfg_attr(feature = "cli", value(name = "aliked-n32"))]
     AlikedN32,
+}
+
+impl Choice for PretrainedKind {
+    const WHAT: &'static str = "network";
+    const CHOICES: &'static [(Self, &'static str, &'static str)] = &[
+        (Self::Disk, "disk", "DISK's U-Net (disk-depth-save.pth)"),
+        (
+            Self::LightGlueDisk,
+            "lightglue-disk",
+            "LightGlue for DISK (disk_lightglue.pth)",
+        ),
+        (
+            Self::LightGlueAliked,
+            "lightglue-aliked",
+            "LightGlue for ALIKED-N16 (aliked_lightglue.pth)",
+        ),
+        (
+            Self::AlikedT16,
+            "aliked-t16",
+            "ALIKED's tiny network (aliked-t16.pth)",
+        ),
+        (
+            Self::AlikedN16,
+            "aliked-n16",
+            "ALIKED's normal network (aliked-n16.pth)",
+        ),
+        (
+            Self::AlikedN16Rot,
+            "aliked-n16rot",
+            "ALIKED-N16 trained with rotations (aliked-n16rot.pth)",
+        ),
+        (
+            Self::AlikedN32,
+            "aliked-n32",
+            "ALIKED-N16 with 32 sample positions (aliked-n32.pth)",
+        ),
+    ];
+}
+
+impl std::fmt::Display for PretrainedKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(crate::types::Choice::name(*self))
+    }
+}
+
+impl std::str::FromStr for PretrainedKind {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> crate::error::Result<Self> {
+        crate::types::Choice::from_name(s)
+    }
 }
 
 impl PretrainedKind {
     /// Every kind, in the order `convert` lists them.
-    pub const ALL: [Self; 7] = [
-        Self::Disk,
-        Self::LightGlueDisk,
-        Self::LightGlueAliked,
-        Self::AlikedT16,
-        Self::AlikedN16,
-        Self::AlikedN16Rot,
-        Self::AlikedN32,
-    ];
+    pub fn all() -> impl Iterator<Item = Self> {
+        Self::CHOICES.iter().map(|(k, _, _)| *k)
+    }
 
     /// The network's name (`disk`, `lightglue-disk`, `aliked-n16`, ...), as `convert` takes it.
     pub fn name(self) -> &'static str {
-        match self {
-            Self::Disk => "disk",
-            Self::LightGlueDisk => "lightglue-disk",
-            Self::LightGlueAliked => "lightglue-aliked",
-            Self::AlikedT16 => "aliked-t16",
-            Self::AlikedN16 => "aliked-n16",
-            Self::AlikedN16Rot => "aliked-n16rot",
-            Self::AlikedN32 => "aliked-n32",
-        }
+        Choice::name(self)
     }
 
     pub fn parse(s: &str) -> Result<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|k| k.name() == s)
-            .ok_or_else(|| {
-                let names: Vec<&str> = Self::ALL.iter().map(|k| k.name()).collect();
-                Error::InvalidInput(format!(
-                    "unknown network `{s}` (available: {})",
-                    names.join(", ")
-                ))
-            })
+        Self::from_name(s)
     }
 
     /// File name of the converted weights in the models folder.
@@ -141,7 +162,7 @@ mod tests {
     #[test]
     fn every_kind_parses_from_its_name_and_has_its_own_file() {
         let mut files = std::collections::HashSet::new();
-        for k in PretrainedKind::ALL {
+        for k in PretrainedKind::all() {
             assert_eq!(PretrainedKind::parse(k.name()).unwrap(), k);
             assert!(files.insert(k.file_name()), "{k:?} shares a file name");
         }

@@ -7,9 +7,43 @@ use candle_core::Tensor;
 
 use crate::error::{Error, Result};
 
+/// A closed set of named values (estimators, feature kinds, networks, ...): the one grammar of
+/// their names, for the CLI and Python alike. The CLI lists [`Choice::CHOICES`] as its possible
+/// values and parses with [`Choice::from_name`]; so does Python.
+pub trait Choice: Sized + Copy + PartialEq + 'static {
+    /// What the names name, for messages (`estimator`, `features`).
+    const WHAT: &'static str;
+    /// Every value with its name and one line of help, in the order they are listed.
+    const CHOICES: &'static [(Self, &'static str, &'static str)];
+
+    /// The value's name.
+    fn name(self) -> &'static str {
+        Self::CHOICES
+            .iter()
+            .find(|(v, _, _)| *v == self)
+            .map(|(_, n, _)| *n)
+            .expect("every value is listed in CHOICES")
+    }
+
+    /// The value named `s`, or an error listing the names.
+    fn from_name(s: &str) -> Result<Self> {
+        Self::CHOICES
+            .iter()
+            .find(|(_, n, _)| *n == s)
+            .map(|(v, _, _)| *v)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Self::CHOICES.iter().map(|(_, n, _)| *n).collect();
+                Error::InvalidInput(format!(
+                    "unknown {} `{s}` (available: {})",
+                    Self::WHAT,
+                    names.join(", ")
+                ))
+            })
+    }
+}
+
 /// The feature extractors a matcher can be trained on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum FeatureKind {
     /// SIFT (OpenCV-style, 128-d).
     Sift,
@@ -19,34 +53,40 @@ pub enum FeatureKind {
     Aliked,
 }
 
+impl Choice for FeatureKind {
+    const WHAT: &'static str = "features";
+    const CHOICES: &'static [(Self, &'static str, &'static str)] = &[
+        (Self::Sift, "sift", "SIFT (OpenCV's algorithm, 128-d)"),
+        (
+            Self::Disk,
+            "disk",
+            "DISK (the pretrained depth model, 128-d)",
+        ),
+        (
+            Self::Aliked,
+            "aliked",
+            "ALIKED (pretrained; N16 gives 128-d)",
+        ),
+    ];
+}
+
 impl FeatureKind {
-    /// The name on the command line and in files: `sift`, `disk`.
+    /// The name on the command line and in files: `sift`, `disk`, `aliked`.
     pub fn name(self) -> &'static str {
-        match self {
-            FeatureKind::Sift => "sift",
-            FeatureKind::Disk => "disk",
-            FeatureKind::Aliked => "aliked",
-        }
+        Choice::name(self)
     }
 }
 
 impl std::fmt::Display for FeatureKind {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
+        f.write_str(crate::types::Choice::name(*self))
     }
 }
 
 impl std::str::FromStr for FeatureKind {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "sift" => Ok(FeatureKind::Sift),
-            "disk" => Ok(FeatureKind::Disk),
-            "aliked" => Ok(FeatureKind::Aliked),
-            other => Err(Error::InvalidInput(format!(
-                "unknown features `{other}` (available: sift, disk, aliked)"
-            ))),
-        }
+        crate::types::Choice::from_name(s)
     }
 }
 

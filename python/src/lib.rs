@@ -16,7 +16,7 @@ use clustergnn::{
 };
 use numpy::{
     IntoPyArray, PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
-    PyUntypedArrayMethods,
+    PyReadonlyArrayDyn, PyUntypedArrayMethods,
 };
 use pyo3::exceptions::{PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -33,26 +33,6 @@ fn to_py(e: Error) -> PyErr {
 
 fn bad(m: impl Into<String>) -> PyErr {
     PyValueError::new_err(m.into())
-}
-
-/// The library's extractor of a features name (`sift`, `disk`, `aliked`, `aliked-n16rot`,
-/// `aliked-n32`, `aliked-t16`), as the CLI's `--features`.
-fn extractor(
-    features: &str,
-    max_keypoints: usize,
-    resize: Option<u32>,
-    root_sift: bool,
-    contrast_threshold: Option<f64>,
-    apply_exif: bool,
-) -> PyResult<Extractor> {
-    let s = ExtractorSettings {
-        max_keypoints,
-        resize,
-        root_sift,
-        apply_exif,
-        contrast_threshold,
-    };
-    Extractor::named(features, &s).map_err(to_py)
 }
 
 /// Features as a dict of numpy arrays: keypoints (N, 2) f32, scores (N,) f32, descriptors
@@ -75,98 +55,105 @@ fn features_to_dict<'py>(py: Python<'py>, f: Features) -> PyResult<Bound<'py, Py
     Ok(d)
 }
 
-/// Extracts features from an image in memory: (H, W) gray or (H, W, 3) RGB, float32 values
-/// in 0..255 (the Python side converts uint8 and [0, 1] floats). DISK and ALIKED see the
-/// colours, SIFT the gray.
-#[pyfunction]
-#[pyo3(signature = (image, features="sift", max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None))]
-fn extract_array<'py>(
-    py: Python<'py>,
-    image: numpy::PyReadonlyArrayDyn<'py, f32>,
-    features: &str,
-    max_keypoints: usize,
-    resize: Option<u32>,
-    root_sift: bool,
-    contrast_threshold: Option<f64>,
-) -> PyResult<Bound<'py, PyDict>> {
-    let ex = extractor(
-        features,
-        max_keypoints,
-        resize,
-        root_sift,
-        contrast_threshold,
-        true,
-    )?;
-    let shape = image.shape().to_vec();
-    let (h, w, rgb) = match shape[..] {
-        [h, w] => (h, w, false),
-        [h, w, 3] => (h, w, true),
-        _ => {
-            return Err(bad(format!(
-                "the image must be (H, W) or (H, W, 3), got {shape:?}"
-            )));
-        }
-    };
-    if h == 0 || w == 0 {
-        return Err(bad(format!("the image is empty ({h} x {w})")));
-    }
-    let a = image.as_array();
-    if a.iter().any(|v| !v.is_finite()) {
-        return Err(bad("the image holds NaN or infinite values"));
-    }
-    let width = u32::try_from(w).map_err(|_| bad("the image is too wide"))?;
-    let height = u32::try_from(h).map_err(|_| bad("the image is too tall"))?;
-    let f = if rgb {
-        // Channel-major, 0..1, as the library's RGB images.
-        let mut data = Vec::with_capacity(3 * h * w);
-        for c in 0..3 {
-            data.extend(
-                a.index_axis(numpy::ndarray::Axis(2), c)
-                    .iter()
-                    .map(|v| v / 255.0),
-            );
-        }
-        let img = RgbImage {
-            width,
-            height,
-            data,
-        };
-        py.allow_threads(|| ex.extract_rgb(&img))
-    } else {
-        let img = GrayImage {
-            width,
-            height,
-            data: a.iter().copied().collect(),
-        };
-        py.allow_threads(|| ex.extract(&img))
-    };
-    features_to_dict(py, f.map_err(to_py)?)
+/// An extractor by name (`sift`, `disk`, `aliked`, `aliked-n16rot`, `aliked-n32`,
+/// `aliked-t16`, or one registered) with its settings, as the CLI's `--features` and its
+/// options: built once (networks loaded once), used for any number of images.
+#[pyclass(module = "clustergnn._clustergnn", frozen)]
+struct RawExtractor {
+    inner: Extractor,
 }
 
-/// Extracts features from an image file (EXIF orientation applied unless `ignore_exif`).
-#[pyfunction]
-#[pyo3(signature = (path, features="sift", max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
-#[allow(clippy::too_many_arguments)]
-fn extract_file<'py>(
-    py: Python<'py>,
-    path: PathBuf,
-    features: &str,
-    max_keypoints: usize,
-    resize: Option<u32>,
-    root_sift: bool,
-    contrast_threshold: Option<f64>,
-    ignore_exif: bool,
-) -> PyResult<Bound<'py, PyDict>> {
-    let ex = extractor(
-        features,
-        max_keypoints,
-        resize,
-        root_sift,
-        contrast_threshold,
-        !ignore_exif,
-    )?;
-    let f = py.allow_threads(|| ex.extract_file(&path)).map_err(to_py)?;
-    features_to_dict(py, f)
+#[pymethods]
+impl RawExtractor {
+    #[new]
+    #[pyo3(signature = (features="sift", max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
+    fn new(
+        features: &str,
+        max_keypoints: usize,
+        resize: Option<u32>,
+        root_sift: bool,
+        contrast_threshold: Option<f64>,
+        ignore_exif: bool,
+    ) -> PyResult<Self> {
+        let s = ExtractorSettings {
+            max_keypoints,
+            resize,
+            root_sift,
+            apply_exif: !ignore_exif,
+            contrast_threshold,
+        };
+        Ok(Self {
+            inner: Extractor::named(features, &s).map_err(to_py)?,
+        })
+    }
+
+    /// The extractor's registry name.
+    #[getter]
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+
+    /// Features of an image in memory: (H, W) gray or (H, W, 3) RGB, float32 values in 0..255
+    /// (the Python side converts uint8 and [0, 1] floats). DISK and ALIKED see the colours,
+    /// SIFT the gray.
+    fn extract_array<'py>(
+        &self,
+        py: Python<'py>,
+        image: PyReadonlyArrayDyn<'py, f32>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let shape = image.shape().to_vec();
+        let (h, w, rgb) = match shape[..] {
+            [h, w] => (h, w, false),
+            [h, w, 3] => (h, w, true),
+            _ => {
+                return Err(bad(format!(
+                    "the image must be (H, W) or (H, W, 3), got {shape:?}"
+                )));
+            }
+        };
+        if h == 0 || w == 0 {
+            return Err(bad(format!("the image is empty ({h} x {w})")));
+        }
+        let a = image.as_array();
+        if a.iter().any(|v| !v.is_finite()) {
+            return Err(bad("the image holds NaN or infinite values"));
+        }
+        let width = u32::try_from(w).map_err(|_| bad("the image is too wide"))?;
+        let height = u32::try_from(h).map_err(|_| bad("the image is too tall"))?;
+        let f = if rgb {
+            // Channel-major, 0..1, as the library's RGB images.
+            let mut data = Vec::with_capacity(3 * h * w);
+            for c in 0..3 {
+                data.extend(
+                    a.index_axis(numpy::ndarray::Axis(2), c)
+                        .iter()
+                        .map(|v| v / 255.0),
+                );
+            }
+            let img = RgbImage {
+                width,
+                height,
+                data,
+            };
+            py.allow_threads(|| self.inner.extract_rgb(&img))
+        } else {
+            let img = GrayImage {
+                width,
+                height,
+                data: a.iter().copied().collect(),
+            };
+            py.allow_threads(|| self.inner.extract(&img))
+        };
+        features_to_dict(py, f.map_err(to_py)?)
+    }
+
+    /// Features of an image file (EXIF orientation applied unless the extractor ignores it).
+    fn extract_file<'py>(&self, py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict>> {
+        let f = py
+            .allow_threads(|| self.inner.extract_file(&path))
+            .map_err(to_py)?;
+        features_to_dict(py, f)
+    }
 }
 
 /// Features from numpy arrays, validated as the library validates its files.
@@ -298,58 +285,34 @@ impl RawMatcher {
     }
 }
 
-fn points(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Vec<[f64; 2]>> {
+fn points(a: &PyReadonlyArrayDyn<'_, f64>, what: &str) -> PyResult<Vec<[f64; 2]>> {
     rows(a, what)
 }
 
-/// The rows of an (N, C) array of finite values.
-fn rows<const C: usize>(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Vec<[f64; C]>> {
+/// The rows of an (N, C) array (only the conversion: what the values may be is the library's
+/// to check).
+fn rows<const C: usize>(a: &PyReadonlyArrayDyn<'_, f64>, what: &str) -> PyResult<Vec<[f64; C]>> {
     let s = a.shape();
-    if s[1] != C {
-        return Err(bad(format!(
-            "{what} must be (N, {C}), got ({}, {})",
-            s[0], s[1]
-        )));
+    if s.len() != 2 || s[1] != C {
+        return Err(bad(format!("{what} must be (N, {C}), got shape {s:?}")));
     }
     let v = a.as_array();
-    let p: Vec<[f64; C]> = (0..s[0])
+    Ok((0..s[0])
         .map(|i| std::array::from_fn(|j| v[[i, j]]))
-        .collect();
-    if p.iter().flatten().any(|x| !x.is_finite()) {
-        return Err(bad(format!("{what} holds NaN or infinite values")));
-    }
-    Ok(p)
+        .collect())
 }
 
-fn mat3(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<geometry::Mat3> {
+fn mat3(a: &PyReadonlyArrayDyn<'_, f64>, what: &str) -> PyResult<geometry::Mat3> {
     let s = a.shape();
     if s != [3, 3] {
-        return Err(bad(format!("{what} must be 3 x 3, got {s:?}")));
+        return Err(bad(format!("{what} must be 3 x 3, got shape {s:?}")));
     }
     let v = a.as_array();
-    let m = [0, 1, 2].map(|i| [0, 1, 2].map(|j| v[[i, j]]));
-    if m.iter().flatten().any(|x| !x.is_finite()) {
-        return Err(bad(format!("{what} holds NaN or infinite values")));
-    }
-    Ok(m)
+    Ok([0, 1, 2].map(|i| [0, 1, 2].map(|j| v[[i, j]])))
 }
 
 fn estimator(name: &str) -> PyResult<Estimator> {
     name.parse().map_err(to_py)
-}
-
-fn check_pair(p0: &[[f64; 2]], p1: &[[f64; 2]], threshold: f64) -> PyResult<()> {
-    if p0.len() != p1.len() {
-        return Err(bad(format!(
-            "{} points in image 0 but {} in image 1",
-            p0.len(),
-            p1.len()
-        )));
-    }
-    if !(threshold.is_finite() && threshold > 0.0) {
-        return Err(bad(format!("threshold must be positive, got {threshold}")));
-    }
-    Ok(())
 }
 
 type Model<'py> = Option<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<bool>>)>;
@@ -360,15 +323,15 @@ type Fit =
 /// A 3 x 3 model of pixel correspondences by `fit`: the arrays checked, the GIL released.
 fn fit_model<'py>(
     py: Python<'py>,
-    p0: PyReadonlyArray2<'py, f64>,
-    p1: PyReadonlyArray2<'py, f64>,
+    p0: PyReadonlyArrayDyn<'py, f64>,
+    p1: PyReadonlyArrayDyn<'py, f64>,
     threshold: f64,
     seed: u64,
     estimator: &str,
     fit: Fit,
 ) -> PyResult<Model<'py>> {
     let (a, b) = (points(&p0, "p0")?, points(&p1, "p1")?);
-    check_pair(&a, &b, threshold)?;
+    geometry::check_correspondences(&a, &b, threshold).map_err(to_py)?;
     let e = self::estimator(estimator)?;
     let Some(r) = py.allow_threads(|| fit(e, &a, &b, threshold, seed)) else {
         return Ok(None);
@@ -383,8 +346,8 @@ fn fit_model<'py>(
 #[pyo3(signature = (p0, p1, threshold=3.0, seed=0, estimator="lo-ransac"))]
 fn find_homography<'py>(
     py: Python<'py>,
-    p0: PyReadonlyArray2<'py, f64>,
-    p1: PyReadonlyArray2<'py, f64>,
+    p0: PyReadonlyArrayDyn<'py, f64>,
+    p1: PyReadonlyArrayDyn<'py, f64>,
     threshold: f64,
     seed: u64,
     estimator: &str,
@@ -398,8 +361,8 @@ fn find_homography<'py>(
 #[pyo3(signature = (p0, p1, threshold=1.0, seed=0, estimator="lo-ransac"))]
 fn find_fundamental<'py>(
     py: Python<'py>,
-    p0: PyReadonlyArray2<'py, f64>,
-    p1: PyReadonlyArray2<'py, f64>,
+    p0: PyReadonlyArrayDyn<'py, f64>,
+    p1: PyReadonlyArrayDyn<'py, f64>,
     threshold: f64,
     seed: u64,
     estimator: &str,
@@ -421,24 +384,19 @@ type PoseOut<'py> = Option<(
 #[allow(clippy::too_many_arguments)]
 fn find_pose<'py>(
     py: Python<'py>,
-    p0: PyReadonlyArray2<'py, f64>,
-    p1: PyReadonlyArray2<'py, f64>,
-    k0: PyReadonlyArray2<'py, f64>,
-    k1: PyReadonlyArray2<'py, f64>,
+    p0: PyReadonlyArrayDyn<'py, f64>,
+    p1: PyReadonlyArrayDyn<'py, f64>,
+    k0: PyReadonlyArrayDyn<'py, f64>,
+    k1: PyReadonlyArrayDyn<'py, f64>,
     threshold: f64,
     seed: u64,
     estimator: &str,
 ) -> PyResult<PoseOut<'py>> {
     let (a, b) = (points(&p0, "p0")?, points(&p1, "p1")?);
-    check_pair(&a, &b, threshold)?;
+    geometry::check_correspondences(&a, &b, threshold).map_err(to_py)?;
     let (ka, kb) = (mat3(&k0, "K0")?, mat3(&k1, "K1")?);
-    for (k, what) in [(&ka, "K0"), (&kb, "K1")] {
-        if !(k[0][0] > 0.0 && k[1][1] > 0.0) || geometry::invert(k).is_none() {
-            return Err(bad(format!(
-                "{what} is not an intrinsics matrix (positive focal lengths, invertible)"
-            )));
-        }
-    }
+    geometry::check_intrinsics(&ka, "K0").map_err(to_py)?;
+    geometry::check_intrinsics(&kb, "K1").map_err(to_py)?;
     let e = self::estimator(estimator)?;
     let r = py.allow_threads(|| geometry::estimate_pose_with(e, &a, &b, &ka, &kb, threshold, seed));
     let Some(r) = r else {
@@ -467,8 +425,8 @@ type AbsoluteOut<'py> = Option<(
 #[allow(clippy::too_many_arguments)]
 fn absolute_pose<'py>(
     py: Python<'py>,
-    points2d: PyReadonlyArray2<'py, f64>,
-    points3d: PyReadonlyArray2<'py, f64>,
+    points2d: PyReadonlyArrayDyn<'py, f64>,
+    points3d: PyReadonlyArrayDyn<'py, f64>,
     model: &str,
     width: u64,
     height: u64,
@@ -481,13 +439,10 @@ fn absolute_pose<'py>(
 ) -> PyResult<AbsoluteOut<'py>> {
     let p2 = points(&points2d, "points2D")?;
     let p3 = rows::<3>(&points3d, "points3D")?;
+    geometry::check_finite(&p2, "points2D").map_err(to_py)?;
+    geometry::check_finite(&p3, "points3D").map_err(to_py)?;
     let model = geometry::CameraModel::from_name(model).map_err(to_py)?;
     let camera = geometry::Camera::new(model, width, height, params).map_err(to_py)?;
-    if min_iterations > max_iterations {
-        return Err(bad(format!(
-            "min_iterations {min_iterations} is above max_iterations {max_iterations}"
-        )));
-    }
     let o = geometry::AbsolutePoseOptions {
         threshold,
         seed,
@@ -540,16 +495,16 @@ fn convert_model(src: PathBuf, dst: PathBuf, format: &str) -> PyResult<(usize, u
 /// beside it. `pairs`: hloc's pairs file instead of retrieval of `retrieval` images. Returns
 /// (localized, not localized, processed now, skipped as done).
 #[pyfunction]
-#[pyo3(signature = (model, images, queries, out, matcher, features="sift", retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None, save_correspondences=false))]
+#[pyo3(signature = (extractor, model, images, queries, out, matcher, retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), vocabulary=None, save_correspondences=false))]
 #[allow(clippy::too_many_arguments)]
 fn localize(
     py: Python<'_>,
+    extractor: &RawExtractor,
     model: PathBuf,
     images: PathBuf,
     queries: PathBuf,
     out: PathBuf,
     matcher: &RawMatcher,
-    features: &str,
     retrieval: usize,
     pairs: Option<PathBuf>,
     query_cameras: Option<PathBuf>,
@@ -558,23 +513,11 @@ fn localize(
     seed: u64,
     work: Option<PathBuf>,
     shard: (usize, usize),
-    max_keypoints: usize,
-    resize: Option<u32>,
-    root_sift: bool,
-    contrast_threshold: Option<f64>,
-    ignore_exif: bool,
     vocabulary: Option<PathBuf>,
     save_correspondences: bool,
 ) -> PyResult<(usize, usize, usize, usize)> {
     use clustergnn::localize::{self as loc, LocalizeOptions, ReferenceSpec};
-    let ex = extractor(
-        features,
-        max_keypoints,
-        resize,
-        root_sift,
-        contrast_threshold,
-        !ignore_exif,
-    )?;
+    let ex = extractor.inner.clone();
     let qs = loc::read_queries(&queries, query_cameras.as_deref()).map_err(to_py)?;
     let references = match pairs {
         Some(p) => ReferenceSpec::Pairs(p),
@@ -640,30 +583,23 @@ fn collection(
 /// The pairs of a collection as (name0, name1), by the rules of `match_collection` (retrieval
 /// extracts every image's features into `out/features/` and writes `out/pairs-retrieval.txt`).
 #[pyfunction]
-#[pyo3(signature = (images, out, pairs="exhaustive", features="sift", max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None))]
-#[allow(clippy::too_many_arguments)]
+#[pyo3(signature = (extractor, images, out, pairs="exhaustive", vocabulary=None))]
 fn collection_pairs(
     py: Python<'_>,
+    extractor: &RawExtractor,
     images: PathBuf,
     out: PathBuf,
     pairs: &str,
-    features: &str,
-    max_keypoints: usize,
-    resize: Option<u32>,
-    root_sift: bool,
-    contrast_threshold: Option<f64>,
-    ignore_exif: bool,
     vocabulary: Option<PathBuf>,
 ) -> PyResult<Vec<(String, String)>> {
-    let ex = extractor(
-        features,
-        max_keypoints,
-        resize,
-        root_sift,
-        contrast_threshold,
-        !ignore_exif,
+    let o = self::collection(
+        images,
+        out,
+        pairs,
+        extractor.inner.clone(),
+        (0, 1),
+        vocabulary,
     )?;
-    let o = self::collection(images, out, pairs, ex, (0, 1), vocabulary)?;
     let r = py
         .allow_threads(|| collection::resolve_pairs(&o, |_, _| {}))
         .map_err(to_py)?;
@@ -676,29 +612,21 @@ fn collection_pairs(
 /// Extracts the features of `names` (files in `images`) into `out/features/`, where
 /// `match_collection` finds them; returns how many were extracted now (the others were there).
 #[pyfunction]
-#[pyo3(signature = (images, out, names, features="sift", max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
-#[allow(clippy::too_many_arguments)]
 fn extract_collection(
     py: Python<'_>,
+    extractor: &RawExtractor,
     images: PathBuf,
     out: PathBuf,
     names: Vec<String>,
-    features: &str,
-    max_keypoints: usize,
-    resize: Option<u32>,
-    root_sift: bool,
-    contrast_threshold: Option<f64>,
-    ignore_exif: bool,
 ) -> PyResult<usize> {
-    let ex = extractor(
-        features,
-        max_keypoints,
-        resize,
-        root_sift,
-        contrast_threshold,
-        !ignore_exif,
+    let o = self::collection(
+        images,
+        out,
+        "exhaustive",
+        extractor.inner.clone(),
+        (0, 1),
+        None,
     )?;
-    let o = self::collection(images, out, "exhaustive", ex, (0, 1), None)?;
     py.allow_threads(|| collection::extract_collection(&o, &names, |_, _| {}))
         .map_err(to_py)
 }
@@ -707,32 +635,26 @@ fn extract_collection(
 /// result in `out/matches/` yet (one JSON file per pair, written atomically); returns
 /// (matched now, skipped as done).
 #[pyfunction]
-#[pyo3(signature = (images, out, matcher, pairs="exhaustive", features="sift", shard=(0, 1), max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, vocabulary=None))]
+#[pyo3(signature = (extractor, images, out, matcher, pairs="exhaustive", shard=(0, 1), vocabulary=None))]
 #[allow(clippy::too_many_arguments)]
 fn match_collection(
     py: Python<'_>,
+    extractor: &RawExtractor,
     images: PathBuf,
     out: PathBuf,
     matcher: &RawMatcher,
     pairs: &str,
-    features: &str,
     shard: (usize, usize),
-    max_keypoints: usize,
-    resize: Option<u32>,
-    root_sift: bool,
-    contrast_threshold: Option<f64>,
-    ignore_exif: bool,
     vocabulary: Option<PathBuf>,
 ) -> PyResult<(usize, usize)> {
-    let ex = extractor(
-        features,
-        max_keypoints,
-        resize,
-        root_sift,
-        contrast_threshold,
-        !ignore_exif,
+    let o = self::collection(
+        images,
+        out,
+        pairs,
+        extractor.inner.clone(),
+        shard,
+        vocabulary,
     )?;
-    let o = self::collection(images, out, pairs, ex, shard, vocabulary)?;
     py.allow_threads(|| collection::match_collection(&o, matcher.inner.as_ref(), |_, _| {}))
         .map_err(to_py)
 }
@@ -782,8 +704,6 @@ fn extractor_names() -> Vec<String> {
 
 #[pymodule]
 fn _clustergnn(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_function(wrap_pyfunction!(extract_array, m)?)?;
-    m.add_function(wrap_pyfunction!(extract_file, m)?)?;
     m.add_function(wrap_pyfunction!(find_homography, m)?)?;
     m.add_function(wrap_pyfunction!(find_fundamental, m)?)?;
     m.add_function(wrap_pyfunction!(find_pose, m)?)?;
@@ -803,5 +723,6 @@ fn _clustergnn(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(extract_collection, m)?)?;
     m.add_function(wrap_pyfunction!(match_collection, m)?)?;
     m.add_class::<RawMatcher>()?;
+    m.add_class::<RawExtractor>()?;
     Ok(())
 }

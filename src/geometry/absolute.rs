@@ -247,8 +247,9 @@ fn transform(p: &Pose, x: [f64; 3]) -> [f64; 3] {
 ///
 /// An error for input that cannot mean anything: lengths that differ, a camera model the
 /// solver does not support or with invalid parameters, a threshold that is not positive and
-/// finite. Ok(None) when there is no pose to give: fewer than 4 usable correspondences (finite,
-/// undistortable), or no pose with 4 inliers.
+/// finite, `min_iterations` above `max_iterations`. Ok(None) when there is no pose to give:
+/// fewer than 4 usable correspondences (finite, undistortable), or no pose with 4 inliers.
+/// (Front ends that refuse non-finite input call [`super::check_finite`] first.)
 pub fn absolute_pose(
     points2d: &[[f64; 2]],
     points3d: &[[f64; 3]],
@@ -263,6 +264,12 @@ pub fn absolute_pose(
         )));
     }
     camera.require_perspective()?;
+    if o.min_iterations > o.max_iterations {
+        return Err(Error::InvalidInput(format!(
+            "min_iterations {} is above max_iterations {}",
+            o.min_iterations, o.max_iterations
+        )));
+    }
     if !(o.threshold.is_finite() && o.threshold > 0.0) {
         return Err(Error::InvalidInput(format!(
             "the reprojection threshold must be a positive number of pixels, not {}",
@@ -618,8 +625,20 @@ pub(crate) mod tests {
         bad3[1] = [f64::INFINITY, 0.0, 0.0];
         let e = absolute_pose(&p2, &bad3, &camera, &o).unwrap().unwrap();
         assert!(!e.inliers[0] && !e.inliers[1] && e.num_inliers >= 45);
-        // Lengths that differ, bad thresholds, unsupported models: errors.
+        // Lengths that differ, bad thresholds, iteration bounds, unsupported models: errors.
         assert!(absolute_pose(&p2[..4], &p3[..5], &camera, &o).is_err());
+        let inverted = AbsolutePoseOptions {
+            min_iterations: 10,
+            max_iterations: 9,
+            ..Default::default()
+        };
+        let e = absolute_pose(&p2, &p3, &camera, &inverted)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("min_iterations 10 is above max_iterations 9"),
+            "{e}"
+        );
         for t in [0.0, -1.0, f64::NAN, f64::INFINITY] {
             let o = AbsolutePoseOptions {
                 threshold: t,

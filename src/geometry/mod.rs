@@ -22,7 +22,6 @@ pub use msac::{lo_ransac_fundamental, lo_ransac_homography};
 
 /// Which robust estimator fits a two-view model (pose, homography, fundamental matrix).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 #[serde(rename_all = "kebab-case")]
 pub enum Estimator {
     /// Plain RANSAC (kornia-3d's, 2000 samples): 5-point pose by cheirality, 4-point
@@ -39,45 +38,92 @@ pub enum Estimator {
     Prosac,
 }
 
-impl Estimator {
-    /// Every estimator, by its name.
-    pub const ALL: [(Self, &'static str); 3] = [
-        (Self::LoRansac, "lo-ransac"),
-        (Self::Prosac, "prosac"),
-        (Self::Ransac, "ransac"),
+/// The one grammar of estimator names, for the CLI and Python alike.
+impl crate::types::Choice for Estimator {
+    const WHAT: &'static str = "estimator";
+    const CHOICES: &'static [(Self, &'static str, &'static str)] = &[
+        (
+            Self::LoRansac,
+            "lo-ransac",
+            "MSAC, local optimization, adaptive stopping (the default)",
+        ),
+        (
+            Self::Prosac,
+            "prosac",
+            "lo-ransac drawing its samples most confident first",
+        ),
+        (
+            Self::Ransac,
+            "ransac",
+            "plain RANSAC (kornia-3d's, 2000 samples)",
+        ),
     ];
+}
 
+impl Estimator {
     /// The name the CLI's `--estimator` and Python's `estimator=` take.
     pub fn name(self) -> &'static str {
-        Self::ALL
-            .iter()
-            .find(|(e, _)| *e == self)
-            .map(|(_, n)| *n)
-            .expect("every estimator has a name")
+        crate::types::Choice::name(self)
     }
 }
 
 impl std::fmt::Display for Estimator {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
+        f.write_str(crate::types::Choice::name(*self))
     }
 }
 
-/// The one grammar of estimator names, for the CLI and Python alike.
 impl std::str::FromStr for Estimator {
     type Err = crate::error::Error;
     fn from_str(s: &str) -> crate::error::Result<Self> {
-        Self::ALL
-            .iter()
-            .find(|(_, n)| *n == s)
-            .map(|(e, _)| *e)
-            .ok_or_else(|| {
-                crate::error::Error::InvalidInput(format!(
-                    "unknown estimator `{s}` (available: {})",
-                    Self::ALL.map(|(_, n)| n).join(", ")
-                ))
-            })
+        crate::types::Choice::from_name(s)
     }
+}
+
+/// Refuses what no two-view fit can mean: unequal point counts, a coordinate that is not
+/// finite, a threshold that is not a positive number of pixels. The estimators themselves give
+/// "no model" on such input; front ends (Python) call this first for a clear error.
+pub fn check_correspondences(p0: &[[f64; 2]], p1: &[[f64; 2]], threshold: f64) -> Result<()> {
+    if p0.len() != p1.len() {
+        return Err(Error::InvalidInput(format!(
+            "{} points in image 0 but {} in image 1",
+            p0.len(),
+            p1.len()
+        )));
+    }
+    check_finite(p0, "the points of image 0")?;
+    check_finite(p1, "the points of image 1")?;
+    if !(threshold.is_finite() && threshold > 0.0) {
+        return Err(Error::InvalidInput(format!(
+            "threshold must be a positive number of pixels, got {threshold}"
+        )));
+    }
+    Ok(())
+}
+
+/// Refuses points with a coordinate that is NaN or infinite, naming them `what`.
+pub fn check_finite<const C: usize>(points: &[[f64; C]], what: &str) -> Result<()> {
+    match points.iter().position(|p| p.iter().any(|v| !v.is_finite())) {
+        Some(i) => Err(Error::InvalidInput(format!(
+            "{what} hold NaN or infinite values (row {i})"
+        ))),
+        None => Ok(()),
+    }
+}
+
+/// Refuses a matrix that is not a camera's intrinsics: finite, positive focal lengths,
+/// invertible.
+pub fn check_intrinsics(k: &Mat3, what: &str) -> Result<()> {
+    if !(k.iter().flatten().all(|v| v.is_finite())
+        && k[0][0] > 0.0
+        && k[1][1] > 0.0
+        && invert(k).is_some())
+    {
+        return Err(Error::InvalidInput(format!(
+            "{what} is not an intrinsics matrix (finite, positive focal lengths, invertible)"
+        )));
+    }
+    Ok(())
 }
 
 /// LO-RANSAC's defaults with a threshold and a seed.
@@ -141,6 +187,8 @@ pub fn estimate_fundamental_with(
 }
 
 use kornia_3d::pose::{self, RansacParams};
+
+use crate::error::{Error, Result};
 use kornia_algebra::{Mat3F64, Vec2F64};
 
 /// Row-major 3 x 3 matrix.
@@ -485,7 +533,7 @@ mod tests {
 
     #[test]
     fn estimator_names_round_trip_and_match_serde() {
-        for (e, name) in Estimator::ALL {
+        for &(e, name, _) in <Estimator as crate::types::Choice>::CHOICES {
             assert_eq!(name.parse::<Estimator>().unwrap(), e);
             assert_eq!(e.to_string(), name);
             assert_eq!(serde_json::to_string(&e).unwrap(), format!("\"{name}\""));

@@ -72,34 +72,19 @@ impl BenchArgs {
             };
             clustergnn::ModelConfig::preset(preset)?;
             for &n in counts {
+                let case = bench::BenchCase {
+                    preset: preset.to_string(),
+                    keypoints: n,
+                    head,
+                    query_chunks: a.query_chunks,
+                    attention: Some(a.attention),
+                    repeats: a.repeats,
+                    max_seconds: a.max_seconds,
+                    seed: a.seed,
+                    fit_centers: !a.random_centers,
+                };
                 let mut cmd = Command::new(&exe);
-                cmd.args([
-                    "dev",
-                    "bench-one",
-                    "--preset",
-                    preset,
-                    "--keypoints",
-                    &n.to_string(),
-                ])
-                .args(["--repeats", &a.repeats.to_string()])
-                .args(["--max-seconds", &a.max_seconds.to_string()])
-                .args(["--seed", &a.seed.to_string()]);
-                if let Some(h) = head {
-                    cmd.args(["--head", &bench::head_name(h)]);
-                }
-                cmd.args([
-                    "--attention",
-                    match a.attention {
-                        AttentionKind::Plain => "plain",
-                        AttentionKind::Fused => "fused",
-                    },
-                ]);
-                if let Some(c) = a.query_chunks {
-                    cmd.args(["--query-chunks", &c.to_string()]);
-                }
-                if a.random_centers {
-                    cmd.arg("--random-centers");
-                }
+                cmd.args(["dev", "bench-one", &serde_json::to_string(&case)?]);
                 if let Some(t) = a.threads {
                     cmd.env("RAYON_NUM_THREADS", t.to_string());
                 }

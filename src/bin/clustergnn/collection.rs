@@ -111,7 +111,7 @@ pub struct ExportColmapArgs {
     #[arg(long)]
     two_view_geometries: bool,
     /// Robust estimator of the two-view geometries.
-    #[arg(long, value_enum, default_value_t = clustergnn::geometry::Estimator::default())]
+    #[arg(long, value_parser = crate::common::choice::<clustergnn::geometry::Estimator>(), default_value_t = clustergnn::geometry::Estimator::default())]
     estimator: clustergnn::geometry::Estimator,
     #[command(flatten)]
     f: FeatureArgs,

@@ -5,6 +5,20 @@ use clustergnn::FeatureKind;
 use clustergnn::features::{Extractor, ExtractorSettings};
 use clustergnn::matchers::{self, ClusterRequest, Matcher, MatcherOptions};
 use clustergnn::model::lightglue::{CenterSource, ClusterBlocks};
+use clustergnn::types::Choice;
+
+/// The value parser of a library [`Choice`] (estimators, feature kinds, networks): its names as
+/// clap's possible values, with their help, parsed by the library's own grammar.
+pub fn choice<T: Choice + Clone + Send + Sync>() -> impl clap::builder::TypedValueParser<Value = T>
+{
+    use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
+    PossibleValuesParser::new(
+        T::CHOICES
+            .iter()
+            .map(|(_, name, help)| PossibleValue::new(*name).help(*help)),
+    )
+    .map(|name| T::from_name(&name).expect("clap checked that the name is listed"))
+}
 
 /// Where cluster centers come from (`--clusters`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -47,7 +61,7 @@ pub struct MatcherArgs {
     #[arg(long, default_value_t = ClusterRequest::default().key_clusters)]
     pub key_clusters: usize,
     /// LightGlue: the blocks with cluster attention.
-    #[arg(long, value_enum, default_value_t = ClusterBlocks::Both)]
+    #[arg(long, value_parser = choice::<ClusterBlocks>(), default_value_t = ClusterBlocks::Both)]
     pub cluster_blocks: ClusterBlocks,
     /// LightGlue: k-means iterations for `--clusters kmeans`.
     #[arg(long, default_value_t = 5)]
@@ -108,11 +122,7 @@ impl MatcherArgs {
                 counts.join(","),
                 self.cluster_from,
                 self.key_clusters,
-                match self.cluster_blocks {
-                    ClusterBlocks::Both => "both",
-                    ClusterBlocks::SelfOnly => "self-only",
-                    ClusterBlocks::CrossOnly => "cross-only",
-                }
+                self.cluster_blocks
             );
         }
         s

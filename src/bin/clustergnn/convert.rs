@@ -13,7 +13,7 @@ pub struct ConvertArgs {
     #[arg(long)]
     input: PathBuf,
     /// `disk` (disk-depth-save.pth) or `lightglue-disk` (disk_lightglue.pth).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = crate::common::choice::<PretrainedKind>())]
     network: PretrainedKind,
     /// Output file (default: the models folder's disk-depth.safetensors or
     /// lightglue-disk.safetensors, where `--features disk` and `--matcher lightglue-disk`

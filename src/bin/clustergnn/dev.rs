@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use anyhow::{Result, bail};
+use anyhow::{Context, Result, bail};
 use clustergnn::bench::{self, BenchCase};
 use clustergnn::features::disk::{Disk, DiskOptions};
 use clustergnn::features::sift::{self, SiftOptions};
@@ -19,266 +19,336 @@ use crate::common::{MatcherArgs, follow, progress_bar};
 pub enum DevCmd {
     /// Time LightGlue on two feature files' strongest keypoints and print JSON (used by
     /// scripts/bench_lightglue_torch.py).
-    BenchLightglue {
-        #[arg(long)]
-        features0: PathBuf,
-        #[arg(long)]
-        features1: PathBuf,
-        #[arg(long)]
-        keypoints: usize,
-        #[arg(long, default_value_t = 3)]
-        repeats: usize,
-        #[command(flatten)]
-        m: MatcherArgs,
-    },
+    BenchLightglue(BenchLightglueArgs),
     /// Fit cluster centers for cluster-accelerated LightGlue on training photos (one synthetic
     /// pair each, DISK features) and write the weights with them (`--clusters fitted`).
-    FitCenters {
-        /// Folder of training photos.
-        #[arg(long)]
-        images: PathBuf,
-        /// Number of photos used.
-        #[arg(long, default_value_t = 16)]
-        photos: usize,
-        /// First layer with cluster attention.
-        #[arg(long, default_value_t = 3)]
-        cluster_from: usize,
-        #[arg(long, default_value_t = 20)]
-        kmeans_iterations: usize,
-        /// Keep every this many vectors of each attention call (bounds memory).
-        #[arg(long, default_value_t = 4)]
-        stride: usize,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Output weights (default: replace the models folder's lightglue-disk.safetensors).
-        #[arg(long)]
-        out: Option<PathBuf>,
-    },
+    FitCenters(FitCentersArgs),
     /// Time one self-attention layer with its MLP and print JSON (used by
     /// scripts/attention_sdpa.py).
-    BenchLayer {
-        #[arg(long)]
-        tokens: usize,
-        #[arg(long, default_value = "fused")]
-        attention: AttentionKind,
-        #[arg(long)]
-        backward: bool,
-        #[arg(long, default_value_t = 3)]
-        repeats: usize,
-    },
+    BenchLayer(BenchLayerArgs),
     /// Time one SIFT extraction of an image (decoding excluded) and print JSON (used by
     /// scripts/sift_opencv.py).
-    SiftTime {
-        image: PathBuf,
-        #[arg(long, default_value_t = 2048)]
-        max_keypoints: usize,
-        /// Extractions timed (the median is printed) after one untimed.
-        #[arg(long, default_value_t = 1)]
-        repeats: usize,
-    },
+    SiftTime(SiftTimeArgs),
     /// Time DISK (or `--network aliked`: ALIKED-N16) extraction of an image at 1024 px
     /// (decoding excluded; the median of `--repeats` after one untimed) and print JSON (used
     /// by scripts/disk_torch.py).
-    DiskTime {
-        image: PathBuf,
-        #[arg(long, default_value_t = 2048)]
-        max_keypoints: usize,
-        #[arg(long, default_value_t = 3)]
-        repeats: usize,
-        #[arg(long, default_value = "disk")]
-        network: String,
-    },
+    DiskTime(DiskTimeArgs),
     /// Write an image as the RGB extractors see it (decoded by our reader, EXIF applied) to a
     /// PNG, so that another implementation can be fed exactly our pixels.
-    DecodeRgb {
-        image: PathBuf,
-        out: PathBuf,
-        /// The grayscale image SIFT sees instead (8-bit PNG).
-        #[arg(long)]
-        gray: bool,
-    },
+    DecodeRgb(DecodeRgbArgs),
     /// Raw SIFT of an image as OpenCV reports it (keypoints x, y, size, angle, response,
     /// octave; 0..255 descriptors) into a JSON file (used by scripts/sift_opencv.py).
-    SiftDump {
-        image: PathBuf,
-        /// Keep the strongest this many (0: all).
-        #[arg(long, default_value_t = 0)]
-        max_keypoints: usize,
-        #[arg(long)]
-        out: PathBuf,
-    },
+    SiftDump(SiftDumpArgs),
     /// Measure one case in this process and print its JSON row (used by `bench`).
-    BenchOne(BenchCase),
+    BenchOne(BenchOneArgs),
 }
 
 impl DevCmd {
     pub fn run(self) -> Result<()> {
         match self {
-            DevCmd::BenchLightglue {
-                features0,
-                features1,
-                keypoints,
-                repeats,
-                m,
-            } => {
-                // The features' kind, from the file (DISK when it does not say).
-                let (_, meta) = clustergnn::weights::read_safetensors_metadata(&features0)?;
-                let kind = meta
-                    .get("extractor")
-                    .and_then(|e| e.parse().ok())
-                    .unwrap_or(clustergnn::FeatureKind::Disk);
-                let (name, matcher) = m.build(kind)?;
-                let Some(net) = matcher.as_any().downcast_ref::<LightGlue>() else {
-                    bail!(
-                        "bench-lightglue needs a LightGlue matcher (lightglue-disk, clustergnn-disk)"
-                    );
-                };
-                let (f0, _) = clustergnn::features::load_features(&features0)?;
-                let (f1, _) = clustergnn::features::load_features(&features1)?;
-                let (ms, mb, matches, layers) =
-                    bench::time_lightglue(net, &f0, &f1, keypoints, repeats)?;
-                println!(
-                    "{}",
-                    serde_json::json!({"keypoints": keypoints, "median_ms": ms, "peak_mb": mb,
-                        "matches": matches, "layers": layers, "matcher": m.label(&name)})
-                );
-            }
-            DevCmd::FitCenters {
-                images,
-                photos,
-                cluster_from,
-                kmeans_iterations,
-                stride,
-                seed,
-                out,
-            } => {
-                let lg_path = pretrained_path(PretrainedKind::LightGlueDisk)?;
-                let net = LightGlue::from_weights(&clustergnn::weights::open(&lg_path)?)?;
-                let disk = Disk::pretrained()?;
-                let fit = centers::CenterFit {
-                    photos,
-                    stride,
-                    kmeans_iterations,
-                    seed,
-                    options: ClusterOptions::paper(
-                        cluster_from,
-                        net.config.layers,
-                        CenterSource::Fitted,
-                    ),
-                    disk: DiskOptions::default(),
-                };
-                let bar = progress_bar(photos as u64, "photos");
-                let c = centers::fit_lightglue_centers(&images, &net, &disk, &fit, follow(&bar))?;
-                bar.finish_and_clear();
-                let out = out.unwrap_or(lg_path.clone());
-                centers::save_with_centers(&lg_path, &c, &out)?;
-                println!("{} center sets -> {}", c.len(), out.display());
-            }
-            DevCmd::BenchLayer {
-                tokens,
-                attention,
-                backward,
-                repeats,
-            } => {
-                let (ms, mb) = bench::time_layer(tokens, attention, backward, repeats, 0)?;
-                println!(
-                    "{}",
-                    serde_json::json!({"tokens": tokens, "median_ms": ms, "peak_mb": mb})
-                );
-            }
-            DevCmd::SiftTime {
-                image,
-                max_keypoints,
-                repeats,
-            } => {
-                let img = clustergnn::image::load_gray(&image)?;
-                let opts = SiftOptions {
-                    max_keypoints,
-                    ..SiftOptions::default()
-                };
-                print_median_time(repeats, || Ok(sift::extract(&img, &opts)?.len()))?;
-            }
-            DevCmd::DiskTime {
-                image,
-                max_keypoints,
-                repeats,
-                network,
-            } => {
-                let img = clustergnn::image::load_rgb(&image)?;
-                if network == "aliked" {
-                    use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
-                    let net = Aliked::pretrained(AlikedVariant::N16)?;
-                    let opts = AlikedOptions {
-                        max_keypoints,
-                        ..AlikedOptions::default()
-                    };
-                    print_median_time(repeats, || Ok(net.extract(&img, &opts)?.len()))?;
-                } else {
-                    let net = Disk::pretrained()?;
-                    let opts = DiskOptions {
-                        max_keypoints,
-                        ..DiskOptions::default()
-                    };
-                    print_median_time(repeats, || Ok(net.extract(&img, &opts)?.len()))?;
-                }
-            }
-            DevCmd::DecodeRgb {
-                image,
-                out,
-                gray: true,
-            } => {
-                let g = clustergnn::image::load_gray(&image)?;
-                let px = image::GrayImage::from_fn(g.width, g.height, |x, y| {
-                    image::Luma([g.data[(y * g.width + x) as usize] as u8])
-                });
-                px.save(&out)?;
-            }
-            DevCmd::DecodeRgb {
-                image,
-                out,
-                gray: false,
-            } => {
-                let img = clustergnn::image::load_rgb(&image)?;
-                let (w, h) = (img.width, img.height);
-                let plane = (w * h) as usize;
-                let px = image::RgbImage::from_fn(w, h, |x, y| {
-                    let i = (y * w + x) as usize;
-                    let c = |k: usize| (img.data[k * plane + i] * 255.0).round() as u8;
-                    image::Rgb([c(0), c(1), c(2)])
-                });
-                px.save(&out)?;
-            }
-            DevCmd::SiftDump {
-                image,
-                max_keypoints,
-                out,
-            } => {
-                let img = clustergnn::image::load_gray(&image)?;
-                let raw = sift::detect_and_compute(
-                    &img,
-                    &sift::SiftParams {
-                        n_features: max_keypoints,
-                        ..Default::default()
-                    },
-                )?;
-                let kps: Vec<[f32; 6]> = raw
-                    .keypoints
-                    .iter()
-                    .map(|k| [k.x, k.y, k.size, k.angle, k.response, k.octave as f32])
-                    .collect();
-                let desc: Vec<Vec<u8>> = raw
-                    .descriptors
-                    .chunks_exact(sift::DESCR_LEN)
-                    .map(|d| d.iter().map(|&v| v as u8).collect())
-                    .collect();
-                let json = serde_json::json!({"keypoints": kps, "descriptors": desc});
-                clustergnn::io::write_atomic(&out, &serde_json::to_vec(&json)?)?;
-            }
-            DevCmd::BenchOne(case) => {
-                let row = bench::run_case(&case)?;
-                println!("{}", serde_json::to_string(&row)?);
-            }
+            DevCmd::BenchLightglue(a) => a.run(),
+            DevCmd::FitCenters(a) => a.run(),
+            DevCmd::BenchLayer(a) => a.run(),
+            DevCmd::SiftTime(a) => a.run(),
+            DevCmd::DiskTime(a) => a.run(),
+            DevCmd::DecodeRgb(a) => a.run(),
+            DevCmd::SiftDump(a) => a.run(),
+            DevCmd::BenchOne(a) => a.run(),
         }
+    }
+}
+
+/// The arguments of `clustergnn dev bench-lightglue`.
+#[derive(clap::Args)]
+pub struct BenchLightglueArgs {
+    #[arg(long)]
+    features0: PathBuf,
+    #[arg(long)]
+    features1: PathBuf,
+    #[arg(long)]
+    keypoints: usize,
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    #[command(flatten)]
+    m: MatcherArgs,
+}
+
+impl BenchLightglueArgs {
+    fn run(self) -> Result<()> {
+        let BenchLightglueArgs {
+            features0,
+            features1,
+            keypoints,
+            repeats,
+            m,
+        } = self;
+        // The features' kind, from the file (DISK when it does not say).
+        let (_, meta) = clustergnn::weights::read_safetensors_metadata(&features0)?;
+        let kind = meta
+            .get("extractor")
+            .and_then(|e| e.parse().ok())
+            .unwrap_or(clustergnn::FeatureKind::Disk);
+        let (name, matcher) = m.build(kind)?;
+        let Some(net) = matcher.as_any().downcast_ref::<LightGlue>() else {
+            bail!("bench-lightglue needs a LightGlue matcher (lightglue-disk, clustergnn-disk)");
+        };
+        let (f0, _) = clustergnn::features::load_features(&features0)?;
+        let (f1, _) = clustergnn::features::load_features(&features1)?;
+        let (ms, mb, matches, layers) = bench::time_lightglue(net, &f0, &f1, keypoints, repeats)?;
+        println!(
+            "{}",
+            serde_json::json!({"keypoints": keypoints, "median_ms": ms, "peak_mb": mb,
+                "matches": matches, "layers": layers, "matcher": m.label(&name)})
+        );
+        Ok(())
+    }
+}
+
+/// The arguments of `clustergnn dev fit-centers`.
+#[derive(clap::Args)]
+pub struct FitCentersArgs {
+    /// Folder of training photos.
+    #[arg(long)]
+    images: PathBuf,
+    /// Number of photos used.
+    #[arg(long, default_value_t = 16)]
+    photos: usize,
+    /// First layer with cluster attention.
+    #[arg(long, default_value_t = 3)]
+    cluster_from: usize,
+    #[arg(long, default_value_t = 20)]
+    kmeans_iterations: usize,
+    /// Keep every this many vectors of each attention call (bounds memory).
+    #[arg(long, default_value_t = 4)]
+    stride: usize,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output weights (default: replace the models folder's lightglue-disk.safetensors).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+impl FitCentersArgs {
+    fn run(self) -> Result<()> {
+        let FitCentersArgs {
+            images,
+            photos,
+            cluster_from,
+            kmeans_iterations,
+            stride,
+            seed,
+            out,
+        } = self;
+        let lg_path = pretrained_path(PretrainedKind::LightGlueDisk)?;
+        let net = LightGlue::from_weights(&clustergnn::weights::open(&lg_path)?)?;
+        let disk = Disk::pretrained()?;
+        let fit = centers::CenterFit {
+            photos,
+            stride,
+            kmeans_iterations,
+            seed,
+            options: ClusterOptions::paper(cluster_from, net.config.layers, CenterSource::Fitted),
+            disk: DiskOptions::default(),
+        };
+        let bar = progress_bar(photos as u64, "photos");
+        let c = centers::fit_lightglue_centers(&images, &net, &disk, &fit, follow(&bar))?;
+        bar.finish_and_clear();
+        let out = out.unwrap_or(lg_path.clone());
+        centers::save_with_centers(&lg_path, &c, &out)?;
+        println!("{} center sets -> {}", c.len(), out.display());
+        Ok(())
+    }
+}
+
+/// The arguments of `clustergnn dev bench-layer`.
+#[derive(clap::Args)]
+pub struct BenchLayerArgs {
+    #[arg(long)]
+    tokens: usize,
+    #[arg(long, default_value = "fused")]
+    attention: AttentionKind,
+    #[arg(long)]
+    backward: bool,
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+}
+
+impl BenchLayerArgs {
+    fn run(self) -> Result<()> {
+        let BenchLayerArgs {
+            tokens,
+            attention,
+            backward,
+            repeats,
+        } = self;
+        let (ms, mb) = bench::time_layer(tokens, attention, backward, repeats, 0)?;
+        println!(
+            "{}",
+            serde_json::json!({"tokens": tokens, "median_ms": ms, "peak_mb": mb})
+        );
+        Ok(())
+    }
+}
+
+/// The arguments of `clustergnn dev sift-time`.
+#[derive(clap::Args)]
+pub struct SiftTimeArgs {
+    image: PathBuf,
+    #[arg(long, default_value_t = 2048)]
+    max_keypoints: usize,
+    /// Extractions timed (the median is printed) after one untimed.
+    #[arg(long, default_value_t = 1)]
+    repeats: usize,
+}
+
+impl SiftTimeArgs {
+    fn run(self) -> Result<()> {
+        let SiftTimeArgs {
+            image,
+            max_keypoints,
+            repeats,
+        } = self;
+        let img = clustergnn::image::load_gray(&image)?;
+        let opts = SiftOptions {
+            max_keypoints,
+            ..SiftOptions::default()
+        };
+        print_median_time(repeats, || Ok(sift::extract(&img, &opts)?.len()))?;
+        Ok(())
+    }
+}
+
+/// The arguments of `clustergnn dev disk-time`.
+#[derive(clap::Args)]
+pub struct DiskTimeArgs {
+    image: PathBuf,
+    #[arg(long, default_value_t = 2048)]
+    max_keypoints: usize,
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    #[arg(long, default_value = "disk")]
+    network: String,
+}
+
+impl DiskTimeArgs {
+    fn run(self) -> Result<()> {
+        let DiskTimeArgs {
+            image,
+            max_keypoints,
+            repeats,
+            network,
+        } = self;
+        let img = clustergnn::image::load_rgb(&image)?;
+        if network == "aliked" {
+            use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
+            let net = Aliked::pretrained(AlikedVariant::N16)?;
+            let opts = AlikedOptions {
+                max_keypoints,
+                ..AlikedOptions::default()
+            };
+            print_median_time(repeats, || Ok(net.extract(&img, &opts)?.len()))?;
+        } else {
+            let net = Disk::pretrained()?;
+            let opts = DiskOptions {
+                max_keypoints,
+                ..DiskOptions::default()
+            };
+            print_median_time(repeats, || Ok(net.extract(&img, &opts)?.len()))?;
+        }
+        Ok(())
+    }
+}
+
+/// The arguments of `clustergnn dev decode-rgb`.
+#[derive(clap::Args)]
+pub struct DecodeRgbArgs {
+    image: PathBuf,
+    out: PathBuf,
+    /// The grayscale image SIFT sees instead (8-bit PNG).
+    #[arg(long)]
+    gray: bool,
+}
+
+impl DecodeRgbArgs {
+    fn run(self) -> Result<()> {
+        let DecodeRgbArgs { image, out, gray } = self;
+        if gray {
+            let g = clustergnn::image::load_gray(&image)?;
+            let px = image::GrayImage::from_fn(g.width, g.height, |x, y| {
+                image::Luma([g.data[(y * g.width + x) as usize] as u8])
+            });
+            px.save(&out)?;
+        } else {
+            let img = clustergnn::image::load_rgb(&image)?;
+            let (w, h) = (img.width, img.height);
+            let plane = (w * h) as usize;
+            let px = image::RgbImage::from_fn(w, h, |x, y| {
+                let i = (y * w + x) as usize;
+                let c = |k: usize| (img.data[k * plane + i] * 255.0).round() as u8;
+                image::Rgb([c(0), c(1), c(2)])
+            });
+            px.save(&out)?;
+        }
+        Ok(())
+    }
+}
+
+/// The arguments of `clustergnn dev sift-dump`.
+#[derive(clap::Args)]
+pub struct SiftDumpArgs {
+    image: PathBuf,
+    /// Keep the strongest this many (0: all).
+    #[arg(long, default_value_t = 0)]
+    max_keypoints: usize,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+impl SiftDumpArgs {
+    fn run(self) -> Result<()> {
+        let SiftDumpArgs {
+            image,
+            max_keypoints,
+            out,
+        } = self;
+        let img = clustergnn::image::load_gray(&image)?;
+        let raw = sift::detect_and_compute(
+            &img,
+            &sift::SiftParams {
+                n_features: max_keypoints,
+                ..Default::default()
+            },
+        )?;
+        let kps: Vec<[f32; 6]> = raw
+            .keypoints
+            .iter()
+            .map(|k| [k.x, k.y, k.size, k.angle, k.response, k.octave as f32])
+            .collect();
+        let desc: Vec<Vec<u8>> = raw
+            .descriptors
+            .chunks_exact(sift::DESCR_LEN)
+            .map(|d| d.iter().map(|&v| v as u8).collect())
+            .collect();
+        let json = serde_json::json!({"keypoints": kps, "descriptors": desc});
+        clustergnn::io::write_atomic(&out, &serde_json::to_vec(&json)?)?;
+        Ok(())
+    }
+}
+
+/// The arguments of `clustergnn dev bench-one`.
+#[derive(clap::Args)]
+pub struct BenchOneArgs {
+    /// The case as JSON (`clustergnn::bench::BenchCase`).
+    case: String,
+}
+
+impl BenchOneArgs {
+    fn run(self) -> Result<()> {
+        let BenchOneArgs { case } = self;
+        let case: BenchCase =
+            serde_json::from_str(&case).context("a benchmark case must be JSON")?;
+        let row = bench::run_case(&case)?;
+        println!("{}", serde_json::to_string(&row)?);
         Ok(())
     }
 }

@@ -25,7 +25,7 @@ pub struct EvalArgs {
     #[arg(long)]
     force: bool,
     /// Robust estimator of the poses and homographies.
-    #[arg(long, value_enum, default_value_t = Estimator::default())]
+    #[arg(long, value_parser = crate::common::choice::<Estimator>(), default_value_t = Estimator::default())]
     estimator: Estimator,
 }
 
@@ -66,7 +66,7 @@ pub struct ScoreArgs {
     #[arg(long, default_value_t = eval::RANSAC_SEED)]
     ransac_seed: u64,
     /// Robust estimator of the poses and homographies.
-    #[arg(long, value_enum, default_value_t = Estimator::default())]
+    #[arg(long, value_parser = crate::common::choice::<Estimator>(), default_value_t = Estimator::default())]
     estimator: Estimator,
 }
 
@@ -75,8 +75,7 @@ fn label(name: String, estimator: Estimator) -> String {
     if estimator == Estimator::default() {
         return name;
     }
-    let e = clap::ValueEnum::to_possible_value(&estimator).expect("no skipped variants");
-    format!("{name} [{}]", e.get_name())
+    format!("{name} [{estimator}]")
 }
 
 impl ScoreArgs {

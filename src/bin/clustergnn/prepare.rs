@@ -49,7 +49,7 @@ pub struct PrepareArgs {
     /// the real pairs' photos at the extractor's default 1024 px for ALIKED, as stored for
     /// DISK) with the targets of the dense pretrained LightGlue teacher, for `clustergnn
     /// distill`.
-    #[arg(long, value_enum, default_value_t = FeatureKind::Sift)]
+    #[arg(long, value_parser = crate::common::choice::<FeatureKind>(), default_value_t = FeatureKind::Sift)]
     features: FeatureKind,
     /// DISK / ALIKED: real pairs (teacher targets only) of consecutive photos (name order) whose
     /// name prefix before `__` starts with one of these, comma-separated; `none` for none.

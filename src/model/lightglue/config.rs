@@ -34,12 +34,45 @@ pub struct ClusterOptions {
 /// The attention blocks that cluster attention replaces.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
-#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum ClusterBlocks {
     #[default]
     Both,
     SelfOnly,
     CrossOnly,
+}
+
+impl crate::types::Choice for ClusterBlocks {
+    const WHAT: &'static str = "cluster blocks";
+    const CHOICES: &'static [(Self, &'static str, &'static str)] = &[
+        (
+            Self::Both,
+            "both",
+            "self- and cross-attention inside clusters",
+        ),
+        (
+            Self::SelfOnly,
+            "self-only",
+            "self-attention inside clusters, cross complete",
+        ),
+        (
+            Self::CrossOnly,
+            "cross-only",
+            "cross-attention inside clusters, self complete",
+        ),
+    ];
+}
+
+impl std::fmt::Display for ClusterBlocks {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(crate::types::Choice::name(*self))
+    }
+}
+
+impl std::str::FromStr for ClusterBlocks {
+    type Err = crate::error::Error;
+    fn from_str(s: &str) -> crate::error::Result<Self> {
+        crate::types::Choice::from_name(s)
+    }
 }
 
 fn one() -> usize {
