@@ -20,7 +20,7 @@ import numpy as np
 from . import _clustergnn, geometry  # noqa: F401
 from ._clustergnn import DEFAULT_MAX_KEYPOINTS, default_matcher, extractor_names, matcher_names
 
-__all__ = ["extract", "Matcher", "geometry", "localize", "matcher_names", "default_matcher",
+__all__ = ["extract", "Extractor", "Matcher", "geometry", "localize", "matcher_names", "default_matcher",
            "extractor_names", "FEATURES", "DEFAULT_MAX_KEYPOINTS"]
 
 # The extractors' names, from the library's registry.
@@ -47,27 +47,49 @@ def _pixels(image):
     return np.ascontiguousarray(a)
 
 
+class Extractor:
+    """An extractor: ``Extractor(features="sift", max_keypoints=DEFAULT_MAX_KEYPOINTS,
+    resize=None, root_sift=False, ignore_exif=False, contrast_threshold=None)``, built once
+    (DISK's and ALIKED's networks are loaded once) and called on any number of images; calling
+    it is ``extract`` with these settings.
+
+    ``features``: one of ``FEATURES`` (DISK and ALIKED need ``scripts/fetch-weights.sh``; they
+    see an array's colours, SIFT its gray by OpenCV's weights). ``resize``: the longer side
+    before detection (default: 3200 at most for SIFT, 1024 for DISK and ALIKED; 0 keeps the
+    size). ``contrast_threshold`` (SIFT only): OpenCV's, default 0.04; 0.02 is COLMAP's and
+    finds about twice the keypoints. ``ignore_exif``: a file's EXIF orientation is not applied.
+    """
+
+    def __init__(self, features="sift", max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None,
+                 root_sift=False, ignore_exif=False, contrast_threshold=None):
+        ct = None if contrast_threshold is None else float(contrast_threshold)
+        self._e = _clustergnn.RawExtractor(str(features), int(max_keypoints), resize,
+                                           bool(root_sift), ct, bool(ignore_exif))
+
+    @property
+    def name(self):
+        return self._e.name
+
+    def __call__(self, image):
+        """Keypoints, scores and descriptors of ``image``: a path (str or Path; decoded by the
+        library) or an (H, W) / (H, W, 3) uint8 or float array. Returns a dict of numpy arrays
+        (see the module)."""
+        if isinstance(image, (str, Path)):
+            if not Path(image).is_file():
+                raise FileNotFoundError(f"image {image} does not exist or is not a file")
+            return self._e.extract_file(str(image))
+        return self._e.extract_array(_pixels(image))
+
+    def __repr__(self):
+        return f"Extractor({self.name!r})"
+
+
 def extract(image, features="sift", max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=False,
             ignore_exif=False, contrast_threshold=None):
-    """Keypoints, scores and descriptors of one image.
-
-    ``image``: a path (str or Path; decoded by the library, EXIF orientation applied unless
-    ``ignore_exif``) or an (H, W) / (H, W, 3) uint8 or float array. ``features``: one of
-    ``FEATURES`` (DISK and ALIKED need ``scripts/fetch-weights.sh``; they see an array's
-    colours, SIFT its gray by OpenCV's weights). ``resize``: the longer
-    side before detection (default: 3200 at most for SIFT, 1024 for DISK and ALIKED; 0 keeps
-    the size). ``contrast_threshold`` (SIFT only): OpenCV's, default 0.04; 0.02 is COLMAP's
-    and finds about twice the keypoints. Returns a dict of numpy arrays (see the module).
-    """
-    ct = None if contrast_threshold is None else float(contrast_threshold)
-    if isinstance(image, (str, Path)):
-        if not Path(image).is_file():
-            raise FileNotFoundError(f"image {image} does not exist or is not a file")
-        return _clustergnn.extract_file(str(image), features, int(max_keypoints), resize,
-                                        bool(root_sift), contrast_threshold=ct,
-                                        ignore_exif=bool(ignore_exif))
-    return _clustergnn.extract_array(_pixels(image), features, int(max_keypoints), resize,
-                                     bool(root_sift), contrast_threshold=ct)
+    """Keypoints, scores and descriptors of one image: ``Extractor(...)(image)`` (see
+    ``Extractor`` for the settings; build one ``Extractor`` for many images)."""
+    return Extractor(features, max_keypoints, resize, root_sift, ignore_exif,
+                     contrast_threshold)(image)
 
 
 def _features(f, what):
@@ -152,14 +174,13 @@ def localize(model, images, queries, out, matcher=None, features="sift", retriev
     convention, 3-D points and their ids, the camera) to ``work/correspondences/NAME.json``.
     Returns a dict of counts."""
     m = Matcher(matcher or default_matcher(features))
-    ct = None if contrast_threshold is None else float(contrast_threshold)
+    e = Extractor(features, max_keypoints, resize, False, ignore_exif, contrast_threshold)
     loc, failed, processed, skipped = _clustergnn.localize(
-        str(model), str(images), str(queries), str(out), m._m, features=features,
+        e._e, str(model), str(images), str(queries), str(out), m._m,
         retrieval=int(retrieval), pairs=None if pairs is None else str(pairs),
         query_cameras=None if query_cameras is None else str(query_cameras),
         covisibility_clustering=bool(covisibility_clustering), threshold=float(threshold),
         seed=int(seed), work=None if work is None else str(work), shard=tuple(shard),
-        max_keypoints=int(max_keypoints), resize=resize, contrast_threshold=ct,
-        ignore_exif=bool(ignore_exif), vocabulary=None if vocabulary is None else str(vocabulary),
+        vocabulary=None if vocabulary is None else str(vocabulary),
         save_correspondences=bool(save_correspondences))
     return {"localized": loc, "failed": failed, "processed": processed, "skipped": skipped}

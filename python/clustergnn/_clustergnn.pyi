@@ -4,13 +4,6 @@ from typing import Optional
 import numpy as np
 import numpy.typing as npt
 
-def extract_array(image: npt.NDArray[np.float32], features: str = "sift", max_keypoints: int = 2048,
-                 resize: Optional[int] = None, root_sift: bool = False,
-                 contrast_threshold: Optional[float] = None) -> dict[str, np.ndarray]: ...
-def extract_file(path: str, features: str = "sift", max_keypoints: int = 2048,
-                 resize: Optional[int] = None, root_sift: bool = False,
-                 contrast_threshold: Optional[float] = None,
-                 ignore_exif: bool = False) -> dict[str, np.ndarray]: ...
 def find_homography(p0: npt.NDArray[np.float64], p1: npt.NDArray[np.float64],
                     threshold: float = 3.0, seed: int = 0, estimator: str = "lo-ransac"
                     ) -> Optional[tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]]: ...
@@ -22,27 +15,43 @@ def find_pose(p0: npt.NDArray[np.float64], p1: npt.NDArray[np.float64],
               seed: int = 0, estimator: str = "lo-ransac"
               ) -> Optional[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64],
                                   npt.NDArray[np.bool_]]]: ...
+def absolute_pose(points2d: npt.NDArray[np.float64], points3d: npt.NDArray[np.float64],
+                  model: str, width: int, height: int, params: list[float],
+                  threshold: float = 12.0, seed: int = 0, refine: bool = True,
+                  min_iterations: int = 1000, max_iterations: int = 100000
+                  ) -> Optional[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64],
+                                      npt.NDArray[np.bool_], dict]]: ...
+def convert_model(src: str, dst: str, format: str) -> tuple[int, int, int]: ...
 def matcher_names() -> list[tuple[str, Optional[str]]]: ...
 def default_matcher(features: str) -> str: ...
 def extractor_names() -> list[str]: ...
 DEFAULT_MAX_KEYPOINTS: int
 def list_images(images: str) -> list[str]: ...
 def tune_allocator() -> bool: ...
-def collection_pairs(images: str, out: str, pairs: str = "exhaustive", features: str = "sift",
-                     max_keypoints: int = 2048, resize: Optional[int] = None,
-                     root_sift: bool = False,
-                     contrast_threshold: Optional[float] = None, ignore_exif: bool = False,
+def collection_pairs(extractor: "RawExtractor", images: str, out: str,
+                     pairs: str = "exhaustive",
                      vocabulary: Optional[str] = None) -> list[tuple[str, str]]: ...
-def extract_collection(images: str, out: str, names: list[str], features: str = "sift",
-                       max_keypoints: int = 2048, resize: Optional[int] = None,
-                       root_sift: bool = False,
-                       contrast_threshold: Optional[float] = None, ignore_exif: bool = False) -> int: ...
-def match_collection(images: str, out: str, matcher: "RawMatcher", pairs: str = "exhaustive",
-                     features: str = "sift", shard: tuple[int, int] = (0, 1),
-                     max_keypoints: int = 2048, resize: Optional[int] = None,
-                     root_sift: bool = False,
-                     contrast_threshold: Optional[float] = None, ignore_exif: bool = False,
+def extract_collection(extractor: "RawExtractor", images: str, out: str,
+                       names: list[str]) -> int: ...
+def match_collection(extractor: "RawExtractor", images: str, out: str, matcher: "RawMatcher",
+                     pairs: str = "exhaustive", shard: tuple[int, int] = (0, 1),
                      vocabulary: Optional[str] = None) -> tuple[int, int]: ...
+def localize(extractor: "RawExtractor", model: str, images: str, queries: str, out: str,
+             matcher: "RawMatcher", retrieval: int = 20, pairs: Optional[str] = None,
+             query_cameras: Optional[str] = None, covisibility_clustering: bool = False,
+             threshold: float = 12.0, seed: int = 0, work: Optional[str] = None,
+             shard: tuple[int, int] = (0, 1), vocabulary: Optional[str] = None,
+             save_correspondences: bool = False) -> tuple[int, int, int, int]: ...
+
+class RawExtractor:
+    def __init__(self, features: str = "sift", max_keypoints: int = 2048,
+                 resize: Optional[int] = None, root_sift: bool = False,
+                 contrast_threshold: Optional[float] = None,
+                 ignore_exif: bool = False) -> None: ...
+    @property
+    def name(self) -> str: ...
+    def extract_array(self, image: npt.NDArray[np.float32]) -> dict[str, np.ndarray]: ...
+    def extract_file(self, path: str) -> dict[str, np.ndarray]: ...
 
 class RawMatcher:
     def __init__(self, name: str, ratio: Optional[float] = None,

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import DEFAULT_MAX_KEYPOINTS, Matcher, default_matcher, extract
+from . import DEFAULT_MAX_KEYPOINTS, Extractor, Matcher, default_matcher
 
 __all__ = ["reconstruct", "convert_model", "IMAGE_SUFFIXES"]
 
@@ -68,9 +68,9 @@ def reconstruct(images_dir, out_dir, pairs="exhaustive", features="sift", matche
     t = timings if timings is not None else {}
 
     start = time.perf_counter()
-    feats = {n: extract(images_dir / n, features=features, max_keypoints=max_keypoints,
+    extract = Extractor(features, max_keypoints=max_keypoints,
                         contrast_threshold=contrast_threshold)
-             for n in names}
+    feats = {n: extract(images_dir / n) for n in names}
     t["extract"] = time.perf_counter() - start
 
     start = time.perf_counter()

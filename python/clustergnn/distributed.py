@@ -37,6 +37,12 @@ def _matcher(name, ratio, threshold, dense):
     return _clustergnn.RawMatcher(name, ratio=ratio, threshold=threshold, dense=dense)
 
 
+@functools.lru_cache(maxsize=4)
+def _extractor(features):
+    # One per worker process and settings (DISK and ALIKED load their networks).
+    return _clustergnn.RawExtractor(**dict(features))
+
+
 @functools.lru_cache(maxsize=1)
 def _worker_setup():
     # Once per worker process: the allocator settings of the CLI. Dask's nanny starts workers
@@ -48,14 +54,15 @@ def _worker_setup():
 
 def _extract_task(images, out, names, features):
     _worker_setup()
-    return _clustergnn.extract_collection(images, out, list(names), **features)
+    return _clustergnn.extract_collection(_extractor(features), images, out, list(names))
 
 
 def _match_task(images, out, pairs, shard, shards, matcher, features, vocabulary):
     _worker_setup()
     m = _matcher(*matcher)
     done, skipped = _clustergnn.match_collection(
-        images, out, m, pairs=pairs, shard=(shard, shards), vocabulary=vocabulary, **features)
+        _extractor(features), images, out, m, pairs=pairs, shard=(shard, shards),
+        vocabulary=vocabulary)
     return {"shard": shard, "matched": done, "skipped": skipped, "pid": os.getpid()}
 
 
@@ -99,9 +106,11 @@ def match_pairs(client, images, pairs, out, features="sift", matcher=None, shard
     out = str(out_dir)
     if matcher is None:
         matcher = _clustergnn.default_matcher(features)
-    fopts = dict(features=features, max_keypoints=max_keypoints, resize=resize,
-                 root_sift=root_sift, ignore_exif=ignore_exif,
-                 contrast_threshold=contrast_threshold)
+    # The extractor's settings, hashable (a key of `_extractor`'s cache) and picklable.
+    fopts = tuple(dict(features=features, max_keypoints=int(max_keypoints), resize=resize,
+                       root_sift=bool(root_sift), ignore_exif=bool(ignore_exif),
+                       contrast_threshold=None if contrast_threshold is None
+                       else float(contrast_threshold)).items())
     # Load the matcher here once, so that a bad name or file fails before any task runs.
     _matcher(matcher, ratio, threshold, dense)
     if not isinstance(pairs, (str, os.PathLike)):
@@ -119,11 +128,12 @@ def match_pairs(client, images, pairs, out, features="sift", matcher=None, shard
     if pairs.startswith("retrieval:"):
         # Every image first (retrieval describes them all), then the pairs from their features.
         extracted = extract(_clustergnn.list_images(images))
-        resolved = _clustergnn.collection_pairs(images, out, pairs, vocabulary=vocab, **fopts)
+        resolved = _clustergnn.collection_pairs(_extractor(fopts), images, out, pairs,
+                                                vocabulary=vocab)
         pairs = str(out_dir / "pairs-retrieval.txt")
         names = sorted({n for p in resolved for n in p})
     else:
-        resolved = _clustergnn.collection_pairs(images, out, pairs, **fopts)
+        resolved = _clustergnn.collection_pairs(_extractor(fopts), images, out, pairs)
         names = sorted({n for p in resolved for n in p})
         extracted = extract(names)
     if shards is None:

@@ -13,33 +13,25 @@ from . import _clustergnn
 __all__ = ["find_homography", "find_fundamental", "find_essential", "absolute_pose"]
 
 
-def _pts(p, what):
-    a = np.asarray(p)
+def _f64(a, what):
+    # Only the conversion: shapes and values are checked by the library.
+    a = np.asarray(a)
     if a.dtype.kind not in "fiu":
         raise ValueError(f"{what} must be numeric, got dtype {a.dtype}")
-    if a.ndim != 2 or a.shape[1] != 2:
-        raise ValueError(f"{what} must be (N, 2), got shape {a.shape}")
     return np.ascontiguousarray(a, dtype=np.float64)
-
-
-def _k(k, what):
-    a = np.asarray(k, dtype=np.float64)
-    if a.shape != (3, 3):
-        raise ValueError(f"{what} must be 3 x 3, got shape {a.shape}")
-    return np.ascontiguousarray(a)
 
 
 def find_homography(p0, p1, threshold=3.0, seed=0, estimator="lo-ransac"):
     """``p1 ~ H p0``: (H (3, 3) with h33 = 1, inliers (N,) bool) or None; ``threshold`` on the
     transfer error in pixels."""
-    return _clustergnn.find_homography(_pts(p0, "p0"), _pts(p1, "p1"), float(threshold),
+    return _clustergnn.find_homography(_f64(p0, "p0"), _f64(p1, "p1"), float(threshold),
                                        int(seed), estimator)
 
 
 def find_fundamental(p0, p1, threshold=1.0, seed=0, estimator="lo-ransac"):
     """``x1^T F x0 = 0``: (F (3, 3), inliers (N,) bool) or None; ``threshold`` on the Sampson
     error in pixels."""
-    return _clustergnn.find_fundamental(_pts(p0, "p0"), _pts(p1, "p1"), float(threshold),
+    return _clustergnn.find_fundamental(_f64(p0, "p0"), _f64(p1, "p1"), float(threshold),
                                         int(seed), estimator)
 
 
@@ -48,7 +40,7 @@ def find_essential(p0, p1, K0, K1, threshold=1.0, seed=0, estimator="lo-ransac")
     (E (3, 3) = [t]x R, R (3, 3), t (3,) of unit length, inliers (N,) bool) or None;
     ``threshold`` on the Sampson error in pixels. The pose is the decomposition of E with most
     inliers in front of both cameras."""
-    r = _clustergnn.find_pose(_pts(p0, "p0"), _pts(p1, "p1"), _k(K0, "K0"), _k(K1, "K1"),
+    r = _clustergnn.find_pose(_f64(p0, "p0"), _f64(p1, "p1"), _f64(K0, "K0"), _f64(K1, "K1"),
                               float(threshold), int(seed), estimator)
     if r is None:
         return None
@@ -69,11 +61,7 @@ def absolute_pose(points2D, points3D, camera, threshold=12.0, seed=0, refine=Tru
     ``pycolmap.Camera`` works too). Returns ``{"R", "t", "qvec" (w, x, y, z), "inliers" (N,)
     bool, "num_inliers", "iterations", "mean_error"}`` or None when there is no pose (fewer
     than 4 correspondences, no consensus)."""
-    p2 = _pts(points2D, "points2D")
-    p3 = np.asarray(points3D)
-    if p3.dtype.kind not in "fiu" or p3.ndim != 2 or p3.shape[1] != 3:
-        raise ValueError(f"points3D must be a numeric (N, 3) array, got {p3.dtype} {p3.shape}")
-    p3 = np.ascontiguousarray(p3, dtype=np.float64)
+    p2, p3 = _f64(points2D, "points2D"), _f64(points3D, "points3D")
     if isinstance(camera, dict):
         try:
             model, w, h, params = camera["model"], camera["width"], camera["height"], camera["params"]

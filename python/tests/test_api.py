@@ -60,6 +60,25 @@ def test_extract_gives_lightglue_style_arrays():
     np.testing.assert_allclose(f["keypoints"], c["keypoints"], atol=1e-3)
 
 
+def test_an_extractor_built_once_gives_extracts_results_for_every_image(tmp_path):
+    e = clustergnn.Extractor("sift", max_keypoints=150, contrast_threshold=0.02)
+    assert e.name == "sift" and repr(e) == "Extractor('sift')"
+    p = tmp_path / "a.png"
+    write_png(p, texture(shift=3.0))
+    for image in (texture(), texture(shift=7.5), p):
+        want = clustergnn.extract(image, max_keypoints=150, contrast_threshold=0.02)
+        got = e(image)
+        for k in ("keypoints", "scores", "descriptors", "image_size"):
+            np.testing.assert_array_equal(got[k], want[k])
+    # The settings are its own: another max_keypoints gives other features.
+    assert len(clustergnn.Extractor("sift", max_keypoints=40)(texture())["keypoints"]) == 40
+    # Bad settings fail when it is built, before any image.
+    with pytest.raises(ValueError, match="unknown features `orb`"):
+        clustergnn.Extractor("orb")
+    with pytest.raises(ValueError, match="option of SIFT"):
+        clustergnn.Extractor("disk", contrast_threshold=0.02)
+
+
 def test_a_path_and_its_pixels_give_the_same_features(tmp_path):
     p = tmp_path / "a.png"
     write_png(p, texture())

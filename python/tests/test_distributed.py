@@ -62,7 +62,8 @@ def results(out):
 
 def single_process(images, out, matcher="nn"):
     m = _clustergnn.RawMatcher(matcher)
-    return _clustergnn.match_collection(str(images), str(out), m, pairs="exhaustive", **OPTS)
+    e = _clustergnn.RawExtractor(**OPTS)
+    return _clustergnn.match_collection(e, str(images), str(out), m, pairs="exhaustive")
 
 
 def test_results_equal_the_single_process_run(images, cluster, tmp_path):
