@@ -36,10 +36,6 @@ pub struct PrepareOptions {
     pub val_every: usize,
 }
 
-fn pair_seed(seed: u64, image: usize, k: usize) -> u64 {
-    seed.wrapping_mul(0x9e3779b97f4a7c15) ^ ((image as u64) << 20) ^ k as u64
-}
-
 /// Shard path of photo `i`.
 pub fn shard_path(out: &Path, i: usize, val_every: usize) -> PathBuf {
     let split = if val_every > 0 && i.is_multiple_of(val_every) {
@@ -153,39 +149,83 @@ pub fn prepare(
         ("photos".to_string(), photos_fingerprint(&o.images, &names)?),
     ]);
     check_prepare_record(&o.out, &record)?;
+    let spec = Synthetic {
+        images: &o.images,
+        out: &o.out,
+        names: &names,
+        pairs_per_image: o.pairs_per_image,
+        size: o.size,
+        ranges: &o.ranges,
+        seed: o.seed,
+        val_every: o.val_every,
+        shard: (0, 1),
+    };
+    write_synthetic_shards(
+        &spec,
+        |p| {
+            Ok(CachedPair {
+                f0: sift::extract(&p.view0, &o.sift)?,
+                f1: sift::extract(&p.view1, &o.sift)?,
+                h: p.h,
+            })
+        },
+        write_shard,
+        |i| progress(i, names.len()),
+    )
+}
+
+/// The synthetic half of a cache: its photos and how their pairs are drawn.
+pub(crate) struct Synthetic<'a> {
+    pub images: &'a Path,
+    pub out: &'a Path,
+    /// The photos, by name order (a shard's index is its photo's).
+    pub names: &'a [String],
+    pub pairs_per_image: usize,
+    pub size: (u32, u32),
+    pub ranges: &'a HomographyRanges,
+    pub seed: u64,
+    pub val_every: usize,
+    /// This job's share (I, N): the photos whose index is I modulo N.
+    pub shard: (usize, usize),
+}
+
+/// Writes the shard of every photo of `s` that has none yet (resume): its pairs drawn in
+/// parallel, each with its own seed (so the order of work does not change the result), each
+/// turned into a record by `make`, all written by `write(path, records, photo name)`.
+/// `progress(i + 1)` after photo `i`. Returns (written, skipped).
+pub(crate) fn write_synthetic_shards<P: Send>(
+    s: &Synthetic,
+    make: impl Fn(&synthetic::SyntheticPair) -> Result<P> + Sync,
+    write: impl Fn(&Path, &[P], &str) -> Result<()>,
+    mut progress: impl FnMut(usize),
+) -> Result<(usize, usize)> {
+    let (part, parts) = (s.shard.0, s.shard.1.max(1));
     let (mut written, mut skipped) = (0, 0);
-    for (i, name) in names.iter().enumerate() {
-        let path = shard_path(&o.out, i, o.val_every);
-        if path.exists() {
-            skipped += 1;
-            progress(i + 1, names.len());
+    for (i, name) in s.names.iter().enumerate() {
+        if i % parts != part {
             continue;
         }
-        let photo = crate::image::load_gray(&o.images.join(name))?;
-        // Pairs of one photo in parallel; each has its own seed, so the order of work does not
-        // change the result.
-        let pairs = (0..o.pairs_per_image)
+        let path = shard_path(s.out, i, s.val_every);
+        if path.exists() {
+            skipped += 1;
+            progress(i + 1);
+            continue;
+        }
+        let photo = crate::image::load_gray(&s.images.join(name))?;
+        let pairs = (0..s.pairs_per_image)
             .into_par_iter()
             .map(|k| {
-                let p = synthetic::make_pair(
-                    &photo,
-                    o.size.0,
-                    o.size.1,
-                    &o.ranges,
-                    pair_seed(o.seed, i, k),
-                );
-                Ok(CachedPair {
-                    f0: sift::extract(&p.view0, &o.sift)?,
-                    f1: sift::extract(&p.view1, &o.sift)?,
-                    h: p.h,
-                })
+                let seed = s.seed.wrapping_mul(0x9e3779b97f4a7c15) ^ ((i as u64) << 20) ^ k as u64;
+                make(&synthetic::make_pair(
+                    &photo, s.size.0, s.size.1, s.ranges, seed,
+                ))
             })
             .collect::<Result<Vec<_>>>()?;
         std::fs::create_dir_all(path.parent().expect("has a parent"))
             .map_err(|e| Error::io(&path, e))?;
-        write_shard(&path, &pairs, name)?;
+        write(&path, &pairs, name)?;
         written += 1;
-        progress(i + 1, names.len());
+        progress(i + 1);
     }
     Ok((written, skipped))
 }

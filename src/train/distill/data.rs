@@ -6,9 +6,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
-use rayon::prelude::*;
 
-use crate::data::synthetic::{self, HomographyRanges};
+use crate::data::synthetic::HomographyRanges;
 use crate::error::{Error, Result};
 use crate::features::Extractor;
 use crate::geometry::Mat3;
@@ -41,10 +40,6 @@ pub struct DistillPrepare {
     pub real_pairs: Vec<(String, String)>,
     /// This job's share (I, N): photos and real pairs whose index is I modulo N.
     pub shard: (usize, usize),
-}
-
-pub(super) fn pair_seed(seed: u64, image: usize, k: usize) -> u64 {
-    seed.wrapping_mul(0x9e3779b97f4a7c15) ^ ((image as u64) << 20) ^ k as u64
 }
 
 /// Consecutive photos (name order) that share the prefix before `__` and whose prefix is one of
@@ -137,42 +132,32 @@ pub fn prepare(
     ]);
     crate::train::cache::check_prepare_record(&o.out, &record)?;
     let total = names.len() + o.real_pairs.len();
-    let (mut written, mut skipped) = (0, 0);
     let teach = |f0: Features, f1: Features, h: Option<Mat3>| -> Result<DistillPair> {
         let teacher = teacher.teacher_targets(&f0, &f1, TEACHER_MIN_PROBABILITY)?;
         Ok(DistillPair { f0, f1, h, teacher })
     };
     let (part, parts) = (o.shard.0, o.shard.1.max(1));
-    for (i, name) in names.iter().enumerate() {
-        let path = crate::train::cache::shard_path(&o.out, i, o.val_every);
-        if i % parts != part {
-            continue;
-        }
-        if path.exists() {
-            skipped += 1;
-            progress(i + 1, total);
-            continue;
-        }
-        let photo = crate::image::load_gray(&o.images.join(name))?;
-        let pairs = (0..o.pairs_per_image)
-            .into_par_iter()
-            .map(|k| {
-                let p = synthetic::make_pair(
-                    &photo,
-                    o.size.0,
-                    o.size.1,
-                    &o.ranges,
-                    pair_seed(o.seed, i, k),
-                );
-                let f0 = synth.extract_rgb(&RgbImage::from_gray(&p.view0))?;
-                let f1 = synth.extract_rgb(&RgbImage::from_gray(&p.view1))?;
-                teach(f0, f1, Some(p.h))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        write_shard(&path, &pairs, name)?;
-        written += 1;
-        progress(i + 1, total);
-    }
+    let spec = crate::train::cache::Synthetic {
+        images: &o.images,
+        out: &o.out,
+        names: &names,
+        pairs_per_image: o.pairs_per_image,
+        size: o.size,
+        ranges: &o.ranges,
+        seed: o.seed,
+        val_every: o.val_every,
+        shard: (part, parts),
+    };
+    let (mut written, mut skipped) = crate::train::cache::write_synthetic_shards(
+        &spec,
+        |p| {
+            let f0 = synth.extract_rgb(&RgbImage::from_gray(&p.view0))?;
+            let f1 = synth.extract_rgb(&RgbImage::from_gray(&p.view1))?;
+            teach(f0, f1, Some(p.h))
+        },
+        write_shard,
+        |i| progress(i, total),
+    )?;
     for (k, (a, b)) in o.real_pairs.iter().enumerate() {
         let path = o.out.join("real").join(format!("{k:05}.safetensors"));
         if k % parts != part {
