@@ -101,6 +101,118 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     Ok(())
 }
 
+/// Whether `a` and `b` name one file (the same path, a symbolic link to it, or a hard link:
+/// the same device and inode). A path that does not exist is no file.
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    match (std::fs::metadata(a), std::fs::metadata(b)) {
+        (Ok(x), Ok(y)) => {
+            #[cfg(unix)]
+            {
+                use std::os::unix::fs::MetadataExt;
+                x.dev() == y.dev() && x.ino() == y.ino()
+            }
+            #[cfg(not(unix))]
+            {
+                let _ = (x, y);
+                matches!((a.canonicalize(), b.canonicalize()), (Ok(p), Ok(q)) if p == q)
+            }
+        }
+        _ => false,
+    }
+}
+
+/// Checks an output file before any work is done, so that nothing of the user's is lost:
+/// refused when it is a folder, when its folder does not exist, when it is one of the
+/// command's `inputs`, and when it exists but is not `ours` (a file this library wrote, by
+/// its contents) unless `overwrite`. `option` names the output in messages (`out`, `viz`).
+pub fn check_output(
+    out: &Path,
+    option: &str,
+    inputs: &[&Path],
+    overwrite: bool,
+    ours: impl Fn(&Path) -> bool,
+) -> Result<()> {
+    if out.is_dir() {
+        return Err(Error::InvalidInput(format!(
+            "option `{option}` {} is a folder; give a file name",
+            out.display()
+        )));
+    }
+    let parent = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    if !parent.is_dir() {
+        return Err(Error::InvalidInput(format!(
+            "option `{option}` {}: the folder {} does not exist",
+            out.display(),
+            parent.display()
+        )));
+    }
+    if let Some(i) = inputs.iter().find(|i| same_file(out, i)) {
+        return Err(Error::InvalidInput(format!(
+            "option `{option}` {} is an input ({}); choose another output file",
+            out.display(),
+            i.display()
+        )));
+    }
+    if out.exists() && !overwrite && !ours(out) {
+        return Err(Error::InvalidInput(format!(
+            "option `{option}` {} exists and was not written by clustergnn; choose another \
+             output file, or set option `overwrite` to replace it",
+            out.display()
+        )));
+    }
+    Ok(())
+}
+
+/// The PNG text chunk that says who wrote a picture (`Software` = `clustergnn`).
+const PNG_MARK: &[u8] = b"tEXtSoftware\0clustergnn";
+
+/// `png` with a `Software: clustergnn` text chunk after its header chunk, so that a rerun
+/// knows the picture for its own ([`is_our_png`]).
+pub fn mark_png(png: Vec<u8>) -> Vec<u8> {
+    // Signature (8 bytes), then IHDR: length 13, type, data, CRC = 25 bytes.
+    const AFTER_IHDR: usize = 8 + 25;
+    if png.len() < AFTER_IHDR || &png[12..16] != b"IHDR" {
+        return png;
+    }
+    let data = &PNG_MARK[4..];
+    let mut chunk = Vec::with_capacity(12 + data.len());
+    chunk.extend((data.len() as u32).to_be_bytes());
+    chunk.extend(PNG_MARK);
+    chunk.extend(crc32(PNG_MARK).to_be_bytes());
+    let mut out = png;
+    out.splice(AFTER_IHDR..AFTER_IHDR, chunk);
+    out
+}
+
+/// Whether the file at `path` is a PNG that [`mark_png`] marked.
+pub fn is_our_png(path: &Path) -> bool {
+    let mut head = [0u8; 8 + 25 + 4 + PNG_MARK.len()];
+    std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
+        .is_ok()
+        && &head[..8] == b"\x89PNG\r\n\x1a\n"
+        && &head[8 + 25 + 4..] == PNG_MARK
+}
+
+/// CRC-32 (ISO-HDLC, PNG's) of `bytes`.
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut c = 0xffff_ffffu32;
+    for &b in bytes {
+        c ^= b as u32;
+        for _ in 0..8 {
+            c = if c & 1 == 1 {
+                0xedb8_8320 ^ (c >> 1)
+            } else {
+                c >> 1
+            };
+        }
+    }
+    !c
+}
+
 /// Removes the temporary files that [`write_atomic`] left in `dir` when its process was killed
 /// (`.<name>.tmp<pid>...` of this machine whose process is gone; on Linux, where `/proc` says
 /// which processes live). A live process's temporary file is left alone, so sharded jobs that
@@ -189,6 +301,63 @@ pub fn list_images(dir: &Path) -> Result<Vec<String>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn marked_pngs_keep_their_pixels_and_are_known_for_ours() {
+        assert_eq!(crc32(b"123456789"), 0xcbf4_3926);
+        let dir = std::env::temp_dir().join(format!("cgnn-io-png-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let img = image::RgbImage::from_fn(7, 5, |x, y| image::Rgb([x as u8 * 30, y as u8, 9]));
+        let mut png = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
+        let (plain, marked) = (dir.join("plain.png"), dir.join("marked.png"));
+        std::fs::write(&plain, &png).unwrap();
+        std::fs::write(&marked, mark_png(png)).unwrap();
+        // The png crate checks every chunk's CRC: the marked file decodes to the same pixels.
+        let back = image::open(&marked).unwrap().to_rgb8();
+        assert_eq!(back, img);
+        assert!(is_our_png(&marked) && !is_our_png(&plain));
+        assert!(!is_our_png(&dir.join("missing.png")));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn outputs_over_inputs_folders_and_foreign_files_are_refused() {
+        let dir = std::env::temp_dir().join(format!("cgnn-io-out-{}", std::process::id()));
+        std::fs::remove_dir_all(&dir).ok();
+        std::fs::create_dir_all(&dir).unwrap();
+        let input = dir.join("a.png");
+        std::fs::write(&input, b"pixels").unwrap();
+        let link = dir.join("link.png");
+        std::fs::hard_link(&input, &link).unwrap();
+        let never = |_: &Path| false;
+        let check = |out: &Path, overwrite: bool| {
+            check_output(out, "out", &[&input], overwrite, never).map_err(|e| e.to_string())
+        };
+        // The input itself, a hard link to it, and the input through `..`: even with overwrite.
+        for out in [input.clone(), link.clone(), dir.join("sub/../a.png")] {
+            std::fs::create_dir_all(dir.join("sub")).unwrap();
+            let e = check(&out, true).unwrap_err();
+            assert!(e.contains("is an input"), "{e}");
+        }
+        let e = check(&dir, true).unwrap_err();
+        assert!(e.contains("is a folder"), "{e}");
+        let e = check(&dir.join("missing/x.json"), true).unwrap_err();
+        assert!(e.contains("does not exist"), "{e}");
+        // A file of the user's: only with overwrite; a new file or one of ours: always.
+        let theirs = dir.join("notes.json");
+        std::fs::write(&theirs, b"{}").unwrap();
+        let e = check(&theirs, false).unwrap_err();
+        assert!(
+            e.contains("not written by clustergnn") && e.contains("overwrite"),
+            "{e}"
+        );
+        assert!(check(&theirs, true).is_ok());
+        assert!(check(&dir.join("new.json"), false).is_ok());
+        assert!(check_output(&theirs, "out", &[&input], false, |_| true).is_ok());
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn atomic_write_replaces_and_leaves_no_temp() {

@@ -20,7 +20,8 @@ pub fn confidence_color(c: f32) -> RGBColor {
     RGBColor((255.0 * c) as u8, (255.0 * (1.0 - c)) as u8, 0)
 }
 
-/// Draws the matches of two images into a PNG at `path` (written atomically).
+/// Draws the matches of two images into a PNG at `path` (written atomically, marked as ours:
+/// [`crate::io::is_our_png`]).
 pub fn draw_matches(
     img0: &GrayImage,
     img1: &GrayImage,
@@ -95,5 +96,5 @@ pub fn draw_matches(
     let mut png = Vec::new();
     img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
         .map_err(err)?;
-    crate::io::write_atomic(path, &png)
+    crate::io::write_atomic(path, &crate::io::mark_png(png))
 }

@@ -232,6 +232,86 @@ fn output_paths_are_checked_first_and_os_errors_named_once() {
 }
 
 #[test]
+fn no_output_replaces_an_input_or_a_file_of_the_users() {
+    let dir = workdir("over-inputs");
+    let pairs = pair_file(&dir);
+    let (a, b) = (dir.join("a.png"), dir.join("b.png"));
+    let originals = [std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap()];
+    let linked = dir.join("linked.png");
+    std::fs::hard_link(&a, &linked).unwrap();
+    let via_dots = dir.join("sub/../a.png");
+    std::fs::create_dir_all(dir.join("sub")).unwrap();
+    for (option, path) in [
+        ("--out", &a),
+        ("--viz", &b),
+        ("--out", &linked),
+        ("--viz", &via_dots),
+    ] {
+        // Never, not even when asked to overwrite.
+        for extra in [&[][..], &["--overwrite"][..]] {
+            refused(
+                bin()
+                    .args(["match", s(&a), s(&b), option, s(path)])
+                    .args(extra),
+                "is an input",
+            );
+        }
+    }
+    refused(bin().args(["extract", s(&a), "--out", s(&a)]), "`--out` ");
+    let unchanged = [std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap()];
+    assert!(unchanged == originals, "an input was changed");
+    // A file of the user's is replaced only with --overwrite; our own outputs always.
+    let notes = dir.join("notes.json");
+    std::fs::write(&notes, b"my notes").unwrap();
+    refused(
+        bin().args(["match", s(&a), s(&b), "--out", s(&notes)]),
+        "was not written by clustergnn",
+    );
+    assert_eq!(std::fs::read(&notes).unwrap(), b"my notes");
+    let (m, v) = (dir.join("m.json"), dir.join("v.png"));
+    for _ in 0..2 {
+        let run = bin()
+            .args(["match", s(&a), s(&b), "--out", s(&m), "--viz", s(&v)])
+            .output()
+            .unwrap();
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+    }
+    let photo = dir.join("photo.png");
+    std::fs::copy(&a, &photo).unwrap();
+    refused(
+        bin().args(["match", s(&a), s(&b), "--viz", s(&photo)]),
+        "was not written by clustergnn",
+    );
+    refused(
+        bin().args(["extract", s(&a), "--out", s(&m)]),
+        "--overwrite",
+    );
+    let run = bin()
+        .args(["match", s(&a), s(&b), "--out", s(&notes), "--overwrite"])
+        .output()
+        .unwrap();
+    assert!(run.status.success());
+    // eval into a folder of the user's: refused before anything is written.
+    let theirs = dir.join("theirs");
+    std::fs::create_dir_all(&theirs).unwrap();
+    std::fs::write(theirs.join("summary.md"), b"# my summary").unwrap();
+    refused(
+        bin().args(["eval", "--dataset", s(&pairs), "--out", s(&theirs)]),
+        "no run.json",
+    );
+    assert_eq!(
+        std::fs::read(theirs.join("summary.md")).unwrap(),
+        b"# my summary"
+    );
+    assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn degenerate_ground_truth_and_unbounded_configurations_are_refused() {
     use clustergnn::data::pairs::parse_pairs;
     let base = Path::new(".");

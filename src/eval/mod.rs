@@ -252,6 +252,18 @@ pub fn run(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Summary> {
     let (protocol, pairs) = read_pairs(&opts.pairs_file)?;
+    let manifest_path = opts.out.join("run.json");
+    // A folder of the user's (files, but no run.json of an evaluation) is not written into:
+    // its summary.md could be theirs.
+    let foreign = std::fs::read_dir(&opts.out).is_ok_and(|mut d| d.next().is_some())
+        && !manifest_path.exists();
+    if foreign && !opts.force {
+        return Err(Error::InvalidInput(format!(
+            "{} holds files but no run.json: not a folder of `eval`'s; use another output \
+             folder, or option `force` to write into it",
+            opts.out.display()
+        )));
+    }
     std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
     let pairs_bytes =
         std::fs::read(&opts.pairs_file).map_err(|e| Error::io(&opts.pairs_file, e))?;
@@ -265,7 +277,6 @@ pub fn run(
     };
     crate::io::remove_stale_temps(&opts.out);
     crate::io::remove_stale_temps(&opts.out.join("features"));
-    let manifest_path = opts.out.join("run.json");
     let has_results = pairs
         .iter()
         .any(|p| opts.out.join(format!("{}.json", p.index)).exists());

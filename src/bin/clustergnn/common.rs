@@ -1,6 +1,6 @@
 //! Options shared by several commands: the matcher, the features, shards and progress bars.
 
-use anyhow::{Result, bail};
+use anyhow::Result;
 use clustergnn::FeatureKind;
 use clustergnn::features::{Extractor, ExtractorSettings};
 use clustergnn::matchers::{self, ClusterRequest, Matcher, MatcherOptions};
@@ -233,26 +233,6 @@ impl std::fmt::Display for Size {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "{}x{}", self.0, self.1)
     }
-}
-
-/// Refuses an output file whose folder does not exist (or that is a folder), before any work is
-/// done, so that a typo does not cost the whole run.
-pub fn check_output_file(path: &std::path::Path, option: &str) -> Result<()> {
-    if path.is_dir() {
-        bail!("{option} {} is a folder; give a file name", path.display());
-    }
-    let parent = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => std::path::Path::new("."),
-    };
-    if !parent.is_dir() {
-        bail!(
-            "{option} {}: the folder {} does not exist",
-            path.display(),
-            parent.display()
-        );
-    }
-    Ok(())
 }
 
 /// A progress bar counting `unit` (e.g. "pairs"), with elapsed and remaining time.

@@ -21,8 +21,9 @@ pub struct EvalArgs {
     /// Results folder: <i>.json per pair, summary.json, summary.md.
     #[arg(long)]
     out: PathBuf,
-    /// Recompute pairs that already have a result file.
-    #[arg(long)]
+    /// Recompute pairs that already have a result file, and write into a folder that holds
+    /// files but is not an evaluation's (no run.json).
+    #[arg(long, visible_alias = "overwrite")]
     force: bool,
     /// Robust estimator of the poses and homographies.
     #[arg(long, value_parser = crate::common::choice::<Estimator>(), default_value_t = Estimator::default())]

@@ -6,7 +6,7 @@ use anyhow::Result;
 use clustergnn::geometry::AbsolutePoseOptions;
 use clustergnn::localize::{self, LocalizeOptions, ReferenceSpec};
 
-use crate::common::{FeatureArgs, MatcherArgs, Shard, check_output_file, follow, progress_bar};
+use crate::common::{FeatureArgs, MatcherArgs, Shard, follow, progress_bar};
 
 /// Localize query photos against a sparse 3-D model: retrieval, matching, 2D-3D, absolute pose.
 /// Writes hloc's results (`name qw qx qy qz tx ty tz`, world to camera) and a per-query log
@@ -68,7 +68,8 @@ pub struct LocalizeArgs {
 
 impl LocalizeArgs {
     pub fn run(self) -> Result<()> {
-        check_output_file(&self.out, "--out")?;
+        // Its own results file is resumed; what else it may not replace, the library checks.
+        clustergnn::io::check_output(&self.out, "out", &[], true, |_| true)?;
         let queries = localize::read_queries(&self.queries, self.query_cameras.as_deref())?;
         let (name, matcher) = self.m.build(self.f.kind())?;
         let references = match self.pairs {

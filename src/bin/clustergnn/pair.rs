@@ -6,7 +6,9 @@ use std::time::Instant;
 use anyhow::Result;
 use clustergnn::eval::PairResult;
 
-use crate::common::{FeatureArgs, MatcherArgs, check_output_file};
+use clustergnn::io::check_output;
+
+use crate::common::{FeatureArgs, MatcherArgs};
 
 /// Match two images: features, then the matcher; prints a one-line summary.
 #[derive(clap::Args)]
@@ -23,15 +25,33 @@ pub struct MatchArgs {
     /// Draw both images with the matches, coloured by confidence, into this PNG.
     #[arg(long)]
     viz: Option<PathBuf>,
+    /// Replace an existing `--out` or `--viz` file that clustergnn did not write (its own are
+    /// replaced anyway; an input never is).
+    #[arg(long)]
+    overwrite: bool,
 }
 
 impl MatchArgs {
     pub fn run(self) -> Result<()> {
+        let inputs = [self.image0.as_path(), self.image1.as_path()];
         if let Some(p) = &self.out {
-            check_output_file(p, "--out")?;
+            check_output(p, "out", &inputs, self.overwrite, is_pair_result)?;
         }
         if let Some(p) = &self.viz {
-            check_output_file(p, "--viz")?;
+            check_output(
+                p,
+                "viz",
+                &inputs,
+                self.overwrite,
+                clustergnn::io::is_our_png,
+            )?;
+            if self
+                .out
+                .as_ref()
+                .is_some_and(|o| o == p || clustergnn::io::same_file(o, p))
+            {
+                anyhow::bail!("--out and --viz name one file ({}); give two", p.display());
+            }
         }
         let (name, matcher) = self.m.build(self.f.kind())?;
         let extractor = self.f.extractor()?;
@@ -73,11 +93,31 @@ pub struct ExtractArgs {
     f: FeatureArgs,
     #[arg(long)]
     out: PathBuf,
+    /// Replace an existing `--out` file that is not a feature file of clustergnn's.
+    #[arg(long)]
+    overwrite: bool,
+}
+
+/// Whether a file holds a pair's result as `match --out` writes it.
+fn is_pair_result(p: &std::path::Path) -> bool {
+    std::fs::read(p).is_ok_and(|b| serde_json::from_slice::<PairResult>(&b).is_ok())
+}
+
+/// Whether a file is a feature file as `extract --out` writes it.
+fn is_feature_file(p: &std::path::Path) -> bool {
+    clustergnn::weights::read_safetensors_metadata(p)
+        .is_ok_and(|(_, m)| m.contains_key("extractor"))
 }
 
 impl ExtractArgs {
     pub fn run(self) -> Result<()> {
-        check_output_file(&self.out, "--out")?;
+        check_output(
+            &self.out,
+            "out",
+            &[&self.image],
+            self.overwrite,
+            is_feature_file,
+        )?;
         let e = self.f.extractor()?;
         let feats = e.extract_file(&self.image)?;
         clustergnn::features::save_features(&self.out, &feats, &e.metadata())?;
