@@ -105,6 +105,11 @@ fn main() -> anyhow::Result<()> {
         image1: "b.png".into(),
         matches: vec![[0, 3], [2, 1]],
         scores: vec![0.7, 0.2],
+        made_from: Some(clustergnn::collection::MadeFrom {
+            features0: "00000000000000aa".into(),
+            features1: "00000000000000bb".into(),
+            matcher: "nn ratio None".into(),
+        }),
     };
     write(&dir, "results", "pair.json", &serde_json::to_vec(&pm)?)?;
     std::fs::remove_dir_all(&tmp)?;

@@ -18,6 +18,20 @@ pub(crate) fn fnv1a(mut h: u64, bytes: impl IntoIterator<Item = u8>) -> u64 {
     h
 }
 
+/// A fingerprint of `bytes` for records of what a result depends on (a weights file, an
+/// image's features): FNV-1a's step over 8-byte words (then the remaining bytes), as 16 hex
+/// digits. Stable across platforms and versions; not a cryptographic hash.
+pub fn content_hash(bytes: &[u8]) -> String {
+    let mut h = FNV_OFFSET ^ bytes.len() as u64;
+    let words = bytes.chunks_exact(8);
+    let rest = words.remainder();
+    for w in words {
+        h ^= u64::from_le_bytes(w.try_into().expect("8 bytes"));
+        h = h.wrapping_mul(0x100000001b3).rotate_left(29);
+    }
+    format!("{:016x}", fnv1a(h, rest.iter().copied()))
+}
+
 thread_local! {
     static QUIET_PANICS: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }

@@ -291,6 +291,9 @@ pub struct Weights {
     pub metadata: HashMap<String, String>,
     /// The file (or what the bytes came from), as errors name it.
     pub label: std::path::PathBuf,
+    /// [`crate::io::content_hash`] of the file's bytes: what results made with these weights
+    /// record of them.
+    pub hash: String,
 }
 
 impl Weights {
@@ -301,6 +304,7 @@ impl Weights {
             tensors: finite_f32(map, label)?,
             metadata,
             label: label.to_path_buf(),
+            hash: crate::io::content_hash(bytes),
         })
     }
 
@@ -320,12 +324,14 @@ impl Weights {
 
 /// Opens a safetensors weights file: the one place where weights files are read.
 pub fn open(path: &Path) -> Result<Weights> {
-    let (map, metadata) = read_safetensors(path, "weights")?;
-    Ok(Weights {
-        tensors: finite_f32(map, path)?,
-        metadata,
-        label: path.to_path_buf(),
-    })
+    if path.is_dir() {
+        return Err(Error::Weights {
+            path: path.to_path_buf(),
+            msg: "a folder, not a weights file".into(),
+        });
+    }
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    Weights::from_bytes(&bytes, path)
 }
 
 /// [`open`], as the tensors and the metadata.

@@ -287,3 +287,94 @@ fn retrieval_pairs_images_of_one_scene_and_describes_only_new_images() {
     assert!(!ok && e.contains("sift-root"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn results_whose_inputs_changed_are_redone_never_exported_stale() {
+    let (dir, images) = setup("stale");
+    let out = dir.join("out");
+    let match_pairs = |extra: &[&str]| {
+        let mut args = vec!["match-pairs", "--images", s(&images), "--exhaustive"];
+        args.extend_from_slice(&["--out", s(&out)]);
+        args.extend_from_slice(extra);
+        let (ok, o, e) = run(&args);
+        assert!(ok, "{e}");
+        o
+    };
+    let export = |name: &str| {
+        let db = dir.join(name);
+        run(&[
+            "export-colmap",
+            "--images",
+            s(&images),
+            "--matches",
+            s(&out),
+            "--database",
+            s(&db),
+        ])
+    };
+    assert!(match_pairs(&[]).starts_with("3 pairs matched"));
+    let record = out.join("matches").join("a.png__b.png.json");
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&record).unwrap()).unwrap();
+    let made_from = &v["made_from"];
+    assert!(made_from["features0"].is_string() && made_from["features1"].is_string());
+    assert!(
+        made_from["matcher"]
+            .as_str()
+            .unwrap()
+            .starts_with("clustergnn weights")
+    );
+    // Another image in b.png's place: its two pairs are matched again, the third is reused.
+    save_png(&texture(360, 280, 4), &images.join("b.png"));
+    let o = match_pairs(&[]);
+    assert!(o.starts_with("2 pairs matched, 1 already done"), "{o}");
+    let fresh = dir.join("fresh");
+    let (ok, _, e) = run(&[
+        "match-pairs",
+        "--images",
+        s(&images),
+        "--exhaustive",
+        "--out",
+        s(&fresh),
+    ]);
+    assert!(ok, "{e}");
+    for pair in [
+        "a.png__b.png.json",
+        "a.png__c.png.json",
+        "b.png__c.png.json",
+    ] {
+        let read = |d: &Path| std::fs::read(d.join("matches").join(pair)).unwrap();
+        assert!(
+            read(&out) == read(&fresh),
+            "{pair} differs from a fresh run's"
+        );
+    }
+    let (ok, _, e) = export("db1.db");
+    assert!(ok, "{e}");
+    // Another matcher, or other options of it: everything again.
+    assert!(match_pairs(&["--matcher", "nn"]).starts_with("3 pairs matched"));
+    assert!(match_pairs(&["--matcher", "nn"]).starts_with("0 pairs matched, 3 already done"));
+    assert!(match_pairs(&["--matcher", "nn", "--ratio", "0.9"]).starts_with("3 pairs matched"));
+    // An image changed after matching: export refuses the records rather than writing them
+    // against keypoints they do not index.
+    save_png(&texture(360, 280, 5), &images.join("c.png"));
+    let (ok, _, e) = export("db2.db");
+    assert!(
+        !ok && e.contains("made from other features of c.png"),
+        "{e}"
+    );
+    assert!(!dir.join("db2.db").exists());
+    // A record of an older version (no made_from) is redone by match-pairs, refused by export.
+    match_pairs(&["--matcher", "nn", "--ratio", "0.9"]);
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&record).unwrap()).unwrap();
+    v.as_object_mut().unwrap().remove("made_from");
+    std::fs::write(&record, serde_json::to_vec(&v).unwrap()).unwrap();
+    let (ok, _, e) = export("db3.db");
+    assert!(
+        !ok && e.contains("does not record what it was made from"),
+        "{e}"
+    );
+    let o = match_pairs(&["--matcher", "nn", "--ratio", "0.9"]);
+    assert!(o.starts_with("1 pairs matched, 2 already done"), "{o}");
+    std::fs::remove_dir_all(&dir).ok();
+}

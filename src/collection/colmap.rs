@@ -146,6 +146,7 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
         .map_err(sql)?;
         feats.push(f);
     }
+    let fingerprints: Vec<String> = feats.iter().map(|f| f.fingerprint()).collect();
     let mdir = o.matches.join("matches");
     let mut files: Vec<_> = std::fs::read_dir(&mdir)
         .map_err(|e| Error::io(&mdir, e))?
@@ -174,6 +175,27 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
             })
         };
         let (i, j) = (find(&pm.image0)?, find(&pm.image1)?);
+        // Matches index the features they were made from: of an image changed since, or of
+        // other feature options, they would be written against keypoints they do not index.
+        let stale = |image: &str| {
+            Err(Error::InvalidInput(format!(
+                "{}: made from other features of {image} than it has now (the image or the \
+                 feature options changed since it was matched); run match-pairs again",
+                file.display()
+            )))
+        };
+        match &pm.made_from {
+            None => {
+                return Err(Error::InvalidInput(format!(
+                    "{}: does not record what it was made from (an older version wrote it); \
+                     run match-pairs again",
+                    file.display()
+                )));
+            }
+            Some(m) if m.features0 != fingerprints[i] => return stale(&pm.image0),
+            Some(m) if m.features1 != fingerprints[j] => return stale(&pm.image1),
+            Some(_) => {}
+        }
         pm.validate(feats[i].len(), feats[j].len(), &file)?;
         let (id0, id1) = (i as i64 + 1, j as i64 + 1);
         // Oriented so that the first column is the smaller image id; most confident first

@@ -5,13 +5,16 @@
 pub mod colmap;
 pub mod retrieval;
 
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
 use crate::features::Extractor;
 use crate::matchers::Matcher;
+use crate::types::Features;
 
 pub use crate::io::list_images;
 
@@ -165,6 +168,19 @@ pub struct PairMatches {
     pub image1: String,
     pub matches: Vec<[usize; 2]>,
     pub scores: Vec<f32>,
+    /// What the matches were made from (absent in records of older versions: those are stale).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub made_from: Option<MadeFrom>,
+}
+
+/// What a pair's matches depend on: both images' features ([`Features::fingerprint`], which
+/// changes with the image, the extractor and its options) and the matcher
+/// ([`Matcher::fingerprint`]: its weights, configuration and options).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
+pub struct MadeFrom {
+    pub features0: String,
+    pub features1: String,
+    pub matcher: String,
 }
 
 impl PairMatches {
@@ -351,18 +367,36 @@ pub fn match_resolved(
     for d in [&mdir, &fdir] {
         crate::io::remove_stale_temps(d);
     }
+    let matcher_fingerprint = matcher.fingerprint();
+    let mut memo = FeatureMemo {
+        opts,
+        names,
+        dir: &fdir,
+        known: HashMap::new(),
+        recent: Vec::new(),
+    };
     let (mut done, mut skipped) = (0, 0);
     for (k, &(i, j)) in pairs.iter().enumerate() {
         let file = mdir.join(pair_file(&names[i], &names[j]));
-        if file.exists() {
+        let ((fp0, n0), (fp1, n1)) = (memo.fingerprint(i)?, memo.fingerprint(j)?);
+        let made_from = MadeFrom {
+            features0: fp0,
+            features1: fp1,
+            matcher: matcher_fingerprint.clone(),
+        };
+        // A record is reused only when it was made from these features with this matcher;
+        // otherwise (an image changed, another matcher or options, an older or damaged
+        // record) the pair is matched again.
+        let current = std::fs::read(&file)
+            .ok()
+            .and_then(|b| serde_json::from_slice::<PairMatches>(&b).ok())
+            .is_some_and(|r| {
+                r.made_from.as_ref() == Some(&made_from) && r.validate(n0, n1, &file).is_ok()
+            });
+        if current {
             skipped += 1;
         } else {
-            let f0 = opts
-                .features
-                .extract_file_cached(&opts.images.join(&names[i]), Some(&fdir))?;
-            let f1 = opts
-                .features
-                .extract_file_cached(&opts.images.join(&names[j]), Some(&fdir))?;
+            let (f0, f1) = (memo.features(i)?, memo.features(j)?);
             let m = matcher.match_features(&f0, &f1)?;
             let pairs = m.pairs();
             let r = PairMatches {
@@ -370,6 +404,7 @@ pub fn match_resolved(
                 image1: names[j].clone(),
                 matches: pairs.iter().map(|&(a, b, _)| [a, b]).collect(),
                 scores: pairs.iter().map(|&(_, _, s)| s).collect(),
+                made_from: Some(made_from),
             };
             crate::io::write_atomic(&file, &serde_json::to_vec(&r).expect("serializes"))?;
             done += 1;
@@ -377,6 +412,43 @@ pub fn match_resolved(
         progress(k + 1, pairs.len());
     }
     Ok((done, skipped))
+}
+
+/// The features of a collection's images as its pairs need them: every image's fingerprint
+/// and keypoint count once per run, the features themselves of the few images last used
+/// (pairs come grouped by image).
+struct FeatureMemo<'a> {
+    opts: &'a CollectionOptions,
+    names: &'a [String],
+    dir: &'a Path,
+    known: HashMap<usize, (String, usize)>,
+    recent: Vec<(usize, Arc<Features>)>,
+}
+
+impl FeatureMemo<'_> {
+    fn features(&mut self, i: usize) -> Result<Arc<Features>> {
+        if let Some((_, f)) = self.recent.iter().find(|(k, _)| *k == i) {
+            return Ok(f.clone());
+        }
+        let f = Arc::new(
+            self.opts
+                .features
+                .extract_file_cached(&self.opts.images.join(&self.names[i]), Some(self.dir))?,
+        );
+        self.known.insert(i, (f.fingerprint(), f.len()));
+        self.recent.push((i, f.clone()));
+        if self.recent.len() > 4 {
+            self.recent.remove(0);
+        }
+        Ok(f)
+    }
+
+    fn fingerprint(&mut self, i: usize) -> Result<(String, usize)> {
+        if !self.known.contains_key(&i) {
+            self.features(i)?;
+        }
+        Ok(self.known[&i].clone())
+    }
 }
 
 #[cfg(test)]
@@ -424,6 +496,7 @@ mod tests {
             image1: "b".into(),
             matches: vec![[0, 2], [3, 1]],
             scores: vec![0.5, 0.25],
+            made_from: None,
         };
         assert!(ok.validate(4, 3, file).is_ok());
         let refused = |m: PairMatches, needle: &str| {

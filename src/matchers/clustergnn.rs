@@ -41,6 +41,23 @@ impl Matcher for ClusterGnn {
         ClusterGnn::match_features(self, f0, f1)
     }
 
+    fn fingerprint(&self) -> String {
+        // The parameters as they are now (a trainer's matcher changes them).
+        let mut bytes = Vec::new();
+        for (name, t) in self.params.tensors() {
+            bytes.extend(name.as_bytes());
+            if let Ok(v) = t.flatten_all().and_then(|t| t.to_vec1::<f32>()) {
+                bytes.extend(v.iter().flat_map(|x| x.to_le_bytes()));
+            }
+        }
+        format!(
+            "clustergnn weights {} threshold {} config {}",
+            crate::io::content_hash(&bytes),
+            self.threshold,
+            serde_json::to_string(self.config()).expect("serializes")
+        )
+    }
+
     fn descriptor_dim(&self) -> Option<usize> {
         Some(self.config().descriptor_dim)
     }

@@ -109,6 +109,14 @@ impl Matcher for LightGlue {
         LightGlue::match_features(self, f0, f1)
     }
 
+    fn fingerprint(&self) -> String {
+        format!(
+            "lightglue weights {} config {}",
+            self.weights_hash,
+            serde_json::to_string(&self.config).expect("serializes")
+        )
+    }
+
     fn descriptor_dim(&self) -> Option<usize> {
         Some(self.config.input_dim)
     }

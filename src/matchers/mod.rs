@@ -23,6 +23,10 @@ pub trait Matcher: Send + Sync {
     /// Matches two images' features (mutual: each keypoint at most once).
     fn match_features(&self, f0: &Features, f1: &Features) -> Result<Matches>;
 
+    /// Everything its matches depend on (kind, weights' hash, configuration and options), as
+    /// one line: results record it, and a rerun with another fingerprint redoes them.
+    fn fingerprint(&self) -> String;
+
     /// The descriptor size the matcher was trained on (`None`: any size).
     fn descriptor_dim(&self) -> Option<usize> {
         None

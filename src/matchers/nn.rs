@@ -30,6 +30,10 @@ impl Matcher for Nn {
         mutual_nn(f0, f1, self.ratio)
     }
 
+    fn fingerprint(&self) -> String {
+        format!("nn ratio {:?}", self.ratio)
+    }
+
     fn as_any(&self) -> &dyn std::any::Any {
         self
     }

@@ -104,10 +104,26 @@ struct Rotary {
 #[derive(Debug, Clone)]
 pub struct LightGlue {
     pub config: LightGlueConfig,
+    /// The weights file's [`weights::Weights::hash`].
+    pub weights_hash: String,
     input_proj: Linear,
     /// Fourier projection (d_head / 2, 2).
     wr: Tensor,
     layers: Vec<Layer>,
+}
+
+/// [`crate::io::content_hash`] of a state dict (names and f32 values, by name order).
+fn tensors_hash(map: &HashMap<String, Tensor>) -> String {
+    let mut names: Vec<&String> = map.keys().collect();
+    names.sort();
+    let mut bytes = Vec::new();
+    for n in names {
+        bytes.extend(n.as_bytes());
+        if let Ok(v) = map[n].flatten_all().and_then(|t| t.to_vec1::<f32>()) {
+            bytes.extend(v.iter().flat_map(|x| x.to_le_bytes()));
+        }
+    }
+    crate::io::content_hash(&bytes)
 }
 
 /// Tokens of one image as the layers see them.
@@ -137,7 +153,9 @@ impl LightGlue {
             .and_then(|c| {
                 serde_json::from_value(c).map_err(|e| bad(format!("bad config ({e})")))
             })?;
-        Self::from_tensors(config, &w.tensors)
+        let mut net = Self::from_tensors(config, &w.tensors)?;
+        net.weights_hash = w.hash.clone();
+        Ok(net)
     }
 
     /// Builds the network from a state dict named as the original's
@@ -215,6 +233,7 @@ impl LightGlue {
         let wr = weights::get(&map, "posenc.Wr.weight", &[dh / 2, 2])?;
         Ok(Self {
             config,
+            weights_hash: tensors_hash(&map),
             input_proj,
             wr,
             layers,
