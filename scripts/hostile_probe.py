@@ -10,8 +10,8 @@ Every case is a command that must fail (bad options, bad or hostile files). Clas
   crash         killed by a signal (OOM, abort)
   hang          still running after --timeout seconds
   wrong success exit 0 although the input is bad
-Data-loss cases (a run folder or database replaced) are checked by tests/hostile.rs and
-tests/train.rs; this probe only counts them when a refused command changed a file it was given.
+  data loss     a file that must survive (an input, a file of the user's) was changed
+Data-loss cases are also checked by tests/hostile.rs, tests/collection.rs and tests/train.rs.
 Everything runs in a temporary folder; nothing outside it is written.
 """
 import argparse
@@ -178,6 +178,13 @@ def main():
         shutil.copytree(tmp / "mpok", d)
         (d / "matches" / good_match.name).write_text(json.dumps(edit(pm)))
         cases.append((f"export-colmap match file with {tag}", ["export-colmap", "--images", str(coll), "--matches", str(d), "--database", str(tmp / f"db-{d.name}.sqlite")]))
+    # Results that outlive their inputs: an image replaced after matching.
+    setup(["match-pairs", "--images", str(coll), "--exhaustive", "--matcher", "nn", "--out", str(tmp / "mpstale")])
+    stale_coll = tmp / "coll-stale"
+    shutil.copytree(coll, stale_coll)
+    png(stale_coll / "b.png", 120, 90, 9)
+    shutil.copytree(tmp / "mpstale", tmp / "mpstale2")
+    cases.append(("export-colmap matches of an image replaced since", ["export-colmap", "--images", str(stale_coll), "--matches", str(tmp / "mpstale2"), "--database", str(tmp / "db-stale.sqlite")]))
     cases.append(("export-colmap no matches folder", ["export-colmap", "--images", str(coll), "--matches", str(tmp / "nomatch"), "--database", str(tmp / "db.sqlite")]))
     # Training commands.
     for opt, vals in {
@@ -204,9 +211,55 @@ def main():
     for v in ["", "a,b", "0", "superglue@nope"]:
         cases.append((f"bench --presets {v!r}", ["bench", "--presets", v or ",", "--keypoints", "8", "--repeats", "1"]))
     cases.append(("unknown command", ["frobnicate"]))
+    # Outputs over inputs or over files of the user's: refused, and the file must survive.
+    keep = {}
+    hard = tmp / "hard-link.png"
+    os.link(good0, hard)
+    (tmp / "notes.json").write_text("my notes")
+    theirs = tmp / "theirs"
+    theirs.mkdir()
+    (theirs / "summary.md").write_text("# mine")
+    png(tmp / "photo.png", 80, 60, 5)
+    for name, argv, path in [
+        ("match --out over image0", ["match", I0, I1, "--out", I0], good0),
+        ("match --viz over image1", ["match", I0, I1, "--viz", I1], good1),
+        ("match --out over a hard link of image0", ["match", I0, I1, "--out", str(hard)], good0),
+        ("match --overwrite --out over image0", ["match", I0, I1, "--out", I0, "--overwrite"], good0),
+        ("match --out over a file of the user's", ["match", I0, I1, "--out", str(tmp / "notes.json")], tmp / "notes.json"),
+        ("match --viz over a photo of the user's", ["match", I0, I1, "--viz", str(tmp / "photo.png")], tmp / "photo.png"),
+        ("extract --out over its image", ["extract", I0, "--out", I0], good0),
+        ("eval --out into a folder of the user's", ["eval", "--dataset", str(pairs["fields"]), "--out", str(theirs)], theirs / "summary.md"),
+    ]:
+        cases.append((name, argv))
+        keep[name] = (path, path.read_bytes())
+    # Corrupt JPEGs that still end with their end marker.
+    fixtures = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "jpeg"
+    for fx in ["420.jpg", "420-restart.jpg", "gray.jpg", "444.jpg"]:
+        good = (fixtures / fx).read_bytes()
+        sos = good.index(b"\xff\xda")
+        start = sos + 2 + struct.unpack(">H", good[sos + 2:sos + 4])[0]
+        end = len(good) - 2
+        for frac in (0.2, 0.5, 0.9):
+            cut = start + int((end - start) * frac)
+            p = tmp / f"cut-{frac}-{fx}"
+            p.write_bytes(good[:cut] + b"\xff\xd9")
+            cases.append((f"match a JPEG cut at {frac:.0%} of its scan ({fx})", ["match", str(p), I1]))
+        at = start + (end - start) // 2
+        p = tmp / f"marker-{fx}"
+        p.write_bytes(good[:at] + b"\xff\xe1\x00\x02" + good[at:])
+        cases.append((f"match a JPEG with a marker inside its scan ({fx})", ["match", str(p), I1]))
+    good = (fixtures / "420-restart.jpg").read_bytes()
+    rst = [i for i in range(len(good) - 1) if good[i] == 0xFF and 0xD0 <= good[i + 1] <= 0xD7]
+    swapped = bytearray(good)
+    swapped[rst[0] + 1], swapped[rst[1] + 1] = swapped[rst[1] + 1], swapped[rst[0] + 1]
+    (tmp / "rst-swapped.jpg").write_bytes(bytes(swapped))
+    cases.append(("match a JPEG with restart markers swapped", ["match", str(tmp / "rst-swapped.jpg"), I1]))
+    dropped = good[:rst[1]] + good[rst[1] + 2:]
+    (tmp / "rst-dropped.jpg").write_bytes(dropped)
+    cases.append(("match a JPEG with a restart marker cut", ["match", str(tmp / "rst-dropped.jpg"), I1]))
 
     verbose = os.environ.get("PROBE_VERBOSE")
-    counts = {"clear error": 0, "panic": 0, "crash": 0, "hang": 0, "wrong success": 0}
+    counts = {"clear error": 0, "panic": 0, "crash": 0, "hang": 0, "wrong success": 0, "data loss": 0}
     bad_cases = []
     for name, argv in cases:
         try:
@@ -227,14 +280,17 @@ def main():
             kind = "clear error"
         else:
             kind = "crash"
+        if name in keep and keep[name][0].read_bytes() != keep[name][1]:
+            kind = "data loss"
         counts[kind] += 1
         if kind != "clear error":
             bad_cases.append((kind, name))
         if verbose:
             print(f"{kind:13s} {name}: {err.strip().splitlines()[0][:150] if err.strip() else ''}")
-    print(f"| cases | clear errors | panics | crashes | hangs | wrong successes |")
-    print(f"|---|---|---|---|---|---|")
-    print(f"| {len(cases)} | {counts['clear error']} | {counts['panic']} | {counts['crash']} | {counts['hang']} | {counts['wrong success']} |")
+    print("| cases | clear errors | panics | crashes | hangs | wrong successes | data losses |")
+    print("|---|---|---|---|---|---|---|")
+    print(f"| {len(cases)} | {counts['clear error']} | {counts['panic']} | {counts['crash']} | {counts['hang']} "
+          f"| {counts['wrong success']} | {counts['data loss']} |")
     for kind, name in bad_cases:
         print(f"{kind}: {name}")
 

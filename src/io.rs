@@ -87,21 +87,7 @@ fn host_tag() -> &'static str {
 /// to this write (threads of one process, and processes of several machines, may write the same
 /// file at once: each renames a whole file).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let dir = match path.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => Path::new("."),
-    };
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| Error::InvalidInput(format!("{} is not a file path", path.display())))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp{}-{}@{}",
-        file_name.to_string_lossy(),
-        std::process::id(),
-        SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
-        host_tag()
-    ));
+    let tmp = temp_path(path)?;
     let result = (|| {
         let mut f = std::fs::File::create_new(&tmp)?;
         f.write_all(bytes)?;
@@ -227,6 +213,99 @@ fn crc32(bytes: &[u8]) -> u32 {
     !c
 }
 
+/// A claim on an output folder by one run with its settings: runs whose settings agree (the
+/// shards of one job, its extraction and matching tasks) may write the folder together; a run
+/// whose settings differ from a live one's in any key both name is refused, so that no folder
+/// ends with results of two settings mixed. The claim is a file `.writer-<pid>-<n>@<host>`
+/// holding the settings as JSON; dropping the lock removes it, and a killed run's claim (its
+/// process gone, on this machine) is removed by the next run.
+#[derive(Debug)]
+pub struct WriterLock {
+    path: std::path::PathBuf,
+}
+
+impl WriterLock {
+    /// Claims `dir` (created if needed) for a run with `settings`: (key, value) pairs whose
+    /// values differ when results would.
+    pub fn acquire(dir: &Path, settings: &[(&str, &str)]) -> Result<WriterLock> {
+        static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let name = format!(
+            ".writer-{}-{}@{}",
+            std::process::id(),
+            SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+            host_tag()
+        );
+        let path = dir.join(&name);
+        let mine: std::collections::BTreeMap<&str, &str> = settings.iter().copied().collect();
+        write_atomic(&path, &serde_json::to_vec(&mine).expect("serializes"))?;
+        let lock = WriterLock { path };
+        let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
+        for e in entries.filter_map(|e| e.ok()) {
+            let other = e.file_name().to_string_lossy().to_string();
+            let Some(tag) = other.strip_prefix(".writer-") else {
+                continue;
+            };
+            if other == name {
+                continue;
+            }
+            let (proc, host) = tag.split_once('@').unwrap_or((tag, ""));
+            let pid = proc.split('-').next().and_then(|p| p.parse::<u32>().ok());
+            let dead = host == host_tag()
+                && Path::new("/proc/self").exists()
+                && pid.is_some_and(|p| !Path::new(&format!("/proc/{p}")).exists());
+            if dead {
+                let _ = std::fs::remove_file(e.path());
+                continue;
+            }
+            let theirs: std::collections::BTreeMap<String, String> = std::fs::read(e.path())
+                .ok()
+                .and_then(|b| serde_json::from_slice(&b).ok())
+                .unwrap_or_default();
+            let differs = theirs
+                .iter()
+                .find(|(k, v)| mine.get(k.as_str()).is_some_and(|m| m != v));
+            if let Some((key, _)) = differs {
+                return Err(Error::InvalidInput(format!(
+                    "{} is being written by another run with another {key} (process {} on {}); \
+                     wait for it, or give another output folder",
+                    dir.display(),
+                    pid.map_or("?".to_string(), |p| p.to_string()),
+                    if host.is_empty() { "?" } else { host },
+                )));
+            }
+        }
+        Ok(lock)
+    }
+}
+
+impl Drop for WriterLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// A temporary path beside `path`, unique to this process and call and named as
+/// [`remove_stale_temps`] knows them: `.<name>.tmp<pid>-<n>@<host>`. A writer that cannot use
+/// [`write_atomic`] (a database written in place) writes there, then renames.
+pub fn temp_path(path: &Path) -> Result<std::path::PathBuf> {
+    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let dir = match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    let file_name = path
+        .file_name()
+        .ok_or_else(|| Error::InvalidInput(format!("{} is not a file path", path.display())))?;
+    Ok(dir.join(format!(
+        ".{}.tmp{}-{}@{}",
+        file_name.to_string_lossy(),
+        std::process::id(),
+        SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+        host_tag()
+    )))
+}
+
 /// Removes the temporary files that [`write_atomic`] left in `dir` when its process was killed
 /// (`.<name>.tmp<pid>...` of this machine whose process is gone; on Linux, where `/proc` says
 /// which processes live). A live process's temporary file is left alone, so sharded jobs that
@@ -270,8 +349,12 @@ fn remove_stale(dir: &Path, prefix: &str) -> usize {
         else {
             continue;
         };
-        // `<pid>-<n>@<host>`, or the older `<pid>` (this machine's).
+        // `<pid>-<n>@<host>`, or the older `<pid>` (this machine's); SQLite's journal of a
+        // temporary database carries a suffix.
         let (proc, host) = tag.split_once('@').unwrap_or((tag, host_tag()));
+        let host = ["-journal", "-wal", "-shm"]
+            .iter()
+            .fold(host, |h, s| h.strip_suffix(s).unwrap_or(h));
         let Some(pid) = proc.split('-').next().and_then(|p| p.parse::<u32>().ok()) else {
             continue;
         };
@@ -370,6 +453,52 @@ mod tests {
         assert!(check(&theirs, true).is_ok());
         assert!(check(&dir.join("new.json"), false).is_ok());
         assert!(check_output(&theirs, "out", &[&input], false, |_| true).is_ok());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn writers_with_other_settings_are_refused_while_one_lives() {
+        let dir = std::env::temp_dir().join(format!("cgnn-io-lock-{}", std::process::id()));
+        std::fs::remove_dir_all(&dir).ok();
+        let a = WriterLock::acquire(&dir, &[("features", "sift"), ("matcher", "nn")]).unwrap();
+        // The same settings (another shard), or only some of them (an extraction task): fine.
+        let b = WriterLock::acquire(&dir, &[("features", "sift"), ("matcher", "nn")]).unwrap();
+        let c = WriterLock::acquire(&dir, &[("features", "sift")]).unwrap();
+        let e = WriterLock::acquire(&dir, &[("features", "sift"), ("matcher", "lightglue")])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("another matcher") && e.contains("another output folder"),
+            "{e}"
+        );
+        let e = WriterLock::acquire(&dir, &[("features", "disk")])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("another features"), "{e}");
+        // Refused claims leave nothing; the live ones are three files.
+        let claims = || {
+            std::fs::read_dir(&dir)
+                .unwrap()
+                .filter(|e| {
+                    e.as_ref()
+                        .unwrap()
+                        .file_name()
+                        .to_string_lossy()
+                        .starts_with(".writer-")
+                })
+                .count()
+        };
+        assert_eq!(claims(), 3);
+        drop((a, b, c));
+        assert_eq!(claims(), 0);
+        // A killed run's claim (its process is gone) does not block, and is removed.
+        if Path::new("/proc/self").exists() {
+            let dead = dir.join(format!(".writer-4000000000-0@{}", host_tag()));
+            std::fs::write(&dead, br#"{"features":"disk"}"#).unwrap();
+            let d = WriterLock::acquire(&dir, &[("features", "sift")]).unwrap();
+            assert!(!dead.exists());
+            drop(d);
+        }
         std::fs::remove_dir_all(&dir).ok();
     }
 

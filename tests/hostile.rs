@@ -312,6 +312,64 @@ fn no_output_replaces_an_input_or_a_file_of_the_users() {
 }
 
 #[test]
+fn values_that_mean_nothing_are_refused_not_ignored() {
+    let dir = workdir("values");
+    let (a, b) = (dir.join("a.png"), dir.join("b.png"));
+    save_png(&texture(64, 64, 1), &a);
+    save_png(&texture(64, 64, 2), &b);
+    for r in ["1", "8", "31"] {
+        refused(
+            bin().args(["match", s(&a), s(&b), "--resize", r]),
+            "leaves nothing to detect",
+        );
+    }
+    let cache = dir.join("cache");
+    let run = bin()
+        .args(["prepare", "--images", s(&dir), "--out", s(&cache)])
+        .args([
+            "--pairs-per-image",
+            "1",
+            "--size",
+            "64x48",
+            "--max-keypoints",
+            "32",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let train = |extra: &[&str]| {
+        let mut c = bin();
+        c.args([
+            "train",
+            "--config",
+            "clustergnn-small",
+            "--cache",
+            s(&cache),
+        ])
+        .args(["--out", s(&dir.join("run"))])
+        .args(extra);
+        c
+    };
+    refused(&mut train(&["--steps", "0"]), "untrained model");
+    refused(&mut train(&["--lr-decay-steps", "0"]), "every N >= 1 steps");
+    assert!(!dir.join("run").exists());
+    // An option that only means something with another: clap's usage error (exit 2).
+    let out = bin()
+        .args(["export-colmap", "--images", s(&dir), "--matches", s(&dir)])
+        .args(["--database", s(&dir.join("db.db")), "--estimator", "prosac"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("--two-view-geometries"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn degenerate_ground_truth_and_unbounded_configurations_are_refused() {
     use clustergnn::data::pairs::parse_pairs;
     let base = Path::new(".");

@@ -288,16 +288,46 @@ fn resumed_training_reproduces_the_uninterrupted_run() {
         .is_err()
     );
     let b = trainer::train(config(4), &train, &val, &dir.join("b"), true, |_, _, _| {}).unwrap();
-    let ta = a.params.tensors();
-    let tb = b.params.tensors();
-    for ((na, x), (nb, y)) in ta.iter().zip(&tb) {
-        assert_eq!(na, nb);
-        assert_eq!(
-            x.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            y.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            "{na}"
-        );
+    // A run killed before its first checkpoint (a log, a dead process's partial checkpoint,
+    // no checkpoint) is neither stuck nor half-resumed: --resume runs it again from step 0.
+    let killed = dir.join("killed");
+    std::fs::create_dir_all(&killed).unwrap();
+    std::fs::copy(dir.join("b/log.csv"), killed.join("log.csv")).unwrap();
+    std::fs::write(
+        killed.join(".checkpoint.safetensors.tmp4000000000"),
+        b"partial",
+    )
+    .unwrap();
+    let e = trainer::train(config(4), &train, &val, &killed, false, |_, _, _| {})
+        .err()
+        .unwrap();
+    assert!(
+        e.to_string()
+            .contains("killed before its first checkpoint starts again"),
+        "{e}"
+    );
+    let c = trainer::train(config(4), &train, &val, &killed, true, |_, _, _| {}).unwrap();
+    if std::path::Path::new("/proc/self").exists() {
+        let left: Vec<_> = std::fs::read_dir(&killed)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .filter(|n| n.starts_with('.'))
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
     }
+    let ta = a.params.tensors();
+    for other in [&b, &c] {
+        for ((na, x), (nb, y)) in ta.iter().zip(&other.params.tensors()) {
+            assert_eq!(na, nb);
+            assert_eq!(
+                x.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                y.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+                "{na}"
+            );
+        }
+    }
+    let rows = |p: &std::path::Path| std::fs::read_to_string(p).unwrap().lines().count();
+    assert_eq!(rows(&dir.join("b/log.csv")), rows(&killed.join("log.csv")));
     // Training moved the weights, and the log has one row per step with validation rows.
     let fresh = trainer::Trainer::new(config(4)).unwrap();
     assert_ne!(

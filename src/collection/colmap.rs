@@ -81,10 +81,10 @@ pub fn export(o: &ExportOptions) -> Result<ExportSummary> {
         )));
     }
     let names = list_images(o.images)?;
-    let tmp = o
-        .database
-        .with_extension(format!("tmp{}", std::process::id()));
-    let _ = std::fs::remove_file(&tmp);
+    // A killed export's database and journal (its process gone) are removed; the new one is
+    // written beside under a name of this process's, then renamed.
+    crate::io::remove_stale_temps_of(o.database);
+    let tmp = crate::io::temp_path(o.database)?;
     let result = write_db(o, &names, &tmp);
     match result {
         Ok(s) => {

@@ -161,6 +161,12 @@ pub fn check_features_record(dir: &Path, features: &Extractor, write: bool) -> R
     }
 }
 
+/// The extractor's settings as one line, for [`crate::io::WriterLock`].
+fn features_settings(features: &Extractor) -> String {
+    let m: std::collections::BTreeMap<String, String> = features.metadata().into_iter().collect();
+    serde_json::to_string(&m).expect("serializes")
+}
+
 /// The matches of one image pair, as `match-pairs` stores them.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct PairMatches {
@@ -257,7 +263,10 @@ pub fn resolve_pairs(
         None => retrieval::Vocabulary::shipped(&opts.features)?,
     };
     vocabulary.check(&opts.features)?;
-    std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
+    let _lock = crate::io::WriterLock::acquire(
+        &opts.out,
+        &[("features", &features_settings(&opts.features))],
+    )?;
     check_features_record(&opts.out, &opts.features, true)?;
     let r = retrieval::collection_pairs(
         &retrieval::RetrievalOptions {
@@ -323,7 +332,10 @@ pub fn extract_collection(
     names: &[String],
     mut progress: impl FnMut(usize, usize),
 ) -> Result<usize> {
-    std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
+    let _lock = crate::io::WriterLock::acquire(
+        &opts.out,
+        &[("features", &features_settings(&opts.features))],
+    )?;
     check_features_record(&opts.out, &opts.features, true)?;
     let fdir = opts.out.join("features");
     let mut computed = 0;
@@ -360,6 +372,15 @@ pub fn match_resolved(
         .filter(|(k, _)| k % shards == shard)
         .map(|(_, &p)| p)
         .collect();
+    let matcher_fingerprint = matcher.fingerprint();
+    let features_settings = features_settings(&opts.features);
+    let _lock = crate::io::WriterLock::acquire(
+        &opts.out,
+        &[
+            ("features", &features_settings),
+            ("matcher", &matcher_fingerprint),
+        ],
+    )?;
     let mdir = opts.out.join("matches");
     std::fs::create_dir_all(&mdir).map_err(|e| Error::io(&mdir, e))?;
     let fdir = opts.out.join("features");
@@ -367,7 +388,6 @@ pub fn match_resolved(
     for d in [&mdir, &fdir] {
         crate::io::remove_stale_temps(d);
     }
-    let matcher_fingerprint = matcher.fingerprint();
     let mut memo = FeatureMemo {
         opts,
         names,

@@ -275,6 +275,8 @@ pub fn run(
         ),
         features: opts.features.metadata().into_iter().collect(),
     };
+    let manifest_json = serde_json::to_string(&manifest).expect("serializes");
+    let _lock = crate::io::WriterLock::acquire(&opts.out, &[("evaluation", &manifest_json)])?;
     crate::io::remove_stale_temps(&opts.out);
     crate::io::remove_stale_temps(&opts.out.join("features"));
     let has_results = pairs

@@ -126,6 +126,15 @@ impl Extractor {
                 "at least 1 keypoint must be kept".into(),
             ));
         }
+        if let Some(r) = s.resize
+            && r != 0
+            && r < MIN_WORK_SIDE
+        {
+            return Err(Error::InvalidInput(format!(
+                "option `resize` {r}: a working size under {MIN_WORK_SIDE} px leaves nothing to \
+                 detect (0 keeps the stored size)"
+            )));
+        }
         if s.root_sift && !entry.takes.contains(&"root_sift") {
             return Err(Error::InvalidInput(format!(
                 "RootSIFT is an option of SIFT, not {name}"
@@ -297,6 +306,9 @@ impl Extractor {
         Ok((f, true))
     }
 }
+
+/// The smallest longer side `resize` may ask for: below it no detector finds anything.
+pub const MIN_WORK_SIDE: u32 = 32;
 
 /// The largest image a detector works on, in pixels: SIFT's scale space and DISK's U-Net take
 /// about 250 bytes per pixel, so 16 Mpx is about 4 GB. Larger images need `--resize`.

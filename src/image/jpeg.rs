@@ -118,13 +118,17 @@ impl Huffman {
 }
 
 /// The entropy-coded bits of a scan: bytes with `FF 00` unstuffed; at a marker (or the end of
-/// the data) it stops and supplies zero bits, as libjpeg does.
+/// the data) it stops and supplies zero bits, as libjpeg does. Unlike libjpeg, which warns and
+/// goes on, a block that needed those zero bits is refused ([`Bits::check_not_past_end`]): the
+/// scan was cut, or a marker stands inside it.
 struct Bits<'a> {
     data: &'a [u8],
     pos: usize,
     acc: u64,
     n: u32,
     at_marker: bool,
+    /// How many of the `n` bits in `acc` (its lowest ones) are zeros supplied past the data.
+    padding: u32,
 }
 
 impl<'a> Bits<'a> {
@@ -135,21 +139,30 @@ impl<'a> Bits<'a> {
             acc: 0,
             n: 0,
             at_marker: false,
+            padding: 0,
         }
     }
 
     fn fill(&mut self) {
         while self.n <= 56 {
             let mut byte = 0u8;
-            if !self.at_marker {
+            if self.at_marker {
+                self.padding += 8;
+            } else {
                 match self.data.get(self.pos) {
-                    None => self.at_marker = true,
+                    None => {
+                        self.at_marker = true;
+                        self.padding += 8;
+                    }
                     Some(&0xff) => match self.data.get(self.pos + 1) {
                         Some(0) => {
                             byte = 0xff;
                             self.pos += 2;
                         }
-                        _ => self.at_marker = true,
+                        _ => {
+                            self.at_marker = true;
+                            self.padding += 8;
+                        }
                     },
                     Some(&b) => {
                         byte = b;
@@ -216,10 +229,22 @@ impl<'a> Bits<'a> {
         }
     }
 
+    /// Refuses a block decoded from bits past the data: the padding is the lowest bits of the
+    /// accumulator, so some of it was consumed when fewer bits are left than were padded.
+    #[inline]
+    fn check_not_past_end(&self) -> Result<(), Refusal> {
+        if self.n < self.padding {
+            Err("the entropy-coded data ends inside a block (the file is cut, or a marker stands inside a scan)".into())
+        } else {
+            Ok(())
+        }
+    }
+
     /// At a restart: drops the bits left in the byte and reads the marker `FF D0+expected`.
     fn restart(&mut self, expected: u8) -> Result<(), Refusal> {
         self.acc = 0;
         self.n = 0;
+        self.padding = 0;
         if self.at_marker && self.data.get(self.pos + 1) == Some(&(0xd0 + expected)) {
             self.pos += 2;
             self.at_marker = false;
@@ -604,6 +629,7 @@ fn scan(
                         let at = (by * c.bw + bx) * 64;
                         let block = (&mut c.coefs[at..at + 64]).try_into().expect("64");
                         decode_block(&mut bits, tables[slot], &mut pred[slot], block)?;
+                        bits.check_not_past_end()?;
                     }
                 }
             }
@@ -639,10 +665,16 @@ fn decode_block(
         let (r, s) = ((rs >> 4) as usize, (rs & 15) as u32);
         if s != 0 {
             k += r;
+            if k > 63 {
+                return Err("an AC coefficient past the 63rd".into());
+            }
             block[NATURAL[k]] = bits.signed(s) as i16;
             k += 1;
         } else if r == 15 {
             k += 16;
+            if k > 64 {
+                return Err("a run of zeros past the 63rd coefficient".into());
+            }
         } else {
             break;
         }
@@ -1074,6 +1106,71 @@ mod tests {
         // Chroma 3 x 1 against luma 2 x 2.
         fractional[sof + 2 + 6 + 3 + 1] = 0x31;
         assert!(decode(&fractional, Output::Native, 1 << 30).is_err());
+    }
+
+    #[test]
+    fn broken_entropy_coded_data_is_refused_not_decoded_to_garbage() {
+        for name in ["420-restart.jpg", "411.jpg", "gray.jpg", "420-large.jpg"] {
+            let good = fixture(name);
+            decode(&good, Output::Native, 1 << 30).unwrap();
+            let sos = segment(&good, 0xda);
+            let data = sos + u16_at(&good, sos).unwrap();
+            let eoi = good.len() - 2;
+            assert_eq!(&good[eoi..], &[0xff, 0xd9]);
+            // Cut anywhere inside the scan, the end marker still after it: refused.
+            for cut in (data..eoi - 8).step_by(7) {
+                let mut bad = good[..cut].to_vec();
+                bad.extend([0xff, 0xd9]);
+                let e = decode(&bad, Output::Native, 1 << 30).unwrap_err();
+                assert!(
+                    e.contains("ends inside a block") || e.contains("restart marker missing"),
+                    "{name} cut at {cut}: {e}"
+                );
+            }
+            // A marker inside the scan (an APP marker, or a restart marker where none belongs).
+            for marker in [0xe1u8, 0xd5] {
+                let mut bad = good.clone();
+                let at = data + (eoi - data) / 3;
+                bad.splice(at..at, [0xff, marker, 0x00, 0x02]);
+                assert!(
+                    decode(&bad, Output::Native, 1 << 30).is_err(),
+                    "{name} {marker:x}"
+                );
+            }
+        }
+        // Restart markers swapped: refused by their order.
+        let good = fixture("420-restart.jpg");
+        let rst: Vec<usize> = (0..good.len() - 1)
+            .filter(|&i| good[i] == 0xff && (0xd0..=0xd7).contains(&good[i + 1]))
+            .collect();
+        assert!(rst.len() >= 2);
+        let mut bad = good.clone();
+        bad.swap(rst[0] + 1, rst[1] + 1);
+        let e = decode(&bad, Output::Native, 1 << 30).unwrap_err();
+        assert!(e.contains("restart marker"), "{e}");
+    }
+
+    #[test]
+    fn a_coefficient_past_the_63rd_is_refused() {
+        // One luminance block: DC category 0, then AC run 15 size 1 four times (k = 1 + 16 * 4
+        // = 65 > 63). Huffman tables with one code each make the bits trivial.
+        let dc = Huffman::new(&[1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0], &[0]).unwrap();
+        let ac = Huffman::new(&[1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0], &[0xf1]).unwrap();
+        // DC: code 0 (category 0); then (code 0, one sign bit 1) per AC symbol.
+        let bytes = [
+            0b0010_1010u8,
+            0b1010_1010,
+            0b1010_1010,
+            0xaa,
+            0xaa,
+            0xaa,
+            0xff,
+            0xd9,
+        ];
+        let mut bits = Bits::new(&bytes, 0);
+        let mut block = [0i16; 64];
+        let e = decode_block(&mut bits, (&dc, &ac), &mut 0, &mut block).unwrap_err();
+        assert!(e.contains("past the 63rd"), "{e}");
     }
 
     #[test]

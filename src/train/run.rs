@@ -60,9 +60,14 @@ pub(crate) fn run<T: Run>(
         ));
     }
     std::fs::create_dir_all(run).map_err(|e| Error::io(run, e))?;
+    // A killed write's partial checkpoint or log (its process gone).
+    crate::io::remove_stale_temps(run);
     let ckpt = run.join("checkpoint.safetensors");
     let log = run.join("log.csv");
-    if resume && !ckpt.exists() {
+    // A run killed before its first checkpoint has a log and nothing to resume from: resuming
+    // it starts it again from step 0 (its log rows are dropped and made again).
+    let before_first_checkpoint = !ckpt.exists() && log.exists();
+    if resume && !ckpt.exists() && !before_first_checkpoint {
         return Err(Error::InvalidInput(format!(
             "option `resume`: {} has no checkpoint",
             run.display()
@@ -70,11 +75,12 @@ pub(crate) fn run<T: Run>(
     }
     if !resume && (ckpt.exists() || log.exists()) {
         return Err(Error::InvalidInput(format!(
-            "{} already holds a run; set option `resume` to continue it, or choose another output folder",
+            "{} already holds a run; set option `resume` to continue it (a run killed before its \
+             first checkpoint starts again), or choose another output folder",
             run.display()
         )));
     }
-    let mut t = if resume {
+    let mut t = if resume && !before_first_checkpoint {
         // The run continues with its own settings; only the step budget may be extended.
         let mut t = start(Some(&ckpt))?;
         *t.budget() = steps;

@@ -110,8 +110,8 @@ pub struct ExportColmapArgs {
     /// Also write two-view geometries (fundamental-matrix inliers at 1 px, by --estimator).
     #[arg(long)]
     two_view_geometries: bool,
-    /// Robust estimator of the two-view geometries.
-    #[arg(long, value_parser = crate::common::choice::<clustergnn::geometry::Estimator>(), default_value_t = clustergnn::geometry::Estimator::default())]
+    /// Robust estimator of the two-view geometries (with --two-view-geometries).
+    #[arg(long, requires = "two_view_geometries", value_parser = crate::common::choice::<clustergnn::geometry::Estimator>(), default_value_t = clustergnn::geometry::Estimator::default())]
     estimator: clustergnn::geometry::Estimator,
     #[command(flatten)]
     f: FeatureArgs,

@@ -84,6 +84,12 @@ macro_rules! apply_schedule {
         if let Some(v) = a.max_keypoints {
             c.max_keypoints = v;
         }
+        if c.steps == 0 {
+            bail!("--steps 0: a run of no steps would write an untrained model");
+        }
+        if c.lr_decay_steps == 0 {
+            bail!("--lr-decay-steps 0: the learning rate decays every N >= 1 steps");
+        }
         if !(c.lr.is_finite() && c.lr >= 0.0 && c.lr < 1.0) {
             bail!("--lr {}: a learning rate is in [0, 1)", c.lr);
         }
