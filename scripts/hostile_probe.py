@@ -178,13 +178,16 @@ def main():
         shutil.copytree(tmp / "mpok", d)
         (d / "matches" / good_match.name).write_text(json.dumps(edit(pm)))
         cases.append((f"export-colmap match file with {tag}", ["export-colmap", "--images", str(coll), "--matches", str(d), "--database", str(tmp / f"db-{d.name}.sqlite")]))
-    # Results that outlive their inputs: an image replaced after matching.
-    setup(["match-pairs", "--images", str(coll), "--exhaustive", "--matcher", "nn", "--out", str(tmp / "mpstale")])
+    # Results that outlive their inputs: an image replaced after matching (photos with texture,
+    # so that their features differ).
+    fixtures = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "jpeg"
     stale_coll = tmp / "coll-stale"
-    shutil.copytree(coll, stale_coll)
-    png(stale_coll / "b.png", 120, 90, 9)
-    shutil.copytree(tmp / "mpstale", tmp / "mpstale2")
-    cases.append(("export-colmap matches of an image replaced since", ["export-colmap", "--images", str(stale_coll), "--matches", str(tmp / "mpstale2"), "--database", str(tmp / "db-stale.sqlite")]))
+    stale_coll.mkdir()
+    shutil.copy(fixtures / "420.jpg", stale_coll / "a.jpg")
+    shutil.copy(fixtures / "444.jpg", stale_coll / "b.jpg")
+    setup(["match-pairs", "--images", str(stale_coll), "--exhaustive", "--matcher", "nn", "--out", str(tmp / "mpstale")])
+    shutil.copy(fixtures / "422.jpg", stale_coll / "b.jpg")
+    cases.append(("export-colmap matches of an image replaced since", ["export-colmap", "--images", str(stale_coll), "--matches", str(tmp / "mpstale"), "--database", str(tmp / "db-stale.sqlite")]))
     cases.append(("export-colmap no matches folder", ["export-colmap", "--images", str(coll), "--matches", str(tmp / "nomatch"), "--database", str(tmp / "db.sqlite")]))
     # Training commands.
     for opt, vals in {
@@ -233,7 +236,6 @@ def main():
         cases.append((name, argv))
         keep[name] = (path, path.read_bytes())
     # Corrupt JPEGs that still end with their end marker.
-    fixtures = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "jpeg"
     for fx in ["420.jpg", "420-restart.jpg", "gray.jpg", "444.jpg"]:
         good = (fixtures / fx).read_bytes()
         sos = good.index(b"\xff\xda")

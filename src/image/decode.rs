@@ -15,7 +15,7 @@ use crate::error::{Error, Result};
 /// (sequential 8-bit files); others by the `image` crate.
 pub fn decode(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> {
     if let Some(bytes) = check_image_file(path)?
-        && let Some(img) = jpeg_image(&bytes, jpeg::Output::Native, apply_exif)
+        && let Some(img) = jpeg_image(&bytes, jpeg::Output::Native, apply_exif, path)?
     {
         return Ok(img);
     }
@@ -23,26 +23,40 @@ pub fn decode(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> {
 }
 
 /// A JPEG decoded as libjpeg-turbo decodes it ([`jpeg`]), with its EXIF orientation applied if
-/// `apply_exif`; None when that decoder refuses the file (the caller decodes it another way).
-fn jpeg_image(bytes: &[u8], output: jpeg::Output, apply_exif: bool) -> Option<image::DynamicImage> {
+/// `apply_exif`; None when that decoder does not decode such files (the caller decodes it
+/// another way); an error when its entropy-coded data is broken ([`jpeg::CORRUPT`]), which a
+/// lenient decoder would turn into garbage.
+fn jpeg_image(
+    bytes: &[u8],
+    output: jpeg::Output,
+    apply_exif: bool,
+    path: &Path,
+) -> Result<Option<image::DynamicImage>> {
     let d = match crate::io::catch_panics(|| jpeg::decode(bytes, output, MAX_IMAGE_PIXELS)) {
         Ok(Ok(d)) => d,
+        Ok(Err(why)) if why.starts_with(jpeg::CORRUPT) => {
+            return Err(Error::InvalidInput(format!(
+                "cannot decode image {}: {why}",
+                path.display()
+            )));
+        }
         Ok(Err(why)) => {
             tracing::debug!("JPEG decoded by the image crate: {why}");
-            return None;
+            return Ok(None);
         }
         Err(panic) => {
             tracing::warn!("JPEG decoder failed ({panic}); decoding with the image crate");
-            return None;
+            return Ok(None);
         }
     };
     let img = match d.channels {
-        1 => {
-            image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(d.width, d.height, d.data)?)
+        1 => image::GrayImage::from_raw(d.width, d.height, d.data)
+            .map(image::DynamicImage::ImageLuma8),
+        _ => {
+            image::RgbImage::from_raw(d.width, d.height, d.data).map(image::DynamicImage::ImageRgb8)
         }
-        _ => image::DynamicImage::ImageRgb8(image::RgbImage::from_raw(d.width, d.height, d.data)?),
     };
-    Some(with_jpeg_orientation(img, bytes, apply_exif))
+    Ok(img.map(|img| with_jpeg_orientation(img, bytes, apply_exif)))
 }
 
 /// `img` turned by the EXIF orientation of the JPEG `bytes` if `apply_exif`.
@@ -148,7 +162,7 @@ pub fn load_gray(path: &Path) -> Result<GrayImage> {
 /// stored, as `cv2.IMREAD_IGNORE_ORIENTATION` reads them).
 pub fn load_gray_with(path: &Path, apply_exif: bool) -> Result<GrayImage> {
     if let Some(bytes) = check_image_file(path)?
-        && let Some(g) = jpeg_gray(&bytes, apply_exif)
+        && let Some(g) = jpeg_gray(&bytes, apply_exif, path)?
     {
         return Ok(g);
     }
@@ -168,19 +182,23 @@ pub fn load_gray_with(path: &Path, apply_exif: bool) -> Result<GrayImage> {
 /// A JPEG's luma channel (libjpeg's grayscale output, [`jpeg`]; zune-jpeg's luma for the files
 /// that decoder refuses), with its EXIF orientation applied if `apply_exif`; None when neither
 /// decodes it (the caller then decodes it the usual way, with the usual errors).
-fn jpeg_gray(bytes: &[u8], apply_exif: bool) -> Option<GrayImage> {
-    let img = match jpeg_image(bytes, jpeg::Output::Gray, apply_exif) {
+fn jpeg_gray(bytes: &[u8], apply_exif: bool, path: &Path) -> Result<Option<GrayImage>> {
+    let img = match jpeg_image(bytes, jpeg::Output::Gray, apply_exif, path)? {
         Some(img) => img,
         None => {
-            let (w, h, luma) = gray::jpeg_luma(bytes)?;
-            let img = image::DynamicImage::ImageLuma8(image::GrayImage::from_raw(w, h, luma)?);
-            with_jpeg_orientation(img, bytes, apply_exif)
+            let Some((w, h, luma)) = gray::jpeg_luma(bytes) else {
+                return Ok(None);
+            };
+            let Some(img) = image::GrayImage::from_raw(w, h, luma) else {
+                return Ok(None);
+            };
+            with_jpeg_orientation(image::DynamicImage::ImageLuma8(img), bytes, apply_exif)
         }
     };
     if img.width() == 0 || img.height() == 0 {
-        return None;
+        return Ok(None);
     }
-    Some(GrayImage {
+    Ok(Some(GrayImage {
         width: img.width(),
         height: img.height(),
         data: img
@@ -189,7 +207,7 @@ fn jpeg_gray(bytes: &[u8], apply_exif: bool) -> Option<GrayImage> {
             .into_iter()
             .map(f32::from)
             .collect(),
-    })
+    }))
 }
 
 /// Reads an image file as RGB (0..1), with errors a user can act on: the pixels of OpenCV's

@@ -40,6 +40,16 @@ pub enum Output {
 /// Why a file is not decoded here (the caller falls back to another decoder).
 pub type Refusal = String;
 
+/// How a refusal for broken entropy-coded data begins: such a file is corrupt, and no other
+/// decoder may be tried on it (a lenient one decodes it to garbage); every other refusal is of
+/// what this decoder does not do (progressive, arithmetic coding, ...), left to another.
+pub const CORRUPT: &str = "corrupt JPEG data: ";
+
+/// A refusal for broken entropy-coded data ([`CORRUPT`]).
+fn corrupt(why: &str) -> Refusal {
+    format!("{CORRUPT}{why}")
+}
+
 /// Zigzag position -> natural (row-major) position, with libjpeg's 16 extra entries so that a
 /// corrupt run past the end lands on the last coefficient.
 const NATURAL: [usize; 80] = {
@@ -209,10 +219,14 @@ impl<'a> Bits<'a> {
             if code <= t.maxcode[len as usize] {
                 self.consume(len);
                 let i = (t.valoffset[len as usize] + code) as usize;
-                return t.values.get(i).copied().ok_or("bad Huffman code".into());
+                return t
+                    .values
+                    .get(i)
+                    .copied()
+                    .ok_or(corrupt("a Huffman code that decodes to no symbol"));
             }
         }
-        Err("bad Huffman code".into())
+        Err(corrupt("a Huffman code that decodes to no symbol"))
     }
 
     /// `s` bits as a signed value (JPEG's EXTEND).
@@ -234,7 +248,10 @@ impl<'a> Bits<'a> {
     #[inline]
     fn check_not_past_end(&self) -> Result<(), Refusal> {
         if self.n < self.padding {
-            Err("the entropy-coded data ends inside a block (the file is cut, or a marker stands inside a scan)".into())
+            Err(corrupt(
+                "the entropy-coded data ends inside a block (the file is cut, or a marker stands \
+                 inside a scan)",
+            ))
         } else {
             Ok(())
         }
@@ -250,7 +267,7 @@ impl<'a> Bits<'a> {
             self.at_marker = false;
             Ok(())
         } else {
-            Err("restart marker missing or out of order".into())
+            Err(corrupt("restart marker missing or out of order"))
         }
     }
 }
@@ -641,7 +658,7 @@ fn scan(
         match (b.get(p), b.get(p + 1)) {
             (Some(0xff), Some(&m)) if m != 0 && !(0xd0..=0xd7).contains(&m) => return Ok(p),
             (Some(_), _) => p += 1,
-            (None, _) => return Err("no marker after a scan".into()),
+            (None, _) => return Err(corrupt("no marker after a scan")),
         }
     }
 }
@@ -655,7 +672,7 @@ fn decode_block(
     block.fill(0);
     let s = bits.symbol(dc)? as u32;
     if s > 16 {
-        return Err("bad DC difference".into());
+        return Err(corrupt("bad DC difference"));
     }
     *pred = pred.wrapping_add(bits.signed(s));
     block[0] = *pred as i16;
@@ -666,14 +683,14 @@ fn decode_block(
         if s != 0 {
             k += r;
             if k > 63 {
-                return Err("an AC coefficient past the 63rd".into());
+                return Err(corrupt("an AC coefficient past the 63rd"));
             }
             block[NATURAL[k]] = bits.signed(s) as i16;
             k += 1;
         } else if r == 15 {
             k += 16;
             if k > 64 {
-                return Err("a run of zeros past the 63rd coefficient".into());
+                return Err(corrupt("a run of zeros past the 63rd coefficient"));
             }
         } else {
             break;
