@@ -20,6 +20,7 @@ import os
 import shutil
 import struct
 import subprocess
+import sys
 import tempfile
 import zlib
 from pathlib import Path
@@ -260,6 +261,44 @@ def main():
     (tmp / "rst-dropped.jpg").write_bytes(dropped)
     cases.append(("match a JPEG with a restart marker cut", ["match", str(tmp / "rst-dropped.jpg"), I1]))
 
+    # The Python API, where it is installed: each call runs in its own interpreter and must
+    # raise ValueError or OSError (a clear error), never crash or succeed.
+    py_cases = []
+    try:
+        import clustergnn  # noqa: F401
+        have_python = True
+    except ImportError:
+        have_python = False
+    if have_python:
+        cut = str(tmp / "cut-0.5-420.jpg")
+        qdir = tmp / "pyq"
+        qdir.mkdir()
+        shutil.copy(good0, qdir / "q.png")
+        (tmp / "pylock").mkdir()
+        claim = json.dumps({"features": "another extractor"})
+        for name, code in [
+            ("extract a cut JPEG", f"clustergnn.extract({cut!r})"),
+            ("Extractor resize 8", "clustergnn.Extractor('sift', resize=8)"),
+            ("Extractor unknown features", "clustergnn.Extractor('orb')"),
+            ("Extractor contrast threshold for DISK", "clustergnn.Extractor('disk', contrast_threshold=0.02)"),
+            ("extract a NaN array", "clustergnn.extract(np.full((40, 40), np.nan, np.float32))"),
+            ("extract a 4-D array", "clustergnn.extract(np.zeros((4, 4, 4, 4), np.uint8))"),
+            ("extract a folder", f"clustergnn.extract({str(tmp)!r})"),
+            ("Matcher unknown", "clustergnn.Matcher('nope')"),
+            ("Matcher ratio 2", "clustergnn.Matcher('nn', ratio=2.0)"),
+            ("Matcher a folder as weights", f"clustergnn.Matcher({str(tmp)!r})"),
+            ("Matcher descriptors of another size", "clustergnn.Matcher('clustergnn-sift')({'keypoints': np.zeros((3, 2)), 'descriptors': np.zeros((3, 64))}, {'keypoints': np.zeros((3, 2)), 'descriptors': np.zeros((3, 64))})"),
+            ("find_homography NaN", "clustergnn.geometry.find_homography(np.full((10, 2), np.nan), np.zeros((10, 2)))"),
+            ("find_homography threshold 0", "clustergnn.geometry.find_homography(np.zeros((10, 2)), np.zeros((10, 2)), threshold=0)"),
+            ("find_essential singular K", "clustergnn.geometry.find_essential(np.zeros((10, 2)), np.zeros((10, 2)), np.zeros((3, 3)), np.eye(3))"),
+            ("absolute_pose min above max iterations", "clustergnn.geometry.absolute_pose(np.zeros((6, 2)), np.ones((6, 3)), {'model': 'PINHOLE', 'width': 64, 'height': 48, 'params': [50, 50, 32, 24]}, min_iterations=10, max_iterations=9)"),
+            ("localize against a folder that is no model", f"clustergnn.localize({str(tmp)!r}, {str(tmp)!r}, {str(qdir)!r}, {str(qdir / 'q.png')!r}, matcher='nn')"),
+            ("convert_model of a missing model", f"clustergnn.colmap.convert_model({str(tmp / 'nomodel')!r}, {str(tmp / 'm2')!r})"),
+            ("match_collection into a folder another run writes", f"from pathlib import Path; Path({str(tmp / 'pylock')!r}, '.writer-{os.getpid()}-0@' + open('/proc/sys/kernel/hostname').read().strip()).write_text({claim!r}); "
+             f"clustergnn._clustergnn.match_collection(clustergnn._clustergnn.RawExtractor(), {str(coll)!r}, {str(tmp / 'pylock')!r}, clustergnn._clustergnn.RawMatcher('nn'))"),
+        ]:
+            py_cases.append((f"python: {name}", code))
+
     verbose = os.environ.get("PROBE_VERBOSE")
     counts = {"clear error": 0, "panic": 0, "crash": 0, "hang": 0, "wrong success": 0, "data loss": 0}
     bad_cases = []
@@ -289,6 +328,32 @@ def main():
             bad_cases.append((kind, name))
         if verbose:
             print(f"{kind:13s} {name}: {err.strip().splitlines()[0][:150] if err.strip() else ''}")
+    for name, code in py_cases:
+        script = ("import sys, numpy as np, clustergnn, clustergnn.colmap\n"
+                  f"try:\n    {code}\nexcept (ValueError, OSError) as e:\n"
+                  "    print(type(e).__name__, e, file=sys.stderr); sys.exit(1)\n")
+        try:
+            r = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=a.timeout,
+                               cwd=tmp, env={**os.environ, "RAYON_NUM_THREADS": "1"})
+        except subprocess.TimeoutExpired:
+            counts["hang"] += 1
+            bad_cases.append(("hang", name))
+            continue
+        err = r.stderr.decode(errors="replace")
+        if r.returncode == 0:
+            kind = "wrong success"
+        elif r.returncode == 1 and err.strip() and "Traceback" not in err and "panicked" not in err:
+            kind = "clear error"
+        elif "panicked" in err or "PanicException" in err:
+            kind = "panic"
+        else:
+            kind = "crash"
+        counts[kind] += 1
+        if kind != "clear error":
+            bad_cases.append((kind, name))
+        if verbose:
+            print(f"{kind:13s} {name}: {err.strip().splitlines()[-1][:150] if err.strip() else ''}")
+    cases += py_cases
     print("| cases | clear errors | panics | crashes | hangs | wrong successes | data losses |")
     print("|---|---|---|---|---|---|---|")
     print(f"| {len(cases)} | {counts['clear error']} | {counts['panic']} | {counts['crash']} | {counts['hang']} "

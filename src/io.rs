@@ -18,6 +18,23 @@ pub(crate) fn fnv1a(mut h: u64, bytes: impl IntoIterator<Item = u8>) -> u64 {
     h
 }
 
+/// A text file's contents (a pairs or list file): UTF-8, with a leading byte-order mark
+/// dropped (editors on Windows write one; it would otherwise stick to the first name).
+pub fn read_text(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let text = String::from_utf8(bytes).map_err(|e| {
+        Error::InvalidInput(format!(
+            "{} is not a text file (not UTF-8 at byte {})",
+            path.display(),
+            e.utf8_error().valid_up_to()
+        ))
+    })?;
+    Ok(match text.strip_prefix('\u{feff}') {
+        Some(rest) => rest.to_string(),
+        None => text,
+    })
+}
+
 /// A fingerprint of `bytes` for records of what a result depends on (a weights file, an
 /// image's features): FNV-1a's step over 8-byte words (then the remaining bytes), as 16 hex
 /// digits. Stable across platforms and versions; not a cryptographic hash.
@@ -499,6 +516,21 @@ mod tests {
             assert!(!dead.exists());
             drop(d);
         }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn text_files_lose_their_byte_order_mark_and_must_be_utf8() {
+        let dir = std::env::temp_dir().join(format!("cgnn-io-text-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("pairs.txt");
+        std::fs::write(&p, "\u{feff}a.png b.png\n").unwrap();
+        assert_eq!(read_text(&p).unwrap(), "a.png b.png\n");
+        std::fs::write(&p, b"a.png \xff\xfe b.png\n").unwrap();
+        let e = read_text(&p).unwrap_err().to_string();
+        assert!(e.contains("not a text file (not UTF-8 at byte 6)"), "{e}");
+        assert!(content_hash(b"abcdefgh1") != content_hash(b"abcdefgh2"));
+        assert!(content_hash(b"") != content_hash(b"\0"));
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -175,7 +175,7 @@ pub fn log_path(out: &Path) -> PathBuf {
 
 /// hloc's `queries_with_intrinsics.txt`: `NAME MODEL WIDTH HEIGHT PARAMS...` lines.
 pub fn read_query_cameras(path: &Path) -> Result<HashMap<String, Camera>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::io::read_text(path)?;
     let mut out = HashMap::new();
     for (ln, line) in text.lines().enumerate() {
         let line = line.trim_start_matches('\u{feff}').trim();
@@ -238,7 +238,7 @@ pub fn read_queries(spec: &Path, cameras: Option<&Path>) -> Result<Vec<Query>> {
             })
             .collect::<Vec<_>>()
     } else {
-        let text = std::fs::read_to_string(spec).map_err(|e| Error::io(spec, e))?;
+        let text = crate::io::read_text(spec)?;
         let root = spec.parent().unwrap_or(Path::new("."));
         let mut out = Vec::new();
         for (ln, line) in text.lines().enumerate() {
@@ -294,7 +294,7 @@ pub fn read_queries(spec: &Path, cameras: Option<&Path>) -> Result<Vec<Query>> {
 
 /// hloc's pairs file as query name -> reference names (in file order, each once).
 fn read_pairs(path: &Path, rec: &Reconstruction) -> Result<HashMap<String, Vec<String>>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::io::read_text(path)?;
     let names: BTreeSet<&str> = rec.images.values().map(|im| im.name.as_str()).collect();
     let mut out: HashMap<String, Vec<String>> = HashMap::new();
     for (ln, line) in text.lines().enumerate() {

@@ -110,26 +110,6 @@ impl Features {
         self.keypoints.len()
     }
 
-    /// [`crate::io::content_hash`] of the features (keypoints, scores, descriptors, their
-    /// size, the image size): what a result made from them records, so that a result whose
-    /// image has changed since is known for stale.
-    pub fn fingerprint(&self) -> String {
-        let mut bytes = Vec::with_capacity(4 * (3 * self.len() + self.descriptors.len()) + 16);
-        for v in [
-            self.len() as u32,
-            self.descriptor_dim as u32,
-            self.image_size.0,
-            self.image_size.1,
-        ] {
-            bytes.extend(v.to_le_bytes());
-        }
-        let values = self.keypoints.iter().flatten().chain(&self.scores);
-        for v in values.chain(&self.descriptors) {
-            bytes.extend(v.to_le_bytes());
-        }
-        crate::io::content_hash(&bytes)
-    }
-
     pub fn is_empty(&self) -> bool {
         self.keypoints.is_empty()
     }

@@ -366,9 +366,17 @@ pub fn pretrained_info(
         path: path.to_path_buf(),
         msg: m.to_string(),
     };
+    // What the file is instead, when it says so: the advice to convert is for PyTorch's.
+    let missing = if meta.contains_key("config") {
+        "these are a ClusterGNN matcher model's weights (`clustergnn train`), not this kind"
+    } else if meta.contains_key("extractor") {
+        "this is a feature file (`clustergnn extract`), not weights"
+    } else {
+        "no clustergnn metadata (PyTorch weights are converted with `clustergnn convert`)"
+    };
     let v: serde_json::Value = meta
         .get(METADATA_KEY)
-        .ok_or_else(|| bad("no clustergnn metadata (convert them with `clustergnn convert`)"))
+        .ok_or_else(|| bad(missing))
         .and_then(|s| serde_json::from_str(s).map_err(|_| bad("bad metadata")))?;
     let network = v["network"]
         .as_str()
@@ -380,6 +388,24 @@ pub fn pretrained_info(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_folder_or_a_file_of_another_kind_is_named_for_what_it_is() {
+        let e = open(&std::env::temp_dir()).unwrap_err().to_string();
+        assert!(e.contains("a folder, not a weights file"), "{e}");
+        let p = Path::new("m.safetensors");
+        let model: HashMap<String, String> = [("config".to_string(), "{}".to_string())].into();
+        let e = pretrained_info(&model, p).unwrap_err().to_string();
+        assert!(
+            e.contains("ClusterGNN matcher model") && !e.contains("convert"),
+            "{e}"
+        );
+        let feats: HashMap<String, String> = [("extractor".to_string(), "sift".to_string())].into();
+        let e = pretrained_info(&feats, p).unwrap_err().to_string();
+        assert!(e.contains("a feature file"), "{e}");
+        let e = pretrained_info(&HashMap::new(), p).unwrap_err().to_string();
+        assert!(e.contains("clustergnn convert"), "{e}");
+    }
 
     #[test]
     fn serialized_bytes_do_not_depend_on_the_metadata_map_order() {

@@ -146,7 +146,35 @@ fn eval_never_resumes_over_results_it_cannot_trust() {
     let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&r).unwrap()).unwrap();
     v["matches"][0][0] = serde_json::json!(1_000_000);
     std::fs::write(&r, serde_json::to_vec(&v).unwrap()).unwrap();
-    refused(&mut eval("nn"), "do not fit the keypoints");
+    refused(&mut eval("nn"), "matches beyond the keypoints");
+    // Keypoints at 1e30, one match repeated: refused by `eval` and by `score` alike.
+    let good = {
+        assert!(eval("nn").arg("--force").output().unwrap().status.success());
+        std::fs::read(&r).unwrap()
+    };
+    type Edit = fn(&mut serde_json::Value);
+    let edits: [(&str, Edit); 2] = [
+        ("beyond 1000000 px", |v| {
+            v["keypoints0"][0][0] = serde_json::json!(1e30)
+        }),
+        ("matched twice", |v| {
+            let first = v["matches"][0].clone();
+            let m = v["matches"].as_array_mut().unwrap();
+            m.extend(std::iter::repeat_n(first, 500));
+            let sc = v["scores"].as_array_mut().unwrap();
+            sc.extend(std::iter::repeat_n(serde_json::json!(0.5), 500));
+        }),
+    ];
+    for (needle, edit) in edits {
+        let mut v: serde_json::Value = serde_json::from_slice(&good).unwrap();
+        edit(&mut v);
+        std::fs::write(&r, serde_json::to_vec(&v).unwrap()).unwrap();
+        refused(&mut eval("nn"), needle);
+        refused(
+            bin().args(["score", "--dataset", s(&pairs), "--results", s(&out)]),
+            needle,
+        );
+    }
     // --force recomputes.
     assert!(eval("nn").arg("--force").output().unwrap().status.success());
     std::fs::remove_dir_all(&dir).ok();

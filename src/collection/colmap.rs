@@ -146,7 +146,7 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
         .map_err(sql)?;
         feats.push(f);
     }
-    let fingerprints: Vec<String> = feats.iter().map(|f| f.fingerprint()).collect();
+    let fingerprints: Vec<String> = feats.iter().map(super::features_fingerprint).collect();
     let mdir = o.matches.join("matches");
     let mut files: Vec<_> = std::fs::read_dir(&mdir)
         .map_err(|e| Error::io(&mdir, e))?

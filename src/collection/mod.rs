@@ -78,7 +78,7 @@ pub fn make_pairs(spec: &PairSpec, names: &[String], images: &Path) -> Result<Ve
             .flat_map(|i| (i + 1..(i + 1 + w).min(n)).map(move |j| (i, j)))
             .collect()),
         PairSpec::File(path) => {
-            let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+            let text = crate::io::read_text(path)?;
             let mut out = Vec::new();
             // A pair listed twice (in either order) is matched once: COLMAP keys pairs without
             // order.
@@ -179,7 +179,27 @@ pub struct PairMatches {
     pub made_from: Option<MadeFrom>,
 }
 
-/// What a pair's matches depend on: both images' features ([`Features::fingerprint`], which
+/// [`crate::io::content_hash`] of features (keypoints, scores, descriptors, their size, the
+/// image size): what a pair's matches record of each image's, so that a record whose image has
+/// changed since is known for stale.
+pub fn features_fingerprint(f: &Features) -> String {
+    let mut bytes = Vec::with_capacity(4 * (3 * f.len() + f.descriptors.len()) + 16);
+    for v in [
+        f.len() as u32,
+        f.descriptor_dim as u32,
+        f.image_size.0,
+        f.image_size.1,
+    ] {
+        bytes.extend(v.to_le_bytes());
+    }
+    let values = f.keypoints.iter().flatten().chain(&f.scores);
+    for v in values.chain(&f.descriptors) {
+        bytes.extend(v.to_le_bytes());
+    }
+    crate::io::content_hash(&bytes)
+}
+
+/// What a pair's matches depend on: both images' features ([`features_fingerprint`], which
 /// changes with the image, the extractor and its options) and the matcher
 /// ([`Matcher::fingerprint`]: its weights, configuration and options).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
@@ -455,7 +475,7 @@ impl FeatureMemo<'_> {
                 .features
                 .extract_file_cached(&self.opts.images.join(&self.names[i]), Some(self.dir))?,
         );
-        self.known.insert(i, (f.fingerprint(), f.len()));
+        self.known.insert(i, (features_fingerprint(&f), f.len()));
         self.recent.push((i, f.clone()));
         if self.recent.len() > 4 {
             self.recent.remove(0);

@@ -94,6 +94,13 @@ pub fn parse_pairs(text: &str, base: &Path, origin: &str) -> Result<(Protocol, V
                 GroundTruth::Homography(h)
             }
             Protocol::Pose => {
+                if nums[0] != 0.0 || nums[1] != 0.0 {
+                    return Err(bad(format!(
+                        "ROT0 ROT1 are {} {}: turned images (SuperGlue's EXIF rotations) are not \
+                         evaluated here; give the pair with 0 0 and the images as stored",
+                        nums[0], nums[1]
+                    )));
+                }
                 let t = &nums[20..36];
                 if t[12..] != [0.0, 0.0, 0.0, 1.0] {
                     return Err(bad("the last row of T_0to1 is not 0 0 0 1".into()));
@@ -151,7 +158,7 @@ fn frobenius(m: &Mat3) -> f64 {
 
 /// Reads a pairs file.
 pub fn read_pairs(path: &Path) -> Result<(Protocol, Vec<Pair>)> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let text = crate::io::read_text(path)?;
     let base = path.parent().unwrap_or(Path::new("."));
     parse_pairs(&text, base, &path.display().to_string())
 }
@@ -200,5 +207,11 @@ mod tests {
             .to_string();
         assert!(e.contains("line 4"), "{e}");
         assert!(parse_pairs("# nothing\n", Path::new("."), "e.txt").is_err());
+        // SuperGlue's rotation fields are refused, not read and ignored.
+        let turned = format!("a.jpg b.jpg 0 1 {k} {k} {t}\n");
+        let e = parse_pairs(&turned, Path::new("."), "p.txt")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("ROT0 ROT1 are 0 1"), "{e}");
     }
 }

@@ -18,6 +18,9 @@ pub const RANSAC_SEED: u64 = 0;
 
 pub use crate::matchers::{CLUSTERGNN_DISK, LIGHTGLUE_DISK};
 
+/// The largest keypoint coordinate a result may hold, in pixels (no image is larger).
+pub const MAX_COORDINATE: f32 = 1e6;
+
 /// The per-pair result file, `<i>.json`.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct PairResult {
@@ -38,23 +41,45 @@ impl PairResult {
         }
     }
 
-    /// Checks that the matches index the keypoints, one score per match, finite keypoints;
-    /// `path` names the file in the message.
+    /// Checks that the matches index the keypoints, each keypoint at most once, one finite
+    /// score per match, keypoints finite and within [`MAX_COORDINATE`] pixels; `path` names the
+    /// file in the message.
     pub fn validate(&self, path: &Path) -> Result<()> {
-        let bad = self
+        let bad = |what: &str| {
+            Err(Error::InvalidInput(format!(
+                "{}: {what} (rerun with option `force`)",
+                path.display()
+            )))
+        };
+        if self
             .matches
             .iter()
-            .any(|&[i, j]| i >= self.keypoints0.len() || j >= self.keypoints1.len());
-        let finite = self
-            .keypoints0
+            .any(|&[i, j]| i >= self.keypoints0.len() || j >= self.keypoints1.len())
+        {
+            return bad("matches beyond the keypoints");
+        }
+        if self.scores.len() != self.matches.len() {
+            return bad("not one score per match");
+        }
+        if self.scores.iter().any(|s| !s.is_finite()) {
+            return bad("scores that are not finite");
+        }
+        let sane = |k: &[f32; 2]| k.iter().all(|v| v.is_finite() && v.abs() <= MAX_COORDINATE);
+        if !self.keypoints0.iter().chain(&self.keypoints1).all(sane) {
+            return bad(&format!(
+                "keypoints that are not finite or beyond {MAX_COORDINATE} px"
+            ));
+        }
+        let (mut seen0, mut seen1) = (
+            std::collections::HashSet::new(),
+            std::collections::HashSet::new(),
+        );
+        if !self
+            .matches
             .iter()
-            .chain(&self.keypoints1)
-            .all(|k| k[0].is_finite() && k[1].is_finite());
-        if bad || self.scores.len() != self.matches.len() || !finite {
-            return Err(Error::InvalidInput(format!(
-                "{}: matches or scores do not fit the keypoints (rerun with option `force`)",
-                path.display()
-            )));
+            .all(|&[i, j]| seen0.insert(i) && seen1.insert(j))
+        {
+            return bad("a keypoint matched twice (matches are one-to-one)");
         }
         Ok(())
     }

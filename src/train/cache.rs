@@ -248,6 +248,33 @@ fn write_shard(path: &Path, pairs: &[CachedPair], source: &str) -> Result<()> {
     crate::io::write_atomic(path, &bytes)
 }
 
+/// Refuses a folder that is not a cache of `prepare` of `kind` (`sift`, `distill`), with what
+/// it is instead.
+pub(crate) fn check_cache_kind(cache: &Path, kind: &str) -> Result<()> {
+    let record = cache.join(PREPARE_RECORD);
+    let what = match std::fs::read(&record) {
+        Err(_) if !cache.is_dir() => format!("{} does not exist", cache.display()),
+        Err(_) => format!("{} has no {PREPARE_RECORD}", cache.display()),
+        Ok(b) => match serde_json::from_slice::<BTreeMap<String, String>>(&b) {
+            Ok(r) if r.get("kind").map(String::as_str) == Some(kind) => return Ok(()),
+            Ok(r) => format!(
+                "{} is a cache of `prepare --features {}`",
+                cache.display(),
+                r.get("extractor").map_or("?", String::as_str)
+            ),
+            Err(e) => format!("{} is corrupt ({e})", record.display()),
+        },
+    };
+    let make = if kind == "sift" {
+        "`clustergnn prepare` makes a SIFT cache for `train`"
+    } else {
+        "`clustergnn prepare --features disk|aliked` makes one for `distill`"
+    };
+    Err(Error::InvalidInput(format!(
+        "not a training cache: {what}; {make}"
+    )))
+}
+
 /// The shard files of a split folder in name order: `*.safetensors`, without the hidden
 /// temporary files of an interrupted atomic write (`.<name>.tmp<pid>`).
 pub(crate) fn shard_files(dir: &Path) -> Vec<PathBuf> {
@@ -268,8 +295,10 @@ pub(crate) fn shard_files(dir: &Path) -> Vec<PathBuf> {
     files
 }
 
-/// Reads every shard of a split (`train` or `val`), in name order.
+/// Reads every shard of a split (`train` or `val`), in name order; a folder that is not a SIFT
+/// cache of `prepare` is refused, naming what it is.
 pub fn load_split(cache: &Path, split: &str) -> Result<Vec<CachedPair>> {
+    check_cache_kind(cache, "sift")?;
     let dir = cache.join(split);
     let files = shard_files(&dir);
     let mut out = Vec::new();

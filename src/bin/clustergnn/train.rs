@@ -165,7 +165,17 @@ impl DistillArgs {
             Some(p) => p.clone(),
             None => pretrained_path(kind)?,
         };
-        let (teacher, _) = clustergnn::weights::load_safetensors(&teacher_path)?;
+        let w = clustergnn::weights::open(&teacher_path)?;
+        match w.network() {
+            Ok((network, _)) if network == "lightglue" => {}
+            Ok((network, _)) => bail!(
+                "{}: these are {network} weights; distill starts from LightGlue weights (--init \
+                 takes a student of an earlier distill run or a shipped clustergnn-disk/-aliked)",
+                teacher_path.display()
+            ),
+            Err(e) => bail!("{e}; distill starts from LightGlue weights"),
+        }
+        let teacher = w.tensors;
         if self.cluster_counts.is_empty() || self.cluster_counts.contains(&0) {
             bail!("--cluster-counts needs positive counts");
         }

@@ -240,6 +240,7 @@ pub fn write_shard(path: &Path, pairs: &[DistillPair], source: &str) -> Result<(
 /// Reads every shard of a split (`train`, `val` or `real`), in name order; the shards are
 /// checked (sizes, indices in range, finite values), so a damaged cache is an error.
 pub fn load_split(cache: &Path, split: &str) -> Result<Vec<DistillPair>> {
+    crate::train::cache::check_cache_kind(cache, "distill")?;
     let dir = cache.join(split);
     let files = crate::train::cache::shard_files(&dir);
     let mut out = Vec::new();

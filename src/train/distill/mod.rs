@@ -866,6 +866,17 @@ mod tests {
         pairs[1].h = None;
         let dir = temp("shards");
         write_shard(&dir.join("train").join("00000.safetensors"), &pairs, "x").unwrap();
+        // Without the record of `prepare`, the folder is not taken for a cache.
+        let e = load_split(&dir, "train").unwrap_err().to_string();
+        assert!(
+            e.contains("has no prepare.json") && e.contains("--features disk|aliked"),
+            "{e}"
+        );
+        let record = dir.join(crate::train::cache::PREPARE_RECORD);
+        std::fs::write(&record, r#"{"kind": "sift", "extractor": "sift"}"#).unwrap();
+        let e = load_split(&dir, "train").unwrap_err().to_string();
+        assert!(e.contains("a cache of `prepare --features sift`"), "{e}");
+        std::fs::write(&record, r#"{"kind": "distill", "extractor": "disk"}"#).unwrap();
         assert_eq!(load_split(&dir, "train").unwrap(), pairs);
         assert!(load_split(&dir, "val").unwrap().is_empty());
         // A teacher index beyond the keypoints is refused.
