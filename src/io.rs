@@ -284,8 +284,8 @@ impl WriterLock {
                 .find(|(k, v)| mine.get(k.as_str()).is_some_and(|m| m != v));
             if let Some((key, _)) = differs {
                 return Err(Error::InvalidInput(format!(
-                    "{} is being written by another run with another {key} (process {} on {}); \
-                     wait for it, or give another output folder",
+                    "{} is being written by another run with other {key} settings (process {} \
+                     on {}); wait for it, or give another output folder",
                     dir.display(),
                     pid.map_or("?".to_string(), |p| p.to_string()),
                     if host.is_empty() { "?" } else { host },
@@ -485,13 +485,13 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("another matcher") && e.contains("another output folder"),
+            e.contains("other matcher settings") && e.contains("another output folder"),
             "{e}"
         );
         let e = WriterLock::acquire(&dir, &[("features", "disk")])
             .unwrap_err()
             .to_string();
-        assert!(e.contains("another features"), "{e}");
+        assert!(e.contains("other features settings"), "{e}");
         // Refused claims leave nothing; the live ones are three files.
         let claims = || {
             std::fs::read_dir(&dir)
