@@ -198,3 +198,64 @@ fn a_killed_training_run_resumes_to_the_same_model() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn a_second_writer_with_other_settings_is_refused_while_the_first_runs() {
+    let dir = std::env::temp_dir().join(format!("cgnn-kill-two-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let images = photos(&dir);
+    let out = dir.join("out");
+    let match_pairs = |matcher: &str| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_clustergnn"));
+        c.args([
+            "match-pairs",
+            "--images",
+            s(&images),
+            "--exhaustive",
+            "--out",
+            s(&out),
+        ])
+        .args(["--matcher", matcher])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+        c
+    };
+    let mut first = match_pairs("clustergnn-sift").spawn().unwrap();
+    // Until the first has claimed the folder.
+    let claimed = || {
+        std::fs::read_dir(&out).is_ok_and(|d| {
+            d.filter_map(|e| e.ok())
+                .any(|e| e.file_name().to_string_lossy().starts_with(".writer-"))
+        })
+    };
+    let t = std::time::Instant::now();
+    while !claimed() && t.elapsed() < Duration::from_secs(30) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let second = match_pairs("nn").output().unwrap();
+    let err = String::from_utf8_lossy(&second.stderr);
+    let first = first.wait_with_output().unwrap();
+    assert!(
+        first.status.success(),
+        "{}",
+        String::from_utf8_lossy(&first.stderr)
+    );
+    assert_eq!(second.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("being written by another run with other matcher settings"),
+        "{err}"
+    );
+    // The folder holds the first run's results only, and no claim.
+    assert_eq!(leftovers(&out), Vec::<PathBuf>::new());
+    for f in std::fs::read_dir(out.join("matches")).unwrap() {
+        let v: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(f.unwrap().path()).unwrap()).unwrap();
+        assert!(
+            v["made_from"]["matcher"]
+                .as_str()
+                .unwrap()
+                .starts_with("clustergnn")
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
