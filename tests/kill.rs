@@ -220,7 +220,7 @@ fn a_second_writer_with_other_settings_is_refused_while_the_first_runs() {
         .stderr(Stdio::piped());
         c
     };
-    let mut first = match_pairs("clustergnn-sift").spawn().unwrap();
+    let first = match_pairs("clustergnn-sift").spawn().unwrap();
     // Until the first has claimed the folder.
     let claimed = || {
         std::fs::read_dir(&out).is_ok_and(|d| {
