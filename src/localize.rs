@@ -699,6 +699,17 @@ pub fn localize(
             )));
         }
     }
+    // One run's settings per work folder at a time (its shards share them).
+    let _lock = crate::io::WriterLock::acquire(
+        &o.work,
+        &[
+            (
+                "features",
+                &crate::collection::features_settings(&o.features),
+            ),
+            ("matcher", &matcher.fingerprint()),
+        ],
+    )?;
     let qdir = o.work.join("queries");
     std::fs::create_dir_all(&qdir).map_err(|e| Error::io(&qdir, e))?;
     crate::collection::check_features_record(&o.work, &o.features, true)?;

@@ -398,6 +398,40 @@ fn values_that_mean_nothing_are_refused_not_ignored() {
 }
 
 #[test]
+fn distill_from_weights_of_another_network_names_them() {
+    let dir = workdir("init");
+    let cache = dir.join("cache");
+    std::fs::create_dir_all(&cache).unwrap();
+    std::fs::write(
+        cache.join("prepare.json"),
+        r#"{"kind": "distill", "extractor": "disk"}"#,
+    )
+    .unwrap();
+    let a = dir.join("a.png");
+    save_png(&texture(64, 64, 1), &a);
+    let feats = dir.join("a.safetensors");
+    let run = bin()
+        .args(["extract", s(&a), "--out", s(&feats)])
+        .output()
+        .unwrap();
+    assert!(run.status.success());
+    refused(
+        bin()
+            .args([
+                "distill",
+                "--cache",
+                s(&cache),
+                "--out",
+                s(&dir.join("run")),
+            ])
+            .args(["--init", s(&feats)]),
+        "this is a feature file",
+    );
+    assert!(!dir.join("run").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn degenerate_ground_truth_and_unbounded_configurations_are_refused() {
     use clustergnn::data::pairs::parse_pairs;
     let base = Path::new(".");

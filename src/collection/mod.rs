@@ -162,7 +162,7 @@ pub fn check_features_record(dir: &Path, features: &Extractor, write: bool) -> R
 }
 
 /// The extractor's settings as one line, for [`crate::io::WriterLock`].
-fn features_settings(features: &Extractor) -> String {
+pub(crate) fn features_settings(features: &Extractor) -> String {
     let m: std::collections::BTreeMap<String, String> = features.metadata().into_iter().collect();
     serde_json::to_string(&m).expect("serializes")
 }
