@@ -700,6 +700,7 @@ pub fn localize(
         }
     }
     // One run's settings per work folder at a time (its shards share them).
+    let matcher_fingerprint = matcher.fingerprint();
     let _lock = crate::io::WriterLock::acquire(
         &o.work,
         &[
@@ -707,7 +708,7 @@ pub fn localize(
                 "features",
                 &crate::collection::features_settings(&o.features),
             ),
-            ("matcher", &matcher.fingerprint()),
+            ("matcher", &matcher_fingerprint),
         ],
     )?;
     let qdir = o.work.join("queries");
@@ -766,8 +767,8 @@ pub fn localize(
             .as_ref()
             .map(|c| format!("{} {} {} {:?}", c.model, c.width, c.height, c.params));
         let text = format!(
-            "query {} | camera {camera:?} | features {} | matcher {} | model {model_hash} | \
-             references {pairs_hash} | options {options} | images {}",
+            "query {} | camera {camera:?} | features {} | matcher {} {matcher_fingerprint} | \
+             model {model_hash} | references {pairs_hash} | options {options} | images {}",
             file_hash(&q.path)?,
             serde_json::to_string(&feature_meta).unwrap_or_default(),
             o.matcher_label,
