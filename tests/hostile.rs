@@ -595,6 +595,60 @@ fn a_replaced_image_is_extracted_again_not_served_from_the_cache() {
 }
 
 #[test]
+fn cached_features_whose_contents_are_impossible_are_extracted_again() {
+    let dir = workdir("forged");
+    let images = dir.join("images");
+    std::fs::create_dir_all(&images).unwrap();
+    let img = texture(200, 150, 5);
+    save_png(&img, &images.join("a.png"));
+    save_png(
+        &warp(&img, &test_homography(), 200, 150),
+        &images.join("b.png"),
+    );
+    let out = dir.join("out");
+    let run = || {
+        let o = bin()
+            .args([
+                "match-pairs",
+                "--images",
+                s(&images),
+                "--exhaustive",
+                "--out",
+                s(&out),
+            ])
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    run();
+    let file = std::fs::read_dir(out.join("features"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.file_name().unwrap().to_string_lossy().starts_with("a-"))
+        .unwrap();
+    let original = std::fs::read(&file).unwrap();
+    let (f, meta) = clustergnn::features::load_features(&file).unwrap();
+    // The metadata intact, the contents impossible: a keypoint outside the image, an all-zero
+    // descriptor. Each is extracted again, the file rewritten as it was.
+    let forgeries: [fn(&mut clustergnn::Features); 2] = [
+        |f| f.keypoints[0] = [5000.0, 5000.0],
+        |f| {
+            let d = f.descriptor_dim;
+            f.descriptors[..d].iter_mut().for_each(|v| *v = 0.0)
+        },
+    ];
+    for forge in forgeries {
+        let mut bad = f.clone();
+        forge(&mut bad);
+        clustergnn::features::save_features(&file, &bad, &meta).unwrap();
+        assert_ne!(std::fs::read(&file).unwrap(), original);
+        run();
+        assert_eq!(std::fs::read(&file).unwrap(), original);
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
 fn truncated_jpegs_are_refused_not_half_decoded() {
     let dir = workdir("trunc-jpeg");
     let full = jpeg_with_orientation(120, 80, 1);

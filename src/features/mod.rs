@@ -293,6 +293,7 @@ impl Extractor {
         };
         if let Ok((f, m)) = load_features(&file)
             && same(&m)
+            && plausible(&f)
         {
             return Ok((f, false));
         }
@@ -305,6 +306,21 @@ impl Extractor {
         save_features(&file, &f, &meta)?;
         Ok((f, true))
     }
+}
+
+/// Whether cached features could be an extractor's output, beyond their metadata (which a
+/// damaged or forged file may keep intact): every keypoint inside the image (a pixel of
+/// margin), every descriptor of non-zero norm. Features that are not are extracted again.
+fn plausible(f: &Features) -> bool {
+    let (w, h) = (f.image_size.0 as f32, f.image_size.1 as f32);
+    let inside = f
+        .keypoints
+        .iter()
+        .all(|k| (-1.0..=w).contains(&k[0]) && (-1.0..=h).contains(&k[1]));
+    inside
+        && f.descriptors
+            .chunks_exact(f.descriptor_dim.max(1))
+            .all(|d| d.iter().any(|&v| v != 0.0))
 }
 
 /// The smallest longer side `resize` may ask for: below it no detector finds anything.
