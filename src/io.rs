@@ -98,6 +98,39 @@ fn host_tag() -> &'static str {
     })
 }
 
+/// A tag unique to this process, this call and this machine, `<pid>-<n>@<host>`: what the
+/// names of temporary files and writer claims carry, so that [`gone_here`] can tell a killed
+/// writer's from a live one's.
+fn writer_tag() -> String {
+    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    format!(
+        "{}-{}@{}",
+        std::process::id(),
+        SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
+        host_tag()
+    )
+}
+
+/// Whether the writer of a [`writer_tag`] (`host` empty: no host named, taken for this
+/// machine's by `default_here`) was a process of this machine that is gone (Linux, where
+/// `/proc` says which processes live). Another machine's writers cannot be seen: never gone.
+fn gone_here(tag: &str, default_here: bool) -> bool {
+    let (proc, host) = match tag.split_once('@') {
+        Some(p) => p,
+        None if default_here => (tag, host_tag()),
+        None => return false,
+    };
+    // SQLite's journal of a temporary database carries a suffix.
+    let host = ["-journal", "-wal", "-shm"]
+        .iter()
+        .fold(host, |h, s| h.strip_suffix(s).unwrap_or(h));
+    let pid = proc.split('-').next().and_then(|p| p.parse::<u32>().ok());
+    host == host_tag()
+        && Path::new("/proc/self").exists()
+        && pid
+            .is_some_and(|p| p != std::process::id() && !Path::new(&format!("/proc/{p}")).exists())
+}
+
 /// Writes `bytes` to `path` atomically: a temporary file in the same folder is written, synced
 /// and renamed over `path`, so a reader never sees a half-written file and an interrupted write
 /// leaves the old file intact. The temporary name, `.<name>.tmp<pid>-<n>@<host>`, is unique
@@ -245,14 +278,8 @@ impl WriterLock {
     /// Claims `dir` (created if needed) for a run with `settings`: (key, value) pairs whose
     /// values differ when results would.
     pub fn acquire(dir: &Path, settings: &[(&str, &str)]) -> Result<WriterLock> {
-        static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        let name = format!(
-            ".writer-{}-{}@{}",
-            std::process::id(),
-            SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
-            host_tag()
-        );
+        let name = format!(".writer-{}", writer_tag());
         let path = dir.join(&name);
         let mine: std::collections::BTreeMap<&str, &str> = settings.iter().copied().collect();
         write_atomic(&path, &serde_json::to_vec(&mine).expect("serializes"))?;
@@ -266,12 +293,7 @@ impl WriterLock {
             if other == name {
                 continue;
             }
-            let (proc, host) = tag.split_once('@').unwrap_or((tag, ""));
-            let pid = proc.split('-').next().and_then(|p| p.parse::<u32>().ok());
-            let dead = host == host_tag()
-                && Path::new("/proc/self").exists()
-                && pid.is_some_and(|p| !Path::new(&format!("/proc/{p}")).exists());
-            if dead {
+            if gone_here(tag, false) {
                 let _ = std::fs::remove_file(e.path());
                 continue;
             }
@@ -283,11 +305,12 @@ impl WriterLock {
                 .iter()
                 .find(|(k, v)| mine.get(k.as_str()).is_some_and(|m| m != v));
             if let Some((key, _)) = differs {
+                let (pid, host) = tag.split_once('@').unwrap_or((tag, ""));
                 return Err(Error::InvalidInput(format!(
                     "{} is being written by another run with other {key} settings (process {} \
                      on {}); wait for it, or give another output folder",
                     dir.display(),
-                    pid.map_or("?".to_string(), |p| p.to_string()),
+                    pid.split('-').next().unwrap_or("?"),
                     if host.is_empty() { "?" } else { host },
                 )));
             }
@@ -306,7 +329,6 @@ impl Drop for WriterLock {
 /// [`remove_stale_temps`] knows them: `.<name>.tmp<pid>-<n>@<host>`. A writer that cannot use
 /// [`write_atomic`] (a database written in place) writes there, then renames.
 pub fn temp_path(path: &Path) -> Result<std::path::PathBuf> {
-    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let dir = match path.parent() {
         Some(p) if !p.as_os_str().is_empty() => p,
         _ => Path::new("."),
@@ -315,11 +337,9 @@ pub fn temp_path(path: &Path) -> Result<std::path::PathBuf> {
         .file_name()
         .ok_or_else(|| Error::InvalidInput(format!("{} is not a file path", path.display())))?;
     Ok(dir.join(format!(
-        ".{}.tmp{}-{}@{}",
+        ".{}.tmp{}",
         file_name.to_string_lossy(),
-        std::process::id(),
-        SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
-        host_tag()
+        writer_tag()
     )))
 }
 
@@ -366,20 +386,8 @@ fn remove_stale(dir: &Path, prefix: &str) -> usize {
         else {
             continue;
         };
-        // `<pid>-<n>@<host>`, or the older `<pid>` (this machine's); SQLite's journal of a
-        // temporary database carries a suffix.
-        let (proc, host) = tag.split_once('@').unwrap_or((tag, host_tag()));
-        let host = ["-journal", "-wal", "-shm"]
-            .iter()
-            .fold(host, |h, s| h.strip_suffix(s).unwrap_or(h));
-        let Some(pid) = proc.split('-').next().and_then(|p| p.parse::<u32>().ok()) else {
-            continue;
-        };
-        if host == host_tag()
-            && pid != std::process::id()
-            && !Path::new(&format!("/proc/{pid}")).exists()
-            && std::fs::remove_file(e.path()).is_ok()
-        {
+        // A `writer_tag`, or the older `<pid>` alone (this machine's).
+        if gone_here(tag, true) && std::fs::remove_file(e.path()).is_ok() {
             removed += 1;
         }
     }
