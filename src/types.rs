@@ -90,6 +90,16 @@ impl std::str::FromStr for FeatureKind {
     }
 }
 
+/// Whether index pairs `[i, j]` are one-to-one: no keypoint of either image in two of them
+/// (what every matcher here gives, and what result files are checked for).
+pub fn one_to_one(matches: &[[usize; 2]]) -> bool {
+    let mut seen0 = std::collections::HashSet::new();
+    let mut seen1 = std::collections::HashSet::new();
+    matches
+        .iter()
+        .all(|&[a, b]| seen0.insert(a) && seen1.insert(b))
+}
+
 /// Keypoints, scores and descriptors of one image.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Features {

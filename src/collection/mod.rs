@@ -223,13 +223,7 @@ impl PairMatches {
         if self.scores.iter().any(|s| !s.is_finite()) {
             return bad("scores that are not finite");
         }
-        let mut seen0 = std::collections::HashSet::new();
-        let mut seen1 = std::collections::HashSet::new();
-        if !self
-            .matches
-            .iter()
-            .all(|&[a, b]| seen0.insert(a) && seen1.insert(b))
-        {
+        if !crate::types::one_to_one(&self.matches) {
             return bad("a keypoint matched twice");
         }
         Ok(())

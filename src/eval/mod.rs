@@ -70,15 +70,7 @@ impl PairResult {
                 "keypoints that are not finite or beyond {MAX_COORDINATE} px"
             ));
         }
-        let (mut seen0, mut seen1) = (
-            std::collections::HashSet::new(),
-            std::collections::HashSet::new(),
-        );
-        if !self
-            .matches
-            .iter()
-            .all(|&[i, j]| seen0.insert(i) && seen1.insert(j))
-        {
+        if !crate::types::one_to_one(&self.matches) {
             return bad("a keypoint matched twice (matches are one-to-one)");
         }
         Ok(())
