@@ -322,6 +322,20 @@ impl Weights {
     }
 }
 
+/// [`crate::io::content_hash`] of named tensors in the order given (each name's bytes, then
+/// its values as f32): what results made with weights in memory (a trainer's, a state dict's)
+/// record of them, where there is no file to hash.
+pub fn tensors_hash<'a>(tensors: impl IntoIterator<Item = (&'a str, &'a Tensor)>) -> String {
+    let mut bytes = Vec::new();
+    for (name, t) in tensors {
+        bytes.extend(name.as_bytes());
+        if let Ok(v) = t.flatten_all().and_then(|t| t.to_vec1::<f32>()) {
+            bytes.extend(v.iter().flat_map(|x| x.to_le_bytes()));
+        }
+    }
+    crate::io::content_hash(&bytes)
+}
+
 /// Opens a safetensors weights file: the one place where weights files are read.
 pub fn open(path: &Path) -> Result<Weights> {
     if path.is_dir() {

@@ -43,16 +43,10 @@ impl Matcher for ClusterGnn {
 
     fn fingerprint(&self) -> String {
         // The parameters as they are now (a trainer's matcher changes them).
-        let mut bytes = Vec::new();
-        for (name, t) in self.params.tensors() {
-            bytes.extend(name.as_bytes());
-            if let Ok(v) = t.flatten_all().and_then(|t| t.to_vec1::<f32>()) {
-                bytes.extend(v.iter().flat_map(|x| x.to_le_bytes()));
-            }
-        }
+        let tensors = self.params.tensors();
         format!(
             "clustergnn weights {} threshold {} config {}",
-            crate::io::content_hash(&bytes),
+            crate::weights::tensors_hash(tensors.iter().map(|(n, t)| (n.as_str(), t))),
             self.threshold,
             serde_json::to_string(self.config()).expect("serializes")
         )

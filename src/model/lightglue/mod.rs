@@ -112,18 +112,11 @@ pub struct LightGlue {
     layers: Vec<Layer>,
 }
 
-/// [`crate::io::content_hash`] of a state dict (names and f32 values, by name order).
+/// [`weights::tensors_hash`] of a state dict, by name order.
 fn tensors_hash(map: &HashMap<String, Tensor>) -> String {
     let mut names: Vec<&String> = map.keys().collect();
     names.sort();
-    let mut bytes = Vec::new();
-    for n in names {
-        bytes.extend(n.as_bytes());
-        if let Ok(v) = map[n].flatten_all().and_then(|t| t.to_vec1::<f32>()) {
-            bytes.extend(v.iter().flat_map(|x| x.to_le_bytes()));
-        }
-    }
-    crate::io::content_hash(&bytes)
+    weights::tensors_hash(names.into_iter().map(|n| (n.as_str(), &map[n])))
 }
 
 /// Tokens of one image as the layers see them.
