@@ -46,21 +46,33 @@ pub struct LoRansacOptions {
     /// A wall-time limit on the sampling (the best model so far is returned when it passes);
     /// none by default, since a time limit makes the result depend on the machine.
     pub max_time: Option<std::time::Duration>,
-    /// Homographies: refine the least-squares fits by Levenberg-Marquardt on the truncated
-    /// transfer error. Off by default: with noise in both images the one-sided transfer error
-    /// is not the likelihood, and LM measured no better than the least squares on synthetic
-    /// scenes (the msac tests) and worse on the dev homography set (AUC@5 px 34.2 against 41.3
-    /// with LightGlue-DISK's matches, 20 seeds).
+    /// Homographies: each local optimization also runs Levenberg-Marquardt (`lo_iterations`)
+    /// on the truncated transfer error over every correspondence (PoseLib's local
+    /// optimization), from the least-squares chain's best model and from the sample's own
+    /// model, keeping whichever has the lowest MSAC cost. On by default: the least squares on
+    /// inliers within up to `3 t` are pulled by matches a few pixels off the plane (a nearby
+    /// surface, the background), which the truncated LM from the sample is not; on synthetic
+    /// pairs with such a second surface (`scripts/homography_versus.py synthetic --parallax`,
+    /// 10 seeds x 100 pairs) AUC@3 px went from 0.7 +- 0.2 below PoseLib to 0.2 +- 0.3 above
+    /// it (docs/geometry.md).
     pub homography_lm: bool,
     /// Homographies: after the sampling, Levenberg-Marquardt of `H` on the final inliers'
-    /// Sampson errors (noise in both images) with a Cauchy loss of scale 1 px, in conditioned
-    /// coordinates (PoseLib's `refine_homography` after its RANSAC, on the Sampson error
-    /// instead of its one-sided transfer error). On by default: on the dev homography set (20
-    /// seeds) AUC@1/3/5 px went from 8.2 / 33.1 / 41.3 to 10.6 / 35.1 / 42.9 with
-    /// LightGlue-DISK's matches, 11.4 / 25.6 / 29.9 to 13.6 / 26.7 / 30.6 with nn's. On the
-    /// one-sided transfer error (as PoseLib) it measured worse: AUC@3/5 px 26.6 / 37.2 with
-    /// LightGlue-DISK's, two pairs' corner errors 1.06 -> 4.37 and 0.84 -> 1.22 px.
+    /// Sampson errors (noise in both images) with a Cauchy loss, in conditioned coordinates
+    /// (PoseLib's `refine_homography` after its RANSAC, on the Sampson error instead of its
+    /// one-sided transfer error). On by default: on the dev homography set (20 seeds)
+    /// AUC@1/3/5 px went from 8.2 / 33.1 / 41.3 to 10.6 / 35.1 / 42.9 with LightGlue-DISK's
+    /// matches; on the one-sided transfer error it measured worse on synthetic pairs (AUC@5 px
+    /// 0.7 +- 0.2 lower, 10 seeds x 200 pairs) and on the dev set, better on one real-warp set
+    /// (docs/geometry.md).
     pub homography_refine: bool,
+    /// The scale of that Cauchy loss, in pixels; None (the default): the inliers' own noise,
+    /// their median transfer error / 1.1774 (the median norm of a 2-D Gaussian's error is
+    /// 1.1774 sigma), at least 0.25 px. PoseLib's fixed 1 px gives a sub-pixel matcher's
+    /// inliers too wide a kernel and a noisy one's too narrow: on warped training photos
+    /// (SIFT + clustergnn-sift, 80 pairs) AUC@1 px went from 0.4 below PoseLib to 3.5 above
+    /// it, on synthetic pairs with 0.5-2 px of noise AUC@5 px from 1.8 to 2.4 above it
+    /// (docs/geometry.md).
+    pub homography_refine_scale: Option<f64>,
     /// The correspondences come most confident first: draw the samples by PROSAC (Chum and
     /// Matas, CVPR 2005), from the most confident ones first, growing to all of them by
     /// about `max_iterations` samples (uniform from there).
@@ -99,8 +111,9 @@ impl Default for LoRansacOptions {
             lo_iterations: 25,
             seed: 0,
             max_time: None,
-            homography_lm: false,
+            homography_lm: true,
             homography_refine: true,
+            homography_refine_scale: None,
             prosac: false,
             pose_refine: false,
             sample_in_front: 4,

@@ -2,14 +2,19 @@
 //! one loop ([`lo_msac`]; the relative pose's, [`super::lo_ransac_pose`], is PoseLib's, which
 //! scores poses with cheirality):
 //!
-//! - minimal samples (4 correspondences for `H`, kornia-3d's `homography_4pt2d`; 8 for `F`,
-//!   its normalized 8-point solver), drawn from the seed;
+//! - minimal samples (4 correspondences for `H`, kornia-3d's `homography_4pt2d`, rejected
+//!   when they would mirror the plane, as PoseLib's `homography_4pt` does; 8 for `F`, its
+//!   normalized 8-point solver), drawn from the seed;
 //! - MSAC scoring, `sum min(e^2, t^2)`: the transfer error `|H x0 - x1|` of a homography, the
 //!   Sampson error of a fundamental matrix, both in pixels;
 //! - local optimization whenever a sample beats the best sample so far: least squares on the
 //!   inliers under a threshold that shrinks from `3 t` to `t` (Lebeda, Matas and Chum, BMVC
-//!   2012), then, for `H` if asked ([`LoRansacOptions::homography_lm`]), Levenberg-Marquardt
-//!   of its 8 free entries on the truncated cost;
+//!   2012), then, for `H` ([`LoRansacOptions::homography_lm`], on), Levenberg-Marquardt of its
+//!   8 free entries on the truncated transfer error (PoseLib's local optimization) from both
+//!   the least squares' best and the sample's own model; the lowest MSAC cost wins;
+//! - for `H`, a last Levenberg-Marquardt on the final inliers' Sampson errors under a Cauchy
+//!   loss scaled to their own noise ([`LoRansacOptions::homography_refine`],
+//!   [`LoRansacOptions::homography_refine_scale`]);
 //! - adaptive stopping from the best inlier ratio, within `[min_iterations, max_iterations]`,
 //!   and an optional wall-time limit.
 
@@ -37,6 +42,11 @@ pub(super) trait LoModel {
     /// default.
     fn refine(&self, m: &Self::Model, _t2: f64) -> Self::Model {
         m.clone()
+    }
+    /// Whether [`LoModel::refine`] also starts from the sample's own model (not only from the
+    /// least squares' best).
+    fn refine_sample(&self) -> bool {
+        false
     }
     /// A last refinement of the final model on its inliers; `m` itself by default.
     fn polish(&self, m: &Self::Model, _inliers: &[usize]) -> Self::Model {
@@ -188,6 +198,7 @@ fn local_optimization<L: LoModel>(
     count: usize,
     t2: f64,
 ) -> (L::Model, f64, usize) {
+    let sample = l.refine_sample().then(|| m.clone());
     let (mut best, mut best_cost, mut best_count) = (m, cost, count);
     for scale in [9.0, 4.0, 2.25, 1.0] {
         let inl = inlier_indices(l, &best, t2 * scale);
@@ -202,10 +213,17 @@ fn local_optimization<L: LoModel>(
             (best, best_cost, best_count) = (fit, c, k);
         }
     }
+    let from_sample = sample.map(|s| l.refine(&s, t2));
     let refined = l.refine(&best, t2);
     let (c, k) = score(l, &refined, t2);
     if c < best_cost {
         (best, best_cost, best_count) = (refined, c, k);
+    }
+    if let Some(r) = from_sample {
+        let (c, k) = score(l, &r, t2);
+        if c < best_cost {
+            (best, best_cost, best_count) = (r, c, k);
+        }
     }
     (best, best_cost, best_count)
 }
@@ -262,10 +280,14 @@ pub(super) fn lo_msac<L: LoModel>(l: &L, o: &LoRansacOptions) -> Option<Estimate
 struct Homography<'a> {
     p0: &'a [[f64; 2]],
     p1: &'a [[f64; 2]],
-    /// Levenberg-Marquardt after the least squares ([`LoRansacOptions::homography_lm`]).
+    /// Levenberg-Marquardt after the least squares and from the sample
+    /// ([`LoRansacOptions::homography_lm`]).
     lm: bool,
-    /// The final Sampson refinement ([`LoRansacOptions::homography_refine`]).
+    /// The final Sampson refinement ([`LoRansacOptions::homography_refine`]) and its Cauchy
+    /// scale ([`LoRansacOptions::homography_refine_scale`]).
     polish: bool,
+    polish_scale: Option<f64>,
+    lo_iterations: usize,
 }
 
 impl LoModel for Homography<'_> {
@@ -303,6 +325,10 @@ impl LoModel for Homography<'_> {
         homography_dlt(&a, &b)
     }
 
+    fn refine_sample(&self) -> bool {
+        self.lm
+    }
+
     /// Levenberg-Marquardt on the truncated transfer error over every correspondence (those
     /// under the threshold re-selected at every step), if asked.
     fn refine(&self, h: &Mat3, t2: f64) -> Mat3 {
@@ -311,17 +337,30 @@ impl LoModel for Homography<'_> {
         }
         let all: Vec<usize> = (0..self.len()).collect();
         let (e, loss) = (HError::Transfer, HLoss::Truncated(t2));
-        lm_homography(self.p0, self.p1, &all, h, e, loss, 20)
+        lm_homography(self.p0, self.p1, &all, h, e, loss, self.lo_iterations)
     }
 
     /// The last step: Levenberg-Marquardt on the final inliers' Sampson errors with a Cauchy
-    /// loss of scale 1 px ([`LoRansacOptions::homography_refine`]).
+    /// loss of the inliers' own scale ([`LoRansacOptions::homography_refine_scale`]).
     fn polish(&self, h: &Mat3, inliers: &[usize]) -> Mat3 {
         if !self.polish || inliers.len() < 5 {
             return *h;
         }
-        let (e, loss) = (HError::Sampson, HLoss::Cauchy(1.0));
-        lm_homography(self.p0, self.p1, inliers, h, e, loss, 100)
+        let scale = self.polish_scale.unwrap_or_else(|| {
+            let mut r: Vec<f64> = inliers.iter().map(|&i| self.error2(h, i).sqrt()).collect();
+            r.sort_by(f64::total_cmp);
+            (r[r.len() / 2] / 1.1774).max(0.25)
+        });
+        let e = HError::Sampson;
+        lm_homography(
+            self.p0,
+            self.p1,
+            inliers,
+            h,
+            e,
+            HLoss::Cauchy(scale * scale),
+            100,
+        )
     }
 }
 
@@ -539,7 +578,8 @@ fn lm_homography(
 }
 
 /// Whether a homography through four correspondences can keep their orientation: the signs of
-/// the triangle areas of each triple agree in both images (else the sample folds the plane).
+/// the triangle areas of each triple agree in both images (else the sample folds the plane, or
+/// mirrors it, which no camera seeing the plane's front side in both images can do).
 fn oriented_consistently(a: &[[f64; 2]; 4], b: &[[f64; 2]; 4]) -> bool {
     let area = |p: &[[f64; 2]; 4], i: usize, j: usize, k: usize| {
         (p[j][0] - p[i][0]) * (p[k][1] - p[i][1]) - (p[j][1] - p[i][1]) * (p[k][0] - p[i][0])
@@ -549,7 +589,7 @@ fn oriented_consistently(a: &[[f64; 2]; 4], b: &[[f64; 2]; 4]) -> bool {
         .iter()
         .map(|&(i, j, k)| area(a, i, j, k) * area(b, i, j, k))
         .collect();
-    signs.iter().all(|&s| s > 0.0) || signs.iter().all(|&s| s < 0.0)
+    signs.iter().all(|&s| s > 0.0)
 }
 
 /// Fundamental matrices scored by the Sampson error in pixels.
@@ -610,6 +650,8 @@ pub fn lo_ransac_homography(
             p1,
             lm: o.homography_lm,
             polish: o.homography_refine,
+            polish_scale: o.homography_refine_scale,
+            lo_iterations: o.lo_iterations,
         },
         o,
     )?;
@@ -870,6 +912,7 @@ mod tests {
                 threshold: 3.0,
                 seed,
                 homography_refine: false,
+                homography_lm: false,
                 ..LoRansacOptions::default()
             };
             let l = Homography {
@@ -877,6 +920,8 @@ mod tests {
                 p1: &p1,
                 lm: false,
                 polish: false,
+                polish_scale: None,
+                lo_iterations: 25,
             };
             // The best minimal model of the same number of samples, without LO.
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -1043,5 +1088,83 @@ mod tests {
             ..o
         };
         assert!(lo_ransac_homography(&line, &line, &nan).is_none());
+    }
+    #[test]
+    fn local_optimization_keeps_the_lowest_cost_of_its_starts() {
+        // With homography_lm the LO result is the best by MSAC cost of the least squares'
+        // chain, LM from the chain's best and LM from the sample's own model: never worse
+        // than the chain alone or LM from the sample alone.
+        for seed in 60..66 {
+            let (p0, p1, _) = planar(seed, 150, 0.4);
+            let make = |lm| Homography {
+                p0: &p0,
+                p1: &p1,
+                lm,
+                polish: false,
+                polish_scale: None,
+                lo_iterations: 25,
+            };
+            let (with, without) = (make(true), make(false));
+            let t2 = 9.0;
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut s = Vec::new();
+            let mut tried = 0;
+            while tried < 5 {
+                draw(&mut rng, p0.len(), 4, &mut s);
+                let Some(m) = with.minimal(&s).pop() else {
+                    continue;
+                };
+                tried += 1;
+                let (c, k) = score(&with, &m, t2);
+                let (_, both, _) = local_optimization(&with, m, c, k, t2);
+                let (_, chain, _) = local_optimization(&without, m, c, k, t2);
+                let (from_sample, _) = score(&with, &with.refine(&m, t2), t2);
+                assert!(both <= chain + 1e-9, "{both} vs the chain's {chain}");
+                assert!(
+                    both <= from_sample + 1e-9,
+                    "{both} vs LM from the sample {from_sample}"
+                );
+                assert!(both <= c + 1e-9);
+            }
+        }
+    }
+
+    #[test]
+    fn the_refinement_scale_follows_the_inliers_noise() {
+        // With 2 px of noise a 1 px Cauchy loss treats most inliers as half-outliers; the
+        // scale taken from the inliers' residuals fits them as the noise they are. Summed
+        // corner errors over scenes.
+        let (mut adaptive, mut fixed) = (0.0, 0.0);
+        for seed in 80..95 {
+            let (p0, p1, truth) = planar(seed, 120, 0.3);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            // 2 px more noise in image 1 (the points already carry 0.5 px).
+            let p1: Vec<[f64; 2]> = p1
+                .iter()
+                .map(|q| {
+                    let g = |rng: &mut ChaCha8Rng| {
+                        (0..6).map(|_| rng.gen_range(-1.0..1.0)).sum::<f64>() * 2.0 / 2.0f64.sqrt()
+                    };
+                    [q[0] + g(&mut rng), q[1] + g(&mut rng)]
+                })
+                .collect();
+            let o = LoRansacOptions {
+                threshold: 6.0,
+                seed,
+                ..LoRansacOptions::default()
+            };
+            let e = lo_ransac_homography(&p0, &p1, &o).expect("a model");
+            adaptive += corner_error(&e.model, &truth, (640, 480));
+            let one_px = LoRansacOptions {
+                homography_refine_scale: Some(1.0),
+                ..o
+            };
+            let e = lo_ransac_homography(&p0, &p1, &one_px).expect("a model");
+            fixed += corner_error(&e.model, &truth, (640, 480));
+        }
+        assert!(
+            adaptive < fixed,
+            "adaptive {adaptive} px vs 1 px {fixed} px"
+        );
     }
 }

@@ -41,6 +41,10 @@ pub enum DevCmd {
     SiftDump(SiftDumpArgs),
     /// Measure one case in this process and print its JSON row (used by `bench`).
     BenchOne(BenchOneArgs),
+    /// Estimate the homography of each problem of a JSON file (`[{"p0": [[x, y], ...], "p1":
+    /// ...}, ...]`) by our LO-RANSAC over seeds, and write the estimates with the time of each
+    /// (used by scripts/homography_versus.py).
+    Homography(HomographyArgs),
 }
 
 impl DevCmd {
@@ -54,6 +58,7 @@ impl DevCmd {
             DevCmd::DecodeRgb(a) => a.run(),
             DevCmd::SiftDump(a) => a.run(),
             DevCmd::BenchOne(a) => a.run(),
+            DevCmd::Homography(a) => a.run(),
         }
     }
 }
@@ -367,4 +372,128 @@ fn print_median_time(repeats: usize, mut f: impl FnMut() -> Result<usize>) -> Re
     let ms = times[times.len() / 2];
     println!("{}", serde_json::json!({"ms": ms, "keypoints": n}));
     Ok(())
+}
+
+/// The arguments of `clustergnn dev homography`.
+#[derive(clap::Args)]
+pub struct HomographyArgs {
+    problems: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    /// RANSAC seeds 0..N-1 (seed s solves problem set s when the file holds several sets:
+    /// `[[problem, ...], ...]`, else every seed solves the one set).
+    #[arg(long, default_value_t = 1)]
+    seeds: u64,
+    #[arg(long, default_value_t = 3.0)]
+    threshold: f64,
+    /// `lo-ransac`, `prosac` (the problems' order is their confidence) or `ransac`.
+    #[arg(long, default_value = "lo-ransac", value_parser = crate::common::choice::<clustergnn::geometry::Estimator>())]
+    estimator: clustergnn::geometry::Estimator,
+    /// LO-RANSAC settings changed from their defaults, `NAME=VALUE` (the fields of
+    /// `LoRansacOptions`: `homography_refine=false`, `min_iterations=100`, ...), for
+    /// measuring a variant against the default.
+    #[arg(long = "set", value_name = "NAME=VALUE")]
+    set: Vec<String>,
+}
+
+/// `LoRansacOptions` with `NAME=VALUE` settings applied.
+fn lo_options_with(
+    threshold: f64,
+    seed: u64,
+    estimator: clustergnn::geometry::Estimator,
+    set: &[String],
+) -> Result<clustergnn::geometry::LoRansacOptions> {
+    use clustergnn::geometry::Estimator;
+    let mut o = clustergnn::geometry::LoRansacOptions {
+        threshold,
+        seed,
+        prosac: estimator == Estimator::Prosac,
+        ..Default::default()
+    };
+    for kv in set {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("--set {kv}: NAME=VALUE"))?;
+        let flag = || {
+            v.parse::<bool>()
+                .with_context(|| format!("--set {kv}: true or false"))
+        };
+        let count = || {
+            v.parse::<usize>()
+                .with_context(|| format!("--set {kv}: a count"))
+        };
+        let real = || {
+            v.parse::<f64>()
+                .with_context(|| format!("--set {kv}: a number"))
+        };
+        match k {
+            "homography_lm" => o.homography_lm = flag()?,
+            "homography_refine" => o.homography_refine = flag()?,
+            "prosac" => o.prosac = flag()?,
+            "homography_refine_scale" => o.homography_refine_scale = Some(real()?),
+            "min_iterations" => o.min_iterations = count()?,
+            "max_iterations" => o.max_iterations = count()?,
+            "lo_iterations" => o.lo_iterations = count()?,
+            "confidence" => o.confidence = real()?,
+            "trials_multiplier" => o.trials_multiplier = real()?,
+            _ => bail!("--set {kv}: no LO-RANSAC setting {k}"),
+        }
+    }
+    Ok(o)
+}
+
+#[derive(serde::Deserialize)]
+struct HomographyProblem {
+    p0: Vec<[f64; 2]>,
+    p1: Vec<[f64; 2]>,
+}
+
+#[derive(serde::Deserialize)]
+#[serde(untagged)]
+enum HomographyProblems {
+    One(Vec<HomographyProblem>),
+    PerSeed(Vec<Vec<HomographyProblem>>),
+}
+
+impl HomographyArgs {
+    fn run(self) -> Result<()> {
+        let text = std::fs::read_to_string(&self.problems)
+            .with_context(|| format!("reading {}", self.problems.display()))?;
+        let sets = match serde_json::from_str(&text).context("homography problems must be JSON")? {
+            HomographyProblems::One(set) => vec![set],
+            HomographyProblems::PerSeed(sets) => sets,
+        };
+        if sets.len() != 1 && sets.len() as u64 != self.seeds {
+            bail!("{} problem sets for {} seeds", sets.len(), self.seeds);
+        }
+        let mut rows = Vec::new();
+        for seed in 0..self.seeds {
+            let set = &sets[if sets.len() == 1 { 0 } else { seed as usize }];
+            let mut hs = Vec::with_capacity(set.len());
+            let mut us = Vec::with_capacity(set.len());
+            for p in set {
+                if p.p0.len() != p.p1.len() {
+                    bail!("p0 and p1 differ in length");
+                }
+                let start = Instant::now();
+                let h = if self.estimator == clustergnn::geometry::Estimator::Ransac {
+                    clustergnn::geometry::estimate_homography_with(
+                        self.estimator,
+                        &p.p0,
+                        &p.p1,
+                        self.threshold,
+                        seed,
+                    )
+                } else {
+                    let o = lo_options_with(self.threshold, seed, self.estimator, &self.set)?;
+                    clustergnn::geometry::lo_ransac_homography(&p.p0, &p.p1, &o)
+                };
+                us.push(start.elapsed().as_secs_f64() * 1e6);
+                hs.push(h.map(|e| e.model));
+            }
+            rows.push(serde_json::json!({"seed": seed, "H": hs, "us": us}));
+        }
+        clustergnn::io::write_atomic(&self.out, &serde_json::to_vec(&rows)?)?;
+        Ok(())
+    }
 }
