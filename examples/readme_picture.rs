@@ -1,5 +1,6 @@
 //! The README's picture: a procedural texture and its warp by a known homography, matched by
-//! the shipped model, drawn coloured by confidence. Nothing foreign is needed.
+//! the default pipeline (ALIKED-N16 + clustergnn-aliked, both shipped), drawn coloured by
+//! confidence. Nothing foreign is needed.
 //!
 //!     cargo run --release --example readme_picture -- docs/match.png
 
@@ -7,9 +8,9 @@
 #[path = "../tests/common/images.rs"]
 mod images;
 
-use clustergnn::features::sift::{self, SiftOptions};
+use clustergnn::features::{Extractor, ExtractorSettings, registry};
 use clustergnn::geometry::apply_h;
-use clustergnn::{ClusterGnn, viz};
+use clustergnn::{matchers, viz};
 
 fn main() -> anyhow::Result<()> {
     let out = std::env::args()
@@ -18,9 +19,11 @@ fn main() -> anyhow::Result<()> {
     let img0 = images::texture(640, 480, 11);
     let h = images::test_homography();
     let img1 = images::warp(&img0, &h, 640, 480);
-    let opts = SiftOptions::default();
-    let (f0, f1) = (sift::extract(&img0, &opts)?, sift::extract(&img1, &opts)?);
-    let m = ClusterGnn::builtin()?.match_features(&f0, &f1)?;
+    let extractor = Extractor::named(registry::DEFAULT, &ExtractorSettings::default())?;
+    let (f0, f1) = (extractor.extract(&img0)?, extractor.extract(&img1)?);
+    let kind = extractor.kind().expect("the default extractor has a kind");
+    let (_, matcher) = matchers::load_for(None, kind, &Default::default())?;
+    let m = matcher.match_features(&f0, &f1)?;
     let correct = m
         .pairs()
         .iter()

@@ -50,7 +50,7 @@ fn fraction_correct(json: &serde_json::Value, h: &[[f64; 3]; 3], px: f64) -> f64
 fn match_with_the_shipped_model_writes_correct_matches_and_a_picture() {
     let dir = workdir("match");
     let (a, b) = pair(&dir);
-    // No matcher named: the built-in trained model.
+    // Nothing named: the default pipeline (ALIKED-N16 + its shipped default matcher).
     let out = bin()
         .args(["match", a.to_str().unwrap(), b.to_str().unwrap()])
         .args([
@@ -68,7 +68,12 @@ fn match_with_the_shipped_model_writes_correct_matches_and_a_picture() {
     );
     let summary = String::from_utf8_lossy(&out.stdout);
     assert!(summary.contains("matches"), "{summary}");
-    assert!(summary.contains("clustergnn-sift"), "{summary}");
+    let default =
+        clustergnn::matchers::default_for_extractor(clustergnn::features::registry::DEFAULT)
+            .unwrap()
+            .name;
+    assert_eq!(default, "clustergnn-aliked");
+    assert!(summary.contains(default), "{summary}");
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("m.json")).unwrap()).unwrap();
     let matches = json["matches"].as_array().unwrap();

@@ -210,6 +210,8 @@ fn retrieval_pairs_images_of_one_scene_and_describes_only_new_images() {
     let vocab = dir.join("vocab.safetensors");
     let (ok, o, e) = run(&[
         "vocabulary",
+        "--features",
+        "sift",
         "--images",
         s(&images),
         "--clusters",
@@ -222,13 +224,23 @@ fn retrieval_pairs_images_of_one_scene_and_describes_only_new_images() {
         "{o}{e}"
     );
     // An existing vocabulary is kept unless --overwrite.
-    let (ok, _, e) = run(&["vocabulary", "--images", s(&images), "--out", s(&vocab)]);
+    let (ok, _, e) = run(&[
+        "vocabulary",
+        "--features",
+        "sift",
+        "--images",
+        s(&images),
+        "--out",
+        s(&vocab),
+    ]);
     assert!(!ok && e.contains("--overwrite"), "{e}");
 
     let out = dir.join("out");
     let retrieve = || {
         run(&[
             "match-pairs",
+            "--features",
+            "sift",
             "--images",
             s(&images),
             "--retrieval",
@@ -263,6 +275,8 @@ fn retrieval_pairs_images_of_one_scene_and_describes_only_new_images() {
     // The shipped SIFT vocabulary needs no file; features of another space are refused.
     let (ok, o, e) = run(&[
         "match-pairs",
+        "--features",
+        "sift",
         "--images",
         s(&images),
         "--retrieval",
@@ -274,6 +288,8 @@ fn retrieval_pairs_images_of_one_scene_and_describes_only_new_images() {
     assert!(o.contains("5 images described"), "{o}");
     let (ok, _, e) = run(&[
         "match-pairs",
+        "--features",
+        "sift",
         "--images",
         s(&images),
         "--retrieval",
@@ -292,18 +308,28 @@ fn retrieval_pairs_images_of_one_scene_and_describes_only_new_images() {
 fn results_whose_inputs_changed_are_redone_never_exported_stale() {
     let (dir, images) = setup("stale");
     let out = dir.join("out");
-    let match_pairs = |extra: &[&str]| {
-        let mut args = vec!["match-pairs", "--images", s(&images), "--exhaustive"];
-        args.extend_from_slice(&["--out", s(&out)]);
+    let match_into = |folder: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "match-pairs",
+            "--features",
+            "sift",
+            "--images",
+            s(&images),
+            "--exhaustive",
+        ];
+        args.extend_from_slice(&["--out", s(folder)]);
         args.extend_from_slice(extra);
         let (ok, o, e) = run(&args);
         assert!(ok, "{e}");
         o
     };
+    let match_pairs = |extra: &[&str]| match_into(&out, extra);
     let export = |name: &str| {
         let db = dir.join(name);
         run(&[
             "export-colmap",
+            "--features",
+            "sift",
             "--images",
             s(&images),
             "--matches",
@@ -328,15 +354,7 @@ fn results_whose_inputs_changed_are_redone_never_exported_stale() {
     let o = match_pairs(&[]);
     assert!(o.starts_with("2 pairs matched, 1 already done"), "{o}");
     let fresh = dir.join("fresh");
-    let (ok, _, e) = run(&[
-        "match-pairs",
-        "--images",
-        s(&images),
-        "--exhaustive",
-        "--out",
-        s(&fresh),
-    ]);
-    assert!(ok, "{e}");
+    match_into(&fresh, &[]);
     for pair in [
         "a.png__b.png.json",
         "a.png__c.png.json",

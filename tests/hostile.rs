@@ -69,8 +69,15 @@ fn options_out_of_range_are_refused_before_any_work() {
         &mut m(&["--matcher", "nn", "--threshold", "0.2"]),
         "`--threshold` is not one that `nn` takes",
     );
-    refused(&mut m(&["--contrast-threshold", "NaN"]), "(0, 1]");
-    refused(&mut m(&["--contrast-threshold", "0"]), "(0, 1]");
+    // SIFT's option, on SIFT (on ALIKED, the default, it is refused as not ALIKED's).
+    refused(
+        &mut m(&["--features", "sift", "--contrast-threshold", "NaN"]),
+        "(0, 1]",
+    );
+    refused(
+        &mut m(&["--features", "sift", "--contrast-threshold", "0"]),
+        "(0, 1]",
+    );
     refused(
         &mut m(&["--features", "disk", "--contrast-threshold", "0.02"]),
         "option of SIFT",
@@ -135,7 +142,14 @@ fn eval_never_resumes_over_results_it_cannot_trust() {
     let eval = |matcher: &str| {
         let mut c = bin();
         c.args(["eval", "--dataset", s(&pairs), "--out", s(&out)])
-            .args(["--matcher", matcher, "--max-keypoints", "300"]);
+            .args([
+                "--features",
+                "sift",
+                "--matcher",
+                matcher,
+                "--max-keypoints",
+                "300",
+            ]);
         c
     };
     assert!(eval("nn").output().unwrap().status.success());
@@ -676,7 +690,14 @@ fn retrieval_vocabularies_and_stores_that_are_not_what_they_claim_are_refused() 
     let run = |vocab: &Path, out: &str| {
         let mut c = bin();
         c.args(["match-pairs", "--images", s(&images), "--retrieval", "1"])
-            .args(["--vocabulary", s(vocab), "--out", s(&dir.join(out))]);
+            .args([
+                "--features",
+                "sift",
+                "--vocabulary",
+                s(vocab),
+                "--out",
+                s(&dir.join(out)),
+            ]);
         c
     };
     // Not a safetensors file; a truncated vocabulary; weights of a network, not a vocabulary.

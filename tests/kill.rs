@@ -215,7 +215,7 @@ fn a_second_writer_with_other_settings_is_refused_while_the_first_runs() {
             "--out",
             s(&out),
         ])
-        .args(["--matcher", matcher])
+        .args(["--features", "sift", "--matcher", matcher])
         .stdout(Stdio::null())
         .stderr(Stdio::piped());
         c

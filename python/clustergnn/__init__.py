@@ -1,9 +1,9 @@
 """clustergnn: learned sparse feature matching in Rust, from Python.
 
     import clustergnn
-    f0 = clustergnn.extract("a.jpg", features="sift", max_keypoints=2048)
+    f0 = clustergnn.extract("a.jpg", max_keypoints=2048)  # features="aliked", the default
     f1 = clustergnn.extract("b.jpg")
-    m = clustergnn.Matcher("clustergnn-sift")
+    m = clustergnn.Matcher()  # the default features' default matcher: "clustergnn-aliked"
     out = m(f0, f1)  # matches (S, 2), scores (S,), matches0 (N,) with -1
     H, inliers = clustergnn.geometry.find_homography(
         f0["keypoints"][out["matches"][:, 0]], f1["keypoints"][out["matches"][:, 1]])
@@ -18,10 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from . import _clustergnn, geometry  # noqa: F401
-from ._clustergnn import DEFAULT_MAX_KEYPOINTS, default_matcher, extractor_names, matcher_names
+from ._clustergnn import (DEFAULT_FEATURES, DEFAULT_MAX_KEYPOINTS, default_matcher, extractor_names,
+                          matcher_names)
+
+# The default pipeline, the CLI's too: ALIKED-N16 features and their default matcher.
+DEFAULT_MATCHER = default_matcher(DEFAULT_FEATURES)
 
 __all__ = ["extract", "Extractor", "Matcher", "geometry", "localize", "matcher_names", "default_matcher",
-           "extractor_names", "FEATURES", "DEFAULT_MAX_KEYPOINTS"]
+           "extractor_names", "FEATURES", "DEFAULT_FEATURES", "DEFAULT_MATCHER", "DEFAULT_MAX_KEYPOINTS"]
 
 # The extractors' names, from the library's registry.
 FEATURES = tuple(extractor_names())
@@ -48,7 +52,7 @@ def _pixels(image):
 
 
 class Extractor:
-    """An extractor: ``Extractor(features="sift", max_keypoints=DEFAULT_MAX_KEYPOINTS,
+    """An extractor: ``Extractor(features=DEFAULT_FEATURES ("aliked"), max_keypoints=DEFAULT_MAX_KEYPOINTS,
     resize=None, root_sift=False, ignore_exif=False, contrast_threshold=None)``, built once
     (DISK's and ALIKED's networks are loaded once) and called on any number of images; calling
     it is ``extract`` with these settings.
@@ -60,7 +64,7 @@ class Extractor:
     finds about twice the keypoints. ``ignore_exif``: a file's EXIF orientation is not applied.
     """
 
-    def __init__(self, features="sift", max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None,
+    def __init__(self, features=DEFAULT_FEATURES, max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None,
                  root_sift=False, ignore_exif=False, contrast_threshold=None):
         ct = None if contrast_threshold is None else float(contrast_threshold)
         self._e = _clustergnn.RawExtractor(str(features), int(max_keypoints), resize,
@@ -84,7 +88,7 @@ class Extractor:
         return f"Extractor({self.name!r})"
 
 
-def extract(image, features="sift", max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=False,
+def extract(image, features=DEFAULT_FEATURES, max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=False,
             ignore_exif=False, contrast_threshold=None):
     """Keypoints, scores and descriptors of one image: ``Extractor(...)(image)`` (see
     ``Extractor`` for the settings; build one ``Extractor`` for many images)."""
@@ -124,12 +128,14 @@ def _features(f, what):
 
 
 class Matcher:
-    """A matcher: ``Matcher("clustergnn-sift" | "clustergnn-disk" | "lightglue-disk" |
-    "lightglue-aliked" | "nn" | path, ratio=None, threshold=None, dense=False)``; calling it on
+    """A matcher: ``Matcher(DEFAULT_MATCHER ("clustergnn-aliked") | "clustergnn-sift" |
+    "clustergnn-disk" | "lightglue-disk" | "lightglue-aliked" | "nn" | path, ratio=None,
+    threshold=None, dense=False)``; calling it on
     two feature dicts returns ``matches`` (S, 2) int64, ``scores`` (S,) float32 and
     ``matches0`` (N,) int64 with -1 for unmatched keypoints of image 0."""
 
-    def __init__(self, name="clustergnn-sift", ratio=None, threshold=None, dense=False):
+    def __init__(self, name=None, ratio=None, threshold=None, dense=False):
+        name = DEFAULT_MATCHER if name is None else name
         self._m = _clustergnn.RawMatcher(str(name), ratio, threshold, bool(dense))
 
     @property
@@ -156,7 +162,7 @@ class Matcher:
         return f"Matcher({self.name!r})"
 
 
-def localize(model, images, queries, out, matcher=None, features="sift", retrieval=20, pairs=None,
+def localize(model, images, queries, out, matcher=None, features=DEFAULT_FEATURES, retrieval=20, pairs=None,
              query_cameras=None, covisibility_clustering=False, threshold=12.0, seed=0,
              work=None, shard=(0, 1), max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None, contrast_threshold=None,
              ignore_exif=False, vocabulary=None, save_correspondences=False):

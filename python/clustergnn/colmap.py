@@ -4,8 +4,8 @@ keypoints and matches written into it, COLMAP's geometric verification (`verify_
 none when ``verify=False``), then its incremental mapping. Needs pycolmap.
 
     import clustergnn.colmap
-    rec = clustergnn.colmap.reconstruct("photos/", "out/", features="sift",
-                                        matcher="clustergnn-sift")
+    rec = clustergnn.colmap.reconstruct("photos/", "out/", features="aliked",
+                                        matcher="clustergnn-aliked")
     print(rec.summary())
 """
 import itertools
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import DEFAULT_MAX_KEYPOINTS, Extractor, Matcher, default_matcher
+from . import DEFAULT_FEATURES, DEFAULT_MAX_KEYPOINTS, Extractor, Matcher, default_matcher
 
 __all__ = ["reconstruct", "convert_model", "IMAGE_SUFFIXES"]
 
@@ -45,7 +45,7 @@ def _pairs(names, pairs):
     return out
 
 
-def reconstruct(images_dir, out_dir, pairs="exhaustive", features="sift", matcher=None,
+def reconstruct(images_dir, out_dir, pairs="exhaustive", features=DEFAULT_FEATURES, matcher=None,
                 max_keypoints=DEFAULT_MAX_KEYPOINTS, verify=True, timings=None, contrast_threshold=None,
                 **matcher_options):
     """Extracts ``features`` from every image of ``images_dir``, matches ``pairs``

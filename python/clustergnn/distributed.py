@@ -81,7 +81,7 @@ def _write_pairs_file(out, pairs):
     return path
 
 
-def match_pairs(client, images, pairs, out, features="sift", matcher=None, shards=None,
+def match_pairs(client, images, pairs, out, features=_clustergnn.DEFAULT_FEATURES, matcher=None, shards=None,
                 max_keypoints=_clustergnn.DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=False, ignore_exif=False,
                 contrast_threshold=None, vocabulary=None, ratio=None, threshold=None, dense=False, images_per_task=8,
                 retries=2):

@@ -136,11 +136,13 @@ def read_matches(path, name0, name1):
     raise KeyError(f"{path} holds no matches of {name0} and {name1}")
 
 
-def match_pairs(features_path, pairs, matches_path, matcher="clustergnn-sift", overwrite=False,
+def match_pairs(features_path, pairs, matches_path, matcher=None, overwrite=False,
                 **options):
     """hloc's ``match_features.main`` on our matcher: reads both images' features from an hloc
     features file (ours or hloc's), matches every pair of ``pairs`` (a list of name pairs or
-    hloc's pairs.txt) and writes them to ``matches_path``."""
+    hloc's pairs.txt) and writes them to ``matches_path``. ``matcher``: a name, a ``Matcher``, or
+    None for the default pipeline's (``DEFAULT_MATCHER``, for ALIKED-N16 features: give
+    ``"clustergnn-sift"`` for SIFT features)."""
     from . import Matcher
 
     if isinstance(pairs, (str, Path)):

@@ -66,7 +66,7 @@ struct RawExtractor {
 #[pymethods]
 impl RawExtractor {
     #[new]
-    #[pyo3(signature = (features="sift", max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
+    #[pyo3(signature = (features=clustergnn::features::registry::DEFAULT, max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
     fn new(
         features: &str,
         max_keypoints: usize,
@@ -713,6 +713,7 @@ fn _clustergnn(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(matcher_names, m)?)?;
     m.add_function(wrap_pyfunction!(default_matcher, m)?)?;
     m.add_function(wrap_pyfunction!(extractor_names, m)?)?;
+    m.add("DEFAULT_FEATURES", clustergnn::features::registry::DEFAULT)?;
     m.add(
         "DEFAULT_MAX_KEYPOINTS",
         clustergnn::features::DEFAULT_MAX_KEYPOINTS,

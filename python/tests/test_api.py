@@ -53,10 +53,10 @@ def test_extract_gives_lightglue_style_arrays():
     assert list(f["image_size"]) == [240, 180]
     assert (f["keypoints"][:, 0] >= -0.5).all() and (f["keypoints"][:, 0] < 240).all()
     # The same pixels as uint8, as floats in [0, 255] and in [0, 1], and as RGB: one result.
-    g = clustergnn.extract(texture().astype(np.float32), max_keypoints=300)
+    g = clustergnn.extract(texture().astype(np.float32), features="sift", max_keypoints=300)
     np.testing.assert_array_equal(f["keypoints"], g["keypoints"])
     rgb = np.repeat(texture()[..., None], 3, axis=2)
-    c = clustergnn.extract(rgb, max_keypoints=300)
+    c = clustergnn.extract(rgb, features="sift", max_keypoints=300)
     np.testing.assert_allclose(f["keypoints"], c["keypoints"], atol=1e-3)
 
 
@@ -66,7 +66,7 @@ def test_an_extractor_built_once_gives_extracts_results_for_every_image(tmp_path
     p = tmp_path / "a.png"
     write_png(p, texture(shift=3.0))
     for image in (texture(), texture(shift=7.5), p):
-        want = clustergnn.extract(image, max_keypoints=150, contrast_threshold=0.02)
+        want = clustergnn.extract(image, features="sift", max_keypoints=150, contrast_threshold=0.02)
         got = e(image)
         for k in ("keypoints", "scores", "descriptors", "image_size"):
             np.testing.assert_array_equal(got[k], want[k])
@@ -82,8 +82,8 @@ def test_an_extractor_built_once_gives_extracts_results_for_every_image(tmp_path
 def test_a_path_and_its_pixels_give_the_same_features(tmp_path):
     p = tmp_path / "a.png"
     write_png(p, texture())
-    a = clustergnn.extract(p, max_keypoints=200)
-    b = clustergnn.extract(texture(), max_keypoints=200)
+    a = clustergnn.extract(p, features="sift", max_keypoints=200)
+    b = clustergnn.extract(texture(), features="sift", max_keypoints=200)
     np.testing.assert_array_equal(a["keypoints"], b["keypoints"])
     np.testing.assert_array_equal(a["descriptors"], b["descriptors"])
 
@@ -104,14 +104,14 @@ def test_colour_arrays_give_the_features_of_the_colour_file(tmp_path):
     assert not np.array_equal(gray["keypoints"], b["keypoints"])
     # SIFT on the colour array: the gray of OpenCV's weights.
     w = np.array([4899, 9617, 1868]) / 16384
-    s0 = clustergnn.extract(rgb, max_keypoints=200)
-    s1 = clustergnn.extract((rgb @ w).astype(np.float32), max_keypoints=200)
+    s0 = clustergnn.extract(rgb, features="sift", max_keypoints=200)
+    s1 = clustergnn.extract((rgb @ w).astype(np.float32), features="sift", max_keypoints=200)
     np.testing.assert_allclose(s0["keypoints"], s1["keypoints"], atol=1e-3)
 
 
 def test_matching_a_shifted_image_recovers_the_shift():
-    f0 = clustergnn.extract(texture(), max_keypoints=400)
-    f1 = clustergnn.extract(texture(shift=7.0), max_keypoints=400)
+    f0 = clustergnn.extract(texture(), features="sift", max_keypoints=400)
+    f1 = clustergnn.extract(texture(shift=7.0), features="sift", max_keypoints=400)
     for name in ["nn", "clustergnn-sift"]:
         out = clustergnn.Matcher(name)(f0, f1)
         m = out["matches"]
@@ -137,11 +137,14 @@ def test_numpy_results_equal_the_cli_json(tmp_path):
     subprocess.run([str(BIN), "match", str(a), str(b), "--out", str(out),
                     "--max-keypoints", "500"], check=True, capture_output=True)
     cli = json.loads(out.read_text())
+    # Nothing named on either side: the one default pipeline (ALIKED-N16 + clustergnn-aliked).
+    assert clustergnn.DEFAULT_FEATURES == "aliked"
+    assert clustergnn.Matcher().name == clustergnn.DEFAULT_MATCHER == "clustergnn-aliked"
     f0 = clustergnn.extract(a, max_keypoints=500)
     f1 = clustergnn.extract(b, max_keypoints=500)
     np.testing.assert_allclose(f0["keypoints"], np.array(cli["keypoints0"], dtype=np.float32))
     np.testing.assert_allclose(f1["keypoints"], np.array(cli["keypoints1"], dtype=np.float32))
-    py = clustergnn.Matcher(clustergnn.default_matcher("sift"))(f0, f1)
+    py = clustergnn.Matcher()(f0, f1)
     np.testing.assert_array_equal(py["matches"], np.array(cli["matches"]).reshape(-1, 2))
     np.testing.assert_allclose(py["scores"], np.array(cli["scores"], dtype=np.float32),
                                rtol=1e-6)
@@ -191,7 +194,7 @@ def test_essential_and_fundamental_of_a_synthetic_scene():
     ("not features", "dict"),
 ])
 def test_malformed_features_raise_value_error(bad, message):
-    good = clustergnn.extract(texture(), max_keypoints=50)
+    good = clustergnn.extract(texture(), features="sift", max_keypoints=50)
     m = clustergnn.Matcher("clustergnn-sift")
     with pytest.raises(ValueError, match=message):
         m(bad, good)
@@ -201,16 +204,16 @@ def test_the_sift_contrast_threshold_reaches_the_detector(tmp_path):
     # Faint seeded noise on the texture: low-contrast extrema for the threshold to keep.
     noise = np.random.default_rng(0).normal(0, 4, (300, 400))
     img = np.clip(texture(400, 300) + noise, 0, 255).astype(np.uint8)
-    counts = {t: len(clustergnn.extract(img, max_keypoints=100000, contrast_threshold=t)
+    counts = {t: len(clustergnn.extract(img, features="sift", max_keypoints=100000, contrast_threshold=t)
                      ["keypoints"]) for t in (0.01, None, 0.08)}
     assert counts[0.01] > counts[None] > counts[0.08], counts
     p = tmp_path / "a.png"
     write_png(p, img)
-    f = clustergnn.extract(p, max_keypoints=100000, contrast_threshold=0.01)
+    f = clustergnn.extract(p, features="sift", max_keypoints=100000, contrast_threshold=0.01)
     assert len(f["keypoints"]) == counts[0.01]
     for bad in (0.0, -1.0, 2.0, float("nan")):
         with pytest.raises(ValueError, match="contrast threshold"):
-            clustergnn.extract(img, contrast_threshold=bad)
+            clustergnn.extract(img, features="sift", contrast_threshold=bad)
     with pytest.raises(ValueError, match="option of SIFT"):
         clustergnn.extract(img, features="disk", contrast_threshold=0.02)
 
@@ -245,11 +248,11 @@ def test_bad_arguments_raise_clear_errors(tmp_path):
 def test_threads_run_in_parallel_without_errors():
     # The GIL is released: four threads extracting at once give the single-thread result.
     img = texture()
-    want = clustergnn.extract(img, max_keypoints=200)["keypoints"]
+    want = clustergnn.extract(img, features="sift", max_keypoints=200)["keypoints"]
     got = [None] * 4
 
     def work(i):
-        got[i] = clustergnn.extract(img, max_keypoints=200)["keypoints"]
+        got[i] = clustergnn.extract(img, features="sift", max_keypoints=200)["keypoints"]
 
     threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
     for t in threads:

@@ -80,7 +80,7 @@ def test_results_equal_the_single_process_run(images, cluster, tmp_path):
     # The CLI's match-pairs writes the same files.
     if BIN.exists():
         subprocess.run([str(BIN), "match-pairs", "--images", str(images), "--exhaustive",
-                        "--matcher", "nn", "--max-keypoints", "512", "--out",
+                        "--features", "sift", "--matcher", "nn", "--max-keypoints", "512", "--out",
                         str(tmp_path / "cli")], check=True, capture_output=True)
         assert results(tmp_path / "cli") == one
     # Features were not extracted again by the matching tasks.

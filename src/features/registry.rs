@@ -93,6 +93,14 @@ fn aliked_entry(v: aliked::AlikedVariant, s: &ExtractorSettings) -> Result<Extra
     ))
 }
 
+/// The extractor used when the user names none (`match`, `match-pairs`, `eval`, `localize`, the
+/// Python package): ALIKED-N16, whose weights ship in `models/`, with its default matcher
+/// `clustergnn-aliked`. Chosen by measurement (README, "Which pipeline"; docs/geometry.md):
+/// against SIFT + clustergnn-sift on the owner's hidden sets pose AUC@10 74.8 against 67.9, on
+/// the dev sets pose AUC@10 39.7 against 37.5 and homography AUC@5 px 40.4 against 30.5, and
+/// two 8 Mpx photos matched in 4.3-4.4 s against 5.6-6.2 s with a quarter of the memory.
+pub const DEFAULT: &str = "aliked";
+
 /// The library's extractors, in the order the CLI lists them.
 pub const BUILTIN: &[ExtractorEntry] = &[
     ExtractorEntry {

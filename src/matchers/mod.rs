@@ -54,8 +54,8 @@ pub static REGISTRY: &[Entry] = &[
     clustergnn::SHIPPED,
     lightglue::SHIPPED_DISK,
     lightglue::PRETRAINED_DISK,
-    lightglue::PRETRAINED_ALIKED,
     lightglue::SHIPPED_ALIKED,
+    lightglue::PRETRAINED_ALIKED,
     nn::ENTRY,
 ];
 
@@ -280,6 +280,16 @@ mod tests {
         }
         assert_eq!(default_for(FeatureKind::Sift).name, BUILTIN_MODEL);
         assert_eq!(default_for(FeatureKind::Disk).name, CLUSTERGNN_DISK);
+        // Shipped, so that the default pipeline needs no download.
+        assert_eq!(
+            default_for(FeatureKind::Aliked).name,
+            lightglue::CLUSTERGNN_ALIKED
+        );
+        let kind = crate::features::registry::entry(crate::features::registry::DEFAULT)
+            .unwrap()
+            .kind
+            .unwrap();
+        assert_eq!(default_for(kind).name, lightglue::CLUSTERGNN_ALIKED);
     }
 
     #[test]

@@ -34,8 +34,9 @@ pub struct MatcherArgs {
     /// `clustergnn-sift` (the shipped model, for SIFT; the default with `--features sift`),
     /// `clustergnn-disk` (the shipped cluster-attention LightGlue, for DISK; the default with
     /// `--features disk`), `lightglue-disk` (pretrained dense LightGlue, for `--features disk`;
-    /// scripts/fetch-weights.sh gets it), `lightglue-aliked` (the default with `--features
-    /// aliked`), `clustergnn-aliked` (the shipped cluster-attention LightGlue for ALIKED),
+    /// scripts/fetch-weights.sh gets it), `clustergnn-aliked` (the shipped cluster-attention
+    /// LightGlue for ALIKED; the default, with the default `--features aliked`),
+    /// `lightglue-aliked` (pretrained LightGlue for ALIKED; scripts/fetch-weights.sh gets it),
     /// `nn` (mutual nearest neighbour) or a weights file.
     #[arg(long, visible_alias = "model")]
     pub matcher: Option<String>,
@@ -140,8 +141,9 @@ fn feature_names() -> clap::builder::PossibleValuesParser {
 
 #[derive(clap::Args, Clone)]
 pub struct FeatureArgs {
-    /// Feature extractor (DISK and ALIKED are pretrained; scripts/fetch-weights.sh gets them).
-    #[arg(long, default_value = "sift", value_parser = feature_names())]
+    /// Feature extractor (ALIKED-N16, the default, ships in models/; DISK and the other ALIKED
+    /// variants come from scripts/fetch-weights.sh).
+    #[arg(long, default_value = clustergnn::features::registry::DEFAULT, value_parser = feature_names())]
     pub features: String,
     /// Keep at most this many keypoints per image, strongest first.
     #[arg(long, default_value_t = clustergnn::features::DEFAULT_MAX_KEYPOINTS as u32, value_parser = clap::value_parser!(u32).range(1..=1_000_000))]
