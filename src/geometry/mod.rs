@@ -126,8 +126,9 @@ pub fn check_intrinsics(k: &Mat3, what: &str) -> Result<()> {
     Ok(())
 }
 
-/// LO-RANSAC's defaults with a threshold and a seed.
-fn lo_options(threshold: f64, seed: u64, estimator: Estimator) -> LoRansacOptions {
+/// LO-RANSAC's defaults with a threshold, a seed and `estimator`'s sampling (PROSAC or
+/// uniform).
+pub fn lo_options(threshold: f64, seed: u64, estimator: Estimator) -> LoRansacOptions {
     LoRansacOptions {
         threshold,
         seed,

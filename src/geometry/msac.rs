@@ -200,6 +200,8 @@ fn local_optimization<L: LoModel>(
 ) -> (L::Model, f64, usize) {
     let sample = l.refine_sample().then(|| m.clone());
     let (mut best, mut best_cost, mut best_count) = (m, cost, count);
+    // Whether the least squares moved off the sample (else both LM starts are one).
+    let mut moved = false;
     for scale in [9.0, 4.0, 2.25, 1.0] {
         let inl = inlier_indices(l, &best, t2 * scale);
         if inl.len() <= L::SAMPLE {
@@ -211,9 +213,10 @@ fn local_optimization<L: LoModel>(
         let (c, k) = score(l, &fit, t2);
         if c < best_cost {
             (best, best_cost, best_count) = (fit, c, k);
+            moved = true;
         }
     }
-    let from_sample = sample.map(|s| l.refine(&s, t2));
+    let from_sample = sample.filter(|_| moved).map(|s| l.refine(&s, t2));
     let refined = l.refine(&best, t2);
     let (c, k) = score(l, &refined, t2);
     if c < best_cost {

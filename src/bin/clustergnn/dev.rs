@@ -403,13 +403,7 @@ fn lo_options_with(
     estimator: clustergnn::geometry::Estimator,
     set: &[String],
 ) -> Result<clustergnn::geometry::LoRansacOptions> {
-    use clustergnn::geometry::Estimator;
-    let mut o = clustergnn::geometry::LoRansacOptions {
-        threshold,
-        seed,
-        prosac: estimator == Estimator::Prosac,
-        ..Default::default()
-    };
+    let mut o = clustergnn::geometry::lo_options(threshold, seed, estimator);
     for kv in set {
         let (k, v) = kv
             .split_once('=')
@@ -471,6 +465,7 @@ impl HomographyArgs {
             let set = &sets[if sets.len() == 1 { 0 } else { seed as usize }];
             let mut hs = Vec::with_capacity(set.len());
             let mut us = Vec::with_capacity(set.len());
+            let o = lo_options_with(self.threshold, seed, self.estimator, &self.set)?;
             for p in set {
                 if p.p0.len() != p.p1.len() {
                     bail!("p0 and p1 differ in length");
@@ -485,7 +480,6 @@ impl HomographyArgs {
                         seed,
                     )
                 } else {
-                    let o = lo_options_with(self.threshold, seed, self.estimator, &self.set)?;
                     clustergnn::geometry::lo_ransac_homography(&p.p0, &p.p1, &o)
                 };
                 us.push(start.elapsed().as_secs_f64() * 1e6);
