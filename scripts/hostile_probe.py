@@ -302,57 +302,49 @@ def main():
     verbose = os.environ.get("PROBE_VERBOSE")
     counts = {"clear error": 0, "panic": 0, "crash": 0, "hang": 0, "wrong success": 0, "data loss": 0}
     bad_cases = []
-    for name, argv in cases:
+
+    def probe(name, cmd, classify, last_line):
+        """Runs one case, classifies its outcome by `classify(returncode, stderr)` and counts it."""
         try:
-            r = subprocess.run([binary] + argv, capture_output=True, timeout=a.timeout, cwd=tmp,
+            r = subprocess.run(cmd, capture_output=True, timeout=a.timeout, cwd=tmp,
                                env={**os.environ, "RAYON_NUM_THREADS": "1"})
         except subprocess.TimeoutExpired:
             counts["hang"] += 1
             bad_cases.append(("hang", name))
-            continue
+            return
         err = r.stderr.decode(errors="replace")
-        if r.returncode == 0:
-            kind = "wrong success"
-        elif r.returncode == 101 or "panicked" in err:
-            kind = "panic"
-        elif r.returncode < 0:
-            kind = "crash"
-        elif r.returncode in (1, 2) and err.strip():
-            kind = "clear error"
-        else:
-            kind = "crash"
+        kind = "wrong success" if r.returncode == 0 else classify(r.returncode, err)
         if name in keep and keep[name][0].read_bytes() != keep[name][1]:
             kind = "data loss"
         counts[kind] += 1
         if kind != "clear error":
             bad_cases.append((kind, name))
         if verbose:
-            print(f"{kind:13s} {name}: {err.strip().splitlines()[0][:150] if err.strip() else ''}")
+            lines = err.strip().splitlines()
+            print(f"{kind:13s} {name}: {(lines[-1] if last_line else lines[0])[:150] if lines else ''}")
+
+    def cli_kind(code, err):
+        if code == 101 or "panicked" in err:
+            return "panic"
+        if code in (1, 2) and err.strip():
+            return "clear error"
+        return "crash"
+
+    def python_kind(code, err):
+        if code == 1 and err.strip() and "Traceback" not in err and "panicked" not in err:
+            return "clear error"
+        if "panicked" in err or "PanicException" in err:
+            return "panic"
+        return "crash"
+
+    for name, argv in cases:
+        probe(name, [binary] + argv, cli_kind, last_line=False)
     for name, code in py_cases:
         script = ("import sys, numpy as np, clustergnn, clustergnn.colmap\n"
                   f"try:\n    {code}\nexcept (ValueError, OSError) as e:\n"
                   "    print(type(e).__name__, e, file=sys.stderr); sys.exit(1)\n")
-        try:
-            r = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=a.timeout,
-                               cwd=tmp, env={**os.environ, "RAYON_NUM_THREADS": "1"})
-        except subprocess.TimeoutExpired:
-            counts["hang"] += 1
-            bad_cases.append(("hang", name))
-            continue
-        err = r.stderr.decode(errors="replace")
-        if r.returncode == 0:
-            kind = "wrong success"
-        elif r.returncode == 1 and err.strip() and "Traceback" not in err and "panicked" not in err:
-            kind = "clear error"
-        elif "panicked" in err or "PanicException" in err:
-            kind = "panic"
-        else:
-            kind = "crash"
-        counts[kind] += 1
-        if kind != "clear error":
-            bad_cases.append((kind, name))
-        if verbose:
-            print(f"{kind:13s} {name}: {err.strip().splitlines()[-1][:150] if err.strip() else ''}")
+        probe(name, [sys.executable, "-c", script], python_kind,
+              last_line=True)
     cases += py_cases
     print("| cases | clear errors | panics | crashes | hangs | wrong successes | data losses |")
     print("|---|---|---|---|---|---|---|")
