@@ -20,6 +20,15 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
+/// A fresh folder for the test `name` (emptied if an earlier run left it) with [`photos`] in
+/// it: the folder and the images' folder.
+fn fresh_with_photos(name: &str) -> (PathBuf, PathBuf) {
+    let dir = std::env::temp_dir().join(format!("cgnn-kill-{name}-{}", std::process::id()));
+    std::fs::remove_dir_all(&dir).ok();
+    let images = photos(&dir);
+    (dir, images)
+}
+
 /// Six procedural views of one texture.
 fn photos(dir: &Path) -> PathBuf {
     let images = dir.join("images");
@@ -92,9 +101,7 @@ fn kill_at(mut cmd: impl FnMut() -> Command, total: Duration, fractions: &[f64])
 
 #[test]
 fn killed_match_pairs_and_export_colmap_rerun_to_the_same_bytes() {
-    let dir = std::env::temp_dir().join(format!("cgnn-kill-coll-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    let images = photos(&dir);
+    let (dir, images) = fresh_with_photos("coll");
     let match_pairs = |out: &Path| {
         let mut c = bin();
         c.args([
@@ -144,9 +151,7 @@ fn killed_match_pairs_and_export_colmap_rerun_to_the_same_bytes() {
 
 #[test]
 fn a_killed_training_run_resumes_to_the_same_model() {
-    let dir = std::env::temp_dir().join(format!("cgnn-kill-train-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    let images = photos(&dir);
+    let (dir, images) = fresh_with_photos("train");
     let cache = dir.join("cache");
     let prepared = bin()
         .args(["prepare", "--images", s(&images), "--out", s(&cache)])
@@ -201,9 +206,7 @@ fn a_killed_training_run_resumes_to_the_same_model() {
 
 #[test]
 fn a_second_writer_with_other_settings_is_refused_while_the_first_runs() {
-    let dir = std::env::temp_dir().join(format!("cgnn-kill-two-{}", std::process::id()));
-    std::fs::remove_dir_all(&dir).ok();
-    let images = photos(&dir);
+    let (dir, images) = fresh_with_photos("two");
     let out = dir.join("out");
     let match_pairs = |matcher: &str| {
         let mut c = Command::new(env!("CARGO_BIN_EXE_clustergnn"));
