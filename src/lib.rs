@@ -42,6 +42,7 @@ pub mod model;
 #[cfg(feature = "plot")]
 pub mod plot;
 pub mod pretrained;
+pub mod timings;
 pub mod train;
 pub mod types;
 #[cfg(feature = "plot")]

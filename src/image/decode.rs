@@ -219,7 +219,9 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
 /// [`load_rgb`], applying the EXIF orientation only with `apply_exif` (false: the pixels as
 /// stored).
 pub fn load_rgb_with(path: &Path, apply_exif: bool) -> Result<RgbImage> {
-    let img = super::decode(path, apply_exif)?.to_rgb32f();
+    let img = crate::timings::stage("decode", || super::decode(path, apply_exif))?;
+    let _planes = crate::timings::Stage::start("to planes");
+    let img = img.to_rgb32f();
     let (width, height) = img.dimensions();
     let raw = img.into_raw();
     let plane = (width * height) as usize;

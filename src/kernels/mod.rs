@@ -137,9 +137,81 @@ pub fn fast_exp(x: f32) -> f32 {
     p * f32::from_bits(bits) * underflow
 }
 
+/// expm1(x) for x <= 0 (and -inf), relative error below 5e-7, branch-free so that it
+/// vectorizes: the Taylor polynomial of degree 9 above -0.5 (no cancellation), `exp(x) - 1`
+/// below, where `|expm1(x)| > 0.39`.
+#[inline(always)]
+pub fn expm1_nonpositive(x: f32) -> f32 {
+    let t = x.max(-0.5);
+    let p = t
+        * (1.0
+            + t * (0.5
+                + t * (1.0 / 6.0
+                    + t * (1.0 / 24.0
+                        + t * (1.0 / 120.0
+                            + t * (1.0 / 720.0
+                                + t * (1.0 / 5040.0 + t * (1.0 / 40320.0 + t / 362_880.0))))))));
+    let q = fast_exp(x) - 1.0;
+    if x > -0.5 { p } else { q }
+}
+
+/// SELU with PyTorch's constants.
+#[inline(always)]
+pub fn selu(x: f32) -> f32 {
+    const ALPHA: f32 = 1.673_263_2;
+    const SCALE: f32 = 1.050_701;
+    // Not `x.min(0.0)`, which would turn NaN into 0.
+    let neg = SCALE * ALPHA * expm1_nonpositive(if x > 0.0 { 0.0 } else { x });
+    if x > 0.0 { SCALE * x } else { neg }
+}
+
+dispatched! {
+    /// [`selu`] in place, with [`exp_shift_sum`]'s run-time dispatch.
+    pub fn selu_inplace / selu_inplace_generic(x: &mut [f32]) -> () {
+        for v in x.iter_mut() {
+            *v = selu(*v);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn selu_matches_the_exact_formula() {
+        let exact = |x: f64| {
+            let (alpha, scale) = (1.673_263_242_354_377_3, 1.050_700_987_355_480_5);
+            if x > 0.0 {
+                scale * x
+            } else {
+                scale * alpha * x.exp_m1()
+            }
+        };
+        let mut xs: Vec<f32> = (0..40000).map(|i| -100.0 + i as f32 * 0.0026).collect();
+        xs.extend([
+            0.0,
+            -0.0,
+            -1e-30,
+            -1e-8,
+            -0.5,
+            -0.499_999_97,
+            -0.500_000_06,
+            f32::NEG_INFINITY,
+        ]);
+        let mut got = xs.clone();
+        selu_inplace(&mut got);
+        for (&x, &g) in xs.iter().zip(&got) {
+            let want = exact(x as f64);
+            let err = (g as f64 - want).abs();
+            assert!(
+                err <= 5e-7 * want.abs() + 1e-37,
+                "selu({x}) = {g}, want {want}"
+            );
+        }
+        assert_eq!(selu(f32::NEG_INFINITY), -1.758_099_3);
+        assert!(selu(f32::NAN).is_nan());
+    }
 
     #[test]
     fn fast_exp_is_accurate() {

@@ -7,6 +7,7 @@ use anyhow::Result;
 use clustergnn::eval::PairResult;
 
 use clustergnn::io::check_output;
+use clustergnn::timings::stage;
 
 use crate::common::{FeatureArgs, MatcherArgs};
 
@@ -29,6 +30,10 @@ pub struct MatchArgs {
     /// replaced anyway; an input never is).
     #[arg(long)]
     overwrite: bool,
+    /// Print the time of each stage (decoding, resizing, the extractor's layers, the matcher's
+    /// layers and head) after the summary.
+    #[arg(long)]
+    timings: bool,
 }
 
 impl MatchArgs {
@@ -55,13 +60,21 @@ impl MatchArgs {
         }
         let (name, matcher) = self.m.build(self.f.kind())?;
         let extractor = self.f.extractor()?;
+        if self.timings {
+            clustergnn::timings::enable();
+        }
         let t = Instant::now();
-        let f0 = extractor.extract_file(&self.image0)?;
-        let f1 = extractor.extract_file(&self.image1)?;
+        let (f0, f1) = stage("features", || -> Result<_> {
+            Ok((
+                extractor.extract_file(&self.image0)?,
+                extractor.extract_file(&self.image1)?,
+            ))
+        })?;
         let t_features = t.elapsed();
         let t = Instant::now();
-        let matches = matcher.match_features(&f0, &f1)?;
+        let matches = stage("matching", || matcher.match_features(&f0, &f1))?;
         let t_match = t.elapsed();
+        let stages = clustergnn::timings::take();
         println!(
             "{} keypoints / {} keypoints, {} matches ({name}); features {:.2} s, matching {:.3} s",
             f0.len(),
@@ -70,6 +83,9 @@ impl MatchArgs {
             t_features.as_secs_f64(),
             t_match.as_secs_f64()
         );
+        if self.timings {
+            print!("{}", clustergnn::timings::report(&stages));
+        }
         if let Some(p) = &self.out {
             let r = PairResult::new(&f0, &f1, &matches);
             clustergnn::io::write_atomic(p, &serde_json::to_vec(&r)?)?;

@@ -128,27 +128,24 @@ impl Norm {
             .for_each(|(c, ch)| {
                 let (s, t) = (self.scale[c], self.shift[c]);
                 for v in ch.iter_mut() {
-                    let y = *v * s + t;
-                    *v = if gate { selu(y) } else { y };
+                    *v = *v * s + t;
+                }
+                if gate {
+                    selu_inplace(ch);
                 }
             });
     }
 }
 
-/// SELU, PyTorch's constants.
-#[inline]
-pub(super) fn selu(x: f32) -> f32 {
-    const ALPHA: f32 = 1.673_263_2;
-    const SCALE: f32 = 1.050_701;
-    if x > 0.0 {
-        SCALE * x
-    } else {
-        SCALE * ALPHA * x.exp_m1()
-    }
+pub(super) use crate::kernels::selu_inplace;
+
+/// SELU of a slice, in parallel chunks.
+pub(super) fn selu_par(x: &mut [f32]) {
+    x.par_chunks_mut(1 << 14).for_each(selu_inplace);
 }
 
 pub(super) fn selu_map(x: &mut Map) {
-    x.data.par_iter_mut().for_each(|v| *v = selu(*v));
+    selu_par(&mut x.data);
 }
 
 /// A 3x3 deformable convolution (torchvision's `deform_conv2d`, one offset group, no mask, no
@@ -338,9 +335,12 @@ impl Block {
                 self.bn2.apply(&mut y, false);
                 let identity = d.forward(x)?;
                 y.data
-                    .par_iter_mut()
-                    .zip(&identity.data)
-                    .for_each(|(v, i)| *v = selu(*v + i));
+                    .par_chunks_mut(1 << 14)
+                    .zip(identity.data.par_chunks(1 << 14))
+                    .for_each(|(v, i)| {
+                        v.iter_mut().zip(i).for_each(|(v, i)| *v += i);
+                        selu_inplace(v);
+                    });
             }
         }
         Ok(y)

@@ -34,6 +34,7 @@ use super::conv::{Map, avg_pool, gemm};
 use crate::error::{Error, Result};
 use crate::image::RgbImage;
 use crate::pretrained::{self, PretrainedKind};
+use crate::timings::{Stage, stage};
 use crate::types::Features;
 use crate::weights;
 
@@ -344,6 +345,7 @@ impl Aliked {
         let (left, top) = (pw / 2, ph / 2);
         let (wp, hp) = (w + pw, h + ph);
         // Replicate padding.
+        let pad_stage = Stage::start("pad");
         let mut data = vec![0f32; 3 * wp * hp];
         for c in 0..3 {
             for y in 0..hp {
@@ -360,17 +362,22 @@ impl Aliked {
             w: wp,
             data,
         };
-        let x1 = self.blocks[0].forward(&x0)?;
-        let x2 = self.blocks[1].forward(&avg_pool(&x1, 2))?;
-        let x3 = self.blocks[2].forward(&avg_pool(&x2, 4))?;
-        let x4 = self.blocks[3].forward(&avg_pool(&x3, 4))?;
-        let mut maps = Vec::with_capacity(4);
-        for (conv, x) in self.agg.iter().zip([&x1, &x2, &x3, &x4]) {
-            let mut a = conv.forward(x)?;
-            selu_map(&mut a);
-            maps.push(a);
-        }
+        drop(pad_stage);
+        let x1 = stage("block1", || self.blocks[0].forward(&x0))?;
+        let x2 = stage("block2", || self.blocks[1].forward(&avg_pool(&x1, 2)))?;
+        let x3 = stage("block3", || self.blocks[2].forward(&avg_pool(&x2, 4)))?;
+        let x4 = stage("block4", || self.blocks[3].forward(&avg_pool(&x3, 4)))?;
+        let maps = stage("aggregation", || -> Result<Vec<Map>> {
+            let mut maps = Vec::with_capacity(4);
+            for (conv, x) in self.agg.iter().zip([&x1, &x2, &x3, &x4]) {
+                let mut a = conv.forward(x)?;
+                selu_map(&mut a);
+                maps.push(a);
+            }
+            Ok(maps)
+        })?;
         let maps: [Map; 4] = maps.try_into().expect("four scales");
+        let score_head = Stage::start("score head");
         let factors = [1, 2, 8, 32];
         // The score head's first (linear, 1x1) layer on each scale, upsampled and summed.
         let q = maps[0].c;
@@ -411,6 +418,7 @@ impl Aliked {
                     .map(|&v| 1.0 / (1.0 + (-v).exp()))
             })
             .collect();
+        drop(score_head);
         Ok((
             score,
             Scales {
@@ -440,12 +448,14 @@ impl Aliked {
                 opts.nms_radius, opts.detection_threshold
             )));
         }
-        let (work, sx, sy) = match opts.resize {
+        let _aliked = Stage::start("aliked");
+        let (work, sx, sy) = stage("resize", || match opts.resize {
             Some(long) if long > 0 => img.resized_long(long),
             _ => (img.clone(), 1.0, 1.0),
-        };
+        });
         super::check_work_size(work.width, work.height, "ALIKED")?;
         let (score, scales) = self.dense(&work)?;
+        let keypoints_stage = Stage::start("keypoints");
         let (w, h) = (work.width as usize, work.height as usize);
         let limit = match opts.max_keypoints {
             0 => N_LIMIT_MAX,
@@ -460,7 +470,8 @@ impl Aliked {
             limit,
         );
         let (kn, scores) = dkd_refine(&score, w, h, opts.nms_radius, &picked);
-        let descriptors = self.describe(&scales, &kn);
+        drop(keypoints_stage);
+        let descriptors = stage("descriptors", || self.describe(&scales, &kn));
         // Back to the image's pixels: the package's `wh (k + 1) / 2`, then the resize mapping
         // `(k + 0.5) / scale - 0.5`.
         let (fw, fh) = ((w - 1) as f32, (h - 1) as f32);
@@ -526,7 +537,7 @@ impl Aliked {
         let t0: Vec<f32> = transpose(&d.offset0.weight, m2, kk);
         let mut o = repeat_rows(&d.offset0.bias, n);
         gemm(&mut o, &patches, &t0, (n, m2, kk), true, true);
-        o.iter_mut().for_each(|v| *v = selu(*v));
+        selu_par(&mut o);
         let t1 = transpose(&d.offset1.weight, m2, m2);
         let mut off = repeat_rows(&d.offset1.bias, n);
         gemm(&mut off, &o, &t1, (n, m2, m2), true, true);
@@ -554,7 +565,7 @@ impl Aliked {
         let sft = transpose(&d.sf, dim, dim);
         let mut g = vec![0f32; n * m * dim];
         gemm(&mut g, &samples, &sft, (n * m, dim, dim), false, true);
-        g.iter_mut().for_each(|v| *v = selu(*v));
+        selu_par(&mut g);
         // desc[n][e] = sum_{p, c} g[n][p][c] agg[p][c][e]: (n x M dim) . (M dim x dim).
         let mut desc = vec![0f32; n * dim];
         gemm(&mut desc, &g, &d.agg, (n, dim, m * dim), false, true);
