@@ -39,14 +39,59 @@ pub fn read_text(path: &Path) -> Result<String> {
 /// image's features): FNV-1a's step over 8-byte words (then the remaining bytes), as 16 hex
 /// digits. Stable across platforms and versions; not a cryptographic hash.
 pub fn content_hash(bytes: &[u8]) -> String {
-    let mut h = FNV_OFFSET ^ bytes.len() as u64;
-    let words = bytes.chunks_exact(8);
-    let rest = words.remainder();
-    for w in words {
-        h ^= u64::from_le_bytes(w.try_into().expect("8 bytes"));
-        h = h.wrapping_mul(0x100000001b3).rotate_left(29);
+    let mut h = ContentHasher::new(bytes.len());
+    h.update(bytes);
+    h.finish()
+}
+
+/// [`content_hash`] of bytes given piece by piece (their total length known first), without
+/// gathering them.
+pub struct ContentHasher {
+    h: u64,
+    /// The bytes of a word not complete yet.
+    pending: [u8; 8],
+    npending: usize,
+}
+
+impl ContentHasher {
+    pub fn new(total_len: usize) -> Self {
+        Self {
+            h: FNV_OFFSET ^ total_len as u64,
+            pending: [0; 8],
+            npending: 0,
+        }
     }
-    format!("{:016x}", fnv1a(h, rest.iter().copied()))
+
+    pub fn update(&mut self, mut bytes: &[u8]) {
+        if self.npending > 0 {
+            let take = (8 - self.npending).min(bytes.len());
+            self.pending[self.npending..self.npending + take].copy_from_slice(&bytes[..take]);
+            self.npending += take;
+            bytes = &bytes[take..];
+            if self.npending < 8 {
+                return;
+            }
+            self.word(self.pending);
+            self.npending = 0;
+        }
+        let words = bytes.chunks_exact(8);
+        let rest = words.remainder();
+        for w in words {
+            self.word(w.try_into().expect("8 bytes"));
+        }
+        self.pending[..rest.len()].copy_from_slice(rest);
+        self.npending = rest.len();
+    }
+
+    fn word(&mut self, w: [u8; 8]) {
+        self.h ^= u64::from_le_bytes(w);
+        self.h = self.h.wrapping_mul(0x100000001b3).rotate_left(29);
+    }
+
+    pub fn finish(self) -> String {
+        let rest = &self.pending[..self.npending];
+        format!("{:016x}", fnv1a(self.h, rest.iter().copied()))
+    }
 }
 
 thread_local! {
@@ -423,6 +468,37 @@ pub fn list_images(dir: &Path) -> Result<Vec<String>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_streamed_hash_is_the_hash_of_the_whole() {
+        // The definition, on all the bytes at once.
+        let whole = |bytes: &[u8]| {
+            let mut h = FNV_OFFSET ^ bytes.len() as u64;
+            let words = bytes.chunks_exact(8);
+            let rest = words.remainder();
+            for w in words {
+                h ^= u64::from_le_bytes(w.try_into().unwrap());
+                h = h.wrapping_mul(0x100000001b3).rotate_left(29);
+            }
+            format!("{:016x}", fnv1a(h, rest.iter().copied()))
+        };
+        let bytes: Vec<u8> = (0..1000u32)
+            .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
+            .collect();
+        for n in [0, 1, 7, 8, 9, 15, 16, 999, 1000] {
+            let b = &bytes[..n];
+            assert_eq!(content_hash(b), whole(b));
+            for cuts in [[0, 0], [1, 2], [3, 11], [5, 5], [7, 500]] {
+                let (c0, c1) = (cuts[0].min(n), cuts[1].min(n));
+                let mut h = ContentHasher::new(n);
+                h.update(&b[..c0]);
+                h.update(&b[c0..c1]);
+                h.update(&b[c1..]);
+                assert_eq!(h.finish(), whole(b), "{n} {cuts:?}");
+            }
+        }
+        assert_ne!(content_hash(b"ab"), content_hash(b"ba"));
+    }
 
     #[test]
     fn marked_pngs_keep_their_pixels_and_are_known_for_ours() {

@@ -26,6 +26,9 @@ pub struct StageTime {
     pub name: String,
     pub seconds: f64,
     pub calls: u32,
+    /// The process's peak resident memory so far when the stage last ended (Linux's `VmHWM`;
+    /// None elsewhere): where it grows is where the peak is made.
+    pub peak_bytes: Option<u64>,
 }
 
 /// Starts recording (and forgets what was recorded before).
@@ -90,6 +93,7 @@ impl Stage {
                     name: name.clone(),
                     seconds: 0.0,
                     calls: 0,
+                    peak_bytes: None,
                 });
                 log.len() - 1
             });
@@ -114,13 +118,23 @@ impl Drop for Stage {
         };
         let dt = r.start.elapsed().as_secs_f64();
         PATH.with(|p| p.borrow_mut().truncate(r.outer));
+        let peak = peak_resident_bytes();
         let mut log = LOG.lock().unwrap_or_else(|e| e.into_inner());
         // `take` or `enable` may have emptied the log meanwhile.
         if let Some(s) = log.get_mut(r.slot).filter(|s| s.name == r.name) {
             s.seconds += dt;
             s.calls += 1;
+            s.peak_bytes = peak;
         }
     }
+}
+
+/// The process's peak resident set (`VmHWM` of `/proc/self/status`), where Linux gives it.
+pub fn peak_resident_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
 }
 
 /// The totals as an indented table: one line per stage, its share of the top-level total.
@@ -130,7 +144,8 @@ pub fn report(stages: &[StageTime]) -> String {
         .filter(|s| !s.name.contains('/'))
         .map(|s| s.seconds)
         .sum();
-    let mut out = String::from("stage                                   seconds  calls  share\n");
+    let mut out =
+        String::from("stage                                   seconds  calls  share  peak MB\n");
     for s in stages {
         let depth = s.name.matches('/').count();
         let leaf = s.name.rsplit('/').next().unwrap_or(&s.name);
@@ -140,8 +155,11 @@ pub fn report(stages: &[StageTime]) -> String {
         } else {
             0.0
         };
+        let peak = s
+            .peak_bytes
+            .map_or("-".to_string(), |b| format!("{:.0}", b as f64 / 1e6));
         out.push_str(&format!(
-            "{label:<38} {:>8.3} {:>6} {:>5.1}%\n",
+            "{label:<38} {:>8.3} {:>6} {:>5.1}% {peak:>8}\n",
             s.seconds, s.calls, share
         ));
     }

@@ -325,15 +325,31 @@ impl Weights {
 /// [`crate::io::content_hash`] of named tensors in the order given (each name's bytes, then
 /// its values as f32): what results made with weights in memory (a trainer's, a state dict's)
 /// record of them, where there is no file to hash.
+/// Tensors of another dtype contribute their names only. Streamed: no copy of all the weights.
 pub fn tensors_hash<'a>(tensors: impl IntoIterator<Item = (&'a str, &'a Tensor)>) -> String {
-    let mut bytes = Vec::new();
+    let tensors: Vec<(&str, &Tensor)> = tensors.into_iter().collect();
+    let len: usize = tensors
+        .iter()
+        .map(|(name, t)| {
+            name.len()
+                + if t.dtype() == DType::F32 {
+                    4 * t.elem_count()
+                } else {
+                    0
+                }
+        })
+        .sum();
+    let mut h = crate::io::ContentHasher::new(len);
     for (name, t) in tensors {
-        bytes.extend(name.as_bytes());
+        h.update(name.as_bytes());
         if let Ok(v) = t.flatten_all().and_then(|t| t.to_vec1::<f32>()) {
-            bytes.extend(v.iter().flat_map(|x| x.to_le_bytes()));
+            for chunk in v.chunks(4096) {
+                let bytes: Vec<u8> = chunk.iter().flat_map(|x| x.to_le_bytes()).collect();
+                h.update(&bytes);
+            }
         }
     }
-    crate::io::content_hash(&bytes)
+    h.finish()
 }
 
 /// Opens a safetensors weights file: the one place where weights files are read.

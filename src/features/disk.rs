@@ -23,9 +23,10 @@ use super::conv::{
     norm_prelu,
 };
 use crate::error::{Error, Result};
-use crate::image::RgbImage;
 use crate::image::resize::bilinear;
+use crate::image::{RgbImage, RgbSource};
 use crate::pretrained::{self, PretrainedKind};
+use crate::timings::{Stage, stage};
 use crate::types::Features;
 use crate::weights;
 
@@ -258,21 +259,52 @@ impl Disk {
         {
             return Err(Error::InvalidInput("DISK: empty or malformed image".into()));
         }
-        let (work, sx, sy) = match opts.resize {
+        let _disk = Stage::start("disk");
+        let work = stage("resize", || match opts.resize {
             Some(long) if long > 0 => img.resized_long(long),
             _ => (img.clone(), 1.0, 1.0),
-        };
+        });
+        self.extract_resized(work, (img.width, img.height), opts)
+    }
+
+    /// [`Disk::extract`] of an image as decoded ([`crate::image::load_rgb_source`]): the same
+    /// features, with the resize read from its 8-bit samples and the full-size image dropped
+    /// before the network runs.
+    pub fn extract_source(&self, img: RgbSource, opts: &DiskOptions) -> Result<Features> {
+        let _disk = Stage::start("disk");
+        let size = img.size();
+        let work = stage("resize", || match opts.resize {
+            Some(long) if long > 0 => img.resized_long(long),
+            _ => (img.into_planes(), 1.0, 1.0),
+        });
+        self.extract_resized(work, size, opts)
+    }
+
+    /// The features of `work`, an image of `size` resized by `(sx, sy)`, in that image's pixels.
+    fn extract_resized(
+        &self,
+        (work, sx, sy): (RgbImage, f32, f32),
+        size: (u32, u32),
+        opts: &DiskOptions,
+    ) -> Result<Features> {
+        if work.width == 0 || work.height == 0 {
+            return Err(Error::InvalidInput("DISK: empty or malformed image".into()));
+        }
         super::check_work_size(work.width, work.height, "DISK")?;
-        let heads = self.maps(&work)?;
+        let heads = stage("network", || self.maps(&work))?;
+        let detection = Stage::start("detection");
         let (w, h) = (work.width as usize, work.height as usize);
         let heat = &heads.heat;
         let picked = detect(heat, w, h, opts);
         let dd = self.descriptor_dim;
+        drop(detection);
+        let descriptors_stage = Stage::start("descriptors");
         let mut descriptors = heads.descriptors(&picked, dd);
         for d in descriptors.chunks_exact_mut(dd) {
             let norm = d.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
             d.iter_mut().for_each(|v| *v /= norm);
         }
+        drop(descriptors_stage);
         Ok(Features {
             // Pixel centers map as (k + 0.5) / scale - 0.5.
             keypoints: picked
@@ -287,7 +319,7 @@ impl Disk {
             scores: picked.iter().map(|&p| heat[p]).collect(),
             descriptors,
             descriptor_dim: dd,
-            image_size: (img.width, img.height),
+            image_size: size,
         })
     }
 }

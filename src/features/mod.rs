@@ -18,7 +18,7 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Tensor};
 
 use crate::error::{Error, Result};
-use crate::image::{GrayImage, RgbImage, load_rgb_with};
+use crate::image::{GrayImage, RgbImage, load_rgb_source};
 use crate::types::{FeatureKind, Features};
 
 pub use registry::{ExtractFeatures, ExtractorEntry};
@@ -240,8 +240,10 @@ impl Extractor {
     pub fn extract_file(&self, path: &Path) -> Result<Features> {
         match self {
             Extractor::Sift(o) => sift::extract_file(path, o),
-            Extractor::Disk(net, o) => net.extract(&load_rgb_with(path, o.apply_exif)?, o),
-            Extractor::Aliked(net, o) => net.extract(&load_rgb_with(path, o.apply_exif)?, o),
+            Extractor::Disk(net, o) => net.extract_source(load_rgb_source(path, o.apply_exif)?, o),
+            Extractor::Aliked(net, o) => {
+                net.extract_source(load_rgb_source(path, o.apply_exif)?, o)
+            }
             Extractor::Custom(x) => x.extract(&crate::image::load_gray_with(path, x.apply_exif())?),
         }
     }

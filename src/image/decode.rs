@@ -4,6 +4,7 @@ use std::path::Path;
 
 use super::{GrayImage, MAX_IMAGE_PIXELS, RgbImage, gray, jpeg};
 use crate::error::{Error, Result};
+use rayon::prelude::*;
 
 /// Decodes an image file, with errors a user can act on: a missing file, something that is not
 /// a regular file (a FIFO would block for ever), an image above [`MAX_IMAGE_PIXELS`], a
@@ -219,21 +220,156 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
 /// [`load_rgb`], applying the EXIF orientation only with `apply_exif` (false: the pixels as
 /// stored).
 pub fn load_rgb_with(path: &Path, apply_exif: bool) -> Result<RgbImage> {
+    let src = load_rgb_source(path, apply_exif)?;
+    Ok(crate::timings::stage("to planes", || src.into_planes()))
+}
+
+/// An image file read for an RGB extractor: its decoded pixels, made into planes (or resized)
+/// only when asked, so that a photo resized for the network never exists as full-size floats.
+pub fn load_rgb_source(path: &Path, apply_exif: bool) -> Result<RgbSource> {
     let img = crate::timings::stage("decode", || super::decode(path, apply_exif))?;
-    let _planes = crate::timings::Stage::start("to planes");
-    let img = img.to_rgb32f();
-    let (width, height) = img.dimensions();
-    let raw = img.into_raw();
+    Ok(match img {
+        image::DynamicImage::ImageRgb8(rgb) => RgbSource::Rgb8(rgb),
+        other => RgbSource::Planes(planes_of(other)),
+    })
+}
+
+/// A decoded colour image: 8-bit RGB as most files hold it, or planes of floats.
+#[derive(Debug, Clone)]
+pub enum RgbSource {
+    Rgb8(image::RgbImage),
+    Planes(RgbImage),
+}
+
+impl RgbSource {
+    pub fn size(&self) -> (u32, u32) {
+        match self {
+            Self::Rgb8(i) => i.dimensions(),
+            Self::Planes(i) => (i.width, i.height),
+        }
+    }
+
+    /// The planes of [`load_rgb_with`].
+    pub fn into_planes(self) -> RgbImage {
+        match self {
+            Self::Rgb8(i) => planes_of(image::DynamicImage::ImageRgb8(i)),
+            Self::Planes(i) => i,
+        }
+    }
+
+    /// `self.into_planes().resized_long(long)`, the same values, read from the 8-bit samples
+    /// without making the full-size planes.
+    pub fn resized_long(self, long: u32) -> (RgbImage, f32, f32) {
+        match self {
+            Self::Planes(i) => i.resized_long(long),
+            Self::Rgb8(i) => {
+                let table = unit_table();
+                let (w, h) = i.dimensions();
+                let raw = i.as_raw();
+                super::resize::resized_long_of(w, h, long, |c, p| table[raw[3 * p + c] as usize])
+                    .unwrap_or_else(|| (planes_of(image::DynamicImage::ImageRgb8(i)), 1.0, 1.0))
+            }
+        }
+    }
+}
+
+/// The `image` crate's f32 value (0..1) of each 8-bit sample.
+fn unit_table() -> [f32; 256] {
+    let ramp = image::RgbImage::from_fn(256, 1, |x, _| image::Rgb([x as u8; 3]));
+    let f = image::DynamicImage::ImageRgb8(ramp).to_rgb32f();
+    std::array::from_fn(|v| f.get_pixel(v as u32, 0)[0])
+}
+
+/// An image as RGB planes in 0..1: 8-bit RGB (what JPEGs decode to) split in parallel through
+/// the `image` crate's own u8 -> f32 values ([`unit_table`]); anything else by the `image` crate.
+fn planes_of(img: image::DynamicImage) -> RgbImage {
+    let (width, height) = (img.width(), img.height());
     let plane = (width * height) as usize;
     let mut data = vec![0f32; plane * 3];
+    if let image::DynamicImage::ImageRgb8(rgb) = &img {
+        let table = unit_table();
+        let raw = rgb.as_raw();
+        let (r, gb) = data.split_at_mut(plane);
+        let (g, b) = gb.split_at_mut(plane);
+        const ROWS: usize = 1 << 14;
+        r.par_chunks_mut(ROWS)
+            .zip(g.par_chunks_mut(ROWS))
+            .zip(b.par_chunks_mut(ROWS))
+            .zip(raw.par_chunks(3 * ROWS))
+            .for_each(|(((r, g), b), px)| {
+                for (i, px) in px.chunks_exact(3).enumerate() {
+                    r[i] = table[px[0] as usize];
+                    g[i] = table[px[1] as usize];
+                    b[i] = table[px[2] as usize];
+                }
+            });
+        return RgbImage {
+            width,
+            height,
+            data,
+        };
+    }
+    let raw = img.to_rgb32f().into_raw();
     for (p, px) in raw.chunks_exact(3).enumerate() {
         for c in 0..3 {
             data[c * plane + p] = px[c];
         }
     }
-    Ok(RgbImage {
+    RgbImage {
         width,
         height,
         data,
-    })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rgb8_planes_are_the_image_crates_values() {
+        // Every byte value in every channel, on an odd size that leaves a partial chunk.
+        let (w, h) = (331u32, 103u32);
+        let img = image::RgbImage::from_fn(w, h, |x, y| {
+            let v = (x * 7 + y * 13) as u8;
+            image::Rgb([v, v.wrapping_mul(3), 255 - v])
+        });
+        let got = planes_of(image::DynamicImage::ImageRgb8(img.clone()));
+        // The generic path: the image crate's f32 pixels, split into planes.
+        let want = planes_of(image::DynamicImage::ImageRgb32F(
+            image::DynamicImage::ImageRgb8(img).to_rgb32f(),
+        ));
+        assert_eq!((got.width, got.height), (w, h));
+        assert_eq!(got.data.len(), want.data.len());
+        assert!(
+            got.data
+                .iter()
+                .zip(&want.data)
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+        );
+        assert_eq!(got.data[(w * h) as usize], 0.0); // green of (0, 0)
+    }
+
+    #[test]
+    fn resizing_the_8_bit_source_gives_the_planes_resized() {
+        let (w, h) = (203u32, 151u32);
+        let img = image::RgbImage::from_fn(w, h, |x, y| {
+            image::Rgb([(x * 5 + y) as u8, (x * y) as u8, (y * 9) as u8])
+        });
+        for long in [64, 150, 203, 300] {
+            let src = RgbSource::Rgb8(img.clone());
+            let want = src.clone().into_planes().resized_long(long);
+            let got = src.resized_long(long);
+            assert_eq!((got.0.width, got.0.height), (want.0.width, want.0.height));
+            assert_eq!((got.1, got.2), (want.1, want.2), "{long}");
+            assert!(
+                got.0
+                    .data
+                    .iter()
+                    .zip(&want.0.data)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{long}"
+            );
+        }
+    }
 }

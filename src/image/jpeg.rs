@@ -19,6 +19,8 @@
 //! else (progressive, arithmetic-coded, 12-bit, lossless, CMYK) and any corrupt stream is
 //! refused with a reason, and the caller decodes the file with the `image` crate as before.
 
+use rayon::prelude::*;
+
 /// A decoded image: `channels` (1 or 3) interleaved 8-bit samples per pixel, rows top-down.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decoded {
@@ -314,50 +316,61 @@ fn u16_at(b: &[u8], i: usize) -> Result<usize, Refusal> {
 
 /// Decodes a JPEG as libjpeg-turbo does, or says why not. `max_pixels` bounds the frame.
 pub fn decode(bytes: &[u8], output: Output, max_pixels: u64) -> Result<Decoded, Refusal> {
-    let frame = parse(bytes, max_pixels)?;
+    let frame = crate::timings::stage("entropy", || parse(bytes, max_pixels))?;
     let gray = output == Output::Gray || frame.comps.len() == 1;
     let rgb = frame.comps.len() == 3 && frame.rgb;
     // Gray from a YCbCr file is its luma; from an RGB file it needs all three planes.
     let needed = if gray && !rgb { 1 } else { frame.comps.len() };
-    let planes = frame.comps[..needed]
-        .iter()
-        .map(|c| {
-            let quant = c.quant.ok_or("a component has no scan")?;
-            Ok(upsample(
-                &frame,
-                c,
-                &inverse_dct(&c.coefs, &quant, c.bw, c.bh),
-            ))
-        })
-        .collect::<Result<Vec<_>, Refusal>>()?;
+    let samples = crate::timings::stage("idct", || {
+        frame.comps[..needed]
+            .iter()
+            .map(|c| {
+                let quant = c.quant.ok_or("a component has no scan")?;
+                Ok(inverse_dct(&c.coefs, &quant, c.bw, c.bh))
+            })
+            .collect::<Result<Vec<_>, Refusal>>()
+    })?;
     let (w, h) = (frame.width, frame.height);
-    let data = if gray {
-        if rgb {
-            // libjpeg's rgb_gray_convert (an RGB file asked for gray).
-            (0..w * h)
-                .map(|i| {
-                    let (r, g, b) = (
-                        planes[0][i] as i32,
-                        planes[1][i] as i32,
-                        planes[2][i] as i32,
-                    );
-                    ((19595 * r + 38470 * g + 7471 * b + 32768) >> 16) as u8
-                })
-                .collect()
-        } else {
-            planes.into_iter().next().expect("the luma plane")
-        }
-    } else if rgb {
-        let mut d = vec![0u8; w * h * 3];
-        for (o, ((&r, &g), &b)) in d
-            .chunks_exact_mut(3)
-            .zip(planes[0].iter().zip(&planes[1]).zip(&planes[2]))
-        {
-            o.copy_from_slice(&[r, g, b]);
-        }
-        d
+    let _colour = crate::timings::Stage::start("upsample and colour");
+    let data = if gray && !rgb {
+        upsample(&frame, &frame.comps[0], &samples[0])
     } else {
-        ycc_to_rgb(&planes[0], &planes[1], &planes[2])
+        // Rows in parallel bands: each component's row upsampled into a line, then converted.
+        const BAND: usize = 16;
+        let out_channels = if gray { 1 } else { 3 };
+        let mut d = vec![0u8; w * h * out_channels];
+        let tables = YccTables::new();
+        d.par_chunks_mut((w * out_channels * BAND).max(1))
+            .enumerate()
+            .for_each(|(band, rows)| {
+                let mut lines = [vec![0u8; w], vec![0u8; w], vec![0u8; w]];
+                let mut scratch = Vec::new();
+                for (r, o) in rows.chunks_exact_mut(w * out_channels).enumerate() {
+                    let y = band * BAND + r;
+                    for (k, line) in lines.iter_mut().enumerate() {
+                        upsample_row(&frame, &frame.comps[k], &samples[k], y, line, &mut scratch);
+                    }
+                    let [a, b, c] = &lines;
+                    match (gray, rgb) {
+                        // libjpeg's rgb_gray_convert (an RGB file asked for gray).
+                        (true, _) => {
+                            for (o, ((&r, &g), &b)) in o.iter_mut().zip(a.iter().zip(b).zip(c)) {
+                                let (r, g, b) = (r as i32, g as i32, b as i32);
+                                *o = ((19595 * r + 38470 * g + 7471 * b + 32768) >> 16) as u8;
+                            }
+                        }
+                        (false, true) => {
+                            for (o, ((&r, &g), &b)) in
+                                o.chunks_exact_mut(3).zip(a.iter().zip(b).zip(c))
+                            {
+                                o.copy_from_slice(&[r, g, b]);
+                            }
+                        }
+                        (false, false) => tables.convert(a, b, c, o),
+                    }
+                }
+            });
+        d
     };
     Ok(Decoded {
         width: w as u32,
@@ -835,31 +848,40 @@ fn idct_block(coefs: &[i16], quant: &[u16; 64], out: &mut [u8], stride: usize) {
     }
 }
 
-crate::kernels::dispatched! {
 /// A component's samples: its `bw x bh` blocks (64 coefficients each) through the inverse DCT,
-/// `bw * 8` samples a row.
-fn inverse_dct / inverse_dct_portable(coefs: &[i16], quant: &[u16; 64], bw: usize, bh: usize) -> Vec<u8> {
+/// `bw * 8` samples a row; rows of blocks in parallel.
+fn inverse_dct(coefs: &[i16], quant: &[u16; 64], bw: usize, bh: usize) -> Vec<u8> {
     let stride = bw * 8;
     let mut out = vec![0u8; stride * bh * 8];
-    for by in 0..bh {
-        for bx in 0..bw {
-            let at = (by * bw + bx) * 64;
-            idct_block(
-                &coefs[at..at + 64],
-                quant,
-                &mut out[by * 8 * stride + bx * 8..],
-                stride,
-            );
-        }
-    }
+    out.par_chunks_mut((stride * 8).max(1))
+        .zip(coefs.par_chunks((bw * 64).max(1)))
+        .for_each(|(band, coefs)| inverse_dct_band(coefs, quant, band, stride));
     out
+}
+
+crate::kernels::dispatched! {
+/// One row of blocks of [`inverse_dct`].
+fn inverse_dct_band / inverse_dct_band_portable(coefs: &[i16], quant: &[u16; 64], out: &mut [u8], stride: usize) -> () {
+    for (bx, block) in coefs.chunks_exact(64).enumerate() {
+        idct_block(block, quant, &mut out[bx * 8..], stride);
+    }
 }
 }
 
 /// A component brought to the image's size as libjpeg-turbo's jdsample.c does with fancy
-/// upsampling on: `width * height` samples.
+/// upsampling on: `width * height` samples, rows in parallel.
 fn upsample(f: &Frame, c: &Component, s: &[u8]) -> Vec<u8> {
-    let (w, h, stride) = (f.width, f.height, c.bw * 8);
+    let w = f.width;
+    let mut out = vec![0u8; w * f.height];
+    out.par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each_init(Vec::new, |line, (y, o)| upsample_row(f, c, s, y, o, line));
+    out
+}
+
+/// Row `y` of [`upsample`] into `o` (`width` samples); `line` is scratch.
+fn upsample_row(f: &Frame, c: &Component, s: &[u8], y: usize, o: &mut [u8], line: &mut Vec<u8>) {
+    let (w, stride) = (f.width, c.bw * 8);
     let (hx, vy) = (f.hmax / c.h, f.vmax / c.v);
     let (dw, dh) = (c.dw, c.dh);
     // Row r of the component, with the rows above the first and below the last replicated (the
@@ -868,46 +890,41 @@ fn upsample(f: &Frame, c: &Component, s: &[u8]) -> Vec<u8> {
         let r = r.clamp(0, dh as isize - 1) as usize;
         &s[r * stride..r * stride + dw]
     };
-    let mut out = vec![0u8; w * h];
-    let mut line = vec![0u8; dw * hx];
-    for y in 0..h {
-        let (r, phase) = (y / vy, y % vy);
-        let o = &mut out[y * w..(y + 1) * w];
-        match (hx, vy) {
-            (1, 1) => o.copy_from_slice(&row(r as isize)[..w]),
-            (2, 1) if dw > 2 => {
-                h2v1_fancy(row(r as isize), &mut line);
-                o.copy_from_slice(&line[..w]);
+    line.resize(dw * hx, 0);
+    let (r, phase) = (y / vy, y % vy);
+    match (hx, vy) {
+        (1, 1) => o.copy_from_slice(&row(r as isize)[..w]),
+        (2, 1) if dw > 2 => {
+            h2v1_fancy(row(r as isize), line);
+            o.copy_from_slice(&line[..w]);
+        }
+        (1, 2) => {
+            // h1v2_fancy_upsample: the nearer row 3/4, the other 1/4; bias 1 above, 2 below.
+            let (near, far, bias) = match phase {
+                0 => (row(r as isize), row(r as isize - 1), 1),
+                _ => (row(r as isize), row(r as isize + 1), 2),
+            };
+            for (x, v) in o.iter_mut().enumerate() {
+                *v = ((near[x] as u32 * 3 + far[x] as u32 + bias) >> 2) as u8;
             }
-            (1, 2) => {
-                // h1v2_fancy_upsample: the nearer row 3/4, the other 1/4; bias 1 above, 2 below.
-                let (near, far, bias) = match phase {
-                    0 => (row(r as isize), row(r as isize - 1), 1),
-                    _ => (row(r as isize), row(r as isize + 1), 2),
-                };
-                for (x, v) in o.iter_mut().enumerate() {
-                    *v = ((near[x] as u32 * 3 + far[x] as u32 + bias) >> 2) as u8;
-                }
-            }
-            (2, 2) if dw > 2 => {
-                let far = if phase == 0 {
-                    r as isize - 1
-                } else {
-                    r as isize + 1
-                };
-                h2v2_fancy(row(r as isize), row(far), &mut line);
-                o.copy_from_slice(&line[..w]);
-            }
-            _ => {
-                // int_upsample (and h2v1 / h2v2 without fancy upsampling): replication.
-                let src = row(r as isize);
-                for (x, v) in o.iter_mut().enumerate() {
-                    *v = src[x / hx];
-                }
+        }
+        (2, 2) if dw > 2 => {
+            let far = if phase == 0 {
+                r as isize - 1
+            } else {
+                r as isize + 1
+            };
+            h2v2_fancy(row(r as isize), row(far), line);
+            o.copy_from_slice(&line[..w]);
+        }
+        _ => {
+            // int_upsample (and h2v1 / h2v2 without fancy upsampling): replication.
+            let src = row(r as isize);
+            for (x, v) in o.iter_mut().enumerate() {
+                *v = src[x / hx];
             }
         }
     }
-    out
 }
 
 /// h2v1_fancy_upsample: each output pixel 3/4 its sample and 1/4 the nearer neighbour.
@@ -939,29 +956,51 @@ fn h2v2_fancy(near: &[u8], far: &[u8], out: &mut [u8]) {
     out[2 * n - 1] = ((sum(n - 1) * 4 + 7) >> 4) as u8;
 }
 
-/// libjpeg's ycc_rgb_convert with its tables (SCALEBITS 16).
+/// libjpeg's ycc_rgb_convert tables (SCALEBITS 16).
+struct YccTables {
+    cr_r: [i32; 256],
+    cb_b: [i32; 256],
+    cr_g: [i32; 256],
+    cb_g: [i32; 256],
+}
+
+impl YccTables {
+    fn new() -> Self {
+        const ONE_HALF: i32 = 1 << 15;
+        let fix = |x: f64| (x * 65536.0 + 0.5) as i32;
+        let mut t = YccTables {
+            cr_r: [0; 256],
+            cb_b: [0; 256],
+            cr_g: [0; 256],
+            cb_g: [0; 256],
+        };
+        for i in 0..256 {
+            let x = i as i32 - 128;
+            t.cr_r[i] = (fix(1.40200) * x + ONE_HALF) >> 16;
+            t.cb_b[i] = (fix(1.77200) * x + ONE_HALF) >> 16;
+            t.cr_g[i] = -fix(0.71414) * x;
+            t.cb_g[i] = -fix(0.34414) * x + ONE_HALF;
+        }
+        t
+    }
+
+    /// ycc_rgb_convert of one row into interleaved RGB.
+    fn convert(&self, y: &[u8], cb: &[u8], cr: &[u8], out: &mut [u8]) {
+        let clamp = |v: i32| v.clamp(0, 255) as u8;
+        for (o, ((&yy, &b), &r)) in out.chunks_exact_mut(3).zip(y.iter().zip(cb).zip(cr)) {
+            let (yy, b, r) = (yy as i32, b as usize, r as usize);
+            o[0] = clamp(yy + self.cr_r[r]);
+            o[1] = clamp(yy + ((self.cb_g[b] + self.cr_g[r]) >> 16));
+            o[2] = clamp(yy + self.cb_b[b]);
+        }
+    }
+}
+
+/// libjpeg's ycc_rgb_convert of whole planes.
+#[cfg(test)]
 fn ycc_to_rgb(y: &[u8], cb: &[u8], cr: &[u8]) -> Vec<u8> {
-    const ONE_HALF: i32 = 1 << 15;
-    let fix = |x: f64| (x * 65536.0 + 0.5) as i32;
-    let mut cr_r = [0i32; 256];
-    let mut cb_b = [0i32; 256];
-    let mut cr_g = [0i32; 256];
-    let mut cb_g = [0i32; 256];
-    for i in 0..256 {
-        let x = i as i32 - 128;
-        cr_r[i] = (fix(1.40200) * x + ONE_HALF) >> 16;
-        cb_b[i] = (fix(1.77200) * x + ONE_HALF) >> 16;
-        cr_g[i] = -fix(0.71414) * x;
-        cb_g[i] = -fix(0.34414) * x + ONE_HALF;
-    }
-    let clamp = |v: i32| v.clamp(0, 255) as u8;
     let mut out = vec![0u8; y.len() * 3];
-    for (o, ((&yy, &b), &r)) in out.chunks_exact_mut(3).zip(y.iter().zip(cb).zip(cr)) {
-        let (yy, b, r) = (yy as i32, b as usize, r as usize);
-        o[0] = clamp(yy + cr_r[r]);
-        o[1] = clamp(yy + ((cb_g[b] + cr_g[r]) >> 16));
-        o[2] = clamp(yy + cb_b[b]);
-    }
+    YccTables::new().convert(y, cb, cr, &mut out);
     out
 }
 

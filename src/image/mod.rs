@@ -9,7 +9,9 @@ pub mod gray;
 pub mod jpeg;
 pub(crate) mod resize;
 
-pub use decode::{decode, load_gray, load_gray_with, load_rgb, load_rgb_with};
+pub use decode::{
+    RgbSource, decode, load_gray, load_gray_with, load_rgb, load_rgb_source, load_rgb_with,
+};
 
 /// A grayscale image with values in 0..255, row-major.
 #[derive(Debug, Clone)]

@@ -43,46 +43,11 @@ impl RgbImage {
     /// PyTorch's `align_corners = false` convention. Returns the image and the scale factors
     /// (resized / original) for x and y.
     pub fn resized_long(&self, long: u32) -> (RgbImage, f32, f32) {
-        let (w, h) = (self.width as usize, self.height as usize);
-        let aspect = w as f64 / h as f64;
-        let (nw, nh) = if aspect < 1.0 {
-            ((long as f64 * aspect) as usize, long as usize)
-        } else {
-            (long as usize, (long as f64 / aspect) as usize)
-        };
-        let (nw, nh) = (nw.max(1), nh.max(1));
-        if (nw, nh) == (w, h) {
-            return (self.clone(), 1.0, 1.0);
-        }
-        let (fy, fx) = (h as f64 / nh as f64, w as f64 / nw as f64);
-        let plane = w * h;
-        let mut data = Vec::with_capacity(nw * nh * 3);
-        for c in 0..3 {
-            let mut p = self.data[c * plane..(c + 1) * plane].to_vec();
-            if fy.max(fx) > 1.0 {
-                let sig = |f: f64| ((f - 1.0) / 2.0).max(0.001);
-                let ks = |s: f64| {
-                    let k = (4.0 * s).max(3.0) as usize;
-                    if k.is_multiple_of(2) { k + 1 } else { k }
-                };
-                let (sy, sx) = (sig(fy), sig(fx));
-                let (ky, kx) = (
-                    if h == 1 { 1 } else { ks(sy) },
-                    if w == 1 { 1 } else { ks(sx) },
-                );
-                p = blur_separable(&p, w, h, &gaussian_kernel(kx, sx), &gaussian_kernel(ky, sy));
-            }
-            data.extend(bilinear(&p, w, h, nw, nh));
-        }
-        (
-            RgbImage {
-                width: nw as u32,
-                height: nh as u32,
-                data,
-            },
-            nw as f32 / w as f32,
-            nh as f32 / h as f32,
-        )
+        let plane = (self.width * self.height) as usize;
+        resized_long_of(self.width, self.height, long, |c, i| {
+            self.data[c * plane + i]
+        })
+        .unwrap_or_else(|| (self.clone(), 1.0, 1.0))
     }
 
     /// A gray image (values 0..255) as RGB with three equal channels.
@@ -98,6 +63,60 @@ impl RgbImage {
             data,
         }
     }
+}
+
+/// [`RgbImage::resized_long`] of a `w x h` image whose channel `c` has the value `px(c, i)` at
+/// flat index `i`; None when the size does not change.
+pub(crate) fn resized_long_of(
+    width: u32,
+    height: u32,
+    long: u32,
+    px: impl Fn(usize, usize) -> f32 + Sync,
+) -> Option<(RgbImage, f32, f32)> {
+    let (w, h) = (width as usize, height as usize);
+    let aspect = w as f64 / h as f64;
+    let (nw, nh) = if aspect < 1.0 {
+        ((long as f64 * aspect) as usize, long as usize)
+    } else {
+        (long as usize, (long as f64 / aspect) as usize)
+    };
+    let (nw, nh) = (nw.max(1), nh.max(1));
+    if (nw, nh) == (w, h) {
+        return None;
+    }
+    let (fy, fx) = (h as f64 / nh as f64, w as f64 / nw as f64);
+    let blur = (fy.max(fx) > 1.0).then(|| {
+        let sig = |f: f64| ((f - 1.0) / 2.0).max(0.001);
+        let ks = |s: f64| {
+            let k = (4.0 * s).max(3.0) as usize;
+            if k.is_multiple_of(2) { k + 1 } else { k }
+        };
+        let (sy, sx) = (sig(fy), sig(fx));
+        let (ky, kx) = (
+            if h == 1 { 1 } else { ks(sy) },
+            if w == 1 { 1 } else { ks(sx) },
+        );
+        (gaussian_kernel(kx, sx), gaussian_kernel(ky, sy))
+    });
+    let data = (0..3usize)
+        .into_par_iter()
+        .flat_map_iter(|c| {
+            let p = |i: usize| px(c, i);
+            match &blur {
+                Some((kx, ky)) => blurred_bilinear(p, w, h, kx, ky, nw, nh),
+                None => bilinear_of(p, w, h, nw, nh),
+            }
+        })
+        .collect();
+    Some((
+        RgbImage {
+            width: nw as u32,
+            height: nh as u32,
+            data,
+        },
+        nw as f32 / w as f32,
+        nh as f32 / h as f32,
+    ))
 }
 
 /// Reflect-101 border index (`2 1 | 0 1 2 .. n-1 | n-2`, the edge not repeated; OpenCV's
@@ -129,8 +148,88 @@ fn gaussian_kernel(k: usize, sigma: f64) -> Vec<f32> {
     g.iter().map(|v| v / sum).collect()
 }
 
+/// [`bilinear`] of the plane blurred by [`blur_separable`], the same values, with the blur
+/// computed only at the rows and columns the bilinear taps read (about a third of the pixels
+/// when shrinking by 3).
+fn blurred_bilinear(
+    p: impl Fn(usize) -> f32 + Sync,
+    w: usize,
+    h: usize,
+    kx: &[f32],
+    ky: &[f32],
+    nw: usize,
+    nh: usize,
+) -> Vec<f32> {
+    let (ty, tx) = (bilinear_taps(h, nh), bilinear_taps(w, nw));
+    // The source columns and rows read, each once, and where each tap finds its own.
+    let used = |taps: &[(usize, usize, f32)], n: usize| -> (Vec<usize>, Vec<usize>) {
+        let mut slot = vec![usize::MAX; n];
+        let mut list = Vec::new();
+        for &(i0, i1, _) in taps {
+            for i in [i0, i1] {
+                if slot[i] == usize::MAX {
+                    slot[i] = list.len();
+                    list.push(i);
+                }
+            }
+        }
+        (list, slot)
+    };
+    let (cols, col_slot) = used(&tx, w);
+    let (rows, row_slot) = used(&ty, h);
+    let (rx, ry) = ((kx.len() / 2) as isize, (ky.len() / 2) as isize);
+    // Each used column's reflected source indices, tap by tap.
+    let col_src: Vec<usize> = cols
+        .iter()
+        .flat_map(|&x| (0..kx.len()).map(move |t| reflect101(x as isize + t as isize - rx, w)))
+        .collect();
+    let nc = cols.len();
+    // Rows filtered by `kx` at the used columns (every row: the column pass reads neighbours).
+    let mut tmp = vec![0f32; h * nc];
+    tmp.par_chunks_mut(nc.max(1))
+        .enumerate()
+        .for_each(|(y, row)| {
+            let at = y * w;
+            for (o, idx) in row.iter_mut().zip(col_src.chunks_exact(kx.len())) {
+                // The order of `blur_separable`'s sum: 0 + g0 v0 + g1 v1 + ...
+                let mut acc = 0f32;
+                for (&g, &i) in kx.iter().zip(idx) {
+                    acc += g * p(at + i);
+                }
+                *o = acc;
+            }
+        });
+    // Then columns by `ky`, at the used rows only.
+    let mut blurred = vec![0f32; rows.len() * nc];
+    blurred
+        .par_chunks_mut(nc.max(1))
+        .zip(rows.par_iter())
+        .for_each(|(row, &y)| {
+            for (t, &g) in ky.iter().enumerate() {
+                let sy = reflect101(y as isize + t as isize - ry, h);
+                for (o, v) in row.iter_mut().zip(&tmp[sy * nc..(sy + 1) * nc]) {
+                    *o += g * v;
+                }
+            }
+        });
+    let mut out = vec![0f32; nw * nh];
+    out.par_chunks_mut(nw).enumerate().for_each(|(y, row)| {
+        let (y0, y1, ly) = ty[y];
+        let (r0, r1) = (row_slot[y0] * nc, row_slot[y1] * nc);
+        for (x, o) in row.iter_mut().enumerate() {
+            let (x0, x1, lx) = tx[x];
+            let (c0, c1) = (col_slot[x0], col_slot[x1]);
+            let top = blurred[r0 + c0] * (1.0 - lx) + blurred[r0 + c1] * lx;
+            let bot = blurred[r1 + c0] * (1.0 - lx) + blurred[r1 + c1] * lx;
+            *o = top * (1.0 - ly) + bot * ly;
+        }
+    });
+    out
+}
+
 /// Separable filtering of a (h x w) plane with reflected borders (`abcd|cba`): rows by `kx`,
 /// then columns by `ky`.
+#[cfg(test)]
 fn blur_separable(p: &[f32], w: usize, h: usize, kx: &[f32], ky: &[f32]) -> Vec<f32> {
     let reflect = reflect101;
     let (rx, ry) = ((kx.len() / 2) as isize, (ky.len() / 2) as isize);
@@ -157,30 +256,66 @@ fn blur_separable(p: &[f32], w: usize, h: usize, kx: &[f32], ky: &[f32]) -> Vec<
     out
 }
 
+/// The two source indices of each of `n_out` samples from `n_in` and the second one's weight,
+/// PyTorch's `align_corners = false`.
+fn bilinear_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
+    let scale = n_in as f32 / n_out as f32;
+    (0..n_out)
+        .map(|d| {
+            let s = (scale * (d as f32 + 0.5) - 0.5).max(0.0);
+            let i0 = (s as usize).min(n_in - 1);
+            let i1 = (i0 + 1).min(n_in - 1);
+            (i0, i1, s - i0 as f32)
+        })
+        .collect()
+}
+
 /// Bilinear resampling of a (h x w) plane to (nh x nw), PyTorch's `align_corners = false`:
 /// source `max((dst + 0.5) in / out - 0.5, 0)`, the next sample clamped to the last pixel.
 pub(crate) fn bilinear(p: &[f32], w: usize, h: usize, nw: usize, nh: usize) -> Vec<f32> {
-    let taps = |n_in: usize, n_out: usize| -> Vec<(usize, usize, f32)> {
-        let scale = n_in as f32 / n_out as f32;
-        (0..n_out)
-            .map(|d| {
-                let s = (scale * (d as f32 + 0.5) - 0.5).max(0.0);
-                let i0 = (s as usize).min(n_in - 1);
-                let i1 = (i0 + 1).min(n_in - 1);
-                (i0, i1, s - i0 as f32)
-            })
-            .collect()
-    };
-    let (ty, tx) = (taps(h, nh), taps(w, nw));
+    bilinear_of(|i| p[i], w, h, nw, nh)
+}
+
+/// [`bilinear`] of the plane whose value at flat index `i` is `p(i)`.
+fn bilinear_of(
+    p: impl Fn(usize) -> f32 + Sync,
+    w: usize,
+    h: usize,
+    nw: usize,
+    nh: usize,
+) -> Vec<f32> {
+    let (ty, tx) = (bilinear_taps(h, nh), bilinear_taps(w, nw));
     let mut out = vec![0f32; nw * nh];
     out.par_chunks_mut(nw).enumerate().for_each(|(y, row)| {
         let (y0, y1, ly) = ty[y];
         for (x, o) in row.iter_mut().enumerate() {
             let (x0, x1, lx) = tx[x];
-            let top = p[y0 * w + x0] * (1.0 - lx) + p[y0 * w + x1] * lx;
-            let bot = p[y1 * w + x0] * (1.0 - lx) + p[y1 * w + x1] * lx;
+            let top = p(y0 * w + x0) * (1.0 - lx) + p(y0 * w + x1) * lx;
+            let bot = p(y1 * w + x0) * (1.0 - lx) + p(y1 * w + x1) * lx;
             *o = top * (1.0 - ly) + bot * ly;
         }
     });
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_restricted_blur_gives_the_full_blurs_samples_exactly() {
+        let (w, h) = (97, 61);
+        let p: Vec<f32> = (0..w * h)
+            .map(|i| ((i * 7919) % 1013) as f32 / 1013.0)
+            .collect();
+        for (nw, nh, kx, ky) in [(31, 20, 5, 5), (40, 61, 7, 1), (97, 13, 1, 9), (1, 1, 3, 3)] {
+            let (gx, gy) = (gaussian_kernel(kx, 1.3), gaussian_kernel(ky, 0.8));
+            let full = bilinear(&blur_separable(&p, w, h, &gx, &gy), w, h, nw, nh);
+            let fast = blurred_bilinear(|i| p[i], w, h, &gx, &gy, nw, nh);
+            assert_eq!(full.len(), fast.len());
+            for (a, b) in full.iter().zip(&fast) {
+                assert_eq!(a.to_bits(), b.to_bits(), "{nw}x{nh}");
+            }
+        }
+    }
 }

@@ -58,11 +58,13 @@ impl MatchArgs {
                 anyhow::bail!("--out and --viz name one file ({}); give two", p.display());
             }
         }
-        let (name, matcher) = self.m.build(self.f.kind())?;
-        let extractor = self.f.extractor()?;
         if self.timings {
             clustergnn::timings::enable();
         }
+        let (name, matcher, extractor) = stage("load models", || -> Result<_> {
+            let (name, matcher) = self.m.build(self.f.kind())?;
+            Ok((name, matcher, self.f.extractor()?))
+        })?;
         let t = Instant::now();
         let (f0, f1) = stage("features", || -> Result<_> {
             Ok((

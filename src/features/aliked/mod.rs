@@ -32,7 +32,7 @@ use rayon::prelude::*;
 
 use super::conv::{Map, avg_pool, gemm};
 use crate::error::{Error, Result};
-use crate::image::RgbImage;
+use crate::image::{RgbImage, RgbSource};
 use crate::pretrained::{self, PretrainedKind};
 use crate::timings::{Stage, stage};
 use crate::types::Features;
@@ -141,6 +141,17 @@ impl Default for AlikedOptions {
             apply_exif: true,
         }
     }
+}
+
+/// Refuses detection settings the network cannot run with.
+fn check_options(opts: &AlikedOptions) -> Result<()> {
+    if opts.nms_radius == 0 || opts.nms_radius > 16 || !opts.detection_threshold.is_finite() {
+        return Err(Error::InvalidInput(format!(
+            "ALIKED: nms_radius must be in 1..=16 and the threshold finite (got {} and {})",
+            opts.nms_radius, opts.detection_threshold
+        )));
+    }
+    Ok(())
 }
 
 /// The package's keypoint limit when none is given.
@@ -442,17 +453,41 @@ impl Aliked {
                 "ALIKED: empty or malformed image".into(),
             ));
         }
-        if opts.nms_radius == 0 || opts.nms_radius > 16 || !opts.detection_threshold.is_finite() {
-            return Err(Error::InvalidInput(format!(
-                "ALIKED: nms_radius must be in 1..=16 and the threshold finite (got {} and {})",
-                opts.nms_radius, opts.detection_threshold
-            )));
-        }
+        check_options(opts)?;
         let _aliked = Stage::start("aliked");
-        let (work, sx, sy) = stage("resize", || match opts.resize {
+        let work = stage("resize", || match opts.resize {
             Some(long) if long > 0 => img.resized_long(long),
             _ => (img.clone(), 1.0, 1.0),
         });
+        self.extract_resized(work, (img.width, img.height), opts)
+    }
+
+    /// [`Aliked::extract`] of an image as decoded ([`crate::image::load_rgb_source`]): the same
+    /// features, with the resize read from its 8-bit samples and the full-size image dropped
+    /// before the network runs.
+    pub fn extract_source(&self, img: RgbSource, opts: &AlikedOptions) -> Result<Features> {
+        check_options(opts)?;
+        let _aliked = Stage::start("aliked");
+        let size = img.size();
+        let work = stage("resize", || match opts.resize {
+            Some(long) if long > 0 => img.resized_long(long),
+            _ => (img.into_planes(), 1.0, 1.0),
+        });
+        self.extract_resized(work, size, opts)
+    }
+
+    /// The features of `work`, an image of `size` resized by `(sx, sy)`, in that image's pixels.
+    fn extract_resized(
+        &self,
+        (work, sx, sy): (RgbImage, f32, f32),
+        size: (u32, u32),
+        opts: &AlikedOptions,
+    ) -> Result<Features> {
+        if work.width == 0 || work.height == 0 {
+            return Err(Error::InvalidInput(
+                "ALIKED: empty or malformed image".into(),
+            ));
+        }
         super::check_work_size(work.width, work.height, "ALIKED")?;
         let (score, scales) = self.dense(&work)?;
         let keypoints_stage = Stage::start("keypoints");
@@ -489,7 +524,7 @@ impl Aliked {
             scores,
             descriptors,
             descriptor_dim: self.descriptor_dim,
-            image_size: (img.width, img.height),
+            image_size: size,
         })
     }
 
