@@ -260,10 +260,7 @@ impl Disk {
             return Err(Error::InvalidInput("DISK: empty or malformed image".into()));
         }
         let _disk = Stage::start("disk");
-        let work = stage("resize", || match opts.resize {
-            Some(long) if long > 0 => img.resized_long(long),
-            _ => (img.clone(), 1.0, 1.0),
-        });
+        let work = super::resized(img, opts.resize);
         self.extract_resized(work, (img.width, img.height), opts)
     }
 
@@ -273,11 +270,7 @@ impl Disk {
     pub fn extract_source(&self, img: RgbSource, opts: &DiskOptions) -> Result<Features> {
         let _disk = Stage::start("disk");
         let size = img.size();
-        let work = stage("resize", || match opts.resize {
-            Some(long) if long > 0 => img.resized_long(long),
-            _ => (img.into_planes(), 1.0, 1.0),
-        });
-        self.extract_resized(work, size, opts)
+        self.extract_resized(super::source_resized(img, opts.resize), size, opts)
     }
 
     /// The features of `work`, an image of `size` resized by `(sx, sy)`, in that image's pixels.

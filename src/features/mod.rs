@@ -18,7 +18,7 @@ use std::sync::Arc;
 use candle_core::{DType, Device, Tensor};
 
 use crate::error::{Error, Result};
-use crate::image::{GrayImage, RgbImage, load_rgb_source};
+use crate::image::{GrayImage, RgbImage, RgbSource, load_rgb_source};
 use crate::types::{FeatureKind, Features};
 
 pub use registry::{ExtractFeatures, ExtractorEntry};
@@ -358,6 +358,23 @@ pub(crate) fn gray_of(img: &RgbImage) -> Result<GrayImage> {
 }
 
 /// Refuses a detector's working image of `w x h` above [`MAX_WORK_PIXELS`].
+/// An image resized for a CNN extractor (the `resize` stage): the longer side `long`, or as it
+/// is; with the scale factors (resized / original).
+pub(crate) fn resized(img: &RgbImage, resize: Option<u32>) -> (RgbImage, f32, f32) {
+    crate::timings::stage("resize", || match resize {
+        Some(long) if long > 0 => img.resized_long(long),
+        _ => (img.clone(), 1.0, 1.0),
+    })
+}
+
+/// [`resized`] of an image as decoded, the same values.
+pub(crate) fn source_resized(img: RgbSource, resize: Option<u32>) -> (RgbImage, f32, f32) {
+    crate::timings::stage("resize", || match resize {
+        Some(long) if long > 0 => img.resized_long(long),
+        _ => (img.into_planes(), 1.0, 1.0),
+    })
+}
+
 pub(crate) fn check_work_size(w: u32, h: u32, what: &str) -> Result<()> {
     let px = w as u64 * h as u64;
     if px > MAX_WORK_PIXELS {
