@@ -259,6 +259,56 @@ pub(crate) fn conv_padded(input: &Padded, weight: &[f32], bias: &[f32], cout: us
     }
 }
 
+/// Below this many output channels a convolution is computed directly ([`conv_direct`]): the
+/// GEMMs of the other paths would have a tiny M.
+pub(crate) const DIRECT_MAX_COUT: usize = 4;
+
+/// "Same" convolution (zero padding k / 2, stride 1) plus bias, computed directly: each output
+/// row of each channel accumulates `cin k k` shifted input rows times their weight (vectorized
+/// along the row), rows in parallel. For layers with few output channels.
+pub(crate) fn conv_direct(x: &Map, weight: &[f32], bias: &[f32], cout: usize, k: usize) -> Map {
+    let (c, h, w) = (x.c, x.h, x.w);
+    let r = k / 2;
+    let mut out = vec![0f32; cout * h * w];
+    out.par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each(|(row, acc)| {
+            let (co, y) = (row / h, row % h);
+            acc.fill(bias[co]);
+            for ci in 0..c {
+                let plane = &x.data[ci * h * w..(ci + 1) * h * w];
+                for ky in 0..k {
+                    let sy = (y + ky) as isize - r as isize;
+                    if sy < 0 || sy >= h as isize {
+                        continue;
+                    }
+                    let src = &plane[sy as usize * w..(sy as usize + 1) * w];
+                    for kx in 0..k {
+                        let g = weight[((co * c + ci) * k + ky) * k + kx];
+                        // acc[x] += g src[x + kx - r] where the source is inside the row.
+                        let shift = kx as isize - r as isize;
+                        let lo = (-shift).max(0) as usize;
+                        let hi = (w as isize - shift).clamp(0, w as isize) as usize;
+                        if lo >= hi {
+                            continue;
+                        }
+                        let s =
+                            &src[(lo as isize + shift) as usize..(hi as isize + shift) as usize];
+                        for (a, &v) in acc[lo..hi].iter_mut().zip(s) {
+                            *a += g * v;
+                        }
+                    }
+                }
+            }
+        });
+    Map {
+        c: cout,
+        h,
+        w,
+        data: out,
+    }
+}
+
 pub(crate) fn conv_same(
     x: &Map,
     weight: &Tensor,
@@ -374,6 +424,7 @@ mod tests {
         let wt = Tensor::from_vec(wv.clone(), (cout, c * k * k), &Device::Cpu).unwrap();
         let y = conv_same(&x, &wt, &[0.5, -1.0], cout, k).unwrap();
         let shifted = conv_shifted(&[&x], None, &wv, &[0.5, -1.0], cout, k);
+        let direct = conv_direct(&x, &wv, &[0.5, -1.0], cout, k);
         for o in 0..cout {
             for yy in 0..h {
                 for xx in 0..w {
@@ -397,6 +448,8 @@ mod tests {
                         (got - s).abs() < 1e-4,
                         "shifted {o} {yy} {xx}: {got} vs {s}"
                     );
+                    let got = direct.data[(o * h + yy) * w + xx];
+                    assert!((got - s).abs() < 1e-4, "direct {o} {yy} {xx}: {got} vs {s}");
                 }
             }
         }

@@ -7,7 +7,9 @@ use candle_core::{Device, Tensor};
 use rayon::prelude::*;
 
 use crate::error::Result;
-use crate::features::conv::{Map, SHIFTED_MIN_CIN, conv_same, conv_shifted, gemm};
+use crate::features::conv::{
+    DIRECT_MAX_COUT, Map, SHIFTED_MIN_CIN, conv_direct, conv_same, conv_shifted, gemm,
+};
 use crate::weights;
 
 /// A convolution's weights, `cout x (cin k k)` row-major, and its bias (zeros when it has none).
@@ -48,6 +50,39 @@ impl Conv {
         })
     }
 
+    /// A 1x1 convolution's output pixel-major (`h x w x cout`), plus bias.
+    pub(super) fn forward_pixel_major(&self, x: &Map) -> Map {
+        assert_eq!(
+            (self.k, x.c),
+            (1, self.cin),
+            "a 1x1 convolution of its input"
+        );
+        let n = x.h * x.w;
+        let mut data: Vec<f32> = (0..n).flat_map(|_| self.bias.iter().copied()).collect();
+        if n > 0 && self.cin > 0 {
+            // SAFETY: data is n x cout (row stride cout); the input's element (p, ci) is
+            // x.data[ci n + p] (rs 1, cs n) and the weights' (ci, co) weight[co cin + ci]
+            // (rs 1, cs cin), inside their cin n and cout cin values.
+            unsafe {
+                crate::kernels::gemm::matmul_on(
+                    (n, self.cout, self.cin),
+                    data.as_mut_ptr(),
+                    self.cout,
+                    true,
+                    (x.data.as_ptr(), 1, n),
+                    (self.weight.as_ptr(), 1, self.cin),
+                    true,
+                );
+            }
+        }
+        Map {
+            c: self.cout,
+            h: x.h,
+            w: x.w,
+            data,
+        }
+    }
+
     /// The "same" convolution (zero padding `k / 2`, stride 1) plus bias.
     pub(super) fn forward(&self, x: &Map) -> Result<Map> {
         debug_assert_eq!(x.c, self.cin);
@@ -72,6 +107,9 @@ impl Conv {
                 w: x.w,
                 data,
             });
+        }
+        if self.cout <= DIRECT_MAX_COUT {
+            return Ok(conv_direct(x, &self.weight, &self.bias, self.cout, self.k));
         }
         if self.cin >= SHIFTED_MIN_CIN {
             return Ok(conv_shifted(
@@ -326,9 +364,10 @@ impl Block {
     }
 
     pub(super) fn forward(&self, x: &Map) -> Result<Map> {
-        let mut y = self.conv1.forward(x)?;
-        self.bn1.apply(&mut y, true);
-        let mut y = self.conv2.forward(&y)?;
+        let mut y = crate::timings::stage("conv1", || self.conv1.forward(x))?;
+        crate::timings::stage("bn1", || self.bn1.apply(&mut y, true));
+        let mut y = crate::timings::stage("conv2", || self.conv2.forward(&y))?;
+        let _rest = crate::timings::Stage::start("bn2 residual");
         match &self.downsample {
             None => self.bn2.apply(&mut y, true),
             Some(d) => {

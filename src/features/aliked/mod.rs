@@ -276,6 +276,8 @@ impl Aliked {
 /// image) and where the image lies in the padded grid: the dense feature map at a pixel is
 /// their upsampled concatenation, computed only where it is read.
 struct Scales {
+    /// Pixel-major (`h x w x c`: a pixel's channels side by side, as the descriptor head reads
+    /// them), unlike the channel-major [`Map`]s of the encoder.
     maps: [Map; 4],
     factors: [usize; 4],
     /// Padding before the image (left, top), and the image's size.
@@ -296,13 +298,13 @@ impl Scales {
                 align_corners_tap(m.h, m.h * f, py),
                 align_corners_tap(m.w, m.w * f, px),
             );
-            let plane = m.h * m.w;
+            let (y0, y1, ly) = ty;
+            let (x0, x1, lx) = tx;
+            let px = |y: usize, x: usize| &m.data[(y * m.w + x) * q..(y * m.w + x + 1) * q];
+            let (p00, p01, p10, p11) = (px(y0, x0), px(y0, x1), px(y1, x0), px(y1, x1));
             for (c, d) in dst.iter_mut().enumerate() {
-                let p = &m.data[c * plane..(c + 1) * plane];
-                let (y0, y1, ly) = ty;
-                let (x0, x1, lx) = tx;
-                let top = p[y0 * m.w + x0] * (1.0 - lx) + p[y0 * m.w + x1] * lx;
-                let bot = p[y1 * m.w + x0] * (1.0 - lx) + p[y1 * m.w + x1] * lx;
+                let top = p00[c] * (1.0 - lx) + p01[c] * lx;
+                let bot = p10[c] * (1.0 - lx) + p11[c] * lx;
                 *d = top * (1.0 - ly) + bot * ly;
             }
         }
@@ -327,24 +329,40 @@ fn align_corners_tap(n_in: usize, n_out: usize, d: usize) -> (usize, usize, f32)
 }
 
 /// Bilinear upsampling by an integer factor with `align_corners = true`.
+#[cfg(test)]
 fn upsample_aligned(x: &Map, f: usize) -> Map {
+    let mut y = Map {
+        c: x.c,
+        h: x.h * f,
+        w: x.w * f,
+        data: vec![0f32; x.c * x.h * f * x.w * f],
+    };
+    add_upsampled_aligned(&mut y, x, f);
+    y
+}
+
+/// `acc += ` the bilinear upsampling of `x` by the integer factor `f` (`align_corners = true`),
+/// `acc` being `x`'s size times `f`.
+fn add_upsampled_aligned(acc: &mut Map, x: &Map, f: usize) {
     let (h, w) = (x.h * f, x.w * f);
+    debug_assert_eq!((acc.c, acc.h, acc.w), (x.c, h, w));
     let plane = x.h * x.w;
     let ty: Vec<_> = (0..h).map(|d| align_corners_tap(x.h, h, d)).collect();
     let tx: Vec<_> = (0..w).map(|d| align_corners_tap(x.w, w, d)).collect();
-    let mut data = vec![0f32; x.c * h * w];
-    data.par_chunks_mut(w).enumerate().for_each(|(row, out)| {
-        let (c, y) = (row / h, row % h);
-        let p = &x.data[c * plane..(c + 1) * plane];
-        let (y0, y1, ly) = ty[y];
-        for (xx, o) in out.iter_mut().enumerate() {
-            let (x0, x1, lx) = tx[xx];
-            let top = p[y0 * x.w + x0] * (1.0 - lx) + p[y0 * x.w + x1] * lx;
-            let bot = p[y1 * x.w + x0] * (1.0 - lx) + p[y1 * x.w + x1] * lx;
-            *o = top * (1.0 - ly) + bot * ly;
-        }
-    });
-    Map { c: x.c, h, w, data }
+    acc.data
+        .par_chunks_mut(w)
+        .enumerate()
+        .for_each(|(row, out)| {
+            let (c, y) = (row / h, row % h);
+            let p = &x.data[c * plane..(c + 1) * plane];
+            let (y0, y1, ly) = ty[y];
+            for (xx, o) in out.iter_mut().enumerate() {
+                let (x0, x1, lx) = tx[xx];
+                let top = p[y0 * x.w + x0] * (1.0 - lx) + p[y0 * x.w + x1] * lx;
+                let bot = p[y1 * x.w + x0] * (1.0 - lx) + p[y1 * x.w + x1] * lx;
+                *o += top * (1.0 - ly) + bot * ly;
+            }
+        });
 }
 
 impl Aliked {
@@ -378,16 +396,14 @@ impl Aliked {
         let x2 = stage("block2", || self.blocks[1].forward(&avg_pool(&x1, 2)))?;
         let x3 = stage("block3", || self.blocks[2].forward(&avg_pool(&x2, 4)))?;
         let x4 = stage("block4", || self.blocks[3].forward(&avg_pool(&x3, 4)))?;
-        let maps = stage("aggregation", || -> Result<Vec<Map>> {
-            let mut maps = Vec::with_capacity(4);
-            for (conv, x) in self.agg.iter().zip([&x1, &x2, &x3, &x4]) {
-                let mut a = conv.forward(x)?;
+        let maps: [Map; 4] = stage("aggregation", || {
+            let xs = [&x1, &x2, &x3, &x4];
+            std::array::from_fn(|i| {
+                let mut a = self.agg[i].forward_pixel_major(xs[i]);
                 selu_map(&mut a);
-                maps.push(a);
-            }
-            Ok(maps)
-        })?;
-        let maps: [Map; 4] = maps.try_into().expect("four scales");
+                a
+            })
+        });
         let score_head = Stage::start("score head");
         let factors = [1, 2, 8, 32];
         // The score head's first (linear, 1x1) layer on each scale, upsampled and summed.
@@ -400,23 +416,36 @@ impl Aliked {
         };
         for ((m, &f), wpart) in maps.iter().zip(&factors).zip(&self.score0) {
             let n = m.h * m.w;
-            let mut part = vec![0f32; 8 * n];
-            gemm(&mut part, wpart, &m.data, (8, n, q), false, true);
-            let part = Map {
-                c: 8,
-                h: m.h,
-                w: m.w,
-                data: part,
-            };
-            let up = if f == 1 {
-                part
+            // (8 x q) . (pixel-major map)^T, into the sum itself at full resolution.
+            let mut part = if f == 1 {
+                std::mem::take(&mut s.data)
             } else {
-                upsample_aligned(&part, f)
+                vec![0f32; 8 * n]
             };
-            s.data
-                .par_iter_mut()
-                .zip(&up.data)
-                .for_each(|(a, b)| *a += b);
+            // SAFETY: part holds 8 x n (row stride n); wpart 8 x q (rs q, cs 1); the map's
+            // element (c, p) is data[p q + c] for c < q, p < n, inside its n q values.
+            unsafe {
+                crate::kernels::gemm::matmul_on(
+                    (8, n, q),
+                    part.as_mut_ptr(),
+                    n,
+                    f == 1,
+                    (wpart.as_ptr(), q, 1),
+                    (m.data.as_ptr(), 1, q),
+                    true,
+                );
+            }
+            if f == 1 {
+                s.data = part;
+            } else {
+                let part = Map {
+                    c: 8,
+                    h: m.h,
+                    w: m.w,
+                    data: part,
+                };
+                add_upsampled_aligned(&mut s, &part, f);
+            }
         }
         for conv in &self.score {
             selu_map(&mut s);
@@ -709,6 +738,35 @@ mod tests {
         assert!((sample_deform(&plane, h, w, 0.5, 0.5) - 2.5).abs() < 1e-6);
         assert!((grid_sample(&plane, h, w, 0.5, 0.5) - 2.5).abs() < 1e-6);
         assert_eq!(grid_sample(&plane, h, w, 3.0, 2.0), 11.0);
+    }
+
+    #[test]
+    fn the_pixel_major_1x1_convolution_is_the_channel_major_one_transposed() {
+        let (cin, cout, h, w) = (5, 3, 4, 7);
+        let weight: Vec<f32> = (0..cin * cout).map(|i| (i as f32 * 0.37).sin()).collect();
+        let conv = Conv {
+            tensor: Tensor::from_slice(&weight, (cout, cin), &candle_core::Device::Cpu).unwrap(),
+            weight,
+            bias: vec![0.5, -0.25, 2.0],
+            cin,
+            cout,
+            k: 1,
+        };
+        let x = Map {
+            c: cin,
+            h,
+            w,
+            data: (0..cin * h * w).map(|i| (i as f32 * 0.11).cos()).collect(),
+        };
+        let cm = conv.forward(&x).unwrap();
+        let pm = conv.forward_pixel_major(&x);
+        let n = h * w;
+        for c in 0..cout {
+            for p in 0..n {
+                let (a, b) = (cm.data[c * n + p], pm.data[p * cout + c]);
+                assert!((a - b).abs() < 1e-5, "{c} {p}: {a} vs {b}");
+            }
+        }
     }
 
     #[test]
