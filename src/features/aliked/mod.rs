@@ -276,10 +276,15 @@ impl Aliked {
 /// image) and where the image lies in the padded grid: the dense feature map at a pixel is
 /// their upsampled concatenation, computed only where it is read.
 struct Scales {
-    /// Pixel-major (`h x w x c`: a pixel's channels side by side, as the descriptor head reads
-    /// them), unlike the channel-major [`Map`]s of the encoder.
-    maps: [Map; 4],
-    factors: [usize; 4],
+    /// The first block's output (channel-major, `c1` channels): the finest scale is its 1x1
+    /// convolution `fine_weight` (`q x c1`, no bias) and SELU, computed at the pixels read (at
+    /// full resolution, `q > c1` channels, it would be the largest map of all).
+    fine: Map,
+    fine_weight: Vec<f32>,
+    /// The other three scales, aggregated, pixel-major (`h x w x q`: a pixel's channels side
+    /// by side, as the descriptor head reads them), at 1/2, 1/8 and 1/32.
+    maps: [Map; 3],
+    factors: [usize; 3],
     /// Padding before the image (left, top), and the image's size.
     left: usize,
     top: usize,
@@ -292,8 +297,25 @@ impl Scales {
     fn feature_at(&self, x: usize, y: usize, out: &mut [f32]) {
         let (px, py) = (x + self.left, y + self.top);
         let q = self.maps[0].c;
+        // Full resolution (upsampling by 1 is the pixel itself): SELU(W x1).
+        let c1 = self.fine.c;
+        let (p, n) = (py * self.fine.w + px, self.fine.h * self.fine.w);
+        // c1 is 8 or 16 (the variants' first blocks).
+        let mut v = [0f32; 64];
+        let v = &mut v[..c1];
+        for (ci, d) in v.iter_mut().enumerate() {
+            *d = self.fine.data[ci * n + p];
+        }
+        for (d, wrow) in out[..q].iter_mut().zip(self.fine_weight.chunks_exact(c1)) {
+            let mut acc = 0f32;
+            for (a, b) in wrow.iter().zip(v.iter()) {
+                acc += a * b;
+            }
+            *d = acc;
+        }
+        selu_inplace(&mut out[..q]);
         for (s, (m, &f)) in self.maps.iter().zip(&self.factors).enumerate() {
-            let dst = &mut out[s * q..(s + 1) * q];
+            let dst = &mut out[(s + 1) * q..(s + 2) * q];
             let (ty, tx) = (
                 align_corners_tap(m.h, m.h * f, py),
                 align_corners_tap(m.w, m.w * f, px),
@@ -396,32 +418,28 @@ impl Aliked {
         let x2 = stage("block2", || self.blocks[1].forward(&avg_pool(&x1, 2)))?;
         let x3 = stage("block3", || self.blocks[2].forward(&avg_pool(&x2, 4)))?;
         let x4 = stage("block4", || self.blocks[3].forward(&avg_pool(&x3, 4)))?;
-        let maps: [Map; 4] = stage("aggregation", || {
-            let xs = [&x1, &x2, &x3, &x4];
+        let maps: [Map; 3] = stage("aggregation", || {
+            let xs = [&x2, &x3, &x4];
             std::array::from_fn(|i| {
-                let mut a = self.agg[i].forward_pixel_major(xs[i]);
+                let mut a = self.agg[i + 1].forward_pixel_major(xs[i]);
                 selu_map(&mut a);
                 a
             })
         });
         let score_head = Stage::start("score head");
-        let factors = [1, 2, 8, 32];
-        // The score head's first (linear, 1x1) layer on each scale, upsampled and summed.
+        let factors = [2, 8, 32];
+        // The score head's first (linear, 1x1) layer on each scale, upsampled and summed; at
+        // full resolution fused with the aggregation there, tile by tile.
         let q = maps[0].c;
         let mut s = Map {
             c: 8,
             h: hp,
             w: wp,
-            data: vec![0f32; 8 * hp * wp],
+            data: self.fine_scores(&x1),
         };
-        for ((m, &f), wpart) in maps.iter().zip(&factors).zip(&self.score0) {
+        for ((m, &f), wpart) in maps.iter().zip(&factors).zip(&self.score0[1..]) {
             let n = m.h * m.w;
-            // (8 x q) . (pixel-major map)^T, into the sum itself at full resolution.
-            let mut part = if f == 1 {
-                std::mem::take(&mut s.data)
-            } else {
-                vec![0f32; 8 * n]
-            };
+            let mut part = vec![0f32; 8 * n];
             // SAFETY: part holds 8 x n (row stride n); wpart 8 x q (rs q, cs 1); the map's
             // element (c, p) is data[p q + c] for c < q, p < n, inside its n q values.
             unsafe {
@@ -429,23 +447,19 @@ impl Aliked {
                     (8, n, q),
                     part.as_mut_ptr(),
                     n,
-                    f == 1,
+                    false,
                     (wpart.as_ptr(), q, 1),
                     (m.data.as_ptr(), 1, q),
                     true,
                 );
             }
-            if f == 1 {
-                s.data = part;
-            } else {
-                let part = Map {
-                    c: 8,
-                    h: m.h,
-                    w: m.w,
-                    data: part,
-                };
-                add_upsampled_aligned(&mut s, &part, f);
-            }
+            let part = Map {
+                c: 8,
+                h: m.h,
+                w: m.w,
+                data: part,
+            };
+            add_upsampled_aligned(&mut s, &part, f);
         }
         for conv in &self.score {
             selu_map(&mut s);
@@ -462,6 +476,8 @@ impl Aliked {
         Ok((
             score,
             Scales {
+                fine: x1,
+                fine_weight: self.agg[0].weight.clone(),
                 maps,
                 factors,
                 left,
@@ -470,6 +486,55 @@ impl Aliked {
                 h,
             },
         ))
+    }
+
+    /// The score head's first layer on the full-resolution scale, `8 x (h w)`: that scale (the
+    /// 1x1 aggregation of the first block's output `x1`, SELU) is made a tile of pixels at a
+    /// time and multiplied by its part of the layer at once, never stored whole.
+    fn fine_scores(&self, x1: &Map) -> Vec<f32> {
+        const TILE: usize = 4096;
+        let n = x1.h * x1.w;
+        let (c1, q) = (x1.c, self.agg[0].cout);
+        let mut out = vec![0f32; 8 * n];
+        let out_ptr = crate::kernels::SendPtr(out.as_mut_ptr());
+        let (wa, w0) = (&self.agg[0].weight, &self.score0[0]);
+        (0..n.div_ceil(TILE))
+            .into_par_iter()
+            .for_each_init(Vec::new, |a: &mut Vec<f32>, t| {
+                let (p0, len) = (t * TILE, TILE.min(n - t * TILE));
+                a.clear();
+                a.resize(len * q, 0.0);
+                // SAFETY: a is len x q (row stride q); x1's element (p, ci) of this tile is
+                // data[ci n + p0 + p] (rs 1, cs n) for p < len, ci < c1; the weights' (ci, co)
+                // is wa[co c1 + ci] (rs 1, cs c1); all inside their buffers.
+                unsafe {
+                    crate::kernels::gemm::matmul_on(
+                        (len, q, c1),
+                        a.as_mut_ptr(),
+                        q,
+                        false,
+                        (x1.data.as_ptr().add(p0), 1, n),
+                        (wa.as_ptr(), 1, c1),
+                        false,
+                    );
+                }
+                selu_inplace(a);
+                // SAFETY: the destination is columns p0..p0 + len of the 8 x n output (row
+                // stride n), this task's alone; w0 is 8 x q (rs q, cs 1); a^T's (c, p) is
+                // a[p q + c] (rs 1, cs q).
+                unsafe {
+                    crate::kernels::gemm::matmul_on(
+                        (8, len, q),
+                        out_ptr.get().add(p0),
+                        n,
+                        false,
+                        (w0.as_ptr(), q, 1),
+                        (a.as_ptr(), 1, q),
+                        false,
+                    );
+                }
+            });
+        out
     }
 
     /// Keypoints (pixels of `img`), scores and unit descriptors of an RGB image (0..1).

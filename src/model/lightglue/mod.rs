@@ -285,10 +285,11 @@ impl LightGlue {
             States::Done(s0, s1, last) => (s0, s1, last, last + 1),
             States::Empty(ran) => return Ok((Matches::empty(n, m), ran)),
         };
-        let local =
+        let local = crate::timings::stage("head", || {
             self.layers[last]
                 .assignment
-                .matches(&s0.x, &s1.x, self.config.filter_threshold)?;
+                .matches(&s0.x, &s1.x, self.config.filter_threshold)
+        })?;
         let mut out = Matches::empty(n, m);
         for (a, mb) in local.matches0.iter().enumerate() {
             if let Some(b) = *mb {
@@ -319,8 +320,9 @@ impl LightGlue {
         if n == 0 || m == 0 {
             return Ok(States::Empty(0));
         }
-        let mut s0 = self.side(f0)?;
-        let mut s1 = self.side(f1)?;
+        let (mut s0, mut s1) = crate::timings::stage("encoder", || {
+            Ok::<_, Error>((self.side(f0)?, self.side(f1)?))
+        })?;
         let c = &self.config;
         let mut last = 0;
         for (i, layer) in self.layers.iter().enumerate() {
@@ -347,17 +349,24 @@ impl LightGlue {
             let self_plan = plan.as_ref().filter(|_| blocks != ClusterBlocks::CrossOnly);
             let cross_plan = plan.as_ref().filter(|_| blocks != ClusterBlocks::SelfOnly);
             let mut hook = |b: Block, v: &[f32]| collect(i, b, v);
-            s0.x = layer
-                .self_attn
-                .forward(&s0.x, &s0.rot, c.heads, self_plan, &mut hook)?;
-            s1.x = layer
-                .self_attn
-                .forward(&s1.x, &s1.rot, c.heads, self_plan, &mut hook)?;
-            let (x0, x1) = layer
-                .cross_attn
-                .forward(&s0.x, &s1.x, c.heads, cross_plan, &mut hook)?;
+            let _layer = crate::timings::Stage::start(&format!("layer {i}"));
+            crate::timings::stage("self", || -> Result<()> {
+                s0.x = layer
+                    .self_attn
+                    .forward(&s0.x, &s0.rot, c.heads, self_plan, &mut hook)?;
+                s1.x = layer
+                    .self_attn
+                    .forward(&s1.x, &s1.rot, c.heads, self_plan, &mut hook)?;
+                Ok(())
+            })?;
+            let (x0, x1) = crate::timings::stage("cross", || {
+                layer
+                    .cross_attn
+                    .forward(&s0.x, &s1.x, c.heads, cross_plan, &mut hook)
+            })?;
             s0.x = x0;
             s1.x = x1;
+            let _rest = crate::timings::Stage::start("confidence and pruning");
             if i + 1 == self.layers.len() {
                 break;
             }
