@@ -1,4 +1,4 @@
-//! Wall time per stage of a job, for `match --timings` and Python's `clustergnn.timings`.
+//! Wall time (and peak memory) per stage of a job, for `match --timings`.
 //!
 //! The library wraps its stages in [`stage`] (`aliked`, and inside it `block1`, ...); a stage
 //! started inside another on the same thread is named by the path of both (`aliked/block1`).

@@ -95,6 +95,74 @@ fn match_with_the_shipped_model_writes_correct_matches_and_a_picture() {
     assert!(rgb.pixels().any(|p| p[0] != p[1] || p[1] != p[2]));
 }
 
+#[test]
+fn match_timings_list_each_stage_once_with_its_calls() {
+    let dir = workdir("timings");
+    let (a, b) = pair(&dir);
+    let out = bin()
+        .args([
+            "match",
+            a.to_str().unwrap(),
+            b.to_str().unwrap(),
+            "--timings",
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    // label -> (seconds, calls), for the table's lines.
+    let rows: Vec<(String, f64, u32)> = text
+        .lines()
+        .skip_while(|l| !l.starts_with("stage"))
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split_whitespace().collect();
+            let n = f.len();
+            let label =
+                l[..l.len() - l.trim_start().len() + f[..n - 4].join(" ").len()].to_string();
+            (label, f[n - 4].parse().unwrap(), f[n - 3].parse().unwrap())
+        })
+        .collect();
+    let get = |label: &str| {
+        rows.iter()
+            .find(|r| r.0 == label)
+            .unwrap_or_else(|| panic!("no `{label}` in\n{text}"))
+            .clone()
+    };
+    // Two images, each decoded and run through the network once; one matcher call.
+    assert_eq!(get("  decode").2, 2, "{text}");
+    assert_eq!(get("    block1").2, 2, "{text}");
+    assert_eq!(get("features").2, 1, "{text}");
+    assert_eq!(get("matching").2, 1, "{text}");
+    // A stage holds its sub-stages' time.
+    let aliked = get("  aliked").1;
+    let parts: f64 = [
+        "resize",
+        "block1",
+        "block2",
+        "block3",
+        "block4",
+        "descriptors",
+    ]
+    .iter()
+    .map(|s| get(&format!("    {s}")).1)
+    .sum();
+    assert!(
+        parts <= aliked + 1e-3 && aliked <= get("features").1 + 1e-3,
+        "{text}"
+    );
+    // Without the flag, no table.
+    let plain = bin()
+        .args(["match", a.to_str().unwrap(), b.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!String::from_utf8_lossy(&plain.stdout).contains("stage"));
+}
+
 fn fails_with(args: &[&str], code: i32, needle: &str) {
     let out = bin().args(args).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
