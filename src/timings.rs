@@ -183,7 +183,11 @@ mod tests {
             });
         }
         stage("last", || ());
-        let got = take();
+        // Other tests running at once may have recorded their own stages meanwhile.
+        let got: Vec<StageTime> = take()
+            .into_iter()
+            .filter(|s| ["outer", "outer/inner", "last"].contains(&s.name.as_str()))
+            .collect();
         stage("after", || ());
         let names: Vec<&str> = got.iter().map(|s| s.name.as_str()).collect();
         assert_eq!(names, ["outer", "outer/inner", "last"]);
@@ -191,7 +195,7 @@ mod tests {
         assert_eq!(got[1].calls, 3);
         assert!(got[1].seconds >= 0.006, "{got:?}");
         assert!(got[0].seconds >= got[1].seconds, "{got:?}");
-        assert!(take().is_empty());
+        assert!(!take().iter().any(|s| s.name == "after"));
         let table = report(&got);
         assert!(table.contains("\n  inner"), "{table}");
         assert!(

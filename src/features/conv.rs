@@ -190,6 +190,178 @@ impl Padded {
     }
 }
 
+/// Output channels per group of [`conv_blocked`] (one 16-lane vector), and pixels per tile.
+const GROUP: usize = 16;
+const TILE: usize = 16;
+
+/// "Same" convolution of a padded input plus bias, computed directly with register blocking:
+/// for a tile of 16 pixels of a row and a group of 16 output channels, the 256 sums stay in
+/// registers (one 16-channel vector per pixel) while every tap (input channel, ky, kx) adds
+/// its 16 weights times each pixel's shifted input value. No im2col buffer and no GEMM with a
+/// tiny `K` or `M`. Rows and channel groups in parallel; `cout` is padded to a multiple of 16
+/// with zero weights (the extra channels are dropped). The tiles run as AVX-512 code (written
+/// with intrinsics: LLVM vectorized the plain loops across pixels, with gathers, 20x slower);
+/// without AVX-512 ([`blocked_available`]) every pixel takes the scalar path, so callers then
+/// choose another convolution.
+pub(crate) fn conv_blocked(input: &Padded, weight: &[f32], bias: &[f32], cout: usize) -> Map {
+    let (c, h, w, k) = (input.c, input.h, input.w, input.k);
+    let (wp, cs) = input.strides();
+    let taps = c * k * k;
+    let groups = cout.div_ceil(GROUP);
+    // Each group's weights tap-major: wt[g][t][j] = weight[(16 g + j) taps + t].
+    let mut wt = vec![0f32; groups * taps * GROUP];
+    for co in 0..cout {
+        let (g, j) = (co / GROUP, co % GROUP);
+        for t in 0..taps {
+            wt[(g * taps + t) * GROUP + j] = weight[co * taps + t];
+        }
+    }
+    let offsets: Vec<usize> = (0..taps)
+        .map(|t| {
+            let (ci, ky, kx) = (t / (k * k), (t / k) % k, t % k);
+            ci * cs + ky * wp + kx
+        })
+        .collect();
+    let mut out = vec![0f32; cout * h * w];
+    let out_ptr = crate::kernels::SendPtr(out.as_mut_ptr());
+    (0..groups * h)
+        .into_par_iter()
+        .for_each_init(Vec::new, |row: &mut Vec<f32>, task| {
+            let (g, y) = (task / h, task % h);
+            let mut b = [0f32; GROUP];
+            for (j, v) in b.iter_mut().enumerate() {
+                *v = bias.get(g * GROUP + j).copied().unwrap_or(0.0);
+            }
+            row.clear();
+            row.resize(GROUP * w, 0.0);
+            conv_blocked_row(
+                &input.xp,
+                &offsets,
+                &wt[g * taps * GROUP..(g + 1) * taps * GROUP],
+                &b,
+                y * wp,
+                row,
+            );
+            for j in 0..GROUP.min(cout - g * GROUP) {
+                let co = g * GROUP + j;
+                // SAFETY: output row (co, y) belongs to this task alone, inside `out`.
+                let dst = unsafe {
+                    std::slice::from_raw_parts_mut(out_ptr.get().add((co * h + y) * w), w)
+                };
+                dst.copy_from_slice(&row[j * w..(j + 1) * w]);
+            }
+        });
+    Map {
+        c: cout,
+        h,
+        w,
+        data: out,
+    }
+}
+
+/// Whether [`conv_blocked`] has its vector kernel on this CPU (AVX-512); without it the other
+/// paths are faster.
+pub(crate) fn blocked_available() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// One output row of [`conv_blocked`] for one group: `out` is 16 rows of `w` (its length / 16)
+/// pixels; tap `t` of pixel `x` reads `xp[base + offsets[t] + x]`.
+fn conv_blocked_row(
+    xp: &[f32],
+    offsets: &[usize],
+    wt: &[f32],
+    bias: &[f32; GROUP],
+    base: usize,
+    out: &mut [f32],
+) {
+    let w = out.len() / GROUP;
+    let full = w / TILE * TILE;
+    assert!(wt.len() >= offsets.len() * GROUP);
+    assert!(
+        offsets.iter().all(|&o| base + o + w <= xp.len()),
+        "taps inside the input"
+    );
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F; the asserts above keep every read inside `xp` and
+        // `wt` (pixels below `full <= w`), and the writes inside `out`.
+        unsafe { conv_blocked_tiles_avx512(xp, offsets, wt, bias, base, out, full) };
+        return conv_blocked_tail(xp, offsets, wt, bias, base, out, full);
+    }
+    conv_blocked_tail(xp, offsets, wt, bias, base, out, 0)
+}
+
+/// The 16-pixel tiles below `full` of [`conv_blocked_row`]: one vector of 16 channel sums per
+/// pixel, each tap one weight vector times the pixel's input broadcast.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn conv_blocked_tiles_avx512(
+    xp: &[f32],
+    offsets: &[usize],
+    wt: &[f32],
+    bias: &[f32; GROUP],
+    base: usize,
+    out: &mut [f32],
+    full: usize,
+) {
+    use std::arch::x86_64::*;
+    let w = out.len() / GROUP;
+    let b = unsafe { _mm512_loadu_ps(bias.as_ptr()) };
+    let mut sums = [0f32; GROUP];
+    for x0 in (0..full).step_by(TILE) {
+        let mut acc = [b; TILE];
+        for (t, &off) in offsets.iter().enumerate() {
+            // SAFETY (all three): wt holds offsets.len() x 16 weights; the tile's inputs are
+            // xp[base + off + x0 + p], p < 16, below base + off + w <= xp.len().
+            let g = unsafe { _mm512_loadu_ps(wt.as_ptr().add(t * GROUP)) };
+            let src = unsafe { xp.as_ptr().add(base + off + x0) };
+            for (p, a) in acc.iter_mut().enumerate() {
+                *a = _mm512_fmadd_ps(g, _mm512_set1_ps(unsafe { *src.add(p) }), *a);
+            }
+        }
+        for (p, a) in acc.iter().enumerate() {
+            // SAFETY: `sums` holds 16 floats.
+            unsafe { _mm512_storeu_ps(sums.as_mut_ptr(), *a) };
+            for (j, &v) in sums.iter().enumerate() {
+                out[j * w + x0 + p] = v;
+            }
+        }
+    }
+}
+
+/// The pixels from `from` on of [`conv_blocked_row`], one at a time.
+fn conv_blocked_tail(
+    xp: &[f32],
+    offsets: &[usize],
+    wt: &[f32],
+    bias: &[f32; GROUP],
+    base: usize,
+    out: &mut [f32],
+    from: usize,
+) {
+    let w = out.len() / GROUP;
+    for x in from..w {
+        let mut acc = *bias;
+        for (t, &off) in offsets.iter().enumerate() {
+            let v = xp[base + off + x];
+            for (a, &g) in acc.iter_mut().zip(&wt[t * GROUP..(t + 1) * GROUP]) {
+                *a = g.mul_add(v, *a);
+            }
+        }
+        for (j, &v) in acc.iter().enumerate() {
+            out[j * w + x] = v;
+        }
+    }
+}
+
 /// The convolution of a padded input (see [`conv_shifted`]), `cout` output channels.
 pub(crate) fn conv_padded(input: &Padded, weight: &[f32], bias: &[f32], cout: usize) -> Map {
     let (c, h, w, k) = (input.c, input.h, input.w, input.k);
@@ -409,47 +581,54 @@ mod tests {
     /// The banded convolution equals a direct sum, including at the borders.
     #[test]
     fn conv_matches_direct_sum() {
-        let (c, h, w, cout, k) = (3, 7, 9, 2, 5);
-        let x = Map {
-            c,
-            h,
-            w,
-            data: (0..c * h * w)
-                .map(|i| ((i * 37 % 11) as f32) - 5.0)
-                .collect(),
-        };
-        let wv: Vec<f32> = (0..cout * c * k * k)
-            .map(|i| ((i * 13 % 7) as f32) * 0.1 - 0.3)
-            .collect();
-        let wt = Tensor::from_vec(wv.clone(), (cout, c * k * k), &Device::Cpu).unwrap();
-        let y = conv_same(&x, &wt, &[0.5, -1.0], cout, k).unwrap();
-        let shifted = conv_shifted(&[&x], None, &wv, &[0.5, -1.0], cout, k);
-        let direct = conv_direct(&x, &wv, &[0.5, -1.0], cout, k);
-        for o in 0..cout {
-            for yy in 0..h {
-                for xx in 0..w {
-                    let mut s = [0.5f32, -1.0][o];
-                    for ci in 0..c {
-                        for ky in 0..k {
-                            for kx in 0..k {
-                                let (sy, sx) =
-                                    (yy as isize + ky as isize - 2, xx as isize + kx as isize - 2);
-                                if sy >= 0 && sy < h as isize && sx >= 0 && sx < w as isize {
-                                    s += wv[((o * c + ci) * k + ky) * k + kx]
-                                        * x.data[(ci * h + sy as usize) * w + sx as usize];
+        // Small and odd sizes; a row of two full 16-pixel tiles and a tail, two channel groups.
+        for (c, h, w, cout, k) in [(3, 7, 9, 2, 5), (5, 4, 37, 20, 3)] {
+            let x = Map {
+                c,
+                h,
+                w,
+                data: (0..c * h * w)
+                    .map(|i| ((i * 37 % 11) as f32) - 5.0)
+                    .collect(),
+            };
+            let wv: Vec<f32> = (0..cout * c * k * k)
+                .map(|i| ((i * 13 % 7) as f32) * 0.1 - 0.3)
+                .collect();
+            let bias: Vec<f32> = (0..cout).map(|o| 0.5 - 1.5 * o as f32).collect();
+            let wt = Tensor::from_vec(wv.clone(), (cout, c * k * k), &Device::Cpu).unwrap();
+            let r = (k / 2) as isize;
+            let paths = [
+                ("same", conv_same(&x, &wt, &bias, cout, k).unwrap()),
+                ("shifted", conv_shifted(&[&x], None, &wv, &bias, cout, k)),
+                ("direct", conv_direct(&x, &wv, &bias, cout, k)),
+                (
+                    "blocked",
+                    conv_blocked(&Padded::new(&[&x], None, k), &wv, &bias, cout),
+                ),
+            ];
+            for o in 0..cout {
+                for yy in 0..h {
+                    for xx in 0..w {
+                        let mut s = bias[o];
+                        for ci in 0..c {
+                            for ky in 0..k {
+                                for kx in 0..k {
+                                    let (sy, sx) = (
+                                        yy as isize + ky as isize - r,
+                                        xx as isize + kx as isize - r,
+                                    );
+                                    if sy >= 0 && sy < h as isize && sx >= 0 && sx < w as isize {
+                                        s += wv[((o * c + ci) * k + ky) * k + kx]
+                                            * x.data[(ci * h + sy as usize) * w + sx as usize];
+                                    }
                                 }
                             }
                         }
+                        for (name, y) in &paths {
+                            let got = y.data[(o * h + yy) * w + xx];
+                            assert!((got - s).abs() < 1e-4, "{name} {o} {yy} {xx}: {got} vs {s}");
+                        }
                     }
-                    let got = y.data[(o * h + yy) * w + xx];
-                    assert!((got - s).abs() < 1e-4, "{o} {yy} {xx}: {got} vs {s}");
-                    let got = shifted.data[(o * h + yy) * w + xx];
-                    assert!(
-                        (got - s).abs() < 1e-4,
-                        "shifted {o} {yy} {xx}: {got} vs {s}"
-                    );
-                    let got = direct.data[(o * h + yy) * w + xx];
-                    assert!((got - s).abs() < 1e-4, "direct {o} {yy} {xx}: {got} vs {s}");
                 }
             }
         }
