@@ -234,14 +234,14 @@ pub(crate) fn conv_blocked(input: &Padded, weight: &[f32], bias: &[f32], cout: u
             }
             row.clear();
             row.resize(GROUP * w, 0.0);
-            conv_blocked_row(
-                &input.xp,
-                &offsets,
-                &wt[g * taps * GROUP..(g + 1) * taps * GROUP],
-                &b,
-                y * wp,
-                row,
-            );
+            let row_taps = RowTaps {
+                xp: &input.xp,
+                offsets: &offsets,
+                wt: &wt[g * taps * GROUP..(g + 1) * taps * GROUP],
+                bias: &b,
+                base: y * wp,
+            };
+            conv_blocked_row(&row_taps, row);
             for j in 0..GROUP.min(cout - g * GROUP) {
                 let co = g * GROUP + j;
                 // SAFETY: output row (co, y) belongs to this task alone, inside `out`.
@@ -272,47 +272,52 @@ pub(crate) fn blocked_available() -> bool {
     }
 }
 
-/// One output row of [`conv_blocked`] for one group: `out` is 16 rows of `w` (its length / 16)
-/// pixels; tap `t` of pixel `x` reads `xp[base + offsets[t] + x]`.
-fn conv_blocked_row(
-    xp: &[f32],
-    offsets: &[usize],
-    wt: &[f32],
-    bias: &[f32; GROUP],
+/// What one output row of one group of [`conv_blocked`] reads: tap `t` of pixel `x` is
+/// `xp[base + offsets[t] + x]` times the 16 weights `wt[16 t..16 t + 16]`.
+#[derive(Clone, Copy)]
+struct RowTaps<'a> {
+    xp: &'a [f32],
+    offsets: &'a [usize],
+    wt: &'a [f32],
+    bias: &'a [f32; GROUP],
     base: usize,
-    out: &mut [f32],
-) {
+}
+
+/// One output row of [`conv_blocked`] for one group: `out` is 16 rows of `w` (its length / 16)
+/// pixels.
+fn conv_blocked_row(taps: &RowTaps, out: &mut [f32]) {
     let w = out.len() / GROUP;
     let full = w / TILE * TILE;
-    assert!(wt.len() >= offsets.len() * GROUP);
+    assert!(taps.wt.len() >= taps.offsets.len() * GROUP);
     assert!(
-        offsets.iter().all(|&o| base + o + w <= xp.len()),
+        taps.offsets
+            .iter()
+            .all(|&o| taps.base + o + w <= taps.xp.len()),
         "taps inside the input"
     );
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU has AVX-512F; the asserts above keep every read inside `xp` and
         // `wt` (pixels below `full <= w`), and the writes inside `out`.
-        unsafe { conv_blocked_tiles_avx512(xp, offsets, wt, bias, base, out, full) };
-        return conv_blocked_tail(xp, offsets, wt, bias, base, out, full);
+        unsafe { conv_blocked_tiles_avx512(taps, out, full) };
+        return conv_blocked_tail(taps, out, full);
     }
-    conv_blocked_tail(xp, offsets, wt, bias, base, out, 0)
+    conv_blocked_tail(taps, out, 0)
 }
 
 /// The 16-pixel tiles below `full` of [`conv_blocked_row`]: one vector of 16 channel sums per
 /// pixel, each tap one weight vector times the pixel's input broadcast.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn conv_blocked_tiles_avx512(
-    xp: &[f32],
-    offsets: &[usize],
-    wt: &[f32],
-    bias: &[f32; GROUP],
-    base: usize,
-    out: &mut [f32],
-    full: usize,
-) {
+unsafe fn conv_blocked_tiles_avx512(taps: &RowTaps, out: &mut [f32], full: usize) {
     use std::arch::x86_64::*;
+    let RowTaps {
+        xp,
+        offsets,
+        wt,
+        bias,
+        base,
+    } = *taps;
     let w = out.len() / GROUP;
     let b = unsafe { _mm512_loadu_ps(bias.as_ptr()) };
     let mut sums = [0f32; GROUP];
@@ -338,21 +343,13 @@ unsafe fn conv_blocked_tiles_avx512(
 }
 
 /// The pixels from `from` on of [`conv_blocked_row`], one at a time.
-fn conv_blocked_tail(
-    xp: &[f32],
-    offsets: &[usize],
-    wt: &[f32],
-    bias: &[f32; GROUP],
-    base: usize,
-    out: &mut [f32],
-    from: usize,
-) {
+fn conv_blocked_tail(taps: &RowTaps, out: &mut [f32], from: usize) {
     let w = out.len() / GROUP;
     for x in from..w {
-        let mut acc = *bias;
-        for (t, &off) in offsets.iter().enumerate() {
-            let v = xp[base + off + x];
-            for (a, &g) in acc.iter_mut().zip(&wt[t * GROUP..(t + 1) * GROUP]) {
+        let mut acc = *taps.bias;
+        for (t, &off) in taps.offsets.iter().enumerate() {
+            let v = taps.xp[taps.base + off + x];
+            for (a, &g) in acc.iter_mut().zip(&taps.wt[t * GROUP..(t + 1) * GROUP]) {
                 *a = g.mul_add(v, *a);
             }
         }
