@@ -120,11 +120,14 @@ fn match_timings_list_each_stage_once_with_its_calls() {
         .skip_while(|l| !l.starts_with("stage"))
         .skip(1)
         .map(|l| {
-            let f: Vec<&str> = l.split_whitespace().collect();
-            let n = f.len();
-            let label =
-                l[..l.len() - l.trim_start().len() + f[..n - 4].join(" ").len()].to_string();
-            (label, f[n - 4].parse().unwrap(), f[n - 3].parse().unwrap())
+            // The label fills the first 38 columns; then seconds, calls, share, peak.
+            let (label, rest) = l.split_at(38);
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            (
+                label.trim_end().to_string(),
+                f[0].parse().unwrap(),
+                f[1].parse().unwrap(),
+            )
         })
         .collect();
     let get = |label: &str| {
