@@ -215,25 +215,28 @@ impl Deformable {
         off.data
             .par_iter_mut()
             .for_each(|v| *v = v.clamp(-max_offset, max_offset));
+        // Each tap's bilinear corners and weights at every pixel, once for all channels.
+        let taps: Vec<DeformTaps> = (0..9)
+            .into_par_iter()
+            .map(|tap| {
+                let (ky, kx) = (tap / 3, tap % 3);
+                let dy = &off.data[2 * tap * n..(2 * tap + 1) * n];
+                let dx = &off.data[(2 * tap + 1) * n..(2 * tap + 2) * n];
+                DeformTaps::new(h, w, |p| {
+                    let (y, xx) = (p / w, p % w);
+                    (
+                        (y + ky) as f32 - 1.0 + dy[p],
+                        (xx + kx) as f32 - 1.0 + dx[p],
+                    )
+                })
+            })
+            .collect();
         // Columns (cin 9) x (h w): row c * 9 + tap, tap = ky * 3 + kx, as the weights.
         let mut cols = vec![0f32; self.cin * 9 * n];
         let rows: Vec<&mut [f32]> = cols.chunks_mut(n).collect();
         rows.into_par_iter().enumerate().for_each(|(row, dst)| {
             let (c, tap) = (row / 9, row % 9);
-            let (ky, kx) = (tap / 3, tap % 3);
-            let plane = &x.data[c * n..(c + 1) * n];
-            let (dy, dx) = (
-                &off.data[2 * tap * n..(2 * tap + 1) * n],
-                &off.data[(2 * tap + 1) * n..(2 * tap + 2) * n],
-            );
-            for y in 0..h {
-                for xx in 0..w {
-                    let p = y * w + xx;
-                    let sy = (y + ky) as f32 - 1.0 + dy[p];
-                    let sx = (xx + kx) as f32 - 1.0 + dx[p];
-                    dst[p] = sample_deform(plane, h, w, sy, sx);
-                }
-            }
+            taps[tap].sample(&x.data[c * n..(c + 1) * n], dst);
         });
         let mut data = vec![0f32; self.cout * n];
         gemm(
@@ -253,9 +256,56 @@ impl Deformable {
     }
 }
 
+/// One tap of a deformable convolution at every pixel of an `h x w` map: the four bilinear
+/// corners (flat indices) and their weights, as [`sample_deform`] computes them, with a corner
+/// outside the map given weight 0 (and index 0), so that sampling a channel is four gathers and
+/// the same sums in the same order: bit for bit [`sample_deform`]'s values.
+pub(super) struct DeformTaps {
+    index: Vec<[u32; 4]>,
+    weight: Vec<[f32; 4]>,
+}
+
+impl DeformTaps {
+    /// The taps at the points `at(p) = (y, x)` of the pixels `p < h w`.
+    pub(super) fn new(h: usize, w: usize, at: impl Fn(usize) -> (f32, f32)) -> Self {
+        let n = h * w;
+        assert!(n <= u32::MAX as usize, "a deformable map of {n} pixels");
+        let mut index = vec![[0u32; 4]; n];
+        let mut weight = vec![[0f32; 4]; n];
+        for p in 0..n {
+            let (y, x) = at(p);
+            if y <= -1.0 || y >= h as f32 || x <= -1.0 || x >= w as f32 {
+                continue;
+            }
+            let (y0, x0) = (y.floor(), x.floor());
+            let (ly, lx) = (y - y0, x - x0);
+            let (hy, hx) = (1.0 - ly, 1.0 - lx);
+            let (y0, x0) = (y0 as isize, x0 as isize);
+            let corners = [(y0, x0), (y0, x0 + 1), (y0 + 1, x0), (y0 + 1, x0 + 1)];
+            let ws = [hy * hx, hy * lx, ly * hx, ly * lx];
+            for (k, ((yy, xx), wk)) in corners.into_iter().zip(ws).enumerate() {
+                if yy >= 0 && xx >= 0 && (yy as usize) < h && (xx as usize) < w {
+                    index[p][k] = (yy as usize * w + xx as usize) as u32;
+                    weight[p][k] = wk;
+                }
+            }
+        }
+        Self { index, weight }
+    }
+
+    /// `dst[p]` = the plane (`h w` values) sampled at pixel p's point.
+    pub(super) fn sample(&self, plane: &[f32], dst: &mut [f32]) {
+        for ((d, i), wt) in dst.iter_mut().zip(&self.index).zip(&self.weight) {
+            let v = |k: usize| plane[i[k] as usize];
+            *d = wt[0] * v(0) + wt[1] * v(1) + wt[2] * v(2) + wt[3] * v(3);
+        }
+    }
+}
+
 /// torchvision's `bilinear_interpolate` of deformable convolution: zero when the point is a
 /// pixel or more outside, corners outside the map count as zero.
 #[inline]
+#[cfg(test)]
 pub(super) fn sample_deform(plane: &[f32], h: usize, w: usize, y: f32, x: f32) -> f32 {
     if y <= -1.0 || y >= h as f32 || x <= -1.0 || x >= w as f32 {
         return 0.0;

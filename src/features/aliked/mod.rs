@@ -806,6 +806,35 @@ mod tests {
     }
 
     #[test]
+    fn precomputed_deformable_taps_sample_bit_for_bit_as_torchvision() {
+        // Each pixel its own point: inside, on the border, partly and wholly outside, integers.
+        let (h, w) = (20, 21);
+        let plane: Vec<f32> = (0..h * w).map(|i| (i as f32 * 0.71).sin() * 3.0).collect();
+        let mut points: Vec<(f32, f32)> = vec![(0.0, 0.0), (-1.0, 2.0), (-0.999, 3.5)];
+        points.extend([(19.5, 20.5), (20.0, 1.0), (2.0, -0.25), (7.0, 9.0)]);
+        points.extend((points.len()..h * w).map(|i| {
+            let t = i as f32;
+            (
+                (t * 0.137).sin() * 12.0 + 9.5,
+                (t * 0.291).cos() * 12.0 + 10.0,
+            )
+        }));
+        let taps = DeformTaps::new(h, w, |p| points[p]);
+        let mut got = vec![0f32; h * w];
+        taps.sample(&plane, &mut got);
+        let mut outside = 0;
+        for (g, &(y, x)) in got.iter().zip(&points) {
+            let want = sample_deform(&plane, h, w, y, x);
+            assert_eq!(g.to_bits(), want.to_bits(), "{y} {x}: {g} against {want}");
+            outside += usize::from(y <= -1.0 || x <= -1.0 || y >= h as f32 || x >= w as f32);
+        }
+        assert!(
+            outside > 10,
+            "the points must also fall wholly outside the map"
+        );
+    }
+
+    #[test]
     fn the_pixel_major_1x1_convolution_is_the_channel_major_one_transposed() {
         let (cin, cout, h, w) = (5, 3, 4, 7);
         let weight: Vec<f32> = (0..cin * cout).map(|i| (i as f32 * 0.37).sin()).collect();
