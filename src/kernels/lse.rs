@@ -159,8 +159,15 @@ dispatched! {
 }
 
 /// Log-space Sinkhorn on a row-major (n1 x m1) matrix `z` with log-marginals `log_mu` (n1) and
-/// `log_nu` (m1): returns the potentials (u, v) after `iterations` row-then-column updates,
-/// `u_i = log_mu_i - lse_j(z_ij + v_j)`, `v_j = log_nu_j - lse_i(z_ij + u_i)`.
+/// `log_nu` (m1): returns the potentials (u, v) after at most `iterations` row-then-column
+/// updates, `u_i = log_mu_i - lse_j(z_ij + v_j)`, `v_j = log_nu_j - lse_i(z_ij + u_i)`, and the
+/// number of iterations run.
+///
+/// It stops early once an iteration changes no column potential by more than `tolerance`: the
+/// change of `v_j` is the log-ratio of column j's sum to its marginal before the update, so
+/// the columns were then within a factor `exp(tolerance)` of their marginals, and a `v` that no
+/// longer moves gives the same `u` again (the fixed point). A `tolerance` of 0 runs every
+/// iteration (training's fixed unrolled count).
 ///
 /// The first iteration reduces rows and columns exactly ([`row_lse`], [`col_lse`]); the others
 /// read the matrix once each ([`sinkhorn_sweep`]).
@@ -171,12 +178,13 @@ pub fn log_sinkhorn_potentials<T: Entry>(
     log_mu: &[f32],
     log_nu: &[f32],
     iterations: usize,
-) -> (Vec<f32>, Vec<f32>) {
+    tolerance: f32,
+) -> (Vec<f32>, Vec<f32>, usize) {
     assert!(z.len() >= n1 * m1 && log_mu.len() == n1 && log_nu.len() == m1);
     let mut u = vec![0f32; n1];
     let mut v = vec![0f32; m1];
     let mut col_prev: Option<Vec<f32>> = None;
-    for _ in 0..iterations {
+    for it in 0..iterations {
         let cl = match &col_prev {
             None => {
                 for (ui, (mu, l)) in u.iter_mut().zip(log_mu.iter().zip(row_lse(z, n1, m1, &v))) {
@@ -190,12 +198,19 @@ pub fn log_sinkhorn_potentials<T: Entry>(
                 cl
             }
         };
+        let mut change = 0f32;
         for (vj, (nu, l)) in v.iter_mut().zip(log_nu.iter().zip(&cl)) {
-            *vj = nu - l;
+            let new = nu - l;
+            change = change.max((new - *vj).abs());
+            *vj = new;
         }
         col_prev = Some(cl);
+        // The first iteration moves v from 0 and is never the last but by count.
+        if it > 0 && change < tolerance {
+            return (u, v, it + 1);
+        }
     }
-    (u, v)
+    (u, v, iterations)
 }
 
 /// `out_ij = a z_ij + r_i + c_j` in one pass (rows in parallel).
@@ -289,5 +304,36 @@ mod tests {
                 assert!((a - b).abs() < 1e-2, "f16 {n1}x{m1}: {a} vs {b}");
             }
         }
+    }
+
+    #[test]
+    fn sinkhorn_stops_at_its_tolerance_near_the_fixed_point() {
+        // A matrix with dustbins' marginals (n, m, 1 for each keypoint), as the heads use.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (n1, m1) = (97, 81);
+        let z: Vec<f32> = (0..n1 * m1).map(|_| rng.gen_range(-6.0..6.0)).collect();
+        let norm = ((n1 + m1 - 2) as f32).ln();
+        let mut mu = vec![-norm; n1];
+        let mut nu = vec![-norm; m1];
+        mu[n1 - 1] = ((m1 - 1) as f32).ln() - norm;
+        nu[m1 - 1] = ((n1 - 1) as f32).ln() - norm;
+        let (u_all, v_all, all) = log_sinkhorn_potentials(&z, n1, m1, &mu, &nu, 500, 0.0);
+        assert_eq!(all, 500, "tolerance 0 runs every iteration");
+        let (u, v, done) = log_sinkhorn_potentials(&z, n1, m1, &mu, &nu, 500, 1e-3);
+        assert!(done > 2 && done < 500, "stopped after {done}");
+        // Stopped where columns were within exp(1e-3) of their marginals: the potentials are
+        // near the converged ones, and one more iteration moves v by less than the tolerance.
+        let gap = u.iter().zip(&u_all).chain(v.iter().zip(&v_all));
+        let gap = gap.map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(gap < 0.05, "{gap}");
+        let (_, v_next, _) = log_sinkhorn_potentials(&z, n1, m1, &mu, &nu, done + 1, 0.0);
+        let step = v
+            .iter()
+            .zip(&v_next)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(step < 1e-3, "{step}");
+        // A count below the stopping point is kept.
+        assert_eq!(log_sinkhorn_potentials(&z, n1, m1, &mu, &nu, 2, 1e-3).2, 2);
     }
 }

@@ -75,7 +75,7 @@ pub fn log_sinkhorn(augmented: &Tensor, iterations: usize) -> Result<Tensor> {
     if lean(augmented) {
         // Inference: the streaming kernel, same iterations, no temporaries of the matrix size.
         let out = with_cpu_slice(augmented, |z| {
-            let (u, v) = kernels::log_sinkhorn_potentials(z, n1, m1, &mu, &nu, iterations);
+            let (u, v, _) = kernels::log_sinkhorn_potentials(z, n1, m1, &mu, &nu, iterations, 0.0);
             let u: Vec<f32> = u.iter().map(|x| x - norm as f32).collect();
             kernels::affine_rows_cols(z, n1, m1, 1.0, &u, &v)
         })?;
@@ -151,6 +151,14 @@ fn log_add_exp(a: f32, b: f32) -> f32 {
 /// f16's relative error (2^-11) is an absolute error below 5e-4 for entries above -1.
 pub const SINKHORN_F32_ENTRIES: usize = 1 << 25;
 
+/// Inference's Sinkhorn stops once an iteration moves no column potential by more than this
+/// (log units: every column within 1 % of its marginal; see
+/// [`kernels::log_sinkhorn_potentials`]); the configured iterations are then a maximum.
+/// Training keeps its fixed unrolled count. Measured on `clustergnn-sift` (docs/speed.md): on 80
+/// warped pairs the same 42540 matches as 100 iterations, scores within 0.007, after 47
+/// iterations on average.
+pub const SINKHORN_TOLERANCE: f32 = 1e-2;
+
 /// Row argmax of `a z_ij + col_j` (j < m) and column argmax of `a z_ij + row_i` (i < n) over the
 /// row blocks that `block(i0, rows)` produces (`rows x m`, row-major), with the row maxima
 /// returned as log-assignment values (`row_i` added).
@@ -197,7 +205,7 @@ fn sinkhorn_argmaxes<T: kernels::Entry>(
     n: usize,
     m: usize,
     bin: f32,
-    iterations: usize,
+    (iterations, tolerance): (usize, f32),
     shift: bool,
     store: impl Fn(f32) -> T,
 ) -> Result<(Vec<f32>, Vec<u32>, Vec<u32>)> {
@@ -221,7 +229,7 @@ fn sinkhorn_argmaxes<T: kernels::Entry>(
     let off = if shift { bin } else { 0.0 };
     z.extend((0..m1).map(|_| store(bin - off)));
     let (mu, nu, norm) = sinkhorn_marginals(n, m);
-    let (u, v) = kernels::log_sinkhorn_potentials(&z, n1, m1, &mu, &nu, iterations);
+    let (u, v, _) = kernels::log_sinkhorn_potentials(&z, n1, m1, &mu, &nu, iterations, tolerance);
     let u: Vec<f32> = u[..n].iter().map(|x| x - norm).collect();
     let mut buf = vec![0f32; m];
     argmaxes(n, m, 1.0, &u, &v[..m], &mut |i0, b| {
@@ -249,17 +257,19 @@ pub fn stream_matches(
     head: HeadKind,
     threshold: f32,
 ) -> Result<Matches> {
-    stream_matches_within(md0, md1, bin, head, threshold, SINKHORN_F32_ENTRIES)
+    let budget = (SINKHORN_F32_ENTRIES, SINKHORN_TOLERANCE);
+    stream_matches_within(md0, md1, bin, head, threshold, budget)
 }
 
-/// [`stream_matches`] with the f32 budget of Sinkhorn's matrix given (entries).
+/// [`stream_matches`] with the f32 budget of Sinkhorn's matrix (entries) and its stopping
+/// tolerance given (0: every iteration).
 pub(crate) fn stream_matches_within(
     md0: &Tensor,
     md1: &Tensor,
     bin: f32,
     head: HeadKind,
     threshold: f32,
-    f32_entries: usize,
+    (f32_entries, tolerance): (usize, f32),
 ) -> Result<Matches> {
     let (n, d) = md0.dims2()?;
     let m = md1.dim(0)?;
@@ -296,15 +306,21 @@ pub(crate) fn stream_matches_within(
             let neg_c: Vec<f32> = c.iter().map(|x| -log_add_exp(*x, bin)).collect();
             argmaxes(n, m, 2.0, &neg_r, &neg_c, &mut |i0, b| score_block(i0, b))?
         }
-        HeadKind::Sinkhorn { iterations } if (n + 1) * (m + 1) <= f32_entries => {
-            sinkhorn_argmaxes(&score_block, n, m, bin, iterations, false, |x| x)?
-        }
+        HeadKind::Sinkhorn { iterations } if (n + 1) * (m + 1) <= f32_entries => sinkhorn_argmaxes(
+            &score_block,
+            n,
+            m,
+            bin,
+            (iterations, tolerance),
+            false,
+            |x| x,
+        )?,
         HeadKind::Sinkhorn { iterations } => sinkhorn_argmaxes(
             &score_block,
             n,
             m,
             bin,
-            iterations,
+            (iterations, tolerance),
             true,
             half::f16::from_f32,
         )?,
@@ -435,7 +451,9 @@ mod tests {
                 };
                 for threshold in [0.0, 0.2] {
                     let want = mutual_matches(&la, threshold).unwrap();
-                    let got = stream_matches(&md0, &md1, 0.5, head, threshold).unwrap();
+                    // Every iteration, as the matrix's Sinkhorn.
+                    let all = (SINKHORN_F32_ENTRIES, 0.0);
+                    let got = stream_matches_within(&md0, &md1, 0.5, head, threshold, all).unwrap();
                     assert_eq!(got.matches0, want.matches0, "{n}x{m} {head:?} {threshold}");
                     assert_eq!(got.matches1, want.matches1, "{n}x{m} {head:?} {threshold}");
                     for (a, b) in got.scores0.iter().zip(&want.scores0) {
@@ -443,6 +461,16 @@ mod tests {
                     }
                     if copies > 2 && threshold > 0.0 {
                         assert!(got.len() >= copies / 2, "{} matches", got.len());
+                    }
+                    // Inference's early stop: scores near those of every iteration, and the
+                    // same matches away from the threshold.
+                    let early = stream_matches(&md0, &md1, 0.5, head, threshold).unwrap();
+                    for i in 0..n {
+                        let (a, b) = (early.scores0[i], want.scores0[i]);
+                        assert!((a - b).abs() < 0.02, "{n}x{m} {head:?}: {a} vs {b}");
+                        if (b - threshold).abs() > 0.05 {
+                            assert_eq!(early.matches0[i], want.matches0[i], "{n}x{m} {head:?}");
+                        }
                     }
                 }
             }
@@ -476,7 +504,7 @@ mod tests {
         let head = HeadKind::Sinkhorn { iterations: 50 };
         // Every mutual pair, with its confidence.
         let want = mutual_matches(&la, 0.0).unwrap();
-        let got = stream_matches_within(&md0, &md1, 1.0, head, 0.0, 0).unwrap();
+        let got = stream_matches_within(&md0, &md1, 1.0, head, 0.0, (0, 0.0)).unwrap();
         assert!(want.len() > 150, "{} matches", want.len());
         assert_eq!(got.matches0, want.matches0);
         assert_eq!(got.matches1, want.matches1);
@@ -490,7 +518,7 @@ mod tests {
         assert!(worst > 0.0, "the f16 path was not taken");
         // At a threshold, only pairs whose confidence is that close to it may differ.
         let (t, want_t) = (0.2, mutual_matches(&la, 0.2).unwrap());
-        let got_t = stream_matches_within(&md0, &md1, 1.0, head, t, 0).unwrap();
+        let got_t = stream_matches_within(&md0, &md1, 1.0, head, t, (0, 0.0)).unwrap();
         for i in 0..n {
             if got_t.matches0[i] != want_t.matches0[i] {
                 let c = want.scores0[i];
