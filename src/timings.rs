@@ -129,6 +129,32 @@ impl Drop for Stage {
     }
 }
 
+/// `rayon::join(a, b)` with the stages of both named inside the stage running here, on
+/// whichever threads they run (the path is per thread, and a join called from outside the
+/// pool runs both on its workers).
+pub fn join<A, B, RA, RB>(a: A, b: B) -> (RA, RB)
+where
+    A: FnOnce() -> RA + Send,
+    B: FnOnce() -> RB + Send,
+    RA: Send,
+    RB: Send,
+{
+    if !enabled() {
+        return rayon::join(a, b);
+    }
+    let path = PATH.with(|p| p.borrow().clone());
+    let pa = path.clone();
+    rayon::join(move || with_path(pa, a), move || with_path(path, b))
+}
+
+/// Runs `f` with this thread's stage path set to `path`, then restores it.
+fn with_path<R>(path: String, f: impl FnOnce() -> R) -> R {
+    let outer = PATH.with(|p| std::mem::replace(&mut *p.borrow_mut(), path));
+    let r = f();
+    PATH.with(|p| *p.borrow_mut() = outer);
+    r
+}
+
 /// The process's peak resident set (`VmHWM` of `/proc/self/status`), where Linux gives it.
 pub fn peak_resident_bytes() -> Option<u64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
@@ -146,7 +172,19 @@ pub fn report(stages: &[StageTime]) -> String {
         .sum();
     let mut out =
         String::from("stage                                   seconds  calls  share  peak MB\n");
-    for s in stages {
+    // Each stage under its parent: ordered by the start order of its path's prefixes (a stage
+    // that started inside a later sibling's time, on another thread, still sits with its own).
+    let index = |name: &str| stages.iter().position(|s| s.name == name);
+    let key = |name: &str| -> Vec<usize> {
+        let mut k = Vec::new();
+        for (i, _) in name.match_indices('/').chain([(name.len(), "")]) {
+            k.extend(index(&name[..i]));
+        }
+        k
+    };
+    let mut order: Vec<&StageTime> = stages.iter().collect();
+    order.sort_by_cached_key(|s| key(&s.name));
+    for s in order {
         let depth = s.name.matches('/').count();
         let leaf = s.name.rsplit('/').next().unwrap_or(&s.name);
         let label = format!("{}{leaf}", "  ".repeat(depth));
@@ -182,15 +220,42 @@ mod tests {
                 })
             });
         }
+        stage("joined", || {
+            join(
+                || {
+                    stage("left", || {
+                        std::thread::sleep(std::time::Duration::from_millis(20))
+                    })
+                },
+                || stage("right", || ()),
+            )
+        });
         stage("last", || ());
         // Other tests running at once may have recorded their own stages meanwhile.
         let got: Vec<StageTime> = take()
             .into_iter()
-            .filter(|s| ["outer", "outer/inner", "last"].contains(&s.name.as_str()))
+            .filter(|s| {
+                let known = [
+                    "outer",
+                    "outer/inner",
+                    "joined",
+                    "joined/left",
+                    "joined/right",
+                ];
+                known.contains(&s.name.as_str()) || s.name == "last"
+            })
             .collect();
         stage("after", || ());
         let names: Vec<&str> = got.iter().map(|s| s.name.as_str()).collect();
-        assert_eq!(names, ["outer", "outer/inner", "last"]);
+        // The joined halves ran on the pool's threads, inside the stage of this one.
+        let joined = ["joined", "joined/left", "joined/right"];
+        assert_eq!(names[..2], ["outer", "outer/inner"]);
+        assert_eq!(
+            names[2..5].iter().filter(|n| joined.contains(n)).count(),
+            3,
+            "{names:?}"
+        );
+        assert_eq!(names[5], "last");
         assert_eq!(got[0].calls, 3);
         assert_eq!(got[1].calls, 3);
         assert!(got[1].seconds >= 0.006, "{got:?}");
@@ -200,6 +265,32 @@ mod tests {
         assert!(table.contains("\n  inner"), "{table}");
         assert!(
             table.lines().nth(1).unwrap().starts_with("outer"),
+            "{table}"
+        );
+    }
+
+    #[test]
+    fn the_report_puts_each_stage_under_its_parent_whatever_started_between() {
+        // A sibling (on another thread) started between a stage and its first sub-stage.
+        let st = |name: &str| StageTime {
+            name: name.to_string(),
+            seconds: 1.0,
+            calls: 1,
+            peak_bytes: None,
+        };
+        let log = [
+            "f",
+            "f/decode",
+            "f/load",
+            "f/decode/entropy",
+            "m",
+            "f/decode/idct",
+        ];
+        let table = report(&log.map(st));
+        let labels: Vec<&str> = table.lines().skip(1).map(|l| l[..38].trim_end()).collect();
+        assert_eq!(
+            labels,
+            ["f", "  decode", "    entropy", "    idct", "  load", "m"],
             "{table}"
         );
     }

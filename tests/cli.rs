@@ -138,22 +138,19 @@ fn match_timings_list_each_stage_once_with_its_calls() {
     };
     // Two images, each decoded and run through the network once; one matcher call.
     assert_eq!(get("  decode").2, 2, "{text}");
+    assert_eq!(get("  resize").2, 2, "{text}");
     assert_eq!(get("    block1").2, 2, "{text}");
     assert_eq!(get("features").2, 1, "{text}");
     assert_eq!(get("matching").2, 1, "{text}");
+    // The extractor's weights load first; the matcher's while the images are decoded.
+    assert_eq!(get("load models").2, 1, "{text}");
+    assert_eq!(get("  load models").2, 1, "{text}");
     // A stage holds its sub-stages' time.
     let aliked = get("  aliked").1;
-    let parts: f64 = [
-        "resize",
-        "block1",
-        "block2",
-        "block3",
-        "block4",
-        "descriptors",
-    ]
-    .iter()
-    .map(|s| get(&format!("    {s}")).1)
-    .sum();
+    let parts: f64 = ["block1", "block2", "block3", "block4", "descriptors"]
+        .iter()
+        .map(|s| get(&format!("    {s}")).1)
+        .sum();
     assert!(
         parts <= aliked + 1e-3 && aliked <= get("features").1 + 1e-3,
         "{text}"

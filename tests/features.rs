@@ -188,3 +188,51 @@ fn jpegs_decode_to_opencv_s_pixels_exactly() {
         }
     }
 }
+
+/// `extract_files` (the next image decoded while the network runs on the current one) gives
+/// each image's `extract_file` features, in order, and the first image that fails is the error.
+#[test]
+fn extracting_several_files_at_once_equals_one_by_one() {
+    use clustergnn::features::Extractor;
+    use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
+    let dir = std::env::temp_dir().join(format!("cgnn-files-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let net = Aliked::pretrained(AlikedVariant::N16).unwrap();
+    let opts = AlikedOptions {
+        max_keypoints: 300,
+        resize: Some(256),
+        ..Default::default()
+    };
+    let e = Extractor::Aliked(std::sync::Arc::new(net), opts);
+    let paths: Vec<_> = [(320, 240, 1), (200, 260, 2), (256, 256, 3)]
+        .iter()
+        .map(|&(w, h, seed)| {
+            let p = dir.join(format!("{seed}.png"));
+            save_png(&texture(w, h, seed), &p);
+            p
+        })
+        .collect();
+    let refs: Vec<&std::path::Path> = paths.iter().map(|p| p.as_path()).collect();
+    let together = e.extract_files(&refs).unwrap();
+    assert_eq!(together.len(), 3);
+    for (f, p) in together.iter().zip(&refs) {
+        assert!(f.len() > 20, "{} keypoints", f.len());
+        assert_eq!(*f, e.extract_file(p).unwrap());
+    }
+    assert_ne!(together[0], together[1]);
+    assert!(e.extract_files(&[]).unwrap().is_empty());
+    // The first failure wins: a bad second image, then a missing first one before it.
+    std::fs::write(dir.join("bad.png"), b"not an image").unwrap();
+    let (bad, missing) = (dir.join("bad.png"), dir.join("missing.png"));
+    let err = e
+        .extract_files(&[refs[0], &bad, refs[2]])
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("cannot decode") && err.contains("bad.png"),
+        "{err}"
+    );
+    let err = e.extract_files(&[&missing, &bad]).unwrap_err().to_string();
+    assert!(err.contains("missing.png"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -273,6 +273,16 @@ impl Disk {
         self.extract_resized(super::source_resized(img, opts.resize), size, opts)
     }
 
+    /// [`Disk::extract_source`] of an image already resized ([`super::WorkImage`]).
+    pub(crate) fn extract_work(
+        &self,
+        img: super::WorkImage,
+        opts: &DiskOptions,
+    ) -> Result<Features> {
+        let _disk = Stage::start("disk");
+        self.extract_resized(img.resized, img.size, opts)
+    }
+
     /// The features of `work`, an image of `size` resized by `(sx, sy)`, in that image's pixels.
     fn extract_resized(
         &self,

@@ -240,12 +240,93 @@ impl Extractor {
     pub fn extract_file(&self, path: &Path) -> Result<Features> {
         match self {
             Extractor::Sift(o) => sift::extract_file(path, o),
-            Extractor::Disk(net, o) => net.extract_source(load_rgb_source(path, o.apply_exif)?, o),
-            Extractor::Aliked(net, o) => {
-                net.extract_source(load_rgb_source(path, o.apply_exif)?, o)
+            Extractor::Disk(..) | Extractor::Aliked(..) => {
+                self.extract_colour(load_rgb_source(path, self.apply_exif())?)
             }
             Extractor::Custom(x) => x.extract(&crate::image::load_gray_with(path, x.apply_exif())?),
         }
+    }
+
+    /// DISK's or ALIKED's features of a decoded colour image.
+    fn extract_colour(&self, img: RgbSource) -> Result<Features> {
+        match self {
+            Extractor::Disk(net, o) => net.extract_source(img, o),
+            Extractor::Aliked(net, o) => net.extract_source(img, o),
+            _ => unreachable!("only DISK and ALIKED read colour sources"),
+        }
+    }
+
+    /// DISK's or ALIKED's working image of a file: decoded and resized, the full-size image
+    /// dropped.
+    fn work_image(&self, path: &Path) -> Result<WorkImage> {
+        let resize = match self {
+            Extractor::Disk(_, o) => o.resize,
+            Extractor::Aliked(_, o) => o.resize,
+            _ => unreachable!("only DISK and ALIKED have working images"),
+        };
+        let img = load_rgb_source(path, self.apply_exif())?;
+        let size = img.size();
+        Ok(WorkImage {
+            resized: source_resized(img, resize),
+            size,
+        })
+    }
+
+    /// Features of several image files, in order, as [`Extractor::extract_file`] of each. DISK
+    /// and ALIKED decode and resize two images at once (the decoder's entropy stage is serial,
+    /// so one image alone leaves a core idle), then run the network on each: besides the
+    /// network, at most two decoded images are held, and only the second's small working copy
+    /// while the network runs on the first. The first image that fails is the error.
+    pub fn extract_files(&self, paths: &[&Path]) -> Result<Vec<Features>> {
+        self.extract_files_beside(paths, || ()).0
+    }
+
+    /// [`Extractor::extract_files`], running `beside` (loading a matcher, say) while the first
+    /// images are decoded; what it frees is returned to the system with the decoders' buffers,
+    /// before the network runs, so that it does not add to the peak.
+    pub fn extract_files_beside<R: Send>(
+        &self,
+        paths: &[&Path],
+        beside: impl FnOnce() -> R + Send,
+    ) -> (Result<Vec<Features>>, R) {
+        if !matches!(self, Extractor::Disk(..) | Extractor::Aliked(..)) {
+            let r = beside();
+            return (paths.iter().map(|p| self.extract_file(p)).collect(), r);
+        }
+        let Some(first_two) = paths.get(..paths.len().min(2)).filter(|p| !p.is_empty()) else {
+            return (Ok(Vec::new()), beside());
+        };
+        let decode = |two: &[&Path]| {
+            crate::timings::join(
+                || self.work_image(two[0]),
+                || two.get(1).map(|p| self.work_image(p)),
+            )
+        };
+        let (works, r) = crate::timings::join(|| decode(first_two), beside);
+        let mut pending = Some(works);
+        let mut out = Vec::with_capacity(paths.len());
+        for i in (0..paths.len()).step_by(2) {
+            let works = pending
+                .take()
+                .unwrap_or_else(|| decode(&paths[i..paths.len().min(i + 2)]));
+            // The decoders' buffers (and `beside`'s), freed on several threads (several heaps),
+            // go back to the system before the network's allocations: else the peak is the
+            // phases' sum.
+            crate::alloc::release_free_memory();
+            let (first, second) = works;
+            for work in std::iter::once(first).chain(second) {
+                let features = work.and_then(|w| match self {
+                    Extractor::Disk(net, o) => net.extract_work(w, o),
+                    Extractor::Aliked(net, o) => net.extract_work(w, o),
+                    _ => unreachable!("checked above"),
+                });
+                match features {
+                    Ok(f) => out.push(f),
+                    Err(e) => return (Err(e), r),
+                }
+            }
+        }
+        (Ok(out), r)
     }
 
     /// Features of an image file, computed once: with a `cache` folder, they are read from (or
@@ -357,7 +438,6 @@ pub(crate) fn gray_of(img: &RgbImage) -> Result<GrayImage> {
     })
 }
 
-/// Refuses a detector's working image of `w x h` above [`MAX_WORK_PIXELS`].
 /// An image resized for a CNN extractor (the `resize` stage): the longer side `long`, or as it
 /// is; with the scale factors (resized / original).
 pub(crate) fn resized(img: &RgbImage, resize: Option<u32>) -> (RgbImage, f32, f32) {
@@ -365,6 +445,13 @@ pub(crate) fn resized(img: &RgbImage, resize: Option<u32>) -> (RgbImage, f32, f3
         Some(long) if long > 0 => img.resized_long(long),
         _ => (img.clone(), 1.0, 1.0),
     })
+}
+
+/// A CNN extractor's working image of a file: [`source_resized`]'s image and scale factors, and
+/// the original's size.
+pub(crate) struct WorkImage {
+    resized: (RgbImage, f32, f32),
+    size: (u32, u32),
 }
 
 /// [`resized`] of an image as decoded, the same values.
@@ -375,6 +462,7 @@ pub(crate) fn source_resized(img: RgbSource, resize: Option<u32>) -> (RgbImage, 
     })
 }
 
+/// Refuses a detector's working image of `w x h` above [`MAX_WORK_PIXELS`].
 pub(crate) fn check_work_size(w: u32, h: u32, what: &str) -> Result<()> {
     let px = w as u64 * h as u64;
     if px > MAX_WORK_PIXELS {

@@ -61,18 +61,19 @@ impl MatchArgs {
         if self.timings {
             clustergnn::timings::enable();
         }
-        let (name, matcher, extractor) = stage("load models", || -> Result<_> {
-            let (name, matcher) = self.m.build(self.f.kind())?;
-            Ok((name, matcher, self.f.extractor()?))
-        })?;
+        // The matcher's weights load while the images are decoded (the extractor's, small,
+        // first: the features need it).
+        let extractor = stage("load models", || self.f.extractor())?;
         let t = Instant::now();
-        let (f0, f1) = stage("features", || -> Result<_> {
-            Ok((
-                extractor.extract_file(&self.image0)?,
-                extractor.extract_file(&self.image1)?,
-            ))
-        })?;
+        let images = [self.image0.as_path(), self.image1.as_path()];
+        let (features, matcher) = stage("features", || {
+            extractor.extract_files_beside(&images, || {
+                stage("load models", || self.m.build(self.f.kind()))
+            })
+        });
         let t_features = t.elapsed();
+        let (name, matcher) = matcher?;
+        let [f0, f1]: [_; 2] = features?.try_into().expect("two images, two feature sets");
         let t = Instant::now();
         let matches = stage("matching", || matcher.match_features(&f0, &f1))?;
         let t_match = t.elapsed();

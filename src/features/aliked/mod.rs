@@ -563,6 +563,17 @@ impl Aliked {
         self.extract_resized(super::source_resized(img, opts.resize), size, opts)
     }
 
+    /// [`Aliked::extract_source`] of an image already resized ([`super::WorkImage`]).
+    pub(crate) fn extract_work(
+        &self,
+        img: super::WorkImage,
+        opts: &AlikedOptions,
+    ) -> Result<Features> {
+        check_options(opts)?;
+        let _aliked = Stage::start("aliked");
+        self.extract_resized(img.resized, img.size, opts)
+    }
+
     /// The features of `work`, an image of `size` resized by `(sx, sy)`, in that image's pixels.
     fn extract_resized(
         &self,
