@@ -148,7 +148,8 @@ impl MatcherNet {
         f1: &FeatureTensors,
         threshold: f32,
     ) -> Result<crate::types::Matches> {
-        let (d0, d1) = self.descriptors(f0, f1, None)?;
+        let (d0, d1) = crate::timings::stage("network", || self.descriptors(f0, f1, None))?;
+        let _head = crate::timings::Stage::start("head");
         let md0 = dense::linear(&self.final_proj, &d0)?;
         let md1 = dense::linear(&self.final_proj, &d1)?;
         if lean(&md0) && lean(&md1) && lean(&self.bin_score) {
