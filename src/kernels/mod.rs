@@ -174,9 +174,66 @@ dispatched! {
     }
 }
 
+/// erf(x), absolute error below 6e-7 in f32 (the formula's own 1.5e-7, then f32 rounding; PyTorch's has the same):
+/// Abramowitz and Stegun 7.1.26, the formula of
+/// PyTorch's vectorized CPU `erf` (and so of its `GELU`); branch-free so that it vectorizes.
+#[inline(always)]
+pub fn erf(x: f32) -> f32 {
+    let a = x.abs();
+    let t = 1.0 / (0.327_591_1f32).mul_add(a, 1.0);
+    let r = 1.061_405_4f32
+        .mul_add(t, -1.453_152)
+        .mul_add(t, 1.421_413_8)
+        .mul_add(t, -0.284_496_74)
+        .mul_add(t, 0.254_829_6);
+    let y = (-(t * fast_exp(-(a * a)))).mul_add(r, 1.0);
+    y.copysign(x)
+}
+
+dispatched! {
+    /// GELU (the erf form, PyTorch's `nn.GELU()`) in place, `0.5 x (1 + erf(x / sqrt 2))` with
+    /// [`erf`], with [`exp_shift_sum`]'s run-time dispatch.
+    pub fn gelu_inplace / gelu_inplace_generic(x: &mut [f32]) -> () {
+        for v in x.iter_mut() {
+            let h = 0.5 * *v;
+            *v = h.mul_add(erf(*v * std::f32::consts::FRAC_1_SQRT_2), h);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn gelu_matches_the_exact_formula() {
+        // Against erf in f64 (libm's, through candle's), over the range that matters and its
+        // tails; NaN stays NaN.
+        let exact = |x: f64| 0.5 * x * (1.0 + candle_core::cpu::erf::erf_f64(x / 2f64.sqrt()));
+        let mut xs: Vec<f32> = (0..60000).map(|i| -30.0 + i as f32 * 0.001).collect();
+        xs.extend([0.0, -0.0, 1e-30, -1e-30, 40.0, -40.0, f32::MAX, -f32::MAX]);
+        let mut got = xs.clone();
+        gelu_inplace(&mut got);
+        for (&x, &g) in xs.iter().zip(&got) {
+            let want = exact(x as f64);
+            let err = (g as f64 - want).abs();
+            assert!(
+                err <= 3e-7 * (x.abs() as f64).max(1.0) + 2e-7 * want.abs(),
+                "gelu({x}) = {g}, want {want}"
+            );
+        }
+        for &x in xs.iter().filter(|x| x.abs() < 10.0) {
+            let want = candle_core::cpu::erf::erf_f64(x as f64);
+            assert!(
+                (erf(x) as f64 - want).abs() < 6e-7,
+                "erf({x}) = {}, want {want}",
+                erf(x)
+            );
+        }
+        let mut nan = [f32::NAN];
+        gelu_inplace(&mut nan);
+        assert!(nan[0].is_nan());
+    }
 
     #[test]
     fn selu_matches_the_exact_formula() {

@@ -55,7 +55,17 @@ struct Ffn {
 
 impl Ffn {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.norm.forward(&self.l0.forward(x)?)?.gelu_erf()?;
+        let h = self.norm.forward(&self.l0.forward(x)?)?;
+        // Inference: the vectorized GELU (candle's evaluates erf in f64, one value at a time:
+        // 7 % of LightGlue's time by perf at 1024 keypoints); training keeps candle's, which
+        // has a backward.
+        let h = if crate::model::ops::lean(&h) {
+            let mut v = h.flatten_all()?.to_vec1::<f32>()?;
+            crate::kernels::gelu_inplace(&mut v);
+            Tensor::from_vec(v, h.shape(), h.device())?
+        } else {
+            h.gelu_erf()?
+        };
         Ok(self.l1.forward(&h)?)
     }
 }
