@@ -293,9 +293,10 @@ impl Extractor {
             let r = beside();
             return (paths.iter().map(|p| self.extract_file(p)).collect(), r);
         }
-        let Some(first_two) = paths.get(..paths.len().min(2)).filter(|p| !p.is_empty()) else {
+        if paths.is_empty() {
             return (Ok(Vec::new()), beside());
-        };
+        }
+        let first_two = &paths[..paths.len().min(2)];
         let decode = |two: &[&Path]| {
             crate::timings::join(
                 || self.work_image(two[0]),
