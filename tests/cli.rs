@@ -11,10 +11,8 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_clustergnn"))
 }
 
-fn workdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("cgnn-cli-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn workdir(tag: &str) -> common::TempDir {
+    common::TempDir::new(&format!("cli-{tag}"))
 }
 
 fn pair(dir: &std::path::Path) -> (PathBuf, PathBuf) {

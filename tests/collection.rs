@@ -11,8 +11,8 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_clustergnn"))
 }
 
-fn setup(tag: &str) -> (PathBuf, PathBuf) {
-    let dir = std::env::temp_dir().join(format!("cgnn-coll-{tag}-{}", std::process::id()));
+fn setup(tag: &str) -> (common::TempDir, PathBuf) {
+    let dir = common::TempDir::new(&format!("coll-{tag}"));
     let images = dir.join("images");
     std::fs::create_dir_all(&images).unwrap();
     let img = texture(360, 280, 9);

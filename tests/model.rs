@@ -234,10 +234,8 @@ fn safetensors_round_trip_gives_identical_outputs() {
     );
 }
 
-fn tempdir(tag: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("cgnn-test-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn tempdir(tag: &str) -> common::TempDir {
+    common::TempDir::new(&format!("test-{tag}"))
 }
 
 #[test]
