@@ -152,8 +152,9 @@ fn log_add_exp(a: f32, b: f32) -> f32 {
 pub const SINKHORN_F32_ENTRIES: usize = 1 << 25;
 
 /// Inference's Sinkhorn stops once an iteration moves no column potential by more than this
-/// (log units: every column within 1 % of its marginal; see
-/// [`kernels::log_sinkhorn_potentials`]); the configured iterations are then a maximum.
+/// (log units: the change of a column's potential is the log-ratio of its sum to its marginal,
+/// so every column is then within 1 % of its marginal); the configured iterations are then a
+/// maximum.
 /// Training keeps its fixed unrolled count. Measured on `clustergnn-sift` (docs/speed.md): on 80
 /// warped pairs the same 42540 matches as 100 iterations, scores within 0.007, after 47
 /// iterations on average.
