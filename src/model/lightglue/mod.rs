@@ -120,6 +120,77 @@ pub struct LightGlue {
     /// Fourier projection (d_head / 2, 2).
     wr: Tensor,
     layers: Vec<Layer>,
+    /// Each recent image's tokens after the first self-attention, which does not depend on the
+    /// partner: an image matched against several others (`match-pairs`, one query against a
+    /// database) computes it once.
+    first_self: FirstSelfCache,
+}
+
+/// The tokens after layer 0's (complete) self-attention of the last [`FIRST_SELF_IMAGES`]
+/// images, by a hash of their features; empty when cloned.
+#[derive(Default)]
+struct FirstSelfCache(std::sync::Mutex<Vec<(u64, Tensor)>>);
+
+/// How many images' first-layer tokens are kept (2048 keypoints at d = 256: 2 MB each).
+const FIRST_SELF_IMAGES: usize = 16;
+
+impl Clone for FirstSelfCache {
+    fn clone(&self) -> Self {
+        Self::default()
+    }
+}
+
+impl std::fmt::Debug for FirstSelfCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("FirstSelfCache")
+    }
+}
+
+impl FirstSelfCache {
+    /// The tokens of `key`, now the most recent.
+    fn get(&self, key: u64) -> Option<Tensor> {
+        let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        let at = v.iter().position(|(k, _)| *k == key)?;
+        let hit = v.remove(at);
+        let x = hit.1.clone();
+        v.push(hit);
+        Some(x)
+    }
+
+    /// Keeps `x` for `key`, forgetting the least recent beyond [`FIRST_SELF_IMAGES`].
+    fn put(&self, key: u64, x: &Tensor) {
+        let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        v.retain(|(k, _)| *k != key);
+        if v.len() >= FIRST_SELF_IMAGES {
+            v.remove(0);
+        }
+        v.push((key, x.clone()));
+    }
+}
+
+/// A hash of everything of the features that the network reads.
+fn features_key(f: &Features) -> u64 {
+    let mut h = crate::io::fnv1a(crate::io::FNV_OFFSET, (f.len() as u64).to_le_bytes());
+    h = crate::io::fnv1a(h, (f.descriptor_dim as u64).to_le_bytes());
+    h = crate::io::fnv1a(
+        h,
+        f.image_size
+            .0
+            .to_le_bytes()
+            .into_iter()
+            .chain(f.image_size.1.to_le_bytes()),
+    );
+    h = crate::io::fnv1a(
+        h,
+        f.keypoints
+            .iter()
+            .flatten()
+            .flat_map(|v| v.to_bits().to_le_bytes()),
+    );
+    crate::io::fnv1a(
+        h,
+        f.descriptors.iter().flat_map(|v| v.to_bits().to_le_bytes()),
+    )
 }
 
 /// [`weights::tensors_hash`] of a state dict, by name order.
@@ -240,6 +311,7 @@ impl LightGlue {
             input_proj,
             wr,
             layers,
+            first_self: FirstSelfCache::default(),
         })
     }
 
@@ -278,7 +350,7 @@ impl LightGlue {
 
     /// As [`Self::match_features`], also returning the number of layers that ran.
     pub fn run(&self, f0: &Features, f1: &Features) -> Result<(Matches, usize)> {
-        self.run_with(f0, f1, &mut |_, _, _| {})
+        self.run_cached(f0, f1, &mut |_, _, _| {}, true)
     }
 
     /// As [`Self::run`], handing `collect(layer, block, vectors)` the vectors that cluster
@@ -290,8 +362,20 @@ impl LightGlue {
         f1: &Features,
         collect: &mut dyn FnMut(usize, Block, &[f32]),
     ) -> Result<(Matches, usize)> {
+        self.run_cached(f0, f1, collect, false)
+    }
+
+    /// [`Self::run_with`], reusing the first layer's self-attention of an image seen recently
+    /// when `cache` (and that layer's self-attention is complete).
+    fn run_cached(
+        &self,
+        f0: &Features,
+        f1: &Features,
+        collect: &mut dyn FnMut(usize, Block, &[f32]),
+        cache: bool,
+    ) -> Result<(Matches, usize)> {
         let (n, m) = (f0.len(), f1.len());
-        let (s0, s1, last, ran) = match self.run_states(f0, f1, collect)? {
+        let (s0, s1, last, ran) = match self.run_states(f0, f1, collect, cache)? {
             States::Done(s0, s1, last) => (s0, s1, last, last + 1),
             States::Empty(ran) => return Ok((Matches::empty(n, m), ran)),
         };
@@ -316,6 +400,7 @@ impl LightGlue {
         f0: &Features,
         f1: &Features,
         collect: &mut dyn FnMut(usize, Block, &[f32]),
+        cache: bool,
     ) -> Result<States> {
         for (f, what) in [(f0, "image 0 features"), (f1, "image 1 features")] {
             f.validate(what)?;
@@ -361,12 +446,21 @@ impl LightGlue {
             let mut hook = |b: Block, v: &[f32]| collect(i, b, v);
             let _layer = crate::timings::Stage::start(&format!("layer {i}"));
             crate::timings::stage("self", || -> Result<()> {
-                s0.x = layer
-                    .self_attn
-                    .forward(&s0.x, &s0.rot, c.heads, self_plan, &mut hook)?;
-                s1.x = layer
-                    .self_attn
-                    .forward(&s1.x, &s1.rot, c.heads, self_plan, &mut hook)?;
+                // Layer 0's complete self-attention depends on the image alone.
+                let reuse = cache && i == 0 && self_plan.is_none();
+                for (s, f) in [(&mut s0, f0), (&mut s1, f1)] {
+                    let key = reuse.then(|| features_key(f));
+                    if let Some(x) = key.and_then(|k| self.first_self.get(k)) {
+                        s.x = x;
+                        continue;
+                    }
+                    s.x = layer
+                        .self_attn
+                        .forward(&s.x, &s.rot, c.heads, self_plan, &mut hook)?;
+                    if let Some(k) = key {
+                        self.first_self.put(k, &s.x);
+                    }
+                }
                 Ok(())
             })?;
             let (x0, x1) = crate::timings::stage("cross", || {
@@ -812,6 +906,62 @@ pub(crate) fn canonical_name(k: &str) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `n` keypoints in a 640 x 480 image with unit descriptors; a view of `base` has its
+    /// keypoints moved by under a pixel and its descriptors perturbed, so the two match.
+    fn features(n: usize, seed: u64, base: Option<&Features>) -> Features {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let dim = 128;
+        let mut f = base.cloned().unwrap_or_else(|| Features {
+            keypoints: (0..n)
+                .map(|_| [rng.gen_range(0.0..640.0), rng.gen_range(0.0..480.0)])
+                .collect(),
+            scores: vec![1.0; n],
+            descriptors: (0..n * dim).map(|_| rng.gen_range(-1.0..1.0)).collect(),
+            descriptor_dim: dim,
+            image_size: (640, 480),
+        });
+        if base.is_some() {
+            f.keypoints
+                .iter_mut()
+                .flatten()
+                .for_each(|v| *v += rng.gen_range(-0.5..0.5));
+            f.descriptors
+                .iter_mut()
+                .for_each(|v| *v += rng.gen_range(-0.2..0.2));
+        }
+        for d in f.descriptors.chunks_exact_mut(dim) {
+            let norm = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+            d.iter_mut().for_each(|v| *v /= norm);
+        }
+        f
+    }
+
+    #[test]
+    fn an_image_matched_again_reuses_its_first_self_attention_with_the_same_results() {
+        let path = crate::pretrained::shipped_path("clustergnn-aliked.safetensors").unwrap();
+        let net = LightGlue::from_weights(&crate::weights::open(&path).unwrap()).unwrap();
+        let a = features(300, 1, None);
+        let (b, c) = (features(0, 2, Some(&a)), features(0, 3, Some(&a)));
+        let cached = |net: &LightGlue| net.first_self.0.lock().unwrap().len();
+        let ab = net.run(&a, &b).unwrap();
+        assert!(ab.0.len() > 100, "{} matches", ab.0.len());
+        assert_eq!(cached(&net), 2);
+        // `a` from the cache, then both; a clone starts with an empty cache.
+        let ac = net.run(&a, &c).unwrap();
+        assert_eq!(cached(&net), 3);
+        let ca = net.run(&c, &a).unwrap();
+        assert_eq!(cached(&net), 3);
+        assert_eq!(ac, net.clone().run(&a, &c).unwrap());
+        assert_eq!(ca, net.clone().run(&c, &a).unwrap());
+        // The uncached path gives the same, and the cache stays bounded.
+        assert_eq!(ab, net.run_with(&a, &b, &mut |_, _, _| {}).unwrap());
+        for seed in 0..FIRST_SELF_IMAGES as u64 + 3 {
+            net.run(&features(40, 100 + seed, None), &a).unwrap();
+        }
+        assert_eq!(cached(&net), FIRST_SELF_IMAGES);
+    }
 
     #[test]
     fn hostile_configurations_are_refused_before_any_allocation() {
