@@ -118,6 +118,8 @@ pub fn detect_and_compute(img: &GrayImage, p: &SiftParams) -> Result<RawSift> {
         )));
     }
     super::check_work_size(img.width, img.height, "SIFT")?;
+    let _sift = crate::timings::Stage::start("sift");
+    let pyramid_stage = crate::timings::Stage::start("pyramid");
     let plane = pyramid::Plane {
         w,
         h,
@@ -135,6 +137,8 @@ pub fn detect_and_compute(img: &GrayImage, p: &SiftParams) -> Result<RawSift> {
     let min_side = base.w.min(base.h) as f64;
     let octaves = (pyramid::cv_round(min_side.log2() - 2.0) - first_octave as i64).max(1) as usize;
     let ss = pyramid::build(base, octaves, p.layers, p.sigma);
+    drop(pyramid_stage);
+    let detection = crate::timings::Stage::start("detection and orientation");
     let mut kps = detect::keypoints(&ss, p);
     kps.sort_by(opencv_order);
     kps.dedup_by(|b, a| a.x == b.x && a.y == b.y && a.size == b.size && a.angle == b.angle);
@@ -153,6 +157,8 @@ pub fn detect_and_compute(img: &GrayImage, p: &SiftParams) -> Result<RawSift> {
             k.size *= 0.5;
         }
     }
+    drop(detection);
+    let _descriptors = crate::timings::Stage::start("descriptors");
     let mut descriptors = vec![0f32; kps.len() * DESCR_LEN];
     descriptors
         .par_chunks_mut(DESCR_LEN)
