@@ -129,7 +129,7 @@ pub struct LightGlue {
 /// The tokens after layer 0's (complete) self-attention of the last [`FIRST_SELF_IMAGES`]
 /// images, by a hash of their features; empty when cloned.
 #[derive(Default)]
-struct FirstSelfCache(std::sync::Mutex<Vec<(u64, Tensor)>>);
+struct FirstSelfCache(std::sync::Mutex<Vec<(String, Tensor)>>);
 
 /// How many images' first-layer tokens are kept (2048 keypoints at d = 256: 2 MB each).
 const FIRST_SELF_IMAGES: usize = 16;
@@ -148,9 +148,9 @@ impl std::fmt::Debug for FirstSelfCache {
 
 impl FirstSelfCache {
     /// The tokens of `key`, now the most recent.
-    fn get(&self, key: u64) -> Option<Tensor> {
+    fn get(&self, key: &str) -> Option<Tensor> {
         let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner());
-        let at = v.iter().position(|(k, _)| *k == key)?;
+        let at = v.iter().position(|(k, _)| k == key)?;
         let hit = v.remove(at);
         let x = hit.1.clone();
         v.push(hit);
@@ -158,7 +158,7 @@ impl FirstSelfCache {
     }
 
     /// Keeps `x` for `key`, forgetting the least recent beyond [`FIRST_SELF_IMAGES`].
-    fn put(&self, key: u64, x: &Tensor) {
+    fn put(&self, key: String, x: &Tensor) {
         let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner());
         v.retain(|(k, _)| *k != key);
         if v.len() >= FIRST_SELF_IMAGES {
@@ -168,29 +168,22 @@ impl FirstSelfCache {
     }
 }
 
-/// A hash of everything of the features that the network reads.
-fn features_key(f: &Features) -> u64 {
-    let mut h = crate::io::fnv1a(crate::io::FNV_OFFSET, (f.len() as u64).to_le_bytes());
-    h = crate::io::fnv1a(h, (f.descriptor_dim as u64).to_le_bytes());
-    h = crate::io::fnv1a(
-        h,
-        f.image_size
-            .0
-            .to_le_bytes()
-            .into_iter()
-            .chain(f.image_size.1.to_le_bytes()),
-    );
-    h = crate::io::fnv1a(
-        h,
-        f.keypoints
-            .iter()
-            .flatten()
-            .flat_map(|v| v.to_bits().to_le_bytes()),
-    );
-    crate::io::fnv1a(
-        h,
-        f.descriptors.iter().flat_map(|v| v.to_bits().to_le_bytes()),
-    )
+/// A hash of everything of the features that the network reads ([`crate::io::ContentHasher`]).
+fn features_key(f: &Features) -> String {
+    let floats = 2 * f.keypoints.len() + f.descriptors.len();
+    let mut h = crate::io::ContentHasher::new(24 + 4 * floats);
+    h.update(&(f.len() as u64).to_le_bytes());
+    h.update(&(f.descriptor_dim as u64).to_le_bytes());
+    h.update(&f.image_size.0.to_le_bytes());
+    h.update(&f.image_size.1.to_le_bytes());
+    let mut bytes = Vec::with_capacity(4096);
+    let keypoints = f.keypoints.as_flattened();
+    for part in keypoints.chunks(1024).chain(f.descriptors.chunks(1024)) {
+        bytes.clear();
+        bytes.extend(part.iter().flat_map(|v| v.to_le_bytes()));
+        h.update(&bytes);
+    }
+    h.finish()
 }
 
 /// [`weights::tensors_hash`] of a state dict, by name order.
@@ -450,7 +443,7 @@ impl LightGlue {
                 let reuse = cache && i == 0 && self_plan.is_none();
                 for (s, f) in [(&mut s0, f0), (&mut s1, f1)] {
                     let key = reuse.then(|| features_key(f));
-                    if let Some(x) = key.and_then(|k| self.first_self.get(k)) {
+                    if let Some(x) = key.as_deref().and_then(|k| self.first_self.get(k)) {
                         s.x = x;
                         continue;
                     }
