@@ -11,6 +11,17 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_clustergnn"))
 }
 
+/// Runs `cmd` and asserts that it succeeded (its stderr in the message otherwise).
+fn succeeded(cmd: &mut Command) -> std::process::Output {
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 fn workdir(tag: &str) -> common::TempDir {
     common::TempDir::new(&format!("cli-{tag}"))
 }
@@ -49,20 +60,15 @@ fn match_with_the_shipped_model_writes_correct_matches_and_a_picture() {
     let dir = workdir("match");
     let (a, b) = pair(&dir);
     // Nothing named: the default pipeline (ALIKED-N16 + its shipped default matcher).
-    let out = bin()
-        .args(["match", a.to_str().unwrap(), b.to_str().unwrap()])
-        .args([
-            "--out",
-            dir.join("m.json").to_str().unwrap(),
-            "--viz",
-            dir.join("m.png").to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let out = succeeded(
+        bin()
+            .args(["match", a.to_str().unwrap(), b.to_str().unwrap()])
+            .args([
+                "--out",
+                dir.join("m.json").to_str().unwrap(),
+                "--viz",
+                dir.join("m.png").to_str().unwrap(),
+            ]),
     );
     let summary = String::from_utf8_lossy(&out.stdout);
     assert!(summary.contains("matches"), "{summary}");
@@ -97,20 +103,12 @@ fn match_with_the_shipped_model_writes_correct_matches_and_a_picture() {
 fn match_timings_list_each_stage_once_with_its_calls() {
     let dir = workdir("timings");
     let (a, b) = pair(&dir);
-    let out = bin()
-        .args([
-            "match",
-            a.to_str().unwrap(),
-            b.to_str().unwrap(),
-            "--timings",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = succeeded(bin().args([
+        "match",
+        a.to_str().unwrap(),
+        b.to_str().unwrap(),
+        "--timings",
+    ]));
     let text = String::from_utf8_lossy(&out.stdout);
     // label -> (seconds, calls), for the table's lines.
     let rows: Vec<(String, f64, u32)> = text
