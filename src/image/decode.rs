@@ -266,8 +266,14 @@ impl RgbSource {
                 let table = unit_table();
                 let (w, h) = i.dimensions();
                 let raw = i.as_raw();
-                super::resize::resized_long_of(w, h, long, |c, p| table[raw[3 * p + c] as usize])
-                    .unwrap_or_else(|| (planes_of(image::DynamicImage::ImageRgb8(i)), 1.0, 1.0))
+                super::resize::resized_long_of(w, h, long, |c, y, out| {
+                    let (w, y) = (w as usize, y);
+                    let src = &raw[3 * y * w..3 * (y + 1) * w];
+                    for (o, px) in out.iter_mut().zip(src.chunks_exact(3)) {
+                        *o = table[px[c] as usize];
+                    }
+                })
+                .unwrap_or_else(|| (planes_of(image::DynamicImage::ImageRgb8(i)), 1.0, 1.0))
             }
         }
     }

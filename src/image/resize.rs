@@ -43,9 +43,9 @@ impl RgbImage {
     /// PyTorch's `align_corners = false` convention. Returns the image and the scale factors
     /// (resized / original) for x and y.
     pub fn resized_long(&self, long: u32) -> (RgbImage, f32, f32) {
-        let plane = (self.width * self.height) as usize;
-        resized_long_of(self.width, self.height, long, |c, i| {
-            self.data[c * plane + i]
+        let (w, plane) = (self.width as usize, (self.width * self.height) as usize);
+        resized_long_of(self.width, self.height, long, |c, y, out| {
+            out.copy_from_slice(&self.data[c * plane + y * w..c * plane + (y + 1) * w])
         })
         .unwrap_or_else(|| (self.clone(), 1.0, 1.0))
     }
@@ -65,13 +65,13 @@ impl RgbImage {
     }
 }
 
-/// [`RgbImage::resized_long`] of a `w x h` image whose channel `c` has the value `px(c, i)` at
-/// flat index `i`; None when the size does not change.
+/// [`RgbImage::resized_long`] of a `w x h` image whose channel `c`'s row `y` is written into
+/// `out` (`w` values) by `row(c, y, out)`; None when the size does not change.
 pub(crate) fn resized_long_of(
     width: u32,
     height: u32,
     long: u32,
-    px: impl Fn(usize, usize) -> f32 + Sync,
+    row: impl Fn(usize, usize, &mut [f32]) + Sync,
 ) -> Option<(RgbImage, f32, f32)> {
     let (w, h) = (width as usize, height as usize);
     let aspect = w as f64 / h as f64;
@@ -101,7 +101,7 @@ pub(crate) fn resized_long_of(
     let data = (0..3usize)
         .into_par_iter()
         .flat_map_iter(|c| {
-            let p = |i: usize| px(c, i);
+            let p = |y: usize, out: &mut [f32]| row(c, y, out);
             match &blur {
                 Some((kx, ky)) => blurred_bilinear(p, w, h, kx, ky, nw, nh),
                 None => bilinear_of(p, w, h, nw, nh),
@@ -152,7 +152,7 @@ fn gaussian_kernel(k: usize, sigma: f64) -> Vec<f32> {
 /// computed only at the rows and columns the bilinear taps read (about a third of the pixels
 /// when shrinking by 3).
 fn blurred_bilinear(
-    p: impl Fn(usize) -> f32 + Sync,
+    row: impl Fn(usize, &mut [f32]) + Sync,
     w: usize,
     h: usize,
     kx: &[f32],
@@ -177,28 +177,26 @@ fn blurred_bilinear(
     };
     let (cols, col_slot) = used(&tx, w);
     let (rows, row_slot) = used(&ty, h);
-    let (rx, ry) = ((kx.len() / 2) as isize, (ky.len() / 2) as isize);
-    // Each used column's reflected source indices, tap by tap.
-    let col_src: Vec<usize> = cols
-        .iter()
-        .flat_map(|&x| (0..kx.len()).map(move |t| reflect101(x as isize + t as isize - rx, w)))
-        .collect();
+    let (rx, ry) = (kx.len() / 2, (ky.len() / 2) as isize);
     let nc = cols.len();
-    // Rows filtered by `kx` at the used columns (every row: the column pass reads neighbours).
+    // Rows filtered by `kx` (every row: the column pass reads neighbours), along the whole
+    // row (vectorized: the used columns are most of them when shrinking by less than 4), then
+    // kept at the used columns. Each row is read into the middle of a buffer whose `rx`
+    // samples either side are its reflected border.
     let mut tmp = vec![0f32; h * nc];
-    tmp.par_chunks_mut(nc.max(1))
-        .enumerate()
-        .for_each(|(y, row)| {
-            let at = y * w;
-            for (o, idx) in row.iter_mut().zip(col_src.chunks_exact(kx.len())) {
-                // The order of `blur_separable`'s sum: 0 + g0 v0 + g1 v1 + ...
-                let mut acc = 0f32;
-                for (&g, &i) in kx.iter().zip(idx) {
-                    acc += g * p(at + i);
-                }
-                *o = acc;
+    tmp.par_chunks_mut(nc.max(1)).enumerate().for_each_init(
+        || (vec![0f32; w + 2 * rx], vec![0f32; w]),
+        |(padded, full), (y, out)| {
+            row(y, &mut padded[rx..rx + w]);
+            for j in (0..rx).chain(rx + w..w + 2 * rx) {
+                padded[j] = padded[rx + reflect101(j as isize - rx as isize, w)];
             }
-        });
+            blur_row(padded, kx, full);
+            for (o, &x) in out.iter_mut().zip(&cols) {
+                *o = full[x];
+            }
+        },
+    );
     // Then columns by `ky`, at the used rows only.
     let mut blurred = vec![0f32; rows.len() * nc];
     blurred
@@ -225,6 +223,20 @@ fn blurred_bilinear(
         }
     });
     out
+}
+
+crate::kernels::dispatched! {
+    /// `out[x] = 0 + g0 padded[x] + g1 padded[x + 1] + ...` (the taps' order of
+    /// [`blur_separable`]'s sum, so the same values), `out` being `padded` less the kernel's
+    /// width plus one.
+    fn blur_row / blur_row_generic(padded: &[f32], g: &[f32], out: &mut [f32]) -> () {
+        out.fill(0.0);
+        for (t, &gt) in g.iter().enumerate() {
+            for (o, &v) in out.iter_mut().zip(&padded[t..]) {
+                *o += gt * v;
+            }
+        }
+    }
 }
 
 /// Separable filtering of a (h x w) plane with reflected borders (`abcd|cba`): rows by `kx`,
@@ -273,12 +285,18 @@ fn bilinear_taps(n_in: usize, n_out: usize) -> Vec<(usize, usize, f32)> {
 /// Bilinear resampling of a (h x w) plane to (nh x nw), PyTorch's `align_corners = false`:
 /// source `max((dst + 0.5) in / out - 0.5, 0)`, the next sample clamped to the last pixel.
 pub(crate) fn bilinear(p: &[f32], w: usize, h: usize, nw: usize, nh: usize) -> Vec<f32> {
-    bilinear_of(|i| p[i], w, h, nw, nh)
+    bilinear_of(
+        |y, out| out.copy_from_slice(&p[y * w..(y + 1) * w]),
+        w,
+        h,
+        nw,
+        nh,
+    )
 }
 
-/// [`bilinear`] of the plane whose value at flat index `i` is `p(i)`.
+/// [`bilinear`] of the plane whose row `y` is written into `out` (`w` values) by `row(y, out)`.
 fn bilinear_of(
-    p: impl Fn(usize) -> f32 + Sync,
+    row: impl Fn(usize, &mut [f32]) + Sync,
     w: usize,
     h: usize,
     nw: usize,
@@ -286,15 +304,20 @@ fn bilinear_of(
 ) -> Vec<f32> {
     let (ty, tx) = (bilinear_taps(h, nh), bilinear_taps(w, nw));
     let mut out = vec![0f32; nw * nh];
-    out.par_chunks_mut(nw).enumerate().for_each(|(y, row)| {
-        let (y0, y1, ly) = ty[y];
-        for (x, o) in row.iter_mut().enumerate() {
-            let (x0, x1, lx) = tx[x];
-            let top = p(y0 * w + x0) * (1.0 - lx) + p(y0 * w + x1) * lx;
-            let bot = p(y1 * w + x0) * (1.0 - lx) + p(y1 * w + x1) * lx;
-            *o = top * (1.0 - ly) + bot * ly;
-        }
-    });
+    out.par_chunks_mut(nw).enumerate().for_each_init(
+        || (vec![0f32; w], vec![0f32; w]),
+        |(r0, r1), (y, dst)| {
+            let (y0, y1, ly) = ty[y];
+            row(y0, r0);
+            row(y1, r1);
+            for (x, o) in dst.iter_mut().enumerate() {
+                let (x0, x1, lx) = tx[x];
+                let top = r0[x0] * (1.0 - lx) + r0[x1] * lx;
+                let bot = r1[x0] * (1.0 - lx) + r1[x1] * lx;
+                *o = top * (1.0 - ly) + bot * ly;
+            }
+        },
+    );
     out
 }
 
@@ -311,7 +334,15 @@ mod tests {
         for (nw, nh, kx, ky) in [(31, 20, 5, 5), (40, 61, 7, 1), (97, 13, 1, 9), (1, 1, 3, 3)] {
             let (gx, gy) = (gaussian_kernel(kx, 1.3), gaussian_kernel(ky, 0.8));
             let full = bilinear(&blur_separable(&p, w, h, &gx, &gy), w, h, nw, nh);
-            let fast = blurred_bilinear(|i| p[i], w, h, &gx, &gy, nw, nh);
+            let fast = blurred_bilinear(
+                |y, out| out.copy_from_slice(&p[y * w..(y + 1) * w]),
+                w,
+                h,
+                &gx,
+                &gy,
+                nw,
+                nh,
+            );
             assert_eq!(full.len(), fast.len());
             for (a, b) in full.iter().zip(&fast) {
                 assert_eq!(a.to_bits(), b.to_bits(), "{nw}x{nh}");

@@ -275,12 +275,12 @@ impl Aliked {
 /// The encoder's aggregated scales (each `dim / 4` channels at 1, 1/2, 1/8, 1/32 of the padded
 /// image) and where the image lies in the padded grid: the dense feature map at a pixel is
 /// their upsampled concatenation, computed only where it is read.
-struct Scales {
+pub(crate) struct Scales {
     /// The first block's output (channel-major, `c1` channels): the finest scale is its 1x1
-    /// convolution `fine_weight` (`q x c1`, no bias) and SELU, computed at the pixels read (at
+    /// convolution, `fine_weight_t` transposed (`c1 x q`, no bias) and SELU, computed at the pixels read (at
     /// full resolution, `q > c1` channels, it would be the largest map of all).
     fine: Map,
-    fine_weight: Vec<f32>,
+    fine_weight_t: Vec<f32>,
     /// The other three scales, aggregated, pixel-major (`h x w x q`: a pixel's channels side
     /// by side, as the descriptor head reads them), at 1/2, 1/8 and 1/32.
     maps: [Map; 3],
@@ -294,26 +294,28 @@ struct Scales {
 
 impl Scales {
     /// The L2-normalized dense feature vector at image pixel (x, y) (inside the image).
+    /// Inlined into the dispatched [`keypoint_patch`] and [`keypoint_samples`], whose copies
+    /// vectorize it: each loop runs along the channels.
+    #[inline(always)]
     fn feature_at(&self, x: usize, y: usize, out: &mut [f32]) {
         let (px, py) = (x + self.left, y + self.top);
         let q = self.maps[0].c;
-        // Full resolution (upsampling by 1 is the pixel itself): SELU(W x1).
+        // Full resolution (upsampling by 1 is the pixel itself): SELU(W x1), as `c1` scaled
+        // columns of W added in the order of the input channels (each output channel's sum
+        // in the order of a row-by-column product).
         let c1 = self.fine.c;
         let (p, n) = (py * self.fine.w + px, self.fine.h * self.fine.w);
-        // c1 is 8 or 16 (the variants' first blocks).
-        let mut v = [0f32; 64];
-        let v = &mut v[..c1];
-        for (ci, d) in v.iter_mut().enumerate() {
-            *d = self.fine.data[ci * n + p];
-        }
-        for (d, wrow) in out[..q].iter_mut().zip(self.fine_weight.chunks_exact(c1)) {
-            let mut acc = 0f32;
-            for (a, b) in wrow.iter().zip(v.iter()) {
-                acc += a * b;
+        let fine = &mut out[..q];
+        fine.fill(0.0);
+        for (ci, col) in self.fine_weight_t.chunks_exact(q).enumerate().take(c1) {
+            let a = self.fine.data[ci * n + p];
+            for (d, &wt) in fine.iter_mut().zip(col) {
+                *d += wt * a;
             }
-            *d = acc;
         }
-        selu_inplace(&mut out[..q]);
+        for d in fine.iter_mut() {
+            *d = crate::kernels::selu(*d);
+        }
         for (s, (m, &f)) in self.maps.iter().zip(&self.factors).enumerate() {
             let dst = &mut out[(s + 1) * q..(s + 2) * q];
             let (ty, tx) = (
@@ -324,13 +326,24 @@ impl Scales {
             let (x0, x1, lx) = tx;
             let px = |y: usize, x: usize| &m.data[(y * m.w + x) * q..(y * m.w + x + 1) * q];
             let (p00, p01, p10, p11) = (px(y0, x0), px(y0, x1), px(y1, x0), px(y1, x1));
-            for (c, d) in dst.iter_mut().enumerate() {
-                let top = p00[c] * (1.0 - lx) + p01[c] * lx;
-                let bot = p10[c] * (1.0 - lx) + p11[c] * lx;
+            let corners = p00.iter().zip(p01).zip(p10.iter().zip(p11));
+            for (d, ((&a, &b), (&c, &e))) in dst.iter_mut().zip(corners) {
+                let top = a * (1.0 - lx) + b * lx;
+                let bot = c * (1.0 - lx) + e * lx;
                 *d = top * (1.0 - ly) + bot * ly;
             }
         }
-        let norm = out.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+        // The squared norm in 16 lanes (a vector's worth), then across them.
+        let mut lanes = [0f32; 16];
+        let chunks = out.chunks_exact(16);
+        let rest = chunks.remainder();
+        for c in chunks {
+            for (l, v) in lanes.iter_mut().zip(c) {
+                *l += v * v;
+            }
+        }
+        let sq = lanes.iter().sum::<f32>() + rest.iter().map(|v| v * v).sum::<f32>();
+        let norm = sq.sqrt().max(1e-12);
         out.iter_mut().for_each(|v| *v /= norm);
     }
 }
@@ -476,8 +489,8 @@ impl Aliked {
         Ok((
             score,
             Scales {
+                fine_weight_t: transpose(&self.agg[0].weight, self.agg[0].cout, x1.c),
                 fine: x1,
-                fine_weight: self.agg[0].weight.clone(),
                 maps,
                 factors,
                 left,
@@ -640,30 +653,14 @@ impl Aliked {
             .iter()
             .map(|&[x, y]| [(x / 2.0 + 0.5) * fw, (y / 2.0 + 0.5) * fh])
             .collect();
-        // The k x k feature patch of each keypoint (the package's `get_patches`: the corner
-        // `trunc(trunc(p) - k / 2 + 1)`, clamped to [0, size - 1 - k]), `dim k k` per row.
+        // The k x k feature patch of each keypoint, `dim k k` per row.
         let mut patches = vec![0f32; n * kk];
         patches
             .par_chunks_mut(kk.max(1))
             .zip(kp.par_iter())
             .for_each_init(
                 || vec![0f32; dim],
-                |f, (dst, &[x, y])| {
-                    let corner = |p: f32, size: usize| -> usize {
-                        let c = (p.trunc() - k as f32 / 2.0 + 1.0).trunc().max(0.0) as usize;
-                        c.min(size.saturating_sub(1 + k))
-                    };
-                    let (cx, cy) = (corner(x, w), corner(y, h));
-                    for r in 0..k {
-                        for c in 0..k {
-                            let (yy, xx) = ((cy + r).min(h - 1), (cx + c).min(w - 1));
-                            s.feature_at(xx, yy, f);
-                            for (ch, v) in f.iter().enumerate() {
-                                dst[(ch * k + r) * k + c] = *v;
-                            }
-                        }
-                    }
-                },
+                |f, (dst, &xy)| keypoint_patch(s, xy, k, f, dst),
             );
         // Offsets: (n x dim k k) . (dim k k x 2M), SELU, then the 1x1 layer.
         let m2 = 2 * m;
@@ -681,18 +678,7 @@ impl Aliked {
             .zip(kp.par_iter().zip(off.par_chunks(m2.max(1))))
             .for_each_init(
                 || vec![0f32; 4 * dim],
-                |corners, (dst, (&[x, y], o))| {
-                    for p in 0..m {
-                        let ox = o[p].clamp(-max_offset, max_offset);
-                        let oy = o[m + p].clamp(-max_offset, max_offset);
-                        // pos = 2 (k + o) / wh - 1, then grid_sample's ((g + 1) / 2) (size - 1).
-                        let gx = 2.0 * (x + ox) / fw - 1.0;
-                        let gy = 2.0 * (y + oy) / fh - 1.0;
-                        let ix = (gx + 1.0) / 2.0 * fw;
-                        let iy = (gy + 1.0) / 2.0 * fh;
-                        sample_features(s, ix, iy, corners, &mut dst[p * dim..(p + 1) * dim]);
-                    }
-                },
+                |corners, (dst, (&xy, o))| keypoint_samples(s, xy, o, max_offset, corners, dst),
             );
         // The shared 1x1 conv and SELU: (n M x dim) . (dim x dim)^T.
         let sft = transpose(&d.sf, dim, dim);
@@ -710,8 +696,67 @@ impl Aliked {
     }
 }
 
+crate::kernels::dispatched! {
+    /// The `k x k` feature patch of a keypoint (pixels), `dim k k` into `dst`, as the
+    /// package's `get_patches`: the corner `trunc(trunc(p) - k / 2 + 1)`, clamped to
+    /// `[0, size - 1 - k]`; `f` is scratch of `dim`.
+    fn keypoint_patch / keypoint_patch_generic(
+        s: &Scales,
+        xy: [f32; 2],
+        k: usize,
+        f: &mut [f32],
+        dst: &mut [f32],
+    ) -> () {
+        let (w, h) = (s.w, s.h);
+        let corner = |p: f32, size: usize| -> usize {
+            let c = (p.trunc() - k as f32 / 2.0 + 1.0).trunc().max(0.0) as usize;
+            c.min(size.saturating_sub(1 + k))
+        };
+        let (cx, cy) = (corner(xy[0], w), corner(xy[1], h));
+        for r in 0..k {
+            for c in 0..k {
+                let (yy, xx) = ((cy + r).min(h - 1), (cx + c).min(w - 1));
+                s.feature_at(xx, yy, f);
+                for (ch, v) in f.iter().enumerate() {
+                    dst[(ch * k + r) * k + c] = *v;
+                }
+            }
+        }
+    }
+}
+
+crate::kernels::dispatched! {
+    /// The feature map sampled at a keypoint (pixels) plus each of its `M` offsets (`o`: the
+    /// M x offsets, then the M y offsets, each clamped to `max_offset`), `M x dim` into `dst`;
+    /// `corners` is scratch of `4 dim`.
+    fn keypoint_samples / keypoint_samples_generic(
+        s: &Scales,
+        xy: [f32; 2],
+        o: &[f32],
+        max_offset: f32,
+        corners: &mut [f32],
+        dst: &mut [f32],
+    ) -> () {
+        let m = o.len() / 2;
+        let dim = dst.len() / m.max(1);
+        let (fw, fh) = ((s.w - 1) as f32, (s.h - 1) as f32);
+        let [x, y] = xy;
+        for p in 0..m {
+            let ox = o[p].clamp(-max_offset, max_offset);
+            let oy = o[m + p].clamp(-max_offset, max_offset);
+            // pos = 2 (k + o) / wh - 1, then grid_sample's ((g + 1) / 2) (size - 1).
+            let gx = 2.0 * (x + ox) / fw - 1.0;
+            let gy = 2.0 * (y + oy) / fh - 1.0;
+            let ix = (gx + 1.0) / 2.0 * fw;
+            let iy = (gy + 1.0) / 2.0 * fh;
+            sample_features(s, ix, iy, corners, &mut dst[p * dim..(p + 1) * dim]);
+        }
+    }
+}
+
 /// The normalized dense feature map sampled bilinearly at pixel (ix, iy) (grid_sample's zeros
 /// outside the image), into `out` (`dim`); `corners` is scratch of 4 dim.
+#[inline(always)]
 fn sample_features(s: &Scales, ix: f32, iy: f32, corners: &mut [f32], out: &mut [f32]) {
     let dim = out.len();
     let (x0, y0) = (ix.floor(), iy.floor());
