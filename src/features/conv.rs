@@ -436,45 +436,67 @@ pub(crate) const DIRECT_MAX_COUT: usize = 4;
 /// row of each channel accumulates `cin k k` shifted input rows times their weight (vectorized
 /// along the row), rows in parallel. For layers with few output channels.
 pub(crate) fn conv_direct(x: &Map, weight: &[f32], bias: &[f32], cout: usize, k: usize) -> Map {
-    let (c, h, w) = (x.c, x.h, x.w);
-    let r = k / 2;
+    let (h, w) = (x.h, x.w);
     let mut out = vec![0f32; cout * h * w];
     out.par_chunks_mut(w.max(1))
         .enumerate()
         .for_each(|(row, acc)| {
             let (co, y) = (row / h, row % h);
-            acc.fill(bias[co]);
-            for ci in 0..c {
-                let plane = &x.data[ci * h * w..(ci + 1) * h * w];
-                for ky in 0..k {
-                    let sy = (y + ky) as isize - r as isize;
-                    if sy < 0 || sy >= h as isize {
-                        continue;
-                    }
-                    let src = &plane[sy as usize * w..(sy as usize + 1) * w];
-                    for kx in 0..k {
-                        let g = weight[((co * c + ci) * k + ky) * k + kx];
-                        // acc[x] += g src[x + kx - r] where the source is inside the row.
-                        let shift = kx as isize - r as isize;
-                        let lo = (-shift).max(0) as usize;
-                        let hi = (w as isize - shift).clamp(0, w as isize) as usize;
-                        if lo >= hi {
-                            continue;
-                        }
-                        let s =
-                            &src[(lo as isize + shift) as usize..(hi as isize + shift) as usize];
-                        for (a, &v) in acc[lo..hi].iter_mut().zip(s) {
-                            *a += g * v;
-                        }
-                    }
-                }
-            }
+            let per_out = x.c * k * k;
+            conv_direct_row(
+                x,
+                &weight[co * per_out..(co + 1) * per_out],
+                bias[co],
+                k,
+                y,
+                acc,
+            );
         });
     Map {
         c: cout,
         h,
         w,
         data: out,
+    }
+}
+
+crate::kernels::dispatched! {
+    /// Row `y` of one output channel of [`conv_direct`] (`weight`: that channel's `cin k k`).
+    fn conv_direct_row / conv_direct_row_generic(
+        x: &Map,
+        weight: &[f32],
+        bias: f32,
+        k: usize,
+        y: usize,
+        acc: &mut [f32],
+    ) -> () {
+        let (c, h, w) = (x.c, x.h, x.w);
+        let r = k / 2;
+        acc.fill(bias);
+        for ci in 0..c {
+            let plane = &x.data[ci * h * w..(ci + 1) * h * w];
+            for ky in 0..k {
+                let sy = (y + ky) as isize - r as isize;
+                if sy < 0 || sy >= h as isize {
+                    continue;
+                }
+                let src = &plane[sy as usize * w..(sy as usize + 1) * w];
+                for kx in 0..k {
+                    let g = weight[(ci * k + ky) * k + kx];
+                    // acc[x] += g src[x + kx - r] where the source is inside the row.
+                    let shift = kx as isize - r as isize;
+                    let lo = (-shift).max(0) as usize;
+                    let hi = (w as isize - shift).clamp(0, w as isize) as usize;
+                    if lo >= hi {
+                        continue;
+                    }
+                    let s = &src[(lo as isize + shift) as usize..(hi as isize + shift) as usize];
+                    for (a, &v) in acc[lo..hi].iter_mut().zip(s) {
+                        *a += g * v;
+                    }
+                }
+            }
+        }
     }
 }
 

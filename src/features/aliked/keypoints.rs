@@ -8,13 +8,9 @@ use super::layers::grid_sample;
 /// Max over a `(2 r + 1)` window (stride 1, -inf padding), separably.
 pub(super) fn max_pool(x: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
     let mut rows = vec![0f32; w * h];
-    rows.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
-        let src = &x[y * w..(y + 1) * w];
-        for (xx, o) in out.iter_mut().enumerate() {
-            let (a, b) = (xx.saturating_sub(r), (xx + r).min(w - 1));
-            *o = src[a..=b].iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        }
-    });
+    rows.par_chunks_mut(w)
+        .zip(x.par_chunks(w))
+        .for_each(|(out, src)| row_max(src, r, out));
     let mut out = vec![0f32; w * h];
     out.par_chunks_mut(w).enumerate().for_each(|(y, o)| {
         let (a, b) = (y.saturating_sub(r), (y + r).min(h - 1));
@@ -26,6 +22,23 @@ pub(super) fn max_pool(x: &[f32], w: usize, h: usize, r: usize) -> Vec<f32> {
         }
     });
     out
+}
+
+crate::kernels::dispatched! {
+    /// `out[x]` = the max of `src` over `x - r ..= x + r` (inside the row), as shifted
+    /// element-wise maxima (vectorized; the max of the same values in any order).
+    fn row_max / row_max_generic(src: &[f32], r: usize, out: &mut [f32]) -> () {
+        let w = src.len();
+        out.copy_from_slice(src);
+        for d in 1..=r.min(w.saturating_sub(1)) {
+            for (o, &v) in out[d..].iter_mut().zip(&src[..w - d]) {
+                *o = o.max(v);
+            }
+            for (o, &v) in out[..w - d].iter_mut().zip(&src[d..]) {
+                *o = o.max(v);
+            }
+        }
+    }
 }
 
 /// DKD's keypoint choice: `simple_nms` (maxima, then two rounds of suppressing their windows
@@ -125,4 +138,30 @@ pub(super) fn dkd_refine(
             ([nx, ny], s)
         })
         .unzip()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn max_pool_is_the_window_max_of_every_pixel() {
+        let (w, h) = (23, 9);
+        // Few distinct values, so that windows hold ties.
+        let x: Vec<f32> = (0..w * h).map(|i| ((i * 37) % 11) as f32 / 3.0).collect();
+        for r in [1, 2, 4, 30] {
+            let got = max_pool(&x, w, h, r);
+            for y in 0..h {
+                for xx in 0..w {
+                    let mut want = f32::NEG_INFINITY;
+                    for yy in y.saturating_sub(r)..=(y + r).min(h - 1) {
+                        for xs in xx.saturating_sub(r)..=(xx + r).min(w - 1) {
+                            want = want.max(x[yy * w + xs]);
+                        }
+                    }
+                    assert_eq!(got[y * w + xx], want, "r {r} at ({xx}, {y})");
+                }
+            }
+        }
+    }
 }

@@ -372,32 +372,74 @@ fn upsample_aligned(x: &Map, f: usize) -> Map {
         w: x.w * f,
         data: vec![0f32; x.c * x.h * f * x.w * f],
     };
-    add_upsampled_aligned(&mut y, x, f);
+    add_upsampled_aligned(&mut y, &[(x, f)]);
     y
 }
 
-/// `acc += ` the bilinear upsampling of `x` by the integer factor `f` (`align_corners = true`),
-/// `acc` being `x`'s size times `f`.
-fn add_upsampled_aligned(acc: &mut Map, x: &Map, f: usize) {
-    let (h, w) = (x.h * f, x.w * f);
-    debug_assert_eq!((acc.c, acc.h, acc.w), (x.c, h, w));
-    let plane = x.h * x.w;
-    let ty: Vec<_> = (0..h).map(|d| align_corners_tap(x.h, h, d)).collect();
-    let tx: Vec<_> = (0..w).map(|d| align_corners_tap(x.w, w, d)).collect();
-    acc.data
-        .par_chunks_mut(w)
-        .enumerate()
-        .for_each(|(row, out)| {
+/// `acc += ` the bilinear upsampling (`align_corners = true`) of each part `x` by its integer
+/// factor `f` (`acc` being `x`'s size times `f`), added in the parts' order, in one pass over
+/// `acc`. A source row interpolated along x to the output width serves all the output rows
+/// between it and its neighbours: each worker keeps the last two it made per part (its rows
+/// are consecutive), and the output rows combine them, vectorized.
+fn add_upsampled_aligned(acc: &mut Map, parts: &[(&Map, usize)]) {
+    let (h, w) = (acc.h, acc.w);
+    let taps: Vec<(Vec<_>, Vec<_>)> = parts
+        .iter()
+        .map(|&(x, f)| {
+            debug_assert_eq!((acc.c, h, w), (x.c, x.h * f, x.w * f));
+            (
+                (0..w).map(|d| align_corners_tap(x.w, w, d)).collect(),
+                (0..h).map(|d| align_corners_tap(x.h, h, d)).collect(),
+            )
+        })
+        .collect();
+    // A part's source row (channel, row) widened along x.
+    let widen = |x: &Map, tx: &[(usize, usize, f32)], (c, sy): (usize, usize), out: &mut [f32]| {
+        let src = &x.data[(c * x.h + sy) * x.w..(c * x.h + sy + 1) * x.w];
+        for (o, &(x0, x1, lx)) in out.iter_mut().zip(tx) {
+            *o = src[x0] * (1.0 - lx) + src[x1] * lx;
+        }
+    };
+    type Widened = [(Option<(usize, usize)>, Vec<f32>); 2];
+    acc.data.par_chunks_mut(w.max(1)).enumerate().for_each_init(
+        || -> Vec<Widened> {
+            parts
+                .iter()
+                .map(|_| [(None, vec![0f32; w]), (None, vec![0f32; w])])
+                .collect()
+        },
+        |cache, (row, out)| {
             let (c, y) = (row / h, row % h);
-            let p = &x.data[c * plane..(c + 1) * plane];
-            let (y0, y1, ly) = ty[y];
-            for (xx, o) in out.iter_mut().enumerate() {
-                let (x0, x1, lx) = tx[xx];
-                let top = p[y0 * x.w + x0] * (1.0 - lx) + p[y0 * x.w + x1] * lx;
-                let bot = p[y1 * x.w + x0] * (1.0 - lx) + p[y1 * x.w + x1] * lx;
-                *o += top * (1.0 - ly) + bot * ly;
+            for ((&(x, _), (tx, ty)), pair) in parts.iter().zip(&taps).zip(cache.iter_mut()) {
+                let (y0, y1, ly) = ty[y];
+                // Moving down, the bottom row becomes the top one.
+                if pair[0].0 != Some((c, y0)) && pair[1].0 == Some((c, y0)) {
+                    pair.swap(0, 1);
+                }
+                for (slot, want) in [(0, (c, y0)), (1, (c, y1))] {
+                    if pair[slot].0 != Some(want) {
+                        widen(x, tx, want, &mut pair[slot].1);
+                        pair[slot].0 = Some(want);
+                    }
+                }
+                add_rows_mixed(out, &pair[0].1, &pair[1].1, ly);
             }
-        });
+        },
+    );
+}
+
+crate::kernels::dispatched! {
+    /// `out += top (1 - t) + bottom t`.
+    fn add_rows_mixed / add_rows_mixed_generic(
+        out: &mut [f32],
+        top: &[f32],
+        bottom: &[f32],
+        t: f32,
+    ) -> () {
+        for (o, (&a, &b)) in out.iter_mut().zip(top.iter().zip(bottom)) {
+            *o += a * (1.0 - t) + b * t;
+        }
+    }
 }
 
 impl Aliked {
@@ -450,30 +492,35 @@ impl Aliked {
             w: wp,
             data: self.fine_scores(&x1),
         };
-        for ((m, &f), wpart) in maps.iter().zip(&factors).zip(&self.score0[1..]) {
-            let n = m.h * m.w;
-            let mut part = vec![0f32; 8 * n];
-            // SAFETY: part holds 8 x n (row stride n); wpart 8 x q (rs q, cs 1); the map's
-            // element (c, p) is data[p q + c] for c < q, p < n, inside its n q values.
-            unsafe {
-                crate::kernels::gemm::matmul_on(
-                    (8, n, q),
-                    part.as_mut_ptr(),
-                    n,
-                    false,
-                    (wpart.as_ptr(), q, 1),
-                    (m.data.as_ptr(), 1, q),
-                    true,
-                );
-            }
-            let part = Map {
-                c: 8,
-                h: m.h,
-                w: m.w,
-                data: part,
-            };
-            add_upsampled_aligned(&mut s, &part, f);
-        }
+        let parts: Vec<Map> = maps
+            .iter()
+            .zip(&self.score0[1..])
+            .map(|(m, wpart)| {
+                let n = m.h * m.w;
+                let mut part = vec![0f32; 8 * n];
+                // SAFETY: part holds 8 x n (row stride n); wpart 8 x q (rs q, cs 1); the map's
+                // element (c, p) is data[p q + c] for c < q, p < n, inside its n q values.
+                unsafe {
+                    crate::kernels::gemm::matmul_on(
+                        (8, n, q),
+                        part.as_mut_ptr(),
+                        n,
+                        false,
+                        (wpart.as_ptr(), q, 1),
+                        (m.data.as_ptr(), 1, q),
+                        true,
+                    );
+                }
+                Map {
+                    c: 8,
+                    h: m.h,
+                    w: m.w,
+                    data: part,
+                }
+            })
+            .collect();
+        let parts: Vec<(&Map, usize)> = parts.iter().zip(factors).collect();
+        add_upsampled_aligned(&mut s, &parts);
         for conv in &self.score {
             selu_map(&mut s);
             s = conv.forward(&s)?;
@@ -916,6 +963,41 @@ mod tests {
                 let (a, b) = (cm.data[c * n + p], pm.data[p * cout + c]);
                 assert!((a - b).abs() < 1e-5, "{c} {p}: {a} vs {b}");
             }
+        }
+    }
+
+    #[test]
+    fn upsampling_by_widened_rows_adds_the_per_pixel_formula_bit_for_bit() {
+        // The formula pixel by pixel: x first (top and bottom), then y, added part by part.
+        let map = |c: usize, h: usize, w: usize, seed: usize| Map {
+            c,
+            h,
+            w,
+            data: (0..c * h * w)
+                .map(|i| ((i * 7919 + seed) % 1009) as f32 / 97.0 - 5.0)
+                .collect(),
+        };
+        let (a, b) = (map(3, 12, 8, 1), map(3, 3, 2, 2));
+        let mut want = map(3, 24, 16, 3);
+        let mut got = want.clone();
+        for (x, f) in [(&a, 2), (&b, 8)] {
+            let (h, w) = (x.h * f, x.w * f);
+            for c in 0..3 {
+                for y in 0..h {
+                    let (y0, y1, ly) = align_corners_tap(x.h, h, y);
+                    for xx in 0..w {
+                        let (x0, x1, lx) = align_corners_tap(x.w, w, xx);
+                        let p = |yy: usize, xs: usize| x.data[(c * x.h + yy) * x.w + xs];
+                        let top = p(y0, x0) * (1.0 - lx) + p(y0, x1) * lx;
+                        let bot = p(y1, x0) * (1.0 - lx) + p(y1, x1) * lx;
+                        want.data[(c * h + y) * w + xx] += top * (1.0 - ly) + bot * ly;
+                    }
+                }
+            }
+        }
+        add_upsampled_aligned(&mut got, &[(&a, 2), (&b, 8)]);
+        for (i, (g, w)) in got.data.iter().zip(&want.data).enumerate() {
+            assert_eq!(g.to_bits(), w.to_bits(), "at {i}: {g} against {w}");
         }
     }
 
