@@ -287,7 +287,6 @@ struct RowTaps<'a> {
 /// pixels.
 fn conv_blocked_row(taps: &RowTaps, out: &mut [f32]) {
     let w = out.len() / GROUP;
-    let full = w / TILE * TILE;
     assert!(taps.wt.len() >= taps.offsets.len() * GROUP);
     assert!(
         taps.offsets
@@ -298,18 +297,20 @@ fn conv_blocked_row(taps: &RowTaps, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx512f") {
         // SAFETY: the CPU has AVX-512F; the asserts above keep every read inside `xp` and
-        // `wt` (pixels below `full <= w`), and the writes inside `out`.
-        unsafe { conv_blocked_tiles_avx512(taps, out, full) };
-        return conv_blocked_tail(taps, out, full);
+        // `wt` (pixels below `w`), and the writes inside `out`.
+        unsafe { conv_blocked_tiles_avx512(taps, out) };
+        return;
     }
     conv_blocked_tail(taps, out, 0)
 }
 
-/// The 16-pixel tiles below `full` of [`conv_blocked_row`]: one vector of 16 channel sums per
-/// pixel, each tap one weight vector times the pixel's input broadcast.
+/// The 16-pixel tiles of [`conv_blocked_row`] (a last, partial one masked): one vector of
+/// 16 pixels' sums per output channel, each tap the 16 pixels' shifted inputs (one load) times
+/// each channel's weight broadcast, so that the sums go straight to the channels' rows.
+/// The same products and the same order (bias, then the taps in turn) as the scalar path.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn conv_blocked_tiles_avx512(taps: &RowTaps, out: &mut [f32], full: usize) {
+unsafe fn conv_blocked_tiles_avx512(taps: &RowTaps, out: &mut [f32]) {
     use std::arch::x86_64::*;
     let RowTaps {
         xp,
@@ -319,25 +320,23 @@ unsafe fn conv_blocked_tiles_avx512(taps: &RowTaps, out: &mut [f32], full: usize
         base,
     } = *taps;
     let w = out.len() / GROUP;
-    let b = unsafe { _mm512_loadu_ps(bias.as_ptr()) };
-    let mut sums = [0f32; GROUP];
-    for x0 in (0..full).step_by(TILE) {
-        let mut acc = [b; TILE];
+    for x0 in (0..w).step_by(TILE) {
+        let n = (w - x0).min(TILE);
+        let mask: __mmask16 = if n == TILE { !0 } else { (1u16 << n) - 1 };
+        let mut acc: [__m512; GROUP] = std::array::from_fn(|j| _mm512_set1_ps(bias[j]));
         for (t, &off) in offsets.iter().enumerate() {
-            // SAFETY (all three): wt holds offsets.len() x 16 weights; the tile's inputs are
-            // xp[base + off + x0 + p], p < 16, below base + off + w <= xp.len().
-            let g = unsafe { _mm512_loadu_ps(wt.as_ptr().add(t * GROUP)) };
-            let src = unsafe { xp.as_ptr().add(base + off + x0) };
-            for (p, a) in acc.iter_mut().enumerate() {
-                *a = _mm512_fmadd_ps(g, _mm512_set1_ps(unsafe { *src.add(p) }), *a);
+            // SAFETY: the tile's inputs are xp[base + off + x0 + p] for the n < 16 pixels the
+            // mask keeps, below base + off + w <= xp.len() (masked lanes are not read); wt
+            // holds offsets.len() x 16 weights.
+            let v = unsafe { _mm512_maskz_loadu_ps(mask, xp.as_ptr().add(base + off + x0)) };
+            let g = unsafe { wt.as_ptr().add(t * GROUP) };
+            for (j, a) in acc.iter_mut().enumerate() {
+                *a = _mm512_fmadd_ps(_mm512_set1_ps(unsafe { *g.add(j) }), v, *a);
             }
         }
-        for (p, a) in acc.iter().enumerate() {
-            // SAFETY: `sums` holds 16 floats.
-            unsafe { _mm512_storeu_ps(sums.as_mut_ptr(), *a) };
-            for (j, &v) in sums.iter().enumerate() {
-                out[j * w + x0 + p] = v;
-            }
+        for (j, a) in acc.iter().enumerate() {
+            // SAFETY: row j of `out` holds w floats; the mask keeps x0 + p < w.
+            unsafe { _mm512_mask_storeu_ps(out.as_mut_ptr().add(j * w + x0), mask, *a) };
         }
     }
 }
