@@ -435,22 +435,47 @@ pub(crate) const DIRECT_MAX_COUT: usize = 4;
 /// row of each channel accumulates `cin k k` shifted input rows times their weight (vectorized
 /// along the row), rows in parallel. For layers with few output channels.
 pub(crate) fn conv_direct(x: &Map, weight: &[f32], bias: &[f32], cout: usize, k: usize) -> Map {
-    let (h, w) = (x.h, x.w);
+    let (c, h, w) = (x.c, x.h, x.w);
+    let r = k / 2;
+    let wp = w + 2 * r;
     let mut out = vec![0f32; cout * h * w];
-    out.par_chunks_mut(w.max(1))
-        .enumerate()
-        .for_each(|(row, acc)| {
-            let (co, y) = (row / h, row % h);
-            let per_out = x.c * k * k;
-            conv_direct_row(
-                x,
-                &weight[co * per_out..(co + 1) * per_out],
-                bias[co],
-                k,
-                y,
-                acc,
-            );
-        });
+    let out_ptr = crate::kernels::SendPtr(out.as_mut_ptr());
+    (0..h).into_par_iter().for_each_init(
+        || vec![0f32; c * k * wp],
+        |rows, y| {
+            // The k input rows of every channel around row y, zero-padded by r on both sides
+            // (rows outside the image all zeros).
+            for ci in 0..c {
+                for ky in 0..k {
+                    let dst = &mut rows[(ci * k + ky) * wp..(ci * k + ky + 1) * wp];
+                    let sy = (y + ky) as isize - r as isize;
+                    if sy < 0 || sy >= h as isize {
+                        dst.fill(0.0);
+                        continue;
+                    }
+                    let sy = sy as usize;
+                    dst[..r].fill(0.0);
+                    dst[r + w..].fill(0.0);
+                    dst[r..r + w]
+                        .copy_from_slice(&x.data[(ci * h + sy) * w..(ci * h + sy + 1) * w]);
+                }
+            }
+            let per_out = c * k * k;
+            for co in 0..cout {
+                // SAFETY: output row (co, y) belongs to this task alone, inside `out`.
+                let acc = unsafe {
+                    std::slice::from_raw_parts_mut(out_ptr.get().add((co * h + y) * w), w)
+                };
+                conv_direct_row(
+                    rows,
+                    &weight[co * per_out..(co + 1) * per_out],
+                    bias[co],
+                    k,
+                    acc,
+                );
+            }
+        },
+    );
     Map {
         c: cout,
         h,
@@ -459,41 +484,46 @@ pub(crate) fn conv_direct(x: &Map, weight: &[f32], bias: &[f32], cout: usize, k:
     }
 }
 
+/// Pixels per block of [`conv_direct_row`], whose sums stay in registers (4 AVX-512 vectors).
+const DIRECT_BLOCK: usize = 64;
+
 crate::kernels::dispatched! {
-    /// Row `y` of one output channel of [`conv_direct`] (`weight`: that channel's `cin k k`).
+    /// One output row of one channel of [`conv_direct`]: `rows` holds the `k` zero-padded
+    /// input rows (`w + k - 1` wide) of each input channel, `weight` the channel's `cin k k`
+    /// weights. Each block of pixels starts from the bias and adds the taps in the weights'
+    /// order (input channel, ky, kx); a tap outside the image adds zero.
     fn conv_direct_row / conv_direct_row_generic(
-        x: &Map,
+        rows: &[f32],
         weight: &[f32],
         bias: f32,
         k: usize,
-        y: usize,
         acc: &mut [f32],
     ) -> () {
-        let (c, h, w) = (x.c, x.h, x.w);
-        let r = k / 2;
-        acc.fill(bias);
-        for ci in 0..c {
-            let plane = &x.data[ci * h * w..(ci + 1) * h * w];
-            for ky in 0..k {
-                let sy = (y + ky) as isize - r as isize;
-                if sy < 0 || sy >= h as isize {
-                    continue;
+        let w = acc.len();
+        let wp = w + k - 1;
+        let taps = weight.len();
+        let mut x0 = 0;
+        while x0 + DIRECT_BLOCK <= w {
+            let mut a = [bias; DIRECT_BLOCK];
+            for t in 0..taps {
+                let (row, kx) = (t / k, t % k);
+                let g = weight[t];
+                let src = &rows[row * wp + x0 + kx..row * wp + x0 + kx + DIRECT_BLOCK];
+                for (a, &v) in a.iter_mut().zip(src) {
+                    *a += g * v;
                 }
-                let src = &plane[sy as usize * w..(sy as usize + 1) * w];
-                for kx in 0..k {
-                    let g = weight[(ci * k + ky) * k + kx];
-                    // acc[x] += g src[x + kx - r] where the source is inside the row.
-                    let shift = kx as isize - r as isize;
-                    let lo = (-shift).max(0) as usize;
-                    let hi = (w as isize - shift).clamp(0, w as isize) as usize;
-                    if lo >= hi {
-                        continue;
-                    }
-                    let s = &src[(lo as isize + shift) as usize..(hi as isize + shift) as usize];
-                    for (a, &v) in acc[lo..hi].iter_mut().zip(s) {
-                        *a += g * v;
-                    }
-                }
+            }
+            acc[x0..x0 + DIRECT_BLOCK].copy_from_slice(&a);
+            x0 += DIRECT_BLOCK;
+        }
+        let rest = &mut acc[x0..];
+        rest.fill(bias);
+        for t in 0..taps {
+            let (row, kx) = (t / k, t % k);
+            let g = weight[t];
+            let src = &rows[row * wp + x0 + kx..];
+            for (a, &v) in rest.iter_mut().zip(src) {
+                *a += g * v;
             }
         }
     }
