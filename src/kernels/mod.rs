@@ -138,21 +138,30 @@ pub fn fast_exp(x: f32) -> f32 {
 }
 
 /// expm1(x) for x <= 0 (and -inf), relative error below 5e-7, branch-free so that it
-/// vectorizes: the Taylor polynomial of degree 9 above -0.5 (no cancellation), `exp(x) - 1`
-/// below, where `|expm1(x)| > 0.39`.
+/// vectorizes: x = n ln2 + r (|r| <= ln2 / 2), expm1(r) by its Taylor polynomial of degree 7
+/// (fused multiply-adds), then `2^n expm1(r) + (2^n - 1)`, which is expm1(r) itself near 0
+/// (n = 0: no cancellation) and stays above 0.29 in magnitude elsewhere.
 #[inline(always)]
 pub fn expm1_nonpositive(x: f32) -> f32 {
-    let t = x.max(-0.5);
-    let p = t
-        * (1.0
-            + t * (0.5
-                + t * (1.0 / 6.0
-                    + t * (1.0 / 24.0
-                        + t * (1.0 / 120.0
-                            + t * (1.0 / 720.0
-                                + t * (1.0 / 5040.0 + t * (1.0 / 40320.0 + t / 362_880.0))))))));
-    let q = fast_exp(x) - 1.0;
-    if x > -0.5 { p } else { q }
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    // -88 keeps 2^n a normal number or zero; NaN stays NaN.
+    let x = x.clamp(-88.0, 0.0);
+    const MAGIC: f32 = 12_582_912.0;
+    let shifted = x.mul_add(LOG2E, MAGIC);
+    let n = shifted - MAGIC;
+    let n_int = shifted.to_bits().wrapping_sub(0x4B40_0000);
+    let r = (-n).mul_add(LN2_LO, (-n).mul_add(LN2_HI, x));
+    let p = (1.0 / 5040.0f32)
+        .mul_add(r, 1.0 / 720.0)
+        .mul_add(r, 1.0 / 120.0)
+        .mul_add(r, 1.0 / 24.0)
+        .mul_add(r, 1.0 / 6.0)
+        .mul_add(r, 0.5)
+        .mul_add(r, 1.0);
+    let scale = f32::from_bits(n_int.wrapping_add(127) << 23);
+    (scale * r).mul_add(p, scale - 1.0)
 }
 
 /// SELU with PyTorch's constants.
