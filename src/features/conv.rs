@@ -501,13 +501,11 @@ crate::kernels::dispatched! {
     ) -> () {
         let w = acc.len();
         let wp = w + k - 1;
-        let taps = weight.len();
         let mut x0 = 0;
         while x0 + DIRECT_BLOCK <= w {
             let mut a = [bias; DIRECT_BLOCK];
-            for t in 0..taps {
+            for (t, &g) in weight.iter().enumerate() {
                 let (row, kx) = (t / k, t % k);
-                let g = weight[t];
                 let src = &rows[row * wp + x0 + kx..row * wp + x0 + kx + DIRECT_BLOCK];
                 for (a, &v) in a.iter_mut().zip(src) {
                     *a += g * v;
@@ -518,9 +516,8 @@ crate::kernels::dispatched! {
         }
         let rest = &mut acc[x0..];
         rest.fill(bias);
-        for t in 0..taps {
+        for (t, &g) in weight.iter().enumerate() {
             let (row, kx) = (t / k, t % k);
-            let g = weight[t];
             let src = &rows[row * wp + x0 + kx..];
             for (a, &v) in rest.iter_mut().zip(src) {
                 *a += g * v;
