@@ -339,7 +339,6 @@ pub fn decode(bytes: &[u8], output: Output, max_pixels: u64) -> Result<Decoded, 
         const BAND: usize = 16;
         let out_channels = if gray { 1 } else { 3 };
         let mut d = vec![0u8; w * h * out_channels];
-        let tables = YccTables::new();
         d.par_chunks_mut((w * out_channels * BAND).max(1))
             .enumerate()
             .for_each(|(band, rows)| {
@@ -366,7 +365,7 @@ pub fn decode(bytes: &[u8], output: Output, max_pixels: u64) -> Result<Decoded, 
                                 o.copy_from_slice(&[r, g, b]);
                             }
                         }
-                        (false, false) => tables.convert(a, b, c, o),
+                        (false, false) => ycc_row(a, b, c, o),
                     }
                 }
             });
@@ -941,22 +940,54 @@ fn h2v1_fancy(src: &[u8], out: &mut [u8]) {
     out[2 * n - 1] = src[n - 1];
 }
 
-/// h2v2_fancy_upsample: column sums 3 * near row + far row, then the same 3:1 across columns,
-/// biases 8 and 7 alternating.
-fn h2v2_fancy(near: &[u8], far: &[u8], out: &mut [u8]) {
-    let n = near.len();
-    let sum = |i: usize| near[i] as u32 * 3 + far[i] as u32;
-    out[0] = ((sum(0) * 4 + 8) >> 4) as u8;
-    out[1] = ((sum(0) * 3 + sum(1) + 7) >> 4) as u8;
-    for i in 1..n - 1 {
-        out[2 * i] = ((sum(i) * 3 + sum(i - 1) + 8) >> 4) as u8;
-        out[2 * i + 1] = ((sum(i) * 3 + sum(i + 1) + 7) >> 4) as u8;
+crate::kernels::dispatched! {
+    /// h2v2_fancy_upsample: column sums 3 * near row + far row, then the same 3:1 across
+    /// columns, biases 8 and 7 alternating (the columns in between as shifted slices in u16,
+    /// so that the loop vectorizes).
+    fn h2v2_fancy / h2v2_fancy_generic(near: &[u8], far: &[u8], out: &mut [u8]) -> () {
+        let n = near.len();
+        let sum = |i: usize| near[i] as u32 * 3 + far[i] as u32;
+        out[0] = ((sum(0) * 4 + 8) >> 4) as u8;
+        out[1] = ((sum(0) * 3 + sum(1) + 7) >> 4) as u8;
+        let s = |a: &u8, b: &u8| *a as u16 * 3 + *b as u16;
+        let (prev, cur, next) = (
+            near[..n - 2].iter().zip(&far[..n - 2]),
+            near[1..n - 1].iter().zip(&far[1..n - 1]),
+            near[2..].iter().zip(&far[2..]),
+        );
+        for (o, (((pn, pf), (cn, cf)), (nn, nf))) in
+            out[2..2 * n - 2].chunks_exact_mut(2).zip(prev.zip(cur).zip(next))
+        {
+            let (p, c, x) = (s(pn, pf), s(cn, cf), s(nn, nf));
+            o[0] = ((c * 3 + p + 8) >> 4) as u8;
+            o[1] = ((c * 3 + x + 7) >> 4) as u8;
+        }
+        out[2 * n - 2] = ((sum(n - 1) * 3 + sum(n - 2) + 8) >> 4) as u8;
+        out[2 * n - 1] = ((sum(n - 1) * 4 + 7) >> 4) as u8;
     }
-    out[2 * n - 2] = ((sum(n - 1) * 3 + sum(n - 2) + 8) >> 4) as u8;
-    out[2 * n - 1] = ((sum(n - 1) * 4 + 7) >> 4) as u8;
 }
 
-/// libjpeg's ycc_rgb_convert tables (SCALEBITS 16).
+crate::kernels::dispatched! {
+    /// libjpeg's ycc_rgb_convert of one row into interleaved RGB, the tables' entries
+    /// ([`YccTables`]) computed in place (the same integers; test), so that it vectorizes.
+    fn ycc_row / ycc_row_generic(y: &[u8], cb: &[u8], cr: &[u8], out: &mut [u8]) -> () {
+        // FIX(1.40200), FIX(1.77200), FIX(0.71414), FIX(0.34414) at SCALEBITS 16.
+        const CR_R: i32 = 91_881;
+        const CB_B: i32 = 116_130;
+        const CR_G: i32 = 46_802;
+        const CB_G: i32 = 22_554;
+        const ONE_HALF: i32 = 1 << 15;
+        for (o, ((&yy, &b), &r)) in out.chunks_exact_mut(3).zip(y.iter().zip(cb).zip(cr)) {
+            let (yy, b, r) = (yy as i32, b as i32 - 128, r as i32 - 128);
+            o[0] = (yy + ((CR_R * r + ONE_HALF) >> 16)).clamp(0, 255) as u8;
+            o[1] = (yy + ((-CB_G * b + ONE_HALF - CR_G * r) >> 16)).clamp(0, 255) as u8;
+            o[2] = (yy + ((CB_B * b + ONE_HALF) >> 16)).clamp(0, 255) as u8;
+        }
+    }
+}
+
+/// libjpeg's ycc_rgb_convert tables (SCALEBITS 16), the reference of [`ycc_row`].
+#[cfg(test)]
 struct YccTables {
     cr_r: [i32; 256],
     cb_b: [i32; 256],
@@ -964,6 +995,7 @@ struct YccTables {
     cb_g: [i32; 256],
 }
 
+#[cfg(test)]
 impl YccTables {
     fn new() -> Self {
         const ONE_HALF: i32 = 1 << 15;
@@ -1096,6 +1128,21 @@ mod tests {
         // Rows 0 and 100: 3/4 of the nearer row.
         h2v2_fancy(&[100, 100, 100], &[0, 0, 0], &mut out[..6]);
         assert_eq!(&out[..6], &[75; 6]);
+    }
+
+    #[test]
+    fn computed_colour_conversion_is_libjpegs_tables_for_every_sample() {
+        let t = YccTables::new();
+        let cb: Vec<u8> = (0..=255).collect();
+        for y in 0..=255u8 {
+            for cr in 0..=255u8 {
+                let (ys, crs) = (vec![y; 256], vec![cr; 256]);
+                let (mut want, mut got) = (vec![0u8; 768], vec![0u8; 768]);
+                t.convert(&ys, &cb, &crs, &mut want);
+                ycc_row(&ys, &cb, &crs, &mut got);
+                assert_eq!(got, want, "y {y} cr {cr}");
+            }
+        }
     }
 
     #[test]
