@@ -926,18 +926,24 @@ fn upsample_row(f: &Frame, c: &Component, s: &[u8], y: usize, o: &mut [u8], line
     }
 }
 
-/// h2v1_fancy_upsample: each output pixel 3/4 its sample and 1/4 the nearer neighbour.
-fn h2v1_fancy(src: &[u8], out: &mut [u8]) {
-    let n = src.len();
-    out[0] = src[0];
-    out[1] = ((src[0] as u32 * 3 + src[1] as u32 + 2) >> 2) as u8;
-    for i in 1..n - 1 {
-        let v = src[i] as u32 * 3;
-        out[2 * i] = ((v + src[i - 1] as u32 + 1) >> 2) as u8;
-        out[2 * i + 1] = ((v + src[i + 1] as u32 + 2) >> 2) as u8;
+crate::kernels::dispatched! {
+    /// h2v1_fancy_upsample: each output pixel 3/4 its sample and 1/4 the nearer neighbour.
+    /// (The columns in between as shifted slices in u16, so that the loop vectorizes.)
+    fn h2v1_fancy / h2v1_fancy_generic(src: &[u8], out: &mut [u8]) -> () {
+        let n = src.len();
+        out[0] = src[0];
+        out[1] = ((src[0] as u32 * 3 + src[1] as u32 + 2) >> 2) as u8;
+        for (o, ((&p, &c), &x)) in out[2..2 * n - 2]
+            .chunks_exact_mut(2)
+            .zip(src[..n - 2].iter().zip(&src[1..n - 1]).zip(&src[2..]))
+        {
+            let v = c as u16 * 3;
+            o[0] = ((v + p as u16 + 1) >> 2) as u8;
+            o[1] = ((v + x as u16 + 2) >> 2) as u8;
+        }
+        out[2 * n - 2] = ((src[n - 1] as u32 * 3 + src[n - 2] as u32 + 1) >> 2) as u8;
+        out[2 * n - 1] = src[n - 1];
     }
-    out[2 * n - 2] = ((src[n - 1] as u32 * 3 + src[n - 2] as u32 + 1) >> 2) as u8;
-    out[2 * n - 1] = src[n - 1];
 }
 
 crate::kernels::dispatched! {
