@@ -190,17 +190,17 @@ impl Padded {
     }
 }
 
-/// Output channels per group of [`conv_blocked`] (one 16-lane vector), and pixels per tile.
+/// Output channels per group of [`conv_blocked`], and pixels per tile (one 16-lane vector).
 const GROUP: usize = 16;
 const TILE: usize = 16;
 
 /// "Same" convolution of a padded input plus bias, computed directly with register blocking:
 /// for a tile of 16 pixels of a row and a group of 16 output channels, the 256 sums stay in
-/// registers (one 16-channel vector per pixel) while every tap (input channel, ky, kx) adds
-/// its 16 weights times each pixel's shifted input value. No im2col buffer and no GEMM with a
+/// registers (one 16-pixel vector per channel) while every tap (input channel, ky, kx) adds
+/// the tile's shifted inputs times each channel's weight. No im2col buffer and no GEMM with a
 /// tiny `K` or `M`. Rows and channel groups in parallel; `cout` is padded to a multiple of 16
 /// with zero weights (the extra channels are dropped). The tiles run as AVX-512 code (written
-/// with intrinsics: LLVM vectorized the plain loops across pixels, with gathers, 20x slower);
+/// with intrinsics: LLVM's own vectorization of the plain loops used gathers, 20x slower);
 /// without AVX-512 ([`blocked_available`]) every pixel takes the scalar path, so callers then
 /// choose another convolution.
 pub(crate) fn conv_blocked(input: &Padded, weight: &[f32], bias: &[f32], cout: usize) -> Map {
@@ -301,7 +301,7 @@ fn conv_blocked_row(taps: &RowTaps, out: &mut [f32]) {
         unsafe { conv_blocked_tiles_avx512(taps, out) };
         return;
     }
-    conv_blocked_tail(taps, out, 0)
+    conv_blocked_tail(taps, out)
 }
 
 /// The 16-pixel tiles of [`conv_blocked_row`] (a last, partial one masked): one vector of
@@ -341,10 +341,10 @@ unsafe fn conv_blocked_tiles_avx512(taps: &RowTaps, out: &mut [f32]) {
     }
 }
 
-/// The pixels from `from` on of [`conv_blocked_row`], one at a time.
-fn conv_blocked_tail(taps: &RowTaps, out: &mut [f32], from: usize) {
+/// [`conv_blocked_row`] without AVX-512: one pixel at a time.
+fn conv_blocked_tail(taps: &RowTaps, out: &mut [f32]) {
     let w = out.len() / GROUP;
-    for x in from..w {
+    for x in 0..w {
         let mut acc = *taps.bias;
         for (t, &off) in taps.offsets.iter().enumerate() {
             let v = taps.xp[taps.base + off + x];

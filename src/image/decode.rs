@@ -266,9 +266,9 @@ impl RgbSource {
                 let table = unit_table();
                 let (w, h) = i.dimensions();
                 let raw = i.as_raw();
+                let row_len = 3 * w as usize;
                 super::resize::resized_long_of(w, h, long, |c, y, out| {
-                    let (w, y) = (w as usize, y);
-                    let src = &raw[3 * y * w..3 * (y + 1) * w];
+                    let src = &raw[y * row_len..(y + 1) * row_len];
                     for (o, px) in out.iter_mut().zip(src.chunks_exact(3)) {
                         *o = table[px[c] as usize];
                     }

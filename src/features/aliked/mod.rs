@@ -277,8 +277,9 @@ impl Aliked {
 /// their upsampled concatenation, computed only where it is read.
 pub(crate) struct Scales {
     /// The first block's output (channel-major, `c1` channels): the finest scale is its 1x1
-    /// convolution, `fine_weight_t` transposed (`c1 x q`, no bias) and SELU, computed at the pixels read (at
-    /// full resolution, `q > c1` channels, it would be the largest map of all).
+    /// convolution (weight `fine_weight_t`, transposed: `c1 x q`, no bias) and SELU, computed
+    /// at the pixels read (at full resolution, `q > c1` channels, it would be the largest map
+    /// of all).
     fine: Map,
     fine_weight_t: Vec<f32>,
     /// The other three scales, aggregated, pixel-major (`h x w x q`: a pixel's channels side
@@ -303,11 +304,10 @@ impl Scales {
         // Full resolution (upsampling by 1 is the pixel itself): SELU(W x1), as `c1` scaled
         // columns of W added in the order of the input channels (each output channel's sum
         // in the order of a row-by-column product).
-        let c1 = self.fine.c;
         let (p, n) = (py * self.fine.w + px, self.fine.h * self.fine.w);
         let fine = &mut out[..q];
         fine.fill(0.0);
-        for (ci, col) in self.fine_weight_t.chunks_exact(q).enumerate().take(c1) {
+        for (ci, col) in self.fine_weight_t.chunks_exact(q).enumerate() {
             let a = self.fine.data[ci * n + p];
             for (d, &wt) in fine.iter_mut().zip(col) {
                 *d += wt * a;
