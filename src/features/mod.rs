@@ -310,10 +310,11 @@ impl Extractor {
             let works = pending
                 .take()
                 .unwrap_or_else(|| decode(&paths[i..paths.len().min(i + 2)]));
-            // The decoders' buffers (and `beside`'s), freed on several threads (several heaps),
-            // go back to the system before the network's allocations: else the peak is the
-            // phases' sum.
-            crate::alloc::release_free_memory();
+            // The decoders' small buffers (and `beside`'s), freed on several threads (several
+            // heaps), go back to the system before the network's allocations: else the peak is
+            // the phases' sum. Their big buffers (the binary's `BigBlocks`) stay, for the
+            // network's.
+            crate::alloc::trim_heaps();
             let (first, second) = works;
             for work in std::iter::once(first).chain(second) {
                 let features = work.and_then(|w| match self {

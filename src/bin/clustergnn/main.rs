@@ -105,6 +105,10 @@ fn as_flags(message: &str) -> String {
     out
 }
 
+/// Big buffers are reused from one arena instead of being mapped afresh (see `BigBlocks`).
+#[global_allocator]
+static ALLOCATOR: clustergnn::alloc::BigBlocks = clustergnn::alloc::BigBlocks;
+
 fn main() -> ExitCode {
     clustergnn::alloc::tune_allocator();
     // SAFETY: the first statements of `main`: no other thread exists yet.
