@@ -121,6 +121,7 @@ mod arena {
     /// MAP_PRIVATE | MAP_ANONYMOUS | MAP_NORESERVE.
     const MAP_FLAGS: std::ffi::c_int = 0x02 | 0x20 | 0x4000;
     const MADV_DONTNEED: std::ffi::c_int = 4;
+    const MADV_POPULATE_WRITE: std::ffi::c_int = 23;
     pub(super) const PAGE: usize = 4096;
     /// The address space reserved (not memory: pages are backed when first written).
     const RESERVE: usize = 1 << 40;
@@ -312,6 +313,14 @@ mod arena {
         if zero && dirty > 0 {
             // SAFETY: the block is ours, len >= size bytes.
             unsafe { std::ptr::write_bytes(p, 0, dirty.min(size)) };
+        }
+        if dirty < len {
+            // The rest is not backed yet: back it now, in one call (kernels before 5.14 refuse,
+            // and the pages are then backed by faults as they are written). A page faulted by
+            // a read first is the shared zero page, and the write after it a copy plus a TLB
+            // flush on every core the process runs on.
+            // SAFETY: the block's own pages, inside the reservation.
+            unsafe { madvise(p.add(dirty), len - dirty, MADV_POPULATE_WRITE) };
         }
         p
     }
