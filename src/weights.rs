@@ -239,12 +239,7 @@ pub fn finite_f32(map: HashMap<String, Tensor>, label: &Path) -> Result<HashMap<
     map.into_iter()
         .map(|(n, t)| {
             let t = t.to_dtype(DType::F32)?;
-            let bad = t
-                .flatten_all()?
-                .to_vec1::<f32>()?
-                .iter()
-                .filter(|v| !v.is_finite())
-                .count();
+            let bad = with_f32(&t, |v| v.iter().filter(|v| !v.is_finite()).count())?;
             if bad > 0 {
                 return Err(Error::Weights {
                     path: label.to_path_buf(),
@@ -342,14 +337,38 @@ pub fn tensors_hash<'a>(tensors: impl IntoIterator<Item = (&'a str, &'a Tensor)>
     let mut h = crate::io::ContentHasher::new(len);
     for (name, t) in tensors {
         h.update(name.as_bytes());
-        if let Ok(v) = t.flatten_all().and_then(|t| t.to_vec1::<f32>()) {
-            for chunk in v.chunks(4096) {
-                let bytes: Vec<u8> = chunk.iter().flat_map(|x| x.to_le_bytes()).collect();
-                h.update(&bytes);
-            }
+        if t.dtype() == DType::F32 {
+            let _ = with_f32(t, |v| {
+                #[cfg(target_endian = "little")]
+                // SAFETY: f32 has no padding and any byte is a valid u8: the slice's 4 len
+                // bytes, which on a little-endian target are its values' to_le_bytes.
+                h.update(unsafe {
+                    std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), 4 * v.len())
+                });
+                #[cfg(not(target_endian = "little"))]
+                for chunk in v.chunks(4096) {
+                    let bytes: Vec<u8> = chunk.iter().flat_map(|x| x.to_le_bytes()).collect();
+                    h.update(&bytes);
+                }
+            });
         }
     }
     h.finish()
+}
+
+/// Runs `f` on the values of an f32 tensor on the CPU, borrowed where they are contiguous (as
+/// loaded tensors are), else copied.
+fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let (candle_core::Storage::Cpu(cpu), Some((a, b))) =
+            (&*storage, layout.contiguous_offsets())
+            && let Ok(v) = cpu.as_slice::<f32>()
+        {
+            return Ok(f(&v[a..b]));
+        }
+    }
+    Ok(f(&t.flatten_all()?.to_vec1::<f32>()?))
 }
 
 /// Opens a safetensors weights file: the one place where weights files are read.
@@ -418,6 +437,38 @@ pub fn pretrained_info(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn tensors_hash_is_the_names_then_the_values_little_endian() {
+        let a = Tensor::from_vec(vec![1.5f32, -0.0, f32::MIN_POSITIVE], 3, &Device::Cpu).unwrap();
+        // Not contiguous: the transposed view is hashed in its logical order.
+        let b = Tensor::from_vec(
+            (0..6).map(|i| i as f32 * 0.25).collect::<Vec<_>>(),
+            (2, 3),
+            &Device::Cpu,
+        )
+        .unwrap()
+        .t()
+        .unwrap();
+        let ints = Tensor::from_vec(vec![7u32, 8], 2, &Device::Cpu).unwrap();
+        let mut bytes = b"a".to_vec();
+        bytes.extend(
+            [1.5f32, -0.0, f32::MIN_POSITIVE]
+                .iter()
+                .flat_map(|v| v.to_le_bytes()),
+        );
+        bytes.extend(b"b");
+        bytes.extend(
+            [0.0f32, 0.75, 0.25, 1.0, 0.5, 1.25]
+                .iter()
+                .flat_map(|v| v.to_le_bytes()),
+        );
+        bytes.extend(b"ints");
+        assert_eq!(
+            tensors_hash([("a", &a), ("b", &b), ("ints", &ints)]),
+            crate::io::content_hash(&bytes)
+        );
+    }
 
     #[test]
     fn a_folder_or_a_file_of_another_kind_is_named_for_what_it_is() {

@@ -220,14 +220,22 @@ impl LightGlue {
             .and_then(|c| {
                 serde_json::from_value(c).map_err(|e| bad(format!("bad config ({e})")))
             })?;
-        let mut net = Self::from_tensors(config, &w.tensors)?;
-        net.weights_hash = w.hash.clone();
-        Ok(net)
+        Self::build(config, &w.tensors, Some(w.hash.clone()))
     }
 
     /// Builds the network from a state dict named as the original's
     /// (`transformers.<i>.self_attn.Wqkv.weight`, ...; the older `self_attn.<i>.` names too).
     pub fn from_tensors(config: LightGlueConfig, map: &HashMap<String, Tensor>) -> Result<Self> {
+        Self::build(config, map, None)
+    }
+
+    /// [`LightGlue::from_tensors`], recording `hash` as the weights' (a file's content hash),
+    /// or the tensors' own hash when None.
+    fn build(
+        config: LightGlueConfig,
+        map: &HashMap<String, Tensor>,
+        hash: Option<String>,
+    ) -> Result<Self> {
         let map: HashMap<String, Tensor> = map
             .iter()
             .map(|(k, v)| (canonical_name(k), v.clone()))
@@ -300,7 +308,7 @@ impl LightGlue {
         let wr = weights::get(&map, "posenc.Wr.weight", &[dh / 2, 2])?;
         Ok(Self {
             config,
-            weights_hash: tensors_hash(&map),
+            weights_hash: hash.unwrap_or_else(|| tensors_hash(&map)),
             input_proj,
             wr,
             layers,
