@@ -120,11 +120,13 @@ def problems(n, seed, inliers=(15, 60), parallax=False):
     return out
 
 
-def warp_set(out, n, seed, images, longest, strength=(0.1, 0.3), rotation=20):
+def warp_set(out, n, seed, images, longest, strength=(0.1, 0.3), rotation=20, jpeg=False):
     import cv2
     rng = np.random.default_rng(seed)
     photos = sorted(p for p in Path(images).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
-    chosen = rng.choice(len(photos), size=min(n, len(photos)), replace=False)
+    # More pairs than photos: each photo warped several times.
+    chosen = rng.choice(len(photos), size=n if n > len(photos) else min(n, len(photos)),
+                        replace=n > len(photos))
     out = Path(out)
     (out / "images").mkdir(parents=True, exist_ok=True)
     lines = []
@@ -140,7 +142,8 @@ def warp_set(out, n, seed, images, longest, strength=(0.1, 0.3), rotation=20):
         # Illumination: gain, gamma and sensor noise.
         gain, gamma = rng.uniform(0.5, 1.5), rng.uniform(0.6, 1.6)
         f = np.clip(255 * (gain * warped / 255.0) ** gamma + rng.normal(0, 3, warped.shape), 0, 255)
-        a, b = f"images/{k:03d}a.png", f"images/{k:03d}b.png"
+        ext = "jpg" if jpeg else "png"
+        a, b = f"images/{k:03d}a.{ext}", f"images/{k:03d}b.{ext}"
         cv2.imwrite(str(out / a), img)
         cv2.imwrite(str(out / b), f.astype(np.uint8))
         lines.append(f"{a} {b} " + " ".join(f"{v:.12g}" for v in Hm.ravel()))
@@ -156,11 +159,13 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--images", default="../shared/data/train-images")
     ap.add_argument("--longest", type=int, default=800, help="the photos' longer side, px")
+    ap.add_argument("--jpeg", action="store_true",
+                    help="write JPEGs (OpenCV's quality 95, 4:2:0) instead of PNGs, as cameras do")
     ap.add_argument("--hard", action="store_true",
                     help="corners moved by 25-45 %% of the image, up to 30 degrees of rotation")
     a = ap.parse_args()
     strength, rotation = ((0.25, 0.45), 30) if a.hard else ((0.1, 0.3), 20)
-    warp_set(a.out, a.pairs, a.seed, a.images, a.longest, strength, rotation)
+    warp_set(a.out, a.pairs, a.seed, a.images, a.longest, strength, rotation, a.jpeg)
 
 
 if __name__ == "__main__":

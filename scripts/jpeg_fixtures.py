@@ -4,6 +4,7 @@ the Rust decoder (src/image/jpeg.rs) claims to decode exactly, and what OpenCV's
 (libjpeg-turbo) decodes from each, in color (RGB) and in grayscale, as PNG.
 
     python3 scripts/jpeg_fixtures.py tests/fixtures/jpeg
+    python3 scripts/jpeg_fixtures.py --reduced-only tests/fixtures/jpeg   # only the 1/2, 1/4, 1/8 decodes
 
 Also, with --check DIR_OR_FILES, compares `clustergnn dev decode-rgb` (and `--gray`) with
 `cv2.imread` on real JPEGs and prints the share of differing values per file, e.g.
@@ -84,6 +85,25 @@ def write(out):
         cv2.imwrite(str(out / f"{name}.rgb.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         cv2.imwrite(str(out / f"{name}.gray.png"), cv2.imread(str(path), cv2.IMREAD_GRAYSCALE))
         print(path, path.stat().st_size, "bytes")
+    write_reduced(out)
+
+
+REDUCED = {
+    2: (cv2.IMREAD_REDUCED_COLOR_2, cv2.IMREAD_REDUCED_GRAYSCALE_2),
+    4: (cv2.IMREAD_REDUCED_COLOR_4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
+    8: (cv2.IMREAD_REDUCED_COLOR_8, cv2.IMREAD_REDUCED_GRAYSCALE_8),
+}
+
+
+def write_reduced(out):
+    """What OpenCV decodes at 1/2, 1/4 and 1/8 of the size (libjpeg's DCT scaling) from each
+    sequential fixture: NAME.rgbD.png and NAME.grayD.png."""
+    for path in sorted(out.glob("*.jpg")):
+        if "progressive" in path.stem:
+            continue
+        for d, (colour, gray) in REDUCED.items():
+            cv2.imwrite(str(out / f"{path.stem}.rgb{d}.png"), cv2.imread(str(path), colour))
+            cv2.imwrite(str(out / f"{path.stem}.gray{d}.png"), cv2.imread(str(path), gray))
 
 
 def check(paths, binary):
@@ -118,10 +138,14 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("out", nargs="?", default="tests/fixtures/jpeg")
     ap.add_argument("--check", nargs="+")
+    ap.add_argument("--reduced-only", action="store_true",
+                    help="only write the reduced decodes of the JPEGs already in OUT")
     ap.add_argument("--binary", default="target/release/clustergnn")
     a = ap.parse_args()
     if a.check:
         check(a.check, a.binary)
+    elif a.reduced_only:
+        write_reduced(Path(a.out))
     else:
         write(Path(a.out))
 

@@ -123,6 +123,25 @@ fn feature_files_round_trip_and_bad_images_are_errors() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// The sequential JPEG fixtures of `scripts/jpeg_fixtures.py` (every one ours decodes).
+const SEQUENTIAL: [&str; 15] = [
+    "420",
+    "422",
+    "440",
+    "444",
+    "411",
+    "420-restart",
+    "420-optimized",
+    "420-q100",
+    "420-q5",
+    "420-large",
+    "422-4x3",
+    "420-3x2",
+    "420-1x1",
+    "gray",
+    "444-rgb",
+];
+
 /// The fixtures of `scripts/jpeg_fixtures.py`: JPEGs written by OpenCV in every sampling layout
 /// (4:2:0, 4:2:2, 4:4:0, 4:4:4, 4:1:1, gray), with restart markers, optimized Huffman tables,
 /// qualities 5 and 100, sizes down to 1 x 1, a file whose components are named R, G, B (no
@@ -132,25 +151,8 @@ fn feature_files_round_trip_and_bad_images_are_errors() {
 #[test]
 fn jpegs_decode_to_opencv_s_pixels_exactly() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/jpeg");
-    let names = [
-        "420",
-        "422",
-        "440",
-        "444",
-        "411",
-        "420-restart",
-        "420-optimized",
-        "420-q100",
-        "420-q5",
-        "420-large",
-        "422-4x3",
-        "420-3x2",
-        "420-1x1",
-        "gray",
-        "444-rgb",
-        "420-progressive",
-    ];
-    for name in names {
+    let names = SEQUENTIAL.iter().chain(&["420-progressive"]);
+    for &name in names {
         let path = dir.join(format!("{name}.jpg"));
         let rgb = clustergnn::image::load_rgb_with(&path, false).unwrap();
         let want = image::open(dir.join(format!("{name}.rgb.png")))
@@ -187,6 +189,40 @@ fn jpegs_decode_to_opencv_s_pixels_exactly() {
             );
         }
     }
+}
+
+/// The reduced decodes of `scripts/jpeg_fixtures.py`: what OpenCV (libjpeg-turbo 3.0.3) decodes
+/// with `IMREAD_REDUCED_COLOR_2/4/8` and `IMREAD_REDUCED_GRAYSCALE_2/4/8` from each sequential
+/// fixture (every sampling layout, sizes down to 1 x 1). Ours gives exactly those pixels.
+#[test]
+fn scaled_decoding_gives_opencv_s_reduced_pixels_exactly() {
+    use clustergnn::image::jpeg::{Output, decode_scaled};
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/jpeg");
+    for name in SEQUENTIAL {
+        let bytes = std::fs::read(dir.join(format!("{name}.jpg"))).unwrap();
+        for d in [2, 4, 8] {
+            for (output, want) in [(Output::Native, "rgb"), (Output::Gray, "gray")] {
+                let ours = decode_scaled(&bytes, output, u64::MAX, d).unwrap();
+                let png = image::open(dir.join(format!("{name}.{want}{d}.png"))).unwrap();
+                let (want_data, dims) = match (want, ours.channels) {
+                    ("gray", _) | (_, 1) => {
+                        (png.to_luma8().into_raw(), png.to_luma8().dimensions())
+                    }
+                    _ => (png.to_rgb8().into_raw(), png.to_rgb8().dimensions()),
+                };
+                assert_eq!((ours.width, ours.height), dims, "{name} 1/{d} {want}");
+                let differ = ours
+                    .data
+                    .iter()
+                    .zip(&want_data)
+                    .filter(|(a, b)| a != b)
+                    .count();
+                assert_eq!(differ, 0, "{name} 1/{d} {want}: {differ} values differ");
+            }
+        }
+    }
+    let bytes = std::fs::read(dir.join("420.jpg")).unwrap();
+    assert!(decode_scaled(&bytes, Output::Native, u64::MAX, 3).is_err());
 }
 
 /// `extract_files` (the next image decoded while the network runs on the current one) gives
@@ -234,5 +270,91 @@ fn extracting_several_files_at_once_equals_one_by_one() {
     );
     let err = e.extract_files(&[&missing, &bad]).unwrap_err().to_string();
     assert!(err.contains("missing.png"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `reduced_decode`: a large JPEG decoded at 1/2 (its 1/4 would be under the 512 px working
+/// size) gives ALIKED keypoints in the full image's pixels, where the exact decode puts them;
+/// a PNG (not reduced) gives the exact decode's features; SIFT refuses the option.
+#[test]
+fn reduced_jpeg_decoding_keeps_keypoints_in_the_full_image_s_pixels() {
+    use clustergnn::features::aliked::{Aliked, AlikedOptions, AlikedVariant};
+    use clustergnn::features::{Extractor, ExtractorSettings};
+    let dir = std::env::temp_dir().join(format!("cgnn-reduced-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let img = texture(1280, 960, 7);
+    let jpeg = dir.join("big.jpg");
+    let rgb = image::RgbImage::from_fn(img.width, img.height, |x, y| {
+        image::Rgb([img.data[(y * img.width + x) as usize] as u8; 3])
+    });
+    image::DynamicImage::ImageRgb8(rgb).save(&jpeg).unwrap();
+    let png = dir.join("big.png");
+    save_png(&img, &png);
+    let net = std::sync::Arc::new(Aliked::pretrained(AlikedVariant::N16).unwrap());
+    let opts = |reduced_decode| AlikedOptions {
+        max_keypoints: 400,
+        resize: Some(512),
+        reduced_decode,
+        ..Default::default()
+    };
+    let exact = Extractor::Aliked(net.clone(), opts(false));
+    let reduced = Extractor::Aliked(net, opts(true));
+    let (a, b) = (
+        exact.extract_file(&jpeg).unwrap(),
+        reduced.extract_file(&jpeg).unwrap(),
+    );
+    assert_eq!((a.image_size, b.image_size), ((1280, 960), (1280, 960)));
+    assert!(
+        a.len() > 100 && b.len() > 100,
+        "{} and {}",
+        a.len(),
+        b.len()
+    );
+    assert_ne!(
+        a.keypoints, b.keypoints,
+        "the reduced decode has other pixels"
+    );
+    // Each reduced keypoint's nearest exact one (working pixels are 2.5 full pixels).
+    let mut d: Vec<f32> = b
+        .keypoints
+        .iter()
+        .map(|p| {
+            a.keypoints
+                .iter()
+                .map(|q| (p[0] - q[0]).hypot(p[1] - q[1]))
+                .fold(f32::INFINITY, f32::min)
+        })
+        .collect();
+    d.sort_by(f32::total_cmp);
+    let (median, mean_dx) = (
+        d[d.len() / 2],
+        b.keypoints.iter().map(|p| p[0]).sum::<f32>() / b.len() as f32
+            - a.keypoints.iter().map(|p| p[0]).sum::<f32>() / a.len() as f32,
+    );
+    assert!(median < 1.0, "median distance {median} px");
+    assert!(
+        d[d.len() * 3 / 4] < 2.5,
+        "upper quartile {} px",
+        d[d.len() * 3 / 4]
+    );
+    assert!(
+        mean_dx.abs() < 3.0,
+        "keypoints shifted by {mean_dx} px on average"
+    );
+    assert_eq!(
+        reduced.extract_file(&png).unwrap(),
+        exact.extract_file(&png).unwrap()
+    );
+    let e = Extractor::named(
+        "sift",
+        &ExtractorSettings {
+            reduced_decode: true,
+            ..Default::default()
+        },
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("option of DISK and ALIKED"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

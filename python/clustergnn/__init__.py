@@ -53,7 +53,7 @@ def _pixels(image):
 
 class Extractor:
     """An extractor: ``Extractor(features=DEFAULT_FEATURES ("aliked"), max_keypoints=DEFAULT_MAX_KEYPOINTS,
-    resize=None, root_sift=False, ignore_exif=False, contrast_threshold=None)``, built once
+    resize=None, root_sift=False, ignore_exif=False, contrast_threshold=None, reduced_decode=False)``, built once
     (DISK's and ALIKED's networks are loaded once) and called on any number of images; calling
     it is ``extract`` with these settings.
 
@@ -62,13 +62,17 @@ class Extractor:
     before detection (default: 3200 at most for SIFT, 1024 for DISK and ALIKED; 0 keeps the
     size). ``contrast_threshold`` (SIFT only): OpenCV's, default 0.04; 0.02 is COLMAP's and
     finds about twice the keypoints. ``ignore_exif``: a file's EXIF orientation is not applied.
+    ``reduced_decode`` (DISK and ALIKED, image files): JPEGs decoded at 1/2, 1/4 or 1/8 of their
+    size when that still covers ``resize`` (libjpeg's DCT scaling), faster on large photos but
+    not the original pipelines' pixels.
     """
 
     def __init__(self, features=DEFAULT_FEATURES, max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None,
-                 root_sift=False, ignore_exif=False, contrast_threshold=None):
+                 root_sift=False, ignore_exif=False, contrast_threshold=None, reduced_decode=False):
         ct = None if contrast_threshold is None else float(contrast_threshold)
         self._e = _clustergnn.RawExtractor(str(features), int(max_keypoints), resize,
-                                           bool(root_sift), ct, bool(ignore_exif))
+                                           bool(root_sift), ct, bool(ignore_exif),
+                                           bool(reduced_decode))
 
     @property
     def name(self):

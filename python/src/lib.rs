@@ -66,7 +66,7 @@ struct RawExtractor {
 #[pymethods]
 impl RawExtractor {
     #[new]
-    #[pyo3(signature = (features=clustergnn::features::registry::DEFAULT, max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false))]
+    #[pyo3(signature = (features=clustergnn::features::registry::DEFAULT, max_keypoints=clustergnn::features::DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=false, contrast_threshold=None, ignore_exif=false, reduced_decode=false))]
     fn new(
         features: &str,
         max_keypoints: usize,
@@ -74,6 +74,7 @@ impl RawExtractor {
         root_sift: bool,
         contrast_threshold: Option<f64>,
         ignore_exif: bool,
+        reduced_decode: bool,
     ) -> PyResult<Self> {
         let s = ExtractorSettings {
             max_keypoints,
@@ -81,6 +82,7 @@ impl RawExtractor {
             root_sift,
             apply_exif: !ignore_exif,
             contrast_threshold,
+            reduced_decode,
         };
         Ok(Self {
             inner: Extractor::named(features, &s).map_err(to_py)?,

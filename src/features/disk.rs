@@ -45,6 +45,11 @@ pub struct DiskOptions {
     /// the pixels as stored. Records written before this field existed applied it.
     #[serde(default = "crate::features::yes")]
     pub apply_exif: bool,
+    /// JPEGs decoded at 1/2, 1/4 or 1/8 of their size (libjpeg's DCT scaling) when that still
+    /// covers `resize`, then resized: faster, but not the pixels the original pipelines saw
+    /// (off by default; docs/speed.md has its accuracy).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub reduced_decode: bool,
 }
 
 impl DiskOptions {
@@ -62,6 +67,7 @@ impl Default for DiskOptions {
             window: 5,
             score_threshold: 0.0,
             apply_exif: true,
+            reduced_decode: false,
         }
     }
 }

@@ -90,6 +90,9 @@ pub struct ExtractorSettings {
     /// SIFT's contrast threshold, in (0, 1] (None: OpenCV's 0.04; SIFT only; see
     /// [`sift::SiftOptions::contrast_threshold`]).
     pub contrast_threshold: Option<f64>,
+    /// JPEGs decoded at a reduced scale that still covers the working size (DISK and ALIKED;
+    /// see [`aliked::AlikedOptions::reduced_decode`]).
+    pub reduced_decode: bool,
 }
 
 impl Default for ExtractorSettings {
@@ -100,6 +103,7 @@ impl Default for ExtractorSettings {
             root_sift: false,
             apply_exif: true,
             contrast_threshold: None,
+            reduced_decode: false,
         }
     }
 }
@@ -133,6 +137,12 @@ impl Extractor {
             return Err(Error::InvalidInput(format!(
                 "option `resize` {r}: a working size under {MIN_WORK_SIDE} px leaves nothing to \
                  detect (0 keeps the stored size)"
+            )));
+        }
+        if s.reduced_decode && !entry.takes.contains(&"reduced_decode") {
+            return Err(Error::InvalidInput(format!(
+                "reduced JPEG decoding is an option of DISK and ALIKED (which resize to a fixed \
+                 size), not {name}"
             )));
         }
         if s.root_sift && !entry.takes.contains(&"root_sift") {
@@ -240,30 +250,32 @@ impl Extractor {
     pub fn extract_file(&self, path: &Path) -> Result<Features> {
         match self {
             Extractor::Sift(o) => sift::extract_file(path, o),
-            Extractor::Disk(..) | Extractor::Aliked(..) => {
-                self.extract_colour(load_rgb_source(path, self.apply_exif())?)
-            }
+            Extractor::Disk(net, o) => net.extract_work(self.work_image(path)?, o),
+            Extractor::Aliked(net, o) => net.extract_work(self.work_image(path)?, o),
             Extractor::Custom(x) => x.extract(&crate::image::load_gray_with(path, x.apply_exif())?),
-        }
-    }
-
-    /// DISK's or ALIKED's features of a decoded colour image.
-    fn extract_colour(&self, img: RgbSource) -> Result<Features> {
-        match self {
-            Extractor::Disk(net, o) => net.extract_source(img, o),
-            Extractor::Aliked(net, o) => net.extract_source(img, o),
-            _ => unreachable!("only DISK and ALIKED read colour sources"),
         }
     }
 
     /// DISK's or ALIKED's working image of a file: decoded and resized, the full-size image
     /// dropped.
     fn work_image(&self, path: &Path) -> Result<WorkImage> {
-        let resize = match self {
-            Extractor::Disk(_, o) => o.resize,
-            Extractor::Aliked(_, o) => o.resize,
+        let (resize, reduced) = match self {
+            Extractor::Disk(_, o) => (o.resize, o.reduced_decode),
+            Extractor::Aliked(_, o) => (o.resize, o.reduced_decode),
             _ => unreachable!("only DISK and ALIKED have working images"),
         };
+        if let (true, Some(long)) = (reduced, resize.filter(|&l| l > 0)) {
+            let (img, denom, size) =
+                crate::image::load_rgb_source_reduced(path, self.apply_exif(), long)?;
+            // Pixel i of the 1/d image is the mean of pixels d i .. d i + d - 1: the resize
+            // mapping (k + 0.5) / s - 0.5 holds with the scale divided by d.
+            let (work, sx, sy) = source_resized(img, resize);
+            let d = denom as f32;
+            return Ok(WorkImage {
+                resized: (work, sx / d, sy / d),
+                size,
+            });
+        }
         let img = load_rgb_source(path, self.apply_exif())?;
         let size = img.size();
         Ok(WorkImage {

@@ -23,7 +23,7 @@ pub struct ExtractorEntry {
     /// The features matchers are trained on (None: only matchers that take any features, `nn`).
     pub kind: Option<FeatureKind>,
     /// The extractor-specific options of [`ExtractorSettings`] it takes: `root_sift`,
-    /// `contrast_threshold` (every extractor takes `max_keypoints`, `resize` and `apply_exif`).
+    /// `contrast_threshold`, `reduced_decode` (every extractor takes `max_keypoints`, `resize` and `apply_exif`).
     pub takes: &'static [&'static str],
     /// Builds the extractor with the settings (already checked against `takes`).
     pub build: fn(&ExtractorSettings) -> Result<Extractor>,
@@ -76,6 +76,7 @@ fn disk_entry(s: &ExtractorSettings) -> Result<Extractor> {
             max_keypoints: s.max_keypoints,
             resize: s.resize_or(disk::DiskOptions::default().resize),
             apply_exif: s.apply_exif,
+            reduced_decode: s.reduced_decode,
             ..disk::DiskOptions::default()
         },
     ))
@@ -88,6 +89,7 @@ fn aliked_entry(v: aliked::AlikedVariant, s: &ExtractorSettings) -> Result<Extra
             max_keypoints: s.max_keypoints,
             resize: s.resize_or(aliked::AlikedOptions::default().resize),
             apply_exif: s.apply_exif,
+            reduced_decode: s.reduced_decode,
             ..aliked::AlikedOptions::default()
         },
     ))
@@ -114,35 +116,35 @@ pub const BUILTIN: &[ExtractorEntry] = &[
         name: "disk",
         about: "DISK (pretrained; scripts/fetch-weights.sh gets it)",
         kind: Some(FeatureKind::Disk),
-        takes: &[],
+        takes: &["reduced_decode"],
         build: disk_entry,
     },
     ExtractorEntry {
         name: "aliked",
         about: "ALIKED-N16 (pretrained; LightGlue-ALIKED's features)",
         kind: Some(FeatureKind::Aliked),
-        takes: &[],
+        takes: &["reduced_decode"],
         build: |s| aliked_entry(aliked::AlikedVariant::N16, s),
     },
     ExtractorEntry {
         name: "aliked-n16rot",
         about: "ALIKED-N16 trained with rotations",
         kind: Some(FeatureKind::Aliked),
-        takes: &[],
+        takes: &["reduced_decode"],
         build: |s| aliked_entry(aliked::AlikedVariant::N16Rot, s),
     },
     ExtractorEntry {
         name: "aliked-n32",
         about: "ALIKED-N16 with 32 sample positions",
         kind: Some(FeatureKind::Aliked),
-        takes: &[],
+        takes: &["reduced_decode"],
         build: |s| aliked_entry(aliked::AlikedVariant::N32, s),
     },
     ExtractorEntry {
         name: "aliked-t16",
         about: "ALIKED's tiny network (64-d descriptors)",
         kind: Some(FeatureKind::Aliked),
-        takes: &[],
+        takes: &["reduced_decode"],
         build: |s| aliked_entry(aliked::AlikedVariant::T16, s),
     },
 ];

@@ -60,6 +60,58 @@ fn jpeg_image(
     Ok(img.map(|img| with_jpeg_orientation(img, bytes, apply_exif)))
 }
 
+/// [`load_rgb_source`] of a JPEG decoded at a reduced scale (libjpeg's DCT scaling,
+/// [`jpeg::decode_reduced`]: 1/2, 1/4 or 1/8, the smallest whose longer side is still at least
+/// `long`), with the denominator and the full image's size (EXIF orientation applied to both
+/// when `apply_exif`). Files that [`jpeg`] does not decode, and images too small to reduce, are
+/// decoded whole (denominator 1).
+pub fn load_rgb_source_reduced(
+    path: &Path,
+    apply_exif: bool,
+    long: u32,
+) -> Result<(RgbSource, u32, (u32, u32))> {
+    let _decode = crate::timings::Stage::start("decode");
+    if let Some(bytes) = check_image_file(path)? {
+        let reduced = crate::io::catch_panics(|| {
+            jpeg::decode_reduced(
+                &bytes,
+                jpeg::Output::Native,
+                MAX_IMAGE_PIXELS,
+                long as usize,
+            )
+        });
+        match reduced {
+            Ok(Ok((d, denom, (fw, fh)))) if d.channels == 3 => {
+                let decoded = (d.width, d.height);
+                let img = image::RgbImage::from_raw(d.width, d.height, d.data)
+                    .map(image::DynamicImage::ImageRgb8);
+                if let Some(img) = img {
+                    let img = with_jpeg_orientation(img, &bytes, apply_exif);
+                    // A quarter turn swaps the sides of the full size too.
+                    let full = match (img.width(), img.height()) == decoded {
+                        true => (fw as u32, fh as u32),
+                        false => (fh as u32, fw as u32),
+                    };
+                    if let image::DynamicImage::ImageRgb8(rgb) = img {
+                        return Ok((RgbSource::Rgb8(rgb), denom as u32, full));
+                    }
+                }
+            }
+            Ok(Err(why)) if why.starts_with(jpeg::CORRUPT) => {
+                return Err(Error::InvalidInput(format!(
+                    "cannot decode image {}: {why}",
+                    path.display()
+                )));
+            }
+            _ => {}
+        }
+    }
+    drop(_decode);
+    let src = load_rgb_source(path, apply_exif)?;
+    let size = src.size();
+    Ok((src, 1, size))
+}
+
 /// `img` turned by the EXIF orientation of the JPEG `bytes` if `apply_exif`.
 fn with_jpeg_orientation(
     mut img: image::DynamicImage,

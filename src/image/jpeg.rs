@@ -316,24 +316,105 @@ fn u16_at(b: &[u8], i: usize) -> Result<usize, Refusal> {
 
 /// Decodes a JPEG as libjpeg-turbo does, or says why not. `max_pixels` bounds the frame.
 pub fn decode(bytes: &[u8], output: Output, max_pixels: u64) -> Result<Decoded, Refusal> {
+    decode_scaled(bytes, output, max_pixels, 1)
+}
+
+/// The scale denominators libjpeg's DCT scaling gives here (`scale_num = 1`): the image comes
+/// out `ceil(size / denom)` on each side.
+pub const SCALES: [usize; 4] = [1, 2, 4, 8];
+
+/// [`decode`] at `1 / denom` of the size (`denom` one of [`SCALES`]) as libjpeg-turbo decodes
+/// with `scale_num = 1, scale_denom = denom` (OpenCV's `IMREAD_REDUCED_COLOR_2/4/8`): each
+/// block's low frequencies through a reduced inverse DCT (`jidctred.c`), and the chroma of a
+/// subsampled file scaled less where that spares its upsampling (`jdmaster.c`). Entropy decoding
+/// is the same; the inverse DCT, upsampling and colour conversion have 1 / denom^2 of the work.
+pub fn decode_scaled(
+    bytes: &[u8],
+    output: Output,
+    max_pixels: u64,
+    denom: usize,
+) -> Result<Decoded, Refusal> {
+    if !SCALES.contains(&denom) {
+        return Err(format!("no DCT scaling by 1/{denom}"));
+    }
     let frame = crate::timings::stage("entropy", || parse(bytes, max_pixels))?;
+    decode_frame(frame, output, denom)
+}
+
+/// [`decode_scaled`] at the smallest of [`SCALES`] whose image still has a longer side of at
+/// least `long` (1 when none is smaller): the decoded image, the denominator and the full size.
+pub fn decode_reduced(
+    bytes: &[u8],
+    output: Output,
+    max_pixels: u64,
+    long: usize,
+) -> Result<(Decoded, usize, (usize, usize)), Refusal> {
+    let frame = crate::timings::stage("entropy", || parse(bytes, max_pixels))?;
+    let full = (frame.width, frame.height);
+    let side = full.0.max(full.1);
+    let denom = SCALES
+        .iter()
+        .rev()
+        .copied()
+        .find(|&d| side.div_ceil(d) >= long)
+        .unwrap_or(1);
+    Ok((decode_frame(frame, output, denom)?, denom, full))
+}
+
+/// The pixels of a parsed frame at 1 / `denom` (one of [`SCALES`]).
+fn decode_frame(frame: Frame, output: Output, denom: usize) -> Result<Decoded, Refusal> {
     let gray = output == Output::Gray || frame.comps.len() == 1;
     let rgb = frame.comps.len() == 3 && frame.rgb;
     // Gray from a YCbCr file is its luma; from an RGB file it needs all three planes.
     let needed = if gray && !rgb { 1 } else { frame.comps.len() };
+    let min = 8 / denom;
+    let (w, h) = (
+        (frame.width * min).div_ceil(8),
+        (frame.height * min).div_ceil(8),
+    );
     let samples = crate::timings::stage("idct", || {
         frame.comps[..needed]
             .iter()
             .map(|c| {
                 let quant = c.quant.ok_or("a component has no scan")?;
-                Ok(inverse_dct(&c.coefs, &quant, c.bw, c.bh))
+                // jdmaster.c: the component's IDCT size doubles (up to 8) while its sampling
+                // ratios stay whole multiples of it.
+                let mut ssize = min;
+                while ssize < 8
+                    && (frame.hmax * min).is_multiple_of(c.h * ssize * 2)
+                    && (frame.vmax * min).is_multiple_of(c.v * ssize * 2)
+                {
+                    ssize *= 2;
+                }
+                // The upsampler's groups (jdsample.c): this component's h * ssize / min
+                // samples make hmax output pixels.
+                let (hin, vin) = (c.h * ssize / min, c.v * ssize / min);
+                if !frame.hmax.is_multiple_of(hin) || !frame.vmax.is_multiple_of(vin) {
+                    return Err(format!(
+                        "fractional upsampling at 1/{denom} (sampling {}x{} of {}x{})",
+                        c.h, c.v, frame.hmax, frame.vmax
+                    ));
+                }
+                let data = match ssize {
+                    8 => inverse_dct(&c.coefs, &quant, c.bw, c.bh),
+                    n => inverse_dct_reduced(&c.coefs, &quant, c.bw, c.bh, n),
+                };
+                Ok(Plane {
+                    data,
+                    stride: c.bw * ssize,
+                    dw: (frame.width * c.h * ssize).div_ceil(frame.hmax * 8),
+                    dh: (frame.height * c.v * ssize).div_ceil(frame.vmax * 8),
+                    hx: frame.hmax / hin,
+                    vy: frame.vmax / vin,
+                    // jdsample.c: no fancy upsampling at 1/8 (one sample per block).
+                    fancy: min > 1,
+                })
             })
             .collect::<Result<Vec<_>, Refusal>>()
     })?;
-    let (w, h) = (frame.width, frame.height);
     let _colour = crate::timings::Stage::start("upsample and colour");
     let data = if gray && !rgb {
-        upsample(&frame, &frame.comps[0], &samples[0])
+        upsample(&samples[0], w, h)
     } else {
         // Rows in parallel bands: each component's row upsampled into a line, then converted.
         const BAND: usize = 16;
@@ -347,7 +428,7 @@ pub fn decode(bytes: &[u8], output: Output, max_pixels: u64) -> Result<Decoded, 
                 for (r, o) in rows.chunks_exact_mut(w * out_channels).enumerate() {
                     let y = band * BAND + r;
                     for (k, line) in lines.iter_mut().enumerate() {
-                        upsample_row(&frame, &frame.comps[k], &samples[k], y, line, &mut scratch);
+                        upsample_row(&samples[k], y, line, &mut scratch);
                     }
                     let [a, b, c] = &lines;
                     match (gray, rgb) {
@@ -377,6 +458,21 @@ pub fn decode(bytes: &[u8], output: Output, max_pixels: u64) -> Result<Decoded, 
         channels: if gray { 1 } else { 3 },
         data,
     })
+}
+
+/// A component's samples after the inverse DCT, as the upsampler reads them.
+struct Plane {
+    data: Vec<u8>,
+    /// Samples per row of `data` (whole blocks).
+    stride: usize,
+    /// The component's own size in samples (libjpeg's `downsampled_width` / `_height`).
+    dw: usize,
+    dh: usize,
+    /// Output pixels per sample across and down.
+    hx: usize,
+    vy: usize,
+    /// Fancy (triangle) upsampling, else replication.
+    fancy: bool,
 }
 
 /// Reads the markers and decodes every scan's coefficients.
@@ -867,22 +963,131 @@ fn inverse_dct_band / inverse_dct_band_portable(coefs: &[i16], quant: &[u16; 64]
 }
 }
 
-/// A component brought to the image's size as libjpeg-turbo's jdsample.c does with fancy
-/// upsampling on: `width * height` samples, rows in parallel.
-fn upsample(f: &Frame, c: &Component, s: &[u8]) -> Vec<u8> {
-    let w = f.width;
-    let mut out = vec![0u8; w * f.height];
-    out.par_chunks_mut(w.max(1))
-        .enumerate()
-        .for_each_init(Vec::new, |line, (y, o)| upsample_row(f, c, s, y, o, line));
+/// jidctred.c's constants (CONST_BITS 13).
+const FIX_0_211164243: i64 = 1730;
+const FIX_0_509795579: i64 = 4176;
+const FIX_0_601344887: i64 = 4926;
+const FIX_0_720959822: i64 = 5906;
+const FIX_0_850430095: i64 = 6967;
+const FIX_1_061594337: i64 = 8697;
+const FIX_1_272758580: i64 = 10426;
+const FIX_1_451774981: i64 = 11893;
+const FIX_2_172734803: i64 = 17799;
+const FIX_3_624509785: i64 = 29692;
+
+#[inline]
+fn descale64(x: i64, n: u32) -> i64 {
+    x.wrapping_add(1 << (n - 1)) >> n
+}
+
+/// jidctred.c's 8-to-4 step on the inputs `x[k]` (k = 0..7, 4 unused): the outputs 0..3 before
+/// descaling. Its shortcuts for zero inputs give the same values, so there are none here.
+#[inline(always)]
+fn reduced4(x: [i64; 8]) -> [i64; 4] {
+    let tmp0 = x[0] << (CONST_BITS + 1);
+    let tmp2 = x[2] * (FIX_1_847759065 as i64) + x[6] * -(FIX_0_765366865 as i64);
+    let (tmp10, tmp12) = (tmp0 + tmp2, tmp0 - tmp2);
+    let (z1, z2, z3, z4) = (x[7], x[5], x[3], x[1]);
+    let t0 =
+        z1 * -FIX_0_211164243 + z2 * FIX_1_451774981 + z3 * -FIX_2_172734803 + z4 * FIX_1_061594337;
+    let t2 = z1 * -FIX_0_509795579
+        + z2 * -FIX_0_601344887
+        + z3 * (FIX_0_899976223 as i64)
+        + z4 * (FIX_2_562915447 as i64);
+    [tmp10 + t2, tmp12 + t0, tmp12 - t0, tmp10 - t2]
+}
+
+/// jidctred.c's 8-to-2 step (inputs 2, 4 and 6 unused): outputs 0 and 1 before descaling.
+#[inline(always)]
+fn reduced2(x: [i64; 8]) -> [i64; 2] {
+    let tmp10 = x[0] << (CONST_BITS + 2);
+    let tmp0 = x[7] * -FIX_0_720959822
+        + x[5] * FIX_0_850430095
+        + x[3] * -FIX_1_272758580
+        + x[1] * FIX_3_624509785;
+    [tmp10 + tmp0, tmp10 - tmp0]
+}
+
+/// One block through jidctred.c's `jpeg_idct_4x4`, `_2x2` or `_1x1` (`n` = 4, 2, 1): n x n
+/// samples (row stride `stride`). The arithmetic is libjpeg's: dequantized values as C ints,
+/// the passes in its 64-bit JLONG, the work array's ints between them.
+fn idct_block_reduced(coefs: &[i16], quant: &[u16; 64], out: &mut [u8], stride: usize, n: usize) {
+    let q =
+        |r: usize, c: usize| (coefs[8 * r + c] as i32).wrapping_mul(quant[8 * r + c] as i32) as i64;
+    match n {
+        1 => out[0] = idct_limit(descale64(q(0, 0), 3) as i32),
+        2 => reduced_passes(q, reduced2, out, stride),
+        _ => reduced_passes(q, reduced4, out, stride),
+    }
+}
+
+/// The two passes of an 8-to-N reduced IDCT: `step` on the columns of the dequantized block `q`
+/// into the work array, then on its N rows into the output. libjpeg skips the columns whose
+/// outputs the row pass never reads (4; 2, 4 and 6 for N = 2); they are computed and ignored
+/// here, with the same result.
+fn reduced_passes<const N: usize>(
+    q: impl Fn(usize, usize) -> i64,
+    step: fn([i64; 8]) -> [i64; N],
+    out: &mut [u8],
+    stride: usize,
+) {
+    // The N-point steps carry log2(8 / N) more bits than jidctint.c's.
+    let extra = (8 / N).trailing_zeros();
+    let mut ws = [[0i32; 8]; N];
+    for c in 0..8 {
+        for (k, v) in step(std::array::from_fn(|r| q(r, c)))
+            .into_iter()
+            .enumerate()
+        {
+            ws[k][c] = descale64(v, CONST_BITS - PASS1_BITS + extra) as i32;
+        }
+    }
+    for (r, w) in ws.iter().enumerate() {
+        for (x, v) in step(std::array::from_fn(|k| w[k] as i64))
+            .into_iter()
+            .enumerate()
+        {
+            out[r * stride + x] =
+                idct_limit(descale64(v, CONST_BITS + PASS1_BITS + 3 + extra) as i32);
+        }
+    }
+}
+
+/// [`inverse_dct`] with n x n samples per block (`n` = 4, 2 or 1): `bw * n` samples a row.
+fn inverse_dct_reduced(
+    coefs: &[i16],
+    quant: &[u16; 64],
+    bw: usize,
+    bh: usize,
+    n: usize,
+) -> Vec<u8> {
+    let stride = bw * n;
+    let mut out = vec![0u8; stride * bh * n];
+    out.par_chunks_mut((stride * n).max(1))
+        .zip(coefs.par_chunks((bw * 64).max(1)))
+        .for_each(|(band, coefs)| {
+            for (bx, block) in coefs.chunks_exact(64).enumerate() {
+                idct_block_reduced(block, quant, &mut band[bx * n..], stride, n);
+            }
+        });
     out
 }
 
-/// Row `y` of [`upsample`] into `o` (`width` samples); `line` is scratch.
-fn upsample_row(f: &Frame, c: &Component, s: &[u8], y: usize, o: &mut [u8], line: &mut Vec<u8>) {
-    let (w, stride) = (f.width, c.bw * 8);
-    let (hx, vy) = (f.hmax / c.h, f.vmax / c.v);
-    let (dw, dh) = (c.dw, c.dh);
+/// A component brought to the output's `w x h` as libjpeg-turbo's jdsample.c does with fancy
+/// upsampling on, rows in parallel.
+fn upsample(p: &Plane, w: usize, h: usize) -> Vec<u8> {
+    let mut out = vec![0u8; w * h];
+    out.par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each_init(Vec::new, |line, (y, o)| upsample_row(p, y, o, line));
+    out
+}
+
+/// Row `y` of [`upsample`] into `o` (the output's width); `line` is scratch.
+fn upsample_row(p: &Plane, y: usize, o: &mut [u8], line: &mut Vec<u8>) {
+    let (s, stride, hx, vy) = (&p.data, p.stride, p.hx, p.vy);
+    let (dw, dh) = (p.dw, p.dh);
+    let w = o.len();
     // Row r of the component, with the rows above the first and below the last replicated (the
     // context rows libjpeg's main controller supplies).
     let row = |r: isize| {
@@ -893,6 +1098,12 @@ fn upsample_row(f: &Frame, c: &Component, s: &[u8], y: usize, o: &mut [u8], line
     let (r, phase) = (y / vy, y % vy);
     match (hx, vy) {
         (1, 1) => o.copy_from_slice(&row(r as isize)[..w]),
+        _ if !p.fancy => {
+            let src = row(r as isize);
+            for (x, v) in o.iter_mut().enumerate() {
+                *v = src[x / hx];
+            }
+        }
         (2, 1) if dw > 2 => {
             h2v1_fancy(row(r as isize), line);
             o.copy_from_slice(&line[..w]);

@@ -10,7 +10,8 @@ pub mod jpeg;
 pub(crate) mod resize;
 
 pub use decode::{
-    RgbSource, decode, load_gray, load_gray_with, load_rgb, load_rgb_source, load_rgb_with,
+    RgbSource, decode, load_gray, load_gray_with, load_rgb, load_rgb_source,
+    load_rgb_source_reduced, load_rgb_with,
 };
 
 /// A grayscale image with values in 0..255, row-major.

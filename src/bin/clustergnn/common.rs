@@ -164,6 +164,11 @@ pub struct FeatureArgs {
     /// as OpenCV, COLMAP and photo viewers do).
     #[arg(long)]
     pub ignore_exif: bool,
+    /// DISK and ALIKED: decode JPEGs at 1/2, 1/4 or 1/8 of their size (libjpeg's DCT scaling,
+    /// OpenCV's IMREAD_REDUCED_COLOR_*) when that still covers --resize, then resize. Faster on
+    /// large photos, but not the pixels the original pipelines saw (docs/speed.md).
+    #[arg(long)]
+    pub reduced_decode: bool,
 }
 
 impl FeatureArgs {
@@ -184,6 +189,7 @@ impl FeatureArgs {
                 root_sift: self.root_sift,
                 apply_exif: !self.ignore_exif,
                 contrast_threshold: self.contrast_threshold,
+                reduced_decode: self.reduced_decode,
             },
         )?)
     }

@@ -129,6 +129,11 @@ pub struct AlikedOptions {
     /// Apply the image file's EXIF orientation; false takes the pixels as stored.
     #[serde(default = "crate::features::yes")]
     pub apply_exif: bool,
+    /// JPEGs decoded at 1/2, 1/4 or 1/8 of their size (libjpeg's DCT scaling) when that still
+    /// covers `resize`, then resized: faster, but not the pixels the original pipelines saw
+    /// (off by default; docs/speed.md has its accuracy).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub reduced_decode: bool,
 }
 
 impl Default for AlikedOptions {
@@ -139,6 +144,7 @@ impl Default for AlikedOptions {
             detection_threshold: 0.2,
             nms_radius: 2,
             apply_exif: true,
+            reduced_decode: false,
         }
     }
 }
