@@ -1033,17 +1033,13 @@ fn reduced_passes<const N: usize>(
 ) {
     // The N-point steps carry log2(8 / N) more bits than jidctint.c's.
     let extra = (8 / N).trailing_zeros();
-    let mut ws = [[0i32; 8]; N];
-    for c in 0..8 {
-        for (k, v) in step(std::array::from_fn(|r| q(r, c)))
-            .into_iter()
-            .enumerate()
-        {
-            ws[k][c] = descale64(v, CONST_BITS - PASS1_BITS + extra) as i32;
-        }
-    }
-    for (r, w) in ws.iter().enumerate() {
-        for (x, v) in step(std::array::from_fn(|k| w[k] as i64))
+    // The work array: column c's N outputs, as C ints.
+    let ws: [[i32; N]; 8] = std::array::from_fn(|c| {
+        step(std::array::from_fn(|r| q(r, c)))
+            .map(|v| descale64(v, CONST_BITS - PASS1_BITS + extra) as i32)
+    });
+    for r in 0..N {
+        for (x, v) in step(std::array::from_fn(|k| ws[k][r] as i64))
             .into_iter()
             .enumerate()
         {
