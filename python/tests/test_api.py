@@ -261,3 +261,16 @@ def test_threads_run_in_parallel_without_errors():
         t.join()
     for g in got:
         np.testing.assert_array_equal(g, want)
+
+
+def test_reduced_decoding_keeps_the_full_image_s_pixels():
+    # A 203 x 130 JPEG at a 96 px working size: decoded at 1/2 (its 1/4 would be under 96 px).
+    jpg = ROOT / "tests" / "fixtures" / "jpeg" / "420-large.jpg"
+    exact = clustergnn.Extractor("aliked", resize=96, max_keypoints=100)(jpg)
+    reduced = clustergnn.Extractor("aliked", resize=96, max_keypoints=100, reduced_decode=True)(jpg)
+    assert list(reduced["image_size"]) == list(exact["image_size"]) == [203, 130]
+    k = reduced["keypoints"]
+    assert len(k) > 10 and not np.array_equal(k, exact["keypoints"])
+    assert (k[:, 0] > -1).all() and (k[:, 0] < 203).all() and (k[:, 1] < 130).all()
+    with pytest.raises(ValueError, match="option of DISK and ALIKED"):
+        clustergnn.Extractor("sift", reduced_decode=True)
