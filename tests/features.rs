@@ -345,6 +345,23 @@ fn reduced_jpeg_decoding_keeps_keypoints_in_the_full_image_s_pixels() {
         reduced.extract_file(&png).unwrap(),
         exact.extract_file(&png).unwrap()
     );
+    // A quarter turn by EXIF: the full size's sides swap with the image's.
+    let turned = dir.join("turned.jpg");
+    std::fs::write(
+        &turned,
+        common::images::jpeg_with_orientation(1280, 960, 6, true),
+    )
+    .unwrap();
+    let (a, b) = (
+        exact.extract_file(&turned).unwrap(),
+        reduced.extract_file(&turned).unwrap(),
+    );
+    assert_eq!((a.image_size, b.image_size), ((960, 1280), (960, 1280)));
+    assert!(
+        b.keypoints
+            .iter()
+            .all(|p| p[0] > -1.0 && p[0] < 960.0 && p[1] > -1.0 && p[1] < 1280.0)
+    );
     let e = Extractor::named(
         "sift",
         &ExtractorSettings {

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-use common::images::{save_png, test_homography, texture, warp};
+use common::images::{jpeg_with_orientation, save_png, test_homography, texture, warp};
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_clustergnn"))
@@ -498,37 +498,11 @@ fn degenerate_ground_truth_and_unbounded_configurations_are_refused() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// A JPEG of `w x h` with an EXIF APP1 segment whose orientation tag is `orientation`.
-fn jpeg_with_orientation(w: u32, h: u32, orientation: u16) -> Vec<u8> {
-    let img = texture(w, h, 9);
-    let buf =
-        image::GrayImage::from_raw(w, h, img.data.iter().map(|v| *v as u8).collect()).unwrap();
-    let mut jpeg = Vec::new();
-    image::DynamicImage::ImageLuma8(buf)
-        .write_to(
-            &mut std::io::Cursor::new(&mut jpeg),
-            image::ImageFormat::Jpeg,
-        )
-        .unwrap();
-    // TIFF header (little endian), one IFD entry: tag 0x0112 (orientation), SHORT, count 1.
-    let mut tiff = b"II*\0\x08\0\0\0\x01\0\x12\x01\x03\0\x01\0\0\0".to_vec();
-    tiff.extend(orientation.to_le_bytes());
-    tiff.extend([0, 0, 0, 0, 0, 0]);
-    let mut app1 = b"Exif\0\0".to_vec();
-    app1.extend(tiff);
-    let mut out = jpeg[..2].to_vec(); // SOI
-    out.extend([0xFF, 0xE1]);
-    out.extend(((app1.len() + 2) as u16).to_be_bytes());
-    out.extend(app1);
-    out.extend(&jpeg[2..]);
-    out
-}
-
 #[test]
 fn exif_orientation_is_applied_as_opencv_does() {
     let dir = workdir("exif");
     let p = dir.join("rotated.jpg");
-    std::fs::write(&p, jpeg_with_orientation(120, 80, 6)).unwrap();
+    std::fs::write(&p, jpeg_with_orientation(120, 80, 6, false)).unwrap();
     let g = clustergnn::image::load_gray(&p).unwrap();
     assert_eq!(
         (g.width, g.height),
@@ -554,7 +528,7 @@ fn exif_orientation_is_applied_as_opencv_does() {
             flag.is_some()
         );
     }
-    std::fs::write(&p, jpeg_with_orientation(120, 80, 1)).unwrap();
+    std::fs::write(&p, jpeg_with_orientation(120, 80, 1, false)).unwrap();
     let g = clustergnn::image::load_gray(&p).unwrap();
     assert_eq!((g.width, g.height), (120, 80));
     std::fs::remove_dir_all(&dir).ok();
@@ -665,7 +639,7 @@ fn cached_features_whose_contents_are_impossible_are_extracted_again() {
 #[test]
 fn truncated_jpegs_are_refused_not_half_decoded() {
     let dir = workdir("trunc-jpeg");
-    let full = jpeg_with_orientation(120, 80, 1);
+    let full = jpeg_with_orientation(120, 80, 1, false);
     let (a, cut) = (dir.join("a.jpg"), dir.join("cut.jpg"));
     std::fs::write(&a, &full).unwrap();
     std::fs::write(&cut, &full[..full.len() * 2 / 3]).unwrap();

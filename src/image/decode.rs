@@ -82,15 +82,14 @@ pub fn load_rgb_source_reduced(
         });
         match reduced {
             Ok(Ok((d, denom, (fw, fh)))) if d.channels == 3 => {
-                let decoded = (d.width, d.height);
                 let img = image::RgbImage::from_raw(d.width, d.height, d.data)
                     .map(image::DynamicImage::ImageRgb8);
                 if let Some(img) = img {
                     let img = with_jpeg_orientation(img, &bytes, apply_exif);
                     // A quarter turn swaps the sides of the full size too.
-                    let full = match (img.width(), img.height()) == decoded {
-                        true => (fw as u32, fh as u32),
-                        false => (fh as u32, fw as u32),
+                    let full = match apply_exif && quarter_turn(&bytes) {
+                        false => (fw as u32, fh as u32),
+                        true => (fh as u32, fw as u32),
                     };
                     if let image::DynamicImage::ImageRgb8(rgb) = img {
                         return Ok((RgbSource::Rgb8(rgb), denom as u32, full));
@@ -112,18 +111,30 @@ pub fn load_rgb_source_reduced(
     Ok((src, 1, size))
 }
 
+/// The EXIF orientation of the JPEG `bytes`, if it has one.
+fn jpeg_orientation(bytes: &[u8]) -> Option<image::metadata::Orientation> {
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .ok()?;
+    image::ImageDecoder::orientation(&mut reader.into_decoder().ok()?).ok()
+}
+
+/// Whether the JPEG `bytes`' EXIF orientation turns the image by a quarter (its sides swap).
+fn quarter_turn(bytes: &[u8]) -> bool {
+    use image::metadata::Orientation::*;
+    matches!(
+        jpeg_orientation(bytes),
+        Some(Rotate90 | Rotate270 | Rotate90FlipH | Rotate270FlipH)
+    )
+}
+
 /// `img` turned by the EXIF orientation of the JPEG `bytes` if `apply_exif`.
 fn with_jpeg_orientation(
     mut img: image::DynamicImage,
     bytes: &[u8],
     apply_exif: bool,
 ) -> image::DynamicImage {
-    if apply_exif
-        && let Ok(reader) =
-            image::ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format()
-        && let Ok(mut decoder) = reader.into_decoder()
-        && let Ok(o) = image::ImageDecoder::orientation(&mut decoder)
-    {
+    if apply_exif && let Some(o) = jpeg_orientation(bytes) {
         img.apply_orientation(o);
     }
     img

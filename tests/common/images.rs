@@ -104,3 +104,34 @@ pub fn fixture_pairs() -> Vec<(GrayImage, GrayImage, Mat3)> {
         })
         .collect()
 }
+
+/// A JPEG of `w x h` ([`texture`], gray, or as RGB with `rgb`) with an EXIF APP1 segment whose
+/// orientation tag is `orientation`.
+#[allow(dead_code)]
+pub fn jpeg_with_orientation(w: u32, h: u32, orientation: u16, rgb: bool) -> Vec<u8> {
+    let img = texture(w, h, 9);
+    let gray =
+        image::GrayImage::from_raw(w, h, img.data.iter().map(|v| *v as u8).collect()).unwrap();
+    let img = match rgb {
+        false => image::DynamicImage::ImageLuma8(gray),
+        true => image::DynamicImage::ImageRgb8(image::DynamicImage::ImageLuma8(gray).to_rgb8()),
+    };
+    let mut jpeg = Vec::new();
+    img.write_to(
+        &mut std::io::Cursor::new(&mut jpeg),
+        image::ImageFormat::Jpeg,
+    )
+    .unwrap();
+    // TIFF header (little endian), one IFD entry: tag 0x0112 (orientation), SHORT, count 1.
+    let mut tiff = b"II*\0\x08\0\0\0\x01\0\x12\x01\x03\0\x01\0\0\0".to_vec();
+    tiff.extend(orientation.to_le_bytes());
+    tiff.extend([0, 0, 0, 0, 0, 0]);
+    let mut app1 = b"Exif\0\0".to_vec();
+    app1.extend(tiff);
+    let mut out = jpeg[..2].to_vec(); // SOI
+    out.extend([0xFF, 0xE1]);
+    out.extend(((app1.len() + 2) as u16).to_be_bytes());
+    out.extend(app1);
+    out.extend(&jpeg[2..]);
+    out
+}
