@@ -359,6 +359,28 @@ impl BigBlocks {
         layout.size() >= BIG_BLOCK && layout.align() <= arena::PAGE
     }
 
+    /// A block of `layout` (zeroed when `zero`): the arena's when it is big and the arena can
+    /// serve it, else the system allocator's.
+    ///
+    /// # Safety
+    /// `GlobalAlloc::alloc`'s contract: `layout` has a non-zero size.
+    unsafe fn alloc_with(layout: std::alloc::Layout, zero: bool) -> *mut u8 {
+        #[cfg(target_os = "linux")]
+        if Self::handles(layout) {
+            let p = arena::alloc(layout.size(), zero);
+            if !p.is_null() {
+                return p;
+            }
+        }
+        // SAFETY: the caller's contract, passed on.
+        unsafe {
+            match zero {
+                true => std::alloc::GlobalAlloc::alloc_zeroed(&std::alloc::System, layout),
+                false => std::alloc::GlobalAlloc::alloc(&std::alloc::System, layout),
+            }
+        }
+    }
+
     /// The arena's bytes up to its high-water mark (what it can hold resident at most), its
     /// live blocks and its free ranges.
     pub fn stats() -> (usize, usize, usize) {
@@ -375,27 +397,13 @@ impl BigBlocks {
 // told apart by its address.
 unsafe impl std::alloc::GlobalAlloc for BigBlocks {
     unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
-        #[cfg(target_os = "linux")]
-        if Self::handles(layout) {
-            let p = arena::alloc(layout.size(), false);
-            if !p.is_null() {
-                return p;
-            }
-        }
         // SAFETY: the caller's contract, passed on.
-        unsafe { std::alloc::System.alloc(layout) }
+        unsafe { Self::alloc_with(layout, false) }
     }
 
     unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
-        #[cfg(target_os = "linux")]
-        if Self::handles(layout) {
-            let p = arena::alloc(layout.size(), true);
-            if !p.is_null() {
-                return p;
-            }
-        }
         // SAFETY: the caller's contract, passed on.
-        unsafe { std::alloc::System.alloc_zeroed(layout) }
+        unsafe { Self::alloc_with(layout, true) }
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {

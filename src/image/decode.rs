@@ -33,7 +33,19 @@ fn jpeg_image(
     apply_exif: bool,
     path: &Path,
 ) -> Result<Option<image::DynamicImage>> {
-    let d = match crate::io::catch_panics(|| jpeg::decode(bytes, output, MAX_IMAGE_PIXELS)) {
+    let decode = || jpeg::decode(bytes, output, MAX_IMAGE_PIXELS).map(|d| (d, ()));
+    Ok(decoded_jpeg(bytes, apply_exif, path, decode)?.map(|(img, ..)| img))
+}
+
+/// [`jpeg_image`] of what `decode` makes of the JPEG `bytes`, with what else `decode` returns
+/// and whether the orientation turned the image by a quarter (its sides swapped).
+fn decoded_jpeg<X>(
+    bytes: &[u8],
+    apply_exif: bool,
+    path: &Path,
+    decode: impl FnOnce() -> std::result::Result<(jpeg::Decoded, X), jpeg::Refusal>,
+) -> Result<Option<(image::DynamicImage, X, bool)>> {
+    let (d, x) = match crate::io::catch_panics(decode) {
         Ok(Ok(d)) => d,
         Ok(Err(why)) if why.starts_with(jpeg::CORRUPT) => {
             return Err(Error::InvalidInput(format!(
@@ -57,7 +69,10 @@ fn jpeg_image(
             image::RgbImage::from_raw(d.width, d.height, d.data).map(image::DynamicImage::ImageRgb8)
         }
     };
-    Ok(img.map(|img| with_jpeg_orientation(img, bytes, apply_exif)))
+    Ok(img.map(|img| {
+        let (img, turned) = oriented(img, bytes, apply_exif);
+        (img, x, turned)
+    }))
 }
 
 /// [`load_rgb_source`] of a JPEG decoded at a reduced scale (libjpeg's DCT scaling,
@@ -70,74 +85,66 @@ pub fn load_rgb_source_reduced(
     apply_exif: bool,
     long: u32,
 ) -> Result<(RgbSource, u32, (u32, u32))> {
-    let _decode = crate::timings::Stage::start("decode");
+    let decode_stage = crate::timings::Stage::start("decode");
     if let Some(bytes) = check_image_file(path)? {
-        let reduced = crate::io::catch_panics(|| {
+        let decode = || {
             jpeg::decode_reduced(
                 &bytes,
                 jpeg::Output::Native,
                 MAX_IMAGE_PIXELS,
                 long as usize,
             )
-        });
-        match reduced {
-            Ok(Ok((d, denom, (fw, fh)))) if d.channels == 3 => {
-                let img = image::RgbImage::from_raw(d.width, d.height, d.data)
-                    .map(image::DynamicImage::ImageRgb8);
-                if let Some(img) = img {
-                    let img = with_jpeg_orientation(img, &bytes, apply_exif);
-                    // A quarter turn swaps the sides of the full size too.
-                    let full = match apply_exif && quarter_turn(&bytes) {
-                        false => (fw as u32, fh as u32),
-                        true => (fh as u32, fw as u32),
-                    };
-                    if let image::DynamicImage::ImageRgb8(rgb) = img {
-                        return Ok((RgbSource::Rgb8(rgb), denom as u32, full));
-                    }
-                }
-            }
-            Ok(Err(why)) if why.starts_with(jpeg::CORRUPT) => {
-                return Err(Error::InvalidInput(format!(
-                    "cannot decode image {}: {why}",
-                    path.display()
-                )));
-            }
-            _ => {}
+            .map(|(d, denom, full)| (d, (denom, full)))
+        };
+        if let Some((img, (denom, (fw, fh)), turned)) =
+            decoded_jpeg(&bytes, apply_exif, path, decode)?
+        {
+            let full = match turned {
+                false => (fw as u32, fh as u32),
+                true => (fh as u32, fw as u32),
+            };
+            return Ok((source_of(img), denom as u32, full));
         }
     }
-    drop(_decode);
+    drop(decode_stage);
     let src = load_rgb_source(path, apply_exif)?;
     let size = src.size();
     Ok((src, 1, size))
 }
 
-/// The EXIF orientation of the JPEG `bytes`, if it has one.
-fn jpeg_orientation(bytes: &[u8]) -> Option<image::metadata::Orientation> {
-    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-        .with_guessed_format()
-        .ok()?;
-    image::ImageDecoder::orientation(&mut reader.into_decoder().ok()?).ok()
-}
-
-/// Whether the JPEG `bytes`' EXIF orientation turns the image by a quarter (its sides swap).
-fn quarter_turn(bytes: &[u8]) -> bool {
+/// `img` turned by the EXIF orientation of the JPEG `bytes` if `apply_exif`, and whether that
+/// was a quarter turn (the sides swap). The orientation is read once, here.
+fn oriented(
+    mut img: image::DynamicImage,
+    bytes: &[u8],
+    apply_exif: bool,
+) -> (image::DynamicImage, bool) {
     use image::metadata::Orientation::*;
-    matches!(
-        jpeg_orientation(bytes),
-        Some(Rotate90 | Rotate270 | Rotate90FlipH | Rotate270FlipH)
+    let Some(o) = apply_exif
+        .then(|| {
+            let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+                .with_guessed_format()
+                .ok()?;
+            image::ImageDecoder::orientation(&mut reader.into_decoder().ok()?).ok()
+        })
+        .flatten()
+    else {
+        return (img, false);
+    };
+    img.apply_orientation(o);
+    (
+        img,
+        matches!(o, Rotate90 | Rotate270 | Rotate90FlipH | Rotate270FlipH),
     )
 }
 
 /// `img` turned by the EXIF orientation of the JPEG `bytes` if `apply_exif`.
 fn with_jpeg_orientation(
-    mut img: image::DynamicImage,
+    img: image::DynamicImage,
     bytes: &[u8],
     apply_exif: bool,
 ) -> image::DynamicImage {
-    if apply_exif && let Some(o) = jpeg_orientation(bytes) {
-        img.apply_orientation(o);
-    }
-    img
+    oriented(img, bytes, apply_exif).0
 }
 
 /// Refuses what [`decode`] refuses before decoding: a missing or irregular file, a truncated
@@ -291,10 +298,15 @@ pub fn load_rgb_with(path: &Path, apply_exif: bool) -> Result<RgbImage> {
 /// only when asked, so that a photo resized for the network never exists as full-size floats.
 pub fn load_rgb_source(path: &Path, apply_exif: bool) -> Result<RgbSource> {
     let img = crate::timings::stage("decode", || super::decode(path, apply_exif))?;
-    Ok(match img {
+    Ok(source_of(img))
+}
+
+/// A decoded image as an [`RgbSource`]: 8-bit RGB kept as it is, anything else made planes.
+fn source_of(img: image::DynamicImage) -> RgbSource {
+    match img {
         image::DynamicImage::ImageRgb8(rgb) => RgbSource::Rgb8(rgb),
         other => RgbSource::Planes(planes_of(other)),
-    })
+    }
 }
 
 /// A decoded colour image: 8-bit RGB as most files hold it, or planes of floats.
