@@ -6,7 +6,9 @@ use super::{GrayImage, RgbImage};
 
 impl GrayImage {
     /// Resized so that the longer side is at most `long_side` (never enlarged), with the scale
-    /// factors (original / resized) for x and y.
+    /// factors (original / resized) for x and y. The filter is the `image` crate's `Triangle`
+    /// (on values scaled to 0..1, clamped there), which earlier versions called; computed
+    /// here in parallel, with the same sums in the same order, so the pixels are the same.
     pub fn resized_to(&self, long_side: u32) -> (GrayImage, f64, f64) {
         let long = self.width.max(self.height);
         if long <= long_side || long_side == 0 {
@@ -15,24 +17,83 @@ impl GrayImage {
         let s = long_side as f64 / long as f64;
         let w = ((self.width as f64 * s).round() as u32).max(1);
         let h = ((self.height as f64 * s).round() as u32).max(1);
-        // The image crate clamps f32 pixels to 0..1 when resizing.
-        let buf = image::ImageBuffer::<image::Luma<f32>, Vec<f32>>::from_raw(
-            self.width,
-            self.height,
-            self.data.iter().map(|v| v / 255.0).collect(),
-        )
-        .expect("buffer matches the size");
-        let r = image::imageops::resize(&buf, w, h, image::imageops::FilterType::Triangle);
+        let data = triangle_resize(&self.data, self.width as usize, self.height as usize, w, h);
         (
             GrayImage {
                 width: w,
                 height: h,
-                data: r.into_raw().into_iter().map(|v| v * 255.0).collect(),
+                data,
             },
             self.width as f64 / w as f64,
             self.height as f64 / h as f64,
         )
     }
+}
+
+/// The `image` crate's (0.25) triangle-filter taps from `n` samples to `m`: for each output
+/// sample, the first input and the normalized weights, computed in f32 as it computes them.
+fn triangle_taps(n: usize, m: usize) -> Vec<(usize, Vec<f32>)> {
+    let ratio = n as f32 / m as f32;
+    let sratio = if ratio < 1.0 { 1.0 } else { ratio };
+    let support = sratio;
+    (0..m)
+        .map(|o| {
+            let input = (o as f32 + 0.5) * ratio;
+            let left = ((input - support).floor() as i64).clamp(0, n as i64 - 1);
+            let right = ((input + support).ceil() as i64).clamp(left + 1, n as i64);
+            let centre = input - 0.5;
+            let mut ws: Vec<f32> = (left..right)
+                .map(|i| {
+                    let x = ((i as f32 - centre) / sratio).abs();
+                    if x < 1.0 { 1.0 - x } else { 0.0 }
+                })
+                .collect();
+            let mut sum = 0.0f32;
+            for &w in &ws {
+                sum += w;
+            }
+            for w in &mut ws {
+                *w /= sum;
+            }
+            (left as usize, ws)
+        })
+        .collect()
+}
+
+/// `image::imageops::resize(.., FilterType::Triangle)` of a gray image of values 0..255 (as
+/// f32 `Luma` of values divided by 255): rows first, then columns, each sum from 0 in tap
+/// order, the result clamped to 0..1 and scaled back by 255.
+fn triangle_resize(src: &[f32], w: usize, h: usize, nw: u32, nh: u32) -> Vec<f32> {
+    let (nw, nh) = (nw as usize, nh as usize);
+    let scaled: Vec<f32> = src.par_iter().map(|v| v / 255.0).collect();
+    let rows = triangle_taps(h, nh);
+    let mut tmp = vec![0f32; w * nh];
+    tmp.par_chunks_mut(w)
+        .zip(&rows)
+        .for_each(|(out, (top, ws))| {
+            out.fill(0.0);
+            for (i, &wt) in ws.iter().enumerate() {
+                let row = &scaled[(top + i) * w..(top + i + 1) * w];
+                for (o, &p) in out.iter_mut().zip(row) {
+                    *o += p * wt;
+                }
+            }
+        });
+    drop(scaled);
+    let cols = triangle_taps(w, nw);
+    let mut out = vec![0f32; nw * nh];
+    out.par_chunks_mut(nw)
+        .zip(tmp.par_chunks(w))
+        .for_each(|(o, row)| {
+            for (v, (left, ws)) in o.iter_mut().zip(&cols) {
+                let mut t = 0.0f32;
+                for (&p, &wt) in row[*left..].iter().zip(ws) {
+                    t += p * wt;
+                }
+                *v = t.clamp(0.0, 1.0) * 255.0;
+            }
+        });
+    out
 }
 
 impl RgbImage {
@@ -324,6 +385,45 @@ fn bilinear_of(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_triangle_resize_gives_the_image_crate_s_pixels_exactly() {
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        for (w, h, nw, nh) in [
+            (131, 77, 128, 75),
+            (97, 61, 30, 19),
+            (40, 33, 41, 70),
+            (5, 300, 2, 7),
+        ] {
+            let data: Vec<f32> = (0..w * h)
+                .map(|_| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    (state % 2560) as f32 / 10.0
+                })
+                .collect();
+            let buf = image::ImageBuffer::<image::Luma<f32>, Vec<f32>>::from_raw(
+                w as u32,
+                h as u32,
+                data.iter().map(|v| v / 255.0).collect(),
+            )
+            .unwrap();
+            let theirs: Vec<f32> =
+                image::imageops::resize(&buf, nw, nh, image::imageops::FilterType::Triangle)
+                    .into_raw()
+                    .into_iter()
+                    .map(|v| v * 255.0)
+                    .collect();
+            let ours = triangle_resize(&data, w, h, nw, nh);
+            assert_eq!(ours.len(), theirs.len());
+            let differ = ours
+                .iter()
+                .zip(&theirs)
+                .filter(|(a, b)| a.to_bits() != b.to_bits());
+            assert_eq!(differ.count(), 0, "{w}x{h} -> {nw}x{nh}");
+        }
+    }
 
     #[test]
     fn the_restricted_blur_gives_the_full_blurs_samples_exactly() {

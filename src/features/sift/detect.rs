@@ -8,7 +8,7 @@ use rayon::prelude::*;
 
 use super::SiftParams;
 use super::gradient::weighted_gradients;
-use super::pyramid::{Plane, ScaleSpace, cv_round};
+use super::pyramid::{Dog, Octave, Plane, cv_round};
 
 /// Pixels this close to an octave's border are not searched.
 pub(crate) const IMG_BORDER: usize = 5;
@@ -48,52 +48,57 @@ impl SiftKeypoint {
     }
 }
 
-/// Every keypoint of the scale space, one per orientation, in the order of (octave, layer,
-/// row, column, orientation bin).
-pub(crate) fn keypoints(ss: &ScaleSpace, p: &SiftParams) -> Vec<SiftKeypoint> {
+/// Every keypoint of octave `o`, one per orientation, in the order of (layer, row, column,
+/// orientation bin).
+pub(crate) fn keypoints(oct: &Octave, o: usize, p: &SiftParams) -> Vec<SiftKeypoint> {
     let threshold = (0.5 * p.contrast_threshold / p.layers as f64 * 255.0).floor() as f32;
     let mut out = Vec::new();
-    for o in 0..ss.octaves {
-        for layer in 1..=ss.layers {
-            let img = ss.dog(o, layer);
-            if img.w <= 2 * IMG_BORDER || img.h <= 2 * IMG_BORDER {
-                continue;
-            }
-            let rows: Vec<Vec<SiftKeypoint>> = (IMG_BORDER..img.h - IMG_BORDER)
-                .into_par_iter()
-                .with_min_len(4)
-                .map_init(OriScratch::default, |s, r| {
-                    row_keypoints(ss, p, o, layer, r, threshold, s)
-                })
-                .collect();
-            out.extend(rows.into_iter().flatten());
+    for layer in 1..=p.layers {
+        let img = oct.dog(layer);
+        if img.w <= 2 * IMG_BORDER || img.h <= 2 * IMG_BORDER {
+            continue;
         }
+        let rows: Vec<Vec<SiftKeypoint>> = (IMG_BORDER..img.h - IMG_BORDER)
+            .into_par_iter()
+            .with_min_len(4)
+            .map_init(OriScratch::default, |s, r| {
+                row_keypoints(oct, p, o, layer, r, threshold, s)
+            })
+            .collect();
+        out.extend(rows.into_iter().flatten());
     }
     out
 }
 
 dispatched! {
-    /// `mask[k]` = 1 where the sample at column `k + 1` of `here` passes the in-plane half of
-    /// the extremum test: above `thr` and >= its 8 neighbors, or below `-thr` and <= them.
+    /// `mask[k]` = 1 where the difference of Gaussians at column `k + 1` of the middle row
+    /// passes the in-plane half of the extremum test: above `thr` and >= its 8 neighbors, or
+    /// below `-thr` and <= them. The differences are taken here, `hi[i] - lo[i]` for the rows
+    /// above, at and below, as [`Dog::at`] takes them.
     fn plane_candidates / plane_candidates_portable(
-        above: &[f32],
-        here: &[f32],
-        below: &[f32],
+        lo: [&[f32]; 3],
+        hi: [&[f32]; 3],
         thr: f32,
         mask: &mut [u8],
     ) -> () {
-        let n = here.len() - 2;
-        let (a0, a1, a2) = (&above[..n], &above[1..n + 1], &above[2..n + 2]);
-        let (h0, h1, h2) = (&here[..n], &here[1..n + 1], &here[2..n + 2]);
-        let (b0, b1, b2) = (&below[..n], &below[1..n + 1], &below[2..n + 2]);
+        let n = lo[1].len() - 2;
+        let d = |r: usize, o: usize| {
+            let (l, h) = (&lo[r][o..o + n], &hi[r][o..o + n]);
+            move |k: usize| h[k] - l[k]
+        };
+        let (a0, a1, a2) = (d(0, 0), d(0, 1), d(0, 2));
+        let (h0, h1, h2) = (d(1, 0), d(1, 1), d(1, 2));
+        let (b0, b1, b2) = (d(2, 0), d(2, 1), d(2, 2));
         let mask = &mut mask[..n];
         let mx = |a: f32, b: f32| if a > b { a } else { b };
         let mn = |a: f32, b: f32| if a < b { a } else { b };
-        for k in 0..n {
-            let hi = mx(mx(mx(a0[k], a1[k]), mx(a2[k], h0[k])), mx(mx(h2[k], b0[k]), mx(b1[k], b2[k])));
-            let lo = mn(mn(mn(a0[k], a1[k]), mn(a2[k], h0[k])), mn(mn(h2[k], b0[k]), mn(b1[k], b2[k])));
-            let v = h1[k];
-            mask[k] = (((v > thr) & (v >= hi)) | ((v < -thr) & (v <= lo))) as u8;
+        for (k, m) in mask.iter_mut().enumerate() {
+            let (a0, a1, a2, h0, h2, b0, b1, b2) =
+                (a0(k), a1(k), a2(k), h0(k), h2(k), b0(k), b1(k), b2(k));
+            let hi = mx(mx(mx(a0, a1), mx(a2, h0)), mx(mx(h2, b0), mx(b1, b2)));
+            let lo = mn(mn(mn(a0, a1), mn(a2, h0)), mn(mn(h2, b0), mn(b1, b2)));
+            let v = h1(k);
+            *m = (((v > thr) & (v >= hi)) | ((v < -thr) & (v <= lo))) as u8;
         }
     }
 }
@@ -101,33 +106,25 @@ dispatched! {
 /// The other half of the test: `v` against the 9 samples around (`r`, `c`) in the layers
 /// below and above.
 #[inline]
-fn beats_neighbor_layers(prev: &Plane, next: &Plane, r: usize, c: usize, v: f32) -> bool {
-    let w = prev.w;
-    let i = r * w + c;
-    let offsets = [
-        i - w - 1,
-        i - w,
-        i - w + 1,
-        i - 1,
-        i,
-        i + 1,
-        i + w - 1,
-        i + w,
-        i + w + 1,
-    ];
-    if v > 0.0 {
-        offsets
-            .iter()
-            .all(|&k| v >= prev.data[k] && v >= next.data[k])
-    } else {
-        offsets
-            .iter()
-            .all(|&k| v <= prev.data[k] && v <= next.data[k])
+fn beats_neighbor_layers(prev: Dog, next: Dog, r: usize, c: usize, v: f32) -> bool {
+    for y in r - 1..=r + 1 {
+        for x in c - 1..=c + 1 {
+            let (p, q) = (prev.at(x, y), next.at(x, y));
+            let beaten = if v > 0.0 {
+                v >= p && v >= q
+            } else {
+                v <= p && v <= q
+            };
+            if !beaten {
+                return false;
+            }
+        }
     }
+    true
 }
 
 fn row_keypoints(
-    ss: &ScaleSpace,
+    oct: &Octave,
     p: &SiftParams,
     o: usize,
     layer: usize,
@@ -135,33 +132,42 @@ fn row_keypoints(
     threshold: f32,
     scratch: &mut OriScratch,
 ) -> Vec<SiftKeypoint> {
-    let (prev, cur, next) = (ss.dog(o, layer - 1), ss.dog(o, layer), ss.dog(o, layer + 1));
-    let row = cur.row(r);
+    let (prev, cur, next) = (oct.dog(layer - 1), oct.dog(layer), oct.dog(layer + 1));
+    fn rows(g: &Plane, r: usize) -> [&[f32]; 3] {
+        [g.row(r - 1), g.row(r), g.row(r + 1)]
+    }
     let mut out = Vec::new();
     let mut hist = [0f32; ORI_HIST_BINS];
     scratch.mask.resize(cur.w, 0);
     plane_candidates(
-        cur.row(r - 1),
-        row,
-        cur.row(r + 1),
+        rows(&oct.gauss[layer], r),
+        rows(&oct.gauss[layer + 1], r),
         threshold,
         &mut scratch.mask,
     );
-    for (c, &v) in row
-        .iter()
-        .enumerate()
-        .take(cur.w - IMG_BORDER)
-        .skip(IMG_BORDER)
-    {
-        if scratch.mask[c - 1] == 0 || !beats_neighbor_layers(prev, next, r, c, v) {
+    // Candidates are rare: skip the mask eight columns at a time.
+    scratch.columns.clear();
+    let mask = &scratch.mask[IMG_BORDER - 1..cur.w - IMG_BORDER - 1];
+    for (wi, word) in mask.chunks(8).enumerate() {
+        if word.iter().any(|&m| m != 0) {
+            let c0 = IMG_BORDER + wi * 8;
+            scratch
+                .columns
+                .extend((0..word.len()).filter(|&k| word[k] != 0).map(|k| c0 + k));
+        }
+    }
+    let columns = std::mem::take(&mut scratch.columns);
+    for &c in &columns {
+        let v = cur.at(c, r);
+        if !beats_neighbor_layers(prev, next, r, c, v) {
             continue;
         }
-        let Some((kpt, layer1, r1, c1)) = refine(ss, p, o, layer, r, c) else {
+        let Some((kpt, layer1, r1, c1)) = refine(oct, p, o, layer, r, c) else {
             continue;
         };
         let scl_octv = kpt.size * 0.5 / (1 << o) as f32;
         let omax = orientation_histogram(
-            ss.gauss(o, layer1),
+            &oct.gauss[layer1],
             c1,
             r1,
             cv_round((ORI_RADIUS * scl_octv) as f64),
@@ -192,6 +198,7 @@ fn row_keypoints(
             }
         }
     }
+    scratch.columns = columns;
     out
 }
 
@@ -200,19 +207,19 @@ fn row_keypoints(
 /// the octave, does not converge, has low contrast or lies on an edge. Returns the keypoint
 /// (without angle) and the final integer layer, row and column.
 fn refine(
-    ss: &ScaleSpace,
+    oct: &Octave,
     p: &SiftParams,
     o: usize,
     mut layer: usize,
     r: usize,
     c: usize,
 ) -> Option<(SiftKeypoint, usize, usize, usize)> {
-    let layers = ss.layers;
+    let layers = p.layers;
     let (mut r, mut c) = (r as i64, c as i64);
     let (mut xi, mut xr, mut xc) = (0f32, 0f32, 0f32);
     let mut converged = false;
     for _ in 0..MAX_INTERP_STEPS {
-        let g = Derivatives::at(ss, o, layer, r as usize, c as usize);
+        let g = Derivatives::at(oct, layer, r as usize, c as usize);
         let h = [
             [g.dxx, g.dxy, g.dxs],
             [g.dxy, g.dyy, g.dys],
@@ -232,7 +239,7 @@ fn refine(
         r += cv_round(xr as f64);
         let l = layer as i64 + cv_round(xi as f64);
         let b = IMG_BORDER as i64;
-        let img = ss.dog(o, layer);
+        let img = oct.dog(layer);
         if l < 1
             || l > layers as i64
             || c < b
@@ -248,7 +255,7 @@ fn refine(
         return None;
     }
     let (ru, cu) = (r as usize, c as usize);
-    let g = Derivatives::at(ss, o, layer, ru, cu);
+    let g = Derivatives::at(oct, layer, ru, cu);
     let t = g.d[0] * xc + g.d[1] * xr + g.d[2] * xi;
     let contr = g.v * IMG_SCALE + t * 0.5;
     if contr.abs() * (layers as f32) < p.contrast_threshold as f32 {
@@ -290,12 +297,12 @@ struct Derivatives {
 }
 
 impl Derivatives {
-    fn at(ss: &ScaleSpace, o: usize, layer: usize, r: usize, c: usize) -> Self {
+    fn at(oct: &Octave, layer: usize, r: usize, c: usize) -> Self {
         const DERIV: f32 = IMG_SCALE * 0.5;
         const SECOND: f32 = IMG_SCALE;
         const CROSS: f32 = IMG_SCALE * 0.25;
-        let (img, prev, next) = (ss.dog(o, layer), ss.dog(o, layer - 1), ss.dog(o, layer + 1));
-        let at = |p: &Plane, dy: isize, dx: isize| {
+        let (img, prev, next) = (oct.dog(layer), oct.dog(layer - 1), oct.dog(layer + 1));
+        let at = |p: Dog, dy: isize, dx: isize| {
             p.at((c as isize + dx) as usize, (r as isize + dy) as usize)
         };
         let v = img.at(c, r);
@@ -358,10 +365,12 @@ dispatched! {
     }
 }
 
-/// Per-task buffers for the orientation histograms: the disc's samples as columns.
+/// Per-task buffers: a row's extremum mask and candidate columns; for the orientation
+/// histograms, the disc's samples as columns.
 #[derive(Default)]
 pub(crate) struct OriScratch {
     mask: Vec<u8>,
+    columns: Vec<usize>,
     dx: Vec<f32>,
     dy: Vec<f32>,
     w: Vec<f32>,

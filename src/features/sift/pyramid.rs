@@ -1,7 +1,8 @@
 //! The scale space (Lowe 2004, section 3, in OpenCV's layout): the base image (doubled by
 //! linear interpolation, then blurred to `sigma`), octaves of `layers + 3` Gaussian images, each
 //! octave's first image the previous octave's image `layers` taken at every other pixel, and the
-//! `layers + 2` differences of adjacent Gaussians.
+//! `layers + 2` differences of adjacent Gaussians. Built one octave at a time: the caller
+//! detects in an octave, then keeps only the layers that descriptors read.
 //!
 //! The blurs are separable (a row pass that accumulates the taps in order, then a column pass
 //! that adds symmetric rows before multiplying, as OpenCV's filter engine does), vectorized by
@@ -25,7 +26,7 @@ impl Plane {
         &self.data[y * self.w..(y + 1) * self.w]
     }
 
-    #[inline(always)]
+    #[cfg(test)]
     pub fn at(&self, x: usize, y: usize) -> f32 {
         self.data[y * self.w + x]
     }
@@ -60,36 +61,98 @@ pub(crate) fn gaussian_kernel(sigma: f64) -> Vec<f32> {
     k.iter().map(|v| (v * inv) as f32).collect()
 }
 
-dispatched! {
-    /// `out[x] = sum_j k[j] * ext[x + j]`, the taps accumulated in order.
-    fn row_pass / row_pass_portable(ext: &[f32], k: &[f32], out: &mut [f32]) -> () {
-        let w = out.len();
-        let k0 = k[0];
-        for (o, &e) in out.iter_mut().zip(&ext[..w]) {
-            *o = e * k0;
+/// Columns per register block of the passes: 64 f32 accumulators, four AVX-512 registers.
+const BLOCK: usize = 64;
+
+/// [`row_pass`] one tap at a time over the whole row: the reference order of the sums, and the
+/// kernels' tail.
+#[inline(always)]
+fn row_pass_by_taps(ext: &[f32], k: &[f32], out: &mut [f32]) {
+    let w = out.len();
+    let k0 = k[0];
+    for (o, &e) in out.iter_mut().zip(&ext[..w]) {
+        *o = e * k0;
+    }
+    for (j, &kj) in k.iter().enumerate().skip(1) {
+        for (o, &e) in out.iter_mut().zip(&ext[j..j + w]) {
+            *o += e * kj;
         }
-        for (j, &kj) in k.iter().enumerate().skip(1) {
-            for (o, &e) in out.iter_mut().zip(&ext[j..j + w]) {
-                *o += e * kj;
-            }
+    }
+}
+
+/// [`col_pass`] one tap at a time over the whole row, as [`row_pass_by_taps`].
+#[inline(always)]
+fn col_pass_by_taps(rows: &[&[f32]], k: &[f32], out: &mut [f32]) {
+    let r = k.len() / 2;
+    let kc = k[r];
+    for (o, &s) in out.iter_mut().zip(rows[r]) {
+        *o = s * kc;
+    }
+    for j in 1..=r {
+        let kj = k[r + j];
+        for ((o, &a), &b) in out.iter_mut().zip(rows[r - j]).zip(rows[r + j]) {
+            *o += (a + b) * kj;
         }
     }
 }
 
 dispatched! {
-    /// `out = k[r] rows[r] + sum_j k[r + j] (rows[r - j] + rows[r + j])`, `r` the center.
+    /// `out[x] = sum_j k[j] * ext[x + j]`, the taps accumulated in order (a multiply, then an
+    /// add, as OpenCV's filter engine). Blocks of [`BLOCK`] columns stay in registers over all
+    /// the taps: one tap at a time over the whole row, loading and storing `out` for each tap,
+    /// was bound by the L2 cache.
+    fn row_pass / row_pass_portable(ext: &[f32], k: &[f32], out: &mut [f32]) -> () {
+        let w = out.len();
+        let full = w / BLOCK * BLOCK;
+        for x0 in (0..full).step_by(BLOCK) {
+            let block = |j: usize| -> &[f32; BLOCK] {
+                ext[x0 + j..x0 + j + BLOCK].try_into().expect("a block")
+            };
+            let e = block(0);
+            let mut acc = [0f32; BLOCK];
+            for t in 0..BLOCK {
+                acc[t] = e[t] * k[0];
+            }
+            for (j, &kj) in k.iter().enumerate().skip(1) {
+                let e = block(j);
+                for t in 0..BLOCK {
+                    acc[t] += e[t] * kj;
+                }
+            }
+            out[x0..x0 + BLOCK].copy_from_slice(&acc);
+        }
+        row_pass_by_taps(&ext[full..], k, &mut out[full..]);
+    }
+}
+
+dispatched! {
+    /// `out = k[r] rows[r] + sum_j k[r + j] (rows[r - j] + rows[r + j])`, `r` the center, in
+    /// register blocks as [`row_pass`].
     fn col_pass / col_pass_portable(rows: &[&[f32]], k: &[f32], out: &mut [f32]) -> () {
         let r = k.len() / 2;
         let kc = k[r];
-        for (o, &s) in out.iter_mut().zip(rows[r]) {
-            *o = s * kc;
-        }
-        for j in 1..=r {
-            let kj = k[r + j];
-            for ((o, &a), &b) in out.iter_mut().zip(rows[r - j]).zip(rows[r + j]) {
-                *o += (a + b) * kj;
+        let w = out.len();
+        let full = w / BLOCK * BLOCK;
+        for x0 in (0..full).step_by(BLOCK) {
+            let block = |i: usize| -> &[f32; BLOCK] {
+                rows[i][x0..x0 + BLOCK].try_into().expect("a block")
+            };
+            let s = block(r);
+            let mut acc = [0f32; BLOCK];
+            for t in 0..BLOCK {
+                acc[t] = s[t] * kc;
             }
+            for j in 1..=r {
+                let kj = k[r + j];
+                let (a, b) = (block(r - j), block(r + j));
+                for t in 0..BLOCK {
+                    acc[t] += (a[t] + b[t]) * kj;
+                }
+            }
+            out[x0..x0 + BLOCK].copy_from_slice(&acc);
         }
+        let tail: Vec<&[f32]> = rows.iter().map(|row| &row[full..]).collect();
+        col_pass_by_taps(&tail, k, &mut out[full..]);
     }
 }
 
@@ -188,23 +251,61 @@ pub(crate) fn downsample2(src: &Plane) -> Plane {
     Plane { w, h, data }
 }
 
-/// The Gaussian and difference-of-Gaussian pyramids.
-pub(crate) struct ScaleSpace {
-    /// `octaves x (layers + 3)` Gaussian images.
+/// One octave of the scale space: `layers + 3` Gaussian images, layer 0 at blur `sigma`. The
+/// `layers + 2` differences of adjacent Gaussians are read from them ([`Octave::dog`]), never
+/// stored: at 3200 px with the doubled first octave a stored difference pyramid was 0.8 GB.
+pub(crate) struct Octave {
     pub gauss: Vec<Plane>,
-    /// `octaves x (layers + 2)` differences, `dog[o][i] = gauss[o][i + 1] - gauss[o][i]`.
-    pub dog: Vec<Plane>,
-    pub octaves: usize,
-    pub layers: usize,
 }
 
-impl ScaleSpace {
-    pub fn gauss(&self, o: usize, i: usize) -> &Plane {
-        &self.gauss[o * (self.layers + 3) + i]
+/// Difference of Gaussians `i` of an octave, `gauss[i + 1] - gauss[i]`, read in place.
+#[derive(Clone, Copy)]
+pub(crate) struct Dog<'a> {
+    lo: &'a [f32],
+    hi: &'a [f32],
+    pub w: usize,
+    pub h: usize,
+}
+
+impl Dog<'_> {
+    #[inline(always)]
+    pub fn at(&self, x: usize, y: usize) -> f32 {
+        let i = y * self.w + x;
+        self.hi[i] - self.lo[i]
+    }
+}
+
+impl Octave {
+    /// The octave whose layer 0 is `base` (already at blur `sigma`).
+    pub fn build(base: Plane, layers: usize, sigma: f64) -> Octave {
+        let sig = layer_sigmas(sigma, layers);
+        let mut gauss = Vec::with_capacity(layers + 3);
+        gauss.push(base);
+        for s in &sig[1..] {
+            let next = blur(&gauss[gauss.len() - 1], *s);
+            gauss.push(next);
+        }
+        Octave { gauss }
     }
 
-    pub fn dog(&self, o: usize, i: usize) -> &Plane {
-        &self.dog[o * (self.layers + 2) + i]
+    pub fn dog(&self, i: usize) -> Dog<'_> {
+        let (lo, hi) = (&self.gauss[i], &self.gauss[i + 1]);
+        Dog {
+            lo: &lo.data,
+            hi: &hi.data,
+            w: lo.w,
+            h: lo.h,
+        }
+    }
+
+    /// The next octave's layer 0: layer `layers` taken at every other pixel.
+    pub fn next_base(&self, layers: usize) -> Plane {
+        downsample2(&self.gauss[layers])
+    }
+
+    /// Layers `1..=layers`, the only ones keypoints are found in (and so described from).
+    pub fn into_described(self, layers: usize) -> Vec<Plane> {
+        self.gauss.into_iter().skip(1).take(layers).collect()
     }
 }
 
@@ -218,47 +319,6 @@ pub(crate) fn layer_sigmas(sigma: f64, layers: usize) -> Vec<f64> {
         *v = (total * total - prev * prev).sqrt();
     }
     s
-}
-
-/// The pyramids of `base` (already at blur `sigma`).
-pub(crate) fn build(base: Plane, octaves: usize, layers: usize, sigma: f64) -> ScaleSpace {
-    let sig = layer_sigmas(sigma, layers);
-    let mut gauss: Vec<Plane> = Vec::with_capacity(octaves * (layers + 3));
-    let mut base = Some(base);
-    for o in 0..octaves {
-        for i in 0..layers + 3 {
-            let p = if i == 0 {
-                match base.take() {
-                    Some(b) => b,
-                    None => downsample2(&gauss[(o - 1) * (layers + 3) + layers]),
-                }
-            } else {
-                blur(&gauss[o * (layers + 3) + i - 1], sig[i])
-            };
-            gauss.push(p);
-        }
-    }
-    let dog: Vec<Plane> = (0..octaves * (layers + 2))
-        .into_par_iter()
-        .map(|idx| {
-            let (o, i) = (idx / (layers + 2), idx % (layers + 2));
-            let (a, b) = (
-                &gauss[o * (layers + 3) + i],
-                &gauss[o * (layers + 3) + i + 1],
-            );
-            Plane {
-                w: a.w,
-                h: a.h,
-                data: b.data.iter().zip(&a.data).map(|(q, p)| q - p).collect(),
-            }
-        })
-        .collect();
-    ScaleSpace {
-        gauss,
-        dog,
-        octaves,
-        layers,
-    }
 }
 
 #[cfg(test)]
@@ -276,6 +336,34 @@ mod tests {
         assert!((s - 1.0).abs() < 1e-6);
         assert_eq!(k[0], k[14]);
         assert!(k[7] > k[6] && k[6] > k[5]);
+    }
+
+    #[test]
+    fn the_register_blocked_passes_sum_as_the_tap_by_tap_ones() {
+        let k = gaussian_kernel(3.09);
+        let w = 3 * BLOCK + 11;
+        let src: Vec<f32> = (0..w + k.len())
+            .map(|i| ((i * 7919) % 251) as f32 * 0.37)
+            .collect();
+        let (mut blocked, mut by_taps) = (vec![0f32; w], vec![0f32; w]);
+        row_pass(&src, &k, &mut blocked);
+        row_pass_by_taps(&src, &k, &mut by_taps);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&blocked), bits(&by_taps));
+        let rows: Vec<&[f32]> = (0..k.len()).map(|j| &src[j..j + w]).collect();
+        col_pass(&rows, &k, &mut blocked);
+        col_pass_by_taps(&rows, &k, &mut by_taps);
+        assert_eq!(bits(&blocked), bits(&by_taps));
+        // Not the same sums as one multiply-add per tap, so the test can tell them apart.
+        let fused: Vec<f32> = (0..w)
+            .map(|x| {
+                k.iter()
+                    .enumerate()
+                    .fold(0.0f32, |t, (j, &kj)| src[x + j].mul_add(kj, t))
+            })
+            .collect();
+        row_pass(&src, &k, &mut blocked);
+        assert_ne!(bits(&blocked), bits(&fused));
     }
 
     #[test]
