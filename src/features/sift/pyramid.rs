@@ -156,39 +156,43 @@ dispatched! {
     }
 }
 
+/// Output rows per task of [`blur`]: a task filters its rows' inputs along the rows once (and
+/// `r` more on each side), into a ring of `2r + 1` rows that the column pass reads.
+const BAND: usize = 96;
+
 /// `src` blurred by a Gaussian of `sigma` (reflect-101 borders), as OpenCV's
-/// `GaussianBlur(src, dst, Size(), sigma, sigma)` on a float image.
+/// `GaussianBlur(src, dst, Size(), sigma, sigma)` on a float image. No intermediate image: each
+/// task keeps only the `2r + 1` row-filtered rows that its next output row needs.
 pub(crate) fn blur(src: &Plane, sigma: f64) -> Plane {
     let k = gaussian_kernel(sigma);
-    let r = k.len() / 2;
+    let n = k.len();
+    let r = n / 2;
     let (w, h) = (src.w, src.h);
-    let mut tmp = vec![0f32; w * h];
-    tmp.par_chunks_mut(w * ROWS)
+    let mut data = vec![0f32; w * h];
+    data.par_chunks_mut(w * BAND)
         .enumerate()
-        .for_each(|(ci, chunk)| {
+        .for_each(|(bi, band)| {
+            let y0 = bi * BAND;
             let mut ext = vec![0f32; w + 2 * r];
-            for (ri, out) in chunk.chunks_mut(w).enumerate() {
-                let row = src.row(ci * ROWS + ri);
+            let mut ring = vec![0f32; n * w];
+            // Input row `t` of the band (image row `y0 + t - r`, reflected) goes to slot `t % n`.
+            let mut filter_row = |t: usize, ring: &mut [f32]| {
+                let row = src.row(reflect101(y0 as isize + t as isize - r as isize, h));
                 ext[r..r + w].copy_from_slice(row);
                 for i in 0..r {
                     ext[i] = row[reflect101(i as isize - r as isize, w)];
                     ext[r + w + i] = row[reflect101((w + i) as isize, w)];
                 }
-                row_pass(&ext, &k, out);
+                row_pass(&ext, &k, &mut ring[(t % n) * w..(t % n + 1) * w]);
+            };
+            for t in 0..n - 1 {
+                filter_row(t, &mut ring);
             }
-        });
-    let mut data = vec![0f32; w * h];
-    data.par_chunks_mut(w * ROWS)
-        .enumerate()
-        .for_each(|(ci, chunk)| {
-            let mut rows: Vec<&[f32]> = Vec::with_capacity(k.len());
-            for (ri, out) in chunk.chunks_mut(w).enumerate() {
-                let y = ci * ROWS + ri;
-                rows.clear();
-                rows.extend((0..k.len()).map(|j| {
-                    let yy = reflect101(y as isize + j as isize - r as isize, h);
-                    &tmp[yy * w..(yy + 1) * w]
-                }));
+            for (i, out) in band.chunks_mut(w).enumerate() {
+                filter_row(i + n - 1, &mut ring);
+                let rows: Vec<&[f32]> = (i..i + n)
+                    .map(|t| &ring[(t % n) * w..(t % n + 1) * w])
+                    .collect();
                 col_pass(&rows, &k, out);
             }
         });
