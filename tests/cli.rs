@@ -1,6 +1,6 @@
 //! The binary on procedurally generated images: outputs, and errors a user will hit.
 
-mod common;
+use crate::common;
 
 use std::path::PathBuf;
 use std::process::Command;

@@ -1,6 +1,6 @@
 //! match-pairs and export-colmap on procedurally generated images.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -1,6 +1,6 @@
 //! SIFT and feature files on procedural images.
 
-mod common;
+use crate::common;
 
 use clustergnn::features::{self, sift};
 use clustergnn::geometry::apply_h;

@@ -2,7 +2,7 @@
 //! non-zero exit and a message that says what is wrong (never a panic, a hang or a silent
 //! success).
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

@@ -2,7 +2,7 @@
 //! is left behind, and the outputs are byte-identical to an uninterrupted run's
 //! (`localize`'s own kill test is in tests/localize.rs).
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};

@@ -1,6 +1,6 @@
 //! Reference checks of the matcher network.
 
-mod common;
+use crate::common;
 
 use candle_core::{DType, Device, Tensor, Var};
 use clustergnn::model::AttentionKind;

@@ -4,7 +4,7 @@
 //! Needs the converted pretrained weights (`scripts/fetch-weights.sh`, which `.ci/run` runs);
 //! without them the tests say so and skip.
 
-mod common;
+use crate::common;
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};

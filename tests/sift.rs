@@ -2,7 +2,7 @@
 //! image: the fixture was written by `scripts/sift_agreement.py` from the PNG that
 //! `examples/fixture_images.rs` writes, which this test makes again in code.
 
-mod common;
+use crate::common;
 
 use base64::Engine;
 use clustergnn::features::sift::{self, DESCR_LEN, SiftParams};

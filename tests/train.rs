@@ -1,6 +1,6 @@
 //! Training pieces: labels against brute force, the loss by hand, one optimizer step, synthesis.
 
-mod common;
+use crate::common;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::Optimizer;
