@@ -215,7 +215,7 @@ pub struct SiftOptions {
     /// entries of one response), so a few more can come back.
     pub max_keypoints: usize,
     /// Resize so that the longer side is at most this (None: as stored). The default, 3200, is
-    /// COLMAP's `max_image_size`: a 24 Mpx photo is worked on at 7 Mpx (about 1.7 GB) instead of
+    /// COLMAP's `max_image_size`: a 24 Mpx photo is worked on at 7 Mpx (about 0.9 GB) instead of
     /// being refused by the working-size limit, and images up to 3200 px are untouched.
     pub resize: Option<u32>,
     /// RootSIFT (L1-normalize, square root) instead of L2-normalized SIFT.
