@@ -14,11 +14,9 @@ fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_clustergnn"))
 }
 
-fn workdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("cgnn-hostile-{tag}-{}", std::process::id()));
-    std::fs::remove_dir_all(&d).ok();
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// A fresh folder for one test, removed when the test ends (also when it fails).
+fn workdir(tag: &str) -> common::TempDir {
+    common::TempDir::new(&format!("hostile-{tag}"))
 }
 
 /// Runs `cmd` and asserts exit code 1 (a user error, not a panic's 101) with `needle` in the
@@ -99,7 +97,6 @@ fn options_out_of_range_are_refused_before_any_work() {
             .args(["--out", s(&dir.join("run")), "--lr", "NaN"]),
         "--lr NaN",
     );
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -131,7 +128,6 @@ fn images_that_would_hang_or_exhaust_memory_are_refused_quickly() {
         bin().args(["match", s(&dir.join("missing.png")), s(&ok)]),
         "does not exist",
     );
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -191,7 +187,6 @@ fn eval_never_resumes_over_results_it_cannot_trust() {
     }
     // --force recomputes.
     assert!(eval("nn").arg("--force").output().unwrap().status.success());
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -245,7 +240,6 @@ fn collection_pairs_of_an_image_with_itself_are_refused_and_repeats_matched_once
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -270,7 +264,6 @@ fn output_paths_are_checked_first_and_os_errors_named_once() {
     );
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(err.matches("os error").count(), 1, "{err}");
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -350,7 +343,6 @@ fn no_output_replaces_an_input_or_a_file_of_the_users() {
         b"# my summary"
     );
     assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -408,7 +400,6 @@ fn values_that_mean_nothing_are_refused_not_ignored() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains("--two-view-geometries"), "{err}");
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -442,7 +433,6 @@ fn distill_from_weights_of_another_network_names_them() {
         "this is a feature file",
     );
     assert!(!dir.join("run").exists());
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -495,7 +485,6 @@ fn degenerate_ground_truth_and_unbounded_configurations_are_refused() {
             .args(["--out", s(&dir.join("run"))]),
         "dim",
     );
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -531,7 +520,6 @@ fn exif_orientation_is_applied_as_opencv_does() {
     std::fs::write(&p, jpeg_with_orientation(120, 80, 1, false)).unwrap();
     let g = clustergnn::image::load_gray(&p).unwrap();
     assert_eq!((g.width, g.height), (120, 80));
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -561,7 +549,6 @@ fn cached_features_of_another_extractor_version_are_extracted_again() {
     // Recorded with the right version, the same file would have been served.
     clustergnn::save_features(&file, &other, &meta).unwrap();
     assert_eq!(e.extract_file_cached(&img, Some(&cache)).unwrap(), other);
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -579,7 +566,6 @@ fn a_replaced_image_is_extracted_again_not_served_from_the_cache() {
     let second = e.extract_file_cached(&img, Some(&cache)).unwrap();
     assert_ne!(second, first);
     assert_eq!(second, e.extract_file(&img).unwrap());
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -633,7 +619,6 @@ fn cached_features_whose_contents_are_impossible_are_extracted_again() {
         run();
         assert_eq!(std::fs::read(&file).unwrap(), original);
     }
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -651,7 +636,6 @@ fn truncated_jpegs_are_refused_not_half_decoded() {
     // The RGB path (DISK's) refuses it too.
     let e = clustergnn::image::load_rgb(&cut).unwrap_err();
     assert!(e.to_string().contains("truncated JPEG"), "{e}");
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

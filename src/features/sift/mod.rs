@@ -144,21 +144,21 @@ pub fn detect_and_compute(img: &GrayImage, p: &SiftParams) -> Result<RawSift> {
     // the whole Gaussian and difference pyramids were 1.9 GB).
     let mut described: Vec<Vec<pyramid::Plane>> = Vec::with_capacity(octaves);
     let mut kps = Vec::new();
-    let mut base = Some(base);
-    for o in 0..octaves {
+    let mut base = base;
+    for o in 0.. {
         let pyramid_stage = crate::timings::Stage::start("pyramid");
-        let Some(b) = base.take() else { break };
-        let octave = pyramid::Octave::build(b, p.layers, p.sigma);
+        let octave = pyramid::Octave::build(base, p.layers, p.sigma);
         drop(pyramid_stage);
         let detection = crate::timings::Stage::start("detection and orientation");
         kps.extend(detect::keypoints(&octave, o, p));
         drop(detection);
-        let pyramid_stage = crate::timings::Stage::start("pyramid");
-        if o + 1 < octaves {
-            base = Some(octave.next_base(p.layers));
-        }
+        let _pyramid = crate::timings::Stage::start("pyramid");
+        let next = (o + 1 < octaves).then(|| octave.next_base(p.layers));
         described.push(octave.into_described(p.layers));
-        drop(pyramid_stage);
+        match next {
+            Some(n) => base = n,
+            None => break,
+        }
     }
     let detection = crate::timings::Stage::start("detection and orientation");
     kps.sort_by(opencv_order);
