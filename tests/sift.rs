@@ -54,14 +54,12 @@ fn reference() -> Reference {
 
 /// The fixture's image, through a PNG as the script read it.
 fn image() -> clustergnn::GrayImage {
-    let dir = std::env::temp_dir().join(format!("cgnn-sift-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    // Each test writes its own file: the tests run in parallel in one process.
-    let p = dir.join(format!("{:?}.png", std::thread::current().id()));
+    // Each test its own folder (removed after): the tests run in parallel in one process.
+    let tag = format!("sift-{:?}", std::thread::current().id()).replace(['(', ')'], "");
+    let dir = common::TempDir::new(&tag);
+    let p = dir.join("fixture.png");
     images::save_png(&images::fixture_pairs()[0].1, &p);
-    let img = load_gray(&p).unwrap();
-    std::fs::remove_file(&p).ok();
-    img
+    load_gray(&p).unwrap()
 }
 
 fn angle_diff(a: f64, b: f64) -> f64 {
