@@ -36,7 +36,7 @@ fn features(c: &mut Criterion) {
             .num_threads(threads)
             .build()
             .unwrap();
-        for (w, h) in [(640u32, 480u32), (1024, 768), (1600, 1200)] {
+        for (w, h) in [(640u32, 480u32), (1024, 768), (1600, 1200), (3200, 2400)] {
             let img = texture(w, h);
             let opts = SiftOptions::default();
             g.bench_with_input(
