@@ -380,7 +380,8 @@ mod tests {
 
     #[test]
     fn blur_matches_a_direct_two_dimensional_sum() {
-        let (w, h) = (23, 17);
+        // Taller than two bands, so rows at the bands' seams are checked too.
+        let (w, h) = (23, 2 * BAND + 7);
         let src = Plane {
             w,
             h,
