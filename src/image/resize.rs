@@ -388,7 +388,8 @@ mod tests {
 
     #[test]
     fn the_triangle_resize_gives_the_image_crate_s_pixels_exactly() {
-        let mut state = 0x2545_f491_4f6c_dd1du64;
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         for (w, h, nw, nh) in [
             (131, 77, 128, 75),
             (97, 61, 30, 19),
@@ -396,12 +397,7 @@ mod tests {
             (5, 300, 2, 7),
         ] {
             let data: Vec<f32> = (0..w * h)
-                .map(|_| {
-                    state ^= state << 13;
-                    state ^= state >> 7;
-                    state ^= state << 17;
-                    (state % 2560) as f32 / 10.0
-                })
+                .map(|_| rng.gen_range(0..2560) as f32 / 10.0)
                 .collect();
             let buf = image::ImageBuffer::<image::Luma<f32>, Vec<f32>>::from_raw(
                 w as u32,

@@ -151,8 +151,10 @@ dispatched! {
             }
             out[x0..x0 + BLOCK].copy_from_slice(&acc);
         }
-        let tail: Vec<&[f32]> = rows.iter().map(|row| &row[full..]).collect();
-        col_pass_by_taps(&tail, k, &mut out[full..]);
+        if full < w {
+            let tail: Vec<&[f32]> = rows.iter().map(|row| &row[full..]).collect();
+            col_pass_by_taps(&tail, k, &mut out[full..]);
+        }
     }
 }
 
