@@ -190,6 +190,30 @@ impl Padded {
     }
 }
 
+/// `cout x taps` row-major weights in groups of `group` output channels, each tap's weights of
+/// a group together: `wt[g][t][j] = weight[(group g + j) taps + t]`, zero beyond `cout`.
+fn grouped_taps(weight: &[f32], cout: usize, taps: usize, group: usize) -> Vec<f32> {
+    let mut wt = vec![0f32; cout.div_ceil(group) * taps * group];
+    for co in 0..cout {
+        let (g, j) = (co / group, co % group);
+        for t in 0..taps {
+            wt[(g * taps + t) * group + j] = weight[co * taps + t];
+        }
+    }
+    wt
+}
+
+/// Where tap `t` = (input channel, ky, kx) of a k x k convolution reads, relative to the output
+/// pixel's own place, in a source of row stride `wp` and channel stride `cs`.
+fn tap_offsets(taps: usize, k: usize, wp: usize, cs: usize) -> Vec<usize> {
+    (0..taps)
+        .map(|t| {
+            let (ci, ky, kx) = (t / (k * k), (t / k) % k, t % k);
+            ci * cs + ky * wp + kx
+        })
+        .collect()
+}
+
 /// Output channels per group of [`conv_blocked`], and pixels per tile (one 16-lane vector).
 const GROUP: usize = 16;
 const TILE: usize = 16;
@@ -208,20 +232,8 @@ pub(crate) fn conv_blocked(input: &Padded, weight: &[f32], bias: &[f32], cout: u
     let (wp, cs) = input.strides();
     let taps = c * k * k;
     let groups = cout.div_ceil(GROUP);
-    // Each group's weights tap-major: wt[g][t][j] = weight[(16 g + j) taps + t].
-    let mut wt = vec![0f32; groups * taps * GROUP];
-    for co in 0..cout {
-        let (g, j) = (co / GROUP, co % GROUP);
-        for t in 0..taps {
-            wt[(g * taps + t) * GROUP + j] = weight[co * taps + t];
-        }
-    }
-    let offsets: Vec<usize> = (0..taps)
-        .map(|t| {
-            let (ci, ky, kx) = (t / (k * k), (t / k) % k, t % k);
-            ci * cs + ky * wp + kx
-        })
-        .collect();
+    let wt = grouped_taps(weight, cout, taps, GROUP);
+    let offsets = tap_offsets(taps, k, wp, cs);
     let mut out = vec![0f32; cout * h * w];
     let out_ptr = crate::kernels::SendPtr(out.as_mut_ptr());
     (0..groups * h)
@@ -354,6 +366,171 @@ fn conv_blocked_tail(taps: &RowTaps, out: &mut [f32]) {
         }
         for (j, &v) in acc.iter().enumerate() {
             out[j * w + x] = v;
+        }
+    }
+}
+
+/// Output channels per group of [`RowConv`] and pixels per tile (three 16-lane vectors): the
+/// 24 vectors of sums stay in registers across all taps.
+const ROW_GROUP: usize = 8;
+const ROW_TILE: usize = 48;
+
+/// A k x k convolution's weights laid out for computing one output row at a time from rows
+/// already in cache ([`RowConv::row`]): groups of 8 output channels, each tap's 8 weights
+/// together, `cout` padded to a multiple of 8 with zero weights. For a tile of 48 pixels of a
+/// row and a group, every tap (input channel, ky, kx) is three loads of shifted inputs and 24
+/// multiply-adds by broadcast weights; bias first, then the taps in the weights' order, each a
+/// fused multiply-add, on every path. Unlike [`conv_padded`]'s GEMMs it needs no whole padded
+/// input: callers convolve bands of rows (ALIKED's blocks, `Block::forward`), so that a layer's
+/// input and output stay in cache.
+pub(crate) struct RowConv {
+    wt: Vec<f32>,
+    bias: Vec<f32>,
+    taps: usize,
+    cout: usize,
+    k: usize,
+}
+
+impl RowConv {
+    /// From `cout x (cin k k)` row-major weights and `cout` biases.
+    pub(crate) fn new(weight: &[f32], bias: &[f32], cin: usize, cout: usize, k: usize) -> Self {
+        let taps = cin * k * k;
+        assert_eq!(weight.len(), cout * taps, "a {cout} x {taps} weight");
+        assert_eq!(bias.len(), cout, "{cout} biases");
+        let mut b = bias.to_vec();
+        b.resize(cout.div_ceil(ROW_GROUP) * ROW_GROUP, 0.0);
+        RowConv {
+            wt: grouped_taps(weight, cout, taps, ROW_GROUP),
+            bias: b,
+            taps,
+            cout,
+            k,
+        }
+    }
+
+    /// The taps' offsets in a source of row stride `wp` and channel stride `cs`: tap
+    /// (ci, ky, kx) of output pixel x of the row based at `base` reads `src[base + off + x]`.
+    pub(crate) fn offsets(&self, wp: usize, cs: usize) -> Vec<usize> {
+        tap_offsets(self.taps, self.k, wp, cs)
+    }
+
+    /// One output row of `w` pixels: channel `co`'s goes to `dst[co * dst_cs..][..w]`, the input
+    /// of tap `t` at pixel `x` is `src[base + offsets[t] + x]`.
+    pub(crate) fn row(
+        &self,
+        src: &[f32],
+        offsets: &[usize],
+        base: usize,
+        w: usize,
+        dst: &mut [f32],
+        dst_cs: usize,
+    ) {
+        assert_eq!(offsets.len(), self.taps, "one offset per tap");
+        if w == 0 || self.cout == 0 {
+            return;
+        }
+        assert!(
+            offsets.iter().all(|&o| base + o + w <= src.len()),
+            "taps inside the source"
+        );
+        assert!(
+            dst_cs >= w && (self.cout - 1) * dst_cs + w <= dst.len(),
+            "rows inside the destination"
+        );
+        for g in 0..self.cout.div_ceil(ROW_GROUP) {
+            let wt = &self.wt[g * self.taps * ROW_GROUP..(g + 1) * self.taps * ROW_GROUP];
+            let bias: &[f32; ROW_GROUP] = self.bias[g * ROW_GROUP..(g + 1) * ROW_GROUP]
+                .try_into()
+                .expect("a group's biases");
+            let n_out = ROW_GROUP.min(self.cout - g * ROW_GROUP);
+            let dst = &mut dst[g * ROW_GROUP * dst_cs..];
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU has AVX-512F; the asserts above keep every read inside `src`
+                // (pixels below `w`) and every write inside `dst` (its n_out rows of `w`).
+                unsafe {
+                    row_conv_tiles_avx512(src, offsets, wt, bias, base, w, dst, dst_cs, n_out)
+                };
+                continue;
+            }
+            for x in 0..w {
+                let mut acc = *bias;
+                for (t, &off) in offsets.iter().enumerate() {
+                    let v = src[base + off + x];
+                    for (a, &g) in acc.iter_mut().zip(&wt[t * ROW_GROUP..(t + 1) * ROW_GROUP]) {
+                        *a = g.mul_add(v, *a);
+                    }
+                }
+                for (j, &v) in acc.iter().enumerate().take(n_out) {
+                    dst[j * dst_cs + x] = v;
+                }
+            }
+        }
+    }
+}
+
+/// The tiles of [`RowConv::row`] for one group (a last, partial tile masked).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn row_conv_tiles_avx512(
+    src: &[f32],
+    offsets: &[usize],
+    wt: &[f32],
+    bias: &[f32; ROW_GROUP],
+    base: usize,
+    w: usize,
+    dst: &mut [f32],
+    dst_cs: usize,
+    n_out: usize,
+) {
+    use std::arch::x86_64::*;
+    let mask = |n: usize| -> __mmask16 {
+        match n {
+            0 => 0,
+            1..16 => ((1u32 << n) - 1) as __mmask16,
+            _ => !0,
+        }
+    };
+    for x0 in (0..w).step_by(ROW_TILE) {
+        let n = w - x0;
+        let (m0, m1, m2) = (
+            mask(n),
+            mask(n.saturating_sub(16)),
+            mask(n.saturating_sub(32)),
+        );
+        let mut a0: [__m512; ROW_GROUP] = std::array::from_fn(|j| _mm512_set1_ps(bias[j]));
+        let (mut a1, mut a2) = (a0, a0);
+        for (t, &off) in offsets.iter().enumerate() {
+            // SAFETY: the lanes the masks keep are pixels x0 + p < w, whose inputs
+            // src[base + off + x0 + p] lie inside `src` (the caller's assert; masked lanes are
+            // not read); wt holds offsets.len() x 8 weights.
+            let (v0, v1, v2, g) = unsafe {
+                let q = src.as_ptr().add(base + off + x0);
+                (
+                    _mm512_maskz_loadu_ps(m0, q),
+                    _mm512_maskz_loadu_ps(m1, q.add(16)),
+                    _mm512_maskz_loadu_ps(m2, q.add(32)),
+                    wt.as_ptr().add(t * ROW_GROUP),
+                )
+            };
+            for j in 0..ROW_GROUP {
+                // SAFETY: j < 8 weights of tap t.
+                let wj = _mm512_set1_ps(unsafe { *g.add(j) });
+                a0[j] = _mm512_fmadd_ps(wj, v0, a0[j]);
+                a1[j] = _mm512_fmadd_ps(wj, v1, a1[j]);
+                a2[j] = _mm512_fmadd_ps(wj, v2, a2[j]);
+            }
+        }
+        for j in 0..n_out {
+            // SAFETY: row j of the group's destination holds w floats from j dst_cs (the
+            // caller's assert); the masks keep x0 + p < w.
+            unsafe {
+                let o = dst.as_mut_ptr().add(j * dst_cs + x0);
+                _mm512_mask_storeu_ps(o, m0, a0[j]);
+                _mm512_mask_storeu_ps(o.add(16), m1, a1[j]);
+                _mm512_mask_storeu_ps(o.add(32), m2, a2[j]);
+            }
         }
     }
 }
@@ -675,6 +852,47 @@ mod tests {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    /// [`RowConv::row`] is the direct sum (bias, then the taps in order, fused), on every
+    /// path; with channels beyond a multiple of 8, widths ending in a partial tile, and a
+    /// destination with its own channel stride.
+    #[test]
+    fn row_convolution_is_the_fused_sum_of_its_taps() {
+        for (c, cout, k, w) in [(3, 16, 3, 53), (2, 11, 3, 7), (4, 8, 1, 96), (6, 5, 5, 49)] {
+            let (wp, rows) = (w + k - 1, k + 2);
+            let cs = rows * wp + 3;
+            let src: Vec<f32> = (0..c * cs).map(|i| (i as f32 * 0.21).sin()).collect();
+            let weight: Vec<f32> = (0..cout * c * k * k)
+                .map(|i| (i as f32 * 0.13).cos() * 0.4)
+                .collect();
+            let bias: Vec<f32> = (0..cout).map(|o| o as f32 * 0.1 - 0.5).collect();
+            let conv = RowConv::new(&weight, &bias, c, cout, k);
+            let offsets = conv.offsets(wp, cs);
+            let dst_cs = w + 5;
+            let base = wp + 1;
+            let mut dst = vec![f32::NAN; cout * dst_cs];
+            conv.row(&src, &offsets, base, w, &mut dst, dst_cs);
+            for co in 0..cout {
+                for x in 0..w {
+                    let mut s = bias[co];
+                    for ci in 0..c {
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let v = src[base + ci * cs + ky * wp + kx + x];
+                                s = weight[((co * c + ci) * k + ky) * k + kx].mul_add(v, s);
+                            }
+                        }
+                    }
+                    assert_eq!(dst[co * dst_cs + x].to_bits(), s.to_bits(), "{co} {x}");
+                }
+                assert!(
+                    dst[co * dst_cs + w..(co + 1) * dst_cs]
+                        .iter()
+                        .all(|v| v.is_nan())
+                );
             }
         }
     }

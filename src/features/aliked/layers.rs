@@ -8,9 +8,10 @@ use rayon::prelude::*;
 
 use crate::error::Result;
 use crate::features::conv::{
-    DIRECT_MAX_COUT, Map, Padded, SHIFTED_MIN_CIN, blocked_available, conv_blocked, conv_direct,
-    conv_same, conv_shifted, gemm,
+    DIRECT_MAX_COUT, Map, Padded, RowConv, SHIFTED_MIN_CIN, blocked_available, conv_blocked,
+    conv_direct, conv_same, conv_shifted, gemm,
 };
+use crate::kernels::SendPtr;
 use crate::weights;
 
 /// A convolution's weights, `cout x (cin k k)` row-major, and its bias (zeros when it has none).
@@ -163,6 +164,17 @@ impl Norm {
             .map(|((b, m), s)| b - m * s)
             .collect();
         Ok(Self { scale, shift })
+    }
+
+    /// Normalizes a row of channel `c` in place (as [`Norm::apply`]), then SELU when `gate`.
+    fn apply_row(&self, c: usize, row: &mut [f32], gate: bool) {
+        let (s, t) = (self.scale[c], self.shift[c]);
+        for v in row.iter_mut() {
+            *v = *v * s + t;
+        }
+        if gate {
+            selu_inplace(row);
+        }
     }
 
     /// Normalizes `x` in place, then SELU when `gate`.
@@ -422,6 +434,19 @@ impl Block {
     }
 
     pub(super) fn forward(&self, x: &Map) -> Result<Map> {
+        if let (Conv3::Plain(c1), Conv3::Plain(c2)) = (&self.conv1, &self.conv2)
+            && c1.k == 3
+            && c2.k == 3
+            && blocked_available()
+        {
+            return Ok(self.forward_banded(x, c1, c2));
+        }
+        self.forward_layers(x)
+    }
+
+    /// [`Block::forward`] a layer at a time over the whole map (deformable blocks; CPUs
+    /// without AVX-512).
+    pub(super) fn forward_layers(&self, x: &Map) -> Result<Map> {
         let mut y = crate::timings::stage("conv1", || self.conv1.forward(x))?;
         crate::timings::stage("bn1", || self.bn1.apply(&mut y, true));
         let mut y = crate::timings::stage("conv2", || self.conv2.forward(&y))?;
@@ -441,5 +466,115 @@ impl Block {
             }
         }
         Ok(y)
+    }
+}
+
+/// Output rows per band of [`Block::forward_banded`] (measured on block 1 of the two 8 Mpx
+/// photos at 1024 x 768, see docs/speed.md).
+const BAND_ROWS: usize = 8;
+
+impl Block {
+    /// [`Block::forward`] of a block of two plain 3x3 convolutions, band by band of
+    /// [`BAND_ROWS`] output rows: each band's input rows (two more on each side), its first
+    /// convolution's rows (one more on each side, zero outside the map: the second
+    /// convolution's padding), normalized and activated, and its output rows stay in per-task
+    /// buffers a few hundred kB large, so that only the block's input and output cross
+    /// memory. The same sums as [`RowConv::row`] of whole maps: each band recomputes its
+    /// first convolution's two border rows.
+    fn forward_banded(&self, x: &Map, c1: &Conv, c2: &Conv) -> Map {
+        let (cin, h, w) = (x.c, x.h, x.w);
+        let (mid_c, cout) = (c1.cout, c2.cout);
+        let conv1 = RowConv::new(&c1.weight, &c1.bias, cin, mid_c, 3);
+        let conv2 = RowConv::new(&c2.weight, &c2.bias, mid_c, cout, 3);
+        let down = self
+            .downsample
+            .as_ref()
+            .map(|d| RowConv::new(&d.weight, &d.bias, cin, cout, 1));
+        let b = BAND_ROWS;
+        let wp = w + 2;
+        // Per task: the input rows y0 - 2 .. y0 + b + 2 and the first convolution's rows
+        // y0 - 1 .. y0 + b + 1, each zero-padded by one column on both sides (columns 0 and
+        // w + 1 are never written), and the band's output.
+        let (cs_in, cs_mid, cs_out) = ((b + 4) * wp, (b + 2) * wp, b * w);
+        let off1 = conv1.offsets(wp, cs_in);
+        let off2 = conv2.offsets(wp, cs_mid);
+        let off_down = down.as_ref().map(|d| d.offsets(wp, cs_in));
+        let mut out = vec![0f32; cout * h * w];
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        let row_of =
+            |y0: usize, r: usize, above: usize| (y0 + r).checked_sub(above).filter(|&y| y < h);
+        (0..h.div_ceil(b)).into_par_iter().for_each_init(
+            || {
+                (
+                    vec![0f32; cin * cs_in],
+                    vec![0f32; mid_c * cs_mid],
+                    vec![0f32; cout * cs_out],
+                    vec![0f32; cout * w],
+                )
+            },
+            |(input, mid, band, identity), bi| {
+                let y0 = bi * b;
+                let rows = b.min(h - y0);
+                for ci in 0..cin {
+                    for r in 0..rows + 4 {
+                        let d = &mut input[ci * cs_in + r * wp + 1..][..w];
+                        match row_of(y0, r, 2) {
+                            Some(y) => d.copy_from_slice(&x.data[(ci * h + y) * w..][..w]),
+                            None => d.fill(0.0),
+                        }
+                    }
+                }
+                for r in 0..rows + 2 {
+                    if row_of(y0, r, 1).is_none() {
+                        for co in 0..mid_c {
+                            mid[co * cs_mid + r * wp + 1..][..w].fill(0.0);
+                        }
+                        continue;
+                    }
+                    conv1.row(input, &off1, r * wp, w, &mut mid[r * wp + 1..], cs_mid);
+                    for co in 0..mid_c {
+                        self.bn1
+                            .apply_row(co, &mut mid[co * cs_mid + r * wp + 1..][..w], true);
+                    }
+                }
+                for r in 0..rows {
+                    conv2.row(mid, &off2, r * wp, w, &mut band[r * w..], cs_out);
+                    if let (Some(d), Some(off)) = (&down, &off_down) {
+                        // The 1x1 convolution of input row y0 + r (buffer row r + 2).
+                        d.row(input, off, (r + 2) * wp + 1, w, identity, w);
+                    }
+                    for co in 0..cout {
+                        let v = &mut band[co * cs_out + r * w..][..w];
+                        match &down {
+                            None => self.bn2.apply_row(co, v, true),
+                            Some(_) => {
+                                self.bn2.apply_row(co, v, false);
+                                for (v, i) in v.iter_mut().zip(&identity[co * w..][..w]) {
+                                    *v += i;
+                                }
+                                selu_inplace(v);
+                            }
+                        }
+                    }
+                }
+                for co in 0..cout {
+                    // SAFETY: rows y0 .. y0 + rows of channel co belong to this band alone,
+                    // inside `out` (cout x h x w).
+                    let dst = unsafe {
+                        std::slice::from_raw_parts_mut(
+                            out_ptr.get().add((co * h + y0) * w),
+                            rows * w,
+                        )
+                    };
+                    dst.copy_from_slice(&band[co * cs_out..][..rows * w]);
+                }
+            },
+        );
+        Map {
+            c: cout,
+            h,
+            w,
+            data: out,
+        }
     }
 }

@@ -943,6 +943,75 @@ mod tests {
         );
     }
 
+    /// A block computed band by band equals the layer-by-layer one (rounding: the second
+    /// convolution's sums run in another order), with and without the residual, on maps whose
+    /// heights end in a partial band and whose widths end in a partial tile (or are narrower
+    /// than one).
+    #[test]
+    fn a_block_band_by_band_equals_it_layer_by_layer() {
+        if !crate::features::conv::blocked_available() {
+            eprintln!("skipped: the banded path needs AVX-512");
+            return;
+        }
+        let conv = |cin: usize, cout: usize, k: usize, seed: f32, bias: bool| {
+            let weight: Vec<f32> = (0..cout * cin * k * k)
+                .map(|i| (i as f32 * 0.37 + seed).sin() * 0.3)
+                .collect();
+            Conv {
+                tensor: Tensor::from_slice(&weight, (cout, cin * k * k), &candle_core::Device::Cpu)
+                    .unwrap(),
+                weight,
+                bias: (0..cout)
+                    .map(|i| if bias { (i as f32 * 0.7).cos() } else { 0.0 })
+                    .collect(),
+                cin,
+                cout,
+                k,
+            }
+        };
+        let norm = |c: usize, seed: f32| layers::Norm {
+            scale: (0..c)
+                .map(|i| 1.0 + 0.5 * (i as f32 + seed).sin())
+                .collect(),
+            shift: (0..c)
+                .map(|i| 0.3 * (i as f32 * 1.3 + seed).cos())
+                .collect(),
+        };
+        for (cin, cout, h, w, residual) in [
+            (3, 16, 19, 53, false),
+            (16, 32, 8, 100, true),
+            (5, 8, 3, 7, true),
+            (4, 24, 17, 48, false),
+        ] {
+            let block = Block {
+                conv1: layers::Conv3::Plain(conv(cin, cout, 3, 0.1, false)),
+                bn1: norm(cout, 0.2),
+                conv2: layers::Conv3::Plain(conv(cout, cout, 3, 0.3, false)),
+                bn2: norm(cout, 0.4),
+                downsample: residual.then(|| conv(cin, cout, 1, 0.5, true)),
+            };
+            let x = Map {
+                c: cin,
+                h,
+                w,
+                data: (0..cin * h * w).map(|i| (i as f32 * 0.11).cos()).collect(),
+            };
+            let banded = block.forward(&x).unwrap();
+            let layered = block.forward_layers(&x).unwrap();
+            assert_eq!((banded.c, banded.h, banded.w), (cout, h, w));
+            let worst = banded
+                .data
+                .iter()
+                .zip(&layered.data)
+                .map(|(a, b)| (a - b).abs() / (1.0 + b.abs()))
+                .fold(0f32, f32::max);
+            assert!(
+                worst < 1e-4,
+                "{cin} -> {cout}, {h} x {w}: differs by {worst}"
+            );
+        }
+    }
+
     #[test]
     fn the_pixel_major_1x1_convolution_is_the_channel_major_one_transposed() {
         let (cin, cout, h, w) = (5, 3, 4, 7);
