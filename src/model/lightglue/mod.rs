@@ -201,6 +201,9 @@ struct Side {
     index: Vec<usize>,
 }
 
+/// What [`LightGlue::run_with`] hands the vectors to: `(layer, block, vectors)`.
+type Collect<'a> = &'a mut dyn FnMut(usize, Block, &[f32]);
+
 /// Where the layers ended: the tokens after the last layer that ran, or no tokens left.
 enum States {
     Done(Side, Side, usize),
@@ -351,7 +354,7 @@ impl LightGlue {
 
     /// As [`Self::match_features`], also returning the number of layers that ran.
     pub fn run(&self, f0: &Features, f1: &Features) -> Result<(Matches, usize)> {
-        self.run_cached(f0, f1, &mut |_, _, _| {}, true)
+        self.run_cached(f0, f1, None, true)
     }
 
     /// As [`Self::run`], handing `collect(layer, block, vectors)` the vectors that cluster
@@ -363,7 +366,7 @@ impl LightGlue {
         f1: &Features,
         collect: &mut dyn FnMut(usize, Block, &[f32]),
     ) -> Result<(Matches, usize)> {
-        self.run_cached(f0, f1, collect, false)
+        self.run_cached(f0, f1, Some(collect), false)
     }
 
     /// [`Self::run_with`], reusing the first layer's self-attention of an image seen recently
@@ -372,7 +375,7 @@ impl LightGlue {
         &self,
         f0: &Features,
         f1: &Features,
-        collect: &mut dyn FnMut(usize, Block, &[f32]),
+        collect: Option<Collect>,
         cache: bool,
     ) -> Result<(Matches, usize)> {
         let (n, m) = (f0.len(), f1.len());
@@ -395,14 +398,17 @@ impl LightGlue {
     }
 
     /// Runs the layers (with early stop and pruning as configured) and returns the tokens
-    /// after the last layer that ran.
+    /// after the last layer that ran. Without `collect` the two images' halves of each block
+    /// run side by side ([`side_by_side`]); with it one after the other, so that it sees the
+    /// vectors in order.
     fn run_states(
         &self,
         f0: &Features,
         f1: &Features,
-        collect: &mut dyn FnMut(usize, Block, &[f32]),
+        mut collect: Option<Collect>,
         cache: bool,
     ) -> Result<States> {
+        let parallel = collect.is_none();
         for (f, what) in [(f0, "image 0 features"), (f1, "image 1 features")] {
             f.validate(what)?;
             if f.descriptor_dim != self.config.input_dim {
@@ -444,30 +450,45 @@ impl LightGlue {
             let blocks = c.cluster.as_ref().map_or(ClusterBlocks::Both, |o| o.blocks);
             let self_plan = plan.as_ref().filter(|_| blocks != ClusterBlocks::CrossOnly);
             let cross_plan = plan.as_ref().filter(|_| blocks != ClusterBlocks::SelfOnly);
-            let mut hook = |b: Block, v: &[f32]| collect(i, b, v);
+            let mut hook = |b: Block, v: &[f32]| {
+                if let Some(c) = collect.as_mut() {
+                    c(i, b, v)
+                }
+            };
             let _layer = crate::timings::Stage::start(&format!("layer {i}"));
             crate::timings::stage("self", || -> Result<()> {
                 // Layer 0's complete self-attention depends on the image alone.
                 let reuse = cache && i == 0 && self_plan.is_none();
-                for (s, f) in [(&mut s0, f0), (&mut s1, f1)] {
+                let one = |s: &mut Side, f: &Features, hook: &mut dyn FnMut(Block, &[f32])| {
                     let key = reuse.then(|| features_key(f));
                     if let Some(x) = key.as_deref().and_then(|k| self.first_self.get(k)) {
                         s.x = x;
-                        continue;
+                        return Ok(());
                     }
                     s.x = layer
                         .self_attn
-                        .forward(&s.x, &s.rot, c.heads, self_plan, &mut hook)?;
+                        .forward(&s.x, &s.rot, c.heads, self_plan, hook)?;
                     if let Some(k) = key {
                         self.first_self.put(k, &s.x);
                     }
+                    Ok::<_, Error>(())
+                };
+                if parallel {
+                    let (a, b) = side_by_side(
+                        true,
+                        || one(&mut s0, f0, &mut |_, _| {}),
+                        || one(&mut s1, f1, &mut |_, _| {}),
+                    );
+                    a.and(b)
+                } else {
+                    one(&mut s0, f0, &mut hook)?;
+                    one(&mut s1, f1, &mut hook)
                 }
-                Ok(())
             })?;
             let (x0, x1) = crate::timings::stage("cross", || {
                 layer
                     .cross_attn
-                    .forward(&s0.x, &s1.x, c.heads, cross_plan, &mut hook)
+                    .forward(&s0.x, &s1.x, c.heads, cross_plan, parallel, &mut hook)
             })?;
             s0.x = x0;
             s1.x = x1;
@@ -633,6 +654,22 @@ impl SelfBlock {
     }
 }
 
+/// `(a(), b())`, on both workers at once ([`crate::timings::join`]) when `parallel`: the two
+/// images' halves of a block, whose small serial steps (copies, the rotary encoding, layer
+/// norms) would otherwise leave a core idle. Each half's own kernels are parallel too.
+fn side_by_side<A, B, RA, RB>(parallel: bool, a: A, b: B) -> (RA, RB)
+where
+    A: FnOnce() -> RA + Send,
+    B: FnOnce() -> RB + Send,
+    RA: Send,
+    RB: Send,
+{
+    match parallel {
+        true => crate::timings::join(a, b),
+        false => (a(), b()),
+    }
+}
+
 impl CrossBlock {
     fn forward(
         &self,
@@ -640,62 +677,52 @@ impl CrossBlock {
         x1: &Tensor,
         heads: usize,
         plan: Option<&ClusterPlan>,
+        parallel: bool,
         collect: &mut dyn FnMut(Block, &[f32]),
     ) -> Result<(Tensor, Tensor)> {
         let (n, d) = x0.dims2()?;
         let m = x1.dim(0)?;
         let vec = |t: Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
-        let qk0 = vec(self.qk.forward(x0)?)?;
-        let qk1 = vec(self.qk.forward(x1)?)?;
-        let v0 = vec(self.v.forward(x0)?)?;
-        let v1 = vec(self.v.forward(x1)?)?;
+        let project = |x: &Tensor| -> Result<(Vec<f32>, Vec<f32>)> {
+            Ok((vec(self.qk.forward(x)?)?, vec(self.v.forward(x)?)?))
+        };
+        let (p0, p1) = side_by_side(parallel, || project(x0), || project(x1));
+        let ((qk0, v0), (qk1, v1)) = (p0?, p1?);
         collect(Block::CrossAttention, &qk0);
         collect(Block::CrossAttention, &qk1);
         let dh = d / heads;
         let (m0, m1) = match plan {
-            None => (
-                fused::attention(
-                    &qk0,
-                    &qk1,
-                    &v1,
-                    Shape {
-                        nq: n,
-                        nk: m,
-                        heads,
-                        dh,
-                    },
-                    &[whole(n, m)],
-                ),
-                fused::attention(
-                    &qk1,
-                    &qk0,
-                    &v0,
-                    Shape {
-                        nq: m,
-                        nk: n,
-                        heads,
-                        dh,
-                    },
-                    &[whole(m, n)],
-                ),
-            ),
+            None => {
+                let attend = |q: &[f32], k: &[f32], v: &[f32], nq: usize, nk: usize| {
+                    let shape = Shape { nq, nk, heads, dh };
+                    Ok::<_, Error>(fused::attention(q, k, v, shape, &[whole(nq, nk)]))
+                };
+                side_by_side(
+                    parallel,
+                    || attend(&qk0, &qk1, &v1, n, m),
+                    || attend(&qk1, &qk0, &v0, m, n),
+                )
+            }
             Some(p) => {
                 let centers = match &p.centers {
                     Some((_, c)) => c.flatten_all()?.to_vec1()?,
                     None => kmeans_centers(&[&qk0, &qk1], d, p.clusters, p.kmeans)?,
                 };
-                (
-                    clustered(&qk0, &qk1, &v1, n, heads, d, &centers, p.key_top)?,
-                    clustered(&qk1, &qk0, &v0, m, heads, d, &centers, p.key_top)?,
+                side_by_side(
+                    parallel,
+                    || clustered(&qk0, &qk1, &v1, n, heads, d, &centers, p.key_top),
+                    || clustered(&qk1, &qk0, &v0, m, heads, d, &centers, p.key_top),
                 )
             }
         };
-        let dev = x0.device();
-        let m0 = self.out.forward(&Tensor::from_vec(m0, (n, d), dev)?)?;
-        let m1 = self.out.forward(&Tensor::from_vec(m1, (m, d), dev)?)?;
-        let y0 = (x0 + self.ffn.forward(&Tensor::cat(&[x0, &m0], 1)?)?)?;
-        let y1 = (x1 + self.ffn.forward(&Tensor::cat(&[x1, &m1], 1)?)?)?;
-        Ok((y0, y1))
+        let update = |x: &Tensor, message: Result<Vec<f32>>| -> Result<Tensor> {
+            let message =
+                self.out
+                    .forward(&Tensor::from_vec(message?, (x.dim(0)?, d), x.device())?)?;
+            Ok((x + self.ffn.forward(&Tensor::cat(&[x, &message], 1)?)?)?)
+        };
+        let (y0, y1) = side_by_side(parallel, || update(x0, m0), || update(x1, m1));
+        Ok((y0?, y1?))
     }
 }
 
@@ -956,7 +983,8 @@ mod tests {
         assert_eq!(cached(&net), 3);
         assert_eq!(ac, net.clone().run(&a, &c).unwrap());
         assert_eq!(ca, net.clone().run(&c, &a).unwrap());
-        // The uncached path gives the same, and the cache stays bounded.
+        // The uncached path, with the two images' halves of each block one after the other
+        // (`run_with`; `run` runs them side by side), gives the same; the cache stays bounded.
         assert_eq!(ab, net.run_with(&a, &b, &mut |_, _, _| {}).unwrap());
         for seed in 0..FIRST_SELF_IMAGES as u64 + 3 {
             net.run(&features(40, 100 + seed, None), &a).unwrap();

@@ -34,7 +34,7 @@ impl LightGlue {
         dense.cluster = None;
         let net = self.clone().with_options(dense)?;
         let (n, m) = (f0.len(), f1.len());
-        let (s0, s1, last) = match net.run_states(f0, f1, &mut |_, _, _| {}, false)? {
+        let (s0, s1, last) = match net.run_states(f0, f1, None, false)? {
             States::Done(s0, s1, last) => (s0, s1, last),
             States::Empty(_) => {
                 return Ok(TeacherTargets {
