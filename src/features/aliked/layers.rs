@@ -469,8 +469,8 @@ impl Block {
     }
 }
 
-/// Output rows per band of [`Block::forward_banded`] (measured on block 1 of the two 8 Mpx
-/// photos at 1024 x 768, see docs/speed.md).
+/// Output rows per band of [`Block::forward_banded`]. On blocks 1 and 2 of the two 8 Mpx photos
+/// at 1024 x 768 (5 alternating rounds), 8 and 16 ran alike and 4 slower (docs/speed.md).
 const BAND_ROWS: usize = 8;
 
 impl Block {
