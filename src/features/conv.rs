@@ -190,89 +190,8 @@ impl Padded {
     }
 }
 
-/// `cout x taps` row-major weights in groups of `group` output channels, each tap's weights of
-/// a group together: `wt[g][t][j] = weight[(group g + j) taps + t]`, zero beyond `cout`.
-fn grouped_taps(weight: &[f32], cout: usize, taps: usize, group: usize) -> Vec<f32> {
-    let mut wt = vec![0f32; cout.div_ceil(group) * taps * group];
-    for co in 0..cout {
-        let (g, j) = (co / group, co % group);
-        for t in 0..taps {
-            wt[(g * taps + t) * group + j] = weight[co * taps + t];
-        }
-    }
-    wt
-}
-
-/// Where tap `t` = (input channel, ky, kx) of a k x k convolution reads, relative to the output
-/// pixel's own place, in a source of row stride `wp` and channel stride `cs`.
-fn tap_offsets(taps: usize, k: usize, wp: usize, cs: usize) -> Vec<usize> {
-    (0..taps)
-        .map(|t| {
-            let (ci, ky, kx) = (t / (k * k), (t / k) % k, t % k);
-            ci * cs + ky * wp + kx
-        })
-        .collect()
-}
-
-/// Output channels per group of [`conv_blocked`], and pixels per tile (one 16-lane vector).
-const GROUP: usize = 16;
-const TILE: usize = 16;
-
-/// "Same" convolution of a padded input plus bias, computed directly with register blocking:
-/// for a tile of 16 pixels of a row and a group of 16 output channels, the 256 sums stay in
-/// registers (one 16-pixel vector per channel) while every tap (input channel, ky, kx) adds
-/// the tile's shifted inputs times each channel's weight. No im2col buffer and no GEMM with a
-/// tiny `K` or `M`. Rows and channel groups in parallel; `cout` is padded to a multiple of 16
-/// with zero weights (the extra channels are dropped). The tiles run as AVX-512 code (written
-/// with intrinsics: LLVM's own vectorization of the plain loops used gathers, 20x slower);
-/// without AVX-512 ([`blocked_available`]) every pixel takes the scalar path, so callers then
-/// choose another convolution.
-pub(crate) fn conv_blocked(input: &Padded, weight: &[f32], bias: &[f32], cout: usize) -> Map {
-    let (c, h, w, k) = (input.c, input.h, input.w, input.k);
-    let (wp, cs) = input.strides();
-    let taps = c * k * k;
-    let groups = cout.div_ceil(GROUP);
-    let wt = grouped_taps(weight, cout, taps, GROUP);
-    let offsets = tap_offsets(taps, k, wp, cs);
-    let mut out = vec![0f32; cout * h * w];
-    let out_ptr = crate::kernels::SendPtr(out.as_mut_ptr());
-    (0..groups * h)
-        .into_par_iter()
-        .for_each_init(Vec::new, |row: &mut Vec<f32>, task| {
-            let (g, y) = (task / h, task % h);
-            let mut b = [0f32; GROUP];
-            for (j, v) in b.iter_mut().enumerate() {
-                *v = bias.get(g * GROUP + j).copied().unwrap_or(0.0);
-            }
-            row.clear();
-            row.resize(GROUP * w, 0.0);
-            let row_taps = RowTaps {
-                xp: &input.xp,
-                offsets: &offsets,
-                wt: &wt[g * taps * GROUP..(g + 1) * taps * GROUP],
-                bias: &b,
-                base: y * wp,
-            };
-            conv_blocked_row(&row_taps, row);
-            for j in 0..GROUP.min(cout - g * GROUP) {
-                let co = g * GROUP + j;
-                // SAFETY: output row (co, y) belongs to this task alone, inside `out`.
-                let dst = unsafe {
-                    std::slice::from_raw_parts_mut(out_ptr.get().add((co * h + y) * w), w)
-                };
-                dst.copy_from_slice(&row[j * w..(j + 1) * w]);
-            }
-        });
-    Map {
-        c: cout,
-        h,
-        w,
-        data: out,
-    }
-}
-
-/// Whether [`conv_blocked`] has its vector kernel on this CPU (AVX-512); without it the other
-/// paths are faster.
+/// Whether [`RowConv`] has its vector kernel on this CPU (AVX-512); without it the other paths
+/// are faster.
 pub(crate) fn blocked_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -281,92 +200,6 @@ pub(crate) fn blocked_available() -> bool {
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
-    }
-}
-
-/// What one output row of one group of [`conv_blocked`] reads: tap `t` of pixel `x` is
-/// `xp[base + offsets[t] + x]` times the 16 weights `wt[16 t..16 t + 16]`.
-#[derive(Clone, Copy)]
-struct RowTaps<'a> {
-    xp: &'a [f32],
-    offsets: &'a [usize],
-    wt: &'a [f32],
-    bias: &'a [f32; GROUP],
-    base: usize,
-}
-
-/// One output row of [`conv_blocked`] for one group: `out` is 16 rows of `w` (its length / 16)
-/// pixels.
-fn conv_blocked_row(taps: &RowTaps, out: &mut [f32]) {
-    let w = out.len() / GROUP;
-    assert!(taps.wt.len() >= taps.offsets.len() * GROUP);
-    assert!(
-        taps.offsets
-            .iter()
-            .all(|&o| taps.base + o + w <= taps.xp.len()),
-        "taps inside the input"
-    );
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F; the asserts above keep every read inside `xp` and
-        // `wt` (pixels below `w`), and the writes inside `out`.
-        unsafe { conv_blocked_tiles_avx512(taps, out) };
-        return;
-    }
-    conv_blocked_tail(taps, out)
-}
-
-/// The 16-pixel tiles of [`conv_blocked_row`] (a last, partial one masked): one vector of
-/// 16 pixels' sums per output channel, each tap the 16 pixels' shifted inputs (one load) times
-/// each channel's weight broadcast, so that the sums go straight to the channels' rows.
-/// The same products and the same order (bias, then the taps in turn) as the scalar path.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn conv_blocked_tiles_avx512(taps: &RowTaps, out: &mut [f32]) {
-    use std::arch::x86_64::*;
-    let RowTaps {
-        xp,
-        offsets,
-        wt,
-        bias,
-        base,
-    } = *taps;
-    let w = out.len() / GROUP;
-    for x0 in (0..w).step_by(TILE) {
-        let n = (w - x0).min(TILE);
-        let mask: __mmask16 = if n == TILE { !0 } else { (1u16 << n) - 1 };
-        let mut acc: [__m512; GROUP] = std::array::from_fn(|j| _mm512_set1_ps(bias[j]));
-        for (t, &off) in offsets.iter().enumerate() {
-            // SAFETY: the tile's inputs are xp[base + off + x0 + p] for the n < 16 pixels the
-            // mask keeps, below base + off + w <= xp.len() (masked lanes are not read); wt
-            // holds offsets.len() x 16 weights.
-            let v = unsafe { _mm512_maskz_loadu_ps(mask, xp.as_ptr().add(base + off + x0)) };
-            let g = unsafe { wt.as_ptr().add(t * GROUP) };
-            for (j, a) in acc.iter_mut().enumerate() {
-                *a = _mm512_fmadd_ps(_mm512_set1_ps(unsafe { *g.add(j) }), v, *a);
-            }
-        }
-        for (j, a) in acc.iter().enumerate() {
-            // SAFETY: row j of `out` holds w floats; the mask keeps x0 + p < w.
-            unsafe { _mm512_mask_storeu_ps(out.as_mut_ptr().add(j * w + x0), mask, *a) };
-        }
-    }
-}
-
-/// [`conv_blocked_row`] without AVX-512: one pixel at a time.
-fn conv_blocked_tail(taps: &RowTaps, out: &mut [f32]) {
-    let w = out.len() / GROUP;
-    for x in 0..w {
-        let mut acc = *taps.bias;
-        for (t, &off) in taps.offsets.iter().enumerate() {
-            let v = taps.xp[taps.base + off + x];
-            for (a, &g) in acc.iter_mut().zip(&taps.wt[t * GROUP..(t + 1) * GROUP]) {
-                *a = g.mul_add(v, *a);
-            }
-        }
-        for (j, &v) in acc.iter().enumerate() {
-            out[j * w + x] = v;
-        }
     }
 }
 
@@ -397,10 +230,19 @@ impl RowConv {
         let taps = cin * k * k;
         assert_eq!(weight.len(), cout * taps, "a {cout} x {taps} weight");
         assert_eq!(bias.len(), cout, "{cout} biases");
+        let groups = cout.div_ceil(ROW_GROUP);
+        // Group g's weights tap-major: wt[g][t][j] = weight[(8 g + j) taps + t].
+        let mut wt = vec![0f32; groups * taps * ROW_GROUP];
+        for co in 0..cout {
+            let (g, j) = (co / ROW_GROUP, co % ROW_GROUP);
+            for t in 0..taps {
+                wt[(g * taps + t) * ROW_GROUP + j] = weight[co * taps + t];
+            }
+        }
         let mut b = bias.to_vec();
-        b.resize(cout.div_ceil(ROW_GROUP) * ROW_GROUP, 0.0);
+        b.resize(groups * ROW_GROUP, 0.0);
         RowConv {
-            wt: grouped_taps(weight, cout, taps, ROW_GROUP),
+            wt,
             bias: b,
             taps,
             cout,
@@ -411,7 +253,13 @@ impl RowConv {
     /// The taps' offsets in a source of row stride `wp` and channel stride `cs`: tap
     /// (ci, ky, kx) of output pixel x of the row based at `base` reads `src[base + off + x]`.
     pub(crate) fn offsets(&self, wp: usize, cs: usize) -> Vec<usize> {
-        tap_offsets(self.taps, self.k, wp, cs)
+        let k = self.k;
+        (0..self.taps)
+            .map(|t| {
+                let (ci, ky, kx) = (t / (k * k), (t / k) % k, t % k);
+                ci * cs + ky * wp + kx
+            })
+            .collect()
     }
 
     /// One output row of `w` pixels: channel `co`'s goes to `dst[co * dst_cs..][..w]`, the input
@@ -823,10 +671,6 @@ mod tests {
                 ("same", conv_same(&x, &wt, &bias, cout, k).unwrap()),
                 ("shifted", conv_shifted(&[&x], None, &wv, &bias, cout, k)),
                 ("direct", conv_direct(&x, &wv, &bias, cout, k)),
-                (
-                    "blocked",
-                    conv_blocked(&Padded::new(&[&x], None, k), &wv, &bias, cout),
-                ),
             ];
             for o in 0..cout {
                 for yy in 0..h {

@@ -8,8 +8,8 @@ use rayon::prelude::*;
 
 use crate::error::Result;
 use crate::features::conv::{
-    DIRECT_MAX_COUT, Map, Padded, RowConv, SHIFTED_MIN_CIN, blocked_available, conv_blocked,
-    conv_direct, conv_same, conv_shifted, gemm,
+    DIRECT_MAX_COUT, Map, RowConv, SHIFTED_MIN_CIN, blocked_available, conv_direct, conv_same,
+    conv_shifted, gemm,
 };
 use crate::kernels::SendPtr;
 use crate::weights;
@@ -122,13 +122,6 @@ impl Conv {
                 self.cout,
                 self.k,
             ));
-        }
-        if blocked_available() {
-            // Measured on block1's 3 -> 16 layer at 1024 x 768 (two photos, alternating):
-            // 0.066-0.071 s against im2col's 0.144-0.150 s. With 16 or more input channels
-            // the shifted GEMMs stay faster (16 -> 16: 0.10 s against 0.12-0.15 s).
-            let padded = Padded::new(&[x], None, self.k);
-            return Ok(conv_blocked(&padded, &self.weight, &self.bias, self.cout));
         }
         conv_same(x, &self.tensor, &self.bias, self.cout, self.k)
     }
