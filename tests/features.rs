@@ -179,15 +179,11 @@ fn jpegs_decode_to_opencv_s_pixels_exactly() {
             .zip(&gray.data)
             .filter(|(p, v)| p.0[0] as f32 != **v)
             .count();
-        if name == "420-progressive" {
-            assert!(worst <= 8, "{name}: off by up to {worst}");
-        } else {
-            assert_eq!(
-                (differ, gray_differ),
-                (0, 0),
-                "{name}: {differ} RGB values (worst by {worst}) and {gray_differ} gray values differ from OpenCV's"
-            );
-        }
+        assert_eq!(
+            (differ, gray_differ),
+            (0, 0),
+            "{name}: {differ} RGB values (worst by {worst}) and {gray_differ} gray values differ from OpenCV's"
+        );
     }
 }
 
