@@ -12,6 +12,7 @@ mod features;
 mod fuzz_corpus;
 mod geometry;
 mod hostile;
+mod jpeg_corpus;
 mod kill;
 mod localize;
 mod model;

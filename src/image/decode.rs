@@ -12,74 +12,69 @@ use rayon::prelude::*;
 /// With `apply_exif`, the EXIF orientation is applied, as OpenCV's `imread`, COLMAP and photo
 /// viewers do (keypoints are then in the frame the photo is meant to be seen in); without it,
 /// the pixels are taken as stored.
-/// JPEGs are decoded by [`jpeg`], which gives libjpeg-turbo's (OpenCV's) pixels, when it can
-/// (sequential 8-bit files); others by the `image` crate.
+/// JPEGs are decoded by [`jpeg`] alone, which gives libjpeg-turbo's (OpenCV's) pixels for
+/// every JPEG libjpeg-turbo decodes, or says why not; other formats by the `image` crate.
 pub fn decode(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> {
-    if let Some(bytes) = check_image_file(path)?
-        && let Some(img) = jpeg_image(&bytes, jpeg::Output::Native, apply_exif, path)?
-    {
-        return Ok(img);
+    match check_image_file(path)? {
+        Some(bytes) => jpeg_image(&bytes, jpeg::Output::Native, apply_exif, path),
+        None => decode_checked(path, apply_exif),
     }
-    decode_checked(path, apply_exif)
 }
 
 /// A JPEG decoded as libjpeg-turbo decodes it ([`jpeg`]), with its EXIF orientation applied if
-/// `apply_exif`; None when that decoder does not decode such files (the caller decodes it
-/// another way); an error when its entropy-coded data is broken ([`jpeg::CORRUPT`]), which a
-/// lenient decoder would turn into garbage.
+/// `apply_exif`; an error naming the file and the reason when it is not decoded.
 fn jpeg_image(
     bytes: &[u8],
     output: jpeg::Output,
     apply_exif: bool,
     path: &Path,
-) -> Result<Option<image::DynamicImage>> {
+) -> Result<image::DynamicImage> {
     let decode = || jpeg::decode(bytes, output, MAX_IMAGE_PIXELS).map(|d| (d, ()));
-    Ok(decoded_jpeg(bytes, apply_exif, path, decode)?.map(|(img, ..)| img))
+    Ok(decoded_jpeg(bytes, apply_exif, path, decode)?.0)
 }
 
 /// [`jpeg_image`] of what `decode` makes of the JPEG `bytes`, with what else `decode` returns
-/// and whether the orientation turned the image by a quarter (its sides swapped).
+/// and whether the orientation turned the image by a quarter (its sides swapped). What
+/// libjpeg would only have warned about is logged (once per file).
 fn decoded_jpeg<X>(
     bytes: &[u8],
     apply_exif: bool,
     path: &Path,
     decode: impl FnOnce() -> std::result::Result<(jpeg::Decoded, X), jpeg::Refusal>,
-) -> Result<Option<(image::DynamicImage, X, bool)>> {
+) -> Result<(image::DynamicImage, X, bool)> {
+    let cannot =
+        |why: &str| Error::InvalidInput(format!("cannot decode image {}: {why}", path.display()));
     let (d, x) = match crate::io::catch_panics(decode) {
         Ok(Ok(d)) => d,
-        Ok(Err(why)) if why.starts_with(jpeg::CORRUPT) => {
-            return Err(Error::InvalidInput(format!(
-                "cannot decode image {}: {why}",
-                path.display()
+        Ok(Err(why)) => return Err(cannot(&why)),
+        Err(panic) => {
+            return Err(cannot(&format!(
+                "the JPEG decoder failed ({panic}); please report this file"
             )));
         }
-        Ok(Err(why)) => {
-            tracing::debug!("JPEG decoded by the image crate: {why}");
-            return Ok(None);
-        }
-        Err(panic) => {
-            tracing::warn!("JPEG decoder failed ({panic}); decoding with the image crate");
-            return Ok(None);
-        }
     };
+    if !d.warnings.is_empty() {
+        tracing::warn!(
+            "{}: decoded, as libjpeg does, despite: {}",
+            path.display(),
+            d.warnings.join("; ")
+        );
+    }
+    let (w, h) = (d.width, d.height);
     let img = match d.channels {
-        1 => image::GrayImage::from_raw(d.width, d.height, d.data)
-            .map(image::DynamicImage::ImageLuma8),
-        _ => {
-            image::RgbImage::from_raw(d.width, d.height, d.data).map(image::DynamicImage::ImageRgb8)
-        }
-    };
-    Ok(img.map(|img| {
-        let (img, turned) = oriented(img, bytes, apply_exif);
-        (img, x, turned)
-    }))
+        1 => image::GrayImage::from_raw(w, h, d.data).map(image::DynamicImage::ImageLuma8),
+        _ => image::RgbImage::from_raw(w, h, d.data).map(image::DynamicImage::ImageRgb8),
+    }
+    .ok_or_else(|| cannot("the decoded image has the wrong size"))?;
+    let (img, turned) = oriented(img, bytes, apply_exif);
+    Ok((img, x, turned))
 }
 
 /// [`load_rgb_source`] of a JPEG decoded at a reduced scale (libjpeg's DCT scaling,
 /// [`jpeg::decode_reduced`]: 1/2, 1/4 or 1/8, the smallest whose longer side is still at least
 /// `long`), with the denominator and the full image's size (EXIF orientation applied to both
-/// when `apply_exif`). Files that [`jpeg`] does not decode, and images too small to reduce, are
-/// decoded whole (denominator 1).
+/// when `apply_exif`). Other formats, and images too small to reduce, are decoded whole
+/// (denominator 1).
 pub fn load_rgb_source_reduced(
     path: &Path,
     apply_exif: bool,
@@ -96,15 +91,12 @@ pub fn load_rgb_source_reduced(
             )
             .map(|(d, denom, full)| (d, (denom, full)))
         };
-        if let Some((img, (denom, (fw, fh)), turned)) =
-            decoded_jpeg(&bytes, apply_exif, path, decode)?
-        {
-            let full = match turned {
-                false => (fw as u32, fh as u32),
-                true => (fh as u32, fw as u32),
-            };
-            return Ok((source_of(img), denom as u32, full));
-        }
+        let (img, (denom, (fw, fh)), turned) = decoded_jpeg(&bytes, apply_exif, path, decode)?;
+        let full = match turned {
+            false => (fw as u32, fh as u32),
+            true => (fh as u32, fw as u32),
+        };
+        return Ok((source_of(img), denom as u32, full));
     }
     drop(decode_stage);
     let src = load_rgb_source(path, apply_exif)?;
@@ -138,18 +130,9 @@ fn oriented(
     )
 }
 
-/// `img` turned by the EXIF orientation of the JPEG `bytes` if `apply_exif`.
-fn with_jpeg_orientation(
-    img: image::DynamicImage,
-    bytes: &[u8],
-    apply_exif: bool,
-) -> image::DynamicImage {
-    oriented(img, bytes, apply_exif).0
-}
-
-/// Refuses what [`decode`] refuses before decoding: a missing or irregular file, a truncated
-/// JPEG, a header above [`MAX_IMAGE_PIXELS`].
-/// Returns the file's bytes when it is a JPEG (read whole for the truncation check).
+/// Refuses what [`decode`] refuses before decoding: a missing or irregular file, a format not
+/// decoded here, a header above [`MAX_IMAGE_PIXELS`].
+/// Returns the file's bytes when it is a JPEG (decoded from memory).
 fn check_image_file(path: &Path) -> Result<Option<Vec<u8>>> {
     let meta = std::fs::metadata(path)
         .map_err(|_| Error::InvalidInput(format!("image {} does not exist", path.display())))?;
@@ -159,23 +142,16 @@ fn check_image_file(path: &Path) -> Result<Option<Vec<u8>>> {
             path.display()
         )));
     }
-    // A JPEG cut short decodes "successfully" with the rest of the image gray: refuse it.
+    // A JPEG: read whole, its size and soundness checked by its decoder.
     let mut head = [0u8; 2];
     let is_jpeg = std::fs::File::open(path)
         .and_then(|mut f| std::io::Read::read_exact(&mut f, &mut head))
         .is_ok()
         && head == [0xff, 0xd8];
-    let jpeg = match is_jpeg {
-        true => Some(std::fs::read(path).map_err(|e| Error::io(path, e))?),
-        false => None,
-    };
-    if jpeg.as_deref().is_some_and(gray::jpeg_truncated) {
-        return Err(Error::InvalidInput(format!(
-            "image {} is a truncated JPEG (no end-of-image marker after its last scan); \
-             copy or export it again",
-            path.display()
-        )));
+    if is_jpeg {
+        return Ok(Some(std::fs::read(path).map_err(|e| Error::io(path, e))?));
     }
+    refuse_unsupported(path)?;
     if let Ok((w, h)) = reader(path)?.into_dimensions()
         && w as u64 * h as u64 > MAX_IMAGE_PIXELS
     {
@@ -186,7 +162,55 @@ fn check_image_file(path: &Path) -> Result<Option<Vec<u8>>> {
             MAX_IMAGE_PIXELS / 1_000_000
         )));
     }
-    Ok(jpeg)
+    Ok(None)
+}
+
+/// Camera RAW files by extension (most are TIFF inside, and would decode as their thumbnail).
+const RAW_EXTENSIONS: [&str; 16] = [
+    "cr2", "cr3", "crw", "nef", "nrw", "arw", "srf", "sr2", "dng", "orf", "rw2", "raf", "pef",
+    "srw", "3fr", "iiq",
+];
+
+/// Refuses, with what to do instead, the photo formats not decoded here: HEIC/HEIF/AVIF (what
+/// phones save), and camera RAW files.
+fn refuse_unsupported(path: &Path) -> Result<()> {
+    let mut head = [0u8; 16];
+    let n = std::fs::File::open(path)
+        .and_then(|mut f| std::io::Read::read(&mut f, &mut head))
+        .unwrap_or(0);
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .unwrap_or_default();
+    let brand = (n >= 12 && &head[4..8] == b"ftyp").then(|| &head[8..12]);
+    let heif = [
+        b"heic", b"heix", b"hevc", b"hevx", b"heim", b"heis", b"hevm", b"hevs", b"mif1", b"msf1",
+        b"avif", b"avis",
+    ];
+    if brand.is_some_and(|b| heif.iter().any(|h| b == *h))
+        || ["heic", "heif", "avif"].contains(&ext.as_str())
+    {
+        return Err(Error::InvalidInput(format!(
+            "image {} is HEIC/HEIF/AVIF, which is not decoded here; convert it to JPEG or PNG \
+             first (e.g. `heif-convert`, `sips -s format jpeg`, ImageMagick's `magick`), or set \
+             the phone to save JPEG (\"Most Compatible\")",
+            path.display()
+        )));
+    }
+    let raw_magic = brand == Some(b"crx ")
+        || head.starts_with(b"FUJIFILMCCD-RAW")
+        || head.starts_with(b"IIU\0")
+        || head.starts_with(b"IIRO")
+        || head.starts_with(b"IIRS");
+    if raw_magic || RAW_EXTENSIONS.contains(&ext.as_str()) {
+        return Err(Error::InvalidInput(format!(
+            "image {} is a camera RAW file, which is not decoded here; develop it to JPEG, PNG \
+             or 16-bit TIFF first (e.g. `darktable-cli`, `rawtherapee-cli`, `dcraw -T`)",
+            path.display()
+        )));
+    }
+    Ok(())
 }
 
 fn reader(path: &Path) -> Result<image::ImageReader<std::io::BufReader<std::fs::File>>> {
@@ -232,10 +256,8 @@ pub fn load_gray(path: &Path) -> Result<GrayImage> {
 /// [`load_gray`], applying the EXIF orientation only with `apply_exif` (false: the pixels as
 /// stored, as `cv2.IMREAD_IGNORE_ORIENTATION` reads them).
 pub fn load_gray_with(path: &Path, apply_exif: bool) -> Result<GrayImage> {
-    if let Some(bytes) = check_image_file(path)?
-        && let Some(g) = jpeg_gray(&bytes, apply_exif, path)?
-    {
-        return Ok(g);
+    if let Some(bytes) = check_image_file(path)? {
+        return jpeg_gray(&bytes, apply_exif, path);
     }
     let img = decode_checked(path, apply_exif)?;
     let conversion = if img.color().has_color() {
@@ -250,26 +272,11 @@ pub fn load_gray_with(path: &Path, apply_exif: bool) -> Result<GrayImage> {
     })
 }
 
-/// A JPEG's luma channel (libjpeg's grayscale output, [`jpeg`]; zune-jpeg's luma for the files
-/// that decoder refuses), with its EXIF orientation applied if `apply_exif`; None when neither
-/// decodes it (the caller then decodes it the usual way, with the usual errors).
-fn jpeg_gray(bytes: &[u8], apply_exif: bool, path: &Path) -> Result<Option<GrayImage>> {
-    let img = match jpeg_image(bytes, jpeg::Output::Gray, apply_exif, path)? {
-        Some(img) => img,
-        None => {
-            let Some((w, h, luma)) = gray::jpeg_luma(bytes) else {
-                return Ok(None);
-            };
-            let Some(img) = image::GrayImage::from_raw(w, h, luma) else {
-                return Ok(None);
-            };
-            with_jpeg_orientation(image::DynamicImage::ImageLuma8(img), bytes, apply_exif)
-        }
-    };
-    if img.width() == 0 || img.height() == 0 {
-        return Ok(None);
-    }
-    Ok(Some(GrayImage {
+/// A JPEG's gray image as OpenCV's `IMREAD_GRAYSCALE` decodes it ([`jpeg::Output::Gray`]: the
+/// luma channel of a YCbCr file), with its EXIF orientation applied if `apply_exif`.
+fn jpeg_gray(bytes: &[u8], apply_exif: bool, path: &Path) -> Result<GrayImage> {
+    let img = jpeg_image(bytes, jpeg::Output::Gray, apply_exif, path)?;
+    Ok(GrayImage {
         width: img.width(),
         height: img.height(),
         data: img
@@ -278,7 +285,7 @@ fn jpeg_gray(bytes: &[u8], apply_exif: bool, path: &Path) -> Result<Option<GrayI
             .into_iter()
             .map(f32::from)
             .collect(),
-    }))
+    })
 }
 
 /// Reads an image file as RGB (0..1), with errors a user can act on: the pixels of OpenCV's

@@ -1,7 +1,7 @@
 //! Grayscale decoding as OpenCV's `imread(path, IMREAD_GRAYSCALE)` does it, so that SIFT sees
 //! the same pixels as `cv2.SIFT` on the same file:
 //! - JPEG: libjpeg's grayscale output (the luma channel, no color round trip), exactly as
-//!   libjpeg-turbo gives it for sequential files ([`super::jpeg`]), zune-jpeg's luma otherwise;
+//!   libjpeg-turbo gives it ([`super::jpeg`]);
 //! - PNG: libpng's `png_set_rgb_to_gray(0.299, 0.587)`: 15-bit weights 9797, 19234, 3737,
 //!   truncated, and when the file declares a gamma (gAMA, sRGB, or an sRGB ICC profile) the
 //!   sum taken in linear light through libpng's 8-bit gamma tables;
@@ -150,32 +150,6 @@ fn png_gamma(bytes: &[u8]) -> Option<u32> {
     if srgb { Some(45455) } else { gama }
 }
 
-/// Whether a JPEG's data ends before its end-of-image marker: no `FF D9` after its last
-/// start-of-scan `FF DA`. In entropy-coded data `FF` is always followed by `00` or a restart
-/// marker, so `FF D9` there is the end of the image; a file cut inside a scan has none. (An
-/// EXIF thumbnail's markers come before the main image's scans.)
-pub(crate) fn jpeg_truncated(bytes: &[u8]) -> bool {
-    match bytes.windows(2).rposition(|w| w == [0xff, 0xda]) {
-        None => true,
-        Some(sos) => !bytes[sos..].windows(2).any(|w| w == [0xff, 0xd9]),
-    }
-}
-
-/// The luma channel of a JPEG (what libjpeg gives for grayscale output), or None when the
-/// decoder cannot give it in strict mode (the caller falls back to the usual decoder).
-pub(crate) fn jpeg_luma(bytes: &[u8]) -> Option<(u32, u32, Vec<u8>)> {
-    let options = zune_core::options::DecoderOptions::default()
-        .jpeg_set_out_colorspace(zune_core::colorspace::ColorSpace::Luma)
-        .set_strict_mode(true);
-    let mut d = zune_jpeg::JpegDecoder::new_with_options(
-        zune_core::bytestream::ZCursor::new(bytes),
-        options,
-    );
-    let data = d.decode().ok()?;
-    let (w, h) = d.dimensions()?;
-    (data.len() == w * h).then_some((w as u32, h as u32, data))
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -210,26 +184,6 @@ mod tests {
         assert_eq!(from_linear[56], 128);
         assert_eq!(c.gray(7, 7, 7), 7);
         assert_eq!(Conversion::png(Some(100_000)), Conversion::Png);
-    }
-
-    #[test]
-    fn truncated_jpegs_are_told_from_complete_ones() {
-        let img = image::GrayImage::from_fn(40, 30, |x, y| image::Luma([(x * 5 + y * 3) as u8]));
-        let mut jpeg = Vec::new();
-        image::DynamicImage::ImageLuma8(img)
-            .write_to(
-                &mut std::io::Cursor::new(&mut jpeg),
-                image::ImageFormat::Jpeg,
-            )
-            .unwrap();
-        assert!(!jpeg_truncated(&jpeg));
-        // Trailing bytes after the end marker (some cameras append data) are fine.
-        let mut trailer = jpeg.clone();
-        trailer.extend_from_slice(b"trailing data");
-        assert!(!jpeg_truncated(&trailer));
-        assert!(jpeg_truncated(&jpeg[..jpeg.len() * 2 / 3]));
-        assert!(jpeg_truncated(&jpeg[..jpeg.len() - 2]));
-        assert!(jpeg_truncated(&jpeg[..20]), "no scan at all");
     }
 
     #[test]

@@ -36,6 +36,10 @@ pub enum DevCmd {
     /// Write an image as the RGB extractors see it (decoded by our reader, EXIF applied) to a
     /// PNG, so that another implementation can be fed exactly our pixels.
     DecodeRgb(DecodeRgbArgs),
+    /// Decode JPEGs with our decoder alone, at 1, 1/2, 1/4 and 1/8 of the size, in colour and
+    /// gray, into raw files and an index (used by scripts/jpeg_corpus.py to compare with
+    /// OpenCV).
+    DecodeJpegs(DecodeJpegsArgs),
     /// Raw SIFT of an image as OpenCV reports it (keypoints x, y, size, angle, response,
     /// octave; 0..255 descriptors) into a JSON file (used by scripts/sift_opencv.py).
     SiftDump(SiftDumpArgs),
@@ -56,6 +60,7 @@ impl DevCmd {
             DevCmd::SiftTime(a) => a.run(),
             DevCmd::DiskTime(a) => a.run(),
             DevCmd::DecodeRgb(a) => a.run(),
+            DevCmd::DecodeJpegs(a) => a.run(),
             DevCmd::SiftDump(a) => a.run(),
             DevCmd::BenchOne(a) => a.run(),
             DevCmd::Homography(a) => a.run(),
@@ -294,6 +299,59 @@ impl DecodeRgbArgs {
             });
             px.save(&out)?;
         }
+        Ok(())
+    }
+}
+
+/// The arguments of `clustergnn dev decode-jpegs`.
+#[derive(clap::Args)]
+pub struct DecodeJpegsArgs {
+    /// Where the decodes go: `I.rgbD` (RGB, interleaved) and `I.grayD` for the I-th file and
+    /// each denominator D, and `index.tsv` (I, file, `ok` or `refused`, width, height, the
+    /// warnings or the reason).
+    #[arg(long)]
+    out: PathBuf,
+    files: Vec<PathBuf>,
+}
+
+impl DecodeJpegsArgs {
+    fn run(self) -> Result<()> {
+        use clustergnn::image::{MAX_IMAGE_PIXELS, jpeg};
+        use std::io::Write;
+        std::fs::create_dir_all(&self.out)?;
+        let mut index = String::new();
+        for (i, file) in self.files.iter().enumerate() {
+            let bytes =
+                std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
+            let mut row = format!("{i}\t{}\t", file.display());
+            let mut notes = Vec::new();
+            for d in jpeg::SCALES {
+                for (output, name) in [(jpeg::Output::Native, "rgb"), (jpeg::Output::Gray, "gray")]
+                {
+                    match jpeg::decode_scaled(&bytes, output, MAX_IMAGE_PIXELS, d) {
+                        Ok(img) => {
+                            let data = match (name, img.channels) {
+                                ("rgb", 1) => img.data.iter().flat_map(|&v| [v; 3]).collect(),
+                                _ => img.data,
+                            };
+                            std::fs::write(self.out.join(format!("{i}.{name}{d}")), data)?;
+                            if d == 1 && name == "rgb" {
+                                row += &format!("ok\t{}\t{}\t", img.width, img.height);
+                                notes = img.warnings;
+                            }
+                        }
+                        Err(why) => {
+                            if d == 1 && name == "rgb" {
+                                row += "refused\t0\t0\t";
+                                notes = vec![why];
+                            }
+                        }
+                    }
+                }
+            }
+            index += &format!("{row}{}\n", notes.join("; ").replace(['\t', '\n'], " "));
+        }
+        std::fs::File::create(self.out.join("index.tsv"))?.write_all(index.as_bytes())?;
         Ok(())
     }
 }

@@ -132,6 +132,9 @@ const STATES: [(u16, u8, u8, u8); 114] = [
 const DC_BINS: usize = 64;
 const AC_BINS: usize = 256;
 
+/// How many conditioning tables a file may use (libjpeg's NUM_ARITH_TBLS).
+pub(super) const TABLES: usize = 16;
+
 /// A DAC segment's conditioning of one table: DC's lower and upper bounds L and U, AC's Kx.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Conditioning {
@@ -171,10 +174,10 @@ pub(super) struct ArithScan<'a> {
     pred: Vec<i32>,
     dc_context: Vec<usize>,
     tables: Vec<(usize, usize)>,
-    dc_stats: [[u8; DC_BINS]; 4],
-    ac_stats: [[u8; AC_BINS]; 4],
+    dc_stats: [[u8; DC_BINS]; TABLES],
+    ac_stats: [[u8; AC_BINS]; TABLES],
     fixed: u8,
-    cond: [Conditioning; 4],
+    cond: [Conditioning; TABLES],
 }
 
 impl<'a> ArithScan<'a> {
@@ -184,7 +187,7 @@ impl<'a> ArithScan<'a> {
         pass: Pass,
         (ss, se, al): (usize, usize, u32),
         tables: Vec<(usize, usize)>,
-        cond: [Conditioning; 4],
+        cond: [Conditioning; TABLES],
     ) -> Self {
         let n = tables.len();
         let mut s = ArithScan {
@@ -202,8 +205,8 @@ impl<'a> ArithScan<'a> {
             pred: vec![0; n],
             dc_context: vec![0; n],
             tables,
-            dc_stats: [[0; DC_BINS]; 4],
-            ac_stats: [[0; AC_BINS]; 4],
+            dc_stats: [[0; DC_BINS]; TABLES],
+            ac_stats: [[0; AC_BINS]; TABLES],
             fixed: 113,
             cond,
         };

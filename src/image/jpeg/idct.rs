@@ -75,9 +75,19 @@ fn shl(a: Lanes) -> Lanes {
     std::array::from_fn(|i| a[i] << CONST_BITS)
 }
 
-/// One 1-D pass of jidctint.c's even/odd butterflies on eight inputs (each a lane vector);
-/// returns the eight outputs before descaling, in order 0..7. (libjpeg's shortcut for an
-/// all-zero AC input gives the same values as the full pass, so there is none here.)
+/// Each lane's value wrapped to 16 bits, as a 16-bit SIMD addition leaves it.
+#[inline(always)]
+fn wrap16(a: Lanes) -> Lanes {
+    std::array::from_fn(|i| a[i] as i16 as i32)
+}
+
+/// One 1-D pass of jidctint.c's even/odd butterflies on eight inputs (each a lane vector of
+/// 16-bit values), as libjpeg-turbo's x86 SIMD code (`jsimd_idct_islow_avx2`, the code
+/// OpenCV's `imread` runs) computes it: the products and their sums in 32 bits, but the sums
+/// of two inputs (`in0 + in4`, `in0 - in4`, `in7 + in3`, `in5 + in1`) in 16 bits. For the
+/// coefficients of a sound file nothing overflows and this is jidctint.c's arithmetic; for
+/// the wild ones of a damaged file, it wraps where libjpeg-turbo's wraps. Returns the eight
+/// outputs before descaling, in order 0..7.
 #[inline(always)]
 fn butterflies(x: [Lanes; 8]) -> [Lanes; 8] {
     // Even part.
@@ -85,16 +95,16 @@ fn butterflies(x: [Lanes; 8]) -> [Lanes; 8] {
     let z1 = mul(add(z2, z3), FIX_0_541196100);
     let tmp2 = add(z1, mul(z3, -FIX_1_847759065));
     let tmp3 = add(z1, mul(z2, FIX_0_765366865));
-    let tmp0 = shl(add(x[0], x[4]));
-    let tmp1 = shl(sub(x[0], x[4]));
+    let tmp0 = shl(wrap16(add(x[0], x[4])));
+    let tmp1 = shl(wrap16(sub(x[0], x[4])));
     let (tmp10, tmp13) = (add(tmp0, tmp3), sub(tmp0, tmp3));
     let (tmp11, tmp12) = (add(tmp1, tmp2), sub(tmp1, tmp2));
     // Odd part.
     let (t0, t1, t2, t3) = (x[7], x[5], x[3], x[1]);
     let z1 = add(t0, t3);
     let z2 = add(t1, t2);
-    let z3 = add(t0, t2);
-    let z4 = add(t1, t3);
+    let z3 = wrap16(add(t0, t2));
+    let z4 = wrap16(add(t1, t3));
     let z5 = mul(add(z3, z4), FIX_1_175875602);
     let t0 = mul(t0, FIX_0_298631336);
     let t1 = mul(t1, FIX_2_053119869);
@@ -120,23 +130,38 @@ fn butterflies(x: [Lanes; 8]) -> [Lanes; 8] {
     ]
 }
 
-/// One block: dequantized coefficients in, 8 x 8 samples out (row stride `stride`).
+/// A pass's output descaled by `n` bits and saturated to 16 bits (`vpackssdw`).
+#[inline(always)]
+fn descale_sat16(x: i32, n: u32) -> i32 {
+    descale(x, n).clamp(i16::MIN as i32, i16::MAX as i32)
+}
+
+/// One block: dequantized coefficients in, 8 x 8 samples out (row stride `stride`), with
+/// libjpeg-turbo's SIMD data flow: coefficients times quantization steps kept to 16 bits
+/// (`vpmullw`), each pass's outputs saturated to 16 bits, the samples clamped to 0..255; and
+/// its shortcut when every coefficient past the first row is zero (the first row, times its
+/// steps and scaled by 2^PASS1_BITS in 16 bits, is then each column's pass-1 output).
 #[inline(always)]
 fn idct_block(coefs: &[i16], quant: &[u16; 64], out: &mut [u8], stride: usize) {
-    // Pass 1 on the columns (the lanes), results scaled up by 2^PASS1_BITS.
-    let rows: [Lanes; 8] = std::array::from_fn(|r| {
-        std::array::from_fn(|c| (coefs[8 * r + c] as i32).wrapping_mul(quant[8 * r + c] as i32))
-    });
-    let y = butterflies(rows);
-    // Transposed, so that pass 2 runs on the rows as lanes.
-    let t: [Lanes; 8] =
-        std::array::from_fn(|c| std::array::from_fn(|r| descale(y[r][c], CONST_BITS - PASS1_BITS)));
+    let deq = |i: usize| (coefs[i] as i32).wrapping_mul(quant[i] as i32) as i16 as i32;
+    // Pass 1 on the columns (the lanes), results scaled up by 2^PASS1_BITS; transposed, so
+    // that pass 2 runs on the rows as lanes.
+    let t: [Lanes; 8] = if coefs[8..64].iter().all(|&c| c == 0) {
+        std::array::from_fn(|c| [(deq(c) << PASS1_BITS) as i16 as i32; 8])
+    } else {
+        let rows: [Lanes; 8] = std::array::from_fn(|r| std::array::from_fn(|c| deq(8 * r + c)));
+        let y = butterflies(rows);
+        std::array::from_fn(|c| {
+            std::array::from_fn(|r| descale_sat16(y[r][c], CONST_BITS - PASS1_BITS))
+        })
+    };
     // Pass 2, descaled by 2^(PASS1_BITS + 3) more (the 1/8 of the 2-D transform).
     let z = butterflies(t);
     for r in 0..8 {
         let o = &mut out[r * stride..r * stride + 8];
         for (c, v) in o.iter_mut().enumerate() {
-            *v = idct_limit(descale(z[c][r], CONST_BITS + PASS1_BITS + 3));
+            let x = descale_sat16(z[c][r], CONST_BITS + PASS1_BITS + 3);
+            *v = (x.clamp(-128, 127) + 128) as u8;
         }
     }
 }
@@ -162,87 +187,130 @@ fn inverse_dct_band / inverse_dct_band_portable(coefs: &[i16], quant: &[u16; 64]
 }
 
 /// jidctred.c's constants (CONST_BITS 13).
-const FIX_0_211164243: i64 = 1730;
-const FIX_0_509795579: i64 = 4176;
-const FIX_0_601344887: i64 = 4926;
-const FIX_0_720959822: i64 = 5906;
-const FIX_0_850430095: i64 = 6967;
-const FIX_1_061594337: i64 = 8697;
-const FIX_1_272758580: i64 = 10426;
-const FIX_1_451774981: i64 = 11893;
-const FIX_2_172734803: i64 = 17799;
-const FIX_3_624509785: i64 = 29692;
+const FIX_0_211164243: i32 = 1730;
+const FIX_0_509795579: i32 = 4176;
+const FIX_0_601344887: i32 = 4926;
+const FIX_0_720959822: i32 = 5906;
+const FIX_0_850430095: i32 = 6967;
+const FIX_1_061594337: i32 = 8697;
+const FIX_1_272758580: i32 = 10426;
+const FIX_1_451774981: i32 = 11893;
+const FIX_2_172734803: i32 = 17799;
+const FIX_3_624509785: i32 = 29692;
 
-#[inline]
-fn descale64(x: i64, n: u32) -> i64 {
-    x.wrapping_add(1 << (n - 1)) >> n
+/// A sum of products in 32 bits, wrapping as `pmaddwd` and `paddd` do.
+#[inline(always)]
+fn dot<const K: usize>(x: [i32; K], k: [i32; K]) -> i32 {
+    x.iter()
+        .zip(k)
+        .fold(0i32, |s, (&x, k)| s.wrapping_add(x.wrapping_mul(k)))
 }
 
-/// jidctred.c's 8-to-4 step on the inputs `x[k]` (k = 0..7, 4 unused): the outputs 0..3 before
-/// descaling. Its shortcuts for zero inputs give the same values, so there are none here.
+/// jidctred.c's 8-to-4 step on 16-bit inputs `x[k]` (k = 0..7, 4 unused), in 32 bits as
+/// libjpeg-turbo's `jsimd_idct_4x4_sse2` computes it: the outputs 0..3 before descaling.
 #[inline(always)]
-fn reduced4(x: [i64; 8]) -> [i64; 4] {
+fn reduced4(x: [i32; 8]) -> [i32; 4] {
     let tmp0 = x[0] << (CONST_BITS + 1);
-    let tmp2 = x[2] * (FIX_1_847759065 as i64) + x[6] * -(FIX_0_765366865 as i64);
-    let (tmp10, tmp12) = (tmp0 + tmp2, tmp0 - tmp2);
-    let (z1, z2, z3, z4) = (x[7], x[5], x[3], x[1]);
-    let t0 =
-        z1 * -FIX_0_211164243 + z2 * FIX_1_451774981 + z3 * -FIX_2_172734803 + z4 * FIX_1_061594337;
-    let t2 = z1 * -FIX_0_509795579
-        + z2 * -FIX_0_601344887
-        + z3 * (FIX_0_899976223 as i64)
-        + z4 * (FIX_2_562915447 as i64);
-    [tmp10 + t2, tmp12 + t0, tmp12 - t0, tmp10 - t2]
+    let tmp2 = dot([x[2], x[6]], [FIX_1_847759065, -FIX_0_765366865]);
+    let (tmp10, tmp12) = (tmp0.wrapping_add(tmp2), tmp0.wrapping_sub(tmp2));
+    let odd = [x[7], x[5], x[3], x[1]];
+    let t0 = dot(
+        odd,
+        [
+            -FIX_0_211164243,
+            FIX_1_451774981,
+            -FIX_2_172734803,
+            FIX_1_061594337,
+        ],
+    );
+    let t2 = dot(
+        odd,
+        [
+            -FIX_0_509795579,
+            -FIX_0_601344887,
+            FIX_0_899976223,
+            FIX_2_562915447,
+        ],
+    );
+    [
+        tmp10.wrapping_add(t2),
+        tmp12.wrapping_add(t0),
+        tmp12.wrapping_sub(t0),
+        tmp10.wrapping_sub(t2),
+    ]
 }
 
-/// jidctred.c's 8-to-2 step (inputs 2, 4 and 6 unused): outputs 0 and 1 before descaling.
+/// jidctred.c's 8-to-2 odd part on 16-bit inputs (1, 3, 5, 7).
 #[inline(always)]
-fn reduced2(x: [i64; 8]) -> [i64; 2] {
-    let tmp10 = x[0] << (CONST_BITS + 2);
-    let tmp0 = x[7] * -FIX_0_720959822
-        + x[5] * FIX_0_850430095
-        + x[3] * -FIX_1_272758580
-        + x[1] * FIX_3_624509785;
-    [tmp10 + tmp0, tmp10 - tmp0]
+fn reduced2_odd(x: [i32; 8]) -> i32 {
+    dot(
+        [x[7], x[5], x[3], x[1]],
+        [
+            -FIX_0_720959822,
+            FIX_0_850430095,
+            -FIX_1_272758580,
+            FIX_3_624509785,
+        ],
+    )
+}
+
+/// A sample from a pass-2 output: saturated to 16, then 8 bits, centred (`packssdw`,
+/// `packsswb`, `paddb`).
+#[inline(always)]
+fn sample(x: i32) -> u8 {
+    (x.clamp(i16::MIN as i32, i16::MAX as i32).clamp(-128, 127) + 128) as u8
 }
 
 /// One block through jidctred.c's `jpeg_idct_4x4`, `_2x2` or `_1x1` (`n` = 4, 2, 1): n x n
-/// samples (row stride `stride`). The arithmetic is libjpeg's: dequantized values as C ints,
-/// the passes in its 64-bit JLONG, the work array's ints between them.
+/// samples (row stride `stride`), with the arithmetic of the code libjpeg-turbo runs on x86:
+/// `jsimd_idct_4x4_sse2` and `jsimd_idct_2x2_sse2` (dequantized values kept to 16 bits, the
+/// passes in 32, saturation between them), and C's `jpeg_idct_1x1` (quantization steps as
+/// 16-bit `ISLOW_MULT_TYPE`, its range-limit table). For a sound file this is jidctred.c's
+/// arithmetic exactly.
 fn idct_block_reduced(coefs: &[i16], quant: &[u16; 64], out: &mut [u8], stride: usize, n: usize) {
-    let q =
-        |r: usize, c: usize| (coefs[8 * r + c] as i32).wrapping_mul(quant[8 * r + c] as i32) as i64;
+    let deq = |i: usize| (coefs[i] as i32).wrapping_mul(quant[i] as i32) as i16 as i32;
     match n {
-        1 => out[0] = idct_limit(descale64(q(0, 0), 3) as i32),
-        2 => reduced_passes(q, reduced2, out, stride),
-        _ => reduced_passes(q, reduced4, out, stride),
-    }
-}
-
-/// The two passes of an 8-to-N reduced IDCT: `step` on the columns of the dequantized block `q`
-/// into the work array, then on its N rows into the output. libjpeg skips the columns whose
-/// outputs the row pass never reads (4; 2, 4 and 6 for N = 2); they are computed and ignored
-/// here, with the same result.
-fn reduced_passes<const N: usize>(
-    q: impl Fn(usize, usize) -> i64,
-    step: fn([i64; 8]) -> [i64; N],
-    out: &mut [u8],
-    stride: usize,
-) {
-    // The N-point steps carry log2(8 / N) more bits than jidctint.c's.
-    let extra = (8 / N).trailing_zeros();
-    // The work array: column c's N outputs, as C ints.
-    let ws: [[i32; N]; 8] = std::array::from_fn(|c| {
-        step(std::array::from_fn(|r| q(r, c)))
-            .map(|v| descale64(v, CONST_BITS - PASS1_BITS + extra) as i32)
-    });
-    for r in 0..N {
-        for (x, v) in step(std::array::from_fn(|k| ws[k][r] as i64))
-            .into_iter()
-            .enumerate()
-        {
-            out[r * stride + x] =
-                idct_limit(descale64(v, CONST_BITS + PASS1_BITS + 3 + extra) as i32);
+        1 => {
+            let dc = (coefs[0] as i32).wrapping_mul(quant[0] as i16 as i32);
+            out[0] = idct_limit(descale(dc, 3));
+        }
+        2 => {
+            // Pass 1 on columns 0, 1, 3, 5, 7 (rows 0, 1, 3, 5, 7), kept in 32 bits.
+            let ws: [[i32; 2]; 8] = std::array::from_fn(|c| {
+                let x: [i32; 8] = std::array::from_fn(|r| deq(8 * r + c));
+                let (even, odd) = (x[0] << (CONST_BITS + 2), reduced2_odd(x));
+                [even.wrapping_add(odd), even.wrapping_sub(odd)]
+                    .map(|v| descale(v, CONST_BITS - PASS1_BITS + 2))
+            });
+            for r in 0..2 {
+                // The odd inputs saturated to 16 bits; the even one shifted in 32.
+                let x: [i32; 8] =
+                    std::array::from_fn(|c| ws[c][r].clamp(i16::MIN as i32, i16::MAX as i32));
+                let even = ws[0][r].wrapping_shl(CONST_BITS + 2);
+                let odd = reduced2_odd(x);
+                let d = CONST_BITS + PASS1_BITS + 3 + 2;
+                out[r * stride] = sample(descale(even.wrapping_add(odd), d));
+                out[r * stride + 1] = sample(descale(even.wrapping_sub(odd), d));
+            }
+        }
+        _ => {
+            // Pass 1 on the columns; the shortcut when rows 1-3 and 5-7 are zero (the first
+            // row times its steps, scaled by 2^PASS1_BITS in 16 bits).
+            let zero = (8..64).filter(|i| i / 8 != 4).all(|i| coefs[i] == 0);
+            let ws: [[i32; 4]; 8] = std::array::from_fn(|c| {
+                if zero {
+                    [(deq(c) << PASS1_BITS) as i16 as i32; 4]
+                } else {
+                    reduced4(std::array::from_fn(|r| deq(8 * r + c)))
+                        .map(|v| descale_sat16(v, CONST_BITS - PASS1_BITS + 1))
+                }
+            });
+            for r in 0..4 {
+                let y = reduced4(std::array::from_fn(|c| ws[c][r]));
+                for (x, v) in y.into_iter().enumerate() {
+                    out[r * stride + x] = sample(descale(v, CONST_BITS + PASS1_BITS + 3 + 1));
+                }
+            }
         }
     }
 }
@@ -334,5 +402,38 @@ mod tests {
         assert!(out.iter().all(|&v| v == 255));
         idct_block(&dc(-2000), &quant, &mut out, 8);
         assert!(out.iter().all(|&v| v == 0));
+    }
+
+    #[test]
+    fn damaged_coefficients_wrap_and_saturate_as_libjpeg_turbo_s_simd_code_does() {
+        // A DC of 5000 times a step of 8: 40000 wraps to -25536 in 16 bits (vpmullw), and
+        // times 4 (PASS1_BITS) to 28928; the row pass gives (28928 + 16) >> 5 = 904, clamped
+        // to 127, so 255. jidctint.c in C ints would give 40000 * 4 / 32 = 5000, whose
+        // range-limit entry (5000 & 1023 = 904) is 8: what OpenCV's imread does not give.
+        let mut c = [0i16; 64];
+        c[0] = 5000;
+        let mut quant = [1u16; 64];
+        quant[0] = 8;
+        let mut out = [0u8; 64];
+        idct_block(&c, &quant, &mut out, 8);
+        assert!(out.iter().all(|&v| v == 255), "{out:?}");
+        // With an AC coefficient the full column pass runs, whose outputs saturate to 16 bits
+        // instead of wrapping: -25536 times 4 stays at -32768, and every sample is 0.
+        c[8] = 1;
+        idct_block(&c, &quant, &mut out, 8);
+        assert!(out.iter().all(|&v| v == 0), "{out:?}");
+        // Reduced: 1/2 (the SSE2 4 x 4 code) saturates too; 1/8 (C) wraps through the
+        // range-limit table, its step taken as a 16-bit ISLOW_MULT_TYPE.
+        c[8] = 0;
+        let mut small = [0u8; 16];
+        idct_block_reduced(&c, &quant, &mut small, 4, 4);
+        assert!(small.iter().all(|&v| v == 255), "{small:?}");
+        let mut one = [0u8; 1];
+        idct_block_reduced(&c, &quant, &mut one, 1, 1);
+        assert_eq!(one[0], idct_limit(descale(40000, 3)));
+        quant[0] = 40000;
+        c[0] = 1;
+        idct_block_reduced(&c, &quant, &mut one, 1, 1);
+        assert_eq!(one[0], idct_limit(descale(40000 - 65536, 3)));
     }
 }

@@ -3,7 +3,7 @@
 //! segments), each scan handed to its entropy decoder MCU by MCU with its restart markers, and
 //! the rules for bytes where a marker belongs (skipped with a warning, as libjpeg does).
 
-use super::arith::{ArithScan, Conditioning};
+use super::arith::{self, ArithScan, Conditioning};
 use super::huffman::{Huffman, HuffmanScan, Pass};
 use super::{NATURAL, Refusal, corrupt};
 
@@ -78,7 +78,7 @@ struct Tables {
     qt: [Option<[u16; 64]>; 4],
     dc: [Option<Huffman>; 4],
     ac: [Option<Huffman>; 4],
-    cond: [Conditioning; 4],
+    cond: [Conditioning; arith::TABLES],
     restart: usize,
 }
 
@@ -121,12 +121,16 @@ pub(super) fn parse(b: &[u8], max_pixels: u64) -> Result<Frame, Refusal> {
         qt: [None; 4],
         dc: Default::default(),
         ac: Default::default(),
-        cond: [Conditioning::default(); 4],
+        cond: [Conditioning::default(); arith::TABLES],
         restart: 0,
     };
     let (mut frame, mut jfif, mut adobe) = (None::<Frame>, false, None);
     let mut warnings = Vec::new();
-    let (mut pos, mut discarded) = (2, 0usize);
+    // OpenCV takes a file for a JPEG by its first three bytes (FF D8 FF).
+    if b.get(2) != Some(&0xff) {
+        return Err(corrupt("no marker after the start-of-image marker"));
+    }
+    let (mut pos, mut discarded, mut scans) = (2, 0usize, 0);
     loop {
         let Some((marker, after)) = next_marker(b, pos, &mut discarded) else {
             // libjpeg warns of a premature end and goes on as if the end marker were there: the
@@ -143,6 +147,8 @@ pub(super) fn parse(b: &[u8], max_pixels: u64) -> Result<Frame, Refusal> {
         note_discarded(&mut warnings, &mut discarded, marker);
         pos = after;
         match marker {
+            // libjpeg's JERR_NO_SOS: an end before any scan (a file of tables only).
+            0xd9 if scans == 0 => return Err("no scan: the file has no image data".into()),
             0xd9 => break,
             // Restart markers between scans, and TEM: no segment; libjpeg passes them over.
             0xd0..=0xd7 | 0x01 => continue,
@@ -177,12 +183,21 @@ pub(super) fn parse(b: &[u8], max_pixels: u64) -> Result<Frame, Refusal> {
             }
             0xda => {
                 let f = frame.as_mut().ok_or("scan before the frame")?;
-                let (next, unused) = scan(b, pos + len, seg, f, &t)?;
+                let (next, unused) = scan(b, pos + len, seg, f, &mut t)?;
                 // Bytes of the scan's data that no block used count, as in libjpeg, with any
                 // junk before the next marker.
                 discarded += unused;
                 warnings.append(&mut f.warnings);
                 pos = next;
+                scans += 1;
+                if scans == 1 && !f.progressive && f.comps.iter().all(|c| c.quant.is_some()) {
+                    // A single-scan file: libjpeg has the image, and reads what follows only in
+                    // jpeg_finish_decompress, whose errors OpenCV's imread ignores.
+                    if let Err(why) = tail(b, pos, &mut discarded, &mut warnings) {
+                        warnings.push(format!("{why} after the image (ignored, as OpenCV does)"));
+                    }
+                    break;
+                }
                 continue;
             }
             m => return Err(format!("an unknown marker 0x{m:02x}")),
@@ -193,6 +208,37 @@ pub(super) fn parse(b: &[u8], max_pixels: u64) -> Result<Frame, Refusal> {
     f.color = color_space(&f, jfif, adobe, &mut warnings);
     f.warnings = warnings;
     Ok(f)
+}
+
+/// The markers after a single-scan file's scan, up to the end marker: segments skipped,
+/// junk before a marker and a missing end marker warned about; a second scan, a segment cut
+/// short or a second start-of-image an error (which the caller only warns about).
+fn tail(
+    b: &[u8],
+    mut pos: usize,
+    discarded: &mut usize,
+    warnings: &mut Vec<String>,
+) -> Result<(), Refusal> {
+    loop {
+        let Some((marker, after)) = next_marker(b, pos, discarded) else {
+            warnings.push("no end-of-image marker".into());
+            return Ok(());
+        };
+        note_discarded(warnings, discarded, marker);
+        pos = after;
+        match marker {
+            0xd9 => return Ok(()),
+            0xd0..=0xd7 | 0x01 => continue,
+            0xda => return Err("a second scan in a single-scan file".into()),
+            0xd8 => return Err("a second start-of-image marker".into()),
+            _ => {}
+        }
+        let len = u16_at(b, pos)?;
+        if len < 2 || pos + len > b.len() {
+            return Err(format!("a bad segment (marker 0x{marker:02x})"));
+        }
+        pos += len;
+    }
 }
 
 /// libjpeg's default_decompress_parms: the colour space from the JFIF and Adobe segments, else
@@ -281,14 +327,14 @@ fn read_dht(
 }
 
 /// DAC: arithmetic conditioning (jdmarker.c's get_dac).
-fn read_dac(s: &[u8], cond: &mut [Conditioning; 4]) -> Result<(), Refusal> {
+fn read_dac(s: &[u8], cond: &mut [Conditioning; arith::TABLES]) -> Result<(), Refusal> {
     if !s.len().is_multiple_of(2) {
         return Err("bad DAC segment".into());
     }
     for p in s.chunks_exact(2) {
         let (index, val) = (p[0] as usize, p[1]);
         match index {
-            0..=3 => {
+            0..arith::TABLES => {
                 let (l, u) = (val & 15, val >> 4);
                 if l > u {
                     return Err("bad DAC value".into());
@@ -296,12 +342,8 @@ fn read_dac(s: &[u8], cond: &mut [Conditioning; 4]) -> Result<(), Refusal> {
                 cond[index].dc_l = l;
                 cond[index].dc_u = u;
             }
-            16..=19 => {
-                if !(1..=63).contains(&val) {
-                    return Err("bad DAC value".into());
-                }
-                cond[index - 16].ac_k = val;
-            }
+            // Any Kx, as libjpeg takes it (it is only compared with coefficient indices).
+            arith::TABLES..32 => cond[index - arith::TABLES].ac_k = val,
             _ => return Err("bad DAC table index".into()),
         }
     }
@@ -341,15 +383,21 @@ fn read_frame(marker: u8, seg: &[u8], max_pixels: u64) -> Result<Frame, Refusal>
         return Err("no height in the frame header (DNL) or an empty image".into());
     }
     if width as u64 * height as u64 > max_pixels {
-        return Err("image too large".into());
+        return Err(format!(
+            "{width} x {height} ({:.0} Mpx): too large, above the {:.0} Mpx this tool decodes; \
+             downscale it first",
+            width as f64 * height as f64 / 1e6,
+            max_pixels as f64 / 1e6
+        ));
     }
     if !matches!(nc, 1 | 3 | 4) {
         return Err(format!(
             "{nc} components (1, 3 or 4 are decoded: gray, colour, CMYK)"
         ));
     }
-    if seg.len() < 6 + 3 * nc {
-        return Err("short frame header".into());
+    // libjpeg's get_sof: the length must be the components' exactly.
+    if seg.len() != 6 + 3 * nc {
+        return Err("bad frame header length".into());
     }
     let mut comps: Vec<Component> = (0..nc)
         .map(|i| {
@@ -426,7 +474,7 @@ fn scan(
     start: usize,
     seg: &[u8],
     f: &mut Frame,
-    t: &Tables,
+    t: &mut Tables,
 ) -> Result<(usize, usize), Refusal> {
     let ns = *seg.first().ok_or("short scan header")? as usize;
     if ns == 0 || ns > 4 || seg.len() != 4 + 2 * ns {
@@ -447,9 +495,6 @@ fn scan(
             return Err("a component twice in a scan".into());
         }
         let (dc, ac) = ((tb >> 4) as usize, (tb & 15) as usize);
-        if dc > 3 || ac > 3 {
-            return Err("bad table number".into());
-        }
         let c = &mut f.comps[ci];
         if c.quant.is_none() {
             c.quant = Some(t.qt[c.tq].ok_or("missing quantization table")?);
@@ -525,9 +570,50 @@ fn scan(
     } else {
         Decoder::Huffman(HuffmanScan::new(b, start, pass, band, ns))
     };
+    // The tables the pass reads (jdhuff.c, jdphuff.c, jdarith.c): a number past the last
+    // table is an error only there; a Huffman table the file never defined is the standard one.
+    let (dc_used, ac_used) = match pass {
+        Pass::Sequential => (true, true),
+        Pass::DcFirst => (true, false),
+        Pass::DcRefine => (f.arithmetic, false),
+        Pass::AcFirst | Pass::AcRefine => (false, true),
+    };
+    for &(dc, ac) in &tables {
+        if f.arithmetic {
+            for (used, n) in [(dc_used && ah == 0, dc), (ac_used, ac)] {
+                if used && n >= arith::TABLES {
+                    return Err(format!(
+                        "a scan uses arithmetic table {n}, of {}",
+                        arith::TABLES
+                    ));
+                }
+            }
+            continue;
+        }
+        for (used, set, n, is_ac) in [
+            (dc_used, &mut t.dc, dc, false),
+            (ac_used, &mut t.ac, ac, true),
+        ] {
+            if used && set.get(n).is_none_or(Option::is_none) {
+                let standard = (n < 4).then(|| Huffman::standard(is_ac, n)).flatten();
+                let table = standard.ok_or_else(|| {
+                    format!("a scan uses Huffman table {n}, which the file never defines")
+                })?;
+                set[n] = Some(table);
+            }
+        }
+        if dc_used && !t.dc[dc].as_ref().is_some_and(Huffman::fits_dc) {
+            return Err("bad Huffman table (a DC symbol above 15)".into());
+        }
+    }
     let huff: Vec<(Option<&Huffman>, Option<&Huffman>)> = tables
         .iter()
-        .map(|&(dc, ac)| (t.dc[dc].as_ref(), t.ac[ac].as_ref()))
+        .map(|&(dc, ac)| {
+            (
+                t.dc.get(dc).and_then(Option::as_ref),
+                t.ac.get(ac).and_then(Option::as_ref),
+            )
+        })
         .collect();
     let restart = t.restart;
     let (mut left, mut next_rst) = (restart, 0u8);

@@ -339,6 +339,30 @@ mod tests {
     }
 
     #[test]
+    fn a_file_without_huffman_tables_decodes_with_the_standard_ones() {
+        // 420.jpg was written with annex K.3's tables (OpenCV's default), so without its DHT
+        // segments (as Motion-JPEG frames come) it decodes to the same pixels.
+        let good = fixture("420.jpg");
+        let mut bare = good.clone();
+        while let Some(at) = bare.windows(2).position(|w| w == [0xff, 0xc4]) {
+            let len = len_at(&bare, at + 2);
+            bare.drain(at..at + 2 + len);
+        }
+        assert!(bare.len() < good.len() - 400);
+        let want = decode(&good, Output::Native, 1 << 30).unwrap();
+        assert_eq!(
+            decode(&bare, Output::Native, 1 << 30).unwrap().data,
+            want.data
+        );
+        // Tables 2 and 3 have no standard one: refused, naming the table.
+        let sos = segment(&bare, 0xda);
+        let mut odd = bare.clone();
+        odd[sos + 4] = 0x22;
+        let e = decode(&odd, Output::Native, 1 << 30).unwrap_err();
+        assert!(e.contains("Huffman table 2"), "{e}");
+    }
+
+    #[test]
     fn broken_entropy_coded_data_is_refused_not_decoded_to_garbage() {
         for name in ["420-restart.jpg", "411.jpg", "gray.jpg", "420-large.jpg"] {
             let good = fixture(name);
