@@ -11,6 +11,10 @@ Every case is a command that must fail (bad options, bad or hostile files). Clas
   hang          still running after --timeout seconds
   wrong success exit 0 although the input is bad
   data loss     a file that must survive (an input, a file of the user's) was changed
+Beside them, valid files of every kind users have (JPEGs progressive, arithmetic-coded, with
+restart markers, CMYK, gray, 4:1:1, without Huffman tables; 16-bit PNG, TIFF, WebP, BMP), each
+of which `extract --features sift` must read:
+  valid input refused   such a file refused (or the run crashed)
 Data-loss cases are also checked by tests/hostile.rs, tests/collection.rs and tests/train.rs.
 Everything runs in a temporary folder; nothing outside it is written.
 """
@@ -299,8 +303,61 @@ def main():
         ]:
             py_cases.append((f"python: {name}", code))
 
+    # Valid files users have, which must be read (the class "valid input refused").
+    valid = {}
+    try:
+        import numpy as np
+        import cv2
+        from PIL import Image
+        yy, xx = np.mgrid[0:97, 0:131]
+        photo = np.stack([(xx * 2) % 256, (yy * 3) % 256, ((xx + yy) * 5) % 256], -1).astype(np.uint8)
+        photo[20:60, 30:90] = 255 - photo[20:60, 30:90]
+        S = cv2.IMWRITE_JPEG_SAMPLING_FACTOR
+        for name, flags in [("progressive", [cv2.IMWRITE_JPEG_PROGRESSIVE, 1]),
+                            ("restart-1", [cv2.IMWRITE_JPEG_RST_INTERVAL, 1]),
+                            ("411", [S, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_411]),
+                            ("optimized", [cv2.IMWRITE_JPEG_OPTIMIZE, 1])]:
+            valid[f"jpeg {name}"] = tmp / f"v-{name}.jpg"
+            cv2.imwrite(str(valid[f"jpeg {name}"]), photo, flags)
+        valid["jpeg gray"] = tmp / "v-gray.jpg"
+        cv2.imwrite(str(valid["jpeg gray"]), photo[:, :, 0])
+        img = Image.fromarray(photo)
+        valid["jpeg cmyk"] = tmp / "v-cmyk.jpg"
+        img.convert("CMYK").save(valid["jpeg cmyk"])
+        valid["jpeg pillow progressive"] = tmp / "v-pil-prog.jpg"
+        img.save(valid["jpeg pillow progressive"], progressive=True, quality=90)
+        if shutil.which("cjpeg"):
+            ppm = tmp / "v.ppm"
+            cv2.imwrite(str(ppm), photo)
+            for name, args in [("arithmetic", ["-arithmetic"]), ("arithmetic progressive", ["-arithmetic", "-progressive"]),
+                               ("restart every row", ["-restart", "1"])]:
+                valid[f"jpeg {name}"] = tmp / f"v-{name.replace(' ', '-')}.jpg"
+                subprocess.run(["cjpeg", *args, "-outfile", str(valid[f"jpeg {name}"]), str(ppm)], check=True)
+        std = tmp / "v-std.jpg"
+        cv2.imwrite(str(std), photo)
+        d, out, i = std.read_bytes(), bytearray(), 2
+        out += d[:2]
+        while d[i + 1] != 0xDA:
+            n = int.from_bytes(d[i + 2:i + 4], "big")
+            if d[i + 1] != 0xC4:
+                out += d[i:i + 2 + n]
+            i += 2 + n
+        valid["jpeg without Huffman tables"] = tmp / "v-nodht.jpg"
+        valid["jpeg without Huffman tables"].write_bytes(bytes(out + d[i:]))
+        valid["png 16-bit"] = tmp / "v-16.png"
+        cv2.imwrite(str(valid["png 16-bit"]), photo.astype(np.uint16) * 257)
+        valid["tiff lzw"] = tmp / "v.tif"
+        cv2.imwrite(str(valid["tiff lzw"]), photo, [cv2.IMWRITE_TIFF_COMPRESSION, 5])
+        valid["webp"] = tmp / "v.webp"
+        cv2.imwrite(str(valid["webp"]), photo)
+        valid["bmp"] = tmp / "v.bmp"
+        cv2.imwrite(str(valid["bmp"]), photo)
+    except ImportError as e:
+        print(f"no valid-file cases: {e}", file=sys.stderr)
+
     verbose = os.environ.get("PROBE_VERBOSE")
-    counts = {"clear error": 0, "panic": 0, "crash": 0, "hang": 0, "wrong success": 0, "data loss": 0}
+    counts = {"clear error": 0, "panic": 0, "crash": 0, "hang": 0, "wrong success": 0, "data loss": 0,
+              "valid input refused": 0, "valid input read": 0}
     bad_cases = []
 
     def probe(name, cmd, classify, last_line):
@@ -346,10 +403,18 @@ def main():
         probe(name, [sys.executable, "-c", script], python_kind,
               last_line=True)
     cases += py_cases
-    print("| cases | clear errors | panics | crashes | hangs | wrong successes | data losses |")
-    print("|---|---|---|---|---|---|---|")
+    for name, path in valid.items():
+        r = subprocess.run([binary, "extract", str(path), "--features", "sift", "--out", str(tmp / "v-out.safetensors")],
+                           capture_output=True, timeout=a.timeout, cwd=tmp)
+        kind = "valid input read" if r.returncode == 0 else "valid input refused"
+        counts[kind] += 1
+        if r.returncode != 0:
+            lines = r.stderr.decode(errors="replace").strip().splitlines()
+            bad_cases.append((kind, f"{name}: {lines[-1][:150] if lines else r.returncode}"))
+    print("| cases | clear errors | panics | crashes | hangs | wrong successes | data losses | valid files | valid input refused |")
+    print("|---|---|---|---|---|---|---|---|---|")
     print(f"| {len(cases)} | {counts['clear error']} | {counts['panic']} | {counts['crash']} | {counts['hang']} "
-          f"| {counts['wrong success']} | {counts['data loss']} |")
+          f"| {counts['wrong success']} | {counts['data loss']} | {len(valid)} | {counts['valid input refused']} |")
     for kind, name in bad_cases:
         print(f"{kind}: {name}")
 

@@ -227,9 +227,17 @@ fn decode_checked(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> 
             path.display()
         ))
     };
-    let mut decoder = reader(path)?.into_decoder().map_err(cannot)?;
+    let reader = reader(path)?;
+    let format = reader.format();
+    let mut decoder = reader.into_decoder().map_err(cannot)?;
     let orientation = image::ImageDecoder::orientation(&mut decoder).ok();
     let mut img = image::DynamicImage::from_decoder(decoder).map_err(cannot)?;
+    if matches!(
+        format,
+        Some(image::ImageFormat::Png | image::ImageFormat::Pnm)
+    ) {
+        img = strip_16(img);
+    }
     if let Some(o) = orientation
         && apply_exif
     {
@@ -242,6 +250,26 @@ fn decode_checked(path: &Path, apply_exif: bool) -> Result<image::DynamicImage> 
         )));
     }
     Ok(img)
+}
+
+/// A 16-bit image as OpenCV's `imread` makes 8 bits of a 16-bit PNG or PNM file: the high byte
+/// of each sample (libpng's `png_set_strip_16`). Other images as they are.
+fn strip_16(img: image::DynamicImage) -> image::DynamicImage {
+    use image::DynamicImage::*;
+    fn high<P: image::Pixel<Subpixel = u16>, Q: image::Pixel<Subpixel = u8>>(
+        img: image::ImageBuffer<P, Vec<u16>>,
+    ) -> image::ImageBuffer<Q, Vec<u8>> {
+        let (w, h) = img.dimensions();
+        let data = img.into_raw().into_iter().map(|v| (v >> 8) as u8).collect();
+        image::ImageBuffer::from_raw(w, h, data).expect("same layout")
+    }
+    match img {
+        ImageLuma16(i) => ImageLuma8(high(i)),
+        ImageLumaA16(i) => ImageLumaA8(high(i)),
+        ImageRgb16(i) => ImageRgb8(high(i)),
+        ImageRgba16(i) => ImageRgba8(high(i)),
+        other => other,
+    }
 }
 
 /// Reads an image file as grayscale (values 0..255), with errors a user can act on, as OpenCV's

@@ -309,8 +309,13 @@ pub struct DecodeJpegsArgs {
     /// Where the decodes go: `I.rgbD` (RGB, interleaved) and `I.grayD` for the I-th file and
     /// each denominator D, and `index.tsv` (I, file, `ok` or `refused`, width, height, the
     /// warnings or the reason).
+    #[arg(long, required_unless_present = "time")]
+    out: Option<PathBuf>,
+    /// Instead: time the full-size colour decode of each file (from memory) this many times
+    /// after one untimed, and print a JSON row per file with the median (used by
+    /// scripts/jpeg_speed.py).
     #[arg(long)]
-    out: PathBuf,
+    time: Option<usize>,
     files: Vec<PathBuf>,
 }
 
@@ -318,7 +323,34 @@ impl DecodeJpegsArgs {
     fn run(self) -> Result<()> {
         use clustergnn::image::{MAX_IMAGE_PIXELS, jpeg};
         use std::io::Write;
-        std::fs::create_dir_all(&self.out)?;
+        if let Some(repeats) = self.time {
+            for file in &self.files {
+                let bytes =
+                    std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
+                let decode = || {
+                    jpeg::decode(&bytes, jpeg::Output::Native, MAX_IMAGE_PIXELS)
+                        .map_err(|why| anyhow::anyhow!("{}: {why}", file.display()))
+                };
+                let d = decode()?;
+                let mut times = Vec::new();
+                for _ in 0..repeats.max(1) {
+                    let t = Instant::now();
+                    std::hint::black_box(decode()?);
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                times.sort_by(f64::total_cmp);
+                let row = serde_json::json!({
+                    "file": file.display().to_string(),
+                    "width": d.width,
+                    "height": d.height,
+                    "ms": times[times.len() / 2],
+                });
+                println!("{row}");
+            }
+            return Ok(());
+        }
+        let out = self.out.context("--out")?;
+        std::fs::create_dir_all(&out)?;
         let mut index = String::new();
         for (i, file) in self.files.iter().enumerate() {
             let bytes =
@@ -334,7 +366,7 @@ impl DecodeJpegsArgs {
                                 ("rgb", 1) => img.data.iter().flat_map(|&v| [v; 3]).collect(),
                                 _ => img.data,
                             };
-                            std::fs::write(self.out.join(format!("{i}.{name}{d}")), data)?;
+                            std::fs::write(out.join(format!("{i}.{name}{d}")), data)?;
                             if d == 1 && name == "rgb" {
                                 row += &format!("ok\t{}\t{}\t", img.width, img.height);
                                 notes = img.warnings;
@@ -351,7 +383,7 @@ impl DecodeJpegsArgs {
             }
             index += &format!("{row}{}\n", notes.join("; ").replace(['\t', '\n'], " "));
         }
-        std::fs::File::create(self.out.join("index.tsv"))?.write_all(index.as_bytes())?;
+        std::fs::File::create(out.join("index.tsv"))?.write_all(index.as_bytes())?;
         Ok(())
     }
 }
