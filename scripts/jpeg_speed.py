@@ -66,6 +66,8 @@ def main():
     ap.add_argument("--photo", type=Path)
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--out", type=Path, help="JSON of the medians")
+    ap.add_argument("--old", help="another build of clustergnn (with `dev decode-jpegs --time`), timed at 1 thread "
+                                  "alternating with ours (the files it does not decode are skipped)")
     a = ap.parse_args()
     photo = a.photo or max(Path("../shared/data/train-images").rglob("*.jpg"), key=lambda p: p.stat().st_size)
     img = cv2.imread(str(photo), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
@@ -83,22 +85,29 @@ def main():
         for name, args in CODINGS.items():
             files[name] = tmp / f"{name}.jpg"
             subprocess.run(["cjpeg", "-quality", "92", *args, "-outfile", str(files[name]), str(ppm)], check=True)
-        samples = {name: {"ours-1t": [], "ours-2t": [], "djpeg": [], "cv2": []} for name in files}
+        samples = {name: {"ours-1t": [], "ours-2t": [], "djpeg": [], "cv2": [], "old-1t": []} for name in files}
         for r in range(a.rounds):
             start = wall(["djpeg", "-outfile", "/dev/null", str(tiny)])
             for name, path in files.items():
                 s = samples[name]
                 s["ours-1t"].append(ours(a.binary, path, 1))
+                if a.old:
+                    try:
+                        s["old-1t"].append(ours(a.old, path, 1))
+                    except subprocess.CalledProcessError:
+                        pass
                 s["djpeg"].append(wall(["djpeg", "-outfile", "/dev/null", str(path)]) - start)
                 s["ours-2t"].append(ours(a.binary, path, 2))
                 s["cv2"].append(cv2_ms(path))
             print(f"round {r + 1} of {a.rounds}", file=sys.stderr, flush=True)
-        print(f"{'coding':20} {'ours 1t':>8} {'ours 2t':>8} {'djpeg':>8} {'cv2':>8} {'1t/djpeg':>9} {'1t/cv2':>7}  (ms)")
+        print(f"{'coding':20} {'ours 1t':>8} {'ours 2t':>8} {'djpeg':>8} {'cv2':>8} {'1t/djpeg':>9} {'1t/cv2':>7}"
+              f" {'old 1t':>8} {'1t/old':>7}  (ms)")
         for name in files:
-            m = {k: statistics.median(v) for k, v in samples[name].items()}
+            m = {k: statistics.median(v) for k, v in samples[name].items() if v}
             rows[name] = m
+            old = f" {m['old-1t']:8.1f} {m['ours-1t'] / m['old-1t']:7.2f}" if "old-1t" in m else ""
             print(f"{name:20} {m['ours-1t']:8.1f} {m['ours-2t']:8.1f} {m['djpeg']:8.1f} {m['cv2']:8.1f} "
-                  f"{m['ours-1t'] / m['djpeg']:9.2f} {m['ours-1t'] / m['cv2']:7.2f}")
+                  f"{m['ours-1t'] / m['djpeg']:9.2f} {m['ours-1t'] / m['cv2']:7.2f}{old}")
     if a.out:
         a.out.write_text(json.dumps(rows, indent=1))
 
