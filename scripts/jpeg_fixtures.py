@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """JPEG fixtures for tests/features.rs: small files written by OpenCV's encoder in every layout
-the Rust decoder (src/image/jpeg.rs) claims to decode exactly, and what OpenCV's `imread`
+the Rust decoder (src/image/jpeg/) claims to decode exactly, and what OpenCV's `imread`
 (libjpeg-turbo) decodes from each, in color (RGB) and in grayscale, as PNG.
 
     python3 scripts/jpeg_fixtures.py tests/fixtures/jpeg
@@ -39,7 +39,7 @@ CASES = [
     ("420-3x2", 3, 2, [S, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420]),
     ("420-1x1", 1, 1, [S, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420]),
     ("gray", 61, 45, None),
-    # Not decoded by ours (the image crate's decoder takes it): the test only asks for an image.
+    # Progressive: decoded by ours to the same pixels (tests/features.rs).
     ("420-progressive", 61, 45, [S, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420, cv2.IMWRITE_JPEG_PROGRESSIVE, 1]),
 ]
 

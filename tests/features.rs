@@ -146,8 +146,8 @@ const SEQUENTIAL: [&str; 15] = [
 /// (4:2:0, 4:2:2, 4:4:0, 4:4:4, 4:1:1, gray), with restart markers, optimized Huffman tables,
 /// qualities 5 and 100, sizes down to 1 x 1, a file whose components are named R, G, B (no
 /// color transform), and what OpenCV's `imread` (libjpeg-turbo 3.0.3)
-/// decodes from each. Ours gives exactly those pixels, in color and in grayscale; a progressive
-/// file (not decoded by ours) still reads, through the image crate, close to them.
+/// decodes from each, and a progressive file. Ours gives exactly those pixels, in color and in
+/// grayscale. (The corpora of tests/jpeg_corpus.rs cover every other coding.)
 #[test]
 fn jpegs_decode_to_opencv_s_pixels_exactly() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/jpeg");
