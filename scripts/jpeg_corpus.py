@@ -9,7 +9,8 @@ decoder against OpenCV's `imread` (libjpeg-turbo) on them, value by value.
 `make` writes OUT/conformance (libjpeg-turbo's cjpeg in every chroma sampling x {baseline,
 optimized Huffman, progressive, arithmetic, arithmetic progressive} x {no restarts, a restart
 every MCU row, every 1, 7 and 64 MCUs} x {YCbCr, gray, RGB}; odd sizes down to 1 x 1; jpegtran
-scan scripts, complete and incomplete (libjpeg then smooths the blocks); Pillow's files,
+scan scripts, complete and incomplete (libjpeg then smooths the blocks); restart
+intervals added, and one that changes between scans (DRI); Pillow's files,
 CMYK among them; YCCK from libturbojpeg; files without Huffman tables, as Motion-JPEG frames) and OUT/corrupt (seeded cuts and byte flips of some of
 those). `check` decodes each file with `clustergnn dev decode-jpegs` (1, 1/2, 1/4, 1/8; colour
 and gray) and compares with `cv2.imread` (IMREAD_COLOR / IMREAD_GRAYSCALE and their REDUCED
@@ -135,6 +136,35 @@ def without_dht(jpeg):
         i += 2 + length
 
 
+def chunks(jpeg):
+    """A JPEG's marker segments in order, each scan with its entropy-coded data."""
+    out, i = [jpeg[:2]], 2
+    while i < len(jpeg):
+        marker = jpeg[i + 1]
+        if marker == 0xD9:
+            out.append(jpeg[i:i + 2])
+            break
+        end = i + 2 + int.from_bytes(jpeg[i + 2:i + 4], "big")
+        if marker == 0xDA:
+            while not (jpeg[end] == 0xFF and jpeg[end + 1] not in (0, *range(0xD0, 0xD8))):
+                end += 1
+        out.append(jpeg[i:end])
+        i = end
+    return out
+
+
+def restart_interval_changed(with_rst, without, after=3):
+    """One progressive file of two with the same scans (jpegtran of one photo, with and without
+    restart markers): the first `after` scans of `with_rst`, then a DRI of 0, then the rest of
+    `without` (with the Huffman tables defined before them)."""
+    a, b = chunks(with_rst), chunks(without)
+    sos_a = [k for k, c in enumerate(a) if c[1] == 0xDA]
+    sos_b = [k for k, c in enumerate(b) if c[1] == 0xDA]
+    head = a[:sos_a[after - 1] + 1]
+    tables = [c for c in b[:sos_b[after - 1]] if c[1] == 0xC4]
+    return b"".join(head + [b"\xff\xdd\x00\x04\x00\x00"] + tables + b[sos_b[after - 1] + 1:])
+
+
 def make(out, seed=49):
     from PIL import Image
 
@@ -166,8 +196,8 @@ def make(out, seed=49):
         for q in [1, 5, 50, 100]:
             for c in ["base", "prog", "arith"]:
                 cjpeg(src, conf / f"q{q}-420-{c}.jpg", ["-quality", str(q), *CODINGS[c]])
-        # jpegtran: scan scripts (complete and incomplete progressions), and restart intervals
-        # added to files that had none.
+        # jpegtran: scan scripts (complete and incomplete progressions), restart intervals added
+        # to files that had none, and a restart interval that changes between scans.
         base = conf / "ycc-420-base-norst.jpg"
         big = tmp / "big.ppm"
         ppm(big, picture(203, 130, 3))
@@ -180,6 +210,12 @@ def make(out, seed=49):
                 run(["jpegtran", "-scans", str(sf), "-outfile", str(conf / f"scans-{name}-{size}.jpg"), str(src_jpg)])
                 run(["jpegtran", "-arithmetic", "-scans", str(sf), "-outfile",
                      str(conf / f"scans-{name}-arith-{size}.jpg"), str(src_jpg)])
+        prog = tmp / "prog.jpg"
+        run(["jpegtran", "-progressive", "-outfile", str(prog), str(big_base)])
+        prog_rst = tmp / "prog-rst.jpg"
+        run(["jpegtran", "-progressive", "-restart", "2B", "-outfile", str(prog_rst), str(big_base)])
+        (conf / "jpegtran-prog-dri-changes.jpg").write_bytes(
+            restart_interval_changed(prog_rst.read_bytes(), prog.read_bytes()))
         for r in ["1", "3B", "10B"]:
             run(["jpegtran", "-progressive", "-restart", r, "-outfile", str(conf / f"jpegtran-prog-rst{r}.jpg"),
                  str(big_base)])

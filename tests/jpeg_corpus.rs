@@ -4,7 +4,8 @@
 //! give OpenCV's `imread` values exactly (at 1, 1/2, 1/4 and 1/8, colour and gray), and refuse
 //! only what OpenCV refuses or what libjpeg warns about as corrupt. Needs cjpeg, jpegtran,
 //! djpeg (libjpeg-turbo-progs) and Python with cv2 and PIL; skips with a message without them
-//! (CI installs them).
+//! (CI installs them). Also the other formats of `scripts/image_formats.py` (PNG, TIFF, WebP,
+//! BMP, PNM in their bit depths) against `imread`.
 
 use std::path::Path;
 use std::process::Command;
@@ -60,6 +61,37 @@ fn every_jpeg_of_the_reference_tools_decodes_to_opencv_s_values() {
         assert!(stdout.contains(label), "{stdout}");
     }
     assert!(stdout.contains("values differing 0"), "{stdout}");
+}
+
+#[test]
+fn the_other_formats_decode_to_opencv_s_values() {
+    if !have("python3", &["-c", "import cv2, PIL, numpy"]) {
+        eprintln!("skipping: needs python3 with opencv-python-headless, Pillow and numpy");
+        return;
+    }
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = Command::new("python3")
+        .arg(root.join("scripts/image_formats.py"))
+        .args(["--binary", env!("CARGO_BIN_EXE_clustergnn")])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    println!("{stdout}");
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Every format was made and compared.
+    for name in [
+        "png-16.png",
+        "png-interlaced.png",
+        "tiff-lzw.tif",
+        "webp-lossless.webp",
+        "pgm-16.pgm",
+    ] {
+        assert!(stdout.contains(name), "{name}: {stdout}");
+    }
 }
 
 fn tempfile_dir() -> std::path::PathBuf {
