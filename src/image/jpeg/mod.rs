@@ -5,23 +5,26 @@
 //! 5 levels), and a learned detector's keypoints move with them.
 //!
 //! The work is split as libjpeg splits it, each part in its own file:
-//! - [`markers`] (`jdmarker.c`, `jdinput.c`): the segments, the frame, each scan driven MCU by
+//! - `markers` (`jdmarker.c`, `jdinput.c`): the segments, the frame, each scan driven MCU by
 //!   MCU with its restart markers, libjpeg's colour-space rules (JFIF, Adobe, component ids);
-//! - entropy decoding: [`huffman`] (`jdhuff.c`, `jdphuff.c`: sequential and progressive) and
-//!   [`arith`] (`jdarith.c`: the QM coder, sequential and progressive);
-//! - [`smooth`] (`jdcoefct.c`): libjpeg's block smoothing of progressive files whose low
+//! - entropy decoding: `huffman` (`jdhuff.c`, `jdphuff.c`: sequential and progressive) and
+//!   `arith` (`jdarith.c`: the QM coder, sequential and progressive);
+//! - `smooth` (`jdcoefct.c`): libjpeg's block smoothing of progressive files whose low
 //!   frequencies are not all known;
-//! - [`idct`] (`jidctint.c`, `jidctred.c`): the accurate integer inverse DCT, full and reduced
-//!   (1/2, 1/4, 1/8);
-//! - [`color`] (`jdsample.c`, `jdcolor.c`): fancy upsampling, YCbCr and YCCK conversion, and
+//! - `idct` (`jidctint.c`, `jidctred.c`): the accurate integer inverse DCT, full and reduced
+//!   (1/2, 1/4, 1/8), with the arithmetic of libjpeg-turbo's x86 SIMD code (which OpenCV
+//!   runs; the same as the C code's for a sound file, not for a damaged one);
+//! - `color` (`jdsample.c`, `jdcolor.c`): fancy upsampling, YCbCr and YCCK conversion, and
 //!   OpenCV's conversion of CMYK to colour and gray.
 //!
 //! What is decoded: every 8-bit DCT JPEG libjpeg-turbo decodes (SOF0, SOF1, SOF2, SOF9,
 //! SOF10): baseline, extended, progressive, arithmetic-coded; restart intervals of any length;
 //! 1 (gray), 3 (YCbCr, RGB) or 4 (CMYK, YCCK) components, any sampling libjpeg accepts. 12-bit
 //! and lossless files are refused with a message naming what the file is. Where libjpeg only
-//! warns (extraneous bytes before a marker, a missing end marker after a whole image) the
-//! pixels are the same and the warnings are returned; where it would invent pixels (an
+//! warns (extraneous bytes before a marker, a missing end marker after a whole image,
+//! anything after a single-scan file's scan, which OpenCV's `imread` ignores) the pixels are
+//! the same and the warnings are returned; a file without Huffman tables (a Motion-JPEG frame)
+//! takes the standard ones, as libjpeg-turbo does; where it would invent pixels (an
 //! invalid Huffman code, data cut before the image ends) the file is refused as [`CORRUPT`].
 
 mod arith;
