@@ -166,6 +166,34 @@ pub fn default_work(out: &Path) -> PathBuf {
     PathBuf::from(s)
 }
 
+/// Whether `out` is a results file that [`localize`] wrote: every line a name and seven finite
+/// numbers (hloc's format), with its log beside it, each line of which is a query record.
+/// Recognised by its contents, so that a file of the user's of the same name is never taken
+/// for one.
+pub fn is_results_file(out: &Path) -> bool {
+    let (Ok(results), Ok(log)) = (
+        std::fs::read_to_string(out),
+        std::fs::read_to_string(log_path(out)),
+    ) else {
+        return false;
+    };
+    let pose_line = |l: &str| {
+        let t: Vec<&str> = l.split_whitespace().collect();
+        t.len() >= 8
+            && t[t.len() - 7..]
+                .iter()
+                .all(|v| v.parse::<f64>().is_ok_and(f64::is_finite))
+    };
+    results
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .all(pose_line)
+        && log
+            .lines()
+            .filter(|l| !l.trim().is_empty())
+            .all(|l| serde_json::from_str::<QueryRecord>(l).is_ok())
+}
+
 /// The log file beside a results file: `results.txt` -> `results.txt.log.jsonl`.
 pub fn log_path(out: &Path) -> PathBuf {
     let mut s = out.as_os_str().to_owned();
@@ -898,8 +926,10 @@ pub fn localize(
         lines += &serde_json::to_string(&r).map_err(|e| Error::InvalidInput(e.to_string()))?;
         lines += "\n";
     }
-    crate::io::write_atomic(&o.out, results.as_bytes())?;
+    // The log first: a results file is recognised as ours by the log beside it, so a run
+    // killed between the two leaves no results file that its rerun would refuse.
     crate::io::write_atomic(&log, lines.as_bytes())?;
+    crate::io::write_atomic(&o.out, results.as_bytes())?;
     Ok(LocalizeSummary {
         processed: total,
         skipped,

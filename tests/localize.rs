@@ -502,3 +502,73 @@ fn a_killed_localize_resumes_to_the_same_results() {
     assert_eq!(std::fs::read(s.dir.join("killed.txt")).unwrap(), clean);
     std::fs::remove_dir_all(&s.dir).ok();
 }
+
+#[test]
+fn localize_never_replaces_its_inputs_or_a_file_of_the_user_s() {
+    let s = build("outputs");
+    let cam = camera();
+    let list: String = s
+        .queries
+        .iter()
+        .map(|(n, _)| {
+            format!(
+                "queries/{n} SIMPLE_PINHOLE {} {} {} {} {}\n",
+                cam.width, cam.height, cam.params[0], cam.params[1], cam.params[2]
+            )
+        })
+        .collect();
+    let d = &s.dir;
+    std::fs::write(d.join("queries.txt"), &list).unwrap();
+    let run = |out: &Path, extra: &[&str]| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_clustergnn"));
+        c.args(["localize", "--matcher", "nn", "--features", "sift"])
+            .args(["--max-keypoints", "1500", "--retrieval", "3", "--model"])
+            .arg(d.join("model"))
+            .arg("--images")
+            .arg(d.join("images"))
+            .arg("--queries")
+            .arg(d.join("queries.txt"))
+            .arg("--out")
+            .arg(out)
+            .args(extra);
+        c.output().unwrap()
+    };
+    // Onto the query list: refused, the list unchanged.
+    let o = run(&d.join("queries.txt"), &[]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("is an input"), "{err}");
+    assert_eq!(
+        std::fs::read_to_string(d.join("queries.txt")).unwrap(),
+        list
+    );
+    // Onto a file of the user's: refused unless --overwrite, the file unchanged.
+    let mine = d.join("mine.txt");
+    std::fs::write(&mine, "my notes\n").unwrap();
+    let o = run(&mine, &[]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("not written by clustergnn"), "{err}");
+    assert_eq!(std::fs::read_to_string(&mine).unwrap(), "my notes\n");
+    // A results file of the same format that localize did not write (no log of its records
+    // beside it) is the user's too.
+    let theirs = d.join("theirs.txt");
+    std::fs::write(&theirs, "q.png 1 0 0 0 0 0 0\n").unwrap();
+    assert!(!run(&theirs, &[]).status.success());
+    assert_eq!(
+        std::fs::read_to_string(&theirs).unwrap(),
+        "q.png 1 0 0 0 0 0 0\n"
+    );
+    // With --overwrite it is replaced; then the run's own results are resumed without it.
+    assert!(run(&mine, &["--overwrite"]).status.success());
+    let first = std::fs::read_to_string(&mine).unwrap();
+    assert!(first.lines().count() >= 1, "{first}");
+    let again = run(&mine, &[]);
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    assert_eq!(std::fs::read_to_string(&mine).unwrap(), first);
+    std::fs::remove_dir_all(d).ok();
+}

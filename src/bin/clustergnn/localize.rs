@@ -64,12 +64,23 @@ pub struct LocalizeArgs {
     /// Also write each query's 2D-3D correspondences to WORK/correspondences/NAME.json.
     #[arg(long)]
     save_correspondences: bool,
+    /// Replace an existing `--out` file that is not a results file of `localize`.
+    #[arg(long)]
+    overwrite: bool,
 }
 
 impl LocalizeArgs {
     pub fn run(self) -> Result<()> {
-        // Its own results file is resumed; what else it may not replace, the library checks.
-        clustergnn::io::check_output(&self.out, "out", &[], true, |_| true)?;
+        // Its own results file (and log) is resumed; neither may replace the query list, the
+        // query cameras, or a file of the user's (what else, the library checks).
+        let mut inputs = vec![self.queries.as_path()];
+        inputs.extend(self.query_cameras.as_deref());
+        let log = localize::log_path(&self.out);
+        for out in [&self.out, &log] {
+            clustergnn::io::check_output(out, "out", &inputs, self.overwrite, |_| {
+                localize::is_results_file(&self.out)
+            })?;
+        }
         let queries = localize::read_queries(&self.queries, self.query_cameras.as_deref())?;
         let (name, matcher) = self.m.build(self.f.kind())?;
         let references = match self.pairs {
