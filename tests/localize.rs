@@ -442,6 +442,22 @@ fn temporaries(dir: &Path) -> Vec<PathBuf> {
 
 /// `clustergnn localize` killed (SIGKILL) at several moments, then run to the end: no
 /// temporary file is left, and the results are byte-identical to an uninterrupted run's.
+/// `clustergnn localize` of the scene in `d` (its model, images and `queries.txt`) into `out`:
+/// SIFT, nearest-neighbour matching, 3 retrieved references.
+fn localize_command(d: &Path, out: &Path) -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_clustergnn"));
+    c.args(["localize", "--matcher", "nn", "--features", "sift"])
+        .args(["--max-keypoints", "1500", "--retrieval", "3", "--model"])
+        .arg(d.join("model"))
+        .arg("--images")
+        .arg(d.join("images"))
+        .arg("--queries")
+        .arg(d.join("queries.txt"))
+        .arg("--out")
+        .arg(out);
+    c
+}
+
 #[test]
 fn a_killed_localize_resumes_to_the_same_results() {
     let s = build("kill");
@@ -464,27 +480,9 @@ fn a_killed_localize_resumes_to_the_same_results() {
     }
     std::fs::write(s.dir.join("queries.txt"), list).unwrap();
     let run = |out: &str| {
-        let d = &s.dir;
-        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_clustergnn"));
-        c.args([
-            "localize",
-            "--matcher",
-            "nn",
-            "--features",
-            "sift",
-            "--max-keypoints",
-            "1500",
-        ])
-        .args(["--retrieval", "3", "--model"])
-        .arg(d.join("model"))
-        .arg("--images")
-        .arg(d.join("images"))
-        .arg("--queries")
-        .arg(d.join("queries.txt"))
-        .arg("--out")
-        .arg(d.join(out))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null());
+        let mut c = localize_command(&s.dir, &s.dir.join(out));
+        c.stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null());
         c
     };
     let status = run("clean.txt").status().unwrap();
@@ -519,20 +517,7 @@ fn localize_never_replaces_its_inputs_or_a_file_of_the_user_s() {
         .collect();
     let d = &s.dir;
     std::fs::write(d.join("queries.txt"), &list).unwrap();
-    let run = |out: &Path, extra: &[&str]| {
-        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_clustergnn"));
-        c.args(["localize", "--matcher", "nn", "--features", "sift"])
-            .args(["--max-keypoints", "1500", "--retrieval", "3", "--model"])
-            .arg(d.join("model"))
-            .arg("--images")
-            .arg(d.join("images"))
-            .arg("--queries")
-            .arg(d.join("queries.txt"))
-            .arg("--out")
-            .arg(out)
-            .args(extra);
-        c.output().unwrap()
-    };
+    let run = |out: &Path, extra: &[&str]| localize_command(d, out).args(extra).output().unwrap();
     // Onto the query list: refused, the list unchanged.
     let o = run(&d.join("queries.txt"), &[]);
     assert!(!o.status.success());
