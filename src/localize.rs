@@ -678,6 +678,12 @@ pub fn localize(
     if o.queries.is_empty() {
         return Err(Error::InvalidInput("no queries to localize".into()));
     }
+    if o.work.exists() && !o.work.is_dir() {
+        return Err(Error::InvalidInput(format!(
+            "the work folder {} (option `work`) is a file, not a folder; give a folder's name",
+            o.work.display()
+        )));
+    }
     if !(o.pose.threshold.is_finite() && o.pose.threshold > 0.0) {
         return Err(Error::InvalidInput(format!(
             "the reprojection threshold must be a positive number of pixels, not {}",

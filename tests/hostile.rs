@@ -343,6 +343,21 @@ fn no_output_replaces_an_input_or_a_file_of_the_users() {
         b"# my summary"
     );
     assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
+    // A run.json of the user's (not an evaluation's) does not make the folder eval's.
+    std::fs::write(theirs.join("run.json"), br#"{"my run": 1}"#).unwrap();
+    refused(
+        bin().args(["eval", "--dataset", s(&pairs), "--out", s(&theirs)]),
+        "no run.json of an evaluation",
+    );
+    assert_eq!(
+        std::fs::read(theirs.join("run.json")).unwrap(),
+        br#"{"my run": 1}"#
+    );
+    assert_eq!(
+        std::fs::read(theirs.join("summary.md")).unwrap(),
+        b"# my summary"
+    );
+    assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 2);
 }
 
 #[test]

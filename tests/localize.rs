@@ -544,6 +544,12 @@ fn localize_never_replaces_its_inputs_or_a_file_of_the_user_s() {
         std::fs::read_to_string(&theirs).unwrap(),
         "q.png 1 0 0 0 0 0 0\n"
     );
+    // A work folder that is a file: named as such, the file unchanged.
+    let o = run(&d.join("r.txt"), &["--work", mine.to_str().unwrap()]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("is a file, not a folder"), "{err}");
+    assert_eq!(std::fs::read_to_string(&mine).unwrap(), "my notes\n");
     // With --overwrite it is replaced; then the run's own results are resumed without it.
     assert!(run(&mine, &["--overwrite"]).status.success());
     let first = std::fs::read_to_string(&mine).unwrap();

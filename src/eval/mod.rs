@@ -270,14 +270,16 @@ pub fn run(
 ) -> Result<Summary> {
     let (protocol, pairs) = read_pairs(&opts.pairs_file)?;
     let manifest_path = opts.out.join("run.json");
-    // A folder of the user's (files, but no run.json of an evaluation) is not written into:
-    // its summary.md could be theirs.
-    let foreign = std::fs::read_dir(&opts.out).is_ok_and(|mut d| d.next().is_some())
-        && !manifest_path.exists();
+    // A folder of the user's (files, but no run.json of an evaluation: none, or one that is
+    // not eval's by its contents) is not written into: its summary.md could be theirs.
+    let ours = std::fs::read(&manifest_path)
+        .ok()
+        .is_some_and(|b| serde_json::from_slice::<RunManifest>(&b).is_ok());
+    let foreign = std::fs::read_dir(&opts.out).is_ok_and(|mut d| d.next().is_some()) && !ours;
     if foreign && !opts.force {
         return Err(Error::InvalidInput(format!(
-            "{} holds files but no run.json: not a folder of `eval`'s; use another output \
-             folder, or option `force` to write into it",
+            "{} holds files but no run.json of an evaluation: not a folder of `eval`'s; use \
+             another output folder, or option `force` to write into it",
             opts.out.display()
         )));
     }
