@@ -24,12 +24,14 @@ from pathlib import Path
 
 import cv2
 
+from jpeg_corpus import CODINGS as CORPUS_CODINGS  # cjpeg's flags per coding
+
 CODINGS = {
-    "baseline": [],
-    "optimized": ["-optimize"],
-    "progressive": ["-progressive"],
-    "arithmetic": ["-arithmetic"],
-    "arith-progressive": ["-arithmetic", "-progressive"],
+    "baseline": CORPUS_CODINGS["base"],
+    "optimized": CORPUS_CODINGS["opt"],
+    "progressive": CORPUS_CODINGS["prog"],
+    "arithmetic": CORPUS_CODINGS["arith"],
+    "arith-progressive": CORPUS_CODINGS["arithprog"],
     "restart-every-row": ["-restart", "1"],
 }
 

@@ -31,11 +31,11 @@ fn every_jpeg_of_the_reference_tools_decodes_to_opencv_s_values() {
         return;
     }
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let dir = tempfile_dir();
+    let dir = crate::common::TempDir::new("jpeg-corpus");
     let mut cmd = Command::new("python3");
     cmd.arg(root.join("scripts/jpeg_corpus.py"))
         .args(["all", "--binary", env!("CARGO_BIN_EXE_clustergnn")])
-        .arg(&dir);
+        .arg(&*dir);
     let shared = root.join("../shared/data");
     if shared.is_dir() {
         cmd.arg("--shared").arg(&shared);
@@ -46,7 +46,6 @@ fn every_jpeg_of_the_reference_tools_decodes_to_opencv_s_values() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     // The counts, for the log.
     println!("{stdout}");
-    let _ = std::fs::remove_dir_all(&dir);
     assert!(
         out.status.success(),
         "{stdout}\n{}",
@@ -92,10 +91,4 @@ fn the_other_formats_decode_to_opencv_s_values() {
     ] {
         assert!(stdout.contains(name), "{name}: {stdout}");
     }
-}
-
-fn tempfile_dir() -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("cgnn-jpeg-corpus-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
 }

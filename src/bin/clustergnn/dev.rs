@@ -331,19 +331,12 @@ impl DecodeJpegsArgs {
                     jpeg::decode(&bytes, jpeg::Output::Native, MAX_IMAGE_PIXELS)
                         .map_err(|why| anyhow::anyhow!("{}: {why}", file.display()))
                 };
-                let d = decode()?;
-                let mut times = Vec::new();
-                for _ in 0..repeats.max(1) {
-                    let t = Instant::now();
-                    std::hint::black_box(decode()?);
-                    times.push(t.elapsed().as_secs_f64() * 1e3);
-                }
-                times.sort_by(f64::total_cmp);
+                let (ms, d) = median_ms(repeats, decode)?;
                 let row = serde_json::json!({
                     "file": file.display().to_string(),
                     "width": d.width,
                     "height": d.height,
-                    "ms": times[times.len() / 2],
+                    "ms": ms,
                 });
                 println!("{row}");
             }
@@ -450,18 +443,23 @@ impl BenchOneArgs {
 
 /// Runs `f` once untimed, then `repeats` (at least 1) times, and prints the median time in ms
 /// with the keypoint count `f` returns, as JSON.
-fn print_median_time(repeats: usize, mut f: impl FnMut() -> Result<usize>) -> Result<()> {
-    let mut n = f()?;
+fn print_median_time(repeats: usize, f: impl FnMut() -> Result<usize>) -> Result<()> {
+    let (ms, n) = median_ms(repeats, f)?;
+    println!("{}", serde_json::json!({"ms": ms, "keypoints": n}));
+    Ok(())
+}
+
+/// The median of `repeats` timed calls of `f` (ms) after one untimed, and the last result.
+fn median_ms<T>(repeats: usize, mut f: impl FnMut() -> Result<T>) -> Result<(f64, T)> {
+    let mut last = f()?;
     let mut times = Vec::new();
     for _ in 0..repeats.max(1) {
         let t = Instant::now();
-        n = f()?;
+        last = std::hint::black_box(f()?);
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }
     times.sort_by(f64::total_cmp);
-    let ms = times[times.len() / 2];
-    println!("{}", serde_json::json!({"ms": ms, "keypoints": n}));
-    Ok(())
+    Ok((times[times.len() / 2], last))
 }
 
 /// The arguments of `clustergnn dev homography`.
