@@ -190,6 +190,27 @@ fn jpegs_decode_to_opencv_s_pixels_exactly() {
 /// The reduced decodes of `scripts/jpeg_fixtures.py`: what OpenCV (libjpeg-turbo 3.0.3) decodes
 /// with `IMREAD_REDUCED_COLOR_2/4/8` and `IMREAD_REDUCED_GRAYSCALE_2/4/8` from each sequential
 /// fixture (every sampling layout, sizes down to 1 x 1). Ours gives exactly those pixels.
+/// `arith-orientation6.jpg`: a 60 x 40 photo written by Pillow with EXIF orientation 6, made
+/// arithmetic-coded by `jpegtran -arithmetic -copy all` (which the `image` crate cannot open, so
+/// its orientation is read by our own EXIF reader). Applied, it is turned by a quarter, as
+/// OpenCV's `imread` turns it.
+#[test]
+fn the_exif_orientation_of_an_arithmetic_coded_jpeg_is_applied() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/jpeg/arith-orientation6.jpg");
+    let stored = clustergnn::image::load_gray_with(&path, false).unwrap();
+    let turned = clustergnn::image::load_gray(&path).unwrap();
+    assert_eq!((stored.width, stored.height), (60, 40));
+    assert_eq!((turned.width, turned.height), (40, 60));
+    // Orientation 6: turned 90 degrees clockwise, new (x, y) = stored (y, h - 1 - x).
+    for y in 0..60 {
+        for x in 0..40 {
+            let want = stored.data[((39 - x) * 60 + y) as usize];
+            assert_eq!(turned.data[(y * 40 + x) as usize], want, "({x}, {y})");
+        }
+    }
+}
+
 #[test]
 fn scaled_decoding_gives_opencv_s_reduced_pixels_exactly() {
     use clustergnn::image::jpeg::{Output, decode_scaled};

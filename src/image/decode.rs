@@ -111,14 +111,9 @@ fn oriented(
     bytes: &[u8],
     apply_exif: bool,
 ) -> (image::DynamicImage, bool) {
-    use image::metadata::Orientation::*;
+    use image::metadata::Orientation::{self, *};
     let Some(o) = apply_exif
-        .then(|| {
-            let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
-                .with_guessed_format()
-                .ok()?;
-            image::ImageDecoder::orientation(&mut reader.into_decoder().ok()?).ok()
-        })
+        .then(|| super::exif::exif_orientation(bytes).and_then(Orientation::from_exif))
         .flatten()
     else {
         return (img, false);
