@@ -147,6 +147,13 @@ impl Reconstruction {
             }
         }
         for (pid, p) in &self.points3d {
+            if !p.xyz.iter().all(|v| v.is_finite()) {
+                return Err(Error::InvalidInput(format!(
+                    "3-D point {pid} of points3D has the position (X, Y, Z) = {:?}, which is \
+                     not finite: the model is corrupt",
+                    p.xyz
+                )));
+            }
             for &(image, idx) in &p.track {
                 let ok = self
                     .images

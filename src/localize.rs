@@ -86,6 +86,90 @@ pub struct LocalizeOptions {
     /// cluster, or all) to `work/correspondences/NAME.json`, as hloc's `results_logs.pkl`
     /// keeps them: to compare estimators, or to look at a failure.
     pub save_correspondences: bool,
+    /// When a pose counts as a localization.
+    pub gate: PoseGate,
+}
+
+/// When an estimated pose is reported: enough inliers, a large enough share of the 2D-3D
+/// correspondences, and an image large enough that the inlier threshold means something.
+/// Below it, the query is "not localized" with the reason; never a made-up pose.
+///
+/// The defaults are measured (`scripts/localization_gate.py`, docs/localization.md): true
+/// queries of the training scenes have hundreds of inliers and ratios above a half, while
+/// photos of other places that the estimator still gives a pose have a few dozen inliers at
+/// ratios of a few per cent.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseGate {
+    /// The fewest inliers of a reported pose.
+    pub min_inliers: usize,
+    /// The smallest share of the 2D-3D correspondences (of the pose's covisibility cluster)
+    /// that are inliers.
+    pub min_inlier_ratio: f64,
+}
+
+impl Default for PoseGate {
+    fn default() -> Self {
+        Self {
+            min_inliers: 30,
+            min_inlier_ratio: 0.25,
+        }
+    }
+}
+
+impl PoseGate {
+    /// An error unless the settings make sense.
+    pub fn check(&self) -> Result<()> {
+        if !(0.0..=1.0).contains(&self.min_inlier_ratio) {
+            return Err(Error::InvalidInput(format!(
+                "the minimum inlier ratio must be between 0 and 1, not {}",
+                self.min_inlier_ratio
+            )));
+        }
+        Ok(())
+    }
+
+    /// Why a pose of `inliers` among `correspondences` is not reported, or None.
+    fn refuses(&self, inliers: usize, correspondences: usize) -> Option<String> {
+        let ratio = inliers as f64 / correspondences.max(1) as f64;
+        if inliers < self.min_inliers {
+            Some(format!(
+                "the best pose has {inliers} inliers among {correspondences} 2D-3D \
+                 correspondences, fewer than the {} a localization needs (option min_inliers)",
+                self.min_inliers
+            ))
+        } else if ratio < self.min_inlier_ratio {
+            Some(format!(
+                "the best pose has {inliers} inliers among {correspondences} 2D-3D \
+                 correspondences ({:.1} %), below the {:.1} % a localization needs (option \
+                 min_inlier_ratio)",
+                100.0 * ratio,
+                100.0 * self.min_inlier_ratio
+            ))
+        } else {
+            None
+        }
+    }
+}
+
+/// The largest chance that a point anywhere in the image falls within the inlier threshold of
+/// a given pixel (the threshold's disc over the image's area): above it, an image is too small
+/// for its threshold and inliers say nothing (16 x 12 pixels at 12 px: every point is one).
+pub const MAX_CHANCE_INLIER: f64 = 0.01;
+
+/// Why an image of `width` x `height` is too small for the inlier threshold `threshold`, or
+/// None.
+fn too_small(width: u32, height: u32, threshold: f64) -> Option<String> {
+    let chance =
+        std::f64::consts::PI * threshold * threshold / (f64::from(width) * f64::from(height));
+    (chance > MAX_CHANCE_INLIER).then(|| {
+        format!(
+            "the image is {width} x {height} pixels: at the {threshold} px inlier threshold a \
+             random point is an inlier by chance {:.1} % of the time (at most {} % gives a \
+             pose that means something); give a larger image or a smaller threshold",
+            100.0 * chance.min(1.0),
+            100.0 * MAX_CHANCE_INLIER
+        )
+    })
 }
 
 /// A query's 2D-3D correspondences, as [`LocalizeOptions::save_correspondences`] writes them.
@@ -376,12 +460,46 @@ fn model_hash(dir: &Path) -> Result<String> {
     Ok(format!("{h:016x}"))
 }
 
-/// The camera of a query and where it came from.
-fn query_camera(q: &Query, f: &Features) -> (Camera, IntrinsicsSource) {
-    if let Some(c) = &q.camera {
-        return (c.clone(), IntrinsicsSource::Given);
-    }
+/// The camera of a query and where it came from; a given camera for another size of the image
+/// is rescaled when the image is a scaled copy (with a log line), else the reason the query
+/// cannot be localized.
+fn query_camera(
+    q: &Query,
+    f: &Features,
+) -> std::result::Result<(Camera, IntrinsicsSource), (Camera, String)> {
     let (w, h) = f.image_size;
+    if let Some(c) = &q.camera {
+        if (c.width, c.height) == (u64::from(w), u64::from(h)) {
+            return Ok((c.clone(), IntrinsicsSource::Given));
+        }
+        return match c.rescaled(u64::from(w), u64::from(h)) {
+            Some(r) => {
+                tracing::info!(
+                    "query {}: its camera is for {} x {} pixels, the image is {w} x {h}: focal \
+                     length and principal point scaled by {:.4}",
+                    q.name,
+                    c.width,
+                    c.height,
+                    f64::from(w) / c.width as f64
+                );
+                Ok((r, IntrinsicsSource::Given))
+            }
+            None => Err((
+                c.clone(),
+                format!(
+                    "its camera is for {} x {} pixels, but the image is {w} x {h}, not a scaled \
+                     copy{}; give the camera of this image",
+                    c.width,
+                    c.height,
+                    if (c.width, c.height) == (u64::from(h), u64::from(w)) {
+                        " (turned: the image is read upright by its EXIF orientation)"
+                    } else {
+                        ""
+                    }
+                ),
+            )),
+        };
+    }
     // COLMAP's principal point: the image centre, in its convention.
     let (cx, cy) = (f64::from(w) / 2.0, f64::from(h) / 2.0);
     let (focal, source) = match crate::image::exif::exif_focal_px(&q.path, w, h) {
@@ -394,7 +512,7 @@ fn query_camera(q: &Query, f: &Features) -> (Camera, IntrinsicsSource) {
         height: u64::from(h),
         params: vec![focal, cx, cy, 0.0],
     };
-    (camera, source)
+    Ok((camera, source))
 }
 
 /// The reference side: the model, its images' features (checked against its 2-D points once
@@ -531,7 +649,12 @@ fn localize_one(
         .features
         .extract_file_cached(&q.path, Some(&refs.o.work.join("features")))?;
     times.features = t.elapsed().as_secs_f64() * 1e3;
-    let (camera, intrinsics) = query_camera(q, &f);
+    let (camera, intrinsics, refused) = match query_camera(q, &f) {
+        Ok((c, i)) => (c, i, None),
+        Err((c, why)) => (c, IntrinsicsSource::Given, Some(why)),
+    };
+    let refused =
+        refused.or_else(|| too_small(f.image_size.0, f.image_size.1, refs.o.pose.threshold));
     let mut saved = SavedCorrespondences {
         name: q.name.clone(),
         key: key.clone(),
@@ -559,6 +682,10 @@ fn localize_one(
         cluster_size: None,
         times_ms: times.clone(),
     };
+    if let Some(why) = refused {
+        record.reason = Some(why);
+        return Ok((record, saved));
+    }
     let t = Instant::now();
     let retrieved = refs.retrieve(&q.name, &f)?;
     record.times_ms.retrieval = t.elapsed().as_secs_f64() * 1e3;
@@ -639,12 +766,15 @@ fn localize_one(
             });
         }
         Some((est, n, size)) => {
-            record.localized = true;
             record.correspondences = n;
             record.inliers = est.num_inliers;
-            record.qvec = Some(rotation_to_quaternion(&est.pose.r));
-            record.tvec = Some(est.pose.t);
             record.cluster_size = refs.o.covisibility.then_some(size);
+            record.reason = refs.o.gate.refuses(est.num_inliers, n);
+            if record.reason.is_none() {
+                record.localized = true;
+                record.qvec = Some(rotation_to_quaternion(&est.pose.r));
+                record.tvec = Some(est.pose.t);
+            }
         }
     }
     Ok((record, saved))
@@ -690,6 +820,7 @@ pub fn localize(
             o.pose.threshold
         )));
     }
+    o.gate.check()?;
     let rec = colmap_model::read_model(&o.model)?;
     if rec.images.is_empty() {
         return Err(Error::InvalidInput(format!(
@@ -733,31 +864,6 @@ pub fn localize(
             )));
         }
     }
-    // One run's settings per work folder at a time (its shards share them).
-    let matcher_fingerprint = matcher.fingerprint();
-    let _lock = crate::io::WriterLock::acquire(
-        &o.work,
-        &[
-            (
-                "features",
-                &crate::collection::features_settings(&o.features),
-            ),
-            ("matcher", &matcher_fingerprint),
-        ],
-    )?;
-    let qdir = o.work.join("queries");
-    std::fs::create_dir_all(&qdir).map_err(|e| Error::io(&qdir, e))?;
-    crate::collection::check_features_record(&o.work, &o.features, true)?;
-    let cdir = o.work.join("correspondences");
-    if o.save_correspondences {
-        std::fs::create_dir_all(&cdir).map_err(|e| Error::io(&cdir, e))?;
-    }
-    for d in [qdir.clone(), cdir, o.work.join("features"), o.work.clone()] {
-        crate::io::remove_stale_temps(&d);
-    }
-    for f in [&o.out, &log] {
-        crate::io::remove_stale_temps_of(f);
-    }
     let mut ids: Vec<u32> = rec.images.keys().copied().collect();
     ids.sort_by(|a, b| rec.images[a].name.cmp(&rec.images[b].name));
     let by_name = ids
@@ -776,7 +882,7 @@ pub fn localize(
     let model_hash = model_hash(&o.model)?;
     let pose = &o.pose;
     let options = format!(
-        "{:?}|{}|{}|{}|{}|{}|{}|{}",
+        "{:?}|{}|{}|{}|{}|{}|{}|{}|{:?}",
         o.references,
         pose.threshold,
         pose.min_iterations,
@@ -784,7 +890,8 @@ pub fn localize(
         pose.confidence,
         pose.refine,
         pose.seed,
-        o.covisibility
+        o.covisibility,
+        o.gate
     );
     let feature_meta: BTreeMap<String, String> = o.features.metadata().into_iter().collect();
     let pairs_hash = match &o.references {
@@ -795,11 +902,56 @@ pub fn localize(
         } => file_hash(v)?,
         _ => String::new(),
     };
+    let camera_text = |c: &Option<Camera>| {
+        c.as_ref()
+            .map(|c| format!("{} {} {} {:?}", c.model, c.width, c.height, c.params))
+    };
+    // One run's settings per work folder at a time (its shards share them): every setting a
+    // query's record depends on, the query list with its cameras included.
+    let matcher_fingerprint = matcher.fingerprint();
+    let query_list = o.queries.iter().fold(FNV_OFFSET, |h, q| {
+        let line = format!(
+            "{} {} {:?}\n",
+            q.name,
+            q.path.display(),
+            camera_text(&q.camera)
+        );
+        fnv1a(h, line.bytes())
+    });
+    let run_settings = format!(
+        "model {model_hash} | images {} | references {pairs_hash} | options {options} | \
+         queries {query_list:016x}",
+        o.images.display()
+    );
+    let _lock = crate::io::WriterLock::acquire(
+        &o.work,
+        &[
+            (
+                "features",
+                &crate::collection::features_settings(&o.features),
+            ),
+            (
+                "matcher",
+                &format!("{} {matcher_fingerprint}", o.matcher_label),
+            ),
+            ("localization", &run_settings),
+        ],
+    )?;
+    let qdir = o.work.join("queries");
+    std::fs::create_dir_all(&qdir).map_err(|e| Error::io(&qdir, e))?;
+    crate::collection::check_features_record(&o.work, &o.features, true)?;
+    let cdir = o.work.join("correspondences");
+    if o.save_correspondences {
+        std::fs::create_dir_all(&cdir).map_err(|e| Error::io(&cdir, e))?;
+    }
+    for d in [qdir.clone(), cdir, o.work.join("features"), o.work.clone()] {
+        crate::io::remove_stale_temps(&d);
+    }
+    for f in [&o.out, &log] {
+        crate::io::remove_stale_temps_of(f);
+    }
     let key_of = |q: &Query| -> Result<String> {
-        let camera = q
-            .camera
-            .as_ref()
-            .map(|c| format!("{} {} {} {:?}", c.model, c.width, c.height, c.params));
+        let camera = camera_text(&q.camera);
         let text = format!(
             "query {} | camera {camera:?} | features {} | matcher {} {matcher_fingerprint} | \
              model {model_hash} | references {pairs_hash} | options {options} | images {}",

@@ -2,7 +2,7 @@
 
 use crate::common;
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use common::images::{save_png, test_homography, texture, warp};
@@ -446,6 +446,63 @@ fn score_of_eval_results_reproduces_the_eval_summary() {
             assert!(e < 3.0, "{estimator}: corner error {e}");
         }
     }
+    let score = |dataset: &Path, results: &Path| {
+        bin()
+            .args(["score", "--dataset", dataset.to_str().unwrap()])
+            .args(["--results", results.to_str().unwrap()])
+            .output()
+            .unwrap()
+    };
+    // Against a pairs file that is not the one eval made them for (pose pairs of the same
+    // images): refused, naming it, and the summaries unchanged.
+    let summary = std::fs::read(out.join("summary.md")).unwrap();
+    let k = "100 0 50 0 100 40 0 0 1";
+    let pose = dir.join("pose.txt");
+    std::fs::write(
+        &pose,
+        format!("a.png b.png 0 0 {k} {k} 1 0 0 0.5 0 1 0 0 0 0 1 0 0 0 0 1\n"),
+    )
+    .unwrap();
+    let st = score(&pose, &out);
+    assert_eq!(st.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(err.contains("another pairs file"), "{err}");
+    assert_eq!(std::fs::read(out.join("summary.md")).unwrap(), summary);
+    // Results of another tool (no run.json) whose keypoints lie outside the pair's images are
+    // not these pairs' results.
+    let other = dir.join("other");
+    std::fs::create_dir_all(&other).unwrap();
+    for i in 0..2 {
+        std::fs::copy(
+            out.join(format!("{i}.json")),
+            other.join(format!("{i}.json")),
+        )
+        .unwrap();
+    }
+    let far = serde_json::json!({"keypoints0": [[5000.0, 10.0]], "keypoints1": [[1.0, 1.0]],
+        "matches": [[0, 0]], "scores": [1.0]});
+    std::fs::write(other.join("1.json"), far.to_string()).unwrap();
+    let st = score(&pairs, &other);
+    assert_eq!(st.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(
+        err.contains("lies outside") && err.contains("line 2"),
+        "{err}"
+    );
+    assert!(!other.join("summary.json").exists());
+    // A summary.md of the user's in the results folder is not replaced.
+    std::fs::copy(out.join("1.json"), other.join("1.json")).unwrap();
+    std::fs::write(other.join("summary.md"), "my notes\n").unwrap();
+    let st = score(&pairs, &other);
+    assert_eq!(st.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(err.contains("not a summary"), "{err}");
+    assert_eq!(
+        std::fs::read_to_string(other.join("summary.md")).unwrap(),
+        "my notes\n"
+    );
+    std::fs::remove_file(other.join("summary.md")).unwrap();
+    assert!(score(&pairs, &other).status.success());
     // A result whose matches point past its keypoints is refused.
     let bad = serde_json::json!({"keypoints0": [[0.0, 0.0]], "keypoints1": [[1.0, 1.0]],
         "matches": [[0, 5]], "scores": [1.0]});

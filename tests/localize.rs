@@ -222,6 +222,7 @@ fn options(s: &Scene, references: ReferenceSpec, cameras: bool) -> LocalizeOptio
         work: s.dir.join("work"),
         shard: (0, 1),
         save_correspondences: false,
+        gate: Default::default(),
     }
 }
 
@@ -562,4 +563,176 @@ fn localize_never_replaces_its_inputs_or_a_file_of_the_user_s() {
     );
     assert_eq!(std::fs::read_to_string(&mine).unwrap(), first);
     std::fs::remove_dir_all(d).ok();
+}
+
+/// The record of query `name` in the log of `out`.
+fn logged(out: &Path, name: &str) -> serde_json::Value {
+    std::fs::read_to_string(localize::log_path(out))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .find(|r| r["name"] == name)
+        .unwrap_or_else(|| panic!("no record of {name}"))
+}
+
+#[test]
+fn a_pose_that_means_nothing_is_not_reported() {
+    let s = build("gate");
+    let matcher = clustergnn::matchers::load("nn", &Default::default()).unwrap();
+    let pairs = s.dir.join("pairs.txt");
+    let mut lines = String::new();
+    for q in [
+        "q0.png",
+        "q1.png",
+        "other.png",
+        "thumb.png",
+        "scaled.png",
+        "turned.png",
+    ] {
+        for r in ["ref0.png", "ref1.png", "ref2.png"] {
+            lines += &format!("{q} {r}\n");
+        }
+    }
+    std::fs::write(&pairs, lines).unwrap();
+    // A photo of another place: another texture, seen as q0 sees the scene's.
+    let b: Vec<_> = blobs().iter().map(|&(x, y, r, a)| (y, -x, r, -a)).collect();
+    render(&s.queries[0].1, &b, &s.dir.join("queries/other.png"));
+    // A 16 x 12 thumbnail of q0, with no intrinsics.
+    let q0 = image::open(s.dir.join("queries/q0.png")).unwrap();
+    q0.resize_exact(16, 12, image::imageops::FilterType::Triangle)
+        .save(s.dir.join("queries/thumb.png"))
+        .unwrap();
+    for n in ["scaled.png", "turned.png"] {
+        std::fs::copy(s.dir.join("queries/q0.png"), s.dir.join("queries").join(n)).unwrap();
+    }
+    let mut o = options(&s, ReferenceSpec::Pairs(pairs), true);
+    let query = |name: &str, camera: Option<Camera>| Query {
+        name: name.into(),
+        path: s.dir.join("queries").join(name),
+        camera,
+    };
+    // The camera of half-size images (rescaled), and one of another aspect ratio.
+    let full = camera();
+    let mut half = full.clone();
+    (half.width, half.height) = (u64::from(W) / 2, u64::from(H) / 2);
+    half.params = full.params.iter().map(|v| v / 2.0).collect();
+    let mut turned = full.clone();
+    (turned.width, turned.height) = (u64::from(H), u64::from(W));
+    o.queries.extend([
+        query("other.png", Some(full.clone())),
+        query("thumb.png", None),
+        query("scaled.png", Some(half)),
+        query("turned.png", Some(turned)),
+    ]);
+    // With the gate open, the unrelated photo gets the estimator's pose...
+    o.gate = localize::PoseGate {
+        min_inliers: 0,
+        min_inlier_ratio: 0.0,
+    };
+    o.out = s.dir.join("open.txt");
+    localize::localize(&o, matcher.as_ref(), |_, _| {}).unwrap();
+    let other = logged(&o.out, "other.png");
+    let (inliers, all) = (
+        other["inliers"].as_u64().unwrap(),
+        other["correspondences"].as_u64().unwrap(),
+    );
+    let true_q = logged(&o.out, "q0.png");
+    assert!(
+        true_q["inliers"].as_u64().unwrap() > 100 && inliers < 30 && inliers * 4 < all,
+        "true {true_q}, other {other}"
+    );
+    // ...which the default gate refuses, with the reason; the true queries keep theirs.
+    o.gate = localize::PoseGate::default();
+    o.out = s.dir.join("results.txt");
+    let r = localize::localize(&o, matcher.as_ref(), |_, _| {}).unwrap();
+    let got = results(&o.out);
+    assert_eq!(
+        got.keys().map(String::as_str).collect::<Vec<_>>(),
+        ["q0.png", "q1.png", "scaled.png"],
+        "{r:?}"
+    );
+    let reason = |n: &str| {
+        logged(&o.out, n)["reason"]
+            .as_str()
+            .unwrap_or("")
+            .to_string()
+    };
+    let why = reason("other.png");
+    assert!(
+        why.contains(&format!("{inliers} inliers among {all}")) && why.contains("min_inlier"),
+        "{why}"
+    );
+    assert!(
+        reason("thumb.png").contains("16 x 12 pixels") && reason("thumb.png").contains("threshold"),
+        "{}",
+        reason("thumb.png")
+    );
+    let why = reason("turned.png");
+    assert!(
+        why.contains("300 x 400") && why.contains("not a scaled copy"),
+        "{why}"
+    );
+    // The camera of half-size images, rescaled, is the full camera: the same pose as q0's.
+    let scaled = logged(&o.out, "scaled.png");
+    let params: Vec<f64> = serde_json::from_value(scaled["camera_params"].clone()).unwrap();
+    assert_eq!(params, full.params);
+    assert!(rotation_error_deg(&got["scaled.png"].r, &got["q0.png"].r) < 1e-9);
+    // A gate above the true queries' inliers refuses them too, naming the option.
+    o.gate.min_inliers = 1_000_000;
+    o.out = s.dir.join("strict.txt");
+    let r = localize::localize(&o, matcher.as_ref(), |_, _| {}).unwrap();
+    assert_eq!(r.localized, 0);
+    assert!(reason_in(&o.out, "q0.png").contains("fewer than the 1000000"));
+    assert_eq!(std::fs::read_to_string(&o.out).unwrap(), "");
+    std::fs::remove_dir_all(&s.dir).ok();
+}
+
+fn reason_in(out: &Path, name: &str) -> String {
+    logged(out, name)["reason"]
+        .as_str()
+        .unwrap_or("")
+        .to_string()
+}
+
+#[test]
+fn a_corrupt_model_and_a_concurrent_run_with_other_settings_are_named() {
+    let s = build("claims");
+    let matcher = clustergnn::matchers::load("nn", &Default::default()).unwrap();
+    let retrieval = ReferenceSpec::Retrieval {
+        k: 2,
+        vocabulary: None,
+    };
+    // Another run holds the work folder with other localization settings: refused, nothing
+    // written.
+    let o = options(&s, retrieval.clone(), true);
+    let other =
+        clustergnn::io::WriterLock::acquire(&o.work, &[("localization", "another threshold")])
+            .unwrap();
+    let e = localize::localize(&o, matcher.as_ref(), |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("other localization settings"), "{e}");
+    assert!(!o.out.exists());
+    drop(other);
+    localize::localize(&o, matcher.as_ref(), |_, _| {}).unwrap();
+    // A model whose 3-D points are not finite is named corrupt, with the point and field.
+    let rec = colmap_model::read_model(&o.model).unwrap();
+    let dir = s.dir.join("model");
+    let bytes = std::fs::read(dir.join("points3D.bin")).unwrap();
+    // write_model refuses such a model, so the file is patched: each point's X after its id.
+    let mut patched = bytes;
+    let mut at = 8;
+    for p in rec.points3d.values() {
+        patched[at + 8..at + 16].copy_from_slice(&f64::NAN.to_le_bytes());
+        at += 8 + 24 + 3 + 8 + 8 + 8 * p.track.len();
+    }
+    std::fs::write(dir.join("points3D.bin"), &patched).unwrap();
+    let e = localize::localize(&o, matcher.as_ref(), |_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("points3D") && e.contains("not finite") && e.contains("corrupt"),
+        "{e}"
+    );
+    std::fs::remove_dir_all(&s.dir).ok();
 }

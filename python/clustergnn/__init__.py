@@ -169,7 +169,8 @@ class Matcher:
 def localize(model, images, queries, out, matcher=None, features=DEFAULT_FEATURES, retrieval=20, pairs=None,
              query_cameras=None, covisibility_clustering=False, threshold=12.0, seed=0,
              work=None, shard=(0, 1), max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None, contrast_threshold=None,
-             ignore_exif=False, vocabulary=None, save_correspondences=False):
+             ignore_exif=False, vocabulary=None, save_correspondences=False, min_inliers=None,
+             min_inlier_ratio=None):
     """Localizes query photos against a COLMAP sparse model, as ``clustergnn localize``: for
     each query, its ``retrieval`` nearest reference images by global descriptor (or hloc's
     ``pairs`` file), matches with each, 2D-3D through the model's points, then the absolute
@@ -182,6 +183,8 @@ def localize(model, images, queries, out, matcher=None, features=DEFAULT_FEATURE
     times, or why a query was not localized); resumable, ``shard=(I, N)``.
     ``save_correspondences``: also write each query's 2D-3D correspondences (pixels in COLMAP's
     convention, 3-D points and their ids, the camera) to ``work/correspondences/NAME.json``.
+    ``min_inliers``, ``min_inlier_ratio``: when a pose counts as a localization (default: the
+    CLI's); a query below them is "not localized", with the reason in the log.
     Returns a dict of counts."""
     m = Matcher(matcher or default_matcher(features))
     e = Extractor(features, max_keypoints, resize, False, ignore_exif, contrast_threshold)
@@ -192,5 +195,7 @@ def localize(model, images, queries, out, matcher=None, features=DEFAULT_FEATURE
         covisibility_clustering=bool(covisibility_clustering), threshold=float(threshold),
         seed=int(seed), work=None if work is None else str(work), shard=tuple(shard),
         vocabulary=None if vocabulary is None else str(vocabulary),
-        save_correspondences=bool(save_correspondences))
+        save_correspondences=bool(save_correspondences),
+        min_inliers=None if min_inliers is None else int(min_inliers),
+        min_inlier_ratio=None if min_inlier_ratio is None else float(min_inlier_ratio))
     return {"localized": loc, "failed": failed, "processed": processed, "skipped": skipped}

@@ -497,7 +497,7 @@ fn convert_model(src: PathBuf, dst: PathBuf, format: &str) -> PyResult<(usize, u
 /// beside it. `pairs`: hloc's pairs file instead of retrieval of `retrieval` images. Returns
 /// (localized, not localized, processed now, skipped as done).
 #[pyfunction]
-#[pyo3(signature = (extractor, model, images, queries, out, matcher, retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), vocabulary=None, save_correspondences=false))]
+#[pyo3(signature = (extractor, model, images, queries, out, matcher, retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), vocabulary=None, save_correspondences=false, min_inliers=None, min_inlier_ratio=None))]
 #[allow(clippy::too_many_arguments)]
 fn localize(
     py: Python<'_>,
@@ -517,6 +517,8 @@ fn localize(
     shard: (usize, usize),
     vocabulary: Option<PathBuf>,
     save_correspondences: bool,
+    min_inliers: Option<usize>,
+    min_inlier_ratio: Option<f64>,
 ) -> PyResult<(usize, usize, usize, usize)> {
     use clustergnn::localize::{self as loc, LocalizeOptions, ReferenceSpec};
     let ex = extractor.inner.clone();
@@ -546,6 +548,10 @@ fn localize(
         work,
         shard,
         save_correspondences,
+        gate: loc::PoseGate {
+            min_inliers: min_inliers.unwrap_or(loc::PoseGate::default().min_inliers),
+            min_inlier_ratio: min_inlier_ratio.unwrap_or(loc::PoseGate::default().min_inlier_ratio),
+        },
     };
     let s = py
         .allow_threads(|| loc::localize(&o, matcher.inner.as_ref(), |_, _| {}))

@@ -125,6 +125,14 @@ pub fn parse_pairs(text: &str, base: &Path, origin: &str) -> Result<(Protocol, V
                 if !orthogonal || (det3(&r) - 1.0).abs() > 1e-3 {
                     return Err(bad("the rotation of T_0to1 is not a rotation matrix".into()));
                 }
+                let norm = (t[3] * t[3] + t[7] * t[7] + t[11] * t[11]).sqrt();
+                if norm < 1e-12 {
+                    return Err(bad(
+                        "the translation of T_0to1 is zero: a relative pose with no direction \
+                         of motion cannot be scored (the translation error is an angle)"
+                            .into(),
+                    ));
+                }
                 GroundTruth::Pose {
                     k0,
                     k1,
@@ -213,5 +221,14 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("ROT0 ROT1 are 0 1"), "{e}");
+        // A relative pose with no translation has no direction to score.
+        let still = format!("a.jpg b.jpg 0 0 {k} {k} 1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n");
+        let e = parse_pairs(&format!("{pose}{still}"), Path::new("."), "p.txt")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("line 2") && e.contains("translation of T_0to1 is zero"),
+            "{e}"
+        );
     }
 }

@@ -368,6 +368,35 @@ pub fn score(
     estimator: geometry::Estimator,
 ) -> Result<Summary> {
     let (protocol, pairs) = read_pairs(pairs_file)?;
+    // Results that eval made name their pairs file: another one's are not scored.
+    let manifest: Option<RunManifest> = std::fs::read(dir.join("run.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok());
+    let bytes = std::fs::read(pairs_file).map_err(|e| Error::io(pairs_file, e))?;
+    let hash = format!("{:016x}", crate::io::fnv1a(crate::io::FNV_OFFSET, bytes));
+    if let Some(m) = manifest.as_ref().filter(|m| m.pairs_hash != hash) {
+        return Err(Error::InvalidInput(format!(
+            "the results in {} were made by `eval` for another pairs file (its run.json: pairs \
+             {}, this file: {hash}); score them against the pairs file they were made for",
+            dir.display(),
+            m.pairs_hash
+        )));
+    }
+    // The summaries are replaced only in eval's folder or where they are a summary's.
+    let summary_json = dir.join("summary.json");
+    let ours = manifest.is_some()
+        || std::fs::read(&summary_json)
+            .ok()
+            .is_some_and(|b| serde_json::from_slice::<Summary>(&b).is_ok());
+    for f in [summary_json.clone(), dir.join("summary.md")] {
+        if f.exists() && !ours {
+            return Err(Error::InvalidInput(format!(
+                "{} exists and is not a summary of `eval` or `score` (no summary.json of one \
+                 nor run.json of `eval` beside it): move it, or score into another folder",
+                f.display()
+            )));
+        }
+    }
     let mut metrics = Vec::with_capacity(pairs.len());
     for pair in &pairs {
         let path = dir.join(format!("{}.json", pair.index));
@@ -376,6 +405,7 @@ pub fn score(
             Error::InvalidInput(format!("{} is not a pair result ({e})", path.display()))
         })?;
         r.validate(&path)?;
+        fits_pair(&r, pair, pairs_file, &path)?;
         metrics.push(pair_metrics(pair, &r, seed, estimator)?);
     }
     let summary = summarize(protocol, label, metrics);
@@ -383,6 +413,31 @@ pub fn score(
     crate::io::write_atomic(&dir.join("summary.json"), &json)?;
     crate::io::write_atomic(&dir.join("summary.md"), summary.markdown().as_bytes())?;
     Ok(summary)
+}
+
+/// An error unless every keypoint of a result lies within its pair's images (either way up,
+/// a pixel of slack): results of another pairs file's images are not scored against this one.
+fn fits_pair(r: &PairResult, pair: &Pair, pairs_file: &Path, path: &Path) -> Result<()> {
+    for (kps, image) in [(&r.keypoints0, &pair.image0), (&r.keypoints1, &pair.image1)] {
+        let (w, h) = image::image_dimensions(image)
+            .map_err(|e| Error::InvalidInput(format!("cannot read {} ({e})", image.display())))?;
+        let within = |k: &[f32; 2], w: u32, h: u32| {
+            k[0] >= -1.0 && k[1] >= -1.0 && k[0] <= w as f32 && k[1] <= h as f32
+        };
+        if let Some(k) = kps.iter().find(|k| !within(k, w, h) && !within(k, h, w)) {
+            return Err(Error::InvalidInput(format!(
+                "{}: keypoint ({}, {}) lies outside {} ({w} x {h} pixels), the image of line {} \
+                 of {}: these are not results of this pairs file",
+                path.display(),
+                k[0],
+                k[1],
+                image.display(),
+                pair.line,
+                pairs_file.display()
+            )));
+        }
+    }
+    Ok(())
 }
 
 fn match_pair(

@@ -168,6 +168,45 @@ impl Camera {
         [[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]
     }
 
+    /// This camera at another resolution of its images, as COLMAP's `Camera::Rescale` makes
+    /// it: focal lengths and principal point scaled (one focal length by the mean of the two
+    /// factors), distortion kept. None for a model that is not perspective, or unless
+    /// `width` x `height` keeps this camera's aspect ratio (to within the rounding of a pixel).
+    pub fn rescaled(&self, width: u64, height: u64) -> Option<Camera> {
+        if !self.model.is_perspective() || [self.width, self.height, width, height].contains(&0) {
+            return None;
+        }
+        let (sx, sy) = (
+            width as f64 / self.width as f64,
+            height as f64 / self.height as f64,
+        );
+        // Rounding a scaled size moves each factor by at most half a pixel over its side.
+        let slack = 1.0 / width.min(height) as f64 + 1.0 / self.width.min(self.height) as f64;
+        if (sx / sy - 1.0).abs() > slack {
+            return None;
+        }
+        let mut params = self.params.clone();
+        match self.model {
+            CameraModel::PINHOLE | CameraModel::OPENCV => {
+                params[0] *= sx;
+                params[1] *= sy;
+                params[2] *= sx;
+                params[3] *= sy;
+            }
+            _ => {
+                params[0] *= (sx + sy) / 2.0;
+                params[1] *= sx;
+                params[2] *= sy;
+            }
+        }
+        Some(Camera {
+            model: self.model,
+            width,
+            height,
+            params,
+        })
+    }
+
     /// An error unless the pose solver can use this camera.
     pub fn require_perspective(&self) -> Result<()> {
         self.check()?;
@@ -276,6 +315,27 @@ impl Camera {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_rescaled_camera_projects_to_the_scaled_pixels() {
+        for c in cameras() {
+            let (w, h) = (c.width / 2, c.height / 2);
+            let r = c.rescaled(w, h).unwrap();
+            assert_eq!((r.width, r.height), (w, h));
+            for x in [[0.1, -0.2, 1.0], [-0.3, 0.25, 2.0], [0.0, 0.0, 3.0]] {
+                let (p, q) = (c.project(x).unwrap(), r.project(x).unwrap());
+                assert!((q[0] - p[0] / 2.0).abs() < 1e-9 && (q[1] - p[1] / 2.0).abs() < 1e-9);
+            }
+            // Rounded sizes of a third are a scaled copy; another aspect ratio is not.
+            let (w3, h3) = (
+                (c.width as f64 / 3.0).round() as u64,
+                (c.height as f64 / 3.0).round() as u64,
+            );
+            assert!(c.rescaled(w3, h3).is_some());
+            assert!(c.rescaled(c.width, c.width).is_none());
+            assert!(c.rescaled(c.height, c.width).is_none());
+        }
+    }
 
     fn cameras() -> Vec<Camera> {
         vec![

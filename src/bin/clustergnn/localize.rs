@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use clustergnn::geometry::AbsolutePoseOptions;
-use clustergnn::localize::{self, LocalizeOptions, ReferenceSpec};
+use clustergnn::localize::{self, LocalizeOptions, PoseGate, ReferenceSpec};
 
 use crate::common::{FeatureArgs, MatcherArgs, Shard, follow, progress_bar};
 
@@ -45,6 +45,12 @@ pub struct LocalizeArgs {
     /// Inlier threshold on the reprojection error, in pixels (hloc's 12).
     #[arg(long, default_value_t = AbsolutePoseOptions::default().threshold)]
     threshold_px: f64,
+    /// The fewest inliers of a reported pose; a query with fewer is "not localized".
+    #[arg(long, default_value_t = PoseGate::default().min_inliers)]
+    min_inliers: usize,
+    /// The smallest share of its 2D-3D correspondences a reported pose has as inliers.
+    #[arg(long, default_value_t = PoseGate::default().min_inlier_ratio)]
+    min_inlier_ratio: f64,
     /// Seed of the RANSAC sampling.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -110,18 +116,26 @@ impl LocalizeArgs {
             work,
             shard: (self.shard.0, self.shard.1),
             save_correspondences: self.save_correspondences,
+            gate: PoseGate {
+                min_inliers: self.min_inliers,
+                min_inlier_ratio: self.min_inlier_ratio,
+            },
         };
         let bar = progress_bar(0, "queries");
         let s = localize::localize(&o, matcher.as_ref(), follow(&bar))?;
         bar.finish_and_clear();
+        let pending = if s.pending > 0 {
+            format!(", {} left to other shards", s.pending)
+        } else {
+            String::new()
+        };
         println!(
-            "{} queries localized, {} not ({} processed now, {} already done, {} left to other \
-             shards) -> {} (log {})",
+            "{} queries localized, {} not ({} processed now, {} already done{pending}) -> {} \
+             (log {})",
             s.localized,
             s.failed,
             s.processed,
             s.skipped,
-            s.pending,
             o.out.display(),
             s.log.display()
         );
