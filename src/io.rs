@@ -35,6 +35,31 @@ pub fn read_text(path: &Path) -> Result<String> {
     })
 }
 
+/// The lines of an hloc pairs file (`NAME0 NAME1` per line; blank lines and `#` comments
+/// skipped), as (line number, first name, second name): the one grammar of every command that
+/// reads one. A line with another number of fields is refused, naming the file and line.
+pub fn read_name_pairs(path: &Path, what: &str) -> Result<Vec<(usize, String, String)>> {
+    let text = read_text(path)?;
+    let mut out = Vec::new();
+    for (ln, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let f: Vec<&str> = line.split_whitespace().collect();
+        if f.len() != 2 {
+            return Err(Error::InvalidInput(format!(
+                "{} line {}: a pair is {what}, two names, not {} fields",
+                path.display(),
+                ln + 1,
+                f.len()
+            )));
+        }
+        out.push((ln + 1, f[0].to_string(), f[1].to_string()));
+    }
+    Ok(out)
+}
+
 /// A fingerprint of `bytes` for records of what a result depends on (a weights file, an
 /// image's features): FNV-1a's step over 8-byte words (then the remaining bytes), as 16 hex
 /// digits. Stable across platforms and versions; not a cryptographic hash.

@@ -94,10 +94,13 @@ pub struct LocalizeOptions {
 /// correspondences, and an image large enough that the inlier threshold means something.
 /// Below it, the query is "not localized" with the reason; never a made-up pose.
 ///
-/// The defaults are measured (`scripts/localization_gate.py`, docs/localization.md): true
-/// queries of the training scenes have hundreds of inliers and ratios above a half, while
-/// photos of other places that the estimator still gives a pose have a few dozen inliers at
-/// ratios of a few per cent.
+/// The defaults are measured (`scripts/localization_gate.py`, docs/localization.md, 61 true
+/// and 70 unrelated queries of seven scenes): true queries have a median of 300-380 inliers
+/// at ratios of 0.58-0.76; photos of other places, which the estimator gives a pose 62 times
+/// in 70, a median of 12.5 inliers (at most 50) at a ratio of 0.12. At 50 and 0.25 no
+/// unrelated photo keeps its pose, and 86 % of the true ones keep theirs (those refused are
+/// the ones with few inliers, whose poses are the worst); COLMAP's 30 and 0.25 let one
+/// unrelated photo through (31 inliers, 0.30).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseGate {
     /// The fewest inliers of a reported pose.
@@ -110,7 +113,7 @@ pub struct PoseGate {
 impl Default for PoseGate {
     fn default() -> Self {
         Self {
-            min_inliers: 30,
+            min_inliers: 50,
             min_inlier_ratio: 0.25,
         }
     }
@@ -406,34 +409,18 @@ pub fn read_queries(spec: &Path, cameras: Option<&Path>) -> Result<Vec<Query>> {
 
 /// hloc's pairs file as query name -> reference names (in file order, each once).
 fn read_pairs(path: &Path, rec: &Reconstruction) -> Result<HashMap<String, Vec<String>>> {
-    let text = crate::io::read_text(path)?;
     let names: BTreeSet<&str> = rec.images.values().map(|im| im.name.as_str()).collect();
     let mut out: HashMap<String, Vec<String>> = HashMap::new();
-    for (ln, line) in text.lines().enumerate() {
-        let line = line.trim_start_matches('\u{feff}').trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let tok: Vec<&str> = line.split_whitespace().collect();
-        if tok.len() != 2 {
+    for (ln, query, reference) in crate::io::read_name_pairs(path, "QUERY REFERENCE")? {
+        if !names.contains(reference.as_str()) {
             return Err(Error::InvalidInput(format!(
-                "{} line {}: a pair is QUERY REFERENCE, not {} fields",
+                "{} line {ln}: reference {reference} is not an image of the model",
                 path.display(),
-                ln + 1,
-                tok.len()
             )));
         }
-        if !names.contains(tok[1]) {
-            return Err(Error::InvalidInput(format!(
-                "{} line {}: reference {} is not an image of the model",
-                path.display(),
-                ln + 1,
-                tok[1]
-            )));
-        }
-        let refs = out.entry(tok[0].to_string()).or_default();
-        if !refs.iter().any(|r| r == tok[1]) {
-            refs.push(tok[1].to_string());
+        let refs = out.entry(query).or_default();
+        if !refs.contains(&reference) {
+            refs.push(reference);
         }
     }
     Ok(out)

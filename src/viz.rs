@@ -20,6 +20,21 @@ pub fn confidence_color(c: f32) -> RGBColor {
     RGBColor((255.0 * c) as u8, (255.0 * (1.0 - c)) as u8, 0)
 }
 
+/// An error unless `path` names a PNG file, the picture [`draw_matches`] writes (a `.jpg`
+/// name would get PNG data).
+pub fn check_picture_name(path: &Path) -> Result<()> {
+    if path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("png"))
+    {
+        return Ok(());
+    }
+    Err(Error::InvalidInput(format!(
+        "the match picture is a PNG; name it NAME.png, not {}",
+        path.display()
+    )))
+}
+
 /// Draws the matches of two images into a PNG at `path` (written atomically, marked as ours:
 /// [`crate::io::is_our_png`]).
 pub fn draw_matches(
@@ -30,6 +45,7 @@ pub fn draw_matches(
     m: &Matches,
     path: &Path,
 ) -> Result<()> {
+    check_picture_name(path)?;
     crate::plot::register_font();
     let (w, h) = (img0.width + img1.width, img0.height.max(img1.height));
     let mut buf = vec![0u8; (w * h * 3) as usize];

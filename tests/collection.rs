@@ -172,6 +172,20 @@ fn a_pairs_file_naming_a_missing_image_is_an_error_with_its_line() {
     ]);
     assert!(!ok);
     assert!(e.contains("line 2") && e.contains("nothere.png"), "{e}");
+    // Extra columns are refused, as localize's reader of the same format refuses them.
+    std::fs::write(&pairs, "a.png b.png 0.93 extra\n").unwrap();
+    let (ok, _, e) = run(&[
+        "match-pairs",
+        "--images",
+        s(&images),
+        "--pairs",
+        s(&pairs),
+        "--out",
+        s(&dir.join("o")),
+    ]);
+    assert!(!ok);
+    assert!(e.contains("line 1") && e.contains("not 4 fields"), "{e}");
+    assert!(!dir.join("o").exists());
     let (ok, _, e) = run(&[
         "match-pairs",
         "--images",

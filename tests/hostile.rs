@@ -240,6 +240,28 @@ fn collection_pairs_of_an_image_with_itself_are_refused_and_repeats_matched_once
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // A record copied under another pair's file name is named, not fed to SQLite; so is a
+    // second record of one pair (in the other order).
+    let mdir = dir.join("o2/matches");
+    let record = mdir.join("a.png__b.png.json");
+    let reversed = mdir.join("b.png__a.png.json");
+    std::fs::copy(&record, &reversed).unwrap();
+    let db = dir.join("db.sqlite");
+    let before = std::fs::read(&db).unwrap();
+    refused(&mut export(&["--overwrite"]), "a record under another name");
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&record).unwrap()).unwrap();
+    let (a, b) = (v["image0"].clone(), v["image1"].clone());
+    (v["image0"], v["image1"]) = (b, a);
+    let m = &mut v["made_from"];
+    let (f0, f1) = (m["features0"].clone(), m["features1"].clone());
+    (m["features0"], m["features1"]) = (f1, f0);
+    for pair in v["matches"].as_array_mut().unwrap() {
+        pair.as_array_mut().unwrap().reverse();
+    }
+    std::fs::write(&reversed, v.to_string()).unwrap();
+    refused(&mut export(&["--overwrite"]), "both hold the matches");
+    assert_eq!(std::fs::read(&db).unwrap(), before);
 }
 
 #[test]
@@ -315,6 +337,13 @@ fn no_output_replaces_an_input_or_a_file_of_the_users() {
             String::from_utf8_lossy(&run.stderr)
         );
     }
+    // A picture named as a JPEG would get PNG data: refused, nothing written.
+    let jpg = dir.join("v.jpg");
+    refused(
+        bin().args(["match", s(&a), s(&b), "--viz", s(&jpg)]),
+        "name it NAME.png",
+    );
+    assert!(!jpg.exists());
     let photo = dir.join("photo.png");
     std::fs::copy(&a, &photo).unwrap();
     refused(
@@ -618,13 +647,21 @@ fn cached_features_whose_contents_are_impossible_are_extracted_again() {
     let original = std::fs::read(&file).unwrap();
     let (f, meta) = clustergnn::features::load_features(&file).unwrap();
     // The metadata intact, the contents impossible: a keypoint outside the image, an all-zero
-    // descriptor. Each is extracted again, the file rewritten as it was.
-    let forgeries: [fn(&mut clustergnn::Features); 2] = [
+    // descriptor, no keypoints, every keypoint at one pixel, a score that is not a number.
+    // Each is extracted again, the file rewritten as it was.
+    let forgeries: [fn(&mut clustergnn::Features); 5] = [
         |f| f.keypoints[0] = [5000.0, 5000.0],
         |f| {
             let d = f.descriptor_dim;
             f.descriptors[..d].iter_mut().for_each(|v| *v = 0.0)
         },
+        |f| {
+            f.keypoints.clear();
+            f.scores.clear();
+            f.descriptors.clear();
+        },
+        |f| f.keypoints.iter_mut().for_each(|k| *k = [10.0, 20.0]),
+        |f| f.scores[0] = f32::NAN,
     ];
     for forge in forgeries {
         let mut bad = f.clone();

@@ -161,6 +161,7 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
         matches: 0,
         verified_pairs: 0,
     };
+    let mut exported = std::collections::HashMap::new();
     for file in files {
         let bytes = std::fs::read(&file).map_err(|e| Error::io(&file, e))?;
         let pm: PairMatches = serde_json::from_slice(&bytes).map_err(|e| {
@@ -175,6 +176,32 @@ fn write_db(o: &ExportOptions, names: &[String], path: &Path) -> Result<ExportSu
             })
         };
         let (i, j) = (find(&pm.image0)?, find(&pm.image1)?);
+        // A record is its pair's by its file name (a copy under another pair's name would
+        // put its matches on the wrong images), and a pair has one record.
+        let expected = super::pair_file(&pm.image0, &pm.image1);
+        if file
+            .file_name()
+            .is_none_or(|n| n.to_string_lossy() != expected)
+        {
+            return Err(Error::InvalidInput(format!(
+                "{}: holds the matches of {} and {} (fields image0, image1), whose file is \
+                 {expected}: a record under another name; remove it, or run match-pairs again",
+                file.display(),
+                pm.image0,
+                pm.image1
+            )));
+        }
+        let key = (i.min(j), i.max(j));
+        if let Some(first) = exported.insert(key, file.clone()) {
+            return Err(Error::InvalidInput(format!(
+                "{} and {} both hold the matches of {} and {} (one pair in either order): \
+                 remove one of them",
+                first.display(),
+                file.display(),
+                pm.image0,
+                pm.image1
+            )));
+        }
         // Matches index the features they were made from: of an image changed since, or of
         // other feature options, they would be written against keypoints they do not index.
         let stale = |image: &str| {

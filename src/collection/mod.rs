@@ -78,23 +78,13 @@ pub fn make_pairs(spec: &PairSpec, names: &[String], images: &Path) -> Result<Ve
             .flat_map(|i| (i + 1..(i + 1 + w).min(n)).map(move |j| (i, j)))
             .collect()),
         PairSpec::File(path) => {
-            let text = crate::io::read_text(path)?;
             let mut out = Vec::new();
             // A pair listed twice (in either order) is matched once: COLMAP keys pairs without
             // order.
             let mut seen = std::collections::HashSet::new();
-            for (ln, line) in text.lines().enumerate() {
-                let line = line.trim();
-                if line.is_empty() || line.starts_with('#') {
-                    continue;
-                }
-                let bad = |m: String| {
-                    Error::InvalidInput(format!("{} line {}: {m}", path.display(), ln + 1))
-                };
-                let f: Vec<&str> = line.split_whitespace().collect();
-                if f.len() < 2 {
-                    return Err(bad("expected two image names".into()));
-                }
+            for (ln, a, b) in crate::io::read_name_pairs(path, "NAME0 NAME1")? {
+                let bad =
+                    |m: String| Error::InvalidInput(format!("{} line {ln}: {m}", path.display()));
                 let find = |name: &str| {
                     names.iter().position(|x| x == name).ok_or_else(|| {
                         bad(format!(
@@ -103,17 +93,16 @@ pub fn make_pairs(spec: &PairSpec, names: &[String], images: &Path) -> Result<Ve
                         ))
                     })
                 };
-                let (i, j) = (find(f[0])?, find(f[1])?);
+                let (i, j) = (find(&a)?, find(&b)?);
                 if i == j {
-                    return Err(bad(format!("pairs the image {} with itself", f[0])));
+                    return Err(bad(format!("pairs the image {a} with itself")));
                 }
                 if seen.insert((i.min(j), i.max(j))) {
                     out.push((i, j));
                 } else {
                     tracing::warn!(
-                        "{} line {}: the pair is listed already; skipped",
-                        path.display(),
-                        ln + 1
+                        "{} line {ln}: the pair is listed already; skipped",
+                        path.display()
                     );
                 }
             }

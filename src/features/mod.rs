@@ -406,18 +406,29 @@ impl Extractor {
 }
 
 /// Whether cached features could be an extractor's output, beyond their metadata (which a
-/// damaged or forged file may keep intact): every keypoint inside the image (a pixel of
-/// margin), every descriptor of non-zero norm. Features that are not are extracted again.
+/// damaged or forged file may keep intact): some keypoints, every one inside the image (a
+/// pixel of margin), at least half of them at positions of their own (SIFT repeats a position
+/// for a second orientation, no extractor piles them up), finite scores, every descriptor
+/// finite and of non-zero norm. Features that are not are extracted again (an image with no
+/// keypoints costs little to look at again).
 fn plausible(f: &Features) -> bool {
     let (w, h) = (f.image_size.0 as f32, f.image_size.1 as f32);
     let inside = f
         .keypoints
         .iter()
         .all(|k| (-1.0..=w).contains(&k[0]) && (-1.0..=h).contains(&k[1]));
-    inside
+    let positions: std::collections::HashSet<[u32; 2]> = f
+        .keypoints
+        .iter()
+        .map(|k| [k[0].to_bits(), k[1].to_bits()])
+        .collect();
+    !f.is_empty()
+        && inside
+        && 2 * positions.len() >= f.len()
+        && f.scores.iter().all(|s| s.is_finite())
         && f.descriptors
             .chunks_exact(f.descriptor_dim.max(1))
-            .all(|d| d.iter().any(|&v| v != 0.0))
+            .all(|d| d.iter().all(|v| v.is_finite()) && d.iter().any(|&v| v != 0.0))
 }
 
 /// The smallest longer side `resize` may ask for: below it no detector finds anything.

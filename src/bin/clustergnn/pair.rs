@@ -43,6 +43,7 @@ impl MatchArgs {
             check_output(p, "out", &inputs, self.overwrite, is_pair_result)?;
         }
         if let Some(p) = &self.viz {
+            clustergnn::viz::check_picture_name(p)?;
             check_output(
                 p,
                 "viz",
