@@ -11,6 +11,10 @@ Every case is a command that must fail (bad options, bad or hostile files). Clas
   hang          still running after --timeout seconds
   wrong success exit 0 although the input is bad
   data loss     a file that must survive (an input, a file of the user's) was changed
+Then the queries of a procedural localization scene, each of which must be localized within
+2 degrees and 0.1 units of its true pose or not at all (a photo of another place, a 16 x 12
+thumbnail, a camera of another aspect ratio):
+  made-up pose  a pose line for a query that has no true pose, or one off it
 Beside them, valid files of every kind users have (JPEGs progressive, arithmetic-coded, with
 restart markers, CMYK, gray, 4:1:1, without Huffman tables; 16-bit PNG, TIFF, WebP, BMP), each
 of which `extract --features sift` must read:
@@ -39,6 +43,160 @@ def png(path, w, h, seed=0):
 
     ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
     path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b""))
+
+
+def look_at(centre, target):
+    """World-to-camera (R, t) of a camera at `centre` looking at `target` (y down), as the Rust
+    tests build theirs."""
+    import numpy as np
+    z = np.subtract(target, centre, dtype=float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return R, -R @ np.asarray(centre, float)
+
+
+def quaternion(R):
+    import numpy as np
+    w = np.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = np.copysign(np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
+    y = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
+    z = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
+    return np.array([w, x, y, z])
+
+
+def read_keypoints(path):
+    """The keypoints of a feature file of `extract` (safetensors)."""
+    import numpy as np
+    b = path.read_bytes()
+    n = struct.unpack("<Q", b[:8])[0]
+    t = json.loads(b[8:8 + n])["keypoints"]
+    lo, hi = t["data_offsets"]
+    return np.frombuffer(b[8 + n + lo:8 + n + hi], np.float32).reshape(t["shape"])
+
+
+def localization_scene(binary, tmp):
+    """A textured plane seen by 5 reference cameras, its COLMAP text model (every reference
+    keypoint a 3-D point on the plane), and query views with their true poses. Returns
+    (folder, {query name: (R, t) or None}) or None without OpenCV."""
+    try:
+        import cv2
+        import numpy as np
+    except ImportError:
+        return None
+    d = tmp / "loc"
+    (d / "refs").mkdir(parents=True)
+    (d / "queries").mkdir()
+    (d / "model").mkdir()
+    W, H, F = 480, 360, 400.0
+    K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]])
+    A = np.array([[1 / 200, 0, -2], [0, 1 / 200, -2], [0, 0, 1]])  # texture pixel -> plane
+    to_cv = np.array([[1, 0, -0.5], [0, 1, -0.5], [0, 0, 1]])  # COLMAP pixel -> OpenCV's
+
+    def texture(seed):
+        rng = np.random.default_rng(seed)
+        t = cv2.GaussianBlur(rng.normal(0, 1, (800, 800)), (0, 0), 3)
+        return np.clip(128 + 60 * t / t.std(), 0, 255).astype(np.uint8)
+
+    def plane_h(R, t):
+        return K @ np.stack([R[:, 0], R[:, 1], t], 1)
+
+    def render(tex, pose, path, size=(W, H)):
+        cv2.imwrite(str(path), cv2.warpPerspective(tex, to_cv @ plane_h(*pose) @ A, size))
+
+    scene, other = texture(1), texture(2)
+    refs = [look_at([1.5 * np.cos(a), 1.5 * np.sin(a), -4.0], [0, 0, 0])
+            for a in np.arange(5) * 1.25]
+    images, points = [], []
+    for k, pose in enumerate(refs):
+        name = f"ref{k}.png"
+        render(scene, pose, d / "refs" / name)
+        feats = d / f"ref{k}.safetensors"
+        subprocess.run([binary, "extract", str(d / "refs" / name), "--features", "sift",
+                        "--max-keypoints", "1500", "--out", str(feats)], check=True,
+                       capture_output=True)
+        kp = read_keypoints(feats).astype(float) + 0.5  # COLMAP's pixels
+        plane = np.linalg.inv(plane_h(*pose)) @ np.vstack([kp.T, np.ones(len(kp))])
+        plane = (plane[:2] / plane[2]).T
+        line = []
+        for i, (x, y) in enumerate(kp):
+            points.append(f"{len(points) + 1} {float(plane[i, 0])!r} {float(plane[i, 1])!r} 0 "
+                          f"128 128 128 0 {k + 1} {i}")
+            line.append(f"{float(x)!r} {float(y)!r} {len(points)}")
+        qt = " ".join(repr(float(v)) for v in [*quaternion(pose[0]), *pose[1]])
+        images.append(f"{k + 1} {qt} 1 {name}\n" + " ".join(line))
+    (d / "model" / "cameras.txt").write_text(f"1 PINHOLE {W} {H} {F} {F} {W / 2} {H / 2}\n")
+    (d / "model" / "images.txt").write_text("\n".join(images) + "\n")
+    (d / "model" / "points3D.txt").write_text("\n".join(points) + "\n")
+    true_pose = look_at([0.7, -0.5, -3.7], [0.1, 0.1, 0])
+    render(scene, true_pose, d / "queries" / "true.png")
+    render(other, true_pose, d / "queries" / "other-place.png")
+    cv2.imwrite(str(d / "queries" / "thumb.png"),
+                cv2.resize(cv2.imread(str(d / "queries" / "true.png")), (16, 12),
+                           interpolation=cv2.INTER_AREA))
+    for n in ["scaled-camera.png", "square-camera.png"]:
+        shutil.copy(d / "queries" / "true.png", d / "queries" / n)
+    cams = {"true.png": f"PINHOLE {W} {H} {F} {F} {W / 2} {H / 2}",
+            "other-place.png": f"PINHOLE {W} {H} {F} {F} {W / 2} {H / 2}",
+            "scaled-camera.png": f"PINHOLE {W // 2} {H // 2} {F / 2} {F / 2} {W / 4} {H / 4}",
+            "square-camera.png": f"PINHOLE {W} {W} {F} {F} {W / 2} {W / 2}"}
+    (d / "queries.txt").write_text("".join(f"queries/{n}\n" for n in
+                                           ["true.png", "other-place.png", "thumb.png",
+                                            "scaled-camera.png", "square-camera.png"]))
+    (d / "cameras.txt").write_text("".join(f"queries/{n} {c}\n" for n, c in cams.items()))
+    (d / "pairs.txt").write_text("".join(f"queries/{q} ref{k}.png\n" for q in
+                                         ["true.png", "other-place.png", "thumb.png",
+                                          "scaled-camera.png", "square-camera.png"]
+                                         for k in range(5)))
+    truth = {"queries/true.png": true_pose, "queries/scaled-camera.png": true_pose,
+             "queries/other-place.png": None, "queries/thumb.png": None,
+             "queries/square-camera.png": None}
+    return d, truth
+
+
+def localize_argv(d, out, *extra):
+    return ["localize", "--model", str(d / "model"), "--images", str(d / "refs"),
+            "--queries", str(d / "queries.txt"), "--query-cameras", str(d / "cameras.txt"),
+            "--pairs", str(d / "pairs.txt"), "--features", "sift", "--matcher", "nn",
+            "--max-keypoints", "1500", "--out", str(out), *extra]
+
+
+def made_up_poses(binary, d, truth, timeout):
+    """Localizes the scene's queries; a pose line for a query that has no true pose, or one
+    off its true pose (2 degrees, 0.1 units), is a made-up pose; a true query without a line
+    is lost. Returns (counts, bad cases)."""
+    import numpy as np
+    out = d / "results.txt"
+    r = subprocess.run([binary] + localize_argv(d, out), capture_output=True, timeout=timeout)
+    counts = {"made-up pose": 0, "not localized, rightly": 0, "localized, rightly": 0,
+              "true query lost": 0}
+    bad = []
+    if r.returncode != 0:
+        bad.append(("localize failed", r.stderr.decode(errors="replace").strip()[-200:]))
+        return counts, bad
+    got = {}
+    for line in out.read_text().splitlines():
+        f = line.split()
+        w, x, y, z = map(float, f[1:5])
+        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        got[f[0]] = (R, np.array(list(map(float, f[5:8]))))
+    for name, true in truth.items():
+        if name not in got:
+            kind = "true query lost" if true is not None else "not localized, rightly"
+        elif true is None:
+            kind = "made-up pose"
+        else:
+            (R, t), (Rt, tt) = got[name], true
+            deg = np.degrees(np.arccos(np.clip((np.trace(R @ Rt.T) - 1) / 2, -1, 1)))
+            off = np.linalg.norm(R.T @ t - Rt.T @ tt)
+            kind = "localized, rightly" if deg < 2 and off < 0.1 else "made-up pose"
+        counts[kind] += 1
+        if kind in ("made-up pose", "true query lost"):
+            bad.append((kind, name))
+    return counts, bad
 
 
 def main():
@@ -240,6 +398,34 @@ def main():
     ]:
         cases.append((name, argv))
         keep[name] = (path, path.read_bytes())
+    # eval's folder recognised by run.json's contents, not its name.
+    mine = tmp / "mine-run"
+    mine.mkdir()
+    (mine / "run.json").write_text('{"my run": 1}')
+    cases.append(("eval --out into a folder with a run.json of the user's", ["eval", "--dataset", str(pairs["fields"]), "--out", str(mine)]))
+    keep["eval --out into a folder with a run.json of the user's"] = (mine / "run.json", (mine / "run.json").read_bytes())
+    # Localization: outputs over its inputs or the user's files, a corrupt model.
+    scene = localization_scene(binary, tmp)
+    if scene:
+        d, truth = scene
+        user_file = tmp / "my-results.txt"
+        user_file.write_text("my results\n")
+        for name, argv, path in [
+            ("localize --out onto its query list", localize_argv(d, d / "queries.txt"), d / "queries.txt"),
+            ("localize --out onto its query cameras", localize_argv(d, d / "cameras.txt"), d / "cameras.txt"),
+            ("localize --out onto a file of the user's", localize_argv(d, user_file), user_file),
+            ("localize --work onto a file of the user's", localize_argv(d, tmp / "r2.txt", "--work", str(user_file)), user_file),
+        ]:
+            cases.append((name, argv))
+            keep[name] = (path, path.read_bytes())
+        for bad_xyz in ["nan nan nan", "inf 0 0"]:
+            m = tmp / f"model-{bad_xyz.split()[0]}"
+            shutil.copytree(d / "model", m)
+            pts = [l.split(" ", 4) for l in (m / "points3D.txt").read_text().splitlines()]
+            (m / "points3D.txt").write_text("".join(f"{p[0]} {bad_xyz} {p[4]}\n" for p in pts))
+            argv = localize_argv(d, tmp / f"r-{m.name}.txt")
+            argv[argv.index("--model") + 1] = str(m)
+            cases.append((f"localize against a model whose points are {bad_xyz}", argv))
     # Corrupt JPEGs that still end with their end marker.
     for fx in ["420.jpg", "420-restart.jpg", "gray.jpg", "444.jpg"]:
         good = (fixtures / fx).read_bytes()
@@ -292,6 +478,8 @@ def main():
             ("Matcher ratio 2", "clustergnn.Matcher('nn', ratio=2.0)"),
             ("Matcher a folder as weights", f"clustergnn.Matcher({str(tmp)!r})"),
             ("Matcher descriptors of another size", "clustergnn.Matcher('clustergnn-sift')({'keypoints': np.zeros((3, 2)), 'descriptors': np.zeros((3, 64))}, {'keypoints': np.zeros((3, 2)), 'descriptors': np.zeros((3, 64))})"),
+            ("Matcher clustergnn-sift on ALIKED features", f"f = clustergnn.extract({str(good0)!r}); clustergnn.Matcher('clustergnn-sift')(f, f)"),
+            ("Matcher clustergnn-sift on features that name no extractor", "clustergnn.Matcher('clustergnn-sift')({'keypoints': np.zeros((3, 2)), 'descriptors': np.ones((3, 128))}, {'keypoints': np.zeros((3, 2)), 'descriptors': np.ones((3, 128))})"),
             ("find_homography NaN", "clustergnn.geometry.find_homography(np.full((10, 2), np.nan), np.zeros((10, 2)))"),
             ("find_homography threshold 0", "clustergnn.geometry.find_homography(np.zeros((10, 2)), np.zeros((10, 2)), threshold=0)"),
             ("find_essential singular K", "clustergnn.geometry.find_essential(np.zeros((10, 2)), np.zeros((10, 2)), np.zeros((3, 3)), np.eye(3))"),
@@ -417,6 +605,16 @@ def main():
           f"| {counts['wrong success']} | {counts['data loss']} | {len(valid)} | {counts['valid input refused']} |")
     for kind, name in bad_cases:
         print(f"{kind}: {name}")
+    if scene:
+        loc_counts, loc_bad = made_up_poses(binary, scene[0], scene[1], a.timeout * 3)
+        print("\nLocalization of a procedural scene's queries (a true view, the same view of another "
+              "place, its 16 x 12 thumbnail, the true view with the camera of half-size images, "
+              "the true view with a camera of another aspect ratio):\n")
+        print("| queries | " + " | ".join(loc_counts) + " |")
+        print("|---|" + "---|" * len(loc_counts))
+        print(f"| {len(scene[1])} | " + " | ".join(str(v) for v in loc_counts.values()) + " |")
+        for kind, name in loc_bad:
+            print(f"{kind}: {name}")
 
 
 if __name__ == "__main__":

@@ -10,7 +10,9 @@
 
 Features are dicts of numpy arrays as LightGlue's: ``keypoints`` (N, 2) float32 pixels (x right,
 y down, (0, 0) the centre of the top-left pixel), ``scores`` (N,), ``descriptors`` (N, D),
-``image_size`` (W, H). The GIL is released while the library works; its errors are Python
+``image_size`` (W, H), and ``extractor``, the name of the extractor that made them: a matcher
+trained on one kind of features refuses another's, and features that name none (give
+``"extractor": "sift"`` to features made elsewhere). The GIL is released while the library works; its errors are Python
 exceptions (``ValueError`` for bad input, ``OSError`` for files).
 """
 from pathlib import Path
@@ -136,7 +138,8 @@ class Matcher:
     "clustergnn-disk" | "lightglue-disk" | "lightglue-aliked" | "nn" | path, ratio=None,
     threshold=None, dense=False)``; calling it on
     two feature dicts returns ``matches`` (S, 2) int64, ``scores`` (S,) float32 and
-    ``matches0`` (N,) int64 with -1 for unmatched keypoints of image 0."""
+    ``matches0`` (N,) int64 with -1 for unmatched keypoints of image 0. A matcher trained on one
+    kind of features refuses a dict whose ``extractor`` is another's, or that names none."""
 
     def __init__(self, name=None, ratio=None, threshold=None, dense=False):
         name = DEFAULT_MATCHER if name is None else name
@@ -150,10 +153,18 @@ class Matcher:
     def descriptor_dim(self):
         return self._m.descriptor_dim
 
+    @property
+    def trained_on(self):
+        """The kind of features the matcher was trained on (``"sift"``, ``"disk"``,
+        ``"aliked"``), or None for a matcher of any features."""
+        return self._m.trained_on
+
     def __call__(self, feats0, feats1):
         a = _features(feats0, "image 0")
         b = _features(feats1, "image 1")
-        m0, s0 = self._m.match_arrays(*a, *b)
+        names = [None if f.get("extractor") is None else str(f["extractor"])
+                 for f in (feats0, feats1)]
+        m0, s0 = self._m.match_arrays(*a, *b, *names)
         i = np.nonzero(m0 >= 0)[0]
         return {
             "matches": np.stack([i, m0[i]], axis=1).astype(np.int64).reshape(-1, 2),

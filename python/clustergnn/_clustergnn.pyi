@@ -42,7 +42,10 @@ def localize(extractor: "RawExtractor", model: str, images: str, queries: str, o
              query_cameras: Optional[str] = None, covisibility_clustering: bool = False,
              threshold: float = 12.0, seed: int = 0, work: Optional[str] = None,
              shard: tuple[int, int] = (0, 1), vocabulary: Optional[str] = None,
-             save_correspondences: bool = False) -> tuple[int, int, int, int]: ...
+             save_correspondences: bool = False, min_inliers: Optional[int] = None,
+             min_inlier_ratio: Optional[float] = None) -> tuple[int, int, int, int]: ...
+
+def read_name_pairs(path: str) -> list[tuple[int, str, str]]: ...
 
 class RawExtractor:
     def __init__(self, features: str = "sift", max_keypoints: int = 2048,
@@ -61,8 +64,11 @@ class RawMatcher:
     def name(self) -> str: ...
     @property
     def descriptor_dim(self) -> Optional[int]: ...
+    @property
+    def trained_on(self) -> Optional[str]: ...
     def match_arrays(self, kp0: npt.NDArray[np.float32], sc0: npt.NDArray[np.float32],
                      desc0: npt.NDArray[np.float32], size0: tuple[int, int],
                      kp1: npt.NDArray[np.float32], sc1: npt.NDArray[np.float32],
-                     desc1: npt.NDArray[np.float32], size1: tuple[int, int]
+                     desc1: npt.NDArray[np.float32], size1: tuple[int, int],
+                     extractor0: Optional[str] = None, extractor1: Optional[str] = None
                      ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]: ...

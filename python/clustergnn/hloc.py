@@ -74,25 +74,41 @@ def write_features(path, features, as_half=True, overwrite=False):
             g.create_dataset("descriptors", data=desc.T.astype(dt))
             g.create_dataset("scores", data=np.asarray(feats["scores"], np.float32).astype(dt))
             g.create_dataset("image_size", data=np.asarray(feats["image_size"]))
+            if feats.get("extractor") is not None:
+                # An attribute, which hloc's readers ignore.
+                g.attrs["extractor"] = str(feats["extractor"])
     _update(path, write, overwrite)
 
 
-def read_features(path, name):
+def read_features(path, name, features=None):
     """One image's features from an hloc features file, as a feature dict (float32,
-    descriptors (N, D))."""
+    descriptors (N, D)). ``extractor``: the one :func:`write_features` recorded, else
+    ``features`` (an extractor's name, e.g. ``"sift"``: hloc's own files do not say), else none,
+    which matchers trained on one kind of features refuse. A file that names another extractor
+    than ``features`` is refused."""
     h5py = _h5py()
     with h5py.File(path, "r") as f:
         if name not in f:
             raise KeyError(f"{path} holds no features of {name}")
         g = f[name]
+        recorded = g.attrs.get("extractor")
+        if isinstance(recorded, bytes):
+            recorded = recorded.decode()
+        if recorded is not None and features is not None and str(recorded) != str(features):
+            raise ValueError(f"{path}: the features of {name} were made by {recorded}, not "
+                             f"{features}")
+        extractor = features if recorded is None else str(recorded)
         kp = np.asarray(g["keypoints"], dtype=np.float32)
         desc = np.asarray(g["descriptors"], dtype=np.float32).T
         scores = (np.asarray(g["scores"], dtype=np.float32) if "scores" in g
                   else np.ones(len(kp), np.float32))
         size = (np.asarray(g["image_size"]) if "image_size" in g
                 else np.ceil(kp.max(0) + 1).astype(np.int64))
-    return {"keypoints": kp, "descriptors": np.ascontiguousarray(desc), "scores": scores,
-            "image_size": size}
+    out = {"keypoints": kp, "descriptors": np.ascontiguousarray(desc), "scores": scores,
+           "image_size": size}
+    if extractor is not None:
+        out["extractor"] = str(extractor)
+    return out
 
 
 def write_matches(path, matches, overwrite=False):
@@ -137,19 +153,22 @@ def read_matches(path, name0, name1):
 
 
 def match_pairs(features_path, pairs, matches_path, matcher=None, overwrite=False,
-                **options):
+                features=None, **options):
     """hloc's ``match_features.main`` on our matcher: reads both images' features from an hloc
     features file (ours or hloc's), matches every pair of ``pairs`` (a list of name pairs or
     hloc's pairs.txt) and writes them to ``matches_path``. ``matcher``: a name, a ``Matcher``, or
     None for the default pipeline's (``DEFAULT_MATCHER``, for ALIKED-N16 features: give
-    ``"clustergnn-sift"`` for SIFT features)."""
-    from . import Matcher
+    ``"clustergnn-sift"`` for SIFT features). ``features``: the extractor that made the
+    features, for files that do not record it (hloc's own); see :func:`read_features`. A pairs
+    file is read as ``match-pairs --pairs`` reads it (two names a line)."""
+    from . import Matcher, _clustergnn
 
     if isinstance(pairs, (str, Path)):
-        pairs = [tuple(l.split()[:2]) for l in Path(pairs).read_text().splitlines() if l.strip()]
+        pairs = [(a, b) for _, a, b in _clustergnn.read_name_pairs(str(pairs))]
     m = matcher if isinstance(matcher, Matcher) else Matcher(matcher, **options)
     out = {}
     for n0, n1 in pairs:
-        out[(n0, n1)] = m(read_features(features_path, n0), read_features(features_path, n1))
+        out[(n0, n1)] = m(read_features(features_path, n0, features),
+                          read_features(features_path, n1, features))
     write_matches(matches_path, out, overwrite=overwrite)
     return matches_path

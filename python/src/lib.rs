@@ -36,9 +36,15 @@ fn bad(m: impl Into<String>) -> PyErr {
 }
 
 /// Features as a dict of numpy arrays: keypoints (N, 2) f32, scores (N,) f32, descriptors
-/// (N, D) f32, image_size (2,) i64 as (W, H).
-fn features_to_dict<'py>(py: Python<'py>, f: Features) -> PyResult<Bound<'py, PyDict>> {
+/// (N, D) f32, image_size (2,) i64 as (W, H); and `extractor`, the registry name of the
+/// extractor that made them (which matchers check).
+fn features_to_dict<'py>(
+    py: Python<'py>,
+    f: Features,
+    extractor: &str,
+) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
+    d.set_item("extractor", extractor)?;
     let n = f.len();
     let kp: Vec<f32> = f.keypoints.iter().flatten().copied().collect();
     d.set_item("keypoints", kp.into_pyarray(py).reshape([n, 2])?)?;
@@ -146,7 +152,7 @@ impl RawExtractor {
             };
             py.allow_threads(|| self.inner.extract(&img))
         };
-        features_to_dict(py, f.map_err(to_py)?)
+        features_to_dict(py, f.map_err(to_py)?, self.inner.name())
     }
 
     /// Features of an image file (EXIF orientation applied unless the extractor ignores it).
@@ -154,7 +160,7 @@ impl RawExtractor {
         let f = py
             .allow_threads(|| self.inner.extract_file(&path))
             .map_err(to_py)?;
-        features_to_dict(py, f)
+        features_to_dict(py, f, self.inner.name())
     }
 }
 
@@ -247,9 +253,15 @@ impl RawMatcher {
         self.inner.descriptor_dim()
     }
 
+    /// The kind of features the matcher was trained on (`sift`, `disk`, `aliked`; None: any).
+    #[getter]
+    fn trained_on(&self) -> Option<String> {
+        matchers::trained_on(&self.name).map(|k| k.to_string())
+    }
+
     /// Matches two images' features; returns (matches0 (N,) i64 with -1, scores0 (N,) f32).
     #[allow(clippy::too_many_arguments)]
-    #[pyo3(signature = (kp0, sc0, desc0, size0, kp1, sc1, desc1, size1))]
+    #[pyo3(signature = (kp0, sc0, desc0, size0, kp1, sc1, desc1, size1, extractor0=None, extractor1=None))]
     fn match_arrays<'py>(
         &self,
         py: Python<'py>,
@@ -261,10 +273,12 @@ impl RawMatcher {
         sc1: PyReadonlyArray1<'py, f32>,
         desc1: PyReadonlyArray2<'py, f32>,
         size1: (u32, u32),
+        extractor0: Option<&str>,
+        extractor1: Option<&str>,
     ) -> PyResult<MatchOut<'py>> {
         let f0 = features_from(kp0, sc0, desc0, size0, "image 0")?;
         let f1 = features_from(kp1, sc1, desc1, size1, "image 1")?;
-        for (f, what) in [(&f0, "image 0"), (&f1, "image 1")] {
+        for (f, extractor, what) in [(&f0, extractor0, "image 0"), (&f1, extractor1, "image 1")] {
             if let Some(d) = self.inner.descriptor_dim()
                 && f.descriptor_dim != d
                 && !f.is_empty()
@@ -273,6 +287,24 @@ impl RawMatcher {
                     "{what}: {}-d descriptors, but `{}` takes {d}-d ones",
                     f.descriptor_dim, self.name
                 )));
+            }
+            // Features that name their extractor are checked; a matcher trained on one kind
+            // cannot check those that do not, so it refuses them.
+            match (extractor, matchers::trained_on(&self.name)) {
+                (Some(e), _) => matchers::check_extractor(&self.name, e).map_err(|e| match e {
+                    Error::InvalidInput(m) => bad(format!("{what}: {m}")),
+                    e => to_py(e),
+                })?,
+                (None, Some(kind)) => {
+                    return Err(bad(format!(
+                        "{what}: the features do not say which extractor made them, and `{}` \
+                         was trained on {kind} features only; add 'extractor': '{kind}' to the \
+                         dict if they are (clustergnn.extract's carry it; hloc.read_features \
+                         takes features=)",
+                        self.name
+                    )));
+                }
+                (None, None) => {}
             }
         }
         let m = py
@@ -496,6 +528,13 @@ fn convert_model(src: PathBuf, dst: PathBuf, format: &str) -> PyResult<(usize, u
 /// model in `model`, whose images are in `images`; writes hloc's results to `out` and the log
 /// beside it. `pairs`: hloc's pairs file instead of retrieval of `retrieval` images. Returns
 /// (localized, not localized, processed now, skipped as done).
+/// An hloc pairs file as (line, name0, name1) tuples, by the grammar of every command that
+/// reads one (two names a line; blank lines and `#` comments skipped).
+#[pyfunction]
+fn read_name_pairs(path: PathBuf) -> PyResult<Vec<(usize, String, String)>> {
+    clustergnn::io::read_name_pairs(&path, "NAME0 NAME1").map_err(to_py)
+}
+
 #[pyfunction]
 #[pyo3(signature = (extractor, model, images, queries, out, matcher, retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), vocabulary=None, save_correspondences=false, min_inliers=None, min_inlier_ratio=None))]
 #[allow(clippy::too_many_arguments)]
@@ -712,6 +751,7 @@ fn extractor_names() -> Vec<String> {
 
 #[pymodule]
 fn _clustergnn(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(read_name_pairs, m)?)?;
     m.add_function(wrap_pyfunction!(find_homography, m)?)?;
     m.add_function(wrap_pyfunction!(find_fundamental, m)?)?;
     m.add_function(wrap_pyfunction!(find_pose, m)?)?;

@@ -274,3 +274,23 @@ def test_reduced_decoding_keeps_the_full_image_s_pixels():
     assert (k[:, 0] > -1).all() and (k[:, 0] < 203).all() and (k[:, 1] < 130).all()
     with pytest.raises(ValueError, match="option of DISK and ALIKED"):
         clustergnn.Extractor("sift", reduced_decode=True)
+
+
+def test_a_matcher_refuses_features_it_was_not_trained_on():
+    aliked = clustergnn.extract(texture(), max_keypoints=200)
+    sift = clustergnn.extract(texture(shift=5.0), features="sift", max_keypoints=200)
+    assert aliked["extractor"] == clustergnn.DEFAULT_FEATURES
+    m = clustergnn.Matcher("clustergnn-sift")
+    assert m.trained_on == "sift"
+    with pytest.raises(ValueError, match="image 0: `clustergnn-sift` was trained on sift"):
+        m(aliked, aliked)
+    with pytest.raises(ValueError, match="image 1: .*trained on sift"):
+        m(sift, aliked)
+    # Features of unknown origin: a trained matcher cannot check them, so it asks.
+    unnamed = {k: v for k, v in sift.items() if k != "extractor"}
+    with pytest.raises(ValueError, match="add 'extractor': 'sift'"):
+        m(unnamed, sift)
+    assert len(m(dict(unnamed, extractor="sift"), sift)["matches"]) > 20
+    # A matcher of any features takes them all.
+    assert clustergnn.Matcher("nn").trained_on is None
+    clustergnn.Matcher("nn")(aliked, unnamed)

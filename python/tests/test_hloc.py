@@ -50,3 +50,31 @@ def test_features_and_matches_files_have_hlocs_layout(tmp_path):
                      overwrite=True)
     with pytest.raises(KeyError):
         hloc.read_matches(matches, "scene/a.png", "scene/c.png")
+
+
+def test_features_name_their_extractor_and_matchers_refuse_anothers(tmp_path):
+    f0 = clustergnn.extract(texture(), features="sift", max_keypoints=200)
+    f1 = clustergnn.extract(texture(shift=6.0), features="sift", max_keypoints=200)
+    assert f0["extractor"] == "sift"
+    feats = tmp_path / "features.h5"
+    hloc.write_features(feats, {"a.png": f0, "b.png": f1})
+    assert hloc.read_features(feats, "a.png")["extractor"] == "sift"
+    with pytest.raises(ValueError, match="made by sift, not disk"):
+        hloc.read_features(feats, "a.png", features="disk")
+    # A file of hloc's own does not say: the extractor is named on the way in.
+    plain = tmp_path / "hloc.h5"
+    hloc.write_features(plain, {n: {k: v for k, v in f.items() if k != "extractor"}
+                                for n, f in [("a.png", f0), ("b.png", f1)]})
+    assert "extractor" not in hloc.read_features(plain, "a.png")
+    matches = tmp_path / "m.h5"
+    with pytest.raises(ValueError, match="do not say which extractor"):
+        hloc.match_pairs(plain, [("a.png", "b.png")], matches, matcher="clustergnn-sift")
+    assert not matches.exists()
+    hloc.match_pairs(plain, [("a.png", "b.png")], matches, matcher="clustergnn-sift",
+                     features="sift")
+    assert len(hloc.read_matches(matches, "a.png", "b.png")[0]) > 20
+    # A pairs file with extra columns is refused, as match-pairs refuses it.
+    pairs = tmp_path / "pairs.txt"
+    pairs.write_text("a.png b.png 0.93\n")
+    with pytest.raises(ValueError, match="line 1.*not 3 fields"):
+        hloc.match_pairs(feats, pairs, tmp_path / "m2.h5", matcher="nn")

@@ -265,6 +265,26 @@ pub fn load_for(
     Ok((name.to_string(), load(name, options)?))
 }
 
+/// An error unless the matcher registered as `name` takes the features of the extractor
+/// registered as `extractor` (a matcher trained on one kind refuses the others'; a weights
+/// file or `nn` takes any).
+pub fn check_extractor(name: &str, extractor: &str) -> Result<()> {
+    let have = crate::features::registry::entry(extractor)?.kind;
+    match entry(name).and_then(|e| e.features) {
+        Some(want) if have != Some(want) => Err(Error::InvalidInput(format!(
+            "`{name}` was trained on {want} features, and these are {extractor}'s; extract \
+             them with `{want}`, or choose a matcher of {extractor}'s features"
+        ))),
+        _ => Ok(()),
+    }
+}
+
+/// The kind of features the matcher registered as `name` was trained on (None: any, or not a
+/// registered name).
+pub fn trained_on(name: &str) -> Option<FeatureKind> {
+    entry(name).and_then(|e| e.features)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
