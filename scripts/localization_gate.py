@@ -33,6 +33,9 @@ import numpy as np
 
 import clustergnn
 import clustergnn.colmap
+import pycolmap
+
+from localization_eval import quat_to_r
 
 SCENE_SEP = "__"
 GATES_INLIERS = [0, 12, 20, 30, 50, 100]
@@ -45,13 +48,6 @@ def link(folder, names, images):
         p = folder / n
         if not p.exists():
             p.symlink_to((images / n).resolve())
-
-
-def quat_to_r(q):
-    w, x, y, z = np.asarray(q) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def quantiles(v):
@@ -96,7 +92,6 @@ def main():
                 continue
             model.mkdir(exist_ok=True)
             rec.write_binary(str(model))
-        import pycolmap
         rec = pycolmap.Reconstruction(str(model))
         registered = sorted(im.name for im in rec.images.values())
         by = {im.name: im for im in rec.images.values()}

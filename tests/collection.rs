@@ -160,29 +160,24 @@ fn match_pairs_resumes_shards_and_exports_to_colmap() {
 fn a_pairs_file_naming_a_missing_image_is_an_error_with_its_line() {
     let (dir, images) = setup("pairs");
     let pairs = dir.join("pairs.txt");
+    let match_pairs = || {
+        run(&[
+            "match-pairs",
+            "--images",
+            s(&images),
+            "--pairs",
+            s(&pairs),
+            "--out",
+            s(&dir.join("o")),
+        ])
+    };
     std::fs::write(&pairs, "a.png b.png\nb.png nothere.png\n").unwrap();
-    let (ok, _, e) = run(&[
-        "match-pairs",
-        "--images",
-        s(&images),
-        "--pairs",
-        s(&pairs),
-        "--out",
-        s(&dir.join("o")),
-    ]);
+    let (ok, _, e) = match_pairs();
     assert!(!ok);
     assert!(e.contains("line 2") && e.contains("nothere.png"), "{e}");
     // Extra columns are refused, as localize's reader of the same format refuses them.
     std::fs::write(&pairs, "a.png b.png 0.93 extra\n").unwrap();
-    let (ok, _, e) = run(&[
-        "match-pairs",
-        "--images",
-        s(&images),
-        "--pairs",
-        s(&pairs),
-        "--out",
-        s(&dir.join("o")),
-    ]);
+    let (ok, _, e) = match_pairs();
     assert!(!ok);
     assert!(e.contains("line 1") && e.contains("not 4 fields"), "{e}");
     assert!(!dir.join("o").exists());

@@ -258,6 +258,15 @@ pub struct RunManifest {
     pub features: std::collections::BTreeMap<String, String>,
 }
 
+/// The content hash of a pairs file, as [`RunManifest::pairs_hash`] records it.
+fn pairs_hash(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    Ok(format!(
+        "{:016x}",
+        crate::io::fnv1a(crate::io::FNV_OFFSET, bytes)
+    ))
+}
+
 /// Runs (or resumes) an evaluation: per-pair results in `out/<i>.json` (existing ones are reused
 /// unless `force`), then `summary.json` and `summary.md`. Features are computed once per image
 /// and kept in `out/features/`, so another matcher on the same folder reuses them. `out/run.json`
@@ -284,14 +293,9 @@ pub fn run(
         )));
     }
     std::fs::create_dir_all(&opts.out).map_err(|e| Error::io(&opts.out, e))?;
-    let pairs_bytes =
-        std::fs::read(&opts.pairs_file).map_err(|e| Error::io(&opts.pairs_file, e))?;
     let manifest = RunManifest {
         matcher: opts.matcher_name.clone(),
-        pairs_hash: format!(
-            "{:016x}",
-            crate::io::fnv1a(crate::io::FNV_OFFSET, pairs_bytes)
-        ),
+        pairs_hash: pairs_hash(&opts.pairs_file)?,
         features: opts.features.metadata().into_iter().collect(),
     };
     let manifest_json = serde_json::to_string(&manifest).expect("serializes");
@@ -372,8 +376,7 @@ pub fn score(
     let manifest: Option<RunManifest> = std::fs::read(dir.join("run.json"))
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok());
-    let bytes = std::fs::read(pairs_file).map_err(|e| Error::io(pairs_file, e))?;
-    let hash = format!("{:016x}", crate::io::fnv1a(crate::io::FNV_OFFSET, bytes));
+    let hash = pairs_hash(pairs_file)?;
     if let Some(m) = manifest.as_ref().filter(|m| m.pairs_hash != hash) {
         return Err(Error::InvalidInput(format!(
             "the results in {} were made by `eval` for another pairs file (its run.json: pairs \
