@@ -294,3 +294,9 @@ def test_a_matcher_refuses_features_it_was_not_trained_on():
     # A matcher of any features takes them all.
     assert clustergnn.Matcher("nn").trained_on is None
     clustergnn.Matcher("nn")(aliked, unnamed)
+    # Also features of an extractor the library does not have (hloc's SuperPoint, named on the
+    # way in), which a trained matcher refuses.
+    other = dict(unnamed, extractor="superpoint")
+    clustergnn.Matcher("nn")(other, sift)
+    with pytest.raises(ValueError, match="these are superpoint's"):
+        m(other, sift)

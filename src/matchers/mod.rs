@@ -266,11 +266,13 @@ pub fn load_for(
 }
 
 /// An error unless the matcher registered as `name` takes the features of the extractor
-/// registered as `extractor` (a matcher trained on one kind refuses the others'; a weights
-/// file or `nn` takes any).
+/// named `extractor` (a matcher trained on one kind refuses the others', and those of
+/// extractors we do not have, e.g. hloc's `superpoint`; a weights file or `nn` takes any).
 pub fn check_extractor(name: &str, extractor: &str) -> Result<()> {
-    let have = crate::features::registry::entry(extractor)?.kind;
-    match entry(name).and_then(|e| e.features) {
+    let have = crate::features::registry::entry(extractor)
+        .ok()
+        .and_then(|e| e.kind);
+    match trained_on(name) {
         Some(want) if have != Some(want) => Err(Error::InvalidInput(format!(
             "`{name}` was trained on {want} features, and these are {extractor}'s; extract \
              them with `{want}`, or choose a matcher of {extractor}'s features"
