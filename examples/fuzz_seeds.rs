@@ -98,6 +98,7 @@ fn main() -> anyhow::Result<()> {
         keypoints1: vec![[2.0, 2.0], [4.0, 4.5], [9.0, 1.0]],
         matches: vec![[0, 1], [1, 2]],
         scores: vec![0.9, 0.4],
+        turn_degrees: None,
     };
     write(&dir, "results", "eval.json", &serde_json::to_vec(&r)?)?;
     let pm = clustergnn::collection::PairMatches {
@@ -110,6 +111,7 @@ fn main() -> anyhow::Result<()> {
             features1: "00000000000000bb".into(),
             matcher: "nn ratio None".into(),
         }),
+        turn_degrees: None,
     };
     write(&dir, "results", "pair.json", &serde_json::to_vec(&pm)?)?;
     std::fs::remove_dir_all(&tmp)?;

@@ -44,6 +44,7 @@ pub mod plot;
 pub mod pretrained;
 pub mod timings;
 pub mod train;
+pub mod turns;
 pub mod types;
 #[cfg(feature = "plot")]
 pub mod viz;

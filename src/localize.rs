@@ -88,6 +88,10 @@ pub struct LocalizeOptions {
     pub save_correspondences: bool,
     /// When a pose counts as a localization.
     pub gate: PoseGate,
+    /// Each query tried at this many in-plane turns against each reference image
+    /// ([`crate::turns`], the query's keypoints described again on each turned copy); 1:
+    /// upright only.
+    pub turns: usize,
 }
 
 /// When an estimated pose is reported: enough inliers, a large enough share of the 2D-3D
@@ -230,6 +234,10 @@ pub struct QueryRecord {
     /// The covisibility cluster the pose came from (its image count), when clustering.
     pub cluster_size: Option<usize>,
     pub times_ms: StageTimes,
+    /// With a turn search: the query's turn (degrees counter-clockwise) against the reference
+    /// image it matched most.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turn_degrees: Option<f64>,
 }
 
 /// What [`localize`] did.
@@ -668,6 +676,7 @@ fn localize_one(
         inliers: 0,
         cluster_size: None,
         times_ms: times.clone(),
+        turn_degrees: None,
     };
     if let Some(why) = refused {
         record.reason = Some(why);
@@ -686,9 +695,32 @@ fn localize_one(
     }
     let t = Instant::now();
     let mut lifted: Lifted = Vec::new();
+    let mut most = 0;
     for &id in &retrieved {
         let fr = refs.features(id)?;
-        let m = matcher.match_features(&f, &fr)?;
+        let m = if refs.o.turns > 1 {
+            // The query is the image turned: it is image 1 of the search.
+            let source = crate::turns::Source::Describe {
+                extractor: &refs.o.features,
+                image1: &q.path,
+                cache: Some(&refs.o.work.join("features")),
+            };
+            let t = crate::turns::match_turned(
+                matcher,
+                &fr,
+                &f,
+                source,
+                refs.o.turns,
+                refs.o.pose.seed,
+            )?;
+            if t.matches.len() > most {
+                most = t.matches.len();
+                record.turn_degrees = Some(t.degrees);
+            }
+            t.matches.swapped()
+        } else {
+            matcher.match_features(&f, &fr)?
+        };
         let im = &refs.rec.images[&id];
         let pairs: Vec<(usize, u64)> = m
             .pairs()
@@ -868,7 +900,8 @@ pub fn localize(
     };
     let model_hash = model_hash(&o.model)?;
     let pose = &o.pose;
-    let options = format!(
+    crate::turns::check_turns(o.turns, &o.features)?;
+    let mut options = format!(
         "{:?}|{}|{}|{}|{}|{}|{}|{}|{:?}",
         o.references,
         pose.threshold,
@@ -880,6 +913,9 @@ pub fn localize(
         o.covisibility,
         o.gate
     );
+    if o.turns > 1 {
+        options += &format!("|rotations {}", o.turns);
+    }
     let feature_meta: BTreeMap<String, String> = o.features.metadata().into_iter().collect();
     let pairs_hash = match &o.references {
         ReferenceSpec::Pairs(p) => file_hash(p)?,

@@ -272,6 +272,16 @@ impl Matches {
             .collect()
     }
 
+    /// The same matches seen from image 1's side (image 1 becomes image 0).
+    pub fn swapped(self) -> Matches {
+        Matches {
+            matches0: self.matches1,
+            scores0: self.scores1,
+            matches1: self.matches0,
+            scores1: self.scores0,
+        }
+    }
+
     /// Number of matches.
     pub fn len(&self) -> usize {
         self.matches0.iter().filter(|m| m.is_some()).count()

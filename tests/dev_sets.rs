@@ -28,6 +28,7 @@ fn run_dev(set: &str, name: &str, matcher: &dyn Matcher) -> Option<(eval::Summar
         matcher_name: name.into(),
         force: true,
         estimator: Default::default(),
+        turns: 1,
     };
     let s = eval::run(&opts, matcher, |_, _| {}).unwrap();
     let mut mean = vec![0.0; s.auc.len()];

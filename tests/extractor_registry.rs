@@ -89,6 +89,7 @@ static PATCHES: ExtractorEntry = ExtractorEntry {
     about: "normalized patches at each cell's most textured pixel (a test extractor)",
     kind: None,
     takes: &[],
+    rotation_invariant: false,
     build: |s| {
         Ok(Extractor::Custom(Arc::new(Patches {
             max_keypoints: s.max_keypoints,
@@ -129,6 +130,7 @@ fn a_registered_extractor_is_used_by_name_like_the_built_in_ones() {
         about: "",
         kind: None,
         takes: &[],
+        rotation_invariant: false,
         build: |_| unreachable!(),
     };
     let e = registry::register(&SIFT_AGAIN).unwrap_err().to_string();

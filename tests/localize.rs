@@ -223,6 +223,7 @@ fn options(s: &Scene, references: ReferenceSpec, cameras: bool) -> LocalizeOptio
         shard: (0, 1),
         save_correspondences: false,
         gate: Default::default(),
+        turns: 1,
     }
 }
 

@@ -19,3 +19,4 @@ mod model;
 mod pretrained;
 mod sift;
 mod train;
+mod turns;

@@ -26,7 +26,7 @@ from ._clustergnn import (DEFAULT_FEATURES, DEFAULT_MAX_KEYPOINTS, default_match
 # The default pipeline, the CLI's too: ALIKED-N16 features and their default matcher.
 DEFAULT_MATCHER = default_matcher(DEFAULT_FEATURES)
 
-__all__ = ["extract", "Extractor", "Matcher", "geometry", "localize", "matcher_names", "default_matcher",
+__all__ = ["extract", "Extractor", "Matcher", "match_images", "geometry", "localize", "matcher_names", "default_matcher",
            "extractor_names", "FEATURES", "DEFAULT_FEATURES", "DEFAULT_MATCHER", "DEFAULT_MAX_KEYPOINTS"]
 
 # The extractors' names, from the library's registry.
@@ -177,11 +177,42 @@ class Matcher:
         return f"Matcher({self.name!r})"
 
 
+def match_images(image0, image1, features=DEFAULT_FEATURES, matcher=None, rotations=1,
+                 max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None, seed=0):
+    """Matches two image files as ``clustergnn match`` does. ``rotations``: image 1 is tried at
+    this many in-plane turns, evenly over the circle (4: 0, 90, 180, 270 degrees), and the turn
+    with the most geometric inliers is kept; 1 (the default) is upright only. Features whose
+    descriptors turn with the image (``"sift"``, ``"aliked-n16rot"``) take any count up to 36,
+    the others 1, 2 or 4. ``features`` and ``matcher``: names as ``Extractor`` and ``Matcher``
+    take them (or built ones).
+
+    Returns a dict: ``features0``, ``features1`` (feature dicts; image 1's are those the
+    matches index, in its original pixels: at a turn, the turned copy's keypoints),
+    ``matches`` (S, 2), ``scores`` (S,), ``matches0`` (N,) with -1, and ``turn_degrees``, the
+    turn of image 1 (counter-clockwise) at which they were found."""
+    e = features if isinstance(features, Extractor) else Extractor(features, max_keypoints, resize)
+    m = matcher if isinstance(matcher, Matcher) else Matcher(matcher or default_matcher(e.name))
+    for p in (image0, image1):
+        if not Path(p).is_file():
+            raise FileNotFoundError(f"image {p} does not exist or is not a file")
+    f0, f1, m0, s0, turn = _clustergnn.match_files(e._e, m._m, str(image0), str(image1),
+                                                   int(rotations), int(seed))
+    i = np.nonzero(m0 >= 0)[0]
+    return {
+        "features0": f0,
+        "features1": f1,
+        "matches": np.stack([i, m0[i]], axis=1).astype(np.int64).reshape(-1, 2),
+        "scores": s0[i],
+        "matches0": m0,
+        "turn_degrees": turn,
+    }
+
+
 def localize(model, images, queries, out, matcher=None, features=DEFAULT_FEATURES, retrieval=20, pairs=None,
              query_cameras=None, covisibility_clustering=False, threshold=12.0, seed=0,
              work=None, shard=(0, 1), max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None, contrast_threshold=None,
              ignore_exif=False, vocabulary=None, save_correspondences=False, min_inliers=None,
-             min_inlier_ratio=None):
+             min_inlier_ratio=None, rotations=1):
     """Localizes query photos against a COLMAP sparse model, as ``clustergnn localize``: for
     each query, its ``retrieval`` nearest reference images by global descriptor (or hloc's
     ``pairs`` file), matches with each, 2D-3D through the model's points, then the absolute
@@ -196,7 +227,8 @@ def localize(model, images, queries, out, matcher=None, features=DEFAULT_FEATURE
     convention, 3-D points and their ids, the camera) to ``work/correspondences/NAME.json``.
     ``min_inliers``, ``min_inlier_ratio``: when a pose counts as a localization (default: the
     CLI's); a query below them is "not localized", with the reason in the log.
-    Returns a dict of counts."""
+    ``rotations``: each query tried at this many in-plane turns against each reference image
+    (see ``match_images``). Returns a dict of counts."""
     m = Matcher(matcher or default_matcher(features))
     e = Extractor(features, max_keypoints, resize, False, ignore_exif, contrast_threshold)
     loc, failed, processed, skipped = _clustergnn.localize(
@@ -208,5 +240,6 @@ def localize(model, images, queries, out, matcher=None, features=DEFAULT_FEATURE
         vocabulary=None if vocabulary is None else str(vocabulary),
         save_correspondences=bool(save_correspondences),
         min_inliers=None if min_inliers is None else int(min_inliers),
-        min_inlier_ratio=None if min_inlier_ratio is None else float(min_inlier_ratio))
+        min_inlier_ratio=None if min_inlier_ratio is None else float(min_inlier_ratio),
+        rotations=int(rotations))
     return {"localized": loc, "failed": failed, "processed": processed, "skipped": skipped}

@@ -57,12 +57,12 @@ def _extract_task(images, out, names, features):
     return _clustergnn.extract_collection(_extractor(features), images, out, list(names))
 
 
-def _match_task(images, out, pairs, shard, shards, matcher, features, vocabulary):
+def _match_task(images, out, pairs, shard, shards, matcher, features, vocabulary, rotations=1):
     _worker_setup()
     m = _matcher(*matcher)
     done, skipped = _clustergnn.match_collection(
         _extractor(features), images, out, m, pairs=pairs, shard=(shard, shards),
-        vocabulary=vocabulary)
+        vocabulary=vocabulary, rotations=rotations)
     return {"shard": shard, "matched": done, "skipped": skipped, "pid": os.getpid()}
 
 
@@ -84,7 +84,7 @@ def _write_pairs_file(out, pairs):
 def match_pairs(client, images, pairs, out, features=_clustergnn.DEFAULT_FEATURES, matcher=None, shards=None,
                 max_keypoints=_clustergnn.DEFAULT_MAX_KEYPOINTS, resize=None, root_sift=False, ignore_exif=False,
                 contrast_threshold=None, vocabulary=None, ratio=None, threshold=None, dense=False, images_per_task=8,
-                retries=2):
+                retries=2, rotations=1):
     """Match the pairs of a collection on the workers of ``client`` (see the module).
 
     ``pairs``: ``"exhaustive"``, ``"sequential:W"``, ``"retrieval:K"``, the path of a
@@ -92,7 +92,8 @@ def match_pairs(client, images, pairs, out, features=_clustergnn.DEFAULT_FEATURE
     (default: the features' default matcher). ``shards``: matching tasks (default 4 per
     worker thread, so that a lost worker costs little and the load balances).
     ``images_per_task``: images per extraction task. ``retries``: reruns of a task that
-    raised (a task whose worker died is rerun by the scheduler anyway).
+    raised (a task whose worker died is rerun by the scheduler anyway). ``rotations``: image 1
+    of each pair tried at this many in-plane turns (``clustergnn match-pairs --rotations``).
 
     Returns a dict: ``pairs``, ``images``, ``extracted`` (images extracted now), ``matched``
     (pairs matched now, by the tasks that finished), ``skipped`` (found done), ``shards``,
@@ -141,7 +142,7 @@ def match_pairs(client, images, pairs, out, features=_clustergnn.DEFAULT_FEATURE
         shards = max(1, min(len(resolved), 4 * threads))
     mopts = (matcher, ratio, threshold, dense)
     futures = [client.submit(_match_task, images, out, pairs, i, shards, mopts, fopts, vocab,
-                             pure=False, retries=retries)
+                             int(rotations), pure=False, retries=retries)
                for i in range(shards)]
     wait(futures)
     results = client.gather(futures)

@@ -536,7 +536,7 @@ fn read_name_pairs(path: PathBuf) -> PyResult<Vec<(usize, String, String)>> {
 }
 
 #[pyfunction]
-#[pyo3(signature = (extractor, model, images, queries, out, matcher, retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), vocabulary=None, save_correspondences=false, min_inliers=None, min_inlier_ratio=None))]
+#[pyo3(signature = (extractor, model, images, queries, out, matcher, retrieval=20, pairs=None, query_cameras=None, covisibility_clustering=false, threshold=12.0, seed=0, work=None, shard=(0, 1), vocabulary=None, save_correspondences=false, min_inliers=None, min_inlier_ratio=None, rotations=1))]
 #[allow(clippy::too_many_arguments)]
 fn localize(
     py: Python<'_>,
@@ -558,6 +558,7 @@ fn localize(
     save_correspondences: bool,
     min_inliers: Option<usize>,
     min_inlier_ratio: Option<f64>,
+    rotations: usize,
 ) -> PyResult<(usize, usize, usize, usize)> {
     use clustergnn::localize::{self as loc, LocalizeOptions, ReferenceSpec};
     let ex = extractor.inner.clone();
@@ -591,6 +592,7 @@ fn localize(
             min_inliers: min_inliers.unwrap_or(loc::PoseGate::default().min_inliers),
             min_inlier_ratio: min_inlier_ratio.unwrap_or(loc::PoseGate::default().min_inlier_ratio),
         },
+        turns: rotations,
     };
     let s = py
         .allow_threads(|| loc::localize(&o, matcher.inner.as_ref(), |_, _| {}))
@@ -607,6 +609,7 @@ fn collection(
     features: Extractor,
     shard: (usize, usize),
     vocabulary: Option<PathBuf>,
+    turns: usize,
 ) -> PyResult<collection::CollectionOptions> {
     let mut spec: PairSpec = pairs.parse().map_err(to_py)?;
     match &mut spec {
@@ -624,6 +627,7 @@ fn collection(
         pairs: spec,
         features,
         shard,
+        turns,
     })
 }
 
@@ -646,6 +650,7 @@ fn collection_pairs(
         extractor.inner.clone(),
         (0, 1),
         vocabulary,
+        1,
     )?;
     let r = py
         .allow_threads(|| collection::resolve_pairs(&o, |_, _| {}))
@@ -673,6 +678,7 @@ fn extract_collection(
         extractor.inner.clone(),
         (0, 1),
         None,
+        1,
     )?;
     py.allow_threads(|| collection::extract_collection(&o, &names, |_, _| {}))
         .map_err(to_py)
@@ -682,7 +688,7 @@ fn extract_collection(
 /// result in `out/matches/` yet (one JSON file per pair, written atomically); returns
 /// (matched now, skipped as done).
 #[pyfunction]
-#[pyo3(signature = (extractor, images, out, matcher, pairs="exhaustive", shard=(0, 1), vocabulary=None))]
+#[pyo3(signature = (extractor, images, out, matcher, pairs="exhaustive", shard=(0, 1), vocabulary=None, rotations=1))]
 #[allow(clippy::too_many_arguments)]
 fn match_collection(
     py: Python<'_>,
@@ -693,6 +699,7 @@ fn match_collection(
     pairs: &str,
     shard: (usize, usize),
     vocabulary: Option<PathBuf>,
+    rotations: usize,
 ) -> PyResult<(usize, usize)> {
     let o = self::collection(
         images,
@@ -701,9 +708,72 @@ fn match_collection(
         extractor.inner.clone(),
         shard,
         vocabulary,
+        rotations,
     )?;
     py.allow_threads(|| collection::match_collection(&o, matcher.inner.as_ref(), |_, _| {}))
         .map_err(to_py)
+}
+
+/// Two image files matched as `clustergnn match` does: features of both, then the matcher,
+/// with image 1 tried at `rotations` in-plane turns (`clustergnn::turns`; 1: upright only).
+/// Returns (features0, features1, matches0 (N,) i64 with -1, scores0 (N,) f32, the turn of
+/// image 1 in degrees); image 1's features are those the matches index, in its original
+/// pixels.
+#[pyfunction]
+#[pyo3(signature = (extractor, matcher, image0, image1, rotations=1, seed=0))]
+#[allow(clippy::type_complexity)]
+fn match_files<'py>(
+    py: Python<'py>,
+    extractor: &RawExtractor,
+    matcher: &RawMatcher,
+    image0: PathBuf,
+    image1: PathBuf,
+    rotations: usize,
+    seed: u64,
+) -> PyResult<(
+    Bound<'py, PyDict>,
+    Bound<'py, PyDict>,
+    Bound<'py, PyArray1<i64>>,
+    Bound<'py, PyArray1<f32>>,
+    f64,
+)> {
+    let e = &extractor.inner;
+    let (f0, f1, t) = py
+        .allow_threads(|| -> clustergnn::Result<_> {
+            clustergnn::turns::check_turns(rotations, e)?;
+            matchers::check_extractor(&matcher.name, e.name())?;
+            let f = e.extract_files(&[&image0, &image1])?;
+            let [f0, f1]: [Features; 2] = f.try_into().expect("two images, two feature sets");
+            let source = clustergnn::turns::Source::Extract {
+                extractor: e,
+                image1: &image1,
+            };
+            let t = clustergnn::turns::match_turned(
+                matcher.inner.as_ref(),
+                &f0,
+                &f1,
+                source,
+                rotations,
+                seed,
+            )?;
+            Ok((f0, f1, t))
+        })
+        .map_err(to_py)?;
+    let m0: Vec<i64> = t
+        .matches
+        .matches0
+        .iter()
+        .map(|m| m.map_or(-1, |j| j as i64))
+        .collect();
+    let name = e.name();
+    let f1 = t.features1.unwrap_or(f1);
+    Ok((
+        features_to_dict(py, f0, name)?,
+        features_to_dict(py, f1, name)?,
+        m0.into_pyarray(py),
+        t.matches.scores0.into_pyarray(py),
+        t.degrees,
+    ))
 }
 
 /// Tunes this process's allocator for the library's tensor work (glibc: no trimming, heap
@@ -771,6 +841,7 @@ fn _clustergnn(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(tune_allocator, m)?)?;
     m.add_function(wrap_pyfunction!(extract_collection, m)?)?;
     m.add_function(wrap_pyfunction!(match_collection, m)?)?;
+    m.add_function(wrap_pyfunction!(match_files, m)?)?;
     m.add_class::<RawMatcher>()?;
     m.add_class::<RawExtractor>()?;
     Ok(())

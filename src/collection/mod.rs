@@ -166,6 +166,11 @@ pub struct PairMatches {
     /// What the matches were made from (absent in records of older versions: those are stale).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub made_from: Option<MadeFrom>,
+    /// The turn of image 1 (degrees counter-clockwise) at which a turn search found the
+    /// matches ([`crate::turns`]); absent when none ran. The matches index image 1's upright
+    /// keypoints either way.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turn_degrees: Option<f64>,
 }
 
 /// [`crate::io::content_hash`] of features (keypoints, scores, descriptors, their size, the
@@ -236,6 +241,9 @@ pub struct CollectionOptions {
     pub features: Extractor,
     /// (I, N): this process matches the pairs whose index is I modulo N.
     pub shard: (usize, usize),
+    /// Image 1 of each pair tried at this many turns ([`crate::turns`], its keypoints
+    /// described again on each turned copy, [`crate::turns::Source::Describe`]); 1: upright.
+    pub turns: usize,
 }
 
 /// The file of a `match-pairs` folder where retrieval writes the pairs it chose.
@@ -362,6 +370,7 @@ pub fn match_resolved(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(usize, usize)> {
     check_shard(opts.shard)?;
+    crate::turns::check_turns(opts.turns, &opts.features)?;
     let (shard, shards) = opts.shard;
     if let Some(&(i, j)) = pairs.iter().find(|&&(i, j)| i.max(j) >= names.len()) {
         return Err(Error::InvalidInput(format!(
@@ -375,7 +384,10 @@ pub fn match_resolved(
         .filter(|(k, _)| k % shards == shard)
         .map(|(_, &p)| p)
         .collect();
-    let matcher_fingerprint = matcher.fingerprint();
+    let mut matcher_fingerprint = matcher.fingerprint();
+    if opts.turns > 1 {
+        matcher_fingerprint += &format!(" rotations {} (described)", opts.turns);
+    }
     let features_settings = features_settings(&opts.features);
     let _lock = crate::io::WriterLock::acquire(
         &opts.out,
@@ -420,14 +432,21 @@ pub fn match_resolved(
             skipped += 1;
         } else {
             let (f0, f1) = (memo.features(i)?, memo.features(j)?);
-            let m = matcher.match_features(&f0, &f1)?;
-            let pairs = m.pairs();
+            let image1 = opts.images.join(&names[j]);
+            let source = crate::turns::Source::Describe {
+                extractor: &opts.features,
+                image1: &image1,
+                cache: Some(&fdir),
+            };
+            let t = crate::turns::match_turned(matcher, &f0, &f1, source, opts.turns, 0)?;
+            let pairs = t.matches.pairs();
             let r = PairMatches {
                 image0: names[i].clone(),
                 image1: names[j].clone(),
                 matches: pairs.iter().map(|&(a, b, _)| [a, b]).collect(),
                 scores: pairs.iter().map(|&(_, _, s)| s).collect(),
                 made_from: Some(made_from),
+                turn_degrees: (opts.turns > 1).then_some(t.degrees),
             };
             crate::io::write_atomic(&file, &serde_json::to_vec(&r).expect("serializes"))?;
             done += 1;
@@ -520,6 +539,7 @@ mod tests {
             matches: vec![[0, 2], [3, 1]],
             scores: vec![0.5, 0.25],
             made_from: None,
+            turn_degrees: None,
         };
         assert!(ok.validate(4, 3, file).is_ok());
         let refused = |m: PairMatches, needle: &str| {

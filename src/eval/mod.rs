@@ -28,6 +28,11 @@ pub struct PairResult {
     pub keypoints1: Vec<[f32; 2]>,
     pub matches: Vec<[usize; 2]>,
     pub scores: Vec<f32>,
+    /// The turn of image 1 (degrees counter-clockwise) at which a turn search
+    /// ([`crate::turns`]) found the matches; absent when none ran. Keypoints are upright
+    /// either way.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turn_degrees: Option<f64>,
 }
 
 impl PairResult {
@@ -38,6 +43,7 @@ impl PairResult {
             keypoints1: f1.keypoints.clone(),
             matches: pairs.iter().map(|&(i, j, _)| [i, j]).collect(),
             scores: pairs.iter().map(|&(_, _, s)| s).collect(),
+            turn_degrees: None,
         }
     }
 
@@ -246,6 +252,8 @@ pub struct EvalOptions {
     pub force: bool,
     /// The robust estimator of the poses and homographies.
     pub estimator: crate::geometry::Estimator,
+    /// Image 1 tried at this many turns ([`crate::turns`]; 1: upright only).
+    pub turns: usize,
 }
 
 /// What a results folder was made with (`run.json`): a resumed evaluation must be the same.
@@ -256,6 +264,17 @@ pub struct RunManifest {
     pub pairs_hash: String,
     /// The extractor's name and options.
     pub features: std::collections::BTreeMap<String, String>,
+    /// The turn search's count (absent: 1, upright only, as before the search existed).
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub turns: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 /// The content hash of a pairs file, as [`RunManifest::pairs_hash`] records it.
@@ -297,6 +316,7 @@ pub fn run(
         matcher: opts.matcher_name.clone(),
         pairs_hash: pairs_hash(&opts.pairs_file)?,
         features: opts.features.metadata().into_iter().collect(),
+        turns: opts.turns,
     };
     let manifest_json = serde_json::to_string(&manifest).expect("serializes");
     let _lock = crate::io::WriterLock::acquire(&opts.out, &[("evaluation", &manifest_json)])?;
@@ -344,7 +364,13 @@ pub fn run(
                 r
             }
             _ => {
-                let r = match_pair(pair, &opts.features, matcher, &opts.out.join("features"))?;
+                let r = match_pair(
+                    pair,
+                    &opts.features,
+                    matcher,
+                    &opts.out.join("features"),
+                    opts.turns,
+                )?;
                 let json = serde_json::to_vec(&r).expect("serializes");
                 crate::io::write_atomic(&path, &json)?;
                 r
@@ -448,11 +474,23 @@ fn match_pair(
     opts: &Extractor,
     matcher: &dyn Matcher,
     cache: &Path,
+    turns: usize,
 ) -> Result<PairResult> {
     let f0 = opts.extract_file_cached(&pair.image0, Some(cache))?;
     let f1 = opts.extract_file_cached(&pair.image1, Some(cache))?;
-    let m = matcher.match_features(&f0, &f1)?;
-    Ok(PairResult::new(&f0, &f1, &m))
+    if turns == 1 {
+        let m = matcher.match_features(&f0, &f1)?;
+        return Ok(PairResult::new(&f0, &f1, &m));
+    }
+    let source = crate::turns::Source::Extract {
+        extractor: opts,
+        image1: &pair.image1,
+    };
+    let t = crate::turns::match_turned(matcher, &f0, &f1, source, turns, RANSAC_SEED)?;
+    Ok(PairResult {
+        turn_degrees: Some(t.degrees),
+        ..PairResult::new(&f0, t.features1.as_ref().unwrap_or(&f1), &t.matches)
+    })
 }
 
 fn pair_metrics(

@@ -289,6 +289,25 @@ impl Disk {
         self.extract_resized(img.resized, img.size, opts)
     }
 
+    /// Unit descriptors at given pixels (raster indices) of an image (0..1): the descriptor
+    /// head on this image's maps, for keypoints found elsewhere (a turn search describes
+    /// upright keypoints on the turned image).
+    pub(crate) fn describe_at(&self, img: &RgbImage, pixels: &[usize]) -> Result<Vec<f32>> {
+        if img.width == 0 || img.height == 0 {
+            return Err(Error::InvalidInput("DISK: empty or malformed image".into()));
+        }
+        super::check_work_size(img.width, img.height, "DISK")?;
+        let _disk = Stage::start("disk");
+        let heads = stage("network", || self.maps(img))?;
+        let dd = self.descriptor_dim;
+        let mut descriptors = heads.descriptors(pixels, dd);
+        for d in descriptors.chunks_exact_mut(dd) {
+            let norm = d.iter().map(|v| v * v).sum::<f32>().sqrt().max(1e-12);
+            d.iter_mut().for_each(|v| *v /= norm);
+        }
+        Ok(descriptors)
+    }
+
     /// The features of `work`, an image of `size` resized by `(sx, sy)`, in that image's pixels.
     fn extract_resized(
         &self,

@@ -256,6 +256,37 @@ impl Extractor {
         }
     }
 
+    /// Features of an image file turned by `q` quarter turns counter-clockwise
+    /// ([`crate::image::turn`]), in the turned image's pixels (its size turned): what a turned
+    /// copy of the file would give, decoded once. DISK and ALIKED turn their working image
+    /// (the resize commutes with a quarter turn), the others the decoded gray image.
+    pub fn extract_file_turned(&self, path: &Path, q: u8) -> Result<Features> {
+        if q.is_multiple_of(4) {
+            return self.extract_file(path);
+        }
+        let turn_size = |(w, h): (u32, u32)| if q % 2 == 1 { (h, w) } else { (w, h) };
+        match self {
+            Extractor::Disk(..) | Extractor::Aliked(..) => {
+                let work = self.work_image(path)?;
+                let (img, sx, sy) = work.resized;
+                let (sx, sy) = if q % 2 == 1 { (sy, sx) } else { (sx, sy) };
+                let turned = WorkImage {
+                    resized: (img.quarter_turned(q), sx, sy),
+                    size: turn_size(work.size),
+                };
+                match self {
+                    Extractor::Disk(net, o) => net.extract_work(turned, o),
+                    Extractor::Aliked(net, o) => net.extract_work(turned, o),
+                    _ => unreachable!("matched above"),
+                }
+            }
+            _ => {
+                let img = crate::image::load_gray_with(path, self.apply_exif())?;
+                self.extract(&img.quarter_turned(q))
+            }
+        }
+    }
+
     /// DISK's or ALIKED's working image of a file: decoded and resized, the full-size image
     /// dropped.
     fn work_image(&self, path: &Path) -> Result<WorkImage> {
@@ -372,17 +403,7 @@ impl Extractor {
             "image_hash".to_string(),
             format!("{:016x}", crate::io::fnv1a(crate::io::FNV_OFFSET, content)),
         );
-        let key = crate::io::fnv1a(
-            crate::io::FNV_OFFSET,
-            path.to_string_lossy()
-                .bytes()
-                .chain(meta["options"].bytes()),
-        );
-        let stem = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().to_string())
-            .unwrap_or_default();
-        let file = dir.join(format!("{stem}-{key:016x}.{}.safetensors", self.name()));
+        let file = self.cache_file(dir, path, &meta, "");
         let same = |m: &HashMap<String, String>| {
             ["options", "extractor", "extractor_version", "image_hash"]
                 .iter()
@@ -402,6 +423,159 @@ impl Extractor {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         save_features(&file, &f, &meta)?;
         Ok((f, true))
+    }
+
+    /// A cache file of `path` in `dir`: `<stem>-<key><suffix>.<extractor>.safetensors`, the key
+    /// hashing the path and the options of `meta`.
+    fn cache_file(
+        &self,
+        dir: &Path,
+        path: &Path,
+        meta: &HashMap<String, String>,
+        suffix: &str,
+    ) -> std::path::PathBuf {
+        let key = crate::io::fnv1a(
+            crate::io::FNV_OFFSET,
+            path.to_string_lossy()
+                .bytes()
+                .chain(meta["options"].bytes()),
+        );
+        let stem = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_default();
+        dir.join(format!(
+            "{stem}-{key:016x}.{}{suffix}.safetensors",
+            self.name()
+        ))
+    }
+
+    /// Whether this extractor's descriptors turn with the image (its registry entry's
+    /// `rotation_invariant`: SIFT, ALIKED-N16rot): a turn search then turns only keypoints.
+    pub fn rotation_invariant(&self) -> bool {
+        let name = match self {
+            Extractor::Aliked(net, _) => net.variant.name(),
+            _ => self.name(),
+        };
+        registry::entry(name).is_ok_and(|e| e.rotation_invariant)
+    }
+
+    /// The descriptors of `f`, this extractor's features of the image file `path`, computed
+    /// again on the image turned by `q` quarter turns counter-clockwise ([`crate::image::turn`]):
+    /// the same keypoints (index for index), described as a turned photo would describe them.
+    /// DISK and ALIKED run their network on the turned working image (no detection); an
+    /// extractor whose descriptors turn with the image gives them back as they are.
+    pub fn describe_turned(&self, path: &Path, f: &Features, q: u8) -> Result<Vec<f32>> {
+        match self {
+            Extractor::Disk(..) | Extractor::Aliked(..) => {}
+            _ if self.rotation_invariant() || q.is_multiple_of(4) => {
+                return Ok(f.descriptors.clone());
+            }
+            _ => {
+                return Err(Error::InvalidInput(format!(
+                    "extractor `{}` cannot describe keypoints on a turned image and its \
+                     descriptors do not turn with the image: a turn search needs SIFT, DISK, \
+                     ALIKED or an extractor whose descriptors turn",
+                    self.name()
+                )));
+            }
+        }
+        let work = self.work_image(path)?;
+        if work.size != f.image_size {
+            return Err(Error::InvalidInput(format!(
+                "{}: features of a {} x {} image, the file is {} x {}",
+                path.display(),
+                f.image_size.0,
+                f.image_size.1,
+                work.size.0,
+                work.size.1
+            )));
+        }
+        let (img, sx, sy) = work.resized;
+        let turn = crate::image::turn::Turn::new(90.0 * q as f64, (img.width, img.height));
+        let turned = img.quarter_turned(q);
+        drop(img);
+        let (tw, th) = (turned.width as f32, turned.height as f32);
+        let points = f
+            .keypoints
+            .iter()
+            .map(|k| turn.forward([(k[0] + 0.5) * sx - 0.5, (k[1] + 0.5) * sy - 0.5]));
+        match self {
+            Extractor::Aliked(net, _) => {
+                let kn: Vec<[f32; 2]> = points
+                    .map(|[x, y]| {
+                        [
+                            2.0 * x / (tw - 1.0).max(1.0) - 1.0,
+                            2.0 * y / (th - 1.0).max(1.0) - 1.0,
+                        ]
+                    })
+                    .collect();
+                net.describe_at(&turned, &kn)
+            }
+            Extractor::Disk(net, _) => {
+                let pixels: Vec<usize> = points
+                    .map(|[x, y]| {
+                        let x = x.round().clamp(0.0, tw - 1.0) as usize;
+                        let y = y.round().clamp(0.0, th - 1.0) as usize;
+                        y * turned.width as usize + x
+                    })
+                    .collect();
+                net.describe_at(&turned, &pixels)
+            }
+            _ => unreachable!("checked above"),
+        }
+    }
+
+    /// [`Extractor::describe_turned`], computed once: with a `cache` folder the descriptors are
+    /// kept in `cache/<stem>-<key>.<extractor>.turn<degrees>.safetensors`, recorded with the
+    /// extractor's settings, the image's content hash and the keypoints' hash, and reused only
+    /// when all of them are the same.
+    pub fn describe_turned_cached(
+        &self,
+        path: &Path,
+        f: &Features,
+        q: u8,
+        cache: Option<&Path>,
+    ) -> Result<Vec<f32>> {
+        let Some(dir) = cache.filter(|_| path.is_file() && !self.rotation_invariant()) else {
+            return self.describe_turned(path, f, q);
+        };
+        let mut meta = self.metadata();
+        let content = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        meta.insert(
+            "image_hash".to_string(),
+            format!("{:016x}", crate::io::fnv1a(crate::io::FNV_OFFSET, content)),
+        );
+        let keypoint_bytes = f.keypoints.iter().flatten().flat_map(|v| v.to_le_bytes());
+        meta.insert(
+            "keypoints_hash".to_string(),
+            format!(
+                "{:016x}",
+                crate::io::fnv1a(crate::io::FNV_OFFSET, keypoint_bytes)
+            ),
+        );
+        meta.insert(
+            "turn_degrees".to_string(),
+            (90 * (q % 4) as u32).to_string(),
+        );
+        let suffix = format!(".turn{}", meta["turn_degrees"]);
+        let file = self.cache_file(dir, path, &meta, &suffix);
+        if let Ok((g, m)) = load_features(&file)
+            && meta.iter().all(|(k, v)| m.get(k) == Some(v))
+            && g.keypoints == f.keypoints
+            && g.descriptors.len() == f.descriptors.len()
+            && g.descriptors.iter().all(|v| v.is_finite())
+        {
+            return Ok(g.descriptors);
+        }
+        let descriptors = self.describe_turned(path, f, q)?;
+        let g = Features {
+            descriptors,
+            ..f.clone()
+        };
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        save_features(&file, &g, &meta)?;
+        Ok(g.descriptors)
     }
 }
 

@@ -25,6 +25,10 @@ pub struct ExtractorEntry {
     /// The extractor-specific options of [`ExtractorSettings`] it takes: `root_sift`,
     /// `contrast_threshold`, `reduced_decode` (every extractor takes `max_keypoints`, `resize` and `apply_exif`).
     pub takes: &'static [&'static str],
+    /// Whether its descriptors turn with the image (SIFT's orientation, ALIKED trained with
+    /// rotations): a turn search ([`crate::turns`]) then only turns the keypoints, at any angle;
+    /// the others' descriptors are computed again on the turned image, at quarter turns.
+    pub rotation_invariant: bool,
     /// Builds the extractor with the settings (already checked against `takes`).
     pub build: fn(&ExtractorSettings) -> Result<Extractor>,
 }
@@ -110,6 +114,7 @@ pub const BUILTIN: &[ExtractorEntry] = &[
         about: "SIFT (ours, OpenCV 4's algorithm)",
         kind: Some(FeatureKind::Sift),
         takes: &["root_sift", "contrast_threshold"],
+        rotation_invariant: true,
         build: sift_entry,
     },
     ExtractorEntry {
@@ -117,6 +122,7 @@ pub const BUILTIN: &[ExtractorEntry] = &[
         about: "DISK (pretrained; scripts/fetch-weights.sh gets it)",
         kind: Some(FeatureKind::Disk),
         takes: &["reduced_decode"],
+        rotation_invariant: false,
         build: disk_entry,
     },
     ExtractorEntry {
@@ -124,6 +130,7 @@ pub const BUILTIN: &[ExtractorEntry] = &[
         about: "ALIKED-N16 (pretrained; LightGlue-ALIKED's features)",
         kind: Some(FeatureKind::Aliked),
         takes: &["reduced_decode"],
+        rotation_invariant: false,
         build: |s| aliked_entry(aliked::AlikedVariant::N16, s),
     },
     ExtractorEntry {
@@ -131,6 +138,7 @@ pub const BUILTIN: &[ExtractorEntry] = &[
         about: "ALIKED-N16 trained with rotations",
         kind: Some(FeatureKind::Aliked),
         takes: &["reduced_decode"],
+        rotation_invariant: true,
         build: |s| aliked_entry(aliked::AlikedVariant::N16Rot, s),
     },
     ExtractorEntry {
@@ -138,6 +146,7 @@ pub const BUILTIN: &[ExtractorEntry] = &[
         about: "ALIKED-N16 with 32 sample positions",
         kind: Some(FeatureKind::Aliked),
         takes: &["reduced_decode"],
+        rotation_invariant: false,
         build: |s| aliked_entry(aliked::AlikedVariant::N32, s),
     },
     ExtractorEntry {
@@ -145,6 +154,7 @@ pub const BUILTIN: &[ExtractorEntry] = &[
         about: "ALIKED's tiny network (64-d descriptors)",
         kind: Some(FeatureKind::Aliked),
         takes: &["reduced_decode"],
+        rotation_invariant: false,
         build: |s| aliked_entry(aliked::AlikedVariant::T16, s),
     },
 ];

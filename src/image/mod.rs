@@ -8,6 +8,7 @@ pub mod exif;
 pub mod gray;
 pub mod jpeg;
 pub(crate) mod resize;
+pub mod turn;
 
 pub use decode::{
     RgbSource, decode, load_gray, load_gray_with, load_rgb, load_rgb_source,

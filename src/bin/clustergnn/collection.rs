@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Result, bail};
 use clustergnn::collection::{self, CollectionOptions, PairSpec};
 
-use crate::common::{FeatureArgs, MatcherArgs, Shard, follow, progress_bar};
+use crate::common::{FeatureArgs, MatcherArgs, Shard, TurnArgs, follow, progress_bar};
 
 /// Match a collection of images (resumable, shardable): features once per image.
 #[derive(clap::Args)]
@@ -40,6 +40,8 @@ pub struct MatchPairsArgs {
     m: MatcherArgs,
     #[command(flatten)]
     f: FeatureArgs,
+    #[command(flatten)]
+    t: TurnArgs,
     /// Output folder: features/ and matches/.
     #[arg(long)]
     out: PathBuf,
@@ -71,6 +73,7 @@ impl MatchPairsArgs {
             pairs: spec,
             features: self.f.extractor()?,
             shard: (self.shard.0, self.shard.1),
+            turns: self.t.rotations,
         };
         let retrieval = matches!(opts.pairs, PairSpec::Retrieval { .. });
         let bar = progress_bar(0, "images described");

@@ -29,6 +29,17 @@ pub enum Centers {
     Fitted,
 }
 
+/// The turn search: image 1 tried at several in-plane turns.
+#[derive(clap::Args, Clone, Copy)]
+pub struct TurnArgs {
+    /// Try image 1 at this many in-plane turns, evenly over the circle (4: 0, 90, 180 and 270
+    /// degrees) and keep the one with the most geometric inliers; keypoints stay in the
+    /// original pixels. 1 (the default): upright only. Features whose descriptors turn with
+    /// the image (sift, aliked-n16rot) take any count up to 36, the others 1, 2 or 4.
+    #[arg(long, default_value_t = 1)]
+    pub rotations: usize,
+}
+
 #[derive(clap::Args, Clone)]
 pub struct MatcherArgs {
     /// `clustergnn-sift` (the shipped model, for SIFT; the default with `--features sift`),

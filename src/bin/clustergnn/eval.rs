@@ -6,7 +6,7 @@ use anyhow::Result;
 use clustergnn::eval::{self, EvalOptions};
 use clustergnn::geometry::Estimator;
 
-use crate::common::{FeatureArgs, MatcherArgs, follow, progress_bar};
+use crate::common::{FeatureArgs, MatcherArgs, TurnArgs, follow, progress_bar};
 
 /// Evaluate a matcher on a homography or pose pairs file (resumable).
 #[derive(clap::Args)]
@@ -18,6 +18,8 @@ pub struct EvalArgs {
     m: MatcherArgs,
     #[command(flatten)]
     f: FeatureArgs,
+    #[command(flatten)]
+    t: TurnArgs,
     /// Results folder: <i>.json per pair, summary.json, summary.md.
     #[arg(long)]
     out: PathBuf,
@@ -33,13 +35,20 @@ pub struct EvalArgs {
 impl EvalArgs {
     pub fn run(self) -> Result<()> {
         let (name, matcher) = self.m.build(self.f.kind())?;
+        let features = self.f.extractor()?;
+        clustergnn::turns::check_turns(self.t.rotations, &features)?;
+        let mut matcher_name = label(self.m.label(&name), self.estimator);
+        if self.t.rotations > 1 {
+            matcher_name += &format!(" (rotations {})", self.t.rotations);
+        }
         let opts = EvalOptions {
             pairs_file: self.dataset,
             out: self.out,
-            features: self.f.extractor()?,
-            matcher_name: label(self.m.label(&name), self.estimator),
+            features,
+            matcher_name,
             force: self.force,
             estimator: self.estimator,
+            turns: self.t.rotations,
         };
         let bar = progress_bar(0, "pairs");
         let summary = eval::run(&opts, matcher.as_ref(), follow(&bar))?;

@@ -6,7 +6,7 @@ use anyhow::Result;
 use clustergnn::geometry::AbsolutePoseOptions;
 use clustergnn::localize::{self, LocalizeOptions, PoseGate, ReferenceSpec};
 
-use crate::common::{FeatureArgs, MatcherArgs, Shard, follow, progress_bar};
+use crate::common::{FeatureArgs, MatcherArgs, Shard, TurnArgs, follow, progress_bar};
 
 /// Localize query photos against a sparse 3-D model: retrieval, matching, 2D-3D, absolute pose.
 /// Writes hloc's results (`name qw qx qy qz tx ty tz`, world to camera) and a per-query log
@@ -38,6 +38,8 @@ pub struct LocalizeArgs {
     /// hloc's pairs file (`QUERY REFERENCE` lines) instead of retrieval.
     #[arg(long)]
     pairs: Option<PathBuf>,
+    #[command(flatten)]
+    t: TurnArgs,
     /// Split the retrieved images by covisibility and keep the cluster with the most inliers
     /// (hloc's covisibility_clustering).
     #[arg(long)]
@@ -120,6 +122,7 @@ impl LocalizeArgs {
                 min_inliers: self.min_inliers,
                 min_inlier_ratio: self.min_inlier_ratio,
             },
+            turns: self.t.rotations,
         };
         let bar = progress_bar(0, "queries");
         let s = localize::localize(&o, matcher.as_ref(), follow(&bar))?;

@@ -9,7 +9,7 @@ use clustergnn::eval::PairResult;
 use clustergnn::io::check_output;
 use clustergnn::timings::stage;
 
-use crate::common::{FeatureArgs, MatcherArgs};
+use crate::common::{FeatureArgs, MatcherArgs, TurnArgs};
 
 /// Match two images: features, then the matcher; prints a one-line summary.
 #[derive(clap::Args)]
@@ -20,6 +20,8 @@ pub struct MatchArgs {
     m: MatcherArgs,
     #[command(flatten)]
     f: FeatureArgs,
+    #[command(flatten)]
+    t: TurnArgs,
     /// Write keypoints, matches and scores (original pixels) as JSON here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -65,6 +67,7 @@ impl MatchArgs {
         // The matcher's weights load while the images are decoded (the extractor's, small,
         // first: the features need it).
         let extractor = stage("load models", || self.f.extractor())?;
+        clustergnn::turns::check_turns(self.t.rotations, &extractor)?;
         let t = Instant::now();
         let images = [self.image0.as_path(), self.image1.as_path()];
         let (features, matcher) = stage("features", || {
@@ -76,11 +79,31 @@ impl MatchArgs {
         let (name, matcher) = matcher?;
         let [f0, f1]: [_; 2] = features?.try_into().expect("two images, two feature sets");
         let t = Instant::now();
-        let matches = stage("matching", || matcher.match_features(&f0, &f1))?;
+        let source = clustergnn::turns::Source::Extract {
+            extractor: &extractor,
+            image1: &self.image1,
+        };
+        let turned = stage("matching", || {
+            clustergnn::turns::match_turned(
+                matcher.as_ref(),
+                &f0,
+                &f1,
+                source,
+                self.t.rotations,
+                clustergnn::eval::RANSAC_SEED,
+            )
+        })?;
         let t_match = t.elapsed();
         let stages = clustergnn::timings::take();
+        let matches = turned.matches;
+        let f1 = turned.features1.unwrap_or(f1);
+        let turn = if self.t.rotations > 1 {
+            format!(", image 1 turned {} degrees", turned.degrees)
+        } else {
+            String::new()
+        };
         println!(
-            "{} keypoints / {} keypoints, {} matches ({name}); features {:.2} s, matching {:.3} s",
+            "{} keypoints / {} keypoints, {} matches ({name}{turn}); features {:.2} s, matching {:.3} s",
             f0.len(),
             f1.len(),
             matches.len(),
@@ -91,7 +114,10 @@ impl MatchArgs {
             print!("{}", clustergnn::timings::report(&stages));
         }
         if let Some(p) = &self.out {
-            let r = PairResult::new(&f0, &f1, &matches);
+            let r = PairResult {
+                turn_degrees: (self.t.rotations > 1).then_some(turned.degrees),
+                ..PairResult::new(&f0, &f1, &matches)
+            };
             clustergnn::io::write_atomic(p, &serde_json::to_vec(&r)?)?;
         }
         if let Some(p) = &self.viz {

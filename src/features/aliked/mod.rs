@@ -640,6 +640,22 @@ impl Aliked {
         self.extract_resized(img.resized, img.size, opts)
     }
 
+    /// Descriptors at given positions of an image (0..1), `kn` normalized as the keypoint head
+    /// gives them (`-1..1` over the image's first and last pixel centres): the descriptor head
+    /// on this image's maps, for keypoints found elsewhere (a turn search describes upright
+    /// keypoints on the turned image).
+    pub(crate) fn describe_at(&self, img: &RgbImage, kn: &[[f32; 2]]) -> Result<Vec<f32>> {
+        if img.width < 2 || img.height < 2 {
+            return Err(Error::InvalidInput(
+                "ALIKED: empty or malformed image".into(),
+            ));
+        }
+        super::check_work_size(img.width, img.height, "ALIKED")?;
+        let _aliked = Stage::start("aliked");
+        let (_, scales) = self.dense(img)?;
+        Ok(stage("descriptors", || self.describe(&scales, kn)))
+    }
+
     /// The features of `work`, an image of `size` resized by `(sx, sy)`, in that image's pixels.
     fn extract_resized(
         &self,

@@ -1,0 +1,331 @@
+//! Matching photos in any orientation: image 1 tried at several in-plane turns, the turn with
+//! the most geometric inliers kept.
+//!
+//! A matcher's positional encoding is upright, and so are most descriptors: a pair whose second
+//! photo is turned by 90 or 180 degrees (a drone's return leg, a document, a missing EXIF
+//! orientation) gets few matches. The search turns image 1 by `360 k / N` degrees for
+//! `k = 0..N` ([`crate::image::turn`]) and matches image 0 against each turned copy:
+//! - the keypoints are image 1's own, index for index, moved into the turned image's pixels;
+//! - an extractor whose descriptors turn with the image (SIFT, ALIKED-N16rot: the registry's
+//!   `rotation_invariant`) keeps its descriptors, at any angle; the others (DISK, ALIKED) are
+//!   described again on the turned working image ([`Extractor::describe_turned`]), which needs
+//!   quarter turns (N = 1, 2 or 4).
+//!
+//! Cheap rejection first: mutual nearest neighbours of the descriptors (Lowe's ratio
+//! [`VOTE_RATIO`]) vote for a turn, each pair of them by the angle its two keypoints' vector
+//! turns by between the images; a turn whose votes are below [`KEEP_SHARE`] of the best turn's
+//! is not matched. The others are matched by the matcher, and the matches' fundamental-matrix
+//! inliers (LO-RANSAC, [`inlier_threshold`]) decide. Matches always index image 1's upright
+//! keypoints, so every output stays in the original pixels; the result says which turn won.
+
+use std::path::Path;
+
+use crate::error::{Error, Result};
+use crate::features::Extractor;
+use crate::image::turn::Turn;
+use crate::matchers::Matcher;
+use crate::types::{Features, Matches};
+
+/// The most turns a search tries (every 10 degrees).
+pub const MAX_TURNS: usize = 36;
+
+/// Lowe's ratio of the nearest-neighbour matches that vote.
+pub const VOTE_RATIO: f32 = 0.9;
+
+/// A turn is matched only if its votes reach this share of the best turn's.
+pub const KEEP_SHARE: f64 = 0.5;
+
+/// Pairs of nearest-neighbour matches drawn for the votes, at most.
+const VOTE_PAIRS: usize = 4000;
+
+/// How one turn fared.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Trial {
+    /// Image 1's turn, degrees counter-clockwise.
+    pub degrees: f64,
+    /// The cheap score: nearest-neighbour matches whose pairs agree with this turn.
+    pub votes: f64,
+    /// The matcher's matches and their geometric inliers (None: rejected by the votes).
+    pub matches: Option<usize>,
+    pub inliers: Option<usize>,
+}
+
+/// The matches of the turn that won.
+#[derive(Debug, Clone)]
+pub struct TurnedMatches {
+    /// Indices into image 0's and image 1's (upright) keypoints.
+    pub matches: Matches,
+    /// The turn of image 1 they were found at (degrees counter-clockwise; 0 upright).
+    pub degrees: f64,
+    /// The image 1 features the matches index, in its original pixels, when they are not the
+    /// upright ones given ([`Source::Extract`] at a turn other than 0).
+    pub features1: Option<Features>,
+    /// Every turn tried, in the order of the candidates (0, 360 / N, ...).
+    pub trials: Vec<Trial>,
+}
+
+/// Checks a turn count against an extractor: 1..=[`MAX_TURNS`], and for an extractor whose
+/// descriptors do not turn, 1, 2 or 4 (quarter turns, which its network can describe).
+pub fn check_turns(turns: usize, extractor: &Extractor) -> Result<()> {
+    if turns == 0 || turns > MAX_TURNS {
+        return Err(Error::InvalidInput(format!(
+            "rotations must be in 1..={MAX_TURNS} (1: upright only; 4: every quarter turn), got \
+             {turns}"
+        )));
+    }
+    if !extractor.rotation_invariant() && ![1, 2, 4].contains(&turns) {
+        return Err(Error::InvalidInput(format!(
+            "rotations {turns}: the descriptors of `{}` do not turn with the image, so image 1 is \
+             described again at each turn, which needs quarter turns (1, 2 or 4); any count \
+             needs features whose descriptors turn (sift, aliked-n16rot)",
+            extractor.name()
+        )));
+    }
+    Ok(())
+}
+
+/// The inlier threshold of the fundamental matrix that scores a turn: 1/400 of image 1's
+/// longer side (2.6 px at 1024 px, 8 px on a 3264 px photo), at least 1 px.
+pub fn inlier_threshold(f1: &Features) -> f64 {
+    (f1.image_size.0.max(f1.image_size.1) as f64 / 400.0).max(1.0)
+}
+
+/// Image 1's features as the turned image shows them: keypoints moved, the size turned, the
+/// descriptors given.
+pub fn turned_features(f1: &Features, turn: &Turn, descriptors: Vec<f32>) -> Features {
+    Features {
+        keypoints: f1.keypoints.iter().map(|&k| turn.forward(k)).collect(),
+        scores: f1.scores.clone(),
+        descriptors,
+        descriptor_dim: f1.descriptor_dim,
+        image_size: turn.turned_size(),
+    }
+}
+
+/// Where the turned copies of image 1 come from.
+#[derive(Clone, Copy)]
+pub enum Source<'a> {
+    /// Features extracted again from each turned copy of the file (features once per turn):
+    /// at a quarter turn of a photo that was turned by a quarter turn, exactly the upright
+    /// photo's features. The winning turn's keypoints are this pair's own
+    /// ([`TurnedMatches::features1`]), so results that carry their keypoints (`match`, `eval`)
+    /// use it.
+    Extract {
+        extractor: &'a Extractor,
+        image1: &'a Path,
+    },
+    /// Image 1's upright keypoints, described again on each turned copy
+    /// ([`Extractor::describe_turned_cached`]; `cache` keeps the descriptors): the matches
+    /// index image 1's one keypoint set, as a collection's records and a COLMAP database
+    /// need. Keypoints detected on the photo as it is are less repeatable against an upright
+    /// image 0 than the turned copy's, so this finds fewer matches than [`Source::Extract`].
+    Describe {
+        extractor: &'a Extractor,
+        image1: &'a Path,
+        cache: Option<&'a Path>,
+    },
+}
+
+impl Source<'_> {
+    fn extractor(&self) -> &Extractor {
+        match self {
+            Source::Extract { extractor, .. } | Source::Describe { extractor, .. } => extractor,
+        }
+    }
+}
+
+/// One turn's candidate: image 1 as the turned copy shows it, and (when they are not image
+/// 1's upright keypoints) the same features in image 1's pixels.
+struct Candidate {
+    degrees: f64,
+    turned: Features,
+    upright: Option<Features>,
+}
+
+/// Matches `f0` against image 1 (`f1`, its upright features) tried at `turns` turns, the
+/// turned copies from `source`; with 1 it is `matcher.match_features(f0, f1)`. `seed` draws the
+/// votes' pairs and seeds the RANSAC.
+pub fn match_turned(
+    matcher: &dyn Matcher,
+    f0: &Features,
+    f1: &Features,
+    source: Source,
+    turns: usize,
+    seed: u64,
+) -> Result<TurnedMatches> {
+    let extractor = source.extractor();
+    check_turns(turns, extractor)?;
+    if turns == 1 || f0.is_empty() || f1.is_empty() {
+        return Ok(TurnedMatches {
+            matches: matcher.match_features(f0, f1)?,
+            degrees: 0.0,
+            features1: None,
+            trials: Vec::new(),
+        });
+    }
+    let invariant = extractor.rotation_invariant();
+    let mut candidates = Vec::with_capacity(turns);
+    for k in 0..turns {
+        let degrees = 360.0 * k as f64 / turns as f64;
+        let turn = Turn::new(degrees, f1.image_size);
+        let q = turn.quarters();
+        let c = match (source, q) {
+            _ if invariant || q == Some(0) => Candidate {
+                degrees,
+                turned: turned_features(f1, &turn, f1.descriptors.clone()),
+                upright: None,
+            },
+            (Source::Describe { image1, cache, .. }, Some(q)) => Candidate {
+                degrees,
+                turned: turned_features(
+                    f1,
+                    &turn,
+                    extractor.describe_turned_cached(image1, f1, q, cache)?,
+                ),
+                upright: None,
+            },
+            (Source::Extract { image1, .. }, Some(q)) => {
+                let turned = extractor.extract_file_turned(image1, q)?;
+                let mut upright = turned.clone();
+                upright.keypoints = turned.keypoints.iter().map(|&p| turn.inverse(p)).collect();
+                upright.image_size = f1.image_size;
+                Candidate {
+                    degrees,
+                    turned,
+                    upright: Some(upright),
+                }
+            }
+            (_, None) => unreachable!("check_turns allows only quarter turns here"),
+        };
+        candidates.push(c);
+    }
+    // Descriptors that turn are the same at every turn: one nearest-neighbour pass.
+    let shared_nn = if invariant {
+        Some(crate::matchers::nn::mutual_nn(f0, f1, Some(VOTE_RATIO))?.pairs())
+    } else {
+        None
+    };
+    let mut trials = Vec::with_capacity(turns);
+    for c in &candidates {
+        let nn = match &shared_nn {
+            Some(nn) => nn.clone(),
+            None => crate::matchers::nn::mutual_nn(f0, &c.turned, Some(VOTE_RATIO))?.pairs(),
+        };
+        trials.push(Trial {
+            degrees: c.degrees,
+            votes: votes(f0, &c.turned, &nn, 180.0 / turns as f64, seed),
+            matches: None,
+            inliers: None,
+        });
+    }
+    let best_votes = trials.iter().map(|t| t.votes).fold(0.0, f64::max);
+    let mut order: Vec<usize> = (0..turns).collect();
+    order.sort_by(|&a, &b| trials[b].votes.total_cmp(&trials[a].votes).then(a.cmp(&b)));
+    let mut best: Option<(usize, usize, Matches)> = None;
+    for (rank, &k) in order.iter().enumerate() {
+        if rank > 0 && trials[k].votes < KEEP_SHARE * best_votes {
+            break;
+        }
+        let c = &candidates[k];
+        let m = matcher.match_features(f0, &c.turned)?;
+        let inliers = geometric_inliers(f0, c.upright.as_ref().unwrap_or(f1), &m, seed);
+        trials[k].matches = Some(m.len());
+        trials[k].inliers = Some(inliers);
+        if best.as_ref().is_none_or(|b| inliers > b.1) {
+            best = Some((k, inliers, m));
+        }
+    }
+    let (k, _, matches) = best.expect("the best-voted turn is always matched");
+    let c = candidates.swap_remove(k);
+    Ok(TurnedMatches {
+        matches,
+        degrees: c.degrees,
+        features1: c.upright,
+        trials,
+    })
+}
+
+/// Fundamental-matrix inliers of a pair's matches (LO-RANSAC at [`inlier_threshold`]); 0 with
+/// fewer than 8 matches or no consensus.
+fn geometric_inliers(f0: &Features, f1: &Features, m: &Matches, seed: u64) -> usize {
+    let pairs = m.pairs();
+    if pairs.len() < 8 {
+        return 0;
+    }
+    let p = |k: [f32; 2]| [k[0] as f64, k[1] as f64];
+    let (p0, p1): (Vec<_>, Vec<_>) = pairs
+        .iter()
+        .map(|&(i, j, _)| (p(f0.keypoints[i]), p(f1.keypoints[j])))
+        .unzip();
+    let o = crate::geometry::lo_options(
+        inlier_threshold(f1),
+        seed,
+        crate::geometry::Estimator::LoRansac,
+    );
+    crate::geometry::lo_ransac_fundamental(&p0, &p1, &o)
+        .map_or(0, |e| e.inliers.iter().filter(|&&i| i).count())
+}
+
+/// The cheap score of a turn: the share of pairs of nearest-neighbour matches `nn` whose
+/// keypoint vector turns by less than `half_step` degrees between image 0 and the turned image
+/// 1 (`g`), times the number of matches. Pairs closer than 1 % of image 0's longer side in it
+/// are not drawn (their angle is noise).
+fn votes(
+    f0: &Features,
+    g: &Features,
+    nn: &[(usize, usize, f32)],
+    half_step: f64,
+    seed: u64,
+) -> f64 {
+    let n = nn.len();
+    if n < 2 {
+        return 0.0;
+    }
+    let min_len = 0.01 * f0.image_size.0.max(f0.image_size.1) as f64;
+    let all = n * (n - 1) / 2;
+    let mut state = seed ^ 0x9e37_79b9_7f4a_7c15;
+    let mut next = move || {
+        // xorshift64*
+        state ^= state >> 12;
+        state ^= state << 25;
+        state ^= state >> 27;
+        state.wrapping_mul(0x2545_f491_4f6c_dd1d)
+    };
+    let (mut drawn, mut agree) = (0usize, 0usize);
+    let mut judge = |a: usize, b: usize| {
+        let (i0, j0, _) = nn[a];
+        let (i1, j1, _) = nn[b];
+        let (p, q) = (f0.keypoints[i0], f0.keypoints[i1]);
+        let (u, v) = (g.keypoints[j0], g.keypoints[j1]);
+        let (dx0, dy0) = ((q[0] - p[0]) as f64, (q[1] - p[1]) as f64);
+        let (dx1, dy1) = ((v[0] - u[0]) as f64, (v[1] - u[1]) as f64);
+        if dx0.hypot(dy0) < min_len || dx1.hypot(dy1) < min_len {
+            return;
+        }
+        let d = (dy1.atan2(dx1) - dy0.atan2(dx0)).to_degrees();
+        let d = (d + 180.0).rem_euclid(360.0) - 180.0;
+        drawn += 1;
+        if d.abs() < half_step {
+            agree += 1;
+        }
+    };
+    if all <= VOTE_PAIRS {
+        for a in 0..n {
+            for b in a + 1..n {
+                judge(a, b);
+            }
+        }
+    } else {
+        for _ in 0..VOTE_PAIRS {
+            let a = (next() % n as u64) as usize;
+            let b = (next() % n as u64) as usize;
+            if a != b {
+                judge(a, b);
+            }
+        }
+    }
+    if drawn == 0 {
+        return 0.0;
+    }
+    n as f64 * agree as f64 / drawn as f64
+}
