@@ -900,7 +900,7 @@ pub fn localize(
     };
     let model_hash = model_hash(&o.model)?;
     let pose = &o.pose;
-    crate::turns::check_turns(o.turns, &o.features)?;
+    crate::turns::check_turns(o.turns, &o.features, true)?;
     let mut options = format!(
         "{:?}|{}|{}|{}|{}|{}|{}|{}|{:?}",
         o.references,

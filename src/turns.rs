@@ -64,20 +64,30 @@ pub struct TurnedMatches {
     pub trials: Vec<Trial>,
 }
 
-/// Checks a turn count against an extractor: 1..=[`MAX_TURNS`], and for an extractor whose
-/// descriptors do not turn, 1, 2 or 4 (quarter turns, which its network can describe).
-pub fn check_turns(turns: usize, extractor: &Extractor) -> Result<()> {
+/// Checks a turn count against an extractor and the way the turned copies are made
+/// (`described`: [`Source::Describe`], else [`Source::Extract`]): 1..=[`MAX_TURNS`]; features
+/// whose descriptors turn take any count; otherwise DISK and ALIKED extract again at any
+/// angle, and everything else (and a search that describes again) needs quarter turns (1, 2
+/// or 4).
+pub fn check_turns(turns: usize, extractor: &Extractor, described: bool) -> Result<()> {
     if turns == 0 || turns > MAX_TURNS {
         return Err(Error::InvalidInput(format!(
             "rotations must be in 1..={MAX_TURNS} (1: upright only; 4: every quarter turn), got \
              {turns}"
         )));
     }
-    if !extractor.rotation_invariant() && ![1, 2, 4].contains(&turns) {
+    let any_angle = extractor.rotation_invariant()
+        || (!described && matches!(extractor, Extractor::Disk(..) | Extractor::Aliked(..)));
+    if !any_angle && ![1, 2, 4].contains(&turns) {
+        let how = if described {
+            "its keypoints are described again on each turned copy"
+        } else {
+            "it is extracted again on each turned copy"
+        };
         return Err(Error::InvalidInput(format!(
-            "rotations {turns}: the descriptors of `{}` do not turn with the image, so image 1 is \
-             described again at each turn, which needs quarter turns (1, 2 or 4); any count \
-             needs features whose descriptors turn (sift, aliked-n16rot)",
+            "rotations {turns}: the descriptors of `{}` do not turn with the image, and {how}, \
+             which takes quarter turns (1, 2 or 4); any count needs features whose descriptors \
+             turn (sift, aliked-n16rot)",
             extractor.name()
         )));
     }
@@ -154,7 +164,7 @@ pub fn match_turned(
     seed: u64,
 ) -> Result<TurnedMatches> {
     let extractor = source.extractor();
-    check_turns(turns, extractor)?;
+    check_turns(turns, extractor, matches!(source, Source::Describe { .. }))?;
     if turns == 1 || f0.is_empty() || f1.is_empty() {
         return Ok(TurnedMatches {
             matches: matcher.match_features(f0, f1)?,
@@ -184,18 +194,17 @@ pub fn match_turned(
                 ),
                 upright: None,
             },
-            (Source::Extract { image1, .. }, Some(q)) => {
-                let turned = extractor.extract_file_turned(image1, q)?;
-                let mut upright = turned.clone();
-                upright.keypoints = turned.keypoints.iter().map(|&p| turn.inverse(p)).collect();
-                upright.image_size = f1.image_size;
+            (Source::Extract { image1, .. }, _) => {
+                let upright = extractor.extract_file_at_turn(image1, degrees)?;
                 Candidate {
                     degrees,
-                    turned,
+                    turned: turned_features(&upright, &turn, upright.descriptors.clone()),
                     upright: Some(upright),
                 }
             }
-            (_, None) => unreachable!("check_turns allows only quarter turns here"),
+            (Source::Describe { .. }, None) => {
+                unreachable!("check_turns allows only quarter turns here")
+            }
         };
         candidates.push(c);
     }

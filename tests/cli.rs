@@ -159,6 +159,73 @@ fn match_timings_list_each_stage_once_with_its_calls() {
     assert!(!String::from_utf8_lossy(&plain.stdout).contains("stage"));
 }
 
+/// `match --rotations 4` on a pair whose second image is turned by half a turn: the search
+/// finds the turn, says so, records it, and the matches (image 1's keypoints in the turned
+/// file's own pixels) follow the homography composed with the turn, as the upright pair's do.
+#[test]
+fn match_with_rotations_finds_a_half_turn_and_keeps_the_file_s_pixels() {
+    use clustergnn::image::turn::Turn;
+    let dir = workdir("rotations");
+    let img = texture(400, 300, 5);
+    let h = test_homography();
+    let (a, b) = (dir.join("a.png"), dir.join("b-turned.png"));
+    save_png(&img, &a);
+    save_png(&warp(&img, &h, 400, 300).quarter_turned(2), &b);
+    let run = |extra: &[&str], out: &str| {
+        succeeded(
+            bin()
+                .args(["match", a.to_str().unwrap(), b.to_str().unwrap()])
+                .args(["--out", dir.join(out).to_str().unwrap()])
+                .args(extra),
+        )
+    };
+    let upright = run(&[], "upright.json");
+    let searched = run(&["--rotations", "4"], "searched.json");
+    let said = String::from_utf8_lossy(&searched.stdout);
+    assert!(said.contains("image 1 turned 180 degrees"), "{said}");
+    assert!(!String::from_utf8_lossy(&upright.stdout).contains("turned"));
+    let read = |f: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(dir.join(f)).unwrap()).unwrap()
+    };
+    let (u, r) = (read("upright.json"), read("searched.json"));
+    assert_eq!(r["turn_degrees"].as_f64(), Some(180.0));
+    assert!(u.get("turn_degrees").is_none());
+    // The truth from image 0 to the turned file: the warp, then the half turn.
+    let t = Turn::new(180.0, (400, 300));
+    let (o, x, y) = (
+        t.forward([0.0, 0.0]),
+        t.forward([1.0, 0.0]),
+        t.forward([0.0, 1.0]),
+    );
+    let turn = [
+        [(x[0] - o[0]) as f64, (y[0] - o[0]) as f64, o[0] as f64],
+        [(x[1] - o[1]) as f64, (y[1] - o[1]) as f64, o[1] as f64],
+        [0.0, 0.0, 1.0],
+    ];
+    let truth = clustergnn::geometry::mat_mul(&turn, &h);
+    let correct = fraction_correct(&r, &truth, 3.0);
+    let n = r["matches"].as_array().unwrap().len();
+    assert!(
+        n > 100 && correct > 0.8,
+        "{n} matches, {correct} within 3 px"
+    );
+    assert!(
+        fraction_correct(&u, &truth, 3.0) * (u["matches"].as_array().unwrap().len() as f64) < 20.0
+    );
+    // Counts the search cannot run are refused before any work.
+    let (a, b) = (a.to_str().unwrap(), b.to_str().unwrap());
+    fails_with(
+        &["match", a, b, "--rotations", "0"],
+        1,
+        "rotations must be in 1..=36",
+    );
+    fails_with(
+        &["match", a, b, "--rotations", "37"],
+        1,
+        "rotations must be in 1..=36",
+    );
+}
+
 fn fails_with(args: &[&str], code: i32, needle: &str) {
     let out = bin().args(args).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);

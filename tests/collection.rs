@@ -405,3 +405,49 @@ fn results_whose_inputs_changed_are_redone_never_exported_stale() {
     assert!(o.starts_with("1 pairs matched, 2 already done"), "{o}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `match-pairs --rotations 4` with one photo turned by half a turn: each record says the turn
+/// at which its matches were found (half a turn for the pairs with that photo as image 1), a
+/// rerun reuses the records, and a run without the search redoes them.
+#[test]
+fn match_pairs_with_rotations_records_each_pair_s_turn() {
+    let (dir, images) = setup("rotations");
+    let c = clustergnn::image::load_gray(&images.join("c.png")).unwrap();
+    save_png(&c.quarter_turned(2), &images.join("c.png"));
+    let out = dir.join("out");
+    let args = |extra: &[&str]| -> Vec<String> {
+        let mut v: Vec<String> = ["match-pairs", "--images", s(&images), "--exhaustive"]
+            .iter()
+            .chain(&["--out", s(&out)])
+            .map(|s| s.to_string())
+            .collect();
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let go = |extra: &[&str]| {
+        let a = args(extra);
+        let (ok, o, e) = run(&a.iter().map(String::as_str).collect::<Vec<_>>());
+        assert!(ok, "{e}");
+        o
+    };
+    assert!(go(&["--rotations", "4"]).starts_with("3 pairs matched"));
+    let record = |a: &str, b: &str| -> clustergnn::collection::PairMatches {
+        let f = out
+            .join("matches")
+            .join(clustergnn::collection::pair_file(a, b));
+        serde_json::from_slice(&std::fs::read(f).unwrap()).unwrap()
+    };
+    assert_eq!(record("a.png", "b.png").turn_degrees, Some(0.0));
+    for a in ["a.png", "b.png"] {
+        let r = record(a, "c.png");
+        assert_eq!(r.turn_degrees, Some(180.0), "{a} - c.png");
+        assert!(
+            r.matches.len() > 30,
+            "{a} - c.png: {} matches",
+            r.matches.len()
+        );
+    }
+    assert!(go(&["--rotations", "4"]).starts_with("0 pairs matched, 3 already done"));
+    assert!(go(&[]).starts_with("3 pairs matched"));
+    assert_eq!(record("a.png", "c.png").turn_degrees, None);
+}

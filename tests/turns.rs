@@ -196,12 +196,18 @@ fn a_half_turned_pair_matches_as_the_upright_pair() {
 #[test]
 fn turn_counts_are_checked_and_one_turn_is_plain_matching() {
     let e = aliked(256);
-    for bad in [0, 3, 8, 37] {
-        let err = check_turns(bad, &e).unwrap_err().to_string();
-        assert!(err.contains("rotations"), "{err}");
+    for bad in [0, 37] {
+        let err = check_turns(bad, &e, false).unwrap_err().to_string();
+        assert!(err.contains("rotations must be in 1..=36"), "{err}");
+    }
+    // ALIKED is extracted again at any angle, but described again at quarter turns only.
+    assert!(check_turns(8, &e, false).is_ok());
+    for bad in [3, 8] {
+        let err = check_turns(bad, &e, true).unwrap_err().to_string();
+        assert!(err.contains("quarter turns (1, 2 or 4)"), "{err}");
     }
     let sift = Extractor::named("sift", &ExtractorSettings::default()).unwrap();
-    assert!(check_turns(8, &sift).is_ok() && check_turns(37, &sift).is_err());
+    assert!(check_turns(8, &sift, true).is_ok() && check_turns(37, &sift, false).is_err());
     let dir = TempDir::new("turn-one");
     let (p0, p1, _) = turned_pair(&dir, 1);
     let matcher = matchers::load("clustergnn-aliked", &Default::default()).unwrap();
@@ -213,4 +219,61 @@ fn turn_counts_are_checked_and_one_turn_is_plain_matching() {
     let r = match_turned(matcher.as_ref(), &f0, &f1, source, 1, 0).unwrap();
     assert_eq!(r.matches, matcher.match_features(&f0, &f1).unwrap());
     assert!(r.trials.is_empty() && r.degrees == 0.0);
+}
+
+/// At an angle that is not a quarter turn, ALIKED is extracted again on the copy turned onto
+/// its bounding box: a pair whose second image is turned by 45 degrees is found at the turn
+/// that undoes it (315 of 8 turns), its matches follow the truth, and none of image 1's
+/// keypoints lies outside the picture (the turned copy's black corners give none).
+#[test]
+fn an_eighth_turn_is_found_by_extracting_a_turned_copy() {
+    use clustergnn::image::RgbImage;
+    let dir = TempDir::new("turn-eighth");
+    let img0 = texture(480, 360, 5);
+    let h = test_homography();
+    let img1 = warp(&img0, &h, 480, 360);
+    let t = Turn::new(45.0, (480, 360));
+    let rgb = RgbImage {
+        width: 480,
+        height: 360,
+        data: [&img1.data[..], &img1.data[..], &img1.data[..]].concat(),
+    };
+    let turned = rgb.turned(&t);
+    let (tw, th) = t.turned_size();
+    let n = (tw * th) as usize;
+    let gray = GrayImage {
+        width: tw,
+        height: th,
+        data: turned.data[..n].to_vec(),
+    };
+    let (p0, p1) = (dir.join("0.png"), dir.join("1.png"));
+    save_png(&img0, &p0);
+    save_png(&gray, &p1);
+    let e = aliked(512);
+    let matcher = matchers::load("clustergnn-aliked", &Default::default()).unwrap();
+    let f0 = e.extract_file(&p0).unwrap();
+    let f1 = e.extract_file(&p1).unwrap();
+    let source = Source::Extract {
+        extractor: &e,
+        image1: &p1,
+    };
+    let r = match_turned(matcher.as_ref(), &f0, &f1, source, 8, 0).unwrap();
+    assert_eq!(r.degrees, 315.0, "trials {:?}", r.trials);
+    let g = r.features1.expect("features of the turned copy");
+    assert_eq!(g.image_size, (tw, th));
+    // Every keypoint inside the picture (the file's pixels where image 1 was drawn).
+    assert!(g.keypoints.iter().all(|&k| {
+        let [x, y] = t.inverse(k);
+        x > -1.0 && y > -1.0 && x < 480.0 && y < 360.0
+    }));
+    let truth = mat_mul(&turn_h(&t), &h);
+    let good = right(&truth, &f0, &g, &r.matches);
+    let upright = matcher.match_features(&f0, &f1).unwrap();
+    assert!(
+        good > 100 && good * 10 >= r.matches.len() * 8 && good > right(&truth, &f0, &f1, &upright),
+        "{good} of {} right (upright only: {} of {})",
+        r.matches.len(),
+        right(&truth, &f0, &f1, &upright),
+        upright.len()
+    );
 }

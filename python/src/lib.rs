@@ -740,7 +740,7 @@ fn match_files<'py>(
     let e = &extractor.inner;
     let (f0, f1, t) = py
         .allow_threads(|| -> clustergnn::Result<_> {
-            clustergnn::turns::check_turns(rotations, e)?;
+            clustergnn::turns::check_turns(rotations, e, false)?;
             matchers::check_extractor(&matcher.name, e.name())?;
             let f = e.extract_files(&[&image0, &image1])?;
             let [f0, f1]: [Features; 2] = f.try_into().expect("two images, two feature sets");

@@ -370,7 +370,7 @@ pub fn match_resolved(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(usize, usize)> {
     check_shard(opts.shard)?;
-    crate::turns::check_turns(opts.turns, &opts.features)?;
+    crate::turns::check_turns(opts.turns, &opts.features, true)?;
     let (shard, shards) = opts.shard;
     if let Some(&(i, j)) = pairs.iter().find(|&&(i, j)| i.max(j) >= names.len()) {
         return Err(Error::InvalidInput(format!(

@@ -256,6 +256,76 @@ impl Extractor {
         }
     }
 
+    /// Features of an image file found on its copy turned by `degrees` counter-clockwise
+    /// ([`crate::image::turn`]), given in the file's own pixels: at a quarter turn, the turned
+    /// copy's features ([`Extractor::extract_file_turned`]); at any other angle DISK and ALIKED
+    /// work on their working image turned onto its bounding box, and the keypoints within
+    /// [`TURN_MARGIN`] working pixels of the picture's edge (where the turned copy's black
+    /// corners begin) are dropped. Other extractors take quarter turns only.
+    pub fn extract_file_at_turn(&self, path: &Path, degrees: f64) -> Result<Features> {
+        let probe = crate::image::turn::Turn::new(degrees, (1, 1));
+        if let Some(q) = probe.quarters() {
+            let f = self.extract_file_turned(path, q)?;
+            let size = if q % 2 == 1 {
+                (f.image_size.1, f.image_size.0)
+            } else {
+                f.image_size
+            };
+            let turn = crate::image::turn::Turn::new(degrees, size);
+            return Ok(Features {
+                keypoints: f.keypoints.iter().map(|&k| turn.inverse(k)).collect(),
+                image_size: size,
+                ..f
+            });
+        }
+        let (Extractor::Disk(..) | Extractor::Aliked(..)) = self else {
+            return Err(Error::InvalidInput(format!(
+                "extractor `{}` is tried at quarter turns only (rotations 1, 2 or 4), or use \
+                 features whose descriptors turn with the image (sift, aliked-n16rot)",
+                self.name()
+            )));
+        };
+        let work = self.work_image(path)?;
+        let (img, sx, sy) = work.resized;
+        let (ww, wh) = (img.width, img.height);
+        let turn = crate::image::turn::Turn::new(degrees, (ww, wh));
+        let turned = WorkImage {
+            resized: (img.turned(&turn), 1.0, 1.0),
+            size: turn.turned_size(),
+        };
+        drop(img);
+        let f = match self {
+            Extractor::Disk(net, o) => net.extract_work(turned, o)?,
+            Extractor::Aliked(net, o) => net.extract_work(turned, o)?,
+            _ => unreachable!("matched above"),
+        };
+        let m = TURN_MARGIN;
+        let (hi_x, hi_y) = ((ww - 1) as f32 - m, (wh - 1) as f32 - m);
+        let keep: Vec<usize> = (0..f.len())
+            .filter(|&i| {
+                let [x, y] = turn.inverse(f.keypoints[i]);
+                x >= m && y >= m && x <= hi_x && y <= hi_y
+            })
+            .collect();
+        let dim = f.descriptor_dim;
+        Ok(Features {
+            keypoints: keep
+                .iter()
+                .map(|&i| {
+                    let [x, y] = turn.inverse(f.keypoints[i]);
+                    [(x + 0.5) / sx - 0.5, (y + 0.5) / sy - 0.5]
+                })
+                .collect(),
+            scores: keep.iter().map(|&i| f.scores[i]).collect(),
+            descriptors: keep
+                .iter()
+                .flat_map(|&i| f.descriptors[i * dim..(i + 1) * dim].iter().copied())
+                .collect(),
+            descriptor_dim: dim,
+            image_size: work.size,
+        })
+    }
+
     /// Features of an image file turned by `q` quarter turns counter-clockwise
     /// ([`crate::image::turn`]), in the turned image's pixels (its size turned): what a turned
     /// copy of the file would give, decoded once. DISK and ALIKED turn their working image
@@ -604,6 +674,10 @@ fn plausible(f: &Features) -> bool {
             .chunks_exact(f.descriptor_dim.max(1))
             .all(|d| d.iter().all(|v| v.is_finite()) && d.iter().any(|&v| v != 0.0))
 }
+
+/// Keypoints found on a copy turned by an angle that is not a quarter turn are dropped within
+/// this many working pixels of the picture's edge ([`Extractor::extract_file_at_turn`]).
+pub const TURN_MARGIN: f32 = 4.0;
 
 /// The smallest longer side `resize` may ask for: below it no detector finds anything.
 pub const MIN_WORK_SIDE: u32 = 32;

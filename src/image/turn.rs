@@ -148,6 +148,44 @@ impl GrayImage {
     }
 }
 
+impl RgbImage {
+    /// The image turned by `turn` (made for this image's size) onto the turned image's
+    /// bounding box: bilinear, 0 outside the picture. A quarter turn permutes the pixels
+    /// instead ([`RgbImage::quarter_turned`]).
+    pub fn turned(&self, turn: &Turn) -> RgbImage {
+        if let Some(q) = turn.quarters() {
+            return self.quarter_turned(q);
+        }
+        let (w, h) = (self.width as usize, self.height as usize);
+        let (tw, th) = turn.turned_size();
+        let (tw, th) = (tw as usize, th as usize);
+        let plane = w * h;
+        let mut data = vec![0f32; 3 * tw * th];
+        for ty in 0..th {
+            for tx in 0..tw {
+                let [x, y] = turn.inverse([tx as f32, ty as f32]);
+                if !(x >= 0.0 && y >= 0.0 && x <= (w - 1) as f32 && y <= (h - 1) as f32) {
+                    continue;
+                }
+                let (x0, y0) = ((x as usize).min(w - 1), (y as usize).min(h - 1));
+                let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+                let (fx, fy) = (x - x0 as f32, y - y0 as f32);
+                for c in 0..3 {
+                    let p = &self.data[c * plane..(c + 1) * plane];
+                    let top = p[y0 * w + x0] * (1.0 - fx) + p[y0 * w + x1] * fx;
+                    let bottom = p[y1 * w + x0] * (1.0 - fx) + p[y1 * w + x1] * fx;
+                    data[c * tw * th + ty * tw + tx] = top * (1.0 - fy) + bottom * fy;
+                }
+            }
+        }
+        RgbImage {
+            width: tw as u32,
+            height: th as u32,
+            data,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -179,6 +217,30 @@ mod tests {
         // One quarter turn counter-clockwise: the top-right pixel goes to the top-left.
         let t = Turn::new(90.0, (w, h));
         assert_eq!(t.forward([4.0, 0.0]), [0.0, 0.0]);
+    }
+
+    #[test]
+    fn a_turn_by_any_angle_samples_the_picture_where_the_map_says() {
+        let (w, h) = (40u32, 30u32);
+        let plane: Vec<f32> = (0..w * h)
+            .map(|i| ((i % w) * 3 + (i / w) * 7) as f32)
+            .collect();
+        let img = RgbImage {
+            width: w,
+            height: h,
+            data: [plane.clone(), plane.clone(), plane].concat(),
+        };
+        let t = Turn::new(30.0, (w, h));
+        let turned = img.turned(&t);
+        assert_eq!((turned.width, turned.height), t.turned_size());
+        // The values are linear in x and y, so bilinear sampling is exact inside.
+        let [x, y] = t.forward([12.0, 9.0]);
+        let (tx, ty) = (x.round() as usize, y.round() as usize);
+        let [sx, sy] = t.inverse([tx as f32, ty as f32]);
+        let v = turned.data[ty * turned.width as usize + tx];
+        assert!((v - (3.0 * sx + 7.0 * sy)).abs() < 1e-3, "{v}");
+        // Outside the picture: 0 (the bounding box's corners).
+        assert_eq!(turned.data[0], 0.0);
     }
 
     #[test]

@@ -36,7 +36,7 @@ impl EvalArgs {
     pub fn run(self) -> Result<()> {
         let (name, matcher) = self.m.build(self.f.kind())?;
         let features = self.f.extractor()?;
-        clustergnn::turns::check_turns(self.t.rotations, &features)?;
+        clustergnn::turns::check_turns(self.t.rotations, &features, false)?;
         let mut matcher_name = label(self.m.label(&name), self.estimator);
         if self.t.rotations > 1 {
             matcher_name += &format!(" (rotations {})", self.t.rotations);

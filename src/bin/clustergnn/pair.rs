@@ -67,7 +67,7 @@ impl MatchArgs {
         // The matcher's weights load while the images are decoded (the extractor's, small,
         // first: the features need it).
         let extractor = stage("load models", || self.f.extractor())?;
-        clustergnn::turns::check_turns(self.t.rotations, &extractor)?;
+        clustergnn::turns::check_turns(self.t.rotations, &extractor, false)?;
         let t = Instant::now();
         let images = [self.image0.as_path(), self.image1.as_path()];
         let (features, matcher) = stage("features", || {
