@@ -5,18 +5,22 @@
 //! photo is turned by 90 or 180 degrees (a drone's return leg, a document, a missing EXIF
 //! orientation) gets few matches. The search turns image 1 by `360 k / N` degrees for
 //! `k = 0..N` ([`crate::image::turn`]) and matches image 0 against each turned copy:
-//! - the keypoints are image 1's own, index for index, moved into the turned image's pixels;
-//! - an extractor whose descriptors turn with the image (SIFT, ALIKED-N16rot: the registry's
-//!   `rotation_invariant`) keeps its descriptors, at any angle; the others (DISK, ALIKED) are
-//!   described again on the turned working image ([`Extractor::describe_turned`]), which needs
-//!   quarter turns (N = 1, 2 or 4).
+//! - an extractor whose descriptors turn with the image (SIFT: the registry's
+//!   `rotation_invariant`) keeps its keypoints and descriptors, moved into the turned image's
+//!   pixels, at any angle;
+//! - the others are extracted again on each turned copy ([`Source::Extract`]: at a quarter
+//!   turn of a photo turned by a quarter turn, exactly the upright photo's features), or their
+//!   keypoints are described again on it ([`Source::Describe`], quarter turns only), which
+//!   keeps one keypoint set per image, as a collection needs. (ALIKED-N16rot's descriptors
+//!   were measured not to turn: keypoints moved alone, half-turned dev pairs score 0.)
 //!
 //! Cheap rejection first: mutual nearest neighbours of the descriptors (Lowe's ratio
 //! [`VOTE_RATIO`]) vote for a turn, each pair of them by the angle its two keypoints' vector
 //! turns by between the images; a turn whose votes are below [`KEEP_SHARE`] of the best turn's
 //! is not matched. The others are matched by the matcher, and the matches' fundamental-matrix
-//! inliers (LO-RANSAC, [`inlier_threshold`]) decide. Matches always index image 1's upright
-//! keypoints, so every output stays in the original pixels; the result says which turn won.
+//! inliers (LO-RANSAC, [`inlier_threshold`]) decide, with a prior for the upright turn
+//! ([`UPRIGHT_FACTOR`], [`UPRIGHT_MARGIN`]). Every output stays in image 1's original pixels;
+//! the result says which turn won.
 
 use std::path::Path;
 
@@ -34,6 +38,16 @@ pub const VOTE_RATIO: f32 = 0.9;
 
 /// A turn is matched only if its votes reach this share of the best turn's.
 pub const KEEP_SHARE: f64 = 0.5;
+
+/// The upright turn is kept unless another has more than `UPRIGHT_FACTOR` times its inliers
+/// plus [`UPRIGHT_MARGIN`]: most photos are upright, and on a pair with few matches the
+/// inlier counts of the turns differ by chance (on the dev pose set's hardest pairs, 20-40
+/// matches at every turn, the search without this picked a wrong turn on 5 of 11 upright
+/// pairs).
+pub const UPRIGHT_FACTOR: f64 = 1.25;
+
+/// See [`UPRIGHT_FACTOR`].
+pub const UPRIGHT_MARGIN: f64 = 15.0;
 
 /// Pairs of nearest-neighbour matches drawn for the votes, at most.
 const VOTE_PAIRS: usize = 4000;
@@ -87,7 +101,7 @@ pub fn check_turns(turns: usize, extractor: &Extractor, described: bool) -> Resu
         return Err(Error::InvalidInput(format!(
             "rotations {turns}: the descriptors of `{}` do not turn with the image, and {how}, \
              which takes quarter turns (1, 2 or 4); any count needs features whose descriptors \
-             turn (sift, aliked-n16rot)",
+             turn (sift)",
             extractor.name()
         )));
     }
@@ -230,7 +244,7 @@ pub fn match_turned(
     let best_votes = trials.iter().map(|t| t.votes).fold(0.0, f64::max);
     let mut order: Vec<usize> = (0..turns).collect();
     order.sort_by(|&a, &b| trials[b].votes.total_cmp(&trials[a].votes).then(a.cmp(&b)));
-    let mut best: Option<(usize, usize, Matches)> = None;
+    let mut best: Option<(usize, f64, Matches)> = None;
     for (rank, &k) in order.iter().enumerate() {
         if rank > 0 && trials[k].votes < KEEP_SHARE * best_votes {
             break;
@@ -240,11 +254,25 @@ pub fn match_turned(
         let inliers = geometric_inliers(f0, c.upright.as_ref().unwrap_or(f1), &m, seed);
         trials[k].matches = Some(m.len());
         trials[k].inliers = Some(inliers);
-        if best.as_ref().is_none_or(|b| inliers > b.1) {
-            best = Some((k, inliers, m));
+        let score = if k == 0 {
+            UPRIGHT_FACTOR * inliers as f64 + UPRIGHT_MARGIN
+        } else {
+            inliers as f64
+        };
+        if best.as_ref().is_none_or(|b| score > b.1) {
+            best = Some((k, score, m));
         }
     }
     let (k, _, matches) = best.expect("the best-voted turn is always matched");
+    for t in &trials {
+        tracing::debug!(
+            "turn {} degrees: votes {:.1}, matches {:?}, inliers {:?}",
+            t.degrees,
+            t.votes,
+            t.matches,
+            t.inliers
+        );
+    }
     let c = candidates.swap_remove(k);
     Ok(TurnedMatches {
         matches,

@@ -180,10 +180,9 @@ class Matcher:
 def match_images(image0, image1, features=DEFAULT_FEATURES, matcher=None, rotations=1,
                  max_keypoints=DEFAULT_MAX_KEYPOINTS, resize=None, seed=0):
     """Matches two image files as ``clustergnn match`` does. ``rotations``: image 1 is tried at
-    this many in-plane turns, evenly over the circle (4: 0, 90, 180, 270 degrees), and the turn
-    with the most geometric inliers is kept; 1 (the default) is upright only. Features whose
-    descriptors turn with the image (``"sift"``, ``"aliked-n16rot"``) take any count up to 36,
-    the others 1, 2 or 4. ``features`` and ``matcher``: names as ``Extractor`` and ``Matcher``
+    this many in-plane turns, evenly over the circle (4: 0, 90, 180, 270 degrees; 8: every 45),
+    and the turn with the most geometric inliers is kept; 1 (the default) is upright only, up
+    to 36. DISK and ALIKED are extracted again on each turned copy, SIFT turns its keypoints. ``features`` and ``matcher``: names as ``Extractor`` and ``Matcher``
     take them (or built ones).
 
     Returns a dict: ``features0``, ``features1`` (feature dicts; image 1's are those the

@@ -300,3 +300,32 @@ def test_a_matcher_refuses_features_it_was_not_trained_on():
     clustergnn.Matcher("nn")(other, sift)
     with pytest.raises(ValueError, match="these are superpoint's"):
         m(other, sift)
+
+
+def test_match_images_with_rotations_equals_the_cli_and_finds_a_half_turn(tmp_path):
+    """``match_images(rotations=4)`` on a pair whose second image is turned by half a turn:
+    the turn and the matches are the CLI's ``match --rotations 4``; image 1's keypoints are in
+    the turned file's pixels; upright only finds fewer matches; a bad count is a ValueError."""
+    a, b = tmp_path / "a.png", tmp_path / "b.png"
+    write_png(a, texture())
+    write_png(b, np.ascontiguousarray(np.rot90(texture(shift=5.0), 2)))
+    out = tmp_path / "m.json"
+    subprocess.run([str(BIN), "match", str(a), str(b), "--out", str(out), "--max-keypoints",
+                    "500", "--rotations", "4"], check=True, capture_output=True)
+    cli = json.loads(out.read_text())
+    r = clustergnn.match_images(a, b, rotations=4, max_keypoints=500)
+    assert r["turn_degrees"] == cli["turn_degrees"] == 180.0
+    np.testing.assert_array_equal(r["matches"], np.array(cli["matches"]).reshape(-1, 2))
+    np.testing.assert_allclose(r["features1"]["keypoints"],
+                               np.array(cli["keypoints1"], dtype=np.float32))
+    # The shift is 5 px right in the upright image: 5 px left in the half-turned file.
+    k0 = r["features0"]["keypoints"][r["matches"][:, 0]]
+    k1 = r["features1"]["keypoints"][r["matches"][:, 1]]
+    w, h = 240, 180
+    back = np.stack([w - 1 - k1[:, 0], h - 1 - k1[:, 1]], axis=1)
+    good = np.linalg.norm(back - (k0 + [5.0, 0.0]), axis=1) < 2.0
+    assert len(good) > 50 and good.mean() > 0.8, (len(good), good.mean())
+    upright = clustergnn.match_images(a, b, max_keypoints=500)
+    assert upright["turn_degrees"] == 0.0 and len(upright["matches"]) < len(r["matches"])
+    with pytest.raises(ValueError, match="rotations must be in"):
+        clustergnn.match_images(a, b, rotations=0)

@@ -281,7 +281,7 @@ impl Extractor {
         let (Extractor::Disk(..) | Extractor::Aliked(..)) = self else {
             return Err(Error::InvalidInput(format!(
                 "extractor `{}` is tried at quarter turns only (rotations 1, 2 or 4), or use \
-                 features whose descriptors turn with the image (sift, aliked-n16rot)",
+                 features whose descriptors turn with the image (sift)",
                 self.name()
             )));
         };
@@ -521,7 +521,7 @@ impl Extractor {
     }
 
     /// Whether this extractor's descriptors turn with the image (its registry entry's
-    /// `rotation_invariant`: SIFT, ALIKED-N16rot): a turn search then turns only keypoints.
+    /// `rotation_invariant`: SIFT): a turn search then turns only keypoints.
     pub fn rotation_invariant(&self) -> bool {
         let name = match self {
             Extractor::Aliked(net, _) => net.variant.name(),

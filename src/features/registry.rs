@@ -25,9 +25,11 @@ pub struct ExtractorEntry {
     /// The extractor-specific options of [`ExtractorSettings`] it takes: `root_sift`,
     /// `contrast_threshold`, `reduced_decode` (every extractor takes `max_keypoints`, `resize` and `apply_exif`).
     pub takes: &'static [&'static str],
-    /// Whether its descriptors turn with the image (SIFT's orientation, ALIKED trained with
-    /// rotations): a turn search ([`crate::turns`]) then only turns the keypoints, at any angle;
-    /// the others' descriptors are computed again on the turned image, at quarter turns.
+    /// Whether its descriptors turn with the image (SIFT's orientation): a turn search
+    /// ([`crate::turns`]) then only turns the keypoints, at any angle; the others are
+    /// extracted or described again on each turned copy. (ALIKED-N16rot, trained with
+    /// rotations, is not: moved keypoints with its upright descriptors score 0 on half-turned
+    /// dev pairs.)
     pub rotation_invariant: bool,
     /// Builds the extractor with the settings (already checked against `takes`).
     pub build: fn(&ExtractorSettings) -> Result<Extractor>,
@@ -138,7 +140,7 @@ pub const BUILTIN: &[ExtractorEntry] = &[
         about: "ALIKED-N16 trained with rotations",
         kind: Some(FeatureKind::Aliked),
         takes: &["reduced_decode"],
-        rotation_invariant: true,
+        rotation_invariant: false,
         build: |s| aliked_entry(aliked::AlikedVariant::N16Rot, s),
     },
     ExtractorEntry {

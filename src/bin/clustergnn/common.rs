@@ -33,9 +33,11 @@ pub enum Centers {
 #[derive(clap::Args, Clone, Copy)]
 pub struct TurnArgs {
     /// Try image 1 at this many in-plane turns, evenly over the circle (4: 0, 90, 180 and 270
-    /// degrees) and keep the one with the most geometric inliers; keypoints stay in the
-    /// original pixels. 1 (the default): upright only. Features whose descriptors turn with
-    /// the image (sift, aliked-n16rot) take any count up to 36, the others 1, 2 or 4.
+    /// degrees; 8: every 45 degrees) and keep the one with the most geometric inliers;
+    /// keypoints stay in the original pixels. 1 (the default): upright only. Up to 36; DISK and
+    /// ALIKED are extracted again on each turned copy (one more network run per turn), SIFT
+    /// turns its keypoints only. match-pairs and localize describe one keypoint set again at
+    /// each turn, which takes 1, 2 or 4 with DISK and ALIKED.
     #[arg(long, default_value_t = 1)]
     pub rotations: usize,
 }
