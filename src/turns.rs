@@ -14,9 +14,10 @@
 //!   keeps one keypoint set per image, as a collection needs. (ALIKED-N16rot's descriptors
 //!   were measured not to turn: keypoints moved alone, half-turned dev pairs score 0.)
 //!
-//! Cheap rejection first: mutual nearest neighbours of the descriptors (Lowe's ratio
-//! [`VOTE_RATIO`]) vote for a turn, each pair of them by the angle its two keypoints' vector
-//! turns by between the images; a turn whose votes are below [`KEEP_SHARE`] of the best turn's
+//! The upright turn is matched first, and when its matches are confidently right
+//! ([`CONFIDENT_INLIERS`]) nothing else is computed. Otherwise cheap rejection: mutual nearest
+//! neighbours of the descriptors (Lowe's ratio [`VOTE_RATIO`]) vote for a turn, each pair of
+//! them by the angle its two keypoints' vector turns by between the images; a turn whose votes are below [`KEEP_SHARE`] of the best turn's
 //! is not matched. The others are matched by the matcher, and the matches' fundamental-matrix
 //! inliers (LO-RANSAC, [`inlier_threshold`]) decide, with a prior for the upright turn
 //! ([`UPRIGHT_FACTOR`], [`UPRIGHT_MARGIN`]). Every output stays in image 1's original pixels;
@@ -49,6 +50,16 @@ pub const UPRIGHT_FACTOR: f64 = 1.25;
 /// See [`UPRIGHT_FACTOR`].
 pub const UPRIGHT_MARGIN: f64 = 15.0;
 
+/// The upright turn's matches are taken without trying any other turn when they have at least
+/// this many fundamental-matrix inliers and at least [`CONFIDENT_RATIO`] of them are inliers:
+/// then the search costs an upright pair one RANSAC. Measured on the dev sets (ALIKED-N16 +
+/// clustergnn-aliked): the upright matches of their quarter-turned copies had at most 175
+/// inliers, at ratios of at most 0.46; 11 of the 22 upright pairs pass (ratios 0.65-0.96).
+pub const CONFIDENT_INLIERS: usize = 100;
+
+/// See [`CONFIDENT_INLIERS`].
+pub const CONFIDENT_RATIO: f64 = 0.6;
+
 /// Pairs of nearest-neighbour matches drawn for the votes, at most.
 const VOTE_PAIRS: usize = 4000;
 
@@ -57,8 +68,9 @@ const VOTE_PAIRS: usize = 4000;
 pub struct Trial {
     /// Image 1's turn, degrees counter-clockwise.
     pub degrees: f64,
-    /// The cheap score: nearest-neighbour matches whose pairs agree with this turn.
-    pub votes: f64,
+    /// The cheap score: nearest-neighbour matches whose pairs agree with this turn (None: not
+    /// computed, the upright turn's matches were confident).
+    pub votes: Option<f64>,
     /// The matcher's matches and their geometric inliers (None: rejected by the votes).
     pub matches: Option<usize>,
     pub inliers: Option<usize>,
@@ -188,39 +200,90 @@ pub fn match_turned(
         });
     }
     let invariant = extractor.rotation_invariant();
-    let mut candidates = Vec::with_capacity(turns);
-    for k in 0..turns {
-        let degrees = 360.0 * k as f64 / turns as f64;
-        let turn = Turn::new(degrees, f1.image_size);
-        let q = turn.quarters();
-        let c = match (source, q) {
-            _ if invariant || q == Some(0) => Candidate {
-                degrees,
-                turned: turned_features(f1, &turn, f1.descriptors.clone()),
-                upright: None,
-            },
-            (Source::Describe { image1, cache, .. }, Some(q)) => Candidate {
-                degrees,
-                turned: turned_features(
-                    f1,
-                    &turn,
-                    extractor.describe_turned_cached(image1, f1, q, cache)?,
-                ),
-                upright: None,
-            },
-            (Source::Extract { image1, .. }, _) => {
-                let upright = extractor.extract_file_at_turn(image1, degrees)?;
-                Candidate {
-                    degrees,
-                    turned: turned_features(&upright, &turn, upright.descriptors.clone()),
+    let degrees: Vec<f64> = (0..turns)
+        .map(|k| 360.0 * k as f64 / turns as f64)
+        .collect();
+    let upright = Candidate {
+        degrees: 0.0,
+        turned: f1.clone(),
+        upright: None,
+    };
+    // The upright turn first: when its matches are confidently right ([`CONFIDENT_INLIERS`]),
+    // nothing else is computed.
+    let first = matcher.match_features(f0, f1)?;
+    let first_inliers = geometric_inliers(f0, f1, &first, seed);
+    if first_inliers >= CONFIDENT_INLIERS
+        && first_inliers as f64 >= CONFIDENT_RATIO * first.len() as f64
+    {
+        tracing::debug!(
+            "upright: {first_inliers} inliers of {} matches, no other turn tried",
+            first.len()
+        );
+        let mut trials = vec![Trial {
+            degrees: 0.0,
+            votes: None,
+            matches: Some(first.len()),
+            inliers: Some(first_inliers),
+        }];
+        trials.extend(degrees[1..].iter().map(|&d| Trial {
+            degrees: d,
+            votes: None,
+            matches: None,
+            inliers: None,
+        }));
+        return Ok(TurnedMatches {
+            matches: first,
+            degrees: 0.0,
+            features1: None,
+            trials,
+        });
+    }
+    let mut candidates = vec![upright];
+    let others = &degrees[1..];
+    match source {
+        _ if invariant => {
+            for &d in others {
+                let turn = Turn::new(d, f1.image_size);
+                candidates.push(Candidate {
+                    degrees: d,
+                    turned: turned_features(f1, &turn, f1.descriptors.clone()),
+                    upright: None,
+                });
+            }
+        }
+        Source::Describe { image1, cache, .. } => {
+            for &d in others {
+                let turn = Turn::new(d, f1.image_size);
+                let q = turn
+                    .quarters()
+                    .expect("check_turns allows only quarter turns here");
+                let descriptors = extractor.describe_turned_cached(image1, f1, q, cache)?;
+                candidates.push(Candidate {
+                    degrees: d,
+                    turned: turned_features(f1, &turn, descriptors),
+                    upright: None,
+                });
+            }
+        }
+        Source::Extract { image1, .. } => {
+            for (turned, &d) in extractor
+                .extract_file_at_turns(image1, others)?
+                .into_iter()
+                .zip(others)
+            {
+                let turn = Turn::new(d, f1.image_size);
+                let upright = Features {
+                    keypoints: turned.keypoints.iter().map(|&k| turn.inverse(k)).collect(),
+                    image_size: f1.image_size,
+                    ..turned.clone()
+                };
+                candidates.push(Candidate {
+                    degrees: d,
+                    turned,
                     upright: Some(upright),
-                }
+                });
             }
-            (Source::Describe { .. }, None) => {
-                unreachable!("check_turns allows only quarter turns here")
-            }
-        };
-        candidates.push(c);
+        }
     }
     // Descriptors that turn are the same at every turn: one nearest-neighbour pass.
     let shared_nn = if invariant {
@@ -236,17 +299,32 @@ pub fn match_turned(
         };
         trials.push(Trial {
             degrees: c.degrees,
-            votes: votes(f0, &c.turned, &nn, 180.0 / turns as f64, seed),
+            votes: Some(votes(f0, &c.turned, &nn, 180.0 / turns as f64, seed)),
             matches: None,
             inliers: None,
         });
     }
-    let best_votes = trials.iter().map(|t| t.votes).fold(0.0, f64::max);
+    let votes_of = |t: &Trial| t.votes.unwrap_or(0.0);
+    let best_votes = trials.iter().map(votes_of).fold(0.0, f64::max);
     let mut order: Vec<usize> = (0..turns).collect();
-    order.sort_by(|&a, &b| trials[b].votes.total_cmp(&trials[a].votes).then(a.cmp(&b)));
-    let mut best: Option<(usize, f64, Matches)> = None;
+    order.sort_by(|&a, &b| {
+        votes_of(&trials[b])
+            .total_cmp(&votes_of(&trials[a]))
+            .then(a.cmp(&b))
+    });
+    // The upright turn was matched already, and is always a contender.
+    trials[0].matches = Some(first.len());
+    trials[0].inliers = Some(first_inliers);
+    let mut best = (
+        0,
+        UPRIGHT_FACTOR * first_inliers as f64 + UPRIGHT_MARGIN,
+        first,
+    );
     for (rank, &k) in order.iter().enumerate() {
-        if rank > 0 && trials[k].votes < KEEP_SHARE * best_votes {
+        if k == 0 {
+            continue;
+        }
+        if rank > 0 && votes_of(&trials[k]) < KEEP_SHARE * best_votes {
             break;
         }
         let c = &candidates[k];
@@ -254,19 +332,14 @@ pub fn match_turned(
         let inliers = geometric_inliers(f0, c.upright.as_ref().unwrap_or(f1), &m, seed);
         trials[k].matches = Some(m.len());
         trials[k].inliers = Some(inliers);
-        let score = if k == 0 {
-            UPRIGHT_FACTOR * inliers as f64 + UPRIGHT_MARGIN
-        } else {
-            inliers as f64
-        };
-        if best.as_ref().is_none_or(|b| score > b.1) {
-            best = Some((k, score, m));
+        if inliers as f64 > best.1 {
+            best = (k, inliers as f64, m);
         }
     }
-    let (k, _, matches) = best.expect("the best-voted turn is always matched");
+    let (k, _, matches) = best;
     for t in &trials {
         tracing::debug!(
-            "turn {} degrees: votes {:.1}, matches {:?}, inliers {:?}",
+            "turn {} degrees: votes {:?}, matches {:?}, inliers {:?}",
             t.degrees,
             t.votes,
             t.matches,

@@ -80,7 +80,10 @@ fn turned_descriptors_are_the_turned_copy_s_at_the_same_keypoints() {
     assert!(worst(&f.descriptors, &same) < 1e-4);
     for q in 1..4u8 {
         // The turned copy's features, their keypoints taken back to the upright image.
-        let h = e.extract_file_turned(&p1, q).unwrap();
+        let h = e
+            .extract_file_at_turns(&p1, &[90.0 * q as f64])
+            .unwrap()
+            .remove(0);
         let t = Turn::new(90.0 * q as f64, f.image_size);
         assert_eq!(h.image_size, t.turned_size());
         let mut upright = h.clone();
@@ -219,20 +222,33 @@ fn turn_counts_are_checked_and_one_turn_is_plain_matching() {
     let r = match_turned(matcher.as_ref(), &f0, &f1, source, 1, 0).unwrap();
     assert_eq!(r.matches, matcher.match_features(&f0, &f1).unwrap());
     assert!(r.trials.is_empty() && r.degrees == 0.0);
+    // An upright pair whose matches are confidently right: the search stops at the upright
+    // turn, and its matches are plain matching's.
+    let (p0, p1, _) = turned_pair(&dir, 0);
+    let (f0, f1) = (e.extract_file(&p0).unwrap(), e.extract_file(&p1).unwrap());
+    let source = Source::Extract {
+        extractor: &e,
+        image1: &p1,
+    };
+    let r = match_turned(matcher.as_ref(), &f0, &f1, source, 4, 0).unwrap();
+    assert_eq!(r.matches, matcher.match_features(&f0, &f1).unwrap());
+    assert!(r.degrees == 0.0 && r.features1.is_none());
+    assert!(r.trials[0].inliers.unwrap() >= clustergnn::turns::CONFIDENT_INLIERS);
+    assert!(r.trials[1..].iter().all(|t| t.matches.is_none() && t.votes.is_none()));
 }
 
 /// At an angle that is not a quarter turn, ALIKED is extracted again on the copy turned onto
-/// its bounding box: a pair whose second image is turned by 45 degrees is found at the turn
-/// that undoes it (315 of 8 turns), its matches follow the truth, and none of image 1's
+/// its bounding box: a pair whose second image is turned by 135 degrees is found at the turn
+/// that undoes it (225 of 8 turns), its matches follow the truth, and none of image 1's
 /// keypoints lies outside the picture (the turned copy's black corners give none).
 #[test]
-fn an_eighth_turn_is_found_by_extracting_a_turned_copy() {
+fn three_eighths_of_a_turn_are_found_by_extracting_a_turned_copy() {
     use clustergnn::image::RgbImage;
     let dir = TempDir::new("turn-eighth");
     let img0 = texture(480, 360, 5);
     let h = test_homography();
     let img1 = warp(&img0, &h, 480, 360);
-    let t = Turn::new(45.0, (480, 360));
+    let t = Turn::new(135.0, (480, 360));
     let rgb = RgbImage {
         width: 480,
         height: 360,
@@ -258,7 +274,7 @@ fn an_eighth_turn_is_found_by_extracting_a_turned_copy() {
         image1: &p1,
     };
     let r = match_turned(matcher.as_ref(), &f0, &f1, source, 8, 0).unwrap();
-    assert_eq!(r.degrees, 315.0, "trials {:?}", r.trials);
+    assert_eq!(r.degrees, 225.0, "trials {:?}", r.trials);
     let g = r.features1.expect("features of the turned copy");
     assert_eq!(g.image_size, (tw, th));
     // Every keypoint inside the picture (the file's pixels where image 1 was drawn).

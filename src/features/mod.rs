@@ -256,105 +256,85 @@ impl Extractor {
         }
     }
 
-    /// Features of an image file found on its copy turned by `degrees` counter-clockwise
-    /// ([`crate::image::turn`]), given in the file's own pixels: at a quarter turn, the turned
-    /// copy's features ([`Extractor::extract_file_turned`]); at any other angle DISK and ALIKED
-    /// work on their working image turned onto its bounding box, and the keypoints within
-    /// [`TURN_MARGIN`] working pixels of the picture's edge (where the turned copy's black
-    /// corners begin) are dropped. Other extractors take quarter turns only.
-    pub fn extract_file_at_turn(&self, path: &Path, degrees: f64) -> Result<Features> {
-        let probe = crate::image::turn::Turn::new(degrees, (1, 1));
-        if let Some(q) = probe.quarters() {
-            let f = self.extract_file_turned(path, q)?;
-            let size = if q % 2 == 1 {
-                (f.image_size.1, f.image_size.0)
-            } else {
-                f.image_size
-            };
-            let turn = crate::image::turn::Turn::new(degrees, size);
-            return Ok(Features {
-                keypoints: f.keypoints.iter().map(|&k| turn.inverse(k)).collect(),
-                image_size: size,
-                ..f
-            });
-        }
+    /// Features of an image file's copies turned by each of `degrees` (counter-clockwise,
+    /// [`crate::image::turn`]), each in its turned copy's pixels (the size turned as
+    /// [`crate::image::turn::Turn::turned_size`] of the file's size); the file is decoded once.
+    /// DISK and ALIKED turn their working image: a quarter turn permutes its pixels and the
+    /// resize commutes with it, so a quarter turn that undoes one of the file's gives the
+    /// upright photo's features exactly; any other angle is drawn onto the bounding box, and
+    /// the keypoints within [`TURN_MARGIN`] working pixels of the picture's edge (where the
+    /// black corners begin) are dropped. The others turn the decoded gray image, by quarter
+    /// turns only.
+    pub fn extract_file_at_turns(&self, path: &Path, degrees: &[f64]) -> Result<Vec<Features>> {
+        use crate::image::turn::Turn;
         let (Extractor::Disk(..) | Extractor::Aliked(..)) = self else {
-            return Err(Error::InvalidInput(format!(
-                "extractor `{}` is tried at quarter turns only (rotations 1, 2 or 4), or use \
-                 features whose descriptors turn with the image (sift)",
-                self.name()
-            )));
+            let img = crate::image::load_gray_with(path, self.apply_exif())?;
+            return degrees
+                .iter()
+                .map(
+                    |&d| match Turn::new(d, (img.width, img.height)).quarters() {
+                        Some(q) => self.extract(&img.quarter_turned(q)),
+                        None => Err(Error::InvalidInput(format!(
+                            "extractor `{}` is tried at quarter turns only (rotations 1, 2 or 4)",
+                            self.name()
+                        ))),
+                    },
+                )
+                .collect();
         };
         let work = self.work_image(path)?;
         let (img, sx, sy) = work.resized;
         let (ww, wh) = (img.width, img.height);
-        let turn = crate::image::turn::Turn::new(degrees, (ww, wh));
-        let turned = WorkImage {
-            resized: (img.turned(&turn), 1.0, 1.0),
-            size: turn.turned_size(),
-        };
-        drop(img);
-        let f = match self {
-            Extractor::Disk(net, o) => net.extract_work(turned, o)?,
-            Extractor::Aliked(net, o) => net.extract_work(turned, o)?,
+        let run = |w: WorkImage| match self {
+            Extractor::Disk(net, o) => net.extract_work(w, o),
+            Extractor::Aliked(net, o) => net.extract_work(w, o),
             _ => unreachable!("matched above"),
         };
-        let m = TURN_MARGIN;
-        let (hi_x, hi_y) = ((ww - 1) as f32 - m, (wh - 1) as f32 - m);
-        let keep: Vec<usize> = (0..f.len())
-            .filter(|&i| {
-                let [x, y] = turn.inverse(f.keypoints[i]);
-                x >= m && y >= m && x <= hi_x && y <= hi_y
-            })
-            .collect();
-        let dim = f.descriptor_dim;
-        Ok(Features {
-            keypoints: keep
-                .iter()
-                .map(|&i| {
-                    let [x, y] = turn.inverse(f.keypoints[i]);
-                    [(x + 0.5) / sx - 0.5, (y + 0.5) / sy - 0.5]
+        let mut out = Vec::with_capacity(degrees.len());
+        for &d in degrees {
+            let turn = Turn::new(d, (ww, wh));
+            let whole = Turn::new(d, work.size);
+            if let Some(q) = turn.quarters() {
+                // The turned copy's own resize scales: its features as a turned file's.
+                let (tx, ty) = if q % 2 == 1 { (sy, sx) } else { (sx, sy) };
+                out.push(run(WorkImage {
+                    resized: (img.quarter_turned(q), tx, ty),
+                    size: whole.turned_size(),
+                })?);
+                continue;
+            }
+            let f = run(WorkImage {
+                resized: (img.turned(&turn), 1.0, 1.0),
+                size: turn.turned_size(),
+            })?;
+            let m = TURN_MARGIN;
+            let (hi_x, hi_y) = ((ww - 1) as f32 - m, (wh - 1) as f32 - m);
+            let upright: Vec<[f32; 2]> = f.keypoints.iter().map(|&k| turn.inverse(k)).collect();
+            let keep: Vec<usize> = (0..f.len())
+                .filter(|&i| {
+                    let [x, y] = upright[i];
+                    x >= m && y >= m && x <= hi_x && y <= hi_y
                 })
-                .collect(),
-            scores: keep.iter().map(|&i| f.scores[i]).collect(),
-            descriptors: keep
-                .iter()
-                .flat_map(|&i| f.descriptors[i * dim..(i + 1) * dim].iter().copied())
-                .collect(),
-            descriptor_dim: dim,
-            image_size: work.size,
-        })
-    }
-
-    /// Features of an image file turned by `q` quarter turns counter-clockwise
-    /// ([`crate::image::turn`]), in the turned image's pixels (its size turned): what a turned
-    /// copy of the file would give, decoded once. DISK and ALIKED turn their working image
-    /// (the resize commutes with a quarter turn), the others the decoded gray image.
-    pub fn extract_file_turned(&self, path: &Path, q: u8) -> Result<Features> {
-        if q.is_multiple_of(4) {
-            return self.extract_file(path);
+                .collect();
+            let dim = f.descriptor_dim;
+            out.push(Features {
+                keypoints: keep
+                    .iter()
+                    .map(|&i| {
+                        let [x, y] = upright[i];
+                        whole.forward([(x + 0.5) / sx - 0.5, (y + 0.5) / sy - 0.5])
+                    })
+                    .collect(),
+                scores: keep.iter().map(|&i| f.scores[i]).collect(),
+                descriptors: keep
+                    .iter()
+                    .flat_map(|&i| f.descriptors[i * dim..(i + 1) * dim].iter().copied())
+                    .collect(),
+                descriptor_dim: dim,
+                image_size: whole.turned_size(),
+            });
         }
-        let turn_size = |(w, h): (u32, u32)| if q % 2 == 1 { (h, w) } else { (w, h) };
-        match self {
-            Extractor::Disk(..) | Extractor::Aliked(..) => {
-                let work = self.work_image(path)?;
-                let (img, sx, sy) = work.resized;
-                let (sx, sy) = if q % 2 == 1 { (sy, sx) } else { (sx, sy) };
-                let turned = WorkImage {
-                    resized: (img.quarter_turned(q), sx, sy),
-                    size: turn_size(work.size),
-                };
-                match self {
-                    Extractor::Disk(net, o) => net.extract_work(turned, o),
-                    Extractor::Aliked(net, o) => net.extract_work(turned, o),
-                    _ => unreachable!("matched above"),
-                }
-            }
-            _ => {
-                let img = crate::image::load_gray_with(path, self.apply_exif())?;
-                self.extract(&img.quarter_turned(q))
-            }
-        }
+        Ok(out)
     }
 
     /// DISK's or ALIKED's working image of a file: decoded and resized, the full-size image
@@ -676,7 +656,7 @@ fn plausible(f: &Features) -> bool {
 }
 
 /// Keypoints found on a copy turned by an angle that is not a quarter turn are dropped within
-/// this many working pixels of the picture's edge ([`Extractor::extract_file_at_turn`]).
+/// this many working pixels of the picture's edge ([`Extractor::extract_file_at_turns`]).
 pub const TURN_MARGIN: f32 = 4.0;
 
 /// The smallest longer side `resize` may ask for: below it no detector finds anything.
