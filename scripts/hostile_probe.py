@@ -269,8 +269,8 @@ def main():
         cases.append((f"extract {k}", ["extract", str(p), "--out", str(tmp / "f.safetensors")]))
     # Option values.
     bad_numbers = ["nan", "NaN", "inf", "-1", "abc", "", "1e400", "-0.5", "99999999999999999999"]
-    for opt in ["--threshold", "--ratio", "--max-keypoints", "--resize", "--contrast-threshold", "--cluster-from", "--key-clusters", "--kmeans-iterations"]:
-        for v in bad_numbers + (["2", "1.5"] if opt in ("--threshold", "--ratio", "--contrast-threshold") else ["0"] if opt in ("--max-keypoints", "--key-clusters", "--kmeans-iterations") else []):
+    for opt in ["--threshold", "--ratio", "--max-keypoints", "--resize", "--contrast-threshold", "--cluster-from", "--key-clusters", "--kmeans-iterations", "--rotations"]:
+        for v in bad_numbers + (["2", "1.5"] if opt in ("--threshold", "--ratio", "--contrast-threshold") else ["0"] if opt in ("--max-keypoints", "--key-clusters", "--kmeans-iterations") else ["0", "37"] if opt == "--rotations" else []):
             extra = ["--matcher", "nn"] if opt == "--ratio" else []
             if opt in ("--cluster-from", "--key-clusters", "--kmeans-iterations"):
                 extra = ["--features", "disk", "--matcher", "lightglue-disk", "--clusters", "kmeans"]
@@ -289,6 +289,8 @@ def main():
             if opt == "--clusters":
                 extra = ["--features", "disk", "--matcher", "lightglue-disk"]
             cases.append((f"match {opt} {v!r}", ["match", I0, I1, opt, v] + extra))
+    # A collection describes one keypoint set again at each turn: quarter turns only.
+    cases.append(("match-pairs --rotations 8 (quarter turns only)", ["match-pairs", "--images", str(tmp), "--exhaustive", "--out", str(tmp / "mp-rot"), "--rotations", "8"]))
     cases.append(("match nn with threshold", ["match", I0, I1, "--matcher", "nn", "--threshold", "0.2"]))
     cases.append(("match sift model on disk", ["match", I0, I1, "--matcher", "clustergnn-sift", "--features", "disk"]))
     cases.append(("match disk model on sift", ["match", I0, I1, "--matcher", "clustergnn-disk"]))

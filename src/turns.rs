@@ -42,9 +42,9 @@ pub const KEEP_SHARE: f64 = 0.5;
 
 /// The upright turn is kept unless another has more than `UPRIGHT_FACTOR` times its inliers
 /// plus [`UPRIGHT_MARGIN`]: most photos are upright, and on a pair with few matches the
-/// inlier counts of the turns differ by chance (on the dev pose set's hardest pairs, 20-40
-/// matches at every turn, the search without this picked a wrong turn on 5 of 11 upright
-/// pairs).
+/// inlier counts of the turns differ by chance (SIFT + clustergnn-sift on the dev pose set,
+/// whose hardest pairs have 20-40 matches at every turn: without this the search picked a
+/// wrong turn on 5 of the 11 upright pairs).
 pub const UPRIGHT_FACTOR: f64 = 1.25;
 
 /// See [`UPRIGHT_FACTOR`].
@@ -53,8 +53,9 @@ pub const UPRIGHT_MARGIN: f64 = 15.0;
 /// The upright turn's matches are taken without trying any other turn when they have at least
 /// this many fundamental-matrix inliers and at least [`CONFIDENT_RATIO`] of them are inliers:
 /// then the search costs an upright pair one RANSAC. Measured on the dev sets (ALIKED-N16 +
-/// clustergnn-aliked): the upright matches of their quarter-turned copies had at most 175
-/// inliers, at ratios of at most 0.46; 11 of the 22 upright pairs pass (ratios 0.65-0.96).
+/// clustergnn-aliked, the fundamental matrix by OpenCV's RANSAC at the same threshold): the
+/// upright matches of their quarter-turned copies had at most 175 inliers, at ratios of at
+/// most 0.46; 11 of the 22 upright pairs pass (ratios 0.65-0.96).
 pub const CONFIDENT_INLIERS: usize = 100;
 
 /// See [`CONFIDENT_INLIERS`].

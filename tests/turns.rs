@@ -234,7 +234,11 @@ fn turn_counts_are_checked_and_one_turn_is_plain_matching() {
     assert_eq!(r.matches, matcher.match_features(&f0, &f1).unwrap());
     assert!(r.degrees == 0.0 && r.features1.is_none());
     assert!(r.trials[0].inliers.unwrap() >= clustergnn::turns::CONFIDENT_INLIERS);
-    assert!(r.trials[1..].iter().all(|t| t.matches.is_none() && t.votes.is_none()));
+    assert!(
+        r.trials[1..]
+            .iter()
+            .all(|t| t.matches.is_none() && t.votes.is_none())
+    );
 }
 
 /// At an angle that is not a quarter turn, ALIKED is extracted again on the copy turned onto
