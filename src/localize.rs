@@ -631,6 +631,28 @@ fn covisibility_clusters(rec: &Reconstruction, ids: &[u32]) -> Vec<Vec<u32>> {
 /// across references once.
 type Lifted = Vec<(u32, Vec<(usize, u64)>)>;
 
+/// A query's features `f` matched with a reference image's `fr` (query first); with a turn
+/// search ([`LocalizeOptions::turns`]) the query is the image turned, and the turn found comes
+/// with the matches.
+fn match_reference(
+    refs: &References,
+    matcher: &dyn Matcher,
+    q: &Query,
+    f: &Features,
+    fr: &Features,
+) -> Result<(crate::types::Matches, Option<f64>)> {
+    if refs.o.turns == 1 {
+        return Ok((matcher.match_features(f, fr)?, None));
+    }
+    let source = crate::turns::Source::Describe {
+        extractor: &refs.o.features,
+        image1: &q.path,
+        cache: Some(&refs.o.work.join("features")),
+    };
+    let t = crate::turns::match_turned(matcher, fr, f, source, refs.o.turns, refs.o.pose.seed)?;
+    Ok((t.matches.swapped(), Some(t.degrees)))
+}
+
 fn localize_one(
     refs: &References,
     matcher: &dyn Matcher,
@@ -698,29 +720,11 @@ fn localize_one(
     let mut most = 0;
     for &id in &retrieved {
         let fr = refs.features(id)?;
-        let m = if refs.o.turns > 1 {
-            // The query is the image turned: it is image 1 of the search.
-            let source = crate::turns::Source::Describe {
-                extractor: &refs.o.features,
-                image1: &q.path,
-                cache: Some(&refs.o.work.join("features")),
-            };
-            let t = crate::turns::match_turned(
-                matcher,
-                &fr,
-                &f,
-                source,
-                refs.o.turns,
-                refs.o.pose.seed,
-            )?;
-            if t.matches.len() > most {
-                most = t.matches.len();
-                record.turn_degrees = Some(t.degrees);
-            }
-            t.matches.swapped()
-        } else {
-            matcher.match_features(&f, &fr)?
-        };
+        let (m, turn) = match_reference(refs, matcher, q, &f, &fr)?;
+        if let Some(d) = turn.filter(|_| m.len() > most) {
+            most = m.len();
+            record.turn_degrees = Some(d);
+        }
         let im = &refs.rec.images[&id];
         let pairs: Vec<(usize, u64)> = m
             .pairs()

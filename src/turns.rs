@@ -65,7 +65,7 @@ pub const CONFIDENT_RATIO: f64 = 0.6;
 const VOTE_PAIRS: usize = 4000;
 
 /// How one turn fared.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Trial {
     /// Image 1's turn, degrees counter-clockwise.
     pub degrees: f64,
@@ -174,7 +174,6 @@ impl Source<'_> {
 /// One turn's candidate: image 1 as the turned copy shows it, and (when they are not image
 /// 1's upright keypoints) the same features in image 1's pixels.
 struct Candidate {
-    degrees: f64,
     turned: Features,
     upright: Option<Features>,
 }
@@ -200,19 +199,22 @@ pub fn match_turned(
             trials: Vec::new(),
         });
     }
-    let invariant = extractor.rotation_invariant();
     let degrees: Vec<f64> = (0..turns)
         .map(|k| 360.0 * k as f64 / turns as f64)
         .collect();
-    let upright = Candidate {
-        degrees: 0.0,
-        turned: f1.clone(),
-        upright: None,
+    let untried = |d: f64| Trial {
+        degrees: d,
+        votes: None,
+        matches: None,
+        inliers: None,
     };
     // The upright turn first: when its matches are confidently right ([`CONFIDENT_INLIERS`]),
     // nothing else is computed.
     let first = matcher.match_features(f0, f1)?;
     let first_inliers = geometric_inliers(f0, f1, &first, seed);
+    let mut trials: Vec<Trial> = degrees.iter().map(|&d| untried(d)).collect();
+    trials[0].matches = Some(first.len());
+    trials[0].inliers = Some(first_inliers);
     if first_inliers >= CONFIDENT_INLIERS
         && first_inliers as f64 >= CONFIDENT_RATIO * first.len() as f64
     {
@@ -220,18 +222,6 @@ pub fn match_turned(
             "upright: {first_inliers} inliers of {} matches, no other turn tried",
             first.len()
         );
-        let mut trials = vec![Trial {
-            degrees: 0.0,
-            votes: None,
-            matches: Some(first.len()),
-            inliers: Some(first_inliers),
-        }];
-        trials.extend(degrees[1..].iter().map(|&d| Trial {
-            degrees: d,
-            votes: None,
-            matches: None,
-            inliers: None,
-        }));
         return Ok(TurnedMatches {
             matches: first,
             degrees: 0.0,
@@ -239,96 +229,32 @@ pub fn match_turned(
             trials,
         });
     }
-    let mut candidates = vec![upright];
-    let others = &degrees[1..];
-    match source {
-        _ if invariant => {
-            for &d in others {
-                let turn = Turn::new(d, f1.image_size);
-                candidates.push(Candidate {
-                    degrees: d,
-                    turned: turned_features(f1, &turn, f1.descriptors.clone()),
-                    upright: None,
-                });
-            }
-        }
-        Source::Describe { image1, cache, .. } => {
-            for &d in others {
-                let turn = Turn::new(d, f1.image_size);
-                let q = turn
-                    .quarters()
-                    .expect("check_turns allows only quarter turns here");
-                let descriptors = extractor.describe_turned_cached(image1, f1, q, cache)?;
-                candidates.push(Candidate {
-                    degrees: d,
-                    turned: turned_features(f1, &turn, descriptors),
-                    upright: None,
-                });
-            }
-        }
-        Source::Extract { image1, .. } => {
-            for (turned, &d) in extractor
-                .extract_file_at_turns(image1, others)?
-                .into_iter()
-                .zip(others)
-            {
-                let turn = Turn::new(d, f1.image_size);
-                let upright = Features {
-                    keypoints: turned.keypoints.iter().map(|&k| turn.inverse(k)).collect(),
-                    image_size: f1.image_size,
-                    ..turned.clone()
-                };
-                candidates.push(Candidate {
-                    degrees: d,
-                    turned,
-                    upright: Some(upright),
-                });
-            }
-        }
-    }
-    // Descriptors that turn are the same at every turn: one nearest-neighbour pass.
-    let shared_nn = if invariant {
-        Some(crate::matchers::nn::mutual_nn(f0, f1, Some(VOTE_RATIO))?.pairs())
-    } else {
-        None
-    };
-    let mut trials = Vec::with_capacity(turns);
-    for c in &candidates {
-        let nn = match &shared_nn {
-            Some(nn) => nn.clone(),
-            None => crate::matchers::nn::mutual_nn(f0, &c.turned, Some(VOTE_RATIO))?.pairs(),
-        };
-        trials.push(Trial {
-            degrees: c.degrees,
-            votes: Some(votes(f0, &c.turned, &nn, 180.0 / turns as f64, seed)),
-            matches: None,
-            inliers: None,
-        });
-    }
-    let votes_of = |t: &Trial| t.votes.unwrap_or(0.0);
-    let best_votes = trials.iter().map(votes_of).fold(0.0, f64::max);
-    let mut order: Vec<usize> = (0..turns).collect();
-    order.sort_by(|&a, &b| {
-        votes_of(&trials[b])
-            .total_cmp(&votes_of(&trials[a]))
-            .then(a.cmp(&b))
-    });
-    // The upright turn was matched already, and is always a contender.
-    trials[0].matches = Some(first.len());
-    trials[0].inliers = Some(first_inliers);
+    let mut candidates = other_turns(source, f1, &degrees[1..])?;
+    let votes = vote(
+        f0,
+        f1,
+        &candidates,
+        extractor.rotation_invariant(),
+        turns,
+        seed,
+    )?;
+    trials[0].votes = Some(votes[0]);
+    let best_votes = votes.iter().copied().fold(0.0, f64::max);
+    let mut order: Vec<usize> = (1..turns).collect();
+    order.sort_by(|&a, &b| votes[b].total_cmp(&votes[a]).then(a.cmp(&b)));
+    // The upright turn, matched already, is always a contender, with its prior; the other
+    // turns are matched in order of their votes while the votes hold up.
     let mut best = (
         0,
         UPRIGHT_FACTOR * first_inliers as f64 + UPRIGHT_MARGIN,
         first,
     );
-    for (rank, &k) in order.iter().enumerate() {
-        if k == 0 {
+    for &k in &order {
+        let c = &candidates[k - 1];
+        trials[k].votes = Some(votes[k]);
+        if votes[k] < KEEP_SHARE * best_votes {
             continue;
         }
-        if rank > 0 && votes_of(&trials[k]) < KEEP_SHARE * best_votes {
-            break;
-        }
-        let c = &candidates[k];
         let m = matcher.match_features(f0, &c.turned)?;
         let inliers = geometric_inliers(f0, c.upright.as_ref().unwrap_or(f1), &m, seed);
         trials[k].matches = Some(m.len());
@@ -337,7 +263,6 @@ pub fn match_turned(
             best = (k, inliers as f64, m);
         }
     }
-    let (k, _, matches) = best;
     for t in &trials {
         tracing::debug!(
             "turn {} degrees: votes {:?}, matches {:?}, inliers {:?}",
@@ -347,13 +272,96 @@ pub fn match_turned(
             t.inliers
         );
     }
-    let c = candidates.swap_remove(k);
+    let (k, _, matches) = best;
+    let features1 = if k == 0 {
+        None
+    } else {
+        candidates.swap_remove(k - 1).upright
+    };
     Ok(TurnedMatches {
         matches,
-        degrees: c.degrees,
-        features1: c.upright,
+        degrees: degrees[k],
+        features1,
         trials,
     })
+}
+
+/// The candidates of the turns `degrees` (none of them upright): image 1 as each turned copy
+/// shows it, made as `source` says.
+fn other_turns(source: Source, f1: &Features, degrees: &[f64]) -> Result<Vec<Candidate>> {
+    let extractor = source.extractor();
+    let moved = |d: f64, descriptors: Vec<f32>| {
+        let turn = Turn::new(d, f1.image_size);
+        Candidate {
+            turned: turned_features(f1, &turn, descriptors),
+            upright: None,
+        }
+    };
+    match source {
+        _ if extractor.rotation_invariant() => Ok(degrees
+            .iter()
+            .map(|&d| moved(d, f1.descriptors.clone()))
+            .collect()),
+        Source::Describe { image1, cache, .. } => degrees
+            .iter()
+            .map(|&d| {
+                let q = Turn::new(d, f1.image_size)
+                    .quarters()
+                    .expect("check_turns allows only quarter turns here");
+                Ok(moved(
+                    d,
+                    extractor.describe_turned_cached(image1, f1, q, cache)?,
+                ))
+            })
+            .collect(),
+        Source::Extract { image1, .. } => Ok(extractor
+            .extract_file_at_turns(image1, degrees)?
+            .into_iter()
+            .zip(degrees)
+            .map(|(turned, &d)| {
+                let turn = Turn::new(d, f1.image_size);
+                let upright = Features {
+                    keypoints: turned.keypoints.iter().map(|&k| turn.inverse(k)).collect(),
+                    image_size: f1.image_size,
+                    ..turned.clone()
+                };
+                Candidate {
+                    turned,
+                    upright: Some(upright),
+                }
+            })
+            .collect()),
+    }
+}
+
+/// The votes of every turn, upright first (`f1`) then the `candidates`: nearest-neighbour
+/// matches whose pairs agree with the turn ([`votes`]). Descriptors that turn with the image
+/// (`invariant`) are the same at every turn: one nearest-neighbour pass.
+fn vote(
+    f0: &Features,
+    f1: &Features,
+    candidates: &[Candidate],
+    invariant: bool,
+    turns: usize,
+    seed: u64,
+) -> Result<Vec<f64>> {
+    let nn = |g: &Features| -> Result<Vec<(usize, usize, f32)>> {
+        Ok(crate::matchers::nn::mutual_nn(f0, g, Some(VOTE_RATIO))?.pairs())
+    };
+    let shared = nn(f1)?;
+    let half_step = 180.0 / turns as f64;
+    let mut out = vec![votes(f0, f1, &shared, half_step, seed)];
+    for c in candidates {
+        let own;
+        let pairs = if invariant {
+            &shared
+        } else {
+            own = nn(&c.turned)?;
+            &own
+        };
+        out.push(votes(f0, &c.turned, pairs, half_step, seed));
+    }
+    Ok(out)
 }
 
 /// Fundamental-matrix inliers of a pair's matches (LO-RANSAC at [`inlier_threshold`]); 0 with

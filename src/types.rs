@@ -134,6 +134,11 @@ impl Features {
         order.sort_by(|&a, &b| self.scores[b].total_cmp(&self.scores[a]).then(a.cmp(&b)));
         let mut keep = order[..n].to_vec();
         keep.sort_unstable();
+        self.select(&keep)
+    }
+
+    /// The keypoints `keep` (indices, in that order) with their scores and descriptors.
+    pub fn select(&self, keep: &[usize]) -> Features {
         Features {
             keypoints: keep.iter().map(|&i| self.keypoints[i]).collect(),
             scores: keep.iter().map(|&i| self.scores[i]).collect(),

@@ -34,6 +34,21 @@ fn turn_h(t: &Turn) -> Mat3 {
     ]
 }
 
+/// The turn search with image 1's turned copies extracted again.
+fn search(
+    e: &Extractor,
+    matcher: &dyn clustergnn::Matcher,
+    (f0, f1): (&Features, &Features),
+    image1: &std::path::Path,
+    turns: usize,
+) -> clustergnn::turns::TurnedMatches {
+    let source = Source::Extract {
+        extractor: e,
+        image1,
+    };
+    match_turned(matcher, f0, f1, source, turns, 0).unwrap()
+}
+
 /// The matches whose image-1 keypoint lies within 3 px of where `h` takes the image-0 one.
 fn right(h: &Mat3, f0: &Features, f1: &Features, m: &clustergnn::Matches) -> usize {
     m.pairs()
@@ -108,11 +123,7 @@ fn the_turn_search_finds_a_known_turn_and_keeps_original_pixels() {
         let f0 = e.extract_file(&p0).unwrap();
         let f1 = e.extract_file(&p1).unwrap();
         let upright_only = matcher.match_features(&f0, &f1).unwrap();
-        let extract = Source::Extract {
-            extractor: &e,
-            image1: &p1,
-        };
-        let r = match_turned(matcher.as_ref(), &f0, &f1, extract, 4, 0).unwrap();
+        let r = search(&e, matcher.as_ref(), (&f0, &f1), &p1, 4);
         let want = (360.0 - 90.0 * q as f64) % 360.0;
         assert_eq!(r.degrees, want, "turn {q}: trials {:?}", r.trials);
         // The keypoints of the turned copy, back in image 1's pixels.
@@ -174,11 +185,7 @@ fn a_half_turned_pair_matches_as_the_upright_pair() {
     let f0 = e.extract_file(&p0).unwrap();
     let (f1, f1h) = (e.extract_file(&p1).unwrap(), e.extract_file(&p1h).unwrap());
     let upright = matcher.match_features(&f0, &f1).unwrap();
-    let source = Source::Extract {
-        extractor: &e,
-        image1: &p1h,
-    };
-    let r = match_turned(matcher.as_ref(), &f0, &f1h, source, 4, 0).unwrap();
+    let r = search(&e, matcher.as_ref(), (&f0, &f1h), &p1h, 4);
     assert_eq!(r.degrees, 180.0);
     // The turned copy is the upright image, pixel for pixel: the same matches, confidences
     // and keypoints, the keypoints in the half-turned file's pixels.
@@ -215,22 +222,14 @@ fn turn_counts_are_checked_and_one_turn_is_plain_matching() {
     let (p0, p1, _) = turned_pair(&dir, 1);
     let matcher = matchers::load("clustergnn-aliked", &Default::default()).unwrap();
     let (f0, f1) = (e.extract_file(&p0).unwrap(), e.extract_file(&p1).unwrap());
-    let source = Source::Extract {
-        extractor: &e,
-        image1: &p1,
-    };
-    let r = match_turned(matcher.as_ref(), &f0, &f1, source, 1, 0).unwrap();
+    let r = search(&e, matcher.as_ref(), (&f0, &f1), &p1, 1);
     assert_eq!(r.matches, matcher.match_features(&f0, &f1).unwrap());
     assert!(r.trials.is_empty() && r.degrees == 0.0);
     // An upright pair whose matches are confidently right: the search stops at the upright
     // turn, and its matches are plain matching's.
     let (p0, p1, _) = turned_pair(&dir, 0);
     let (f0, f1) = (e.extract_file(&p0).unwrap(), e.extract_file(&p1).unwrap());
-    let source = Source::Extract {
-        extractor: &e,
-        image1: &p1,
-    };
-    let r = match_turned(matcher.as_ref(), &f0, &f1, source, 4, 0).unwrap();
+    let r = search(&e, matcher.as_ref(), (&f0, &f1), &p1, 4);
     assert_eq!(r.matches, matcher.match_features(&f0, &f1).unwrap());
     assert!(r.degrees == 0.0 && r.features1.is_none());
     assert!(r.trials[0].inliers.unwrap() >= clustergnn::turns::CONFIDENT_INLIERS);
@@ -273,11 +272,7 @@ fn three_eighths_of_a_turn_are_found_by_extracting_a_turned_copy() {
     let matcher = matchers::load("clustergnn-aliked", &Default::default()).unwrap();
     let f0 = e.extract_file(&p0).unwrap();
     let f1 = e.extract_file(&p1).unwrap();
-    let source = Source::Extract {
-        extractor: &e,
-        image1: &p1,
-    };
-    let r = match_turned(matcher.as_ref(), &f0, &f1, source, 8, 0).unwrap();
+    let r = search(&e, matcher.as_ref(), (&f0, &f1), &p1, 8);
     assert_eq!(r.degrees, 225.0, "trials {:?}", r.trials);
     let g = r.features1.expect("features of the turned copy");
     assert_eq!(g.image_size, (tw, th));

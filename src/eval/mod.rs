@@ -478,17 +478,14 @@ fn match_pair(
 ) -> Result<PairResult> {
     let f0 = opts.extract_file_cached(&pair.image0, Some(cache))?;
     let f1 = opts.extract_file_cached(&pair.image1, Some(cache))?;
-    if turns == 1 {
-        let m = matcher.match_features(&f0, &f1)?;
-        return Ok(PairResult::new(&f0, &f1, &m));
-    }
+    // With one turn this is the matcher alone.
     let source = crate::turns::Source::Extract {
         extractor: opts,
         image1: &pair.image1,
     };
     let t = crate::turns::match_turned(matcher, &f0, &f1, source, turns, RANSAC_SEED)?;
     Ok(PairResult {
-        turn_degrees: Some(t.degrees),
+        turn_degrees: (turns > 1).then_some(t.degrees),
         ..PairResult::new(&f0, t.features1.as_ref().unwrap_or(&f1), &t.matches)
     })
 }

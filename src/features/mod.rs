@@ -316,23 +316,16 @@ impl Extractor {
                     x >= m && y >= m && x <= hi_x && y <= hi_y
                 })
                 .collect();
-            let dim = f.descriptor_dim;
-            out.push(Features {
-                keypoints: keep
-                    .iter()
-                    .map(|&i| {
-                        let [x, y] = upright[i];
-                        whole.forward([(x + 0.5) / sx - 0.5, (y + 0.5) / sy - 0.5])
-                    })
-                    .collect(),
-                scores: keep.iter().map(|&i| f.scores[i]).collect(),
-                descriptors: keep
-                    .iter()
-                    .flat_map(|&i| f.descriptors[i * dim..(i + 1) * dim].iter().copied())
-                    .collect(),
-                descriptor_dim: dim,
-                image_size: whole.turned_size(),
-            });
+            let mut kept = f.select(&keep);
+            kept.keypoints = keep
+                .iter()
+                .map(|&i| {
+                    let [x, y] = upright[i];
+                    whole.forward([(x + 0.5) / sx - 0.5, (y + 0.5) / sy - 0.5])
+                })
+                .collect();
+            kept.image_size = whole.turned_size();
+            out.push(kept);
         }
         Ok(out)
     }
